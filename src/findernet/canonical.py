@@ -1,0 +1,190 @@
+"""Ground-plane canonicalisation (seed 7.5.1): remove roll and pitch, put the ground at z = 0.
+
+Coarse stage: seeded, vectorised RANSAC over plane hypotheses that lie below the sensor.
+Fine stage: least-squares refit on the inliers near the sensor's foot, so that on sloped or
+undulating terrain the plane describes the ground where the robot stands, not far away.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from findernet.config import CanonicalConfig
+from findernet.errors import InvalidScanError, NoGroundPlaneError
+from findernet.geometry import matrix_rpy, se3
+
+
+@dataclass(frozen=True)
+class PlaneEstimate:
+    """A ground plane n.p + d = 0 in the sensor frame (unit n pointing to the sensor's side, d = height)."""
+
+    plane: np.ndarray
+    rotation: np.ndarray  # sensor -> levelled frame, yaw-free (Ry(pitch) . Rx(roll))
+    inliers: int
+
+    @property
+    def roll_deg(self) -> float:
+        return float(np.degrees(matrix_rpy(self.rotation)[0]))
+
+    @property
+    def pitch_deg(self) -> float:
+        return float(np.degrees(matrix_rpy(self.rotation)[1]))
+
+    @property
+    def height(self) -> float:
+        return float(self.plane[3])
+
+
+@dataclass(frozen=True)
+class CanonicalScan:
+    """A scan in the canonical frame: ground plane z = 0, its normal +z, sensor at (0, 0, height)."""
+
+    points: np.ndarray  # N x 4 float32, canonical frame
+    fine: PlaneEstimate
+    coarse: PlaneEstimate
+    dropped: int  # non-finite input rows removed
+
+    @property
+    def rotation(self) -> np.ndarray:
+        return self.fine.rotation
+
+    @property
+    def transform(self) -> np.ndarray:
+        """4 x 4 sensor -> canonical transform."""
+        return se3(self.fine.rotation, [0.0, 0.0, self.fine.height])
+
+    @property
+    def plane(self) -> np.ndarray:
+        return self.fine.plane
+
+    @property
+    def roll_deg(self) -> float:
+        return self.fine.roll_deg
+
+    @property
+    def pitch_deg(self) -> float:
+        return self.fine.pitch_deg
+
+    @property
+    def sensor_height(self) -> float:
+        return self.fine.height
+
+    @property
+    def inliers(self) -> int:
+        return self.fine.inliers
+
+
+def levelling_rotation(normal: np.ndarray) -> np.ndarray:
+    """The yaw-free rotation Ry(pitch) . Rx(roll) that maps the unit normal onto +z."""
+    nx, ny, nz = normal
+    roll = np.arctan2(ny, nz)
+    pitch = np.arctan2(-nx, np.hypot(ny, nz))
+    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    return ry @ rx
+
+
+def _finite_points(points: np.ndarray, config: CanonicalConfig) -> tuple[np.ndarray, int]:
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise InvalidScanError(f"expected an N x 3 or N x 4 cloud, got shape {points.shape}")
+    finite = np.isfinite(points[:, :3]).all(axis=1)
+    clean = points if finite.all() else points[finite]
+    if len(clean) < config.min_points:
+        raise InvalidScanError(
+            f"cloud has {len(clean)} finite points ({len(points) - len(clean)} non-finite dropped); "
+            f"at least {config.min_points} are needed"
+        )
+    return clean, int(len(points) - len(clean))
+
+
+def _ransac(xyz: np.ndarray, config: CanonicalConfig, rng: np.random.Generator) -> np.ndarray | None:
+    """Best plane (n, d) among random 3-point hypotheses below the sensor, scored on a subsample."""
+    sample = xyz[rng.choice(len(xyz), size=min(config.ransac_sample, len(xyz)), replace=False)]
+    triplets = sample[rng.integers(0, len(sample), size=(config.ransac_hypotheses, 3))]
+    normals = np.cross(triplets[:, 1] - triplets[:, 0], triplets[:, 2] - triplets[:, 0])
+    norms = np.linalg.norm(normals, axis=1)
+    ok = norms > 1e-6
+    normals = normals[ok] / norms[ok, None]
+    d = -np.einsum("ij,ij->i", normals, triplets[ok, 0])
+    flip = d < 0  # orient every normal towards the sensor at the origin
+    normals[flip] *= -1
+    d[flip] *= -1
+    plausible = (normals[:, 2] >= np.cos(np.radians(config.max_tilt_deg))) & (d >= config.min_height)
+    if not plausible.any():
+        return None
+    normals, d = normals[plausible], d[plausible]
+    residuals = np.abs(sample @ normals.T + d)
+    scores = (residuals < config.inlier_threshold).sum(axis=0)
+    best = int(np.argmax(scores))
+    return np.append(normals[best], d[best])
+
+
+def _least_squares_plane(xyz: np.ndarray) -> np.ndarray:
+    centroid = xyz.mean(axis=0)
+    _, _, vt = np.linalg.svd(xyz - centroid, full_matrices=False)
+    normal = vt[2]
+    d = -normal @ centroid
+    if d < 0:
+        normal, d = -normal, -d
+    return np.append(normal, d)
+
+
+def _refine_near_foot(xyz: np.ndarray, plane: np.ndarray, config: CanonicalConfig) -> tuple[np.ndarray, int]:
+    """Least-squares refit on inliers within fit_radius of the sensor's foot (widened when too few)."""
+    radius = config.fit_radius
+    threshold = 2.0 * config.inlier_threshold
+    count = 0
+    for _ in range(3):
+        normal, d = plane[:3], plane[3]
+        distance = xyz @ normal + d
+        foot = -d * normal
+        lateral = xyz - foot - distance[:, None] * normal
+        near = np.einsum("ij,ij->i", lateral, lateral) < radius**2
+        inliers = near & (np.abs(distance) < threshold)
+        while inliers.sum() < config.min_inliers and radius < config.max_range:
+            radius *= 1.5
+            near = np.einsum("ij,ij->i", lateral, lateral) < radius**2
+            inliers = near & (np.abs(distance) < threshold)
+        count = int(inliers.sum())
+        if count < 3:
+            break
+        plane = _least_squares_plane(xyz[inliers])
+        threshold = config.fine_threshold
+    return plane, count
+
+
+def canonicalize(points: np.ndarray, config: CanonicalConfig = CanonicalConfig()) -> CanonicalScan:
+    """Level a scan on its dominant ground plane near the sensor; yaw is left unchanged."""
+    points, dropped = _finite_points(points, config)
+    xyz = points[:, :3]
+    rng = np.random.default_rng(config.seed)
+    subset = xyz[rng.integers(0, len(xyz), size=min(config.fit_points, len(xyz)))].astype(np.float64)
+    ranges_sq = np.einsum("ij,ij->i", subset, subset)
+    candidates = subset[(ranges_sq > 1.0) & (ranges_sq < config.max_range**2)]
+    if len(candidates) < config.min_points:
+        raise NoGroundPlaneError(f"only {len(candidates)} points between 1 m and {config.max_range} m of the sensor")
+    coarse_plane = _ransac(candidates, config, rng)
+    if coarse_plane is None:
+        raise NoGroundPlaneError(
+            f"no plane within {config.max_tilt_deg} deg of the sensor's z axis and at least "
+            f"{config.min_height} m below it"
+        )
+    coarse_inliers = int((np.abs(candidates @ coarse_plane[:3] + coarse_plane[3]) < config.inlier_threshold).sum())
+    if coarse_inliers < config.min_inliers:
+        raise NoGroundPlaneError(
+            f"best ground plane has {coarse_inliers} inliers, fewer than min_inliers={config.min_inliers}"
+        )
+    fine_plane, fine_inliers = _refine_near_foot(candidates, coarse_plane, config)
+    if fine_inliers < 3 or fine_plane[3] < 0 or fine_plane[2] < np.cos(np.radians(config.max_tilt_deg)):
+        raise NoGroundPlaneError("least-squares refit of the ground plane diverged")
+    coarse = PlaneEstimate(coarse_plane, levelling_rotation(coarse_plane[:3]), coarse_inliers)
+    fine = PlaneEstimate(fine_plane, levelling_rotation(fine_plane[:3]), fine_inliers)
+    out = np.empty((len(points), 4), dtype=np.float32)
+    out[:, :3] = xyz @ fine.rotation.T.astype(np.float32)
+    out[:, 2] += fine.height
+    out[:, 3] = points[:, 3] if points.shape[1] > 3 else 0.0
+    return CanonicalScan(out, fine, coarse, dropped)

@@ -1,0 +1,71 @@
+"""Configuration objects of the front-end stages; each stage takes exactly one of these."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+from findernet.errors import ConfigError
+
+
+class _Config:
+    """Shared helpers: build from a (partial) dict with unknown keys rejected, and dump to a dict."""
+
+    @classmethod
+    def from_dict(cls, values: dict | None = None):
+        values = dict(values or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ConfigError(f"{cls.__name__}: unknown keys {unknown}; known: {sorted(known)}")
+        return cls(**values)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class CanonicalConfig(_Config):
+    """Ground-plane canonicalisation (seed 7.5.1): RANSAC, then a least-squares refit near the sensor."""
+
+    ransac_hypotheses: int = 256
+    ransac_sample: int = 2048  # points scored per hypothesis
+    fit_points: int = 30000  # random subset of the cloud used for both fits
+    inlier_threshold: float = 0.15  # m, coarse RANSAC
+    fine_threshold: float = 0.08  # m, least-squares refit
+    fit_radius: float = 15.0  # m, ground candidates around the sensor's foot
+    max_range: float = 60.0  # m, points beyond are ignored for the fit
+    max_tilt_deg: float = 70.0  # a ground normal further than this from sensor z is not ground
+    min_height: float = 0.2  # m, the sensor must be at least this far above the plane
+    min_inliers: int = 200
+    min_points: int = 100
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.ransac_hypotheses < 1 or self.ransac_sample < 3:
+            raise ConfigError("CanonicalConfig: ransac_hypotheses >= 1 and ransac_sample >= 3 required")
+        if not (0 < self.fine_threshold and 0 < self.inlier_threshold and 0 < self.fit_radius):
+            raise ConfigError("CanonicalConfig: thresholds and fit_radius must be positive")
+
+
+@dataclass(frozen=True)
+class DEMConfig(_Config):
+    """Digital Elevation Map (SPEC 1.2): max height above ground per cell of a square grid."""
+
+    size: int = 500  # cells per side
+    resolution: float = 0.1  # m per cell
+    height_reference: str = "local"  # "plane": above the fitted plane; "local": above a local ground grid
+    ground_cell: float = 1.0  # m, block of the local ground grid
+    max_height: float = 25.0  # m, heights are clipped to this
+
+    def __post_init__(self):
+        if self.size < 8 or self.size % 4:
+            raise ConfigError(f"DEMConfig: size must be a multiple of 4 and >= 8, got {self.size}")
+        if self.resolution <= 0:
+            raise ConfigError(f"DEMConfig: resolution must be positive, got {self.resolution}")
+        if self.height_reference not in ("plane", "local"):
+            raise ConfigError(f"DEMConfig: height_reference must be 'plane' or 'local', got {self.height_reference!r}")
+
+    @property
+    def radius(self) -> float:
+        """Half the side of the grid in metres (25 m for the 500 x 0.1 m default)."""
+        return self.size * self.resolution / 2.0

@@ -1,0 +1,460 @@
+"""The place database: one crash-safe on-disk store of keyframes (latent, descriptor, canonicalisation).
+
+Storage choice: SQLite (stdlib) in WAL mode with ``synchronous=FULL`` and one transaction per ``add``.
+A commit is atomic and is in the write-ahead log (fsynced) before ``add`` returns, so a process killed
+at any moment -- SIGKILL included -- reopens with every keyframe whose ``add`` returned and no torn
+record; SQLite also gives random access by id without an index file of our own.  SQLite does not
+checksum row contents, so every record carries a CRC-32 over all its fields: a record damaged on disk
+is reported by id (``CorruptRecordError``, ``verify()``) while every other record stays readable.
+
+Latents are stored quantised to uint8 with one scale/offset per channel (error <= scale / 2) and then
+zstd-compressed; the L2-normalised global descriptor is stored as float32 for the FAISS index.
+"""
+
+from __future__ import annotations
+
+import math
+import sqlite3
+import struct
+import warnings
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zstandard
+
+from findernet.errors import CorruptRecordError, DatabaseError
+from findernet.geometry import rpy_matrix, se3
+
+FORMAT_NAME = "findernet-place-database"
+FORMAT_VERSION = 1
+APPLICATION_ID = 0x464E4442  # "FNDB" in the SQLite header, identifies our files before any query
+SQLITE_MAGIC = b"SQLite format 3\x00"
+ZSTD_LEVEL = 9
+
+_SCHEMA = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE keyframes (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,  -- insertion order, 1, 2, ...
+    id INTEGER NOT NULL UNIQUE,
+    timestamp REAL,
+    source TEXT NOT NULL,
+    canonical BLOB NOT NULL,    -- float64 roll_deg, pitch_deg, plane a b c d, sensor_height
+    pose BLOB,                  -- float64 4 x 4 pose prior, or NULL
+    descriptor BLOB NOT NULL,   -- float32 D
+    scale BLOB NOT NULL,        -- float32 C, per-channel quantisation step
+    offset BLOB NOT NULL,       -- float32 C, per-channel minimum
+    latent BLOB NOT NULL,       -- zstd(uint8 C x h x w)
+    crc INTEGER NOT NULL        -- CRC-32 of all fields above but seq
+);
+"""
+_COLUMNS = "seq, id, timestamp, source, canonical, pose, descriptor, scale, offset, latent, crc"
+
+
+@dataclass
+class Keyframe:
+    """One place: its latent (C x h x w), global descriptor (D), canonicalisation and optional pose prior.
+
+    ``roll_deg``/``pitch_deg``/``plane``/``sensor_height`` are those of ``CanonicalScan``; the plane is
+    (a, b, c, d) in the sensor frame.  ``pose_prior`` is a 4 x 4 sensor pose (e.g. from odometry).
+    """
+
+    id: int
+    latent: np.ndarray
+    descriptor: np.ndarray
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+    plane: np.ndarray | None = None
+    sensor_height: float = 0.0
+    timestamp: float | None = None
+    pose_prior: np.ndarray | None = None
+    source: str = ""
+
+    @property
+    def canonical_transform(self) -> np.ndarray:
+        """4 x 4 sensor -> canonical transform, rebuilt from roll, pitch and sensor height."""
+        rotation = rpy_matrix(math.radians(self.roll_deg), math.radians(self.pitch_deg), 0.0)
+        return se3(rotation, [0.0, 0.0, self.sensor_height])
+
+    @property
+    def position(self) -> np.ndarray | None:
+        return None if self.pose_prior is None else np.asarray(self.pose_prior)[:3, 3]
+
+
+def quantize_latent(latent: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """uint8 codes with one (scale, offset) per channel: latent ~= codes * scale + offset."""
+    latent = np.asarray(latent, dtype=np.float32)
+    flat = latent.reshape(latent.shape[0], -1)
+    low = flat.min(axis=1)
+    span = flat.max(axis=1) - low
+    scale = np.where(span > 0, span / 255.0, 1.0).astype(np.float32)
+    codes = np.clip(np.rint((flat - low[:, None]) / scale[:, None]), 0, 255).astype(np.uint8)
+    return codes.reshape(latent.shape), scale, low.astype(np.float32)
+
+
+def dequantize_latent(codes: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    return codes.astype(np.float32) * scale[:, None, None] + offset[:, None, None]
+
+
+def _position(pose: bytes | None) -> np.ndarray:
+    """Translation of a stored 4 x 4 float64 pose, NaN when the keyframe has no prior."""
+    return np.full(3, np.nan) if pose is None else np.frombuffer(pose, dtype=np.float64)[[3, 7, 11]].copy()
+
+
+def _listing(values: list, limit: int = 20) -> str:
+    return ", ".join(map(str, values[:limit])) + (" ..." if len(values) > limit else "")
+
+
+def _record_crc(fields: tuple) -> int:
+    """CRC-32 over every stored field of a record, in column order (None hashes as a marker byte)."""
+    crc = 0
+    for value in fields:
+        if value is None:
+            chunk = b"\x00<null>"
+        elif isinstance(value, bytes):
+            chunk = struct.pack("<Q", len(value)) + value
+        elif isinstance(value, str):
+            chunk = b"s" + value.encode()
+        elif isinstance(value, int):
+            chunk = struct.pack("<q", value)
+        else:
+            chunk = struct.pack("<d", value)
+        crc = zlib.crc32(chunk, crc)
+    return crc
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    """What ``PlaceDatabase.verify`` found: good record count, damaged ids and missing insertion slots."""
+
+    n_good: int
+    bad_ids: list
+    missing_seqs: list
+
+    @property
+    def ok(self) -> bool:
+        return not self.bad_ids and not self.missing_seqs
+
+
+class PlaceDatabase:
+    """Keyframes persisted in one SQLite file; descriptors, ids and positions are mirrored in memory.
+
+    ``on_corrupt``: ``"raise"`` (default) refuses to open a store with damaged records and names them;
+    ``"skip"`` opens it with every intact record, warns, and lists the damaged ones in ``corrupt_ids``.
+    """
+
+    def __init__(self, path, create: bool = True, on_corrupt: str = "raise"):
+        if on_corrupt not in ("raise", "skip"):
+            raise DatabaseError(f"on_corrupt must be 'raise' or 'skip', got {on_corrupt!r}")
+        self.path = Path(path)
+        self._cctx = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+        self._dctx = zstandard.ZstdDecompressor()
+        exists = self.path.is_file() and self.path.stat().st_size > 0
+        if not exists and not create:
+            raise DatabaseError(f"{self.path}: no place database here")
+        if exists:
+            self._check_header()
+        try:
+            self._conn = sqlite3.connect(self.path, isolation_level=None)
+            self._conn.execute("PRAGMA journal_mode=WAL")
+            self._conn.execute("PRAGMA synchronous=FULL")
+            if exists:
+                self.meta = self._read_meta()
+            else:
+                self.meta = self._create()
+        except sqlite3.DatabaseError as exc:
+            raise DatabaseError(f"{self.path}: unreadable place database ({exc})") from exc
+        self._ids: list[int] = []
+        self._descriptors: list[np.ndarray] = []
+        self._positions: list[np.ndarray] = []
+        self._timestamps: list[float] = []
+        self._id_lookup: dict | None = None
+        self.corrupt_ids: list = []
+        self.missing_seqs: list[int] = []
+        self._load(on_corrupt)
+
+    # --- opening ---------------------------------------------------------------------------------
+    def _check_header(self) -> None:
+        with open(self.path, "rb") as f:
+            header = f.read(len(SQLITE_MAGIC))
+        if header != SQLITE_MAGIC:
+            raise DatabaseError(f"{self.path}: not a findernet place database (no SQLite header)")
+
+    def _create(self) -> dict:
+        meta = {"format": FORMAT_NAME, "version": str(FORMAT_VERSION)}
+        self._conn.execute(f"PRAGMA application_id={APPLICATION_ID}")
+        self._conn.execute("BEGIN IMMEDIATE")
+        for statement in _SCHEMA.split(";"):
+            if statement.strip():
+                self._conn.execute(statement)
+        self._conn.executemany("INSERT INTO meta VALUES (?, ?)", meta.items())
+        self._conn.execute("COMMIT")
+        return meta
+
+    def _read_meta(self) -> dict:
+        (application_id,) = self._conn.execute("PRAGMA application_id").fetchone()
+        if application_id != APPLICATION_ID:
+            raise DatabaseError(f"{self.path}: a SQLite file but not a findernet place database")
+        try:
+            meta = dict(self._conn.execute("SELECT key, value FROM meta"))
+        except sqlite3.OperationalError as exc:
+            raise DatabaseError(f"{self.path}: not a findernet place database ({exc})") from exc
+        if meta.get("format") != FORMAT_NAME:
+            raise DatabaseError(f"{self.path}: format {meta.get('format')!r}, expected {FORMAT_NAME!r}")
+        if meta.get("version") != str(FORMAT_VERSION):
+            raise DatabaseError(
+                f"{self.path}: place database version {meta.get('version')}, this findernet reads version "
+                f"{FORMAT_VERSION}; rebuild it with 'findernet detect --db'"
+            )
+        return meta
+
+    def _load(self, on_corrupt: str) -> None:
+        """Mirror every intact record in memory; damaged or unreadable ones are reported, not dropped."""
+        bad, seqs = [], []
+        for row in self._scan_rows():
+            seqs.append(row[0])
+            if _record_crc(row[1:10]) != row[10]:
+                bad.append(row[1])
+                continue
+            keyframe_id, pose, descriptor = row[1], row[5], row[6]
+            self._ids.append(keyframe_id)
+            self._timestamps.append(math.nan if row[2] is None else row[2])
+            self._descriptors.append(np.frombuffer(descriptor, dtype=np.float32))
+            self._positions.append(_position(pose))
+        self.missing_seqs = sorted(set(range(1, self._last_seq() + 1)) - set(seqs))
+        self.corrupt_ids = bad
+        if bad or self.missing_seqs:
+            message = self._damage_message(bad, self.missing_seqs, len(self._ids))
+            if on_corrupt == "raise":
+                raise CorruptRecordError(self.path, bad, self.missing_seqs, message)
+            warnings.warn(message, stacklevel=3)
+
+    def _damage_message(self, bad: list, missing: list, n_good: int) -> str:
+        parts = []
+        if bad:
+            parts.append(f"damaged record(s) with id {_listing(bad)}")
+        if missing:
+            parts.append(f"unreadable or lost insertion slot(s) {_listing(missing)}")
+        return (
+            f"{self.path}: {'; '.join(parts)} (checksum or storage error); {n_good} other keyframes are "
+            "intact: open with PlaceDatabase(path, on_corrupt='skip') to use them"
+        )
+
+    def _scan_rows(self) -> list:
+        """All rows in insertion order; if the table cannot be scanned whole, read row by row and skip
+        the unreadable ones (their insertion slots then show up as missing)."""
+        try:
+            return self._conn.execute(f"SELECT {_COLUMNS} FROM keyframes ORDER BY seq").fetchall()
+        except sqlite3.DatabaseError:
+            pass
+        rows = []
+        for seq in range(1, self._last_seq() + 1):
+            try:
+                row = self._conn.execute(f"SELECT {_COLUMNS} FROM keyframes WHERE seq = ?", (seq,)).fetchone()
+            except sqlite3.DatabaseError:
+                continue
+            if row is not None:
+                rows.append(row)
+        return rows
+
+    def _last_seq(self) -> int:
+        try:
+            row = self._conn.execute("SELECT seq FROM sqlite_sequence WHERE name = 'keyframes'").fetchone()
+        except sqlite3.DatabaseError as exc:
+            raise DatabaseError(f"{self.path}: storage damaged beyond record level ({exc})") from exc
+        return int(row[0]) if row else 0
+
+    # --- writing -----------------------------------------------------------------------------------
+    def add(self, keyframe: Keyframe) -> None:
+        """Store one keyframe durably: when this returns the keyframe survives a crash of the process."""
+        latent = np.asarray(keyframe.latent, dtype=np.float32)
+        descriptor = np.ascontiguousarray(keyframe.descriptor, dtype=np.float32).ravel()
+        if latent.ndim != 3:
+            raise DatabaseError(f"keyframe {keyframe.id}: latent must be C x h x w, got shape {latent.shape}")
+        if not (np.all(np.isfinite(latent)) and np.all(np.isfinite(descriptor))):
+            raise DatabaseError(f"keyframe {keyframe.id}: latent or descriptor contains NaN or Inf")
+        new_meta = self._check_shapes(keyframe.id, latent.shape, descriptor.size)
+        if int(keyframe.id) in self._id_set():
+            raise DatabaseError(f"{self.path}: keyframe id {keyframe.id} is already stored")
+        codes, scale, offset = quantize_latent(latent)
+        plane = np.zeros(4) if keyframe.plane is None else np.asarray(keyframe.plane, np.float64).ravel()
+        canonical = np.array([keyframe.roll_deg, keyframe.pitch_deg, *plane, keyframe.sensor_height])
+        pose = None
+        if keyframe.pose_prior is not None:
+            pose_array = np.asarray(keyframe.pose_prior, dtype=np.float64)
+            if pose_array.shape != (4, 4) or not np.all(np.isfinite(pose_array)):
+                raise DatabaseError(f"keyframe {keyframe.id}: pose prior must be a finite 4 x 4 matrix")
+            pose = pose_array.tobytes()
+        fields = (
+            int(keyframe.id),
+            None if keyframe.timestamp is None else float(keyframe.timestamp),
+            str(keyframe.source),
+            canonical.tobytes(),
+            pose,
+            descriptor.tobytes(),
+            scale.tobytes(),
+            offset.tobytes(),
+            self._cctx.compress(codes.tobytes()),
+        )
+        try:
+            self._conn.execute("BEGIN IMMEDIATE")
+            self._conn.executemany("INSERT INTO meta VALUES (?, ?)", new_meta.items())
+            self._conn.execute(
+                f"INSERT INTO keyframes ({_COLUMNS.removeprefix('seq, ')}) VALUES ({', '.join('?' * 10)})",
+                (*fields, _record_crc(fields)),
+            )
+            self._conn.execute("COMMIT")
+        except sqlite3.DatabaseError as exc:
+            if self._conn.in_transaction:
+                self._conn.execute("ROLLBACK")
+            raise DatabaseError(f"{self.path}: could not store keyframe {keyframe.id} ({exc})") from exc
+        self.meta.update(new_meta)
+        self._id_set()[int(keyframe.id)] = len(self._ids)
+        self._ids.append(int(keyframe.id))
+        self._timestamps.append(math.nan if keyframe.timestamp is None else float(keyframe.timestamp))
+        self._descriptors.append(descriptor)
+        self._positions.append(_position(pose))
+
+    def _check_shapes(self, keyframe_id, latent_shape, descriptor_dim) -> dict:
+        """The first keyframe fixes the latent shape and descriptor size (returned as new meta entries);
+        later ones must match."""
+        shape = "x".join(map(str, latent_shape))
+        if "latent_shape" not in self.meta:
+            return {"latent_shape": shape, "descriptor_dim": str(descriptor_dim)}
+        if self.meta["latent_shape"] != shape or self.meta["descriptor_dim"] != str(descriptor_dim):
+            held = f"latent {self.meta['latent_shape']} / descriptor {self.meta['descriptor_dim']}"
+            raise DatabaseError(
+                f"{self.path}: keyframe {keyframe_id} has latent {shape} / descriptor {descriptor_dim}, the "
+                f"database holds {held} (another model configuration?)"
+            )
+        return {}
+
+    def _id_set(self) -> dict:
+        if self._id_lookup is None:
+            self._id_lookup = {keyframe_id: k for k, keyframe_id in enumerate(self._ids)}
+        return self._id_lookup
+
+    # --- reading -----------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def __contains__(self, keyframe_id) -> bool:
+        return int(keyframe_id) in self._id_set()
+
+    @property
+    def ids(self) -> np.ndarray:
+        """Keyframe ids of the intact records, in insertion order."""
+        return np.asarray(self._ids, dtype=np.int64)
+
+    @property
+    def descriptors(self) -> np.ndarray:
+        """N x D float32 global descriptors, in insertion order."""
+        if not self._descriptors:
+            return np.zeros((0, int(self.meta.get("descriptor_dim", 0))), dtype=np.float32)
+        return np.stack(self._descriptors)
+
+    @property
+    def positions(self) -> np.ndarray:
+        """N x 3 pose-prior positions (NaN rows for keyframes without a prior)."""
+        return np.stack(self._positions) if self._positions else np.zeros((0, 3))
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        return np.asarray(self._timestamps, dtype=np.float64)
+
+    @property
+    def latent_shape(self) -> tuple[int, ...] | None:
+        shape = self.meta.get("latent_shape")
+        return None if shape is None else tuple(int(v) for v in shape.split("x"))
+
+    def get(self, keyframe_id) -> Keyframe:
+        return self.get_many([keyframe_id])[0]
+
+    def get_many(self, keyframe_ids) -> list[Keyframe]:
+        """Keyframes by id, in the order asked; a damaged record raises CorruptRecordError naming it."""
+        keyframe_ids = [int(k) for k in keyframe_ids]
+        if not keyframe_ids:
+            return []
+        marks = ",".join("?" * len(keyframe_ids))
+        try:
+            rows = self._conn.execute(f"SELECT {_COLUMNS} FROM keyframes WHERE id IN ({marks})", keyframe_ids)
+            by_id = {row[1]: row for row in rows}
+        except sqlite3.DatabaseError as exc:
+            raise DatabaseError(f"{self.path}: could not read keyframes {keyframe_ids[:10]} ({exc})") from exc
+        missing = [k for k in keyframe_ids if k not in by_id]
+        if missing:
+            raise DatabaseError(f"{self.path}: no keyframe with id {missing[:10]}")
+        return [self._decode(by_id[k]) for k in keyframe_ids]
+
+    def latents(self, keyframe_ids) -> np.ndarray:
+        """B x C x h x w float32 dequantised latents of the given ids."""
+        return np.stack([k.latent for k in self.get_many(keyframe_ids)])
+
+    def _decode(self, row) -> Keyframe:
+        if _record_crc(row[1:10]) != row[10]:
+            raise CorruptRecordError(self.path, [row[1]], [], f"{self.path}: keyframe {row[1]} is damaged "
+                                     "(checksum mismatch); the other records are unaffected")
+        _, keyframe_id, timestamp, source, canonical, pose, descriptor, scale, offset, latent, _ = row
+        shape = self.latent_shape
+        scale = np.frombuffer(scale, dtype=np.float32)
+        offset = np.frombuffer(offset, dtype=np.float32)
+        codes = np.frombuffer(self._dctx.decompress(latent), dtype=np.uint8).reshape(shape)
+        canonical = np.frombuffer(canonical, dtype=np.float64)
+        return Keyframe(
+            id=keyframe_id,
+            latent=dequantize_latent(codes, scale, offset),
+            descriptor=np.frombuffer(descriptor, dtype=np.float32).copy(),
+            roll_deg=float(canonical[0]),
+            pitch_deg=float(canonical[1]),
+            plane=canonical[2:6].copy(),
+            sensor_height=float(canonical[6]),
+            timestamp=timestamp,
+            pose_prior=None if pose is None else np.frombuffer(pose, dtype=np.float64).reshape(4, 4).copy(),
+            source=source,
+        )
+
+    # --- checks and statistics ---------------------------------------------------------------------
+    def verify(self) -> VerifyReport:
+        """Re-read the whole store: checksum every record and find insertion slots that cannot be read."""
+        rows = self._scan_rows()
+        bad, good = [], 0
+        for row in rows:
+            if _record_crc(row[1:10]) != row[10]:
+                bad.append(row[1])
+            else:
+                good += 1
+        seqs = {row[0] for row in rows}
+        missing = sorted(set(range(1, self._last_seq() + 1)) - seqs)
+        return VerifyReport(n_good=good, bad_ids=bad, missing_seqs=missing)
+
+    def stats(self) -> dict:
+        """Keyframe count and bytes per keyframe: record payload and whole file (SQLite overhead included)."""
+        n = len(self)
+        try:
+            payload = self._conn.execute(
+                "SELECT COALESCE(SUM(LENGTH(canonical) + COALESCE(LENGTH(pose), 0) + LENGTH(descriptor) + "
+                "LENGTH(scale) + LENGTH(offset) + LENGTH(latent) + LENGTH(source) + 24), 0), "
+                "COALESCE(SUM(LENGTH(latent)), 0) FROM keyframes"
+            ).fetchone()
+        except sqlite3.DatabaseError as exc:
+            raise DatabaseError(f"{self.path}: could not compute statistics ({exc})") from exc
+        self._conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        on_disk = sum(p.stat().st_size for p in (self.path, Path(f"{self.path}-wal")) if p.is_file())
+        return {
+            "keyframes": n,
+            "bytes_per_keyframe": payload[0] / n if n else 0.0,
+            "latent_bytes_per_keyframe": payload[1] / n if n else 0.0,
+            "file_bytes_per_keyframe": on_disk / n if n else 0.0,
+        }
+
+    def close(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

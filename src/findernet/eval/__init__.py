@@ -1,0 +1,1 @@
+"""Evaluation helpers: detection metrics, baselines and trajectory accuracy."""

@@ -1,0 +1,103 @@
+"""M2DP (He, Wang and Zhang, IROS 2016), written from the paper, vectorised with numpy.
+
+The cloud is centred and rotated onto its principal axes; it is projected onto p x q planes (normals at
+p azimuths in [-90, 90] deg and q elevations in [0, 90] deg); each projection is binned into l rings
+(radii growing quadratically up to the farthest point) x t sectors, counts normalised by the number of
+points. The p.q x l.t signature matrix is summarised by its first left and right singular vectors:
+a 192-value descriptor for the paper's p=4, q=16, l=8, t=16, compared by Euclidean distance.
+
+Choices the paper leaves open: principal-axis signs are fixed by making the third moment along the
+first two axes positive (the third axis is their cross product), and each plane's in-plane x axis is the
+unit-normalised projection of the first principal axis. The PyPI package ``m2dp`` 0.1.2 was not used:
+it needs scikit-learn (not a findernet dependency), loops over planes in Python and leaves the
+principal-axis signs unfixed (its sign flips are no-ops).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from findernet.errors import ConfigError, InvalidScanError
+
+
+@dataclass(frozen=True)
+class M2DPConfig:
+    azimuths: int = 4  # p
+    elevations: int = 16  # q
+    rings: int = 8  # l
+    sectors: int = 16  # t
+
+    def __post_init__(self):
+        if min(self.azimuths, self.elevations, self.rings, self.sectors) < 1:
+            raise ConfigError(f"M2DPConfig: every count must be >= 1, got {self}")
+
+    @property
+    def length(self) -> int:
+        return self.azimuths * self.elevations + self.rings * self.sectors
+
+
+def principal_frame(xyz: np.ndarray) -> np.ndarray:
+    """The centred cloud expressed on its principal axes, with deterministic axis signs."""
+    centred = xyz - xyz.mean(axis=0)
+    _, vectors = np.linalg.eigh(centred.T @ centred)
+    axes = vectors[:, ::-1].copy()  # columns: largest variance first
+    for k in range(2):
+        if np.sum((centred @ axes[:, k]) ** 3) < 0:
+            axes[:, k] = -axes[:, k]
+    axes[:, 2] = np.cross(axes[:, 0], axes[:, 1])
+    return centred @ axes
+
+
+def projection_planes(config: M2DPConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Orthonormal in-plane axes (3 x P each) of the p.q projection planes, azimuth-major."""
+    azimuth = np.linspace(-np.pi / 2, np.pi / 2, config.azimuths)
+    elevation = np.linspace(0.0, np.pi / 2, config.elevations)
+    az, el = (a.ravel() for a in np.meshgrid(azimuth, elevation, indexing="ij"))
+    normals = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    x_axis = np.array([1.0, 0.0, 0.0])[:, None] - normals[0] * normals
+    degenerate = np.linalg.norm(x_axis, axis=0) < 1e-9  # normal along the first axis: use the second
+    x_axis[:, degenerate] = np.array([0.0, 1.0, 0.0])[:, None] - normals[1, degenerate] * normals[:, degenerate]
+    x_axis /= np.linalg.norm(x_axis, axis=0)
+    y_axis = np.cross(normals.T, x_axis.T).T
+    return x_axis, y_axis
+
+
+def signature_matrix(points: np.ndarray, config: M2DPConfig = M2DPConfig()) -> np.ndarray:
+    """The p.q x l.t matrix of normalised point counts per (plane, ring, sector)."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise InvalidScanError(f"M2DP: expected an N x 3 or N x 4 cloud, got shape {points.shape}")
+    xyz = points[:, :3].astype(np.float64)
+    xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
+    if len(xyz) < 4:
+        raise InvalidScanError(f"M2DP: needs at least 4 finite points, got {len(xyz)}")
+    cloud = principal_frame(xyz)
+    max_rho = np.sqrt(np.max(np.sum(cloud**2, axis=1)))
+    if max_rho <= 0:
+        raise InvalidScanError("M2DP: all points coincide")
+    x_axis, y_axis = projection_planes(config)
+    n_planes = x_axis.shape[1]
+    cells = config.rings * config.sectors
+    counts = np.zeros(n_planes * cells)
+    for start in range(0, len(cloud), 1 << 16):  # bounded memory: 65k points x planes at a time
+        chunk = cloud[start:start + (1 << 16)]
+        u, v = chunk @ x_axis, chunk @ y_axis
+        rho = np.hypot(u, v)
+        ring = np.minimum((config.rings * np.sqrt(rho / max_rho)).astype(np.int64), config.rings - 1)
+        theta = np.arctan2(v, u) + np.pi
+        sector = np.minimum((theta / (2 * np.pi) * config.sectors).astype(np.int64), config.sectors - 1)
+        flat = np.arange(n_planes) * cells + ring * config.sectors + sector
+        counts += np.bincount(flat.ravel(), minlength=n_planes * cells)
+    return counts.reshape(n_planes, cells) / len(cloud)
+
+
+def m2dp(points: np.ndarray, config: M2DPConfig = M2DPConfig()) -> np.ndarray:
+    """The M2DP descriptor: [first left singular vector, first right singular vector], signs positive."""
+    signature = signature_matrix(points, config)
+    u, _, vt = np.linalg.svd(signature, full_matrices=False)
+    left, right = u[:, 0], vt[0]
+    if left.sum() < 0:  # the leading singular vectors of a non-negative matrix share one sign
+        left, right = -left, -right
+    return np.concatenate([left, right]).astype(np.float32)

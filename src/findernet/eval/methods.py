@@ -1,0 +1,210 @@
+"""Loop-detection methods behind one interface, and the registry ``eval detection`` picks them from.
+
+A method turns one scan (N x 4, sensor frame) into a descriptor, stacks descriptors into a bank,
+pre-selects candidates for a query (or keeps every allowed scan) and computes exact distances
+(small = same place) between bank entries. P1 re-ranks each query's candidates by the exact distance;
+P2 needs the full matrix, computed only while the number of pairs stays under ``max_p2_pairs``.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from findernet.errors import ConfigError
+from findernet.eval import m2dp as m2dp_lib
+from findernet.eval import scancontext as sc
+
+
+@dataclass(frozen=True)
+class MethodOptions:
+    """Settings shared by the method factories (only FinderNet uses the model ones)."""
+
+    config: str = "cpu"  # findernet model configuration: cpu | paper
+    weights: Path | None = None  # safetensors file; None = the weights shipped in the package
+    device: str = "cpu"
+    candidates: int = 10  # pre-selected candidates per query (ring key / global descriptor)
+    max_p2_pairs: int = 5_000_000  # P2 budget for cheap distances
+    max_p2_model_pairs: int = 20_000  # P2 budget for the learned distance (one network pass per pair)
+
+
+class DetectionMethod(ABC):
+    """One loop-detection method; descriptors may be any object, the bank whatever ``collate`` builds."""
+
+    name: str = ""
+    max_p2_pairs: int = 5_000_000
+
+    @abstractmethod
+    def describe(self, points: np.ndarray):
+        """Descriptor of one scan; raises a FinderNetError when the scan is unusable for this method."""
+
+    @abstractmethod
+    def collate(self, descriptors: list):
+        """Stack descriptors (all valid) into a bank indexed 0..len-1."""
+
+    @abstractmethod
+    def distances(self, bank, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """len(rows) x len(cols) exact distances between bank entries (query rows, database cols)."""
+
+    def candidates(self, bank, query: int, allowed: np.ndarray) -> np.ndarray:
+        """Bank indices to re-rank for ``query`` among the ``allowed`` mask; default: all of them."""
+        return np.nonzero(allowed)[0]
+
+    def summary(self) -> dict:
+        """How the method searches, for the report."""
+        return {"preselection": "none (exhaustive)"}
+
+
+class ScanContextMethod(DetectionMethod):
+    """Scan Context on the raw cloud: ring-key pre-selection, column-shift cosine distance."""
+
+    name = "scancontext"
+
+    def __init__(self, options: MethodOptions, config: sc.ScanContextConfig | None = None):
+        self.config = config or sc.ScanContextConfig(candidates=options.candidates)
+        self.max_p2_pairs = options.max_p2_pairs
+
+    def describe(self, points):
+        return sc.scan_context(points, self.config)
+
+    def collate(self, descriptors):
+        return (np.stack([d.matrix for d in descriptors]), np.stack([d.ring_key for d in descriptors]))
+
+    def distances(self, bank, rows, cols):
+        matrices, _ = bank
+        return sc.distance_matrix(matrices[rows], matrices[cols])
+
+    def candidates(self, bank, query, allowed):
+        return sc.ring_key_candidates(bank[1], query, allowed, self.config.candidates)
+
+    def summary(self):
+        c = self.config
+        return {"preselection": f"ring key, {c.candidates} nearest", "rings": c.rings, "sectors": c.sectors,
+                "max_range_m": c.max_range, "height_offset_m": c.height_offset}
+
+
+class LevelledScanContextMethod(ScanContextMethod):
+    """Scan Context on the cloud levelled by findernet's canonicaliser (heights above the ground plane)."""
+
+    name = "scancontext-levelled"
+
+    def __init__(self, options: MethodOptions):
+        super().__init__(options, sc.ScanContextConfig(candidates=options.candidates, height_offset=0.0))
+
+    def describe(self, points):
+        from findernet.canonical import canonicalize
+
+        return sc.scan_context(canonicalize(points).points, self.config)
+
+    def summary(self):
+        return {**super().summary(), "levelling": "findernet.canonical.canonicalize"}
+
+
+class M2DPMethod(DetectionMethod):
+    """M2DP global descriptor, Euclidean distance, exhaustive search."""
+
+    name = "m2dp"
+
+    def __init__(self, options: MethodOptions):
+        self.config = m2dp_lib.M2DPConfig()
+        self.max_p2_pairs = options.max_p2_pairs
+
+    def describe(self, points):
+        return m2dp_lib.m2dp(points, self.config)
+
+    def collate(self, descriptors):
+        return np.stack(descriptors).astype(np.float64)
+
+    def distances(self, bank, rows, cols):
+        from scipy.spatial.distance import cdist
+
+        return cdist(bank[rows], bank[cols])
+
+
+class FinderNetMethod(DetectionMethod):
+    """FinderNet: canonicalise -> DEM -> latent; candidates by the global descriptor (top-k, L2), then
+    the learned distance (DYT alignment + Difference Layer CNN) on each candidate pair."""
+
+    name = "findernet"
+    batch_pairs = 64
+
+    def __init__(self, options: MethodOptions):
+        from findernet.models import load_model
+
+        self.model = load_model(options.config, options.device, weights=options.weights)
+        self.weights = str(options.weights) if options.weights else f"shipped ({options.config})"
+        self.k = options.candidates
+        self.max_p2_pairs = options.max_p2_model_pairs
+
+    def describe(self, points):
+        import torch
+
+        from findernet.dem import dem_from_points
+
+        _, dem = dem_from_points(points, self.model.config.dem)
+        with torch.no_grad():
+            heights = torch.from_numpy(np.ascontiguousarray(dem.heights, dtype=np.float32))[None, None]
+            latent = self.model.encode(heights.to(self.model.device))
+            descriptor = self.model.global_descriptor(latent)
+        return latent[0].cpu(), descriptor[0].cpu().numpy()
+
+    def collate(self, descriptors):
+        import torch
+
+        return torch.stack([d[0] for d in descriptors]), np.stack([d[1] for d in descriptors])
+
+    def distances(self, bank, rows, cols):
+        import torch
+
+        latents, _ = bank
+        rows, cols = np.asarray(rows), np.asarray(cols)
+        a_idx, b_idx = (m.ravel() for m in np.meshgrid(rows, cols, indexing="ij"))
+        out = np.empty(len(a_idx))
+        device = self.model.device
+        with torch.no_grad():
+            for start in range(0, len(a_idx), self.batch_pairs):
+                a = latents[a_idx[start:start + self.batch_pairs]].to(device)
+                b = latents[b_idx[start:start + self.batch_pairs]].to(device)
+                out[start:start + len(a)] = self.model.distance(a, b).reshape(-1).cpu().numpy()
+        return out.reshape(len(rows), len(cols))
+
+    def candidates(self, bank, query, allowed):
+        allowed_idx = np.nonzero(allowed)[0]
+        if len(allowed_idx) <= self.k:
+            return allowed_idx
+        gaps = np.linalg.norm(bank[1][allowed_idx] - bank[1][query], axis=1)
+        return allowed_idx[np.argpartition(gaps, self.k - 1)[: self.k]]
+
+    def summary(self):
+        return {"preselection": f"global descriptor, {self.k} nearest (L2)", "rerank": "model.distance (DYT)",
+                "model_config": self.model.config.name, "weights": self.weights}
+
+
+METHODS: dict[str, Callable[[MethodOptions], DetectionMethod]] = {
+    cls.name: cls for cls in (FinderNetMethod, ScanContextMethod, LevelledScanContextMethod, M2DPMethod)
+}
+
+
+def register_method(name: str, factory: Callable[[MethodOptions], DetectionMethod]) -> None:
+    """Make a method available to ``eval detection`` and ``experiment six-dof`` under ``name``."""
+    METHODS[name] = factory
+
+
+def build_methods(names, options: MethodOptions = MethodOptions()) -> list[DetectionMethod]:
+    """Instantiate methods by name; ConfigError on an unknown name."""
+    names = [n.strip() for n in (names.split(",") if isinstance(names, str) else names) if n.strip()]
+    unknown = [n for n in names if n not in METHODS]
+    if unknown or not names:
+        raise ConfigError(f"unknown detection method(s) {unknown or names}; known: {', '.join(sorted(METHODS))}")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"detection methods listed twice: {names}")
+    methods = []
+    for name in names:
+        method = METHODS[name](options)
+        method.name = name
+        methods.append(method)
+    return methods

@@ -1,0 +1,294 @@
+"""PCL ``.pcd`` point clouds: DATA ascii, binary and binary_compressed (LZF), any field order.
+
+Fields ``x y z`` are required; the intensity is the first field named ``intensity``, ``i`` or
+``reflectance`` (0 when there is none), passed through as stored.  SIZE / TYPE / COUNT are honoured:
+fields of COUNT > 1 contribute their first element, padding fields (``_``) are skipped.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from findernet.errors import ScanReadError
+from findernet.io import register_reader
+
+INTENSITY_NAMES = ("intensity", "i", "reflectance")
+_MAX_HEADER_BYTES = 1 << 16
+_DTYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 1): "<i1", ("I", 2): "<i2", ("I", 4): "<i4", ("I", 8): "<i8",
+           ("U", 1): "<u1", ("U", 2): "<u2", ("U", 4): "<u4", ("U", 8): "<u8"}
+# One 3-byte LZF back-reference expands to at most 264 bytes: no valid stream inflates by more.
+_LZF_MAX_RATIO = 88
+
+
+@dataclass
+class PcdHeader:
+    """The parsed header; ``data_offset`` is the byte where the point data starts."""
+
+    fields: list[str]
+    sizes: list[int]
+    types: list[str]
+    counts: list[int]
+    width: int
+    height: int
+    points: int
+    data: str
+    data_offset: int
+
+    def record_dtype(self) -> np.dtype:
+        """One point as a packed structured dtype (field k is named ``f{k}``: names may repeat)."""
+        return np.dtype([(f"f{k}", _DTYPES[(t, s)], (c,)) for k, (t, s, c)
+                         in enumerate(zip(self.types, self.sizes, self.counts, strict=True))])
+
+    def column(self, names) -> int | None:
+        lowered = [f.lower() for f in self.fields]
+        for name in names:
+            if name in lowered:
+                return lowered.index(name)
+        return None
+
+
+def _ints(path, key: str, values: list[str], minimum: int) -> list[int]:
+    try:
+        numbers = [int(v) for v in values]
+    except ValueError:
+        raise ScanReadError(path, f"malformed PCD header: {key} must be integers, got {' '.join(values)!r}") from None
+    if any(n < minimum for n in numbers):
+        raise ScanReadError(path, f"malformed PCD header: {key} values must be >= {minimum}, got {numbers}")
+    return numbers
+
+
+def parse_pcd_header(path, raw: bytes) -> PcdHeader:
+    """Parse the header lines up to and including ``DATA``; raise ScanReadError on anything malformed."""
+    entries: dict[str, list[str]] = {}
+    offset = 0
+    while True:
+        end = raw.find(b"\n", offset)
+        if end < 0 or end > _MAX_HEADER_BYTES:
+            raise ScanReadError(path, "malformed PCD header: no 'DATA' line" +
+                                ("" if end < 0 else f" within the first {_MAX_HEADER_BYTES} bytes"))
+        line = raw[offset:end].decode("ascii", errors="replace").strip()
+        offset = end + 1
+        if not line or line.startswith("#"):
+            continue
+        key, *values = line.split()
+        key = key.upper()
+        if key == "COLUMNS":  # PCD v.5 name of FIELDS
+            key = "FIELDS"
+        if key in entries:
+            raise ScanReadError(path, f"malformed PCD header: {key} appears twice")
+        entries[key] = values
+        if key == "DATA":
+            break
+    for required in ("FIELDS", "SIZE", "TYPE", "WIDTH"):
+        if required not in entries:
+            raise ScanReadError(path, f"malformed PCD header: no {required} line")
+    fields = entries["FIELDS"]
+    sizes = _ints(path, "SIZE", entries["SIZE"], 1)
+    types = [t.upper() for t in entries["TYPE"]]
+    counts = _ints(path, "COUNT", entries["COUNT"], 1) if "COUNT" in entries else [1] * len(fields)
+    if not fields or not len(fields) == len(sizes) == len(types) == len(counts):
+        raise ScanReadError(path, f"malformed PCD header: {len(fields)} FIELDS but {len(sizes)} SIZE, "
+                                  f"{len(types)} TYPE and {len(counts)} COUNT values")
+    for name, t, s in zip(fields, types, sizes, strict=True):
+        if (t, s) not in _DTYPES:
+            raise ScanReadError(path, f"malformed PCD header: field {name!r} has unsupported TYPE {t} SIZE {s}")
+    for key in ("WIDTH", "HEIGHT", "POINTS"):
+        if key in entries and len(entries[key]) != 1:
+            raise ScanReadError(path, f"malformed PCD header: {key} needs one value, got {entries[key]}")
+    width = _ints(path, "WIDTH", entries["WIDTH"], 0)[0]
+    height = _ints(path, "HEIGHT", entries.get("HEIGHT", ["1"]), 0)[0]
+    points = _ints(path, "POINTS", entries["POINTS"], 0)[0] if "POINTS" in entries else width * height
+    if points != width * height:
+        raise ScanReadError(path, f"wrong counts in PCD header: POINTS {points} but WIDTH x HEIGHT = "
+                                  f"{width} x {height} = {width * height}")
+    data = entries["DATA"][0].lower() if entries["DATA"] else ""
+    if data not in ("ascii", "binary", "binary_compressed"):
+        raise ScanReadError(path, f"malformed PCD header: DATA {data!r} is not ascii, binary or binary_compressed")
+    header = PcdHeader(fields, sizes, types, counts, width, height, points, data, offset)
+    missing = [axis for axis in "xyz" if header.column([axis]) is None]
+    if missing:
+        raise ScanReadError(path, f"PCD has no field {', '.join(missing)} (FIELDS {' '.join(fields)})")
+    return header
+
+
+def lzf_decompress(data: bytes, expected_size: int) -> bytes:
+    """Decompress one LZF block (the liblzf format PCL uses); ValueError on a corrupt stream."""
+    out = bytearray()
+    src = memoryview(data)
+    ip, end = 0, len(data)
+    while ip < end:
+        ctrl = src[ip]
+        ip += 1
+        if ctrl < 32:  # literal run of ctrl + 1 bytes
+            length = ctrl + 1
+            if ip + length > end:
+                raise ValueError(f"LZF literal run of {length} bytes overruns the input at byte {ip}")
+            out += src[ip:ip + length]
+            ip += length
+        else:  # back reference: length (ctrl >> 5) + 2, offset ((ctrl & 31) << 8) + next byte + 1
+            length = ctrl >> 5
+            if length == 7:
+                if ip >= end:
+                    raise ValueError("LZF stream ends inside a back reference")
+                length += src[ip]
+                ip += 1
+            if ip >= end:
+                raise ValueError("LZF stream ends inside a back reference")
+            distance = ((ctrl & 31) << 8) + src[ip] + 1
+            ip += 1
+            length += 2
+            start = len(out) - distance
+            if start < 0:
+                raise ValueError(f"LZF back reference points {distance} bytes back, before the start of the output")
+            if distance >= length:
+                out += out[start:start + length]
+            else:  # overlapping copy repeats the last `distance` bytes
+                pattern = bytes(out[start:])
+                out += (pattern * (length // distance + 1))[:length]
+        if len(out) > expected_size:
+            raise ValueError(f"LZF stream inflates past the declared {expected_size} bytes")
+    if len(out) != expected_size:
+        raise ValueError(f"LZF stream inflates to {len(out)} bytes, header declares {expected_size}")
+    return bytes(out)
+
+
+def lzf_compress(data: bytes) -> bytes:
+    """Greedy LZF compression (liblzf-compatible stream); pure Python, for writing modest clouds."""
+    data = bytes(data)
+    n = len(data)
+    out = bytearray()
+    literal = bytearray()
+    table: dict[bytes, int] = {}
+
+    def flush():
+        for k in range(0, len(literal), 32):
+            chunk = literal[k:k + 32]
+            out.append(len(chunk) - 1)
+            out.extend(chunk)
+        literal.clear()
+
+    ip = 0
+    while ip < n:
+        key = data[ip:ip + 3]
+        ref = table.get(key) if len(key) == 3 else None
+        table[key] = ip
+        distance = ip - ref - 1 if ref is not None else -1
+        if 0 <= distance < 8192:
+            length = 3
+            limit = min(264, n - ip)
+            while length < limit and data[ref + length] == data[ip + length]:
+                length += 1
+            flush()
+            code = length - 2
+            if code < 7:
+                out.append((code << 5) | (distance >> 8))
+            else:
+                out.append((7 << 5) | (distance >> 8))
+                out.append(code - 7)
+            out.append(distance & 255)
+            for k in range(ip + 1, min(ip + length, n - 2)):
+                table[data[k:k + 3]] = k
+            ip += length
+        else:
+            literal.append(data[ip])
+            ip += 1
+    flush()
+    return bytes(out)
+
+
+def _decode_ascii(path, header: PcdHeader, body: bytes) -> list[np.ndarray]:
+    """Columns (first element of each field) of the ascii body, parsed in one vectorised pass."""
+    per_point = sum(header.counts)
+    tokens = body.split()
+    if len(tokens) != header.points * per_point:
+        raise ScanReadError(path, f"wrong counts: PCD ascii data has {len(tokens)} values, header declares "
+                                  f"{header.points} points x {per_point} values = {header.points * per_point}")
+    try:
+        values = np.array(tokens, dtype=np.float64).reshape(header.points, per_point)
+    except ValueError:
+        raise ScanReadError(path, "PCD ascii data contains a value that is not a number") from None
+    starts = np.concatenate([[0], np.cumsum(header.counts)[:-1]])
+    return [values[:, s] for s in starts]
+
+
+def _decode_records(path, header: PcdHeader, buf: bytes) -> list[np.ndarray]:
+    records = np.frombuffer(buf, dtype=header.record_dtype(), count=header.points)
+    return [records[f"f{k}"][:, 0] for k in range(len(header.fields))]
+
+
+def _decode_columns(path, header: PcdHeader, buf: bytes) -> list[np.ndarray]:
+    """binary_compressed stores each field contiguously for all points (structure of arrays)."""
+    columns, offset = [], 0
+    for t, s, c in zip(header.types, header.sizes, header.counts, strict=True):
+        block = np.frombuffer(buf, dtype=_DTYPES[(t, s)], count=header.points * c, offset=offset)
+        columns.append(block.reshape(header.points, c)[:, 0])
+        offset += header.points * s * c
+    return columns
+
+
+@register_reader(".pcd")
+def read_pcd(path: Path) -> np.ndarray:
+    raw = Path(path).read_bytes()
+    header = parse_pcd_header(path, raw)
+    body = raw[header.data_offset:]
+    record_size = header.record_dtype().itemsize
+    expected = header.points * record_size
+    if header.data == "ascii":
+        columns = _decode_ascii(path, header, body)
+    elif header.data == "binary":
+        if len(body) < expected:
+            raise ScanReadError(path, f"truncated PCD binary data: {len(body)} bytes, header declares "
+                                      f"{header.points} points x {record_size} bytes = {expected}")
+        if len(body) - expected >= record_size:
+            raise ScanReadError(path, f"wrong counts: PCD binary data holds {len(body) // record_size} points, "
+                                      f"header declares {header.points}")
+        columns = _decode_records(path, header, body)
+    else:
+        if len(body) < 8:
+            raise ScanReadError(path, "truncated PCD binary_compressed data: no size words after DATA")
+        compressed_size, uncompressed_size = struct.unpack_from("<II", body)
+        if compressed_size > len(body) - 8:
+            raise ScanReadError(path, f"truncated PCD binary_compressed data: {len(body) - 8} bytes, "
+                                      f"header declares {compressed_size} compressed bytes")
+        if uncompressed_size != expected:
+            raise ScanReadError(path, f"wrong counts: compressed block inflates to {uncompressed_size} bytes, "
+                                      f"header declares {header.points} points x {record_size} bytes = {expected}")
+        if uncompressed_size > _LZF_MAX_RATIO * compressed_size + 264:
+            raise ScanReadError(path, f"corrupt PCD binary_compressed data: {compressed_size} bytes cannot "
+                                      f"inflate to {uncompressed_size}")
+        try:
+            inflated = lzf_decompress(body[8:8 + compressed_size], uncompressed_size)
+        except ValueError as exc:
+            raise ScanReadError(path, f"corrupt PCD binary_compressed data: {exc}") from None
+        columns = _decode_columns(path, header, inflated)
+    intensity = header.column(INTENSITY_NAMES)
+    picked = [columns[header.column([axis])] for axis in "xyz"]
+    picked.append(columns[intensity] if intensity is not None else np.zeros(header.points))
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.stack([c.astype(np.float32) for c in picked], axis=1)
+
+
+def write_pcd(path, points: np.ndarray, data: str = "binary") -> None:
+    """Write N x 3 / N x 4 points as a PCD v0.7 file (fields x y z intensity, float32) readable by PCL."""
+    from findernet.io import as_xyzi
+
+    pts = as_xyzi(points)
+    if data not in ("ascii", "binary", "binary_compressed"):
+        raise ValueError(f"data must be ascii, binary or binary_compressed, got {data!r}")
+    n = len(pts)
+    header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n"
+              f"SIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\n"
+              f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n").encode("ascii")
+    if data == "ascii":
+        body = "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in pts.tolist()).encode("ascii")
+    elif data == "binary":
+        body = pts.astype("<f4").tobytes()
+    else:
+        plain = np.ascontiguousarray(pts.T, dtype="<f4").tobytes()
+        packed = lzf_compress(plain)
+        body = struct.pack("<II", len(packed), len(plain)) + packed
+    Path(path).write_bytes(header + body)

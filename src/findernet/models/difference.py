@@ -1,0 +1,93 @@
+"""Seed 7.2 / Table 5: ResNet-style FeatureNet, the Difference Layer and the distance CNN."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+def _norm(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(min(8, channels), channels)
+
+
+class ResidualBlock(nn.Module):
+    """Basic ResNet block (two 3 x 3 convs, group norm: batch-size independent) that halves the grid."""
+
+    def __init__(self, in_channels: int, out_channels: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_channels, out_channels, 3, stride=2, padding=1, bias=False)
+        self.bn1 = _norm(out_channels)
+        self.conv2 = nn.Conv2d(out_channels, out_channels, 3, stride=1, padding=1, bias=False)
+        self.bn2 = _norm(out_channels)
+        self.shortcut = nn.Sequential(
+            nn.Conv2d(in_channels, out_channels, 1, stride=2, bias=False), _norm(out_channels)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.relu(self.bn1(self.conv1(x)))
+        return F.relu(self.bn2(self.conv2(y)) + self.shortcut(x))
+
+
+class FeatureNet(nn.Module):
+    """Yaw-aligned latent (B x C x h x w) -> feature map B x out_channels x grid x grid.
+
+    Paper: 4 x 125 x 125 -> (two stride-2 residual stages) 63 -> 32 -> 10 x 32 x 32. The final adaptive
+    average pool is the identity there and only resizes when a configuration's grid needs it.
+    """
+
+    def __init__(self, in_channels: int, width: int, stages: int, out_channels: int, grid: int):
+        super().__init__()
+        layers = [nn.Conv2d(in_channels, width, 3, padding=1, bias=False), _norm(width), nn.ReLU()]
+        for _ in range(stages):
+            layers.append(ResidualBlock(width, width))
+        self.body = nn.Sequential(*layers)
+        self.head = nn.Conv2d(width, out_channels, 1)
+        self.grid = grid
+
+    def forward(self, latents: torch.Tensor) -> torch.Tensor:
+        x = self.head(self.body(latents))
+        if x.shape[-1] != self.grid or x.shape[-2] != self.grid:
+            x = F.adaptive_avg_pool2d(x, self.grid)
+        return x
+
+
+class DifferenceLayer(nn.Module):
+    """F_diff[c, i, j] = |A[c, i] - B[c, j]| over the flattened grids: B x C x N x N with N = grid^2."""
+
+    def forward(self, features_a: torch.Tensor, features_b: torch.Tensor) -> torch.Tensor:
+        a = features_a.flatten(2)
+        b = features_b.flatten(2)
+        return (a.unsqueeze(-1) - b.unsqueeze(-2)).abs()
+
+
+def conv_out(n: int, kernel: int, stride: int) -> int:
+    """Output length of an unpadded convolution."""
+    return (n - kernel) // stride + 1
+
+
+class DistanceCNN(nn.Module):
+    """Table 5: conv 5x5/2 -> conv 5x5/2 -> conv 1x1/2 -> Linear -> 100 -> 10 -> 1, softplus (distance >= 0)."""
+
+    def __init__(self, in_channels: int, size: int, channels=(64, 32, 4), hidden=(100, 10)):
+        super().__init__()
+        c1, c2, c3 = channels
+        self.convs = nn.Sequential(
+            nn.Conv2d(in_channels, c1, 5, stride=2), nn.ReLU(),
+            nn.Conv2d(c1, c2, 5, stride=2), nn.ReLU(),
+            nn.Conv2d(c2, c3, 1, stride=2), nn.ReLU(),
+        )
+        side = conv_out(conv_out(conv_out(size, 5, 2), 5, 2), 1, 2)
+        if side < 1:
+            raise ValueError(f"DistanceCNN: a {size} x {size} difference volume is too small for Table 5's convs")
+        self.flat_features = c3 * side * side
+        dims = [self.flat_features, *hidden, 1]
+        mlp = []
+        for i in range(len(dims) - 1):
+            mlp.append(nn.Linear(dims[i], dims[i + 1]))
+            if i < len(dims) - 2:
+                mlp.append(nn.ReLU())
+        self.mlp = nn.Sequential(*mlp)
+
+    def forward(self, difference: torch.Tensor) -> torch.Tensor:
+        return F.softplus(self.mlp(self.convs(difference).flatten(1))).squeeze(-1)

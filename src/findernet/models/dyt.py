@@ -1,0 +1,157 @@
+"""Differentiable Yaw Transformer (DYT): estimate the relative yaw of two latents and rotate one onto the other.
+
+Conventions (shared with findernet.dem and findernet.geometry): latent row ~ +x, column ~ +y, sensor at the
+grid centre. A point (x, y) in metres lies at grid_sample coordinates (u, v) = (y / R, x / R), R = half the
+grid's extent. For T_ab = relative_pose(pose_a, pose_b) with yaw psi, a scene point at polar angle phi in
+B appears at phi + psi in A, so the polar latents satisfy A(phi + psi) = B(phi); ``align`` returns psi and
+A resampled into B's orientation, a_rot(p) = A(Rz(psi) p).
+
+Two variants with the same interface:
+- ``polar`` (the paper's): polar-resample both latents around the sensor, correlate A concatenated with
+  itself along the angle axis against B (every cyclic shift), softmax + soft-argmax. Not translation
+  invariant: a polar grid centred on each sensor moves with the sensor.
+- ``spectral``: the same correlation on the polar-resampled 2-D magnitude spectra, which ignore
+  translation; the spectrum is point-symmetric, so psi and psi + 180 deg tie and the phase-correlation
+  peak of the two candidate rotations decides.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+VARIANTS = ("polar", "spectral")
+
+
+def polar_grid(n_angles: int, n_radii: int, r_min: float, r_max: float, centre=(0.0, 0.0)) -> torch.Tensor:
+    """grid_sample coordinates (1 x n_angles x n_radii x 2) of angle bins k * 360/n_angles deg and radii.
+
+    Radii are fractions of the half-extent; ``centre`` = (u, v) offset of the pole in normalised units.
+    """
+    theta = torch.arange(n_angles, dtype=torch.float64) * (2 * math.pi / n_angles)
+    radius = r_min + (torch.arange(n_radii, dtype=torch.float64) + 0.5) * ((r_max - r_min) / n_radii)
+    x = radius[None, :] * torch.cos(theta)[:, None]
+    y = radius[None, :] * torch.sin(theta)[:, None]
+    grid = torch.stack([y + centre[0], x + centre[1]], dim=-1)
+    return grid.unsqueeze(0).float()
+
+
+def to_polar(images: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Bilinear polar resampling: B x C x h x w -> B x C x n_angles x n_radii."""
+    grid = grid.to(device=images.device, dtype=images.dtype).expand(images.shape[0], -1, -1, -1)
+    return F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+def rotate(latents: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    """Resample latents into a frame rotated by -yaw: out(p) = in(Rz(yaw) p) (differentiable in yaw)."""
+    cos, sin = torch.cos(yaw), torch.sin(yaw)
+    zero = torch.zeros_like(cos)
+    theta = torch.stack([torch.stack([cos, sin, zero], -1), torch.stack([-sin, cos, zero], -1)], -2)
+    grid = F.affine_grid(theta.to(latents.dtype), list(latents.shape), align_corners=False)
+    return F.grid_sample(latents, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+def cyclic_correlation(polar_a: torch.Tensor, polar_b: torch.Tensor) -> torch.Tensor:
+    """corr[b, s] = sum_k A[b, :, k + s] . B[b, :, k] over every cyclic shift s (B x n_angles).
+
+    The paper's construction: A concatenated with itself along the angle axis, B slid over it as a kernel.
+    """
+    batch, features, n = polar_a.shape
+    a_cat = torch.cat([polar_a, polar_a], dim=-1).reshape(1, batch * features, 2 * n)
+    corr = F.conv1d(a_cat, polar_b.reshape(batch, features, n), groups=batch)
+    return corr[0, :, :n]
+
+
+def _ring_normalise(polar: torch.Tensor) -> torch.Tensor:
+    """Zero-mean each (channel, radius) ring along the angle and scale the whole map to unit norm."""
+    polar = polar - polar.mean(dim=2, keepdim=True)
+    flat = polar.permute(0, 1, 3, 2).reshape(polar.shape[0], -1, polar.shape[2])
+    norm = flat.flatten(1).norm(dim=1).clamp_min(1e-8)
+    return flat / norm[:, None, None]
+
+
+def soft_argmax(corr: torch.Tensor, window: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Circular soft-argmax of a correlation over angle bins, with sub-bin refinement.
+
+    The softmax temperature is the discrete curvature at the peak, so near the peak the weights form a
+    sampled Gaussian of one bin's width; its centroid in +-window bins of the peak is then a sub-bin
+    estimate of the true maximum. Returns (yaw in radians, wrapped to (-pi, pi], softmax over all bins).
+    """
+    n = corr.shape[-1]
+    peak = corr.argmax(dim=-1)
+    offsets = torch.arange(-window, window + 1, device=corr.device)
+    local = corr.gather(1, (peak[:, None] + offsets[None, :]) % n)
+    centre = local[:, window]
+    curvature = (2 * centre - local[:, window - 1] - local[:, window + 1]).detach().clamp_min(1e-6)
+    weights = torch.softmax((local - centre[:, None]) / curvature[:, None], dim=-1)
+    shift = peak.to(corr.dtype) + (weights * offsets.to(corr.dtype)).sum(-1)
+    yaw = torch.remainder(shift * (2 * math.pi / n) + math.pi, 2 * math.pi) - math.pi
+    probabilities = torch.softmax((corr - corr.max(-1, keepdim=True).values) / curvature[:, None], dim=-1)
+    return yaw, probabilities
+
+
+def hann_disc(size: int) -> torch.Tensor:
+    """A radially symmetric Hann window over the inscribed disc (suppresses the square grid's edges)."""
+    coords = (torch.arange(size, dtype=torch.float64) + 0.5) / size * 2 - 1
+    radius = torch.sqrt(coords[:, None] ** 2 + coords[None, :] ** 2)
+    return (0.5 * (1 + torch.cos(math.pi * radius.clamp(max=1.0)))).float()
+
+
+def magnitude_spectrum(latents: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
+    """log(1 + |FFT2|) of the windowed latents, DC at index (h // 2, w // 2)."""
+    spectrum = torch.fft.fft2(latents * window.to(latents.device, latents.dtype))
+    return torch.fft.fftshift(torch.log1p(spectrum.abs()), dim=(-2, -1))
+
+
+def phase_correlation_peak(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Height of the phase-correlation peak between two latents (B): high when a is a translate of b."""
+    fa, fb = torch.fft.fft2(a), torch.fft.fft2(b)
+    cross = (fa * fb.conj()).sum(dim=1)
+    surface = torch.fft.ifft2(cross / cross.abs().clamp_min(1e-8)).real
+    return surface.flatten(1).max(dim=1).values
+
+
+class YawTransformer(nn.Module):
+    """DYT over latents of a fixed square size; see the module docstring for the conventions."""
+
+    def __init__(self, latent_size: int, variant: str = "spectral", n_angles: int = 360, n_radii: int = 32,
+                 window: int = 3):
+        super().__init__()
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown DYT variant {variant!r}; known: {VARIANTS}")
+        self.variant = variant
+        self.n_angles = n_angles
+        self.window = window
+        self.latent_size = latent_size
+        self.register_buffer("spatial_grid", polar_grid(n_angles, n_radii, 0.0, 1.0), persistent=False)
+        dc = ((latent_size // 2) + 0.5) / latent_size * 2 - 1
+        # Spectral radii: skip the lowest frequencies (dominated by the window and the mean height).
+        self.register_buffer("spectral_grid", polar_grid(n_angles, n_radii, 4.0 / latent_size, 1.0, (dc, dc)),
+                             persistent=False)
+        self.register_buffer("window_2d", hann_disc(latent_size), persistent=False)
+
+    def correlation(self, latent_a: torch.Tensor, latent_b: torch.Tensor) -> torch.Tensor:
+        """Normalised cyclic correlation over yaw bins (B x n_angles); peak at the yaw of T_ab."""
+        if self.variant == "polar":
+            polar_a, polar_b = to_polar(latent_a, self.spatial_grid), to_polar(latent_b, self.spatial_grid)
+        else:
+            polar_a = to_polar(magnitude_spectrum(latent_a, self.window_2d), self.spectral_grid)
+            polar_b = to_polar(magnitude_spectrum(latent_b, self.window_2d), self.spectral_grid)
+        return cyclic_correlation(_ring_normalise(polar_a), _ring_normalise(polar_b))
+
+    def forward(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
+        """(yaw B radians, A rotated into B's orientation, softmax over yaw bins B x n_angles)."""
+        corr = self.correlation(latent_a, latent_b)
+        yaw, probabilities = soft_argmax(corr, self.window)
+        if self.variant == "spectral":
+            candidates = torch.cat([yaw, torch.remainder(yaw, 2 * math.pi) - math.pi])
+            rotated = rotate(latent_a.repeat(2, 1, 1, 1), candidates)
+            score = phase_correlation_peak(rotated, latent_b.repeat(2, 1, 1, 1)).reshape(2, -1)
+            flip = score[1] > score[0]
+            yaw = torch.where(flip, candidates[yaw.shape[0]:], yaw)
+            rotated = rotated.reshape(2, *latent_a.shape)
+            return yaw, torch.where(flip[:, None, None, None], rotated[1], rotated[0]), probabilities
+        return yaw, rotate(latent_a, yaw), probabilities

@@ -1,0 +1,84 @@
+import numpy as np
+import pytest
+
+from conftest import synthetic_scene
+from findernet.canonical import canonicalize
+from findernet.config import CanonicalConfig
+from findernet.errors import InvalidScanError, NoGroundPlaneError
+from findernet.geometry import matrix_rpy, rotation_angle_deg, rpy_matrix, se3, transform_points
+
+
+def _tilt_error_deg(estimated_rotation, truth_rotation):
+    """Roll/pitch disagreement of two levelling rotations, ignoring yaw."""
+    delta = estimated_rotation @ truth_rotation.T
+    roll, pitch, _ = matrix_rpy(delta)
+    return max(abs(np.degrees(roll)), abs(np.degrees(pitch)))
+
+
+@pytest.mark.parametrize("roll,pitch,yaw", [(0, 0, 0), (20, -10, 45), (-35, 30, 180), (55, 5, -90)])
+def test_synthetic_tilt_is_recovered(roll, pitch, yaw):
+    scene = synthetic_scene()
+    tilt = rpy_matrix(*np.radians([roll, pitch, yaw]))
+    tilted = transform_points(se3(tilt.T), scene)  # the sensor is rotated by `tilt`
+    canonical = canonicalize(tilted)
+    # levelling must undo the sensor's roll and pitch: rotation . tilt^T is a pure yaw
+    residual = canonical.rotation @ tilt.T
+    assert abs(residual[2, 2] - 1.0) < 1e-4
+    assert canonical.sensor_height == pytest.approx(1.7, abs=0.03)
+    ground = canonical.points[: 20000, 2]
+    assert np.median(np.abs(ground)) < 0.03
+
+
+def test_kitti_frame_rotated_by_known_rotation(kitti_scan):
+    reference = canonicalize(kitti_scan)
+    rotation = rpy_matrix(*np.radians([30.0, -25.0, 120.0]))
+    rotated = transform_points(se3(rotation), kitti_scan)
+    canonical = canonicalize(rotated)
+    assert _tilt_error_deg(canonical.rotation @ rotation, reference.rotation) < 0.5
+    assert canonical.sensor_height == pytest.approx(reference.sensor_height, abs=0.05)
+    assert 1.5 < reference.sensor_height < 2.0  # KITTI's Velodyne is ~1.73 m above the road
+    assert rotation_angle_deg(reference.rotation) < 3.0
+
+
+def test_coarse_and_fine_estimates_are_both_reported(kitti_scan):
+    canonical = canonicalize(kitti_scan)
+    assert canonical.coarse.inliers > 0 and canonical.inliers > 0
+    assert np.isfinite([canonical.coarse.roll_deg, canonical.coarse.pitch_deg]).all()
+
+
+def test_same_seed_same_result(kitti_scan):
+    a, b = canonicalize(kitti_scan), canonicalize(kitti_scan)
+    np.testing.assert_array_equal(a.plane, b.plane)
+
+
+def test_empty_and_tiny_clouds_are_rejected():
+    with pytest.raises(InvalidScanError, match="0 finite points"):
+        canonicalize(np.zeros((0, 4), np.float32))
+    with pytest.raises(InvalidScanError, match="at least 100"):
+        canonicalize(synthetic_scene()[:50])
+    with pytest.raises(InvalidScanError, match="shape"):
+        canonicalize(np.zeros((10,), np.float32))
+
+
+def test_non_finite_rows_are_dropped_and_counted():
+    scene = synthetic_scene()
+    scene[:7, 0] = np.nan
+    scene[7:10, 2] = np.inf
+    canonical = canonicalize(scene)
+    assert canonical.dropped == 10
+    assert len(canonical.points) == len(scene) - 10
+    assert np.isfinite(canonical.points).all()
+
+
+def test_a_lone_wall_has_no_ground():
+    rng = np.random.default_rng(1)
+    wall = np.column_stack([np.full(5000, 6.0), rng.uniform(-10, 10, 5000), rng.uniform(-1.5, 3, 5000)])
+    with pytest.raises(NoGroundPlaneError):
+        canonicalize(wall.astype(np.float32))
+
+
+def test_ground_above_the_sensor_is_not_ground():
+    rng = np.random.default_rng(2)
+    ceiling = np.column_stack([rng.uniform(-10, 10, (5000, 2)), np.full(5000, 2.5)])
+    with pytest.raises(NoGroundPlaneError):
+        canonicalize(ceiling.astype(np.float32), CanonicalConfig(min_height=0.2))

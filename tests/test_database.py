@@ -1,0 +1,185 @@
+"""PlaceDatabase: round trip, quantisation error, crash safety (SIGKILL), corruption, version checks."""
+
+from __future__ import annotations
+
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from findernet.database import Keyframe, PlaceDatabase, dequantize_latent, quantize_latent
+from findernet.errors import CorruptRecordError, DatabaseError
+
+
+def make_keyframe(k: int, rng: np.random.Generator, with_pose: bool = True) -> Keyframe:
+    latent = np.maximum(rng.normal(size=(4, 12, 12)), 0).astype(np.float32) * (k + 1)
+    descriptor = rng.normal(size=32).astype(np.float32)
+    pose = np.eye(4)
+    pose[:3, 3] = [k * 2.0, -k, 0.5]
+    return Keyframe(id=100 + k, latent=latent, descriptor=descriptor / np.linalg.norm(descriptor),
+                    roll_deg=0.5 * k, pitch_deg=-0.25 * k, plane=np.array([0.01, 0.02, 0.999, 1.73]),
+                    sensor_height=1.73, timestamp=10.0 + k, pose_prior=pose if with_pose else None,
+                    source=f"velodyne/{k:06d}.bin")
+
+
+@pytest.fixture
+def filled(tmp_path):
+    rng = np.random.default_rng(3)
+    keyframes = [make_keyframe(k, rng, with_pose=k != 2) for k in range(6)]
+    path = tmp_path / "places.db"
+    with PlaceDatabase(path) as db:
+        for keyframe in keyframes:
+            db.add(keyframe)
+    return path, keyframes
+
+
+def test_round_trip_after_reopen(filled):
+    path, keyframes = filled
+    with PlaceDatabase(path, create=False) as db:
+        assert len(db) == len(keyframes)
+        np.testing.assert_array_equal(db.ids, [k.id for k in keyframes])
+        assert np.isnan(db.positions[2]).all() and db.positions[3].tolist() == [6.0, -3.0, 0.5]
+        for original, stored in zip(keyframes, db.get_many(db.ids[::-1])[::-1], strict=True):
+            assert stored.id == original.id and stored.source == original.source
+            assert stored.timestamp == original.timestamp
+            assert (stored.roll_deg, stored.pitch_deg, stored.sensor_height) == (
+                original.roll_deg, original.pitch_deg, original.sensor_height)
+            np.testing.assert_array_equal(stored.plane, original.plane)
+            np.testing.assert_array_equal(stored.descriptor, original.descriptor)
+            if original.pose_prior is None:
+                assert stored.pose_prior is None
+            else:
+                np.testing.assert_array_equal(stored.pose_prior, original.pose_prior)
+            span = original.latent.max() - original.latent.min()
+            assert np.abs(stored.latent - original.latent).max() <= span / 510 * 1.001
+        stats = db.stats()
+        assert stats["keyframes"] == 6 and 0 < stats["latent_bytes_per_keyframe"] < 4 * 12 * 12
+
+
+def test_quantisation_error_is_half_a_step_per_channel():
+    rng = np.random.default_rng(0)
+    latent = (rng.normal(size=(4, 50, 50)) * np.array([1, 10, 0.1, 0])[:, None, None]).astype(np.float32)
+    codes, scale, offset = quantize_latent(latent)
+    error = np.abs(dequantize_latent(codes, scale, offset) - latent).reshape(4, -1).max(axis=1)
+    assert codes.dtype == np.uint8
+    assert np.all(error <= scale / 2 * 1.001 + 1e-7)
+    assert error[3] == 0.0  # constant channel is exact
+    relative = error[:3] / (latent[:3].reshape(3, -1).ptp(axis=1) if hasattr(np, "ptp") else 1)
+    assert np.all(relative < 0.0025)
+
+
+def test_rejects_duplicates_and_shape_changes(tmp_path):
+    rng = np.random.default_rng(1)
+    with PlaceDatabase(tmp_path / "p.db") as db:
+        db.add(make_keyframe(0, rng))
+        with pytest.raises(DatabaseError, match="already stored"):
+            db.add(make_keyframe(0, rng))
+        other = make_keyframe(1, rng)
+        other.latent = other.latent[:, :6]
+        with pytest.raises(DatabaseError, match="another model configuration"):
+            db.add(other)
+        assert len(db) == 1
+
+
+CRASH_SCRIPT = textwrap.dedent(
+    """
+    import sys
+    import numpy as np
+    from findernet.database import Keyframe, PlaceDatabase
+    rng = np.random.default_rng(0)
+    db = PlaceDatabase(sys.argv[1])
+    for k in range(100000):
+        latent = rng.random((4, 50, 50), dtype=np.float32)
+        db.add(Keyframe(id=k, latent=latent, descriptor=rng.random(64, dtype=np.float32)))
+        print(k, flush=True)
+    """
+)
+
+
+def test_sigkill_while_adding_keeps_every_returned_add(tmp_path):
+    path = tmp_path / "crash.db"
+    child = subprocess.Popen([sys.executable, "-c", CRASH_SCRIPT, str(path)], stdout=subprocess.PIPE, text=True)
+    printed = []
+    try:
+        for line in child.stdout:
+            printed.append(int(line))
+            if len(printed) >= 40:
+                break
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=30)
+    printed.extend(int(line) for line in child.stdout.read().split())
+    assert child.returncode == -signal.SIGKILL and len(printed) >= 40
+    with PlaceDatabase(path, create=False) as db:
+        stored = set(db.ids.tolist())
+        assert set(printed) <= stored
+        assert stored == set(range(len(stored)))  # nothing torn: the ids are consecutive from 0
+        assert db.verify().ok
+        db.get(printed[-1])
+
+
+def _flip_byte_inside(path, needle: bytes) -> None:
+    data = bytearray(path.read_bytes())
+    at = data.find(needle)
+    assert at >= 0 and data.find(needle, at + 1) < 0
+    data[at + len(needle) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def test_corrupted_record_is_named_and_others_stay_readable(filled):
+    path, keyframes = filled
+    with sqlite3.connect(path) as conn:
+        (blob,) = conn.execute("SELECT latent FROM keyframes WHERE id = ?", (keyframes[3].id,)).fetchone()
+    conn.close()
+    _flip_byte_inside(path, blob)
+    with pytest.raises(CorruptRecordError, match=f"{keyframes[3].id}") as info:
+        PlaceDatabase(path)
+    assert info.value.record_ids == [keyframes[3].id] and "5 other keyframes are intact" in str(info.value)
+    with pytest.warns(UserWarning, match="damaged"):
+        db = PlaceDatabase(path, on_corrupt="skip")
+    with db:
+        assert db.corrupt_ids == [keyframes[3].id] and len(db) == 5
+        report = db.verify()
+        assert report.bad_ids == [keyframes[3].id] and report.n_good == 5 and not report.ok
+        with pytest.raises(CorruptRecordError, match=f"keyframe {keyframes[3].id} is damaged"):
+            db.get(keyframes[3].id)
+        for keyframe in keyframes[:3] + keyframes[4:]:
+            assert db.get(keyframe.id).source == keyframe.source
+
+
+def test_lost_record_is_reported_not_silently_dropped(filled):
+    path, keyframes = filled
+    with sqlite3.connect(path) as conn:
+        conn.execute("DELETE FROM keyframes WHERE id = ?", (keyframes[1].id,))
+    conn.close()
+    with pytest.raises(CorruptRecordError, match="lost insertion slot"):
+        PlaceDatabase(path)
+    with pytest.warns(UserWarning):
+        db = PlaceDatabase(path, on_corrupt="skip")
+    with db:
+        assert db.missing_seqs == [2] and len(db) == 5
+
+
+def test_other_version_and_foreign_files_are_refused(filled, tmp_path):
+    path, _ = filled
+    with sqlite3.connect(path) as conn:
+        conn.execute("UPDATE meta SET value = '99' WHERE key = 'version'")
+    conn.close()
+    with pytest.raises(DatabaseError, match="version 99"):
+        PlaceDatabase(path)
+    garbage = tmp_path / "garbage.db"
+    garbage.write_bytes(b"definitely not sqlite" * 50)
+    with pytest.raises(DatabaseError, match="no SQLite header"):
+        PlaceDatabase(garbage)
+    foreign = tmp_path / "foreign.db"
+    with sqlite3.connect(foreign) as conn:
+        conn.execute("CREATE TABLE t (x)")
+    conn.close()
+    with pytest.raises(DatabaseError, match="not a findernet place database"):
+        PlaceDatabase(foreign)
+    with pytest.raises(DatabaseError, match="no place database"):
+        PlaceDatabase(tmp_path / "absent.db", create=False)
