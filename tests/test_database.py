@@ -68,7 +68,7 @@ def test_quantisation_error_is_half_a_step_per_channel():
     assert codes.dtype == np.uint8
     assert np.all(error <= scale / 2 * 1.001 + 1e-7)
     assert error[3] == 0.0  # constant channel is exact
-    relative = error[:3] / (latent[:3].reshape(3, -1).ptp(axis=1) if hasattr(np, "ptp") else 1)
+    relative = error[:3] / np.ptp(latent[:3].reshape(3, -1), axis=1)
     assert np.all(relative < 0.0025)
 
 

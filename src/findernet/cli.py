@@ -50,10 +50,32 @@ def _run_demo(args):
     run_demo(args.out)
 
 
+def _add_canonicalizer(commands, experiment, evaluate):
+    p = experiment.add_parser("canonicalizer", help="roll/pitch error of coarse vs fine ground alignment (seed 7.5.1)")
+    p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder")
+    p.add_argument("--pairs", type=int, default=100, help="pairs of scans < 4 m apart to rotate (default 100)")
+    p.add_argument("--max-deg", type=float, default=60.0, help="roll/pitch drawn uniformly in +-this (default 60)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("canonicalizer"), help="output folder")
+    p.set_defaults(func=_run_canonicalizer)
+
+
+def _run_canonicalizer(args):
+    from findernet.experiments.canonicalizer import run_canonicalizer_experiment
+
+    r = run_canonicalizer_experiment(args.sequence, args.pairs, args.max_deg, args.out, args.seed)
+    print(f"{r['n']} pairs, rotations up to +-{r['max_deg']} deg: mean |error| roll / pitch")
+    print(f"  coarse (RANSAC)       {r['coarse_roll_deg']:.3f} / {r['coarse_pitch_deg']:.3f} deg")
+    print(f"  fine (least squares)  {r['fine_roll_deg']:.3f} / {r['fine_pitch_deg']:.3f} deg")
+    print("  seed paper            coarse 3.249 / 4.158, fine 1.260 / 1.352 deg")
+    print(f"wrote {args.out}/report.json")
+
+
 # Each entry adds one sub-command: fn(commands, experiment_commands, eval_commands).
 COMMANDS = [
     _add_demo,
     _add_dem,
+    _add_canonicalizer,
     # findernet: more commands are registered here
 ]
 

@@ -34,7 +34,7 @@ class CanonicalConfig(_Config):
     fine_threshold: float = 0.08  # m, least-squares refit
     fit_radius: float = 15.0  # m, ground candidates around the sensor's foot
     max_range: float = 60.0  # m, points beyond are ignored for the fit
-    max_tilt_deg: float = 70.0  # a ground normal further than this from sensor z is not ground
+    max_tilt_deg: float = 80.0  # a ground normal further than this from sensor z is not ground (60+60 deg roll+pitch = 75.5 deg)
     min_height: float = 0.2  # m, the sensor must be at least this far above the plane
     min_inliers: int = 200
     min_points: int = 100

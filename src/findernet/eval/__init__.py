@@ -1,1 +1,5 @@
-"""Evaluation helpers: detection metrics, baselines and trajectory accuracy."""
+"""Loop-detection evaluation: SPEC section 3 protocols, baselines (Scan Context, M2DP), 6-DOF experiment."""
+
+from findernet.eval.metrics import Exclusion, PRCurve, evaluate_pairs, evaluate_top1
+
+__all__ = ["Exclusion", "PRCurve", "evaluate_pairs", "evaluate_top1"]

@@ -57,12 +57,12 @@ def rotate(latents: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
 def cyclic_correlation(polar_a: torch.Tensor, polar_b: torch.Tensor) -> torch.Tensor:
     """corr[b, s] = sum_k A[b, :, k + s] . B[b, :, k] over every cyclic shift s (B x n_angles).
 
-    The paper's construction: A concatenated with itself along the angle axis, B slid over it as a kernel.
+    This is the paper's construction (B slid over A concatenated with itself along the angle axis),
+    evaluated with real FFTs: the same numbers as the sliding product, in O(n log n) instead of O(n^2).
     """
-    batch, features, n = polar_a.shape
-    a_cat = torch.cat([polar_a, polar_a], dim=-1).reshape(1, batch * features, 2 * n)
-    corr = F.conv1d(a_cat, polar_b.reshape(batch, features, n), groups=batch)
-    return corr[0, :, :n]
+    n = polar_a.shape[-1]
+    spectrum = (torch.fft.rfft(polar_a, dim=-1) * torch.fft.rfft(polar_b, dim=-1).conj()).sum(dim=1)
+    return torch.fft.irfft(spectrum, n=n, dim=-1)
 
 
 def _ring_normalise(polar: torch.Tensor) -> torch.Tensor:
@@ -73,15 +73,17 @@ def _ring_normalise(polar: torch.Tensor) -> torch.Tensor:
     return flat / norm[:, None, None]
 
 
-def soft_argmax(corr: torch.Tensor, window: int) -> tuple[torch.Tensor, torch.Tensor]:
+def soft_argmax(corr: torch.Tensor, window: int, peak: torch.Tensor | None = None):
     """Circular soft-argmax of a correlation over angle bins, with sub-bin refinement.
 
     The softmax temperature is the discrete curvature at the peak, so near the peak the weights form a
-    sampled Gaussian of one bin's width; its centroid in +-window bins of the peak is then a sub-bin
-    estimate of the true maximum. Returns (yaw in radians, wrapped to (-pi, pi], softmax over all bins).
+    sampled Gaussian one bin wide; its centroid within +-window bins of the peak is a sub-bin estimate
+    of the true maximum. ``peak`` (B) picks the bin to refine (default: the argmax). Returns (yaw in
+    radians wrapped to (-pi, pi], softmax over all bins B x n).
     """
     n = corr.shape[-1]
-    peak = corr.argmax(dim=-1)
+    if peak is None:
+        peak = corr.argmax(dim=-1)
     offsets = torch.arange(-window, window + 1, device=corr.device)
     local = corr.gather(1, (peak[:, None] + offsets[None, :]) % n)
     centre = local[:, window]
@@ -91,6 +93,17 @@ def soft_argmax(corr: torch.Tensor, window: int) -> tuple[torch.Tensor, torch.Te
     yaw = torch.remainder(shift * (2 * math.pi / n) + math.pi, 2 * math.pi) - math.pi
     probabilities = torch.softmax((corr - corr.max(-1, keepdim=True).values) / curvature[:, None], dim=-1)
     return yaw, probabilities
+
+
+def second_peak(corr: torch.Tensor, first: torch.Tensor, exclusion: int) -> torch.Tensor:
+    """Index of the highest bin at least ``exclusion`` bins (cyclically) from ``first`` and first + n/2."""
+    n = corr.shape[-1]
+    bins = torch.arange(n, device=corr.device)[None, :]
+    masked = corr.clone()
+    for centre in (first, first + n // 2):
+        gap = torch.remainder(bins - centre[:, None], n)
+        masked = masked.masked_fill(torch.minimum(gap, n - gap) < exclusion, float("-inf"))
+    return masked.argmax(dim=-1)
 
 
 def hann_disc(size: int) -> torch.Tensor:
@@ -146,12 +159,17 @@ class YawTransformer(nn.Module):
         """(yaw B radians, A rotated into B's orientation, softmax over yaw bins B x n_angles)."""
         corr = self.correlation(latent_a, latent_b)
         yaw, probabilities = soft_argmax(corr, self.window)
-        if self.variant == "spectral":
-            candidates = torch.cat([yaw, torch.remainder(yaw, 2 * math.pi) - math.pi])
-            rotated = rotate(latent_a.repeat(2, 1, 1, 1), candidates)
-            score = phase_correlation_peak(rotated, latent_b.repeat(2, 1, 1, 1)).reshape(2, -1)
-            flip = score[1] > score[0]
-            yaw = torch.where(flip, candidates[yaw.shape[0]:], yaw)
-            rotated = rotated.reshape(2, *latent_a.shape)
-            return yaw, torch.where(flip[:, None, None, None], rotated[1], rotated[0]), probabilities
-        return yaw, rotate(latent_a, yaw), probabilities
+        if self.variant == "polar":
+            return yaw, rotate(latent_a, yaw), probabilities
+        # The magnitude spectrum ties psi with psi + 180 deg, and grid-aligned scenes give a second peak
+        # near psi + 90 deg: refine the two best peaks, and let phase correlation pick among them and flips.
+        other, _ = soft_argmax(corr, self.window, second_peak(corr, corr.argmax(dim=-1), 2 * self.window + 1))
+        flipped = [torch.remainder(y, 2 * math.pi) - math.pi for y in (yaw, other)]
+        candidates = torch.stack([yaw, flipped[0], other, flipped[1]])  # 4 x B
+        count, batch = candidates.shape
+        rotated = rotate(latent_a.repeat(count, 1, 1, 1), candidates.reshape(-1))
+        score = phase_correlation_peak(rotated, latent_b.repeat(count, 1, 1, 1)).reshape(count, batch)
+        best = score.argmax(dim=0)
+        chosen = torch.arange(batch, device=best.device)
+        rotated = rotated.reshape(count, *latent_a.shape)[best, chosen]
+        return candidates[best, chosen], rotated, probabilities

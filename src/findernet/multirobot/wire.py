@@ -24,6 +24,7 @@ is rejected before any decompression, so a compression bomb never allocates memo
 
 from __future__ import annotations
 
+import math
 import re
 import struct
 import zlib
@@ -33,6 +34,7 @@ import numpy as np
 import zstandard
 
 from findernet.errors import WireFormatError
+from findernet.geometry import rpy_matrix, se3
 
 MAGIC = b"FNKF"
 VERSION = 1
@@ -78,9 +80,16 @@ class Keyframe:
     covariance: np.ndarray | None = None  # 6 x 6 covariance of the pose prior
     model_tag: int = 0  # fingerprint of the encoder that produced the latent
 
+    @property
+    def transform(self) -> np.ndarray:
+        """4 x 4 sensor -> canonical transform rebuilt from roll, pitch and sensor height (for closure)."""
+        rotation = rpy_matrix(math.radians(self.roll_deg), math.radians(self.pitch_deg), 0.0)
+        return se3(rotation, [0.0, 0.0, self.sensor_height])
+
 
 def quantize(latent: np.ndarray, bits: int = DEFAULT_BITS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-channel affine quantisation of a C x h x w latent to ``bits``-bit codes (uint8)."""
+    """Per-channel affine quantisation of a C x h x w latent to ``bits``-bit uint8 codes, with the same
+    (codes, scale, offset) convention as ``findernet.database.quantize_latent`` (which is bits = 8)."""
     if not 1 <= bits <= 8:
         raise WireFormatError(f"quantisation bits must be 1..8, got {bits}")
     values = np.asarray(latent, dtype=np.float32)
@@ -93,10 +102,10 @@ def quantize(latent: np.ndarray, bits: int = DEFAULT_BITS) -> tuple[np.ndarray, 
     scale = np.where(span > 0, span / levels, 1.0).astype(np.float32)
     codes = np.rint((flat - offset[:, None]) / scale[:, None])
     codes = np.clip(codes, 0, levels).astype(np.uint8).reshape(values.shape)
-    return codes, offset.astype(np.float32), scale
+    return codes, scale, offset.astype(np.float32)
 
 
-def dequantize(codes: np.ndarray, offset: np.ndarray, scale: np.ndarray) -> np.ndarray:
+def dequantize(codes: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
     """Invert :func:`quantize`: float32 latent from codes and per-channel offset/scale."""
     return (offset[:, None, None] + scale[:, None, None] * codes.astype(np.float32)).astype(np.float32)
 
@@ -106,7 +115,7 @@ def encode(keyframe: Keyframe, bits: int = DEFAULT_BITS, level: int = ZSTD_LEVEL
     robot = check_robot_id(keyframe.robot).encode("ascii")
     if not 0 <= int(keyframe.keyframe_id) < 2**32:
         raise WireFormatError(f"keyframe id {keyframe.keyframe_id} does not fit in 32 bits")
-    codes, offset, scale = quantize(keyframe.latent, bits)
+    codes, scale, offset = quantize(keyframe.latent, bits)
     channels, height, width = codes.shape
     if channels > MAX_CHANNELS or codes.size > MAX_LATENT_VALUES or codes.size == 0:
         raise WireFormatError(f"latent shape {codes.shape} is outside the wire limits")
@@ -231,7 +240,7 @@ def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> Keyframe:
     codes = np.frombuffer(raw, np.uint8).reshape(channels, lat_h, lat_w)
     if int(codes.max()) >= 1 << bits:
         raise WireFormatError(f"code {int(codes.max())} does not fit in {bits} bits")
-    latent = dequantize(codes, offset, scale)
+    latent = dequantize(codes, scale, offset)
     _finite(latent, "latent")
     return Keyframe(robot=robot, keyframe_id=keyframe_id, timestamp=timestamp, latent=latent,
                     roll_deg=roll, pitch_deg=pitch, plane=np.array([a, b, c, d], np.float32),

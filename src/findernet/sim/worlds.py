@@ -369,13 +369,18 @@ class _Builder:
                         self.static.box(b_xy - across * 0.55, base + 0.4 + floor, (2.4, 0.08, 1.0), yaw, "metal")
 
     # --- layout ---------------------------------------------------------------------------------
-    def road_side(self, road: np.ndarray):
-        """Kerbs, lamps, street trees, clutter and parked-car slots along both sides of one road."""
-        rng, style, cfg = self.rng, self.style, self.config
+    @staticmethod
+    def _frame(road: np.ndarray):
+        """Unit tangents, left normals and headings along a resampled centre line."""
         tangent = np.gradient(road, axis=0)
         tangent /= np.linalg.norm(tangent, axis=1, keepdims=True) + 1e-12
         normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
-        yaw = np.arctan2(tangent[:, 1], tangent[:, 0])
+        return tangent, normal, np.arctan2(tangent[:, 1], tangent[:, 0])
+
+    def road_side(self, road: np.ndarray):
+        """Kerbs, lamps, street trees, clutter and parked-car slots along both sides of one road."""
+        rng, style, cfg = self.rng, self.style, self.config
+        tangent, normal, yaw = self._frame(road)
         step = 0.5
         for side in (-1.0, 1.0):
             # kerb segments of 3 m (a 12-15 cm step: a line in the DEM)
@@ -400,7 +405,6 @@ class _Builder:
                     if self._on_own_road(xy, offset) or kind == "car":
                         self._road_item(kind, xy, yaw[k], offset)
                     s += spacing * rng.uniform(0.6, 1.4) if kind != "lamp" else spacing
-            self.frontage(road, tangent, normal, side)
 
     def _road_item(self, kind: str, xy, yaw: float, offset: float):
         rng = self.rng
@@ -431,12 +435,13 @@ class _Builder:
             if self.road_index.distance(xy)[0] > offset - 0.3 and self.occupancy.try_claim(xy, 5.5, 2.2, yaw):
                 self.car_slots.append((float(xy[0]), float(xy[1]), float(yaw)))
 
-    def frontage(self, road, tangent, normal, side: float):
+    def frontage(self, road: np.ndarray, side: float):
         """Buildings (town / suburb) facing the road, with hedges and fences between garden plots."""
         style = self.style
         if style.building == "none":
             return
         rng = self.rng
+        tangent, normal, _ = self._frame(road)
         arc = 0.5 * np.arange(len(road))
         s = rng.uniform(0.0, 10.0)
         slot = 0
@@ -452,7 +457,7 @@ class _Builder:
             xy = road[k] + side * normal[k] * offset
             gap = spec["gap"]
             if self._free_of_roads(xy, length, depth, yaw, self.half + 1.5) and \
-                    self.occupancy.try_claim(xy, length + 1.0, depth + 1.0, yaw):
+                    self.occupancy.try_claim(xy, length + 0.5, depth + 0.5, yaw):
                 self.building(xy, yaw, spec)
                 if style.hedges and spec["setback"] > 3.0:
                     start = road[k] + side * normal[k] * (self.half + 1.2) - tangent[k] * (length / 2 + gap / 2)
@@ -568,8 +573,12 @@ def build_world(config: WorldConfig, path_xy: np.ndarray | None = None) -> World
     bounds = (float(np.floor(all_pts[:, 0].min() - m)), float(np.floor(all_pts[:, 1].min() - m)),
               float(np.ceil(all_pts[:, 0].max() + m)), float(np.ceil(all_pts[:, 1].max() + m)))
     builder = _Builder(config, roads, bounds, rng, terrain)
+    layout_roads = [_resample(road, 0.5) for road in layout_roads]
     for road in layout_roads:
-        builder.road_side(_resample(road, 0.5))
+        for side in (-1.0, 1.0):
+            builder.frontage(road, side)
+    for road in layout_roads:
+        builder.road_side(road)
     builder.scatter()
     builder.ground()
     return World(config, terrain, bounds, builder.roads, grid, builder.static.build(), builder.parked_cars())

@@ -1,0 +1,308 @@
+"""Two-stage loop detection against a PlaceDatabase: cheap candidates first, learned re-ranking second.
+
+Stage (a) picks candidates: the keyframes whose pose prior lies within ``radius`` of the query's prior
+(the seed's 15 m factor-graph search, 7.3), or, without a prior, the ``top_k`` nearest global
+descriptors in a FAISS inner-product index (descriptors are L2-normalised and yaw-invariant, so this
+is cosine similarity). Stage (b) re-ranks the candidates, in batches, by DYT alignment followed by the
+Difference-CNN distance; a match at or below ``threshold`` is a loop.  The per-query cost is therefore
+one encoder pass, one FAISS search and ``top_k`` network passes, whatever the database size.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import faiss
+import numpy as np
+import torch
+
+from findernet.canonical import canonicalize
+from findernet.config import CanonicalConfig, _Config
+from findernet.database import Keyframe, PlaceDatabase
+from findernet.dem import rasterize
+from findernet.errors import ConfigError, DatabaseError, NoGroundPlaneError
+from findernet.io import as_xyzi, read_scan
+
+FRONT_END = ("canonicalise", "dem", "encode")
+STAGES = (*FRONT_END, "candidates", "rerank", "total")
+
+
+@dataclass(frozen=True)
+class DetectionConfig(_Config):
+    """Candidate search and re-ranking settings of ``LoopDetector``."""
+
+    radius: float = 15.0  # m, pose-prior search radius (seed 7.3)
+    top_k: int = 10  # FAISS candidates re-ranked when there is no pose prior
+    max_radius_candidates: int = 32  # the closest this many keyframes inside the radius are re-ranked
+    threshold: float = 1.0  # learned distance at or below which a match is a loop
+    batch_size: int = 16  # candidate pairs per network pass
+
+    def __post_init__(self):
+        if self.radius <= 0 or self.top_k < 1 or self.max_radius_candidates < 1 or self.batch_size < 1:
+            raise ConfigError("DetectionConfig: radius > 0, top_k >= 1, max_radius_candidates >= 1 and "
+                              "batch_size >= 1 required")
+
+
+@dataclass(frozen=True)
+class Match:
+    """A re-ranked candidate: ``yaw`` (radians) is the yaw of relative_pose(pose_query, pose_candidate),
+    i.e. of the transform mapping the candidate's canonical frame into the query's."""
+
+    query_id: int | None
+    candidate_id: int
+    distance: float
+    yaw: float
+    is_loop: bool
+    similarity: float = math.nan  # descriptor cosine similarity (FAISS stage), NaN when not computed
+    prior_distance: float = math.nan  # m between the pose priors, NaN without priors
+
+    @property
+    def yaw_deg(self) -> float:
+        return math.degrees(self.yaw)
+
+
+@dataclass
+class QueryTimings:
+    """Seconds spent per stage by the last query (or add_scan) of a LoopDetector."""
+
+    seconds: dict = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
+
+    def add(self, stage: str, started: float) -> float:
+        now = time.perf_counter()
+        self.seconds[stage] += now - started
+        return now
+
+
+class LoopDetector:
+    """Front-end (canonicalise -> DEM -> encode) plus two-stage search over a PlaceDatabase.
+
+    The FAISS index mirrors the database (rebuilt from the store when the detector is created);
+    keyframes added through the detector go into both.
+    """
+
+    def __init__(self, model, database: PlaceDatabase, config: DetectionConfig | None = None,
+                 canonical_config: CanonicalConfig | None = None):
+        self.model = model.eval()
+        self.database = database
+        self.config = config or DetectionConfig()
+        self.canonical_config = canonical_config or CanonicalConfig()
+        model_config = model.config
+        expected = (model_config.latent_channels, model_config.latent_size, model_config.latent_size)
+        if database.latent_shape is not None and database.latent_shape != expected:
+            raise DatabaseError(
+                f"{database.path}: holds latents of shape {database.latent_shape}, the {model_config.name!r} "
+                f"model makes {expected}; use the configuration the database was built with"
+            )
+        descriptors = database.descriptors
+        self._dim = descriptors.shape[1] if len(descriptors) else None
+        self.index = None
+        if len(descriptors):
+            self._new_index(descriptors.shape[1]).add(np.ascontiguousarray(descriptors))
+        self.timings = QueryTimings()
+
+    def _new_index(self, dim: int):
+        self.index = faiss.IndexFlatIP(dim)
+        self._dim = dim
+        return self.index
+
+    # --- front-end ---------------------------------------------------------------------------------
+    def make_keyframe(self, points, keyframe_id: int, pose_prior=None, timestamp=None, source: str = "") -> Keyframe:
+        """Canonicalise, rasterise and encode one scan (an N x 3/4 array or a point-cloud file)."""
+        timings = self.timings = QueryTimings()
+        started = time.perf_counter()
+        if isinstance(points, (str, Path)):
+            source = source or str(points)
+            points = read_scan(points)
+        else:
+            points = as_xyzi(points, source or "array")
+        try:
+            canonical = canonicalize(points, self.canonical_config)
+        except NoGroundPlaneError as exc:
+            raise NoGroundPlaneError(f"{source or 'scan'}: {exc}") from exc
+        started = timings.add("canonicalise", started)
+        dem = rasterize(canonical, self.model.config.dem)
+        started = timings.add("dem", started)
+        with torch.inference_mode():
+            heights = torch.from_numpy(dem.heights)[None, None].to(self.model.device)
+            latent = self.model.encode(heights)
+            descriptor = self.model.global_descriptor(latent)
+        keyframe = Keyframe(
+            id=int(keyframe_id), latent=latent[0].cpu().numpy(), descriptor=descriptor[0].cpu().numpy(),
+            roll_deg=canonical.roll_deg, pitch_deg=canonical.pitch_deg, plane=np.asarray(canonical.plane),
+            sensor_height=canonical.sensor_height, timestamp=timestamp,
+            pose_prior=None if pose_prior is None else np.asarray(pose_prior, dtype=np.float64), source=source,
+        )
+        timings.add("encode", started)
+        return keyframe
+
+    def add(self, keyframe: Keyframe) -> None:
+        """Store a ready keyframe durably and index its descriptor."""
+        self.database.add(keyframe)
+        if self.index is None:
+            self._new_index(keyframe.descriptor.size)
+        self.index.add(np.ascontiguousarray(keyframe.descriptor, dtype=np.float32).reshape(1, -1))
+
+    def add_scan(self, points, pose_prior=None, timestamp=None, keyframe_id: int | None = None,
+                 source: str = "") -> Keyframe:
+        """canonicalise -> DEM -> encode -> store; the id defaults to the next free integer."""
+        if keyframe_id is None:
+            keyframe_id = int(self.database.ids.max()) + 1 if len(self.database) else 0
+        keyframe = self.make_keyframe(points, keyframe_id, pose_prior, timestamp, source)
+        self.add(keyframe)
+        return keyframe
+
+    # --- search ------------------------------------------------------------------------------------
+    def query(self, query, pose_prior=None, exclude_recent: int = 0, exhaustive: bool = False) -> list[Match]:
+        """Matches of a scan (array or file) or a Keyframe, best first.
+
+        ``exclude_recent``: the most recently added keyframes to leave out (a temporal exclusion window).
+        ``pose_prior`` (4 x 4; a Keyframe's own prior otherwise) switches stage (a) to the radius search.
+        ``exhaustive`` re-ranks every eligible keyframe instead (the reference the two stages approximate).
+        """
+        total_started = time.perf_counter()
+        if len(self.database) == 0:
+            raise DatabaseError(f"{self.database.path}: the place database is empty; add keyframes before querying")
+        if exclude_recent < 0:
+            raise ConfigError(f"exclude_recent must be >= 0, got {exclude_recent}")
+        if isinstance(query, Keyframe):
+            keyframe = query
+            self.timings = QueryTimings()
+        else:
+            keyframe = self.make_keyframe(query, -1, pose_prior)
+        timings = self.timings
+        prior = pose_prior if pose_prior is not None else keyframe.pose_prior
+        started = time.perf_counter()
+        eligible = len(self.database) - int(exclude_recent)
+        if eligible <= 0:
+            return []
+        similarity = prior_distance = None
+        if exhaustive:
+            positions = np.arange(eligible)
+        elif prior is not None:
+            positions, prior_distance = self._near_prior(np.asarray(prior, dtype=np.float64), eligible)
+        else:
+            positions, similarity = self._nearest_descriptors(keyframe.descriptor, eligible)
+        started = timings.add("candidates", started)
+        query_id = None if keyframe.id < 0 else keyframe.id
+        matches = self._rerank(keyframe, positions, similarity, prior_distance, query_id)
+        timings.add("rerank", started)
+        timings.seconds["total"] = time.perf_counter() - total_started
+        return matches
+
+    def best_loop(self, query, pose_prior=None, exclude_recent: int = 0) -> Match | None:
+        """The best match if it is a loop (distance <= threshold), else None."""
+        matches = self.query(query, pose_prior, exclude_recent)
+        return matches[0] if matches and matches[0].is_loop else None
+
+    def _near_prior(self, prior: np.ndarray, eligible: int) -> tuple[np.ndarray, np.ndarray]:
+        """Keyframes whose prior position is within ``radius``, closest first (at most max_radius_candidates)."""
+        if prior.shape != (4, 4):
+            raise ConfigError(f"pose prior must be a 4 x 4 matrix, got shape {prior.shape}")
+        gaps = np.linalg.norm(self.database.positions[:eligible] - prior[:3, 3], axis=1)
+        inside = np.nonzero(gaps <= self.config.radius)[0]  # NaN (no prior) is never inside
+        inside = inside[np.argsort(gaps[inside], kind="stable")][: self.config.max_radius_candidates]
+        return inside, gaps[inside]
+
+    def _nearest_descriptors(self, descriptor: np.ndarray, eligible: int) -> tuple[np.ndarray, np.ndarray]:
+        """FAISS top-k by cosine similarity among the first ``eligible`` keyframes (insertion order)."""
+        k = min(self.config.top_k, eligible)
+        params = faiss.SearchParameters(sel=faiss.IDSelectorRange(0, eligible))
+        scores, found = self.index.search(np.ascontiguousarray(descriptor, dtype=np.float32).reshape(1, -1), k,
+                                          params=params)
+        keep = found[0] >= 0
+        return found[0][keep], scores[0][keep]
+
+    def _rerank(self, keyframe: Keyframe, positions, similarity, prior_distance, query_id) -> list[Match]:
+        """DYT + Difference-CNN distance of the query against each candidate, in batches; best first."""
+        if len(positions) == 0:
+            return []
+        ids = self.database.ids[positions]
+        query_latent = torch.from_numpy(np.asarray(keyframe.latent, dtype=np.float32))[None].to(self.model.device)
+        distances, yaws = [], []
+        step = self.config.batch_size
+        with torch.inference_mode():
+            for start in range(0, len(ids), step):
+                batch = torch.from_numpy(self.database.latents(ids[start:start + step])).to(self.model.device)
+                query_batch = query_latent.expand(len(batch), -1, -1, -1)
+                yaw, rotated = self.model.align(query_batch, batch)
+                distances.append(self.model.distance_aligned(rotated, batch).float().cpu().numpy())
+                yaws.append(yaw.float().cpu().numpy())
+        distances, yaws = np.concatenate(distances), np.concatenate(yaws)
+        order = np.argsort(distances, kind="stable")
+        nan = np.full(len(ids), math.nan)
+        similarity = nan if similarity is None else similarity
+        prior_distance = nan if prior_distance is None else prior_distance
+        threshold = self.config.threshold
+        return [
+            Match(query_id, int(ids[k]), float(distances[k]), float(yaws[k]), bool(distances[k] <= threshold),
+                  float(similarity[k]), float(prior_distance[k]))
+            for k in order
+        ]
+
+
+@dataclass
+class SequenceRun:
+    """What ``detect_sequence`` found: one best match (or None) per scan, and per-query stage timings."""
+
+    frame_ids: np.ndarray
+    best: list
+    timings: list
+    keyframes_added: int
+
+    @property
+    def loops(self) -> list[Match]:
+        return [m for m in self.best if m is not None and m.is_loop]
+
+
+def detect_sequence(detector: LoopDetector, sequence, exclusion: int = 50, use_poses: bool = False,
+                    exhaustive: bool = False, progress: bool = True, keyframes=None) -> SequenceRun:
+    """Process a sequence in order: query each scan against the older keyframes outside the exclusion
+    window (the ``exclusion`` most recent are skipped), then add it.  ``keyframes`` (one per scan) skips
+    the front-end, e.g. to replay the same latents with another search mode."""
+    from tqdm import tqdm
+
+    best, timings = [], []
+    poses = sequence.poses if use_poses else None
+    if use_poses:
+        sequence.require_poses()
+    times = sequence.times
+    for k in tqdm(range(len(sequence)), desc="detect", unit="scan", disable=not progress):
+        frame_id = int(sequence.frame_ids[k])
+        if keyframes is None:
+            path = sequence.scan_paths[k]
+            keyframe = detector.make_keyframe(path, frame_id, None if poses is None else poses[k],
+                                              None if times is None else float(times[k]), str(path))
+        else:
+            keyframe = keyframes[k]
+        front = {name: detector.timings.seconds[name] if keyframes is None else 0.0 for name in FRONT_END}
+        match = None
+        if len(detector.database) > exclusion:
+            matches = detector.query(keyframe, exclude_recent=exclusion, exhaustive=exhaustive)
+            match = matches[0] if matches else None
+            stage = {**detector.timings.seconds, **front}
+            stage["total"] += sum(front.values())
+            timings.append(stage)
+        best.append(match)
+        detector.add(keyframe)
+    return SequenceRun(np.asarray(sequence.frame_ids), best, timings, len(sequence))
+
+
+def p1_summary(run: SequenceRun, sequence, exclusion: int) -> dict:
+    """P1 AP / max F1 / Recall@1 of a run's best matches against the sequence's ground truth."""
+    from findernet.eval.metrics import evaluate_top1
+
+    frame_to_index = {int(f): i for i, f in enumerate(run.frame_ids)}
+    best_index = np.array([-1 if m is None else frame_to_index[m.candidate_id] for m in run.best])
+    best_distance = np.array([math.inf if m is None else m.distance for m in run.best])
+    n = len(run.frame_ids)
+    order = np.arange(n)
+    allowed = order[None, :] < order[:, None] - exclusion  # what detect_sequence searched: older, outside window
+    result = evaluate_top1(best_index, best_distance, sequence.positions, allowed)
+    return {**result.summary(), "n_queries": result.n_queries, "n_revisits": result.n_revisits}
+
+
+__all__ = ["DetectionConfig", "LoopDetector", "Match", "QueryTimings", "SequenceRun", "detect_sequence",
+           "p1_summary"]

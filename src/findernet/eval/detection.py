@@ -1,0 +1,235 @@
+"""``findernet eval detection``: every method on one sequence, scored with the SPEC section 3 protocols.
+
+Each scan is read once and described by every method. P1 / Recall@1 / LoGG3D-Net come from each
+query's top-1 among the scans outside the exclusion window (after the method's candidate pre-selection);
+P2 from the full distance matrix when the method's pair budget allows it (else reported as null).
+A scan a method cannot describe (e.g. no ground plane) never matches and is never matched.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from findernet import __version__
+from findernet.errors import ConfigError, FinderNetError
+from findernet.eval.methods import DetectionMethod, MethodOptions, build_methods
+from findernet.eval.metrics import (
+    LOGG3D_NEGATIVE_M,
+    LOGG3D_POSITIVE_M,
+    POSITIVE_M,
+    Exclusion,
+    PRCurve,
+    evaluate_pairs,
+    evaluate_top1,
+)
+from findernet.io import Sequence
+
+
+@dataclass
+class Described:
+    """One method's descriptors of the selected frames: the bank holds the valid ones, in frame order."""
+
+    method: DetectionMethod
+    valid: np.ndarray  # bool per frame
+    bank: object
+    seconds: float  # total describe time
+    failures: dict = field(default_factory=dict)  # frame id -> error message
+
+
+@dataclass
+class MethodResult:
+    name: str
+    metrics: dict
+    p1: PRCurve
+    p2: PRCurve | None
+    details: dict
+
+
+def select_frames(sequence: Sequence, stride: int = 1, max_frames: int | None = None) -> np.ndarray:
+    """Indices of every ``stride``-th scan, at most ``max_frames`` of them."""
+    if stride < 1:
+        raise ConfigError(f"--stride must be >= 1, got {stride}")
+    if max_frames is not None and max_frames < 2:
+        raise ConfigError(f"--max-frames must be >= 2, got {max_frames}")
+    indices = np.arange(0, len(sequence), stride)
+    return indices[:max_frames] if max_frames is not None else indices
+
+
+def describe_frames(sequence: Sequence, indices, methods: list[DetectionMethod], rotations=None,
+                    progress: bool = True, label: str = "describe") -> list[Described]:
+    """Read each selected scan once, optionally rotate it (``rotations[k]``, 3 x 3, about the sensor),
+    and describe it with every method: all methods see exactly the same cloud."""
+    descriptors = {m.name: [] for m in methods}
+    valid = {m.name: np.zeros(len(indices), bool) for m in methods}
+    seconds = dict.fromkeys(descriptors, 0.0)
+    failures = {m.name: {} for m in methods}
+    for k, index in enumerate(tqdm(indices, desc=label, unit="scan", disable=not progress)):
+        points = sequence.scan(int(index))
+        if rotations is not None:
+            points = points.copy()
+            points[:, :3] = points[:, :3] @ np.asarray(rotations[k], dtype=np.float32).T
+        for method in methods:
+            start = time.perf_counter()
+            try:
+                descriptors[method.name].append(method.describe(points))
+                valid[method.name][k] = True
+            except FinderNetError as exc:
+                failures[method.name][int(sequence.frame_ids[index])] = str(exc)
+            seconds[method.name] += time.perf_counter() - start
+    out = []
+    for method in methods:
+        ok = descriptors[method.name]
+        bank = method.collate(ok) if ok else None
+        out.append(Described(method, valid[method.name], bank, seconds[method.name], failures[method.name]))
+    return out
+
+
+def top1_matches(described: Described, allowed: np.ndarray, progress: bool = True):
+    """(best index, best distance) per frame; -1 / inf where the frame or all its candidates failed."""
+    n = len(described.valid)
+    best_index = np.full(n, -1, dtype=np.int64)
+    best_distance = np.full(n, np.inf)
+    frames = np.nonzero(described.valid)[0]
+    if described.bank is None:
+        return best_index, best_distance
+    allowed_bank = allowed[np.ix_(frames, frames)]
+    method = described.method
+    for q in tqdm(range(len(frames)), desc=f"P1 {method.name}", unit="query", disable=not progress):
+        candidates = method.candidates(described.bank, q, allowed_bank[q])
+        if len(candidates) == 0:
+            continue
+        dist = method.distances(described.bank, np.array([q]), np.asarray(candidates))[0]
+        k = int(np.argmin(dist))
+        best_index[frames[q]] = frames[candidates[k]]
+        best_distance[frames[q]] = dist[k]
+    return best_index, best_distance
+
+
+def pair_distances(described: Described) -> np.ndarray | None:
+    """Full n x n distance matrix (inf for failed frames), or None when over the method's pair budget."""
+    frames = np.nonzero(described.valid)[0]
+    if len(frames) ** 2 > described.method.max_p2_pairs:
+        return None
+    n = len(described.valid)
+    matrix = np.full((n, n), np.inf)
+    if len(frames):
+        all_rows = np.arange(len(frames))
+        matrix[np.ix_(frames, frames)] = described.method.distances(described.bank, all_rows, all_rows)
+    return matrix
+
+
+def score_method(described: Described, positions, allowed, progress: bool = True) -> MethodResult:
+    """Every protocol for one method's descriptors."""
+    method = described.method
+    start = time.perf_counter()
+    best_index, best_distance = top1_matches(described, allowed, progress)
+    query_seconds = time.perf_counter() - start
+    top1 = evaluate_top1(best_index, best_distance, positions, allowed)
+    matrix = pair_distances(described)
+    p2 = evaluate_pairs(matrix, positions, allowed) if matrix is not None else None
+    metrics = {**top1.summary(), "ap_p2": p2.average_precision if p2 else None,
+               "max_f1_p2": p2.max_f1 if p2 else None}
+    n_valid = int(described.valid.sum())
+    details = {
+        "n_failed": len(described.failures),
+        "failures": dict(list(described.failures.items())[:20]),
+        "describe_ms": 1000 * described.seconds / max(len(described.valid), 1),
+        "query_ms": 1000 * query_seconds / max(n_valid, 1),
+        "p2": "full distance matrix" if p2 else
+              f"skipped: {n_valid ** 2} pairs exceed the method's budget of {method.max_p2_pairs}",
+        **method.summary(),
+    }
+    return MethodResult(method.name, metrics, top1.p1, p2, details)
+
+
+def protocol_summary(exclusion: Exclusion) -> dict:
+    return {
+        "exclusion": exclusion.describe(),
+        "p1": f"top-1 per query; TP if ground truth < {POSITIVE_M:g} m; recall over queries with a revisit",
+        "p2": f"all allowed pairs, positive if ground truth < {POSITIVE_M:g} m",
+        "logg3d": f"TP <= {LOGG3D_POSITIVE_M:g} m, FP only > {LOGG3D_NEGATIVE_M:g} m",
+        "ap": "area under the step PR curve, sum (R_k - R_k-1) P_k",
+    }
+
+
+def json_safe(value):
+    """NaN / inf -> None and numpy scalars -> Python, recursively, for a strict JSON report."""
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def plot_pr_curves(results: list[MethodResult], path: Path, title: str) -> Path:
+    """P1 and P2 precision-recall curves, one line per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    for ax, protocol in zip(axes, ("p1", "p2"), strict=True):
+        for result in results:
+            curve = getattr(result, protocol)
+            if curve is None or len(curve.recall) == 0 or not np.all(np.isfinite(curve.recall)):
+                continue
+            ap = curve.average_precision
+            ax.step(curve.recall, curve.precision, where="post", label=f"{result.name} (AP {ap:.3f})")
+        ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1.02), ylim=(0, 1.02), title=protocol.upper())
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="lower left", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def evaluate_detection(sequence_path, methods="findernet,scancontext,scancontext-levelled,m2dp",
+                       exclusion: Exclusion = Exclusion(), stride: int = 1, max_frames: int | None = None,
+                       options: MethodOptions = MethodOptions(), out=None, progress: bool = True) -> dict:
+    """Run ``eval detection``; returns the report (SPEC section 4 keys) and writes it under ``out``."""
+    sequence = Sequence.open(sequence_path)
+    sequence.require_poses()
+    indices = select_frames(sequence, stride, max_frames)
+    detectors = build_methods(methods, options)
+    frame_ids = sequence.frame_ids[indices]
+    times = sequence.times[indices] if sequence.times is not None else None
+    allowed = exclusion.allowed(frame_ids, times)
+    positions = sequence.positions[indices]
+    described = describe_frames(sequence, indices, detectors, progress=progress)
+    results = [score_method(d, positions, allowed, progress) for d in described]
+    reference = evaluate_top1(np.full(len(indices), -1), np.full(len(indices), np.inf), positions, allowed)
+    report = {
+        "sequence": str(sequence_path),
+        "config": options.config,
+        "findernet_version": __version__,
+        "n_frames": len(indices),
+        "n_queries": reference.n_queries,
+        "n_revisits": reference.n_revisits,
+        "stride": stride,
+        "protocol": protocol_summary(exclusion),
+        "methods": {r.name: r.metrics for r in results},
+        "method_details": {r.name: r.details for r in results},
+    }
+    report = json_safe(report)
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "report.json").write_text(json.dumps(report, indent=2))
+        plot_pr_curves(results, out / "pr_curves.png", f"{Path(sequence_path).name}: {len(indices)} scans, "
+                       f"{reference.n_revisits} revisit queries")
+    return report

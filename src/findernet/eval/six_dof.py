@@ -1,0 +1,114 @@
+"""``findernet experiment six-dof`` (seed 7.6, Fig 11): detection under synthetic 6-DOF viewpoint changes.
+
+At level L every query and database cloud gets its own rotation about the sensor: roll and pitch uniform
+in (-L, L) degrees and a uniform random yaw (R = Rz(yaw) Ry(pitch) Rx(roll)). The rotations depend only
+on (seed, level, frame index), and each rotated cloud is built once and handed to every method, so all
+methods see exactly the same clouds. Positions are unchanged (the rotation is about the sensor).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from findernet import __version__
+from findernet.errors import ConfigError
+from findernet.eval.detection import describe_frames, json_safe, protocol_summary, score_method, select_frames
+from findernet.eval.methods import MethodOptions, build_methods
+from findernet.eval.metrics import Exclusion, evaluate_top1
+from findernet.geometry import rpy_matrix
+from findernet.io import Sequence
+
+METRICS = ("ap_p1", "max_f1_p1", "recall_at_1", "ap_p2", "max_f1_logg3d")
+
+
+def parse_levels(text) -> list[float]:
+    """'0,10,20' -> [0.0, 10.0, 20.0]; ConfigError on anything outside [0, 90)."""
+    try:
+        levels = [float(v) for v in (text.split(",") if isinstance(text, str) else text)]
+    except ValueError as exc:
+        raise ConfigError(f"--levels must be comma-separated degrees, got {text!r}") from exc
+    if not levels or any(not 0 <= v < 90 for v in levels):
+        raise ConfigError(f"--levels must be degrees in [0, 90), got {text!r}")
+    return levels
+
+
+def level_rotations(n: int, level_deg: float, seed: int = 0) -> np.ndarray:
+    """n x 3 x 3 rotations for one level: roll, pitch ~ U(-L, L) deg, yaw ~ U(-180, 180) deg."""
+    rng = np.random.default_rng([seed, int(round(level_deg * 1000))])
+    roll, pitch = np.radians(rng.uniform(-level_deg, level_deg, size=(2, n)))
+    yaw = rng.uniform(-np.pi, np.pi, size=n)
+    return np.stack([rpy_matrix(r, p, y) for r, p, y in zip(roll, pitch, yaw, strict=True)]) if n else \
+        np.zeros((0, 3, 3))
+
+
+def plot_levels(report: dict, path: Path) -> Path:
+    """Fig 11: P1 average precision against the rotation level, one line per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, metrics in report["methods"].items():
+        ap = [np.nan if v is None else v for v in metrics["ap_p1"]]
+        ax.plot(report["levels"], ap, marker="o", label=name)
+    ax.set(xlabel="roll / pitch level L (deg): uniform in (-L, L), random yaw", ylabel="average precision (P1)",
+           ylim=(0, 1.02), title="6-DOF experiment (seed 7.6, Fig 11)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def run_six_dof(sequence_path, levels=(0, 10, 20, 30, 40, 50, 60),
+                methods="findernet,scancontext,scancontext-levelled,m2dp", exclusion: Exclusion = Exclusion(),
+                stride: int = 1, max_frames: int | None = None, seed: int = 0,
+                options: MethodOptions = MethodOptions(), out=None, progress: bool = True) -> dict:
+    """Every method at every level; report with ``levels`` and one list per metric (SPEC section 4)."""
+    levels = parse_levels(levels)
+    sequence = Sequence.open(sequence_path)
+    sequence.require_poses()
+    indices = select_frames(sequence, stride, max_frames)
+    detectors = build_methods(methods, options)
+    frame_ids = sequence.frame_ids[indices]
+    times = sequence.times[indices] if sequence.times is not None else None
+    allowed = exclusion.allowed(frame_ids, times)
+    positions = sequence.positions[indices]
+    per_method = {m.name: {key: [] for key in METRICS} for m in detectors}
+    failures = {m.name: [] for m in detectors}
+    for level in levels:
+        rotations = level_rotations(len(indices), level, seed)
+        described = describe_frames(sequence, indices, detectors, rotations, progress, label=f"level {level:g}")
+        for d in described:
+            result = score_method(d, positions, allowed, progress)
+            for key in METRICS:
+                per_method[d.method.name][key].append(result.metrics[key])
+            failures[d.method.name].append(result.details["n_failed"])
+    reference = evaluate_top1(np.full(len(indices), -1), np.full(len(indices), np.inf), positions, allowed)
+    report = json_safe({
+        "sequence": str(sequence_path),
+        "config": options.config,
+        "findernet_version": __version__,
+        "levels": levels,
+        "seed": seed,
+        "n_frames": len(indices),
+        "n_queries": reference.n_queries,
+        "n_revisits": reference.n_revisits,
+        "protocol": {**protocol_summary(exclusion),
+                     "rotations": "per cloud: roll, pitch ~ U(-L, L) deg, yaw ~ U(-180, 180) deg, about the "
+                                  "sensor, identical for every method"},
+        "methods": per_method,
+        "n_failed": failures,
+        "method_details": {m.name: m.summary() for m in detectors},
+    })
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "report.json").write_text(json.dumps(report, indent=2))
+        plot_levels(report, out / "six_dof.png")
+    return report

@@ -1,0 +1,1 @@
+"""Reruns of the paper's experiments: each writes report.json and its figure."""

@@ -1,0 +1,101 @@
+"""Canonicaliser ablation (seed 7.5.1): roll/pitch error of coarse (RANSAC) vs fine (least-squares) alignment.
+
+Pairs of scans < 4 m apart each get their own known random roll, pitch and yaw. Both are levelled;
+if levelling is right, the rotation between the two levelled frames, built from the known rotations
+and the ground-truth relative pose, is a pure yaw. Its remaining roll and pitch are the errors.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from findernet import __version__
+from findernet.canonical import canonicalize
+from findernet.config import CanonicalConfig
+from findernet.errors import ConfigError, SequenceError
+from findernet.geometry import matrix_rpy, relative_pose, rpy_matrix, se3, transform_points
+from findernet.io import Sequence
+
+
+def sample_pairs(sequence: Sequence, n: int, rng: np.random.Generator, max_distance: float = 4.0) -> np.ndarray:
+    """n index pairs (i != j) closer than max_distance; a scan with itself when there are no poses."""
+    if sequence.poses is None:
+        singles = rng.integers(0, len(sequence), n)
+        return np.column_stack([singles, singles])
+    positions = sequence.positions
+    distance = np.linalg.norm(positions[:, None] - positions[None], axis=2)
+    close = np.argwhere((distance < max_distance) & ~np.eye(len(positions), dtype=bool))
+    if len(close) == 0:
+        raise SequenceError(f"{sequence.root}: no two scans are closer than {max_distance} m")
+    return close[rng.integers(0, len(close), n)]
+
+
+def tilt_errors_deg(rotation_a, known_a, relative, known_b, rotation_b) -> tuple[float, float]:
+    """|roll|, |pitch| of levelled-a <- levelled-b, which is a pure yaw when both levellings are right."""
+    between = rotation_a @ known_a @ relative @ known_b.T @ rotation_b.T
+    roll, pitch, _ = matrix_rpy(between)
+    return abs(np.degrees(roll)), abs(np.degrees(pitch))
+
+
+def run_canonicalizer_experiment(sequence_path, pairs: int = 100, max_deg: float = 60.0, out_dir=None,
+                                 seed: int = 0, config: CanonicalConfig = CanonicalConfig()) -> dict:
+    if pairs < 1 or not 0 <= max_deg <= 89:
+        raise ConfigError("experiment canonicalizer: --pairs >= 1 and 0 <= --max-deg <= 89 required")
+    sequence = Sequence.open(sequence_path)
+    rng = np.random.default_rng(seed)
+    chosen = sample_pairs(sequence, pairs, rng)
+    errors = {"coarse": [], "fine": []}
+    cache: dict[int, np.ndarray] = {}
+    for i, j in tqdm(chosen, desc="canonicalizer", unit="pair"):
+        relative = np.eye(3) if sequence.poses is None else relative_pose(sequence.poses[i], sequence.poses[j])[:3, :3]
+        known, levelled = [], []
+        for k in (i, j):
+            if k not in cache:
+                cache[k] = sequence.scan(k)
+            rotation = rpy_matrix(*np.radians(rng.uniform(-max_deg, max_deg, 2)), rng.uniform(-np.pi, np.pi))
+            known.append(rotation)
+            levelled.append(canonicalize(transform_points(se3(rotation), cache[k]), config))
+        for stage in errors:
+            est_a, est_b = (getattr(c, stage).rotation for c in levelled)
+            errors[stage].append(tilt_errors_deg(est_a, known[0], relative, known[1], est_b))
+    coarse, fine = np.array(errors["coarse"]), np.array(errors["fine"])
+    report = {
+        "sequence": str(sequence.root), "config": config.to_dict(), "findernet_version": __version__,
+        "n": int(len(chosen)), "max_deg": max_deg, "seed": seed,
+        "coarse_roll_deg": float(coarse[:, 0].mean()), "coarse_pitch_deg": float(coarse[:, 1].mean()),
+        "fine_roll_deg": float(fine[:, 0].mean()), "fine_pitch_deg": float(fine[:, 1].mean()),
+        "coarse_p95_deg": float(np.percentile(coarse, 95)), "fine_p95_deg": float(np.percentile(fine, 95)),
+        "seed_paper": {"coarse_roll_deg": 3.249, "coarse_pitch_deg": 4.158, "fine_roll_deg": 1.260,
+                       "fine_pitch_deg": 1.352},
+    }
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "report.json").write_text(json.dumps(report, indent=2))
+        _plot_histogram(coarse, fine, out_dir / "canonicalizer_errors.png")
+    return report
+
+
+def _plot_histogram(coarse: np.ndarray, fine: np.ndarray, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5), dpi=110, sharey=True)
+    top = max(float(np.percentile(coarse, 99)), 0.5)
+    bins = np.linspace(0, top, 30)
+    for ax, column, name in zip(axes, (0, 1), ("roll", "pitch"), strict=True):
+        ax.hist(coarse[:, column], bins=bins, alpha=0.6, label=f"coarse (mean {coarse[:, column].mean():.2f} deg)")
+        ax.hist(fine[:, column], bins=bins, alpha=0.6, label=f"fine (mean {fine[:, column].mean():.2f} deg)")
+        ax.set_xlabel(f"absolute {name} error (deg)")
+        ax.legend()
+    axes[0].set_ylabel("pairs")
+    fig.suptitle(f"Canonicaliser ablation, {len(coarse)} pairs")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
