@@ -66,11 +66,11 @@ class KissOdometry:
 class DriftedOdometry:
     """Ground-truth poses with a controlled, seeded drift, for experiments with a known error.
 
-    Every increment between consecutive ground-truth poses of length d metres gets: a scale error
-    ``1 + drift`` and Gaussian noise of std ``drift * d`` on its translation; a heading bias of
-    ``yaw_drift`` rad per metre (default ``2 * drift / 100``: a relative error of about ``drift`` over
-    a 100 m segment, the KITTI metric's shortest); and Gaussian roll / pitch / yaw noise of std
-    ``drift * d / 10`` rad. ``drift = 0.01`` is "1% drift".
+    Every increment between consecutive ground-truth poses of length d metres gets a heading bias of
+    ``yaw_drift`` rad per metre (default ``2 * drift / 100``: a position error of about ``drift`` times
+    the distance over a 100 m segment, the KITTI metric's shortest), Gaussian noise of std
+    ``drift * d / 10`` on its translation and of std ``drift * d / 100`` rad on roll, pitch and yaw.
+    ``drift = 0.01`` is "1% drift". There is no scale error: a loop closure cannot observe one.
     """
 
     def __init__(self, poses: np.ndarray, drift: float = 0.01, yaw_drift: float | None = None, seed: int = 0):
@@ -96,7 +96,7 @@ class DriftedOdometry:
 
     def _perturb(self, increment: np.ndarray) -> np.ndarray:
         length = float(np.linalg.norm(increment[:3, 3]))
-        translation = increment[:3, 3] * (1.0 + self.drift) + self._rng.normal(0.0, self.drift * length, 3)
-        roll, pitch, yaw = self._rng.normal(0.0, self.drift * length / 10.0, 3)
+        translation = increment[:3, 3] + self._rng.normal(0.0, self.drift * length / 10.0, 3)
+        roll, pitch, yaw = self._rng.normal(0.0, self.drift * length / 100.0, 3)
         noise = rpy_matrix(roll, pitch, yaw + self.yaw_drift * length)
         return se3(increment[:3, :3] @ noise, translation)
