@@ -183,3 +183,11 @@ def test_other_version_and_foreign_files_are_refused(filled, tmp_path):
         PlaceDatabase(foreign)
     with pytest.raises(DatabaseError, match="no place database"):
         PlaceDatabase(tmp_path / "absent.db", create=False)
+
+
+def test_blank_file_from_a_killed_creation_becomes_a_new_store(tmp_path):
+    path = tmp_path / "blank.db"
+    sqlite3.connect(path).execute("VACUUM").connection.close()
+    assert path.stat().st_size == 0 or path.read_bytes().startswith(b"SQLite format 3")
+    with PlaceDatabase(path) as db:
+        assert len(db) == 0 and db.meta["version"] == "1"

@@ -71,11 +71,489 @@ def _run_canonicalizer(args):
     print(f"wrote {args.out}/report.json")
 
 
+def _add_detect(commands, experiment, evaluate):
+    p = commands.add_parser(
+        "detect", help="find loops in a sequence: query each scan against the older ones, then store it",
+        description="Process a KITTI-layout sequence in order. Each scan is canonicalised, rasterised and "
+        "encoded, queried against the stored keyframes outside the exclusion window (FAISS top-k on the "
+        "global descriptor, or the pose-prior radius with --use-poses; then DYT + Difference-CNN re-ranking), "
+        "and added to the place database. Writes loops.csv (query, match, distance, yaw_deg), "
+        "best_matches.csv and report.json.")
+    p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
+    p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
+    p.add_argument("--threshold", type=float, default=1.0,
+                   help="learned distance at or below which the best match is a loop (default 1.0)")
+    p.add_argument("--top-k", type=int, default=10, help="FAISS candidates re-ranked per query (default 10)")
+    p.add_argument("--radius", type=float, default=15.0, help="pose-prior search radius in m (default 15)")
+    p.add_argument("--exclusion", type=int, default=50,
+                   help="the most recent scans a query may not match (default 50 frames)")
+    p.add_argument("--use-poses", action="store_true",
+                   help="use the sequence's poses as pose priors (radius search) instead of FAISS")
+    p.add_argument("--db", type=Path, default=None, help="place database to create (default OUT/places.db)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's choice; 1 is faster on a busy machine)")
+    p.set_defaults(func=_run_detect)
+
+
+def _run_detect(args):
+    import torch
+
+    from findernet.detect import DetectionConfig, run_detect
+    from findernet.models import load_model
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model = load_model(args.config, device=args.device, weights=args.weights)
+    detection = DetectionConfig(radius=args.radius, top_k=args.top_k, threshold=args.threshold)
+    report = run_detect(args.sequence, args.out, model, args.config, detection, args.exclusion, args.db,
+                        args.use_poses)
+    timing = report["median_ms"]["total"]
+    print(f"{report['n_scans']} scans, {report['n_queries']} queries, {report['loops']} loops at distance <= "
+          f"{args.threshold:g}" + (f", {report['loops_correct']} within 4 m" if "loops_correct" in report else ""))
+    if timing is not None:
+        print(f"median query {timing:.1f} ms; {report['bytes_per_keyframe']:.0f} bytes per keyframe")
+    print(f"wrote {args.out}/loops.csv, best_matches.csv and report.json")
+
+
+def _add_detection_arguments(p):
+    """Flags shared by 'eval detection' and 'experiment six-dof'."""
+    p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder with poses")
+    p.add_argument("--methods", default="findernet,scancontext,scancontext-levelled,m2dp",
+                   help="comma-separated methods: findernet, scancontext, scancontext-levelled, m2dp")
+    p.add_argument("--exclusion", type=int, default=50,
+                   help="a query may not match scans within this many frames of it (default 50)")
+    p.add_argument("--exclusion-seconds", type=float, default=None,
+                   help="exclude by time instead (e.g. 30; needs times.txt)")
+    p.add_argument("--past-only", action="store_true", help="match only earlier scans (online SLAM setting)")
+    p.add_argument("--stride", type=int, default=1, help="use every K-th scan (default 1)")
+    p.add_argument("--max-frames", type=int, default=None, help="use at most N scans (after --stride)")
+    p.add_argument("--candidates", type=int, default=10,
+                   help="candidates pre-selected per query by ring key / global descriptor (default 10)")
+    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="FinderNet model configuration")
+    p.add_argument("--weights", type=Path, default=None, help="FinderNet safetensors weights (default: shipped)")
+    p.add_argument("--device", default="cpu", help="torch device for FinderNet (default cpu)")
+    p.add_argument("--p2-max-pairs", type=int, default=5_000_000,
+                   help="compute a baseline's P2 (full distance matrix) only up to this many pairs")
+    p.add_argument("--p2-max-model-pairs", type=int, default=20000,
+                   help="compute FinderNet's P2 (all pairs, one network pass each) only up to this many pairs")
+    p.add_argument("--out", type=Path, required=True, help="output folder for report.json and the plot")
+
+
+def _detection_setup(args):
+    from findernet.eval.methods import MethodOptions
+    from findernet.eval.metrics import Exclusion
+
+    exclusion = Exclusion(frames=args.exclusion, seconds=args.exclusion_seconds, past_only=args.past_only)
+    options = MethodOptions(config=args.config, weights=args.weights, device=args.device,
+                            candidates=args.candidates, max_p2_pairs=args.p2_max_pairs,
+                            max_p2_model_pairs=args.p2_max_model_pairs)
+    return exclusion, options
+
+
+def _print_detection_table(report, metrics=("ap_p1", "max_f1_p1", "recall_at_1", "ap_p2", "max_f1_logg3d")):
+    def cell(value):
+        if isinstance(value, list):
+            return " ".join(cell(v) for v in value)
+        return "  n/a" if value is None else f"{value:.3f}"
+
+    print(f"{report['n_queries']} queries, {report['n_revisits']} with a revisit < 4 m "
+          f"({report['protocol']['exclusion']})")
+    for name, values in report["methods"].items():
+        print(f"  {name:22s} " + "  ".join(f"{m} {cell(values[m])}" for m in metrics))
+
+
+def _add_eval_detection(commands, experiment, evaluate):
+    p = evaluate.add_parser("detection", help="loop detection: P1, P2, LoGG3D-Net variant, Recall@1 (SPEC 3)")
+    _add_detection_arguments(p)
+    p.set_defaults(func=_run_eval_detection)
+
+
+def _run_eval_detection(args):
+    from findernet.eval.detection import evaluate_detection
+
+    exclusion, options = _detection_setup(args)
+    report = evaluate_detection(args.sequence, args.methods, exclusion, args.stride, args.max_frames, options,
+                                args.out)
+    _print_detection_table(report)
+    print(f"wrote {args.out}/report.json and {args.out}/pr_curves.png")
+
+
+def _add_six_dof(commands, experiment, evaluate):
+    p = experiment.add_parser("six-dof", help="detection under random roll/pitch (+-L) and yaw (seed 7.6, Fig 11)")
+    _add_detection_arguments(p)
+    p.add_argument("--levels", default="0,10,20,30,40,50,60", help="roll/pitch levels L in degrees")
+    p.add_argument("--seed", type=int, default=0, help="seed of the rotations (the same for every method)")
+    p.set_defaults(func=_run_six_dof)
+
+
+def _run_six_dof(args):
+    from findernet.eval.six_dof import run_six_dof
+
+    exclusion, options = _detection_setup(args)
+    report = run_six_dof(args.sequence, args.levels, args.methods, exclusion, args.stride, args.max_frames,
+                         args.seed, options, args.out)
+    print(f"levels {report['levels']}")
+    _print_detection_table(report, metrics=("ap_p1",))
+    print(f"wrote {args.out}/report.json and {args.out}/six_dof.png")
+
+
 # Each entry adds one sub-command: fn(commands, experiment_commands, eval_commands).
+def _parse_drift(text: str) -> float:
+    """A drift fraction: 0.01 or 1%."""
+    value = float(text[:-1]) / 100.0 if text.endswith("%") else float(text)
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"drift must be a fraction in [0, 1) such as 0.01 or 1%, got {text!r}")
+    return value
+
+
+def _add_slam(commands, experiment, evaluate):
+    p = commands.add_parser(
+        "slam", help="LiDAR SLAM: KISS-ICP odometry + FinderNet loop closures on a GTSAM iSAM2 pose graph",
+        description="Odometry, keyframes, FinderNet loop candidates within 15 m of the current estimate, "
+        "closure, robust loop factors and iSAM2. Writes optimized/odometry trajectories (KITTI and TUM), "
+        "pose_graph.g2o, loops.csv, report.json and trajectory.png to --out.")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--sequence", type=Path, help="KITTI-layout sequence folder (SPEC section 2)")
+    source.add_argument("--bag", type=Path, help="ROS1 .bag, or ROS2 bag folder / .mcap / .db3, of PointCloud2")
+    p.add_argument("--topic", default="/points", help="PointCloud2 topic of --bag (default /points)")
+    p.add_argument("--out", type=Path, default=Path("slam-out"), help="output folder (default slam-out)")
+    p.add_argument("--odometry", choices=["kiss", "poses"], default="kiss",
+                   help="kiss: KISS-ICP on the scans; poses: ground truth with --drift injected (controlled tests)")
+    p.add_argument("--drift", type=_parse_drift, default=0.01,
+                   help="drift injected by --odometry poses, a fraction or a percentage (default 0.01 = 1%%)")
+    p.add_argument("--loops", choices=["findernet", "ground-truth", "none"], default="findernet",
+                   help="loop source: FinderNet with the shipped weights (default), an oracle from the ground "
+                   "truth, or none (odometry only)")
+    p.add_argument("--model", default="cpu", help="model configuration with shipped weights: cpu | paper")
+    p.add_argument("--device", default="cpu", help="torch device for the model (default cpu)")
+    p.add_argument("--threshold", type=float, default=None,
+                   help="place-distance threshold of a loop (default: the detector's calibrated one)")
+    p.add_argument("--closure-dem", choices=["raw", "decoded"], default="raw",
+                   help="close loops on the rasterised DEMs or on the autoencoder's decoded ones (seed 7.5.3)")
+    p.add_argument("--kernel", choices=["cauchy", "dcs", "none"], default="cauchy",
+                   help="robust kernel of loop factors (default cauchy)")
+    p.add_argument("--keyframe-distance", type=float, default=2.0, help="metres between keyframes (default 2)")
+    p.add_argument("--loop-radius", type=float, default=15.0, help="candidate search radius in metres (default 15)")
+    p.add_argument("--max-range", type=float, default=100.0, help="KISS-ICP max range in metres (default 100)")
+    p.add_argument("--voxel-size", type=float, default=None, help="KISS-ICP voxel size (default max-range / 100)")
+    p.add_argument("--max-frames", type=int, default=None, help="only the first N scans")
+    p.add_argument("--seed", type=int, default=0, help="seed of the injected drift and oracle noise")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_slam)
+
+
+def _run_slam(args):
+    from findernet.odometry import KissOdometryConfig
+    from findernet.slam import SlamConfig, open_source, slam
+
+    source = open_source(sequence=args.sequence, bag=args.bag, topic=args.topic, max_frames=args.max_frames)
+    config = SlamConfig(keyframe_distance=args.keyframe_distance, loop_radius=args.loop_radius, kernel=args.kernel,
+                        distance_threshold=args.threshold)
+    kiss = KissOdometryConfig(max_range=args.max_range, voxel_size=args.voxel_size)
+    _, report = slam(source, args.out, odometry=args.odometry, drift=args.drift, loops=args.loops, config=config,
+                     model=args.model, device=args.device, seed=args.seed, closure_dem=args.closure_dem,
+                     kiss_config=kiss, progress=not args.quiet)
+    print(f"{source.name}: {report['frames']} scans, {report['keyframes']} keyframes, "
+          f"{report['loops_accepted']} loops accepted ({report['loops_rejected']} rejected)")
+    if report["ate_odometry_m"] is not None:
+        print(f"ATE odometry {report['ate_odometry_m']:.3f} m -> optimized {report['ate_optimized_m']:.3f} m "
+              f"({report['ate_reduction']:.1%} lower); loops correct {report['loops_correct']}"
+              f"/{report['loops_accepted']}")
+    print(f"back-end {report['backend_ms']['mean']:.1f} ms per keyframe (p95 {report['backend_ms']['p95']:.1f}); "
+          f"wrote {args.out}/")
+
+
+def _add_simulate(commands, experiment, evaluate):
+    p = commands.add_parser(
+        "simulate", help="simulate a LiDAR sequence (KITTI layout + world.json) in a procedural world",
+        description="Ray-cast a seeded procedural world and write SEQ/velodyne/*.bin, poses.txt, calib.txt, "
+        "times.txt and world.json (every parameter and the seed). Same seed -> byte-identical output.")
+    p.add_argument("--world", default="town", help="town | suburb | park | forest (default town)")
+    p.add_argument("--sensor", default=None, help="hdl64 | vlp16 | os0-128 (default: hdl64, hard preset: vlp16)")
+    p.add_argument("--trajectory", default="loop",
+                   help="loop (car on the street grid, revisits same/opposite direction and at 90 deg), "
+                   "kitti:NN or kitti:PATH (a car on a KITTI ground-truth path), drone (6-DOF flight), "
+                   "multi (2-3 robots, one folder each)")
+    p.add_argument("--frames", type=int, default=1000, help="scans per robot (default 1000; kitti: at most the "
+                   "pose file's length / stride)")
+    p.add_argument("--seed", type=int, default=0, help="fixes the world, the route and all noise (default 0)")
+    p.add_argument("--out", type=Path, required=True, help="output sequence folder SEQ")
+    p.add_argument("--preset", default="default", help="default | hard (look-alike houses, dense vegetation, "
+                   "scene change, other-lane revisits, VLP-16)")
+    p.add_argument("--workers", type=int, default=2, help="ray-casting processes (default 2)")
+    p.add_argument("--stride", type=int, default=1, help="kitti trajectories: use every STRIDE-th pose")
+    p.add_argument("--kitti-poses", type=Path, default=None, help="folder holding KITTI poses NN.txt")
+    p.add_argument("--robots", type=int, default=3, help="multi: number of robots, 2 or 3 (default 3)")
+    p.add_argument("--motion-distortion", action="store_true", help="fire each column from the pose along "
+                   "the sweep (uncorrected rolling-shutter scans); off by default")
+    p.set_defaults(func=_run_simulate)
+
+
+def _run_simulate(args):
+    from findernet.sim import simulate_sequence
+
+    out = simulate_sequence(args.out, world=args.world, sensor=args.sensor, trajectory=args.trajectory,
+                            frames=args.frames, seed=args.seed, workers=args.workers, preset=args.preset,
+                            sensor_options={"motion_distortion": True} if args.motion_distortion else None,
+                            kitti_poses=args.kitti_poses, stride=args.stride, robots=args.robots, progress=True)
+    print(f"wrote {out} (world.json holds every parameter)")
+
+
+def _add_closure_model_arguments(p):
+    p.add_argument("--model", choices=["none", "cpu", "paper"], default="none",
+                   help="none (default): register the raw DEMs, yaw by Fourier-Mellin; cpu | paper: the shipped "
+                   "weights, DYT yaw prior and the autoencoder's decoded DEMs (seed 7.5.3)")
+    p.add_argument("--weights", type=Path, default=None, help="safetensors weights instead of the shipped ones")
+    p.add_argument("--grid", choices=["cpu", "paper"], default="cpu",
+                   help="DEM grid without a model: cpu = 200 x 200 at 0.25 m (default), paper = 500 x 500 at 0.1 m")
+    p.add_argument("--device", default="cpu", help="torch device of the model (default cpu)")
+
+
+def _closure_model_and_grid(args):
+    from findernet.models import ModelConfig, load_model
+
+    if args.model == "none":
+        return None, ModelConfig.named(args.grid).dem
+    model = load_model(args.model, device=args.device, weights=args.weights)
+    return model, model.config.dem
+
+
+def _add_close(commands, experiment, evaluate):
+    p = commands.add_parser(
+        "close", help="6-DOF relative pose of two scans of the same place (DEM registration + GICP)",
+        description="Canonicalise both scans, register their DEMs (yaw, x, y) and compose the SE(3) pose "
+        "T_ab that maps points of SCAN_B into SCAN_A's sensor frame; optionally refine it with GICP. Prints "
+        "the pose and its verification score; writes registration.png (seed Fig. 8: query orange, retrieved "
+        "blue) and report.json to --out.")
+    p.add_argument("scan_a", type=Path, help="query scan (.bin .pcd .ply .npy .npz .las .laz)")
+    p.add_argument("scan_b", type=Path, help="retrieved scan of the same place")
+    p.add_argument("--out", type=Path, default=Path("close-out"), help="output folder (default close-out)")
+    p.add_argument("--icp", action=argparse.BooleanOptionalAction, default=True,
+                   help="refine the DEM pose with GICP on the raw clouds (default on; --no-icp: DEM only)")
+    _add_closure_model_arguments(p)
+    p.set_defaults(func=_run_close)
+
+
+def _run_close(args):
+    import json
+
+    import numpy as np
+
+    from findernet.closure import ClosureConfig, close_inputs, plot_registration, prepare_scan
+    from findernet.io import read_scan
+
+    model, grid = _closure_model_and_grid(args)
+    config = ClosureConfig(icp=args.icp)
+    points_a, points_b = read_scan(args.scan_a), read_scan(args.scan_b)
+    a = prepare_scan(points_a, model, config, grid, name=str(args.scan_a))
+    b = prepare_scan(points_b, model, config, grid, name=str(args.scan_b))
+    closure = close_inputs(a, b, model, config)
+    x, y, z, roll, pitch, yaw = closure.xyzrpy
+    with np.printoptions(precision=6, suppress=True):
+        print(f"T_ab (maps {args.scan_b.name} points into {args.scan_a.name}'s sensor frame):\n{closure.T}")
+    print(f"x {x:+.3f} m  y {y:+.3f} m  z {z:+.3f} m  roll {roll:+.2f} deg  pitch {pitch:+.2f} deg  "
+          f"yaw {yaw:+.2f} deg")
+    print(f"stage {closure.stage}: fitness {closure.fitness:.3f} -> {'ACCEPTED' if closure.accepted else 'REJECTED'}"
+          f" (DEM structure agreement {closure.dem_fitness:.3f}, correlation peak {closure.peak:.3f})")
+    args.out.mkdir(parents=True, exist_ok=True)
+    figure = plot_registration(points_a, points_b, closure.T, args.out / "registration.png",
+                               f"{args.scan_a.name} (orange) + {args.scan_b.name} (blue), {closure.stage}, "
+                               f"fitness {closure.fitness:.2f}")
+    from findernet import __version__
+
+    report = {"sequence": None, "scans": [str(args.scan_a), str(args.scan_b)],
+              "config": {"closure": config.to_dict(), "dem": grid.to_dict(), "model": args.model},
+              "findernet_version": __version__, **closure.to_dict()}
+    (args.out / "report.json").write_text(json.dumps(report, indent=2))
+    print(f"wrote {figure} and {args.out / 'report.json'}")
+
+
+def _add_eval_closure(commands, experiment, evaluate):
+    p = evaluate.add_parser(
+        "closure", help="closure accuracy on every ground-truth loop pair < 4 m of a sequence",
+        description="For all pairs closer than --max-distance outside the exclusion window: relative pose by "
+        "DEM registration alone and after GICP, against the ground truth. Success = translation < 2 m and "
+        "rotation < 5 deg; mean errors over successful and over all pairs; results per revisit heading "
+        "(same, orthogonal, opposite). Writes report.json, pairs.json and closure_errors.png to --out.")
+    p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder with poses")
+    p.add_argument("--out", type=Path, default=Path("closure-eval"), help="output folder (default closure-eval)")
+    p.add_argument("--max-pairs", type=int, default=None, help="evaluate at most N pairs (seeded uniform draw)")
+    p.add_argument("--max-distance", type=float, default=4.0, help="loop pairs closer than this, m (default 4)")
+    p.add_argument("--exclusion", type=int, default=50, help="skip pairs within N frames (default 50)")
+    p.add_argument("--exclusion-seconds", type=float, default=None,
+                   help="skip pairs within this many seconds instead of frames (needs times.txt)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the --max-pairs draw (default 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_closure_model_arguments(p)
+    p.set_defaults(func=_run_eval_closure)
+
+
+def _run_eval_closure(args):
+    from findernet.closure import ClosureConfig
+    from findernet.eval.closure import evaluate_closure
+    from findernet.eval.metrics import Exclusion
+
+    if args.max_pairs is not None and args.max_pairs < 1:
+        raise FinderNetError(f"--max-pairs must be >= 1, got {args.max_pairs}")
+    report = evaluate_closure(args.sequence, args.out, model_name=args.model, config=ClosureConfig(),
+                              exclusion=Exclusion(args.exclusion, args.exclusion_seconds),
+                              max_distance=args.max_distance, max_pairs=args.max_pairs, seed=args.seed,
+                              device=args.device, weights=args.weights, grid=args.grid, progress=not args.quiet)
+    print(f"{args.sequence}: {report['n_pairs']} of {report['n_pairs_total']} loop pairs "
+          f"(< {args.max_distance:g} m, {report['config']['exclusion']})")
+    for stage, label in (("dem", "DEM only  "), ("icp", "DEM + GICP")):
+        s = report[stage]
+        print(f"{label}: success {s['success_rate']:.1%}, mean error {s['rte_m']:.3f} m / {s['rre_deg']:.3f} deg "
+              f"(successful), {s['rte_all_m']:.3f} m / {s['rre_all_deg']:.3f} deg (all), "
+              f"{report['ms_per_pair'][stage]['median']:.1f} ms per pair")
+    print(f"wrote {args.out}/report.json and closure_errors.png")
+
+
+def _add_agent(commands, experiment, evaluate):
+    p = commands.add_parser(
+        "agent", help="multi-robot agent over Zenoh: share keyframes, find and close inter-robot loops",
+        description="Run one robot's agent (seed 7.5.3). It turns its own sequence into keyframes "
+        "(canonicalisation + quantised latent, about 1-2 kB each), publishes them on "
+        "findernet/<robot>/keyframes/<id> (--publish), receives the other robots' keyframes, catches up on "
+        "missed ones through their queryables, matches them against its own (--detect), closes loops on "
+        "the decoded DEMs and publishes them on findernet/<robot>/loops. Peer mode on loopback by default "
+        "with multicast scouting off: start one agent with --listen tcp/127.0.0.1:7447 and the others with "
+        "--connect tcp/127.0.0.1:7447, or --connect a Zenoh router.")
+    p.add_argument("--robot", required=True, help="this robot's id (1-32 of A-Z a-z 0-9 _ -), unique on the network")
+    p.add_argument("--sequence", type=Path, default=None, help="this robot's KITTI-layout sequence folder")
+    p.add_argument("--publish", action="store_true", help="publish this robot's keyframes")
+    p.add_argument("--detect", action="store_true", help="receive the others' keyframes and detect loops")
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, repeatable (default tcp/127.0.0.1:0, loopback only)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="peer or router endpoint to connect to, repeatable (e.g. tcp/127.0.0.1:7447)")
+    p.add_argument("--mode", choices=["peer", "client"], default="peer",
+                   help="Zenoh mode: peer (default) or client of a router given by --connect")
+    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
+    p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
+    p.add_argument("--bits", type=int, default=4, help="latent quantisation bits on the wire, 1-8 (default 4)")
+    p.add_argument("--every", type=int, default=1, help="one keyframe every N scans (default 1)")
+    p.add_argument("--period", type=float, default=0.0,
+                   help="seconds between own keyframes (default 0: as fast as the front-end runs)")
+    p.add_argument("--threshold", type=float, default=1.0,
+                   help="learned distance at or below which a candidate is closed and verified (default 1.0)")
+    p.add_argument("--top-k", type=int, default=10, help="descriptor candidates re-ranked per keyframe (default 10)")
+    p.add_argument("--max-closures", type=int, default=3,
+                   help="closures tried per keyframe, best distances first (default 3)")
+    p.add_argument("--no-dyt-prior", action="store_true",
+                   help="search the closure yaw over the full circle instead of around the DYT yaw")
+    p.add_argument("--sync-period", type=float, default=2.0,
+                   help="seconds between catch-up checks of the other robots' manifests (default 2)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: never)")
+    p.add_argument("--state", type=Path, default=None,
+                   help="folder keeping every robot's keyframes across restarts (default: a temporary one)")
+    p.add_argument("--events", type=Path, default=None, help="append machine-readable events (JSON lines) here")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("-v", "--verbose", action="store_true", help="log every keyframe and catch-up")
+    p.set_defaults(func=_run_agent)
+
+
+def _run_agent(args):
+    import logging
+
+    import torch
+
+    from findernet.detect import DetectionConfig
+    from findernet.errors import ConfigError
+    from findernet.multirobot.agent import AgentOptions, run_agent
+    from findernet.multirobot.keyframes import get_model
+
+    if not (args.publish or args.detect):
+        raise ConfigError("agent: give --publish, --detect or both")
+    if args.publish and args.sequence is None:
+        raise ConfigError("agent: --publish needs --sequence (the keyframes to publish)")
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    logging.getLogger("findernet.agent").setLevel(logging.INFO)
+    torch.set_num_threads(args.threads)
+    options = AgentOptions(
+        robot=args.robot, sequence=args.sequence, publish=args.publish, detect=args.detect, model=args.config,
+        weights=args.weights, mode=args.mode, listen=tuple(args.listen or ("tcp/127.0.0.1:0",)),
+        connect=tuple(args.connect), bits=args.bits, period=args.period, every=args.every,
+        sync_period=args.sync_period, duration=args.duration, state=args.state, events=args.events,
+        detection=DetectionConfig(top_k=args.top_k, threshold=args.threshold), dyt_prior=not args.no_dyt_prior,
+        max_closures=args.max_closures)
+    agent = run_agent(options, get_model(args.config, args.weights))
+    received = ", ".join(f"{r}: {len(agent.detector.known(r))}" for r in agent.detector.robots() if r != args.robot)
+    print(f"agent {args.robot}: {len(agent.own_ids)} own keyframes; received {received or 'none'}; "
+          f"{len(agent.loops)} loops; {agent.rejected} messages rejected")
+
+
+def _add_bandwidth(commands, experiment, evaluate):
+    p = experiment.add_parser(
+        "bandwidth", help="bytes per keyframe: raw cloud, range image, DEM, latent, latent on the wire (Table 6)",
+        description="Seed 7.5.2 / Table 6 on your frames: mean bytes per keyframe of the raw cloud, a 64 x 1024 "
+        "range image (uint16 cm + zstd-19), the DEM (uint8 0.1 m + zstd-19), the float32 latent and the wire "
+        "message, with ratios to raw; plus P1 AP of the wire latent against the float latent for each "
+        "quantisation width, on --ap-sequence (default: --sequence, if it has revisits). Writes report.json "
+        "and table.md.")
+    p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout folder whose scans are measured")
+    p.add_argument("--scans", type=int, default=100, help="scans measured from the start (default 100)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
+    p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
+    p.add_argument("--bits", type=int, default=4, help="wire quantisation bits reported as latent_wire (default 4)")
+    p.add_argument("--bits-sweep", default="8,6,4,3,2", help="other widths measured (default 8,6,4,3,2)")
+    p.add_argument("--ap-sequence", type=Path, default=None, help="sequence with revisits for the P1 AP comparison")
+    p.add_argument("--ap-stride", type=int, default=1, help="use every K-th scan of the AP sequence (default 1)")
+    p.add_argument("--ap-max-frames", type=int, default=None, help="at most N scans of the AP sequence")
+    p.add_argument("--exclusion", type=int, default=50, help="P1 exclusion window in frames (default 50)")
+    p.add_argument("--top-k", type=int, default=5, help="descriptor candidates re-ranked per query (default 5)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.set_defaults(func=_run_bandwidth)
+
+
+def _run_bandwidth(args):
+    import json
+
+    import torch
+
+    from findernet.errors import ConfigError
+    from findernet.eval.metrics import Exclusion
+    from findernet.experiments.bandwidth import markdown_table, run_bandwidth
+    from findernet.multirobot.keyframes import get_model
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        sweep = [int(b) for b in args.bits_sweep.split(",") if b.strip()]
+    except ValueError as exc:
+        raise ConfigError(f"--bits-sweep must be comma-separated integers, got {args.bits_sweep!r}") from exc
+    if not all(1 <= b <= 8 for b in (*sweep, args.bits)):
+        raise ConfigError("quantisation widths must lie in 1..8 bits")
+    model = get_model(args.config, args.weights)
+    report = run_bandwidth(args.sequence, model, args.scans, args.bits, sweep, args.ap_sequence, args.ap_stride,
+                           args.ap_max_frames, Exclusion(frames=args.exclusion), args.top_k,
+                           str(args.weights or f"shipped {args.config}"))
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "report.json").write_text(json.dumps(report, indent=2))
+    table = markdown_table(report)
+    (args.out / "table.md").write_text(table)
+    print(table)
+    print(f"wrote {args.out}/report.json and table.md")
+
+
 COMMANDS = [
     _add_demo,
     _add_dem,
     _add_canonicalizer,
+    _add_detect,
+    _add_eval_detection,
+    _add_six_dof,
+    _add_slam,
+    _add_simulate,
+    _add_close,
+    _add_eval_closure,
+    _add_agent,
+    _add_bandwidth,
     # findernet: more commands are registered here
 ]
 

@@ -1,10 +1,11 @@
-"""Loop closure (seed 3.5, 7.3, 7.5.3): the 6-DOF relative pose of two scans from their (decoded) DEMs.
+"""Loop closure (seed 7.3, 7.5.3): the 6-DOF relative pose of two scans from their (decoded) DEMs.
 
-* yaw: DYT's estimate when a model gave one, otherwise a Fourier-Mellin estimate on the DEMs (the
-  magnitude spectrum is translation-invariant; correlating it in polar coordinates gives the yaw
-  modulo 180 deg, and phase correlation picks theta or theta + 180 deg). Either way it is refined
-  on the DEM by maximising the phase-correlation peak.
-* x, y: windowed phase correlation of the yaw-aligned DEMs, sub-cell by an upsampled DFT around the peak.
+* yaw: Fourier-Mellin on the DEMs -- the magnitude spectrum is translation-invariant, so correlating
+  the two spectra in polar coordinates gives the yaw modulo 180 deg (sub-bin by a parabola), and the
+  higher phase-correlation peak picks theta or theta + 180 deg. With DYT's yaw (a model's latents)
+  the search is confined to a window around it: DYT gives the coarse yaw, the DEM refines it.
+* x, y: windowed phase correlation of the yaw-aligned DEMs, sub-cell by an upsampled DFT around the peak
+  (band-limited on decoded DEMs, whose up-sampling leaves a grid-locked pattern).
 * z, roll, pitch: from the two canonicalisations (both ground planes are z = 0 of their canonical frame).
 
 The result maps points of scan b into the sensor frame of scan a, i.e. ``relative_pose(pose_a, pose_b)``.
@@ -14,40 +15,41 @@ verifies the loop, so that two unrelated scans are rejected rather than "registe
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
-from scipy import ndimage
+from scipy import fft, ndimage
 from scipy.spatial import cKDTree
 
 from findernet.config import _Config
 from findernet.errors import ClosureError, ConfigError, InvalidScanError
-from findernet.geometry import rpy_matrix, se3, se3_inverse, transform_points, wrap_angle
+from findernet.geometry import matrix_rpy, rpy_matrix, se3, se3_inverse, transform_points, wrap_angle
 
 
 @dataclass(frozen=True)
 class ClosureConfig(_Config):
     """Parameters of DEM registration, GICP refinement and loop verification."""
 
-    angle_bins: int = 360  # polar bins of the magnitude spectrum over 180 deg
-    spectrum_band: tuple[float, float] = (0.05, 0.8)  # radial band used, as fractions of Nyquist
+    angle_bins: int = 360  # polar bins of the magnitude spectrum over 180 deg (sub-bin by a parabola)
+    spectrum_band: tuple[float, float] = (0.1, 0.9)  # radial band used for the yaw, fractions of Nyquist
+    frequency_limit: float | None = None  # registration uses only frequencies below this fraction of Nyquist
+    decoded_frequency_limit: float = 0.2  # the limit on decoded DEMs (their 4-cell up-sampling artefacts)
     yaw_window_deg: float = 20.0  # search half-width around a yaw prior (from DYT)
-    refine_step_deg: float = 0.5  # step of the peak-height parabola that refines the yaw
-    upsample: int = 20  # sub-cell factor of the phase-correlation peak
+    upsample: int = 10  # sub-cell grid of the phase-correlation peak (then a parabola)
     structure_height: float = 0.3  # m; DEM cells / points above this are structure, not ground
     height_tolerance: float = 0.5  # m; two structure cells agree when their heights differ less
-    min_dem_fitness: float = 0.2  # DEM-only loops with a lower structure agreement are rejected
+    min_dem_fitness: float = 0.4  # DEM-only loops with a lower structure agreement are rejected ...
+    min_peak: float = 0.12  # ... and so are those with a lower phase-correlation peak
     icp: bool = True
     icp_method: str = "GICP"  # small_gicp registration type: ICP, PLANE_ICP, GICP, VGICP
     icp_voxel: float = 0.25  # m, downsampling before GICP
     icp_max_range: float = 40.0  # m, points farther from their sensor are not used by GICP
     icp_max_correspondence: float = 1.0  # m
     icp_max_iterations: int = 30
-    fitness_voxel: float = 0.2  # m, structure points are downsampled to this before scoring
     fitness_distance: float = 0.3  # m, a structure point of b is an inlier within this of a's
     fitness_range: float = 30.0  # m, structure scored within this horizontal range of both sensors
-    min_icp_fitness: float = 0.35  # GICP loops with a lower inlier ratio are rejected
+    min_icp_fitness: float = 0.5  # GICP loops with a lower structure inlier ratio are rejected
     num_threads: int = 1
 
     def __post_init__(self):
@@ -55,12 +57,15 @@ class ClosureConfig(_Config):
             raise ConfigError(f"ClosureConfig: angle_bins must be >= 36, got {self.angle_bins}")
         low, high = self.spectrum_band
         if not 0.0 <= low < high <= 1.0:
-            raise ConfigError(f"ClosureConfig: spectrum_band must satisfy 0 <= low < high <= 1, got {self.spectrum_band}")
-        if self.upsample < 1 or self.refine_step_deg <= 0 or self.yaw_window_deg <= 0:
-            raise ConfigError("ClosureConfig: upsample >= 1, refine_step_deg > 0 and yaw_window_deg > 0 required")
+            raise ConfigError(f"ClosureConfig: spectrum_band needs 0 <= low < high <= 1, got {self.spectrum_band}")
+        limits = [self.decoded_frequency_limit] + ([self.frequency_limit] if self.frequency_limit is not None else [])
+        if any(limit <= low for limit in limits):
+            raise ConfigError(f"ClosureConfig: frequency limits {limits} must exceed spectrum_band's low edge {low}")
+        if self.upsample < 1 or self.yaw_window_deg <= 0:
+            raise ConfigError("ClosureConfig: upsample >= 1 and yaw_window_deg > 0 required")
         if self.icp_method not in ("ICP", "PLANE_ICP", "GICP", "VGICP"):
-            raise ConfigError(f"ClosureConfig: icp_method must be ICP, PLANE_ICP, GICP or VGICP, got {self.icp_method!r}")
-        positive = ("icp_voxel", "icp_max_range", "icp_max_correspondence", "fitness_voxel", "fitness_distance",
+            raise ConfigError(f"ClosureConfig: icp_method is one of ICP PLANE_ICP GICP VGICP, not {self.icp_method!r}")
+        positive = ("icp_voxel", "icp_max_range", "icp_max_correspondence", "fitness_distance",
                     "fitness_range", "height_tolerance")
         bad = [name for name in positive if getattr(self, name) <= 0]
         if bad:
@@ -87,13 +92,10 @@ class LoopClosure:
     translation_xy: tuple[float, float]  # m, canonical-frame translation from the DEM
     yaw_prior: float | None = None
     icp_iterations: int = 0
-    extra: dict = field(default_factory=dict)
 
     @property
     def xyzrpy(self) -> tuple[float, float, float, float, float, float]:
         """(x, y, z) in metres and (roll, pitch, yaw) in degrees of T."""
-        from findernet.geometry import matrix_rpy
-
         roll, pitch, yaw = matrix_rpy(self.T[:3, :3])
         x, y, z = self.T[:3, 3]
         return float(x), float(y), float(z), float(np.degrees(roll)), float(np.degrees(pitch)), float(np.degrees(yaw))
@@ -156,35 +158,43 @@ def _rotation_coords(size: int, yaw: float, shift=(0.0, 0.0)) -> np.ndarray:
     return np.stack([c + cos * pr + sin * pc, c - sin * pr + cos * pc])
 
 
-def rotate_dem(heights: np.ndarray, yaw: float, shift=(0.0, 0.0), fill: float = 0.0) -> np.ndarray:
+def rotate_dem(heights: np.ndarray, yaw: float, shift=(0.0, 0.0), fill: float = 0.0, order: int = 1) -> np.ndarray:
     """B'(p) = B(Rz(-yaw)(p - shift)) about the grid centre: b's DEM seen in a's canonical frame."""
     coords = _rotation_coords(heights.shape[0], yaw, shift)
-    return ndimage.map_coordinates(heights, coords, order=1, mode="constant", cval=fill)
+    return ndimage.map_coordinates(heights, coords, order=order, mode="constant", cval=fill)
 
 
-def _log_polar_spectrum(windowed: np.ndarray, config: ClosureConfig) -> np.ndarray:
-    spectrum = np.fft.fftshift(np.abs(np.fft.fft2(windowed)))
-    coords, _ = _polar_grid(windowed.shape[0], config.angle_bins, tuple(config.spectrum_band))
-    polar = ndimage.map_coordinates(np.log1p(spectrum), coords, order=1)
+def _log_polar_spectrum(spectrum: np.ndarray, config: ClosureConfig) -> np.ndarray:
+    """log(1 + |F|) of a (windowed) DEM spectrum on the polar grid, each ring made zero-mean."""
+    magnitude = np.log1p(np.abs(fft.fftshift(spectrum)))
+    low, high = config.spectrum_band
+    if config.frequency_limit is not None:
+        high = min(high, config.frequency_limit)
+    coords, _ = _polar_grid(spectrum.shape[0], config.angle_bins, (low, high))
+    polar = ndimage.map_coordinates(magnitude, coords, order=1)
     polar -= polar.mean(axis=0, keepdims=True)
     return polar
 
 
 def _parabola_offset(left: float, centre: float, right: float) -> float:
-    """Sub-bin position of a peak from three samples, in (-0.5, 0.5)."""
+    """Sub-bin position of a peak from three samples, in [-0.5, 0.5]."""
     denom = left - 2.0 * centre + right
     if denom >= 0:
         return 0.0
     return float(np.clip(0.5 * (left - right) / denom, -0.5, 0.5))
 
 
-def fourier_mellin_yaw(a: np.ndarray, b: np.ndarray, config: ClosureConfig, prior: float | None = None) -> float:
-    """Yaw modulo pi (radians) with A(x) ~ B(Rz(-yaw) x + ...) from the polar magnitude spectra."""
-    window = _hann(a.shape[0])
-    polar_a = _log_polar_spectrum(a * window, config)
-    polar_b = _log_polar_spectrum(b * window, config)
-    spectrum = np.fft.fft(polar_a, axis=0) * np.conj(np.fft.fft(polar_b, axis=0))
-    score = np.fft.ifft(spectrum, axis=0).real.sum(axis=1)
+def fourier_mellin_yaw(spectrum_a: np.ndarray, spectrum_b: np.ndarray, config: ClosureConfig,
+                       prior: float | None = None) -> float:
+    """Yaw modulo pi (radians) with A(x) ~ B(Rz(-yaw) x - t), from the polar magnitude spectra.
+
+    |F_A|(k) = |F_B|(Rz(-yaw) k) whatever t is, so the yaw is the cyclic lag that best correlates
+    the two polar spectra along the angle axis. A prior restricts the lag to yaw_window_deg around it.
+    """
+    polar_a = _log_polar_spectrum(spectrum_a, config)
+    polar_b = _log_polar_spectrum(spectrum_b, config)
+    cross = fft.fft(polar_a, axis=0) * np.conj(fft.fft(polar_b, axis=0))
+    score = fft.ifft(cross.sum(axis=1)).real
     bins = config.angle_bins
     if prior is not None:
         lag = np.arange(bins) * np.pi / bins
@@ -196,35 +206,61 @@ def fourier_mellin_yaw(a: np.ndarray, b: np.ndarray, config: ClosureConfig, prio
     return float((best + offset) * np.pi / bins)
 
 
-def _cross_power(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    window = _hann(a.shape[0])
-    cross = np.fft.fft2(a * window) * np.conj(np.fft.fft2(b * window))
-    return cross / (np.abs(cross) + 1e-9 * np.abs(cross).max() + 1e-30)
+def _spectrum(heights: np.ndarray) -> np.ndarray:
+    """2-D FFT of the Hann-windowed DEM (the window tames the wrap-around of the periodic FFT)."""
+    return fft.fft2(heights * _hann(heights.shape[0]))
+
+
+@lru_cache(maxsize=8)
+def _low_pass(size: int, limit: float) -> np.ndarray:
+    """Mask of the (unshifted) frequencies below limit x Nyquist."""
+    f = np.fft.fftfreq(size) * 2.0
+    return (np.hypot(f[:, None], f[None, :]) < limit).astype(np.float64)
+
+
+def _normalised_cross_power(spectrum_a: np.ndarray, spectrum_b: np.ndarray, limit: float | None = None):
+    """Whitened cross-power spectrum (phase correlation), optionally band-limited."""
+    cross = spectrum_a * np.conj(spectrum_b)
+    magnitude = np.abs(cross)
+    cross = cross / (magnitude + 1e-9 * magnitude.max() + 1e-30)
+    return cross if limit is None else cross * _low_pass(cross.shape[0], limit)
 
 
 def _upsampled_peak(cross: np.ndarray, coarse: np.ndarray, upsample: int) -> tuple[np.ndarray, float]:
-    """Refine an integer correlation peak by evaluating the inverse DFT on a 1/upsample grid around it."""
+    """Refine an integer correlation peak: the inverse DFT on a 1/upsample grid around it, then a parabola.
+
+    The products use numpy's own loops (einsum, optimize=False), not BLAS: a multi-threaded BLAS on a
+    busy 2-core machine made this 1 ms step take ~100 ms.
+    """
     n, m = cross.shape
-    span = int(np.ceil(1.5 * upsample))
+    span = int(np.ceil(1.5 * upsample)) | 1  # odd, so that the coarse peak is a sample
     offsets = (np.arange(span) - span // 2) / upsample
     rows, cols = coarse[0] + offsets, coarse[1] + offsets
     kernel_r = np.exp(2j * np.pi * np.outer(rows, np.fft.fftfreq(n)))
     kernel_c = np.exp(2j * np.pi * np.outer(np.fft.fftfreq(m), cols))
-    local = (kernel_r @ cross @ kernel_c).real / (n * m)
+    partial = np.einsum("ij,jk->ik", kernel_r, cross, optimize=False)
+    local = np.einsum("ij,jk->ik", partial, kernel_c, optimize=False).real / (n * m)
     r, c = np.unravel_index(int(np.argmax(local)), local.shape)
-    return np.array([rows[r], cols[c]]), float(local[r, c])
+    dr = _parabola_offset(local[r - 1, c], local[r, c], local[r + 1, c]) if 0 < r < span - 1 else 0.0
+    dc = _parabola_offset(local[r, c - 1], local[r, c], local[r, c + 1]) if 0 < c < span - 1 else 0.0
+    return np.array([rows[r] + dr / upsample, cols[c] + dc / upsample]), float(local[r, c])
+
+
+def _correlation_peak(cross: np.ndarray) -> tuple[np.ndarray, float]:
+    """Integer peak (signed shift) of the phase-correlation surface and its height."""
+    surface = fft.ifft2(cross).real
+    flat = int(np.argmax(surface))
+    peak = np.array(np.unravel_index(flat, surface.shape), dtype=np.float64)
+    size = np.array(surface.shape)
+    return np.where(peak > size / 2, peak - size, peak), float(surface.flat[flat])
 
 
 def phase_correlate(a: np.ndarray, b: np.ndarray, upsample: int = 20) -> tuple[np.ndarray, float]:
     """Shift d (cells, signed, sub-cell) with A(p) ~ B(p - d), and the correlation peak height."""
-    cross = _cross_power(a, b)
-    surface = np.fft.ifft2(cross).real
-    flat = int(np.argmax(surface))
-    peak = np.array(np.unravel_index(flat, surface.shape), dtype=np.float64)
-    size = np.array(surface.shape)
-    peak = np.where(peak > size / 2, peak - size, peak)
+    cross = _normalised_cross_power(_spectrum(a), _spectrum(b))
+    peak, height = _correlation_peak(cross)
     if upsample <= 1:
-        return peak, float(surface.flat[flat])
+        return peak, height
     return _upsampled_peak(cross, peak, upsample)
 
 
@@ -235,7 +271,7 @@ def dem_fitness(a: np.ndarray, b: np.ndarray, registration_yaw: float, shift: np
     Only the cells both DEMs cover count. A structure cell matches when the other DEM has structure
     of a similar height in the same cell or a neighbour (tolerates sub-cell misalignment).
     """
-    aligned = rotate_dem(b, registration_yaw, shift, fill=-1.0)
+    aligned = rotate_dem(b, registration_yaw, shift, fill=-1.0, order=0)  # interpolation would shrink thin walls
     covered = aligned >= 0
     struct_a = (a > config.structure_height) & covered
     struct_b = aligned > config.structure_height
@@ -280,24 +316,19 @@ def register_dems(dem_a, dem_b, resolution: float | None = None, yaw_prior: floa
     if res_a is not None and res_b is not None and not np.isclose(res_a, res_b):
         raise ClosureError(f"DEM resolutions differ: {res_a} m vs {res_b} m per cell")
 
-    yaw = fourier_mellin_yaw(a, b, config, yaw_prior)
-    candidates = []
-    for theta in (yaw, yaw + np.pi):
-        shift, peak = phase_correlate(a, rotate_dem(b, theta), upsample=1)
-        candidates.append((peak, theta))
-    peak, yaw = max(candidates)
-    yaw = _refine_yaw(a, b, yaw, peak, config)
-    shift, peak = phase_correlate(a, rotate_dem(b, yaw), config.upsample)
+    spectrum_a = _spectrum(a)
+    yaw = fourier_mellin_yaw(spectrum_a, _spectrum(b), config, yaw_prior)
+    rotated = rotate_dem(b, yaw)
+    best = None
+    for theta, candidate in ((yaw, rotated), (yaw + np.pi, rotated[::-1, ::-1])):  # flip = 180 deg about the centre
+        cross = _normalised_cross_power(spectrum_a, _spectrum(candidate), config.frequency_limit)
+        peak, height = _correlation_peak(cross)
+        if best is None or height > best[0]:
+            best = (height, theta, cross, peak)
+    _, yaw, cross, peak = best
+    shift, height = _upsampled_peak(cross, peak, config.upsample)
     fitness = dem_fitness(a, b, yaw, shift, config)
-    return DemRegistration(float(wrap_angle(yaw)), shift * resolution, peak, fitness)
-
-
-def _refine_yaw(a: np.ndarray, b: np.ndarray, yaw: float, peak: float, config: ClosureConfig) -> float:
-    """Fit a parabola to the phase-correlation peak height at yaw - step, yaw, yaw + step."""
-    step = np.radians(config.refine_step_deg)
-    left = phase_correlate(a, rotate_dem(b, yaw - step), upsample=1)[1]
-    right = phase_correlate(a, rotate_dem(b, yaw + step), upsample=1)[1]
-    return yaw + step * _parabola_offset(left, peak, right)
+    return DemRegistration(float(wrap_angle(yaw)), shift * resolution, height, fitness)
 
 
 # --------------------------------------------------------------------------------------------- point side
@@ -308,80 +339,199 @@ def compose(canonical_a, canonical_b, planar: np.ndarray) -> np.ndarray:
     return se3_inverse(np.asarray(canonical_a.transform)) @ planar @ np.asarray(canonical_b.transform)
 
 
-def _sensor_points(canonical, name: str) -> np.ndarray:
+@dataclass(frozen=True)
+class IcpCloud:
+    """One scan prepared for GICP and verification (build once per scan, reuse across pairs)."""
+
+    cloud: object  # small_gicp.PointCloud, sensor frame, downsampled, with covariances
+    tree: object  # small_gicp.KdTree over it
+    transform: np.ndarray  # sensor -> canonical
+    structure: np.ndarray  # K x 3 non-ground points (canonical frame) within fitness_range
+    structure_tree: cKDTree
+
+
+def prepare_cloud(canonical, config: ClosureConfig = ClosureConfig(), name: str = "cloud") -> IcpCloud:
+    """Downsample a canonicalised scan in its sensor frame, estimate covariances, index its structure."""
+    import small_gicp
+
     points = np.asarray(canonical.points)
-    if points.ndim != 2 or points.shape[0] < 10:
-        raise InvalidScanError(f"{name}: cloud has {0 if points.ndim != 2 else len(points)} points; ICP needs at least 10")
-    return transform_points(se3_inverse(np.asarray(canonical.transform)), points)[:, :3].astype(np.float64)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise InvalidScanError(f"{name}: expected an N x 3 or N x 4 cloud, got shape {points.shape}")
+    transform = np.asarray(canonical.transform, dtype=np.float64)
+    xyz = transform_points(se3_inverse(transform), points)[:, :3].astype(np.float64)
+    xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
+    xyz = xyz[np.einsum("ij,ij->i", xyz, xyz) < config.icp_max_range**2]
+    if len(xyz) < 10:
+        raise InvalidScanError(f"{name}: {len(xyz)} usable points within {config.icp_max_range} m; ICP needs 10")
+    cloud, tree = small_gicp.preprocess_points(xyz, downsampling_resolution=config.icp_voxel,
+                                               num_threads=config.num_threads)
+    sampled = cloud.points()[:, :3] @ transform[:3, :3].T + transform[:3, 3]
+    keep = (sampled[:, 2] > config.structure_height) & (np.hypot(sampled[:, 0], sampled[:, 1]) < config.fitness_range)
+    structure = np.ascontiguousarray(sampled[keep])
+    return IcpCloud(cloud, tree, transform, structure, cKDTree(structure if len(structure) else np.zeros((1, 3))))
 
 
-def _structure(canonical, config: ClosureConfig) -> np.ndarray:
-    """Downsampled non-ground points (canonical frame) within fitness_range of the sensor."""
-    points = np.asarray(canonical.points)[:, :3]
-    keep = (points[:, 2] > config.structure_height) & (np.hypot(points[:, 0], points[:, 1]) < config.fitness_range)
-    points = points[keep]
-    if len(points) == 0:
-        return np.zeros((0, 3))
-    keys = np.floor(points / config.fitness_voxel).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
-    return points[first].astype(np.float64)
+def structure_fitness(cloud_a: IcpCloud, cloud_b: IcpCloud, T: np.ndarray, config: ClosureConfig) -> float:
+    """Share of b's structure points (those inside a's scored range) within fitness_distance of a's.
 
-
-def structure_fitness(canonical_a, canonical_b, T: np.ndarray, config: ClosureConfig) -> float:
-    """Share of b's structure points (those inside a's scored range) within fitness_distance of a's."""
-    struct_a, struct_b = _structure(canonical_a, config), _structure(canonical_b, config)
-    if len(struct_a) == 0 or len(struct_b) == 0:
+    Ground is left out on purpose: any two flat streets agree on it, so it cannot verify a loop.
+    """
+    if len(cloud_a.structure) == 0 or len(cloud_b.structure) == 0:
         return 0.0
-    planar = np.asarray(canonical_a.transform) @ T @ se3_inverse(np.asarray(canonical_b.transform))
-    moved = struct_b @ planar[:3, :3].T + planar[:3, 3]
+    planar = cloud_a.transform @ T @ se3_inverse(cloud_b.transform)
+    moved = cloud_b.structure @ planar[:3, :3].T + planar[:3, 3]
     moved = moved[np.hypot(moved[:, 0], moved[:, 1]) < config.fitness_range]
     if len(moved) == 0:
         return 0.0
-    distance, _ = cKDTree(struct_a).query(moved, distance_upper_bound=config.fitness_distance)
+    distance, _ = cloud_a.structure_tree.query(moved, distance_upper_bound=config.fitness_distance)
     return float(np.mean(np.isfinite(distance)))
 
 
-def refine_icp(points_a: np.ndarray, points_b: np.ndarray, T_init: np.ndarray,
-               config: ClosureConfig = ClosureConfig()):
-    """GICP of cloud b (source) onto cloud a (target), both sensor-frame N x 3+, seeded with T_init."""
+def refine_icp(cloud_a: IcpCloud, cloud_b: IcpCloud, T_init: np.ndarray, config: ClosureConfig = ClosureConfig()):
+    """GICP of cloud b (source) onto cloud a (target) seeded with T_init; small_gicp's RegistrationResult."""
     import small_gicp
 
-    clouds = []
-    for name, points in (("points_a", points_a), ("points_b", points_b)):
-        xyz = np.asarray(points, dtype=np.float64)[:, :3]
-        xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
-        xyz = xyz[np.einsum("ij,ij->i", xyz, xyz) < config.icp_max_range**2]
-        if len(xyz) < 10:
-            raise InvalidScanError(f"{name}: {len(xyz)} usable points within {config.icp_max_range} m; ICP needs 10")
-        clouds.append(xyz)
     return small_gicp.align(
-        clouds[0], clouds[1], init_T_target_source=np.asarray(T_init, dtype=np.float64),
-        registration_type=config.icp_method, downsampling_resolution=config.icp_voxel,
-        voxel_resolution=2.0 * config.icp_voxel, max_correspondence_distance=config.icp_max_correspondence,
+        cloud_a.cloud, cloud_b.cloud, cloud_a.tree, init_T_target_source=np.asarray(T_init, dtype=np.float64),
+        registration_type=config.icp_method, max_correspondence_distance=config.icp_max_correspondence,
         num_threads=config.num_threads, max_iterations=config.icp_max_iterations,
     )
 
 
 def close(canonical_a, canonical_b, dem_a, dem_b, yaw_prior: float | None = None,
-          config: ClosureConfig = ClosureConfig(), resolution: float | None = None) -> LoopClosure:
+          config: ClosureConfig = ClosureConfig(), resolution: float | None = None,
+          clouds: tuple[IcpCloud, IcpCloud] | None = None) -> LoopClosure:
     """Relative pose T_ab (maps points of scan b into sensor frame a) of two canonicalised scans.
 
-    ``dem_a``/``dem_b`` are their DEMs (raw or decoded; DEM objects or arrays with ``resolution``).
-    ``yaw_prior`` (radians), e.g. from DYT, restricts the yaw search to ``yaw_window_deg`` around it.
-    With ``config.icp`` the pose is refined by GICP on the clouds and verified by the structure inlier
-    ratio; otherwise the DEM structure agreement verifies it.
+    ``dem_a``/``dem_b`` are their DEMs (raw or decoded; DEM objects, or arrays plus ``resolution``).
+    ``yaw_prior`` (radians, the yaw of T_ab), e.g. from DYT, restricts the yaw search to
+    ``yaw_window_deg`` around it. With ``config.icp`` the pose is refined by GICP on the clouds
+    (``clouds`` from ``prepare_cloud``, built here when not given) and verified by the structure
+    inlier ratio; otherwise the DEM structure agreement and correlation peak verify it.
     """
     registration = register_dems(dem_a, dem_b, resolution, yaw_prior, config)
     T_dem = compose(canonical_a, canonical_b, registration.matrix)
-    common = dict(yaw=registration.yaw, T_dem=T_dem, dem_fitness=registration.fitness, peak=registration.peak,
-                  translation_xy=(float(registration.translation[0]), float(registration.translation[1])),
-                  yaw_prior=yaw_prior)
+    closure = LoopClosure(
+        T=T_dem, yaw=registration.yaw, fitness=registration.fitness, stage="dem",
+        accepted=registration.fitness >= config.min_dem_fitness and registration.peak >= config.min_peak,
+        T_dem=T_dem, dem_fitness=registration.fitness, peak=registration.peak,
+        translation_xy=(float(registration.translation[0]), float(registration.translation[1])),
+        yaw_prior=None if yaw_prior is None else float(yaw_prior),
+    )
     if not config.icp:
-        return LoopClosure(T=T_dem, fitness=registration.fitness, stage="dem",
-                           accepted=registration.fitness >= config.min_dem_fitness, **common)
-    result = refine_icp(_sensor_points(canonical_a, "canonical_a"), _sensor_points(canonical_b, "canonical_b"),
-                        T_dem, config)
+        return closure
+    if clouds is None:
+        clouds = (prepare_cloud(canonical_a, config, "scan a"), prepare_cloud(canonical_b, config, "scan b"))
+    return refine_closure(closure, clouds[0], clouds[1], config)
+
+
+def refine_closure(closure: LoopClosure, cloud_a: IcpCloud, cloud_b: IcpCloud,
+                   config: ClosureConfig = ClosureConfig()) -> LoopClosure:
+    """GICP-refine a DEM closure on the clouds and verify it by the structure inlier ratio."""
+    result = refine_icp(cloud_a, cloud_b, closure.T_dem, config)
     T = np.asarray(result.T_target_source)
-    fitness = structure_fitness(canonical_a, canonical_b, T, config)
-    return LoopClosure(T=T, fitness=fitness, stage="icp", accepted=fitness >= config.min_icp_fitness,
-                       icp_iterations=int(result.iterations), **common)
+    fitness = structure_fitness(cloud_a, cloud_b, T, config)
+    return replace(closure, T=T, fitness=fitness, stage="icp", accepted=fitness >= config.min_icp_fitness,
+                   icp_iterations=int(result.iterations))
+
+
+# ------------------------------------------------------------------------------------------ whole pipeline
+
+
+@dataclass(frozen=True)
+class ClosureInput:
+    """One scan ready for closure: canonicalisation, the DEM to register (raw or decoded), latent, cloud."""
+
+    canonical: object  # findernet.canonical.CanonicalScan
+    heights: np.ndarray  # the DEM closure registers: raw, or decoded from the latent
+    resolution: float
+    latent: object = None  # torch tensor 1 x C x h x w when a model encoded the scan
+    cloud: IcpCloud | None = None
+
+
+def default_dem_config(model=None):
+    """The model's DEM grid, or the cpu configuration's 200 x 200 at 0.25 m when there is no model."""
+    from findernet.config import DEMConfig
+
+    return model.config.dem if model is not None else DEMConfig(size=200, resolution=0.25)
+
+
+def prepare_scan(points: np.ndarray, model=None, config: ClosureConfig = ClosureConfig(), dem_config=None,
+                 canonical_config=None, name: str = "scan") -> ClosureInput:
+    """Canonicalise and rasterise a raw scan; with a model, encode it and keep the decoded DEM."""
+    from findernet.canonical import canonicalize
+    from findernet.config import CanonicalConfig
+    from findernet.dem import rasterize
+
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3 or len(points) == 0:
+        raise InvalidScanError(f"{name}: expected a non-empty N x 3 or N x 4 cloud, got shape {points.shape}")
+    dem_config = dem_config or default_dem_config(model)
+    canonical = canonicalize(points, canonical_config or CanonicalConfig())
+    dem = rasterize(canonical, dem_config)
+    heights, latent = dem.heights, None
+    if model is not None:
+        import torch
+
+        with torch.no_grad():
+            batch = torch.from_numpy(np.ascontiguousarray(dem.heights, dtype=np.float32))[None, None]
+            latent = model.encode(batch.to(model.device))
+            heights = model.decode(latent)[0, 0].clamp_min(0.0).cpu().numpy()
+    cloud = prepare_cloud(canonical, config, name) if config.icp else None
+    return ClosureInput(canonical, heights, dem.resolution, latent, cloud)
+
+
+def close_inputs(a: ClosureInput, b: ClosureInput, model=None, config: ClosureConfig = ClosureConfig()) -> LoopClosure:
+    """Close two prepared scans: DYT yaw prior when both carry latents and a model is given.
+
+    Decoded DEMs are registered below ``decoded_frequency_limit`` (their up-sampling leaves a 4-cell
+    pattern locked to the grid that would otherwise pull yaw and shift towards zero).
+    """
+    yaw_prior = None
+    if model is not None and a.latent is not None and b.latent is not None:
+        import torch
+
+        with torch.no_grad():
+            yaw_prior = float(model.align(a.latent, b.latent)[0][0])
+    clouds = (a.cloud, b.cloud) if a.cloud is not None and b.cloud is not None else None
+    if a.latent is not None or b.latent is not None:
+        config = replace(config, frequency_limit=config.decoded_frequency_limit)
+    return close(a.canonical, b.canonical, a.heights, b.heights, yaw_prior, config, a.resolution, clouds)
+
+
+def close_scans(points_a: np.ndarray, points_b: np.ndarray, model=None,
+                config: ClosureConfig = ClosureConfig(), dem_config=None) -> LoopClosure:
+    """The whole closure from two raw clouds: T_ab maps points of scan b into scan a's sensor frame."""
+    a = prepare_scan(points_a, model, config, dem_config, name="scan a")
+    b = prepare_scan(points_b, model, config, dem_config, name="scan b")
+    return close_inputs(a, b, model, config)
+
+
+def plot_registration(points_a: np.ndarray, points_b: np.ndarray, T: np.ndarray, path, title: str = "",
+                      radius: float = 40.0, max_points: int = 60000, seed: int = 0):
+    """Seed Fig. 8: both clouds from above after registration, query (a) orange, retrieved (b, moved) blue."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(seed)
+    fig, ax = plt.subplots(figsize=(7, 7), dpi=120)
+    for points, transform, colour, label in ((points_a, np.eye(4), "tab:orange", "query (a)"),
+                                             (points_b, T, "tab:blue", "retrieved (b), registered")):
+        xyz = transform_points(np.asarray(transform), np.asarray(points)[:, :3])
+        xyz = xyz[np.hypot(xyz[:, 0], xyz[:, 1]) < radius]
+        if len(xyz) > max_points:
+            xyz = xyz[rng.choice(len(xyz), max_points, replace=False)]
+        ax.scatter(xyz[:, 1], xyz[:, 0], s=0.2, c=colour, alpha=0.6, linewidths=0, label=label, rasterized=True)
+    ax.set_xlim(radius, -radius)  # +y (left of the sensor) drawn on the left, +x (forward) up
+    ax.set_ylim(-radius, radius)
+    ax.set_aspect("equal")
+    ax.set_xlabel("y in frame a (m)")
+    ax.set_ylabel("x in frame a (m)")
+    ax.set_title(title or "loop closure (top-down)")
+    ax.legend(loc="upper right", markerscale=20)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -138,7 +138,8 @@ class VerifyReport:
 
 
 class PlaceDatabase:
-    """Keyframes persisted in one SQLite file; descriptors, ids and positions are mirrored in memory.
+    """Keyframes persisted in one SQLite file; descriptors, ids and positions are mirrored in memory
+    (one writing process per file: another process's later additions are seen on reopening).
 
     ``on_corrupt``: ``"raise"`` (default) refuses to open a store with damaged records and names them;
     ``"skip"`` opens it with every intact record, warns, and lists the damaged ones in ``corrupt_ids``.
@@ -155,16 +156,17 @@ class PlaceDatabase:
             raise DatabaseError(f"{self.path}: no place database here")
         if exists:
             self._check_header()
+        self._conn = sqlite3.connect(self.path, isolation_level=None)
         try:
-            self._conn = sqlite3.connect(self.path, isolation_level=None)
             self._conn.execute("PRAGMA journal_mode=WAL")
             self._conn.execute("PRAGMA synchronous=FULL")
-            if exists:
-                self.meta = self._read_meta()
-            else:
-                self.meta = self._create()
+            self.meta = self._read_meta() if exists and not self._is_blank() else self._create()
         except sqlite3.DatabaseError as exc:
+            self.close()
             raise DatabaseError(f"{self.path}: unreadable place database ({exc})") from exc
+        except DatabaseError:
+            self.close()
+            raise
         self._ids: list[int] = []
         self._descriptors: list[np.ndarray] = []
         self._positions: list[np.ndarray] = []
@@ -181,10 +183,17 @@ class PlaceDatabase:
         if header != SQLITE_MAGIC:
             raise DatabaseError(f"{self.path}: not a findernet place database (no SQLite header)")
 
+    def _is_blank(self) -> bool:
+        """A SQLite file with no schema and no application id: a creation that was killed before its commit."""
+        (tables,) = self._conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
+        (application_id,) = self._conn.execute("PRAGMA application_id").fetchone()
+        return tables == 0 and application_id == 0
+
     def _create(self) -> dict:
+        """Schema, format header and application id in one transaction: a store exists whole or not at all."""
         meta = {"format": FORMAT_NAME, "version": str(FORMAT_VERSION)}
-        self._conn.execute(f"PRAGMA application_id={APPLICATION_ID}")
         self._conn.execute("BEGIN IMMEDIATE")
+        self._conn.execute(f"PRAGMA application_id={APPLICATION_ID}")
         for statement in _SCHEMA.split(";"):
             if statement.strip():
                 self._conn.execute(statement)
@@ -449,7 +458,7 @@ class PlaceDatabase:
         }
 
     def close(self) -> None:
-        if self._conn is not None:
+        if getattr(self, "_conn", None) is not None:
             self._conn.close()
             self._conn = None
 

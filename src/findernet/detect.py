@@ -30,6 +30,13 @@ FRONT_END = ("canonicalise", "dem", "encode")
 STAGES = (*FRONT_END, "candidates", "rerank", "total")
 
 
+def _unit_rows(descriptors) -> np.ndarray:
+    """Float32 rows scaled to unit L2 norm, so that FAISS inner products are cosine similarities."""
+    rows = np.array(descriptors, dtype=np.float32, copy=True).reshape(-1, np.shape(descriptors)[-1])
+    faiss.normalize_L2(rows)
+    return rows
+
+
 @dataclass(frozen=True)
 class DetectionConfig(_Config):
     """Candidate search and re-ranking settings of ``LoopDetector``."""
@@ -97,16 +104,10 @@ class LoopDetector:
                 f"model makes {expected}; use the configuration the database was built with"
             )
         descriptors = database.descriptors
-        self._dim = descriptors.shape[1] if len(descriptors) else None
-        self.index = None
-        if len(descriptors):
-            self._new_index(descriptors.shape[1]).add(np.ascontiguousarray(descriptors))
+        self.index = faiss.IndexFlatIP(descriptors.shape[1]) if len(descriptors) else None
+        if self.index is not None:
+            self.index.add(_unit_rows(descriptors))
         self.timings = QueryTimings()
-
-    def _new_index(self, dim: int):
-        self.index = faiss.IndexFlatIP(dim)
-        self._dim = dim
-        return self.index
 
     # --- front-end ---------------------------------------------------------------------------------
     def make_keyframe(self, points, keyframe_id: int, pose_prior=None, timestamp=None, source: str = "") -> Keyframe:
@@ -142,8 +143,8 @@ class LoopDetector:
         """Store a ready keyframe durably and index its descriptor."""
         self.database.add(keyframe)
         if self.index is None:
-            self._new_index(keyframe.descriptor.size)
-        self.index.add(np.ascontiguousarray(keyframe.descriptor, dtype=np.float32).reshape(1, -1))
+            self.index = faiss.IndexFlatIP(np.size(keyframe.descriptor))
+        self.index.add(_unit_rows(keyframe.descriptor))
 
     def add_scan(self, points, pose_prior=None, timestamp=None, keyframe_id: int | None = None,
                  source: str = "") -> Keyframe:
@@ -159,7 +160,8 @@ class LoopDetector:
         """Matches of a scan (array or file) or a Keyframe, best first.
 
         ``exclude_recent``: the most recently added keyframes to leave out (a temporal exclusion window).
-        ``pose_prior`` (4 x 4; a Keyframe's own prior otherwise) switches stage (a) to the radius search.
+        ``pose_prior`` (4 x 4, in the database's frame) switches stage (a) to the radius search; a query
+        Keyframe's own stored prior is not used implicitly (it may live in another robot's frame).
         ``exhaustive`` re-ranks every eligible keyframe instead (the reference the two stages approximate).
         """
         total_started = time.perf_counter()
@@ -173,7 +175,7 @@ class LoopDetector:
         else:
             keyframe = self.make_keyframe(query, -1, pose_prior)
         timings = self.timings
-        prior = pose_prior if pose_prior is not None else keyframe.pose_prior
+        prior = pose_prior
         started = time.perf_counter()
         eligible = len(self.database) - int(exclude_recent)
         if eligible <= 0:
@@ -210,8 +212,7 @@ class LoopDetector:
         """FAISS top-k by cosine similarity among the first ``eligible`` keyframes (insertion order)."""
         k = min(self.config.top_k, eligible)
         params = faiss.SearchParameters(sel=faiss.IDSelectorRange(0, eligible))
-        scores, found = self.index.search(np.ascontiguousarray(descriptor, dtype=np.float32).reshape(1, -1), k,
-                                          params=params)
+        scores, found = self.index.search(_unit_rows(descriptor), k, params=params)
         keep = found[0] >= 0
         return found[0][keep], scores[0][keep]
 
@@ -280,7 +281,8 @@ def detect_sequence(detector: LoopDetector, sequence, exclusion: int = 50, use_p
         front = {name: detector.timings.seconds[name] if keyframes is None else 0.0 for name in FRONT_END}
         match = None
         if len(detector.database) > exclusion:
-            matches = detector.query(keyframe, exclude_recent=exclusion, exhaustive=exhaustive)
+            matches = detector.query(keyframe, keyframe.pose_prior if use_poses else None,
+                                     exclude_recent=exclusion, exhaustive=exhaustive)
             match = matches[0] if matches else None
             stage = {**detector.timings.seconds, **front}
             stage["total"] += sum(front.values())
@@ -301,8 +303,65 @@ def p1_summary(run: SequenceRun, sequence, exclusion: int) -> dict:
     order = np.arange(n)
     allowed = order[None, :] < order[:, None] - exclusion  # what detect_sequence searched: older, outside window
     result = evaluate_top1(best_index, best_distance, sequence.positions, allowed)
-    return {**result.summary(), "n_queries": result.n_queries, "n_revisits": result.n_revisits}
+    return {**result.summary(), "n_revisits": result.n_revisits}
+
+
+def run_detect(sequence_path, out, model, config_name: str, detection: DetectionConfig, exclusion: int = 50,
+               db_path=None, use_poses: bool = False, progress: bool = True) -> dict:
+    """``findernet detect``: process a sequence in order, write loops.csv, best_matches.csv, report.json."""
+    import csv
+    import json
+
+    from findernet import __version__
+    from findernet.io import Sequence
+
+    sequence = Sequence.open(sequence_path)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    db_path = Path(db_path) if db_path is not None else out / "places.db"
+    if db_path.is_file() and db_path.stat().st_size > 0:
+        raise DatabaseError(f"{db_path}: already exists; detect builds a new place database: delete it or "
+                            "pass another --db")
+    with PlaceDatabase(db_path) as database:
+        detector = LoopDetector(model, database, detection)
+        run = detect_sequence(detector, sequence, exclusion, use_poses=use_poses, progress=progress)
+        storage = database.stats()
+    rows = [m for m in run.best if m is not None]
+    for name, matches in (("loops.csv", run.loops), ("best_matches.csv", rows)):
+        with open(out / name, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["query", "match", "distance", "yaw_deg"] + (["is_loop"] if name != "loops.csv" else []))
+            for m in matches:
+                extra = [int(m.is_loop)] if name != "loops.csv" else []
+                writer.writerow([m.query_id, m.candidate_id, f"{m.distance:.6g}", f"{m.yaw_deg:.3f}", *extra])
+    timing_ms = {stage: float(np.median([t[stage] for t in run.timings]) * 1e3) if run.timings else None
+                 for stage in STAGES}
+    report = {
+        "sequence": str(sequence.root),
+        "config": {"model": config_name, "detection": detection.to_dict(), "exclusion_frames": exclusion,
+                   "candidates": "pose-prior radius" if use_poses else "faiss top-k global descriptor"},
+        "findernet_version": __version__,
+        "n_scans": len(sequence),
+        "n_queries": len(run.timings),
+        "loops": len(run.loops),
+        "threshold": detection.threshold,
+        "median_ms": timing_ms,
+        "bytes_per_keyframe": storage["bytes_per_keyframe"],
+        "file_bytes_per_keyframe": storage["file_bytes_per_keyframe"],
+        "database": str(db_path),
+    }
+    if sequence.poses is not None:
+        positions = sequence.positions
+        index = {int(f): i for i, f in enumerate(sequence.frame_ids)}
+        correct = [np.linalg.norm(positions[index[m.query_id]] - positions[index[m.candidate_id]]) < 4.0
+                   for m in run.loops]
+        report["loops_correct"] = int(np.sum(correct))
+        p1 = p1_summary(run, sequence, exclusion)
+        report["n_revisits"] = p1.pop("n_revisits")
+        report["p1"] = {key: value if math.isfinite(value) else None for key, value in p1.items()}
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    return report
 
 
 __all__ = ["DetectionConfig", "LoopDetector", "Match", "QueryTimings", "SequenceRun", "detect_sequence",
-           "p1_summary"]
+           "p1_summary", "run_detect"]

@@ -68,3 +68,7 @@ class ShapeMismatchError(ConfigError):
 
 class BagTopicError(ScanReadError):
     """A ROS bag lacks the requested topic, or the topic does not carry sensor_msgs/PointCloud2."""
+
+
+class AgentError(FinderNetError):
+    """A multi-robot agent cannot run: its robot id is already taken, or its network options are invalid."""

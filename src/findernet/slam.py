@@ -23,6 +23,7 @@ import numpy as np
 from findernet.config import _Config
 from findernet.errors import ConfigError
 from findernet.geometry import pose_error, relative_pose, rpy_matrix, se3, se3_inverse
+from findernet.odometry import KissOdometryConfig
 
 KERNELS = ("cauchy", "dcs", "none")
 CHI2_6DOF_999 = 22.458  # 99.9% quantile of chi-square with 6 degrees of freedom
@@ -36,6 +37,7 @@ class SlamConfig(_Config):
     keyframe_yaw_deg: float = 20.0  # or this much rotation
     loop_radius: float = 15.0  # m around the current estimate (seed 7.3)
     loop_exclusion_m: float = 40.0  # keyframes less than this much path behind are "recent"
+    max_candidates: int = 10  # the nearest this many (by current estimate) are scored by the network
     distance_threshold: float | None = None  # place distance below which a candidate is closed;
     # None: the proposer's own calibrated threshold
     max_closures: int = 3  # closure attempts per keyframe, best place distance first
@@ -51,6 +53,7 @@ class SlamConfig(_Config):
     gate_chi2: float = CHI2_6DOF_999  # Mahalanobis gate of a loop's innovation vs graph + loop covariance
     inlier_chi2: float = CHI2_6DOF_999  # after optimisation, loop residuals above (in loop sigmas) are removed
     loop_iterations: int = 3  # extra iSAM2 relinearisation passes after adding loops
+    keep_points: bool = False  # keyframes keep their scan after the proposer described it (memory!)
 
     def __post_init__(self):
         if self.kernel not in KERNELS:
@@ -60,8 +63,8 @@ class SlamConfig(_Config):
         bad = [name for name in positive if not getattr(self, name) > 0]
         if bad:
             raise ConfigError(f"SlamConfig: {bad} must be positive")
-        if self.max_closures < 1 or self.loop_iterations < 0:
-            raise ConfigError("SlamConfig: max_closures >= 1 and loop_iterations >= 0 required")
+        if self.max_closures < 1 or self.max_candidates < 1 or self.loop_iterations < 0:
+            raise ConfigError("SlamConfig: max_closures >= 1, max_candidates >= 1 and loop_iterations >= 0 required")
 
 
 @dataclass
@@ -71,18 +74,20 @@ class Keyframe:
     id: int
     frame: int  # index of the scan in the input stream
     timestamp: float
-    points: np.ndarray  # N x 4, sensor frame
+    points: np.ndarray  # N x 4, sensor frame (emptied once described unless SlamConfig.keep_points)
     odometry_pose: np.ndarray  # 4 x 4 in the odometry frame
     path_length: float  # m travelled (odometry) from the first scan
 
 
 @dataclass
 class Closure:
-    """What a loop closer returns: T_ab (frame-b points into frame a) and its quality in [0, 1]."""
+    """What a loop closer returns: T_ab (frame-b points into frame a), its quality in [0, 1], and
+    whether the closer's own verification passed."""
 
     transform: np.ndarray
     fitness: float
     stage: str = ""
+    accepted: bool = True
 
 
 @dataclass
@@ -94,7 +99,7 @@ class LoopRecord:
     transform: np.ndarray  # T_ab
     fitness: float
     place_distance: float
-    status: str  # accepted | rejected_fitness | rejected_gate | rejected_residual
+    status: str  # accepted | rejected_closure | rejected_gate | rejected_residual
     gate_chi2: float = float("nan")
     factor_index: int = -1
 
@@ -170,6 +175,8 @@ class SlamPipeline:
         if self.proposer is not None:
             started = time.perf_counter()
             self.proposer.add(keyframe)
+            if not self.config.keep_points:
+                keyframe.points = keyframe.points[:0]
             # 3. Loop candidates: old keyframes within loop_radius of the current estimate, recent ones excluded.
             candidates = self.candidates(keyframe)
             # 4. Learned place distance below the threshold, best first.
@@ -190,8 +197,8 @@ class SlamPipeline:
             started = time.perf_counter()
             for candidate, place_distance, closure in closures:
                 self.add_loop(candidate.id, keyframe.id, closure.transform, closure.fitness, place_distance,
-                              optimise=False)
-            if closures:
+                              verified=closure.accepted, optimise=False)
+            if any(r.status == "accepted" for r in self.loops[len(self.loops) - len(closures):]):
                 self._optimise_loops()
             backend += time.perf_counter() - started
         self.backend_ms.append(backend * 1e3)
@@ -237,30 +244,32 @@ class SlamPipeline:
         return self._gtsam.noiseModel.Diagonal.Sigmas(np.array([rotation] * 3 + [translation] * 3))
 
     def candidates(self, query: Keyframe) -> list[Keyframe]:
-        """Keyframes within loop_radius of the query's current estimate, excluding the recent ones."""
+        """Keyframes within loop_radius of the query's current estimate, excluding the recent ones;
+        the max_candidates nearest, nearest first."""
         old = [k for k in self.keyframes[: query.id]
                if query.path_length - k.path_length >= self.config.loop_exclusion_m]
         if not old:
             return []
         positions = self._estimate[[k.id for k in old], :3, 3]
-        near = np.linalg.norm(positions - self._estimate[query.id, :3, 3], axis=1) < self.config.loop_radius
-        return [k for k, keep in zip(old, near, strict=True) if keep]
+        gaps = np.linalg.norm(positions - self._estimate[query.id, :3, 3], axis=1)
+        order = np.argsort(gaps, kind="stable")[: self.config.max_candidates]
+        return [old[i] for i in order if gaps[i] < self.config.loop_radius]
 
     def add_loop(self, a: int, b: int, transform: np.ndarray, fitness: float = 1.0,
-                 place_distance: float = float("nan"), optimise: bool = True) -> LoopRecord:
+                 place_distance: float = float("nan"), verified: bool = True, optimise: bool = True) -> LoopRecord:
         """Verify a loop measurement T_ab between keyframes a and b and add it as a robust factor.
 
-        Verification: the closer's fitness, then a chi-square gate of the innovation (the measurement
-        against the current estimate) under the graph's marginal covariance of a and b plus the loop
-        noise. Accepted loops enter as BetweenFactorPose3 with a Cauchy or DCS kernel; after the
-        update, loops whose residual stays above ``inlier_chi2`` are removed again.
+        Verification: the closer's own check (``verified``) and fitness, then a chi-square gate of the
+        innovation (the measurement against the current estimate) under the graph's marginal covariance
+        of a and b plus the loop noise. Accepted loops enter as BetweenFactorPose3 with a Cauchy or DCS
+        kernel; after the update, loops whose residual stays above ``inlier_chi2`` are removed again.
         """
         gtsam = self._gtsam
         record = LoopRecord(a, b, np.asarray(transform, dtype=np.float64), float(fitness), place_distance,
                             "accepted")
         self.loops.append(record)
-        if fitness < self.config.min_fitness:
-            record.status = "rejected_fitness"
+        if not verified or fitness < self.config.min_fitness:
+            record.status = "rejected_closure"
             return record
         record.gate_chi2 = self._innovation_chi2(a, b, record.transform)
         if not record.gate_chi2 < self.config.gate_chi2:
@@ -310,7 +319,7 @@ class SlamPipeline:
         for _ in range(self.config.loop_iterations):
             self._isam.update()
         self._refresh_estimate()
-        outliers = [r for r in self.loops if r.status == "accepted" and self._residual_chi2(r) > self.config.inlier_chi2]
+        outliers = [r for r in self.accepted_loops() if self._residual_chi2(r) > self.config.inlier_chi2]
         if outliers:
             for record in outliers:
                 record.status = "rejected_residual"
@@ -379,7 +388,7 @@ class GroundTruthProposer:
 class GroundTruthCloser:
     """T_ab from the ground truth, with seeded Gaussian noise (m and deg per axis) like a real closer."""
 
-    def __init__(self, poses: np.ndarray, noise_m: float = 0.05, noise_deg: float = 0.5, seed: int = 0):
+    def __init__(self, poses: np.ndarray, noise_m: float = 0.02, noise_deg: float = 0.1, seed: int = 0):
         self.poses = np.asarray(poses)
         self.noise_m, self.noise_deg = noise_m, noise_deg
         self._rng = np.random.default_rng(seed)
@@ -389,6 +398,87 @@ class GroundTruthCloser:
         noise = se3(rpy_matrix(*np.radians(self._rng.normal(0, self.noise_deg, 3))),
                     self._rng.normal(0, self.noise_m, 3))
         return Closure(truth @ noise, 1.0, "ground_truth")
+
+
+class FinderNetLoops:
+    """FinderNet as the pipeline's LoopProposer and LoopCloser (seed 7.3).
+
+    Each keyframe is canonicalised, rasterised and encoded once (``closure.prepare_scan``); the place
+    distance of a query to its candidates is DYT alignment + Difference-CNN distance, batched; the
+    closure (``closure.close_inputs``) registers the two DEMs around DYT's yaw (``dyt_yaw``; else a
+    Fourier-Mellin search over all yaws), refines with GICP and verifies. ``closure_dem="decoded"``
+    registers the autoencoder's reconstructions as the seed does (7.5.3), ``"raw"`` the rasterised
+    DEMs. A scan without a ground plane is never a candidate.
+    """
+
+    def __init__(self, model, threshold: float | None = None, closure_config=None, canonical_config=None,
+                 closure_dem: str = "raw", dyt_yaw: bool = True, batch_size: int = 16):
+        from findernet.closure import ClosureConfig
+        from findernet.config import CanonicalConfig
+        from findernet.detect import DetectionConfig
+
+        if closure_dem not in ("raw", "decoded"):
+            raise ConfigError(f"FinderNetLoops: closure_dem must be 'raw' or 'decoded', got {closure_dem!r}")
+        self.model = model.eval()
+        self.threshold = DetectionConfig().threshold if threshold is None else float(threshold)
+        self.closure_config = closure_config or ClosureConfig()
+        self.canonical_config = canonical_config or CanonicalConfig()
+        self.closure_dem = closure_dem
+        self.dyt_yaw = dyt_yaw
+        self.batch_size = batch_size
+        self._places: dict = {}  # keyframe id -> closure.ClosureInput (with its latent)
+
+    def add(self, keyframe: Keyframe) -> None:
+        import dataclasses
+
+        import torch
+
+        from findernet.closure import prepare_scan
+        from findernet.errors import InvalidScanError, NoGroundPlaneError
+
+        decoded = self.closure_dem == "decoded"
+        try:
+            place = prepare_scan(keyframe.points, self.model if decoded else None, self.closure_config,
+                                 self.model.config.dem, self.canonical_config, name=f"keyframe {keyframe.id}")
+        except (NoGroundPlaneError, InvalidScanError):
+            return
+        latent = place.latent
+        if latent is None:
+            with torch.inference_mode():
+                heights = torch.from_numpy(np.ascontiguousarray(place.heights, dtype=np.float32))[None, None]
+                latent = self.model.encode(heights.to(self.model.device))
+        # Closure needs the canonicalisation's transform and the prepared cloud, not the raw points.
+        canonical = dataclasses.replace(place.canonical, points=place.canonical.points[:0])
+        self._places[keyframe.id] = dataclasses.replace(place, canonical=canonical, latent=latent)
+
+    def distances(self, query: Keyframe, candidates: list[Keyframe]) -> np.ndarray:
+        import torch
+
+        distances = np.full(len(candidates), np.inf)
+        if query.id not in self._places:
+            return distances
+        known = [i for i, k in enumerate(candidates) if k.id in self._places]
+        query_latent = self._places[query.id].latent
+        with torch.inference_mode():
+            for start in range(0, len(known), self.batch_size):
+                chunk = known[start:start + self.batch_size]
+                batch = torch.cat([self._places[candidates[i].id].latent for i in chunk])
+                _, rotated = self.model.align(query_latent.expand(len(chunk), -1, -1, -1), batch)
+                distances[chunk] = self.model.distance_aligned(rotated, batch).float().cpu().numpy()
+        return distances
+
+    def __call__(self, a: Keyframe, b: Keyframe, guess: np.ndarray) -> Closure | None:
+        """Close candidate a with query b; ``guess`` is not needed (the DEM registration is global)."""
+        from findernet.closure import close_inputs
+        from findernet.errors import ClosureError, InvalidScanError
+
+        try:
+            closure = close_inputs(self._places[a.id], self._places[b.id], self.model if self.dyt_yaw else None,
+                                   self.closure_config)
+        except (ClosureError, InvalidScanError):
+            return None
+        return Closure(np.asarray(closure.T, dtype=np.float64), float(closure.fitness), closure.stage,
+                       bool(closure.accepted))
 
 
 # ---------------------------------------------------------------------- running a whole sequence
@@ -456,3 +546,202 @@ def run_slam(scans: Iterable[tuple[float, np.ndarray]], pipeline: SlamPipeline,
     if ground_truth is not None:
         result.loop_correct = [loop_is_correct(r, keyframe_frames, ground_truth) for r in result.loops]
     return result
+
+
+# ---------------------------------------------------------------------- outputs
+def _finite_or_none(value: float):
+    return None if value is None or not np.isfinite(value) else float(value)
+
+
+def slam_report(result: SlamResult, sequence: str, config: dict) -> dict:
+    """The report.json content (SPEC section 4 keys for ``slam``)."""
+    from findernet import __version__
+
+    ate_odometry, ate_optimized = result.ate()
+    accepted = [i for i, r in enumerate(result.loops) if r.status == "accepted"]
+    has_truth = result.ground_truth is not None
+    correct = sum(result.loop_correct[i] for i in accepted) if has_truth else None
+    backend = result.backend_ms
+    reduction = 1.0 - ate_optimized / ate_odometry if has_truth and ate_odometry > 0 else float("nan")
+    return {
+        "sequence": sequence,
+        "config": config,
+        "findernet_version": __version__,
+        "frames": int(len(result.odometry)),
+        "keyframes": int(len(result.keyframe_frames)),
+        "ate_odometry_m": _finite_or_none(ate_odometry),
+        "ate_optimized_m": _finite_or_none(ate_optimized),
+        "ate_reduction": _finite_or_none(reduction),
+        "loops_accepted": len(accepted),
+        "loops_correct": correct,
+        "loops_false": None if correct is None else len(accepted) - correct,
+        "loops_rejected": {status: sum(r.status == status for r in result.loops)
+                           for status in ("rejected_closure", "rejected_gate", "rejected_residual")},
+        "backend_ms": {"mean": float(backend.mean()), "p95": float(np.percentile(backend, 95)),
+                       "max": float(backend.max()), "per_keyframe": [round(float(v), 3) for v in backend]},
+        "loop_ms": {"mean": float(result.loop_ms.mean()), "max": float(result.loop_ms.max())},
+        "ate_convention": "RMSE of positions after SE(3) Umeyama alignment (no scale), every scan",
+        "loop_correct_convention": "T_ab within 2 m and 5 deg of the ground-truth relative pose",
+    }
+
+
+def write_slam_outputs(result: SlamResult, out_dir, sequence: str, config: dict) -> dict:
+    """Write trajectories (KITTI, TUM), pose_graph.g2o, loops.csv, report.json and trajectory.png."""
+    import json
+    from pathlib import Path
+
+    from findernet.eval.trajectory import write_g2o, write_kitti_trajectory, write_tum_trajectory
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, poses in (("optimized", result.optimized), ("odometry", result.odometry)):
+        write_kitti_trajectory(out / f"{name}_kitti.txt", poses)
+        write_tum_trajectory(out / f"{name}_tum.txt", poses, result.times)
+    write_g2o(out / "pose_graph.g2o", result.pipeline.keyframe_poses(), result.pipeline.graph_edges())
+    _write_loops_csv(out / "loops.csv", result)
+    report = slam_report(result, sequence, config)
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    plot_top_view(result, out / "trajectory.png", title=sequence)
+    return report
+
+
+def _write_loops_csv(path, result: SlamResult) -> None:
+    import csv
+
+    from findernet.geometry import matrix_rpy
+
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["keyframe_a", "keyframe_b", "frame_a", "frame_b", "place_distance", "fitness",
+                         "gate_chi2", "status", "correct", "tx", "ty", "tz", "yaw_deg"])
+        for index, record in enumerate(result.loops):
+            correct = result.loop_correct[index] if result.loop_correct else ""
+            writer.writerow([record.a, record.b, result.keyframe_frames[record.a], result.keyframe_frames[record.b],
+                             f"{record.place_distance:.6g}", f"{record.fitness:.4f}", f"{record.gate_chi2:.4g}",
+                             record.status, correct, *(f"{v:.4f}" for v in record.transform[:3, 3]),
+                             f"{np.degrees(matrix_rpy(record.transform[:3, :3])[2]):.3f}"])
+
+
+def plot_top_view(result: SlamResult, path, title: str = "") -> None:
+    """Top view (x, y) of odometry, optimised and ground-truth trajectories with accepted loop edges.
+
+    Estimates are drawn SE(3)-aligned onto the ground truth when it is known, so drift is visible.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from findernet.eval.trajectory import align_trajectory
+
+    odometry, optimized = result.odometry, result.optimized
+    if result.ground_truth is not None and len(odometry) >= 3:
+        odometry = align_trajectory(odometry, result.ground_truth)
+        optimized = align_trajectory(optimized, result.ground_truth)
+    figure, axes = plt.subplots(figsize=(7, 7))
+    if result.ground_truth is not None:
+        axes.plot(*result.ground_truth[:, :2, 3].T, color="0.55", lw=2.5, label="ground truth")
+    axes.plot(*odometry[:, :2, 3].T, color="tab:red", lw=1.2, label="odometry")
+    axes.plot(*optimized[:, :2, 3].T, color="tab:blue", lw=1.2, label="optimized")
+    frames = result.keyframe_frames
+    for number, (index, record) in enumerate((i, r) for i, r in enumerate(result.loops) if r.status == "accepted"):
+        a, b = optimized[frames[record.a], :2, 3], optimized[frames[record.b], :2, 3]
+        wrong = bool(result.loop_correct) and not result.loop_correct[index]
+        axes.plot([a[0], b[0]], [a[1], b[1]], color="black" if wrong else "tab:green", lw=0.8,
+                  label=("loop edge" if number == 0 else None))
+    axes.set_aspect("equal")
+    axes.set_xlabel("x (m)")
+    axes.set_ylabel("y (m)")
+    ate_odometry, ate_optimized = result.ate()
+    subtitle = ""
+    if np.isfinite(ate_odometry):
+        subtitle = f"ATE odometry {ate_odometry:.2f} m, optimized {ate_optimized:.2f} m"
+    axes.set_title(f"{title}\n{subtitle}".strip())
+    axes.legend(loc="best")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+# ---------------------------------------------------------------------- one call: source -> outputs
+@dataclass
+class SlamSource:
+    """Scans to run SLAM on: a KITTI-layout folder or a ROS bag topic, with ground truth when known."""
+
+    name: str
+    scans: object  # callable returning an iterator of (timestamp s, N x 4 points)
+    total: int
+    ground_truth: np.ndarray | None = None
+
+
+def open_source(sequence=None, bag=None, topic: str = "/points", max_frames: int | None = None) -> SlamSource:
+    """A SlamSource from a sequence folder (SPEC section 2) or a ROS1/ROS2 bag's PointCloud2 topic."""
+    from itertools import islice
+    from pathlib import Path
+
+    if (sequence is None) == (bag is None):
+        raise ConfigError("give exactly one of a sequence folder or a bag")
+    if max_frames is not None and max_frames < 1:
+        raise ConfigError(f"max_frames must be >= 1, got {max_frames}")
+    if bag is not None:
+        from findernet.io.rosbag import count_bag_scans, read_bag_scans
+
+        total = count_bag_scans(bag, topic)
+        total = total if max_frames is None else min(total, max_frames)
+        return SlamSource(f"{Path(bag).name}:{topic}", lambda: islice(read_bag_scans(bag, topic), total), total)
+    from findernet.io import Sequence
+
+    seq = Sequence.open(sequence)
+    total = len(seq) if max_frames is None else min(len(seq), max_frames)
+    times = seq.times if seq.times is not None else np.arange(len(seq), dtype=np.float64) * 0.1
+    truth = None if seq.poses is None else seq.poses[:total]
+    return SlamSource(str(sequence), lambda: ((float(times[k]), seq.scan(k)) for k in range(total)), total, truth)
+
+
+def make_odometry(kind: str, source: SlamSource, drift: float = 0.01, seed: int = 0,
+                  kiss_config: KissOdometryConfig | None = None):
+    """``kiss``: KISS-ICP on the scans; ``poses``: the ground truth with ``drift`` injected."""
+    from findernet.odometry import DriftedOdometry, KissOdometry
+
+    if kind == "kiss":
+        return KissOdometry(kiss_config or KissOdometryConfig())
+    if kind == "poses":
+        if source.ground_truth is None:
+            raise ConfigError(f"{source.name}: --odometry poses needs ground-truth poses (poses.txt)")
+        return DriftedOdometry(source.ground_truth, drift, seed=seed)
+    raise ConfigError(f"odometry must be 'kiss' or 'poses', got {kind!r}")
+
+
+def make_loops(kind: str, source: SlamSource, model: str = "cpu", device: str = "cpu", seed: int = 0,
+               closure_dem: str = "raw"):
+    """(proposer, closer): ``findernet`` (shipped weights), ``ground-truth`` (oracle), or ``none``."""
+    if kind == "none":
+        return None, None
+    if kind == "ground-truth":
+        if source.ground_truth is None:
+            raise ConfigError(f"{source.name}: --loops ground-truth needs ground-truth poses (poses.txt)")
+        return GroundTruthProposer(source.ground_truth), GroundTruthCloser(source.ground_truth, seed=seed)
+    if kind == "findernet":
+        from findernet.models import load_model
+
+        loops = FinderNetLoops(load_model(model, device=device), closure_dem=closure_dem)
+        return loops, loops
+    raise ConfigError(f"loops must be 'findernet', 'ground-truth' or 'none', got {kind!r}")
+
+
+def slam(source: SlamSource, out_dir=None, odometry: str = "kiss", drift: float = 0.01, loops: str = "findernet",
+         config: SlamConfig = SlamConfig(), model: str = "cpu", device: str = "cpu", seed: int = 0,
+         closure_dem: str = "raw", kiss_config=None, progress: bool = True) -> tuple[SlamResult, dict]:
+    """Run the whole pipeline on a source; with ``out_dir`` write every output. Returns (result, report)."""
+    pipeline = SlamPipeline(make_odometry(odometry, source, drift, seed, kiss_config),
+                            *make_loops(loops, source, model, device, seed, closure_dem), config=config)
+    result = run_slam(source.scans(), pipeline, source.ground_truth, source.total, progress)
+    run_config = {"slam": config.to_dict(), "odometry": odometry, "drift": drift if odometry == "poses" else None,
+                  "loops": loops, "model": model if loops == "findernet" else None,
+                  "closure_dem": closure_dem if loops == "findernet" else None, "seed": seed,
+                  "kiss": (kiss_config.to_dict() if kiss_config else None) if odometry == "kiss" else None}
+    if out_dir is not None:
+        report = write_slam_outputs(result, out_dir, source.name, run_config)
+    else:
+        report = slam_report(result, source.name, run_config)
+    return result, report

@@ -11,7 +11,7 @@ import laspy
 import numpy as np
 import pytest
 
-from findernet.errors import FinderNetError, ScanReadError, UnsupportedFormatError
+from findernet.errors import ConfigError, FinderNetError, ScanReadError, UnsupportedFormatError
 from findernet.io import read_scan, supported_extensions
 from findernet.io.kitti import write_kitti_bin
 from findernet.io.pcd import lzf_compress, lzf_decompress, write_pcd
@@ -45,7 +45,8 @@ def pcd_bytes(columns: list[tuple[str, str, np.ndarray]], data: str, header_extr
         rows = [" ".join(" ".join(repr(x.item()) for x in v[k]) for v in values) for k in range(n)]
         return header + ("\n".join(rows) + "\n").encode()
     if data == "binary":
-        record = np.dtype([(f"c{k}", d.newbyteorder("<"), (c,)) for k, (d, c) in enumerate(zip(dts, counts))])
+        layout = enumerate(zip(dts, counts, strict=True))
+        record = np.dtype([(f"c{k}", d.newbyteorder("<"), (c,)) for k, (d, c) in layout])
         rec = np.zeros(n, record)
         for k, v in enumerate(values):
             rec[f"c{k}"] = v
@@ -296,6 +297,7 @@ GOOD_HEADER = ("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n
     ("SIZE 4 4 4\n", "SIZE 4 four 4\n", "SIZE must be integers"),
     ("TYPE F F F\n", "TYPE F F Q\n", "unsupported TYPE Q SIZE 4"),
     ("COUNT 1 1 1\n", "COUNT 1 0 1\n", "COUNT values must be >= 1"),
+    ("COUNT 1 1 1\n", "COUNT 1 1 1000000000000\n", "bytes per point"),
     ("WIDTH 2\n", "WIDTH -2\n", "WIDTH values must be >= 0"),
     ("WIDTH 2\n", "", "no WIDTH line"),
     ("FIELDS x y z\n", "FIELDS x y w\n", "no field z"),
@@ -353,7 +355,7 @@ def test_pcd_non_numeric_ascii_value(tmp_path):
     ("element vertex 257\n", "element vertex 300\n", "truncated PLY binary data"),
     ("property float x\n", "property quad x\n", "unknown property type 'quad'"),
     ("property float z\n", "property float w\n", "no property z"),
-    ("end_header\n", "", "no 'end_header'"),
+    ("end_header\n", "", "before 'end_header'"),
     ("element vertex 257\n", "element face 257\n", "no vertex element"),
 ])
 def test_malformed_ply(tmp_path, cloud, old, new, message):
@@ -378,12 +380,12 @@ def test_npy_bad_shape_and_header(tmp_path, cloud):
     np.save(tmp_path / "s.npy", cloud[:, :2])
     with pytest.raises(ScanReadError, match=r"N x 3 or N x 4.*\(257, 2\)"):
         read_scan(tmp_path / "s.npy")
-    raw = (tmp_path / "s.npy").read_bytes().replace(b"(257, 2)", b"(10**12, 2)".ljust(8))
+    raw = (tmp_path / "s.npy").read_bytes().replace(b"(257, 2)", b"(1e12,2)")
     (tmp_path / "h.npy").write_bytes(raw)
     with pytest.raises(ScanReadError, match="h.npy"):
         read_scan(tmp_path / "h.npy")
     np.save(tmp_path / "c.npy", cloud)
-    raw = (tmp_path / "c.npy").read_bytes().replace(b"(257, 4)", b"(999999, 4)"[:8])
+    raw = (tmp_path / "c.npy").read_bytes().replace(b"(257, 4)", b"(9999,4)")
     (tmp_path / "big.npy").write_bytes(raw)
     with pytest.raises(ScanReadError, match="declares shape"):
         read_scan(tmp_path / "big.npy")
@@ -420,3 +422,10 @@ def test_las_garbage(tmp_path):
     (tmp_path / "g.las").write_bytes(b"LASF" + bytes(range(256)) * 2)
     with pytest.raises(FinderNetError, match="g.las"):
         read_scan(tmp_path / "g.las")
+
+
+def test_writers_reject_unknown_layouts(tmp_path, cloud):
+    with pytest.raises(ConfigError, match="binary_compressed"):
+        write_pcd(tmp_path / "c.pcd", cloud, "zip")
+    with pytest.raises(ConfigError, match="binary_big_endian"):
+        write_ply(tmp_path / "c.ply", cloud, "binary")

@@ -186,7 +186,7 @@ def plot_pr_curves(results: list[MethodResult], path: Path, title: str) -> Path:
             if curve is None or len(curve.recall) == 0 or not np.all(np.isfinite(curve.recall)):
                 continue
             ap = curve.average_precision
-            ax.step(curve.recall, curve.precision, where="post", label=f"{result.name} (AP {ap:.3f})")
+            ax.step(curve.recall, curve.precision, where="pre", label=f"{result.name} (AP {ap:.3f})")
         ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1.02), ylim=(0, 1.02), title=protocol.upper())
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:

@@ -77,18 +77,25 @@ def signature_matrix(points: np.ndarray, config: M2DPConfig = M2DPConfig()) -> n
     max_rho = np.sqrt(np.max(np.sum(cloud**2, axis=1)))
     if max_rho <= 0:
         raise InvalidScanError("M2DP: all points coincide")
-    x_axis, y_axis = projection_planes(config)
+    x_axis, y_axis = (a.astype(np.float32) for a in projection_planes(config))
+    cloud = cloud.astype(np.float32)  # float32 from here: binning needs no more, and it is twice as fast
     n_planes = x_axis.shape[1]
     cells = config.rings * config.sectors
     counts = np.zeros(n_planes * cells)
-    for start in range(0, len(cloud), 1 << 16):  # bounded memory: 65k points x planes at a time
-        chunk = cloud[start:start + (1 << 16)]
-        u, v = chunk @ x_axis, chunk @ y_axis
-        rho = np.hypot(u, v)
-        ring = np.minimum((config.rings * np.sqrt(rho / max_rho)).astype(np.int64), config.rings - 1)
-        theta = np.arctan2(v, u) + np.pi
-        sector = np.minimum((theta / (2 * np.pi) * config.sectors).astype(np.int64), config.sectors - 1)
-        flat = np.arange(n_planes) * cells + ring * config.sectors + sector
+    plane_offset = (np.arange(n_planes, dtype=np.int32) * cells)[None, :]
+    ring_scale = np.float32(config.rings**2 / max_rho)
+    sector_scale = np.float32(config.sectors / (2 * np.pi))
+    for start in range(0, len(cloud), 8192):  # small blocks stay in cache: points x planes at a time
+        chunk = cloud[start:start + 8192]
+        # broadcast multiply-adds instead of a tiny matmul: threaded BLAS costs more than it saves here
+        u = chunk[:, 0:1] * x_axis[0] + chunk[:, 1:2] * x_axis[1] + chunk[:, 2:3] * x_axis[2]
+        v = chunk[:, 0:1] * y_axis[0] + chunk[:, 1:2] * y_axis[1] + chunk[:, 2:3] * y_axis[2]
+        # ring k holds rho in [(k / l)^2, ((k + 1) / l)^2) x max_rho, i.e. k = floor(sqrt(l^2 rho / max_rho))
+        ring = np.sqrt(np.hypot(u, v) * ring_scale).astype(np.int32)
+        np.minimum(ring, config.rings - 1, out=ring)
+        sector = ((np.arctan2(v, u) + np.float32(np.pi)) * sector_scale).astype(np.int32)
+        np.minimum(sector, config.sectors - 1, out=sector)
+        flat = plane_offset + ring * config.sectors + sector
         counts += np.bincount(flat.ravel(), minlength=n_planes * cells)
     return counts.reshape(n_planes, cells) / len(cloud)
 
@@ -96,8 +103,10 @@ def signature_matrix(points: np.ndarray, config: M2DPConfig = M2DPConfig()) -> n
 def m2dp(points: np.ndarray, config: M2DPConfig = M2DPConfig()) -> np.ndarray:
     """The M2DP descriptor: [first left singular vector, first right singular vector], signs positive."""
     signature = signature_matrix(points, config)
-    u, _, vt = np.linalg.svd(signature, full_matrices=False)
-    left, right = u[:, 0], vt[0]
+    # leading singular pair from the small Gram matrix (einsum + eigh: no threaded BLAS call)
+    eigenvalues, eigenvectors = np.linalg.eigh(np.einsum("ik,jk->ij", signature, signature))
+    left = eigenvectors[:, -1]
+    right = np.einsum("ik,i->k", signature, left) / np.sqrt(max(eigenvalues[-1], 1e-30))
     if left.sum() < 0:  # the leading singular vectors of a non-negative matrix share one sign
         left, right = -left, -right
     return np.concatenate([left, right]).astype(np.float32)

@@ -133,9 +133,14 @@ class FinderNetMethod(DetectionMethod):
     batch_pairs = 64
 
     def __init__(self, options: MethodOptions):
+        from findernet.errors import CheckpointError
         from findernet.models import load_model
 
-        self.model = load_model(options.config, options.device, weights=options.weights)
+        try:
+            self.model = load_model(options.config, options.device, weights=options.weights)
+        except CheckpointError as exc:
+            raise CheckpointError(f"{exc} (method 'findernet': pass --weights PATH, or leave findernet out of "
+                                  "--methods)") from exc
         self.weights = str(options.weights) if options.weights else f"shipped ({options.config})"
         self.k = options.candidates
         self.max_p2_pairs = options.max_p2_model_pairs

@@ -8,7 +8,10 @@ allocated, so a corrupt shape cannot ask for terabytes.
 
 from __future__ import annotations
 
+import lzma
+import tokenize
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -30,8 +33,9 @@ def _read_npy_stream(path, stream, available: int, what: str) -> np.ndarray:
             shape, fortran, dtype = fmt.read_array_header_2_0(stream)
         else:
             raise ScanReadError(path, f"{what}: unsupported .npy format version {version}")
-    except ValueError as exc:
-        raise ScanReadError(path, f"{what}: not a valid .npy array header ({exc})") from None
+    except (ValueError, SyntaxError, TypeError, RecursionError, tokenize.TokenError) as exc:
+        # numpy parses the header as a Python literal, so a corrupt one can fail in any of these ways
+        raise ScanReadError(path, f"{what}: not a valid .npy array header ({type(exc).__name__})") from None
     if dtype.hasobject:
         raise ScanReadError(path, f"{what}: holds Python objects, which are never unpickled")
     count = int(np.prod(shape, dtype=object))
@@ -90,6 +94,7 @@ def read_npz(path: Path) -> np.ndarray:
             info = members[key]
             with archive.open(info) as stream:
                 array = _read_npy_stream(path, stream, info.file_size, f".npz array {key!r}")
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, RuntimeError) as exc:
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, lzma.LZMAError, EOFError, OSError,
+            NotImplementedError, RuntimeError) as exc:
         raise ScanReadError(path, f"not a readable .npz archive ({type(exc).__name__}: {exc})") from None
     return _to_points(path, array, f".npz array {key!r}")

@@ -13,11 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from findernet.errors import ScanReadError
+from findernet.errors import ConfigError, ScanReadError
 from findernet.io import register_reader
 
 INTENSITY_NAMES = ("intensity", "i", "reflectance")
 _MAX_HEADER_BYTES = 1 << 16
+_MAX_RECORD_BYTES = 1 << 20  # far above any real point layout; keeps numpy dtypes within C int sizes
 _DTYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 1): "<i1", ("I", 2): "<i2", ("I", 4): "<i4", ("I", 8): "<i8",
            ("U", 1): "<u1", ("U", 2): "<u2", ("U", 4): "<u4", ("U", 8): "<u8"}
 # One 3-byte LZF back-reference expands to at most 264 bytes: no valid stream inflates by more.
@@ -96,6 +97,9 @@ def parse_pcd_header(path, raw: bytes) -> PcdHeader:
     for name, t, s in zip(fields, types, sizes, strict=True):
         if (t, s) not in _DTYPES:
             raise ScanReadError(path, f"malformed PCD header: field {name!r} has unsupported TYPE {t} SIZE {s}")
+    record_bytes = sum(s * c for s, c in zip(sizes, counts, strict=True))
+    if record_bytes > _MAX_RECORD_BYTES:
+        raise ScanReadError(path, f"malformed PCD header: SIZE x COUNT gives {record_bytes} bytes per point")
     for key in ("WIDTH", "HEIGHT", "POINTS"):
         if key in entries and len(entries[key]) != 1:
             raise ScanReadError(path, f"malformed PCD header: {key} needs one value, got {entries[key]}")
@@ -215,12 +219,12 @@ def _decode_ascii(path, header: PcdHeader, body: bytes) -> list[np.ndarray]:
     return [values[:, s] for s in starts]
 
 
-def _decode_records(path, header: PcdHeader, buf: bytes) -> list[np.ndarray]:
+def _decode_records(header: PcdHeader, buf: bytes) -> list[np.ndarray]:
     records = np.frombuffer(buf, dtype=header.record_dtype(), count=header.points)
     return [records[f"f{k}"][:, 0] for k in range(len(header.fields))]
 
 
-def _decode_columns(path, header: PcdHeader, buf: bytes) -> list[np.ndarray]:
+def _decode_columns(header: PcdHeader, buf: bytes) -> list[np.ndarray]:
     """binary_compressed stores each field contiguously for all points (structure of arrays)."""
     columns, offset = [], 0
     for t, s, c in zip(header.types, header.sizes, header.counts, strict=True):
@@ -246,7 +250,7 @@ def read_pcd(path: Path) -> np.ndarray:
         if len(body) - expected >= record_size:
             raise ScanReadError(path, f"wrong counts: PCD binary data holds {len(body) // record_size} points, "
                                       f"header declares {header.points}")
-        columns = _decode_records(path, header, body)
+        columns = _decode_records(header, body)
     else:
         if len(body) < 8:
             raise ScanReadError(path, "truncated PCD binary_compressed data: no size words after DATA")
@@ -264,7 +268,7 @@ def read_pcd(path: Path) -> np.ndarray:
             inflated = lzf_decompress(body[8:8 + compressed_size], uncompressed_size)
         except ValueError as exc:
             raise ScanReadError(path, f"corrupt PCD binary_compressed data: {exc}") from None
-        columns = _decode_columns(path, header, inflated)
+        columns = _decode_columns(header, inflated)
     intensity = header.column(INTENSITY_NAMES)
     picked = [columns[header.column([axis])] for axis in "xyz"]
     picked.append(columns[intensity] if intensity is not None else np.zeros(header.points))
@@ -278,7 +282,7 @@ def write_pcd(path, points: np.ndarray, data: str = "binary") -> None:
 
     pts = as_xyzi(points)
     if data not in ("ascii", "binary", "binary_compressed"):
-        raise ValueError(f"data must be ascii, binary or binary_compressed, got {data!r}")
+        raise ConfigError(f"data must be ascii, binary or binary_compressed, got {data!r}")
     n = len(pts)
     header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n"
               f"SIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\n"

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from findernet.errors import ScanReadError
+from findernet.errors import ConfigError, ScanReadError
 from findernet.io import register_reader
 
 INTENSITY_NAMES = ("intensity", "i", "reflectance", "scalar_intensity", "remission")
@@ -98,7 +98,8 @@ def parse_ply_header(path, raw: bytes) -> PlyHeader:
                 raise ScanReadError(path, f"malformed PLY header: bad property line {' '.join(words)!r}")
             elements[-1].properties.append(prop)
         else:
-            raise ScanReadError(path, f"malformed PLY header: unknown keyword {keyword!r}")
+            raise ScanReadError(path, f"malformed PLY header: unknown keyword {keyword[:20]!r} "
+                                      "(binary data before 'end_header'?)")
     if fmt is None:
         raise ScanReadError(path, "malformed PLY header: no format line")
     return PlyHeader(fmt, elements, offset)
@@ -197,7 +198,7 @@ def write_ply(path, points: np.ndarray, fmt: str = "binary_little_endian") -> No
     from findernet.io import as_xyzi
 
     if fmt not in _FORMATS:
-        raise ValueError(f"fmt must be one of {', '.join(_FORMATS)}, got {fmt!r}")
+        raise ConfigError(f"fmt must be one of {', '.join(_FORMATS)}, got {fmt!r}")
     pts = as_xyzi(points)
     header = (f"ply\nformat {fmt} 1.0\ncomment written by findernet\nelement vertex {len(pts)}\n"
               "property float x\nproperty float y\nproperty float z\nproperty float intensity\nend_header\n")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -13,12 +14,22 @@ from findernet.errors import SequenceError
 SCAN_DIRS = ("velodyne",)
 
 
+def _read_numbers(path: Path, ndmin: int, what: str) -> np.ndarray:
+    """np.loadtxt that reports an empty or non-numeric file as a SequenceError."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # loadtxt warns on an empty file; reported below
+            rows = np.loadtxt(path, dtype=np.float64, ndmin=ndmin)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise SequenceError(f"{path}: not {what} ({exc})") from exc
+    if rows.size == 0:
+        raise SequenceError(f"{path}: empty; expected {what}")
+    return rows
+
+
 def _read_matrices(path: Path) -> np.ndarray:
     """Read lines of 12 floats (3 x 4 row-major) into K x 4 x 4 homogeneous matrices."""
-    try:
-        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except ValueError as exc:
-        raise SequenceError(f"{path}: not a pose file of 12 numbers per line ({exc})") from exc
+    rows = _read_numbers(path, ndmin=2, what="a pose file of 12 numbers per line")
     if rows.shape[1] != 12:
         raise SequenceError(f"{path}: expected 12 numbers per line, got {rows.shape[1]}")
     if not np.all(np.isfinite(rows)):
@@ -30,7 +41,7 @@ def _read_matrices(path: Path) -> np.ndarray:
 
 def read_calib_tr(path: Path) -> np.ndarray:
     """The ``Tr:`` line of a KITTI calib.txt as a 4 x 4 matrix (sensor -> pose frame)."""
-    for line in path.read_text().splitlines():
+    for line in path.read_text(errors="replace").splitlines():
         if line.startswith("Tr:"):
             values = line[3:].split()
             try:
@@ -76,19 +87,23 @@ class Sequence:
         if not scan_paths:
             raise SequenceError(f"{scan_dir}: no scans with numeric names (000000.bin ...)")
         frame_ids = np.array([int(p.stem) for p in scan_paths])
+        if len(np.unique(frame_ids)) != len(frame_ids):
+            names = [p.name for p in scan_paths if np.count_nonzero(frame_ids == int(p.stem)) > 1]
+            raise SequenceError(f"{scan_dir}: several scans share a frame number: {', '.join(names[:6])}")
         tr = read_calib_tr(root / "calib.txt") if (root / "calib.txt").is_file() else np.eye(4)
         pose_path = Path(poses_file) if poses_file else cls._find_poses(root)
         poses = None
         if pose_path is not None:
             all_poses = _read_matrices(pose_path)
             if frame_ids.max() >= len(all_poses):
-                raise SequenceError(
-                    f"{pose_path}: {len(all_poses)} poses but scan {frame_ids.max():06d} needs line {frame_ids.max()}"
-                )
+                raise SequenceError(f"{pose_path}: {len(all_poses)} poses but scan {frame_ids.max():06d} "
+                                    f"needs line {frame_ids.max()}")
             poses = all_poses[frame_ids] @ tr
         times = None
         if (root / "times.txt").is_file():
-            all_times = np.loadtxt(root / "times.txt", ndmin=1)
+            all_times = _read_numbers(root / "times.txt", ndmin=1, what="one time in seconds per line")
+            if all_times.ndim != 1 or not np.all(np.isfinite(all_times)):
+                raise SequenceError(f"{root / 'times.txt'}: expected one finite number per line")
             if frame_ids.max() >= len(all_times):
                 raise SequenceError(f"{root / 'times.txt'}: too few lines for scan {frame_ids.max():06d}")
             times = all_times[frame_ids]

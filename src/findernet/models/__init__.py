@@ -172,7 +172,7 @@ class FinderNet(nn.Module):
         """
         self._check_latents(latents)
         dyt = self.yaw_transformer
-        polar = to_polar(magnitude_spectrum(latents, dyt.window_2d), dyt.spectral_grid)  # B x C x A x R
+        polar = to_polar(magnitude_spectrum(latents, dyt.window_2d, log=True), dyt.spectral_grid)
         batch, channels, angles, radii = polar.shape
         rings = self.config.descriptor_rings
         polar = polar.reshape(batch, channels, angles, rings, radii // rings).mean(-1) if radii % rings == 0 \

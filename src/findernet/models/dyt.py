@@ -113,10 +113,14 @@ def hann_disc(size: int) -> torch.Tensor:
     return (0.5 * (1 + torch.cos(math.pi * radius.clamp(max=1.0)))).float()
 
 
-def magnitude_spectrum(latents: torch.Tensor, window: torch.Tensor) -> torch.Tensor:
-    """log(1 + |FFT2|) of the windowed latents, DC at index (h // 2, w // 2)."""
-    spectrum = torch.fft.fft2(latents * window.to(latents.device, latents.dtype))
-    return torch.fft.fftshift(torch.log1p(spectrum.abs()), dim=(-2, -1))
+def magnitude_spectrum(latents: torch.Tensor, window: torch.Tensor, pad: int = 2, log: bool = False):
+    """|FFT2| of the windowed latents zero-padded to ``pad`` times their size (a finer frequency grid
+    for the polar resampling), DC at index (n // 2, n // 2); log=True gives log(1 + |FFT2|)."""
+    size = latents.shape[-1] * pad
+    spectrum = torch.fft.fft2(latents * window.to(latents.device, latents.dtype), s=(size, size)).abs()
+    if log:
+        spectrum = torch.log1p(spectrum)
+    return torch.fft.fftshift(spectrum, dim=(-2, -1))
 
 
 def phase_correlation_peak(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -140,9 +144,10 @@ class YawTransformer(nn.Module):
         self.window = window
         self.latent_size = latent_size
         self.register_buffer("spatial_grid", polar_grid(n_angles, n_radii, 0.0, 1.0), persistent=False)
-        dc = ((latent_size // 2) + 0.5) / latent_size * 2 - 1
-        # Spectral radii: skip the lowest frequencies (dominated by the window and the mean height).
-        self.register_buffer("spectral_grid", polar_grid(n_angles, n_radii, 4.0 / latent_size, 1.0, (dc, dc)),
+        padded = 2 * latent_size
+        dc = ((padded // 2) + 0.5) / padded * 2 - 1
+        # Spectral radii start one frequency bin out (the DC term only carries the mean height).
+        self.register_buffer("spectral_grid", polar_grid(n_angles, n_radii, 2.0 / latent_size, 1.0, (dc, dc)),
                              persistent=False)
         self.register_buffer("window_2d", hann_disc(latent_size), persistent=False)
 

@@ -1,8 +1,11 @@
-"""Scans -> wire keyframes, and inter-robot matching of keyframes (seed 7.5.3).
+"""Inter-robot loop detection and closure on wire keyframes (seed 7.5.3).
 
-A robot only ever receives another robot's wire keyframe (canonicalisation + quantised latent), so
-everything here works from that: candidates by the yaw-invariant global descriptor, re-ranking by the
-learned DYT + Difference-CNN distance, and closure on the *decoded* DEMs plus the two canonicalisations.
+A robot only ever receives another robot's wire keyframe (canonicalisation + quantised latent). Every
+robot's keyframes go into their own ``PlaceDatabase`` (one SQLite file per robot under a state folder,
+so a restarted agent keeps what it had received) searched by a ``LoopDetector``: candidates from the
+yaw-invariant global descriptor, re-ranked by DYT + Difference-CNN distance. A candidate within the
+threshold is closed on the *decoded* DEMs plus the two canonicalisations, and kept when the closure's
+verification accepts it.
 """
 
 from __future__ import annotations
@@ -10,15 +13,16 @@ from __future__ import annotations
 import logging
 import zlib
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from findernet.canonical import canonicalize
 from findernet.closure import ClosureConfig, LoopClosure, close
-from findernet.dem import rasterize
-from findernet.errors import CheckpointError
-from findernet.models import FinderNet, ModelConfig, encode_dems, load_model, weights_path
+from findernet.database import Keyframe, PlaceDatabase
+from findernet.detect import DetectionConfig, LoopDetector, Match
+from findernet.errors import ClosureError
+from findernet.models import FinderNet, ModelConfig, load_model, weights_path
 from findernet.multirobot import wire
 
 log = logging.getLogger("findernet.multirobot")
@@ -35,118 +39,151 @@ def get_model(name: str = "cpu", weights=None, device: str = "cpu", seed: int = 
 
 
 def model_fingerprint(model: FinderNet) -> int:
-    """CRC32 of the encoder/decoder weights and the DEM geometry: robots must share them to compare latents."""
-    crc = zlib.crc32(repr(model.config.dem.to_dict()).encode())
+    """CRC32 of the autoencoder weights and DEM geometry: robots must share them to compare latents."""
+    crc = zlib.crc32(repr(sorted(model.config.dem.to_dict().items())).encode())
     for key, value in sorted(model.state_dict().items()):
         if key.startswith("autoencoder."):
             crc = zlib.crc32(value.detach().cpu().contiguous().numpy().tobytes(), zlib.crc32(key.encode(), crc))
     return crc
 
 
-def make_keyframe(model: FinderNet, points: np.ndarray, robot: str, keyframe_id: int, timestamp: float,
-                  pose: np.ndarray | None = None, covariance: np.ndarray | None = None,
-                  model_tag: int | None = None) -> wire.Keyframe:
-    """Canonicalise a scan, rasterise it at the model's DEM geometry, encode it: a keyframe ready to send."""
-    canonical = canonicalize(points)
-    dem = rasterize(canonical, model.config.dem)
-    latent = encode_dems(model, [dem])[0]
+def to_wire(keyframe: Keyframe, robot: str, model_tag: int, covariance=None) -> wire.Keyframe:
+    """A database keyframe (from ``LoopDetector.make_keyframe``) as the message another robot receives."""
     return wire.Keyframe(
-        robot=robot, keyframe_id=int(keyframe_id), timestamp=float(timestamp), latent=latent,
-        roll_deg=canonical.roll_deg, pitch_deg=canonical.pitch_deg, plane=np.asarray(canonical.plane, np.float32),
-        sensor_height=canonical.sensor_height, pose=pose, covariance=covariance,
-        model_tag=model_fingerprint(model) if model_tag is None else model_tag)
+        robot=robot, keyframe_id=int(keyframe.id), timestamp=float(keyframe.timestamp or 0.0),
+        latent=np.asarray(keyframe.latent, np.float32), roll_deg=keyframe.roll_deg, pitch_deg=keyframe.pitch_deg,
+        plane=np.zeros(4, np.float32) if keyframe.plane is None else np.asarray(keyframe.plane, np.float32),
+        sensor_height=keyframe.sensor_height, pose=keyframe.pose_prior,
+        covariance=None if keyframe.pose_prior is None else covariance, model_tag=model_tag)
 
 
-@dataclass(frozen=True)
-class Candidate:
-    """One scored pair: database keyframe ``a`` (another robot's) against query keyframe ``b``."""
+def to_database(model: FinderNet, keyframe: wire.Keyframe) -> Keyframe:
+    """A received keyframe as a database keyframe; the descriptor is recomputed (it is not sent)."""
+    with torch.inference_mode():
+        latent = torch.from_numpy(keyframe.latent)[None].to(model.device)
+        descriptor = model.global_descriptor(latent)[0].cpu().numpy()
+    return Keyframe(id=keyframe.keyframe_id, latent=keyframe.latent, descriptor=descriptor,
+                    roll_deg=keyframe.roll_deg, pitch_deg=keyframe.pitch_deg, plane=keyframe.plane,
+                    sensor_height=keyframe.sensor_height, timestamp=keyframe.timestamp, pose_prior=keyframe.pose,
+                    source=keyframe.robot)
 
-    a: wire.Keyframe
-    b: wire.Keyframe
-    distance: float
-    yaw: float  # radians, DYT yaw of T_ab
+
+def round_trip(keyframe: wire.Keyframe, bits: int) -> tuple[bytes, wire.Keyframe]:
+    """(message, what the receiver decodes): a robot matches its own keyframes with the same latents
+    the others see, so two robots score a pair identically."""
+    message = wire.encode(keyframe, bits)
+    return message, wire.decode(message)
 
 
 @dataclass(frozen=True)
 class InterRobotLoop:
-    """An accepted loop between two robots: T_ab maps points of b's scan into a's sensor frame."""
+    """A verified loop: ``T`` maps points of the match's scan into the query's sensor frame."""
 
-    candidate: Candidate
+    query: wire.Keyframe
+    match: wire.Keyframe
+    distance: float
     closure: LoopClosure
 
     def to_dict(self) -> dict:
-        c = self.candidate
-        return {"robot_a": c.a.robot, "keyframe_a": c.a.keyframe_id, "robot_b": c.b.robot,
-                "keyframe_b": c.b.keyframe_id, "distance": c.distance, "dyt_yaw_deg": float(np.degrees(c.yaw)),
+        return {"query_robot": self.query.robot, "query_keyframe": self.query.keyframe_id,
+                "match_robot": self.match.robot, "match_keyframe": self.match.keyframe_id,
+                "distance": self.distance, "T": np.round(self.closure.T, 9).tolist(),
                 "closure": self.closure.to_dict()}
 
 
-class KeyframeMatcher:
-    """Scores query keyframes against a growing set of another robot's keyframes, and closes loops."""
+class InterRobotDetector:
+    """This robot's keyframes against every other robot's, each robot in its own PlaceDatabase."""
 
-    def __init__(self, model: FinderNet, top_k: int = 5, threshold: float | None = None,
-                 closure_config: ClosureConfig = ClosureConfig(icp=False), dyt_prior: bool = True):
+    def __init__(self, model: FinderNet, robot: str, state_dir, detection: DetectionConfig | None = None,
+                 closure: ClosureConfig | None = None, dyt_prior: bool = True, max_closures: int = 3):
         self.model = model
+        self.robot = wire.check_robot_id(robot)
+        self.state_dir = Path(state_dir)
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        self.detection = detection or DetectionConfig()
+        self.closure_config = closure or ClosureConfig(icp=False)
         self.dyt_prior = dyt_prior
-        self.top_k = top_k
-        self.threshold = threshold
-        self.closure_config = closure_config
-        self._descriptors: dict[tuple[str, int], np.ndarray] = {}
+        self.max_closures = max_closures
+        self._detectors: dict[str, LoopDetector] = {}
+        self._keyframes: dict[tuple[str, int], wire.Keyframe] = {}
         self._dems: dict[tuple[str, int], np.ndarray] = {}
+        for path in sorted(self.state_dir.glob("*.sqlite")):
+            self._detector(path.stem)
 
-    @staticmethod
-    def _key(keyframe: wire.Keyframe) -> tuple[str, int]:
-        return keyframe.robot, keyframe.keyframe_id
+    def _detector(self, robot: str) -> LoopDetector:
+        """The robot's detector; opening its store restores what an earlier run had received."""
+        if robot not in self._detectors:
+            database = PlaceDatabase(self.state_dir / f"{wire.check_robot_id(robot)}.sqlite")
+            self._detectors[robot] = LoopDetector(self.model, database, self.detection)
+            tag = model_fingerprint(self.model)
+            for stored in database.get_many(database.ids):
+                self._keyframes[robot, stored.id] = to_wire(stored, robot, tag)
+        return self._detectors[robot]
 
-    def _tensor(self, keyframes) -> torch.Tensor:
-        return torch.from_numpy(np.stack([k.latent for k in keyframes])).to(self.model.device)
+    def make_keyframe(self, points, keyframe_id: int, pose=None, timestamp=None) -> Keyframe:
+        """This robot's front-end: canonicalise, rasterise and encode one of its own scans."""
+        return self._detector(self.robot).make_keyframe(points, keyframe_id, pose, timestamp)
 
-    def descriptor(self, keyframe: wire.Keyframe) -> np.ndarray:
-        key = self._key(keyframe)
-        if key not in self._descriptors:
-            with torch.no_grad():
-                self._descriptors[key] = self.model.global_descriptor(self._tensor([keyframe]))[0].cpu().numpy()
-        return self._descriptors[key]
+    def known(self, robot: str) -> set[int]:
+        """Keyframe ids of ``robot`` already held (received, or restored from the state folder)."""
+        return {keyframe_id for r, keyframe_id in self._keyframes if r == robot}
+
+    def robots(self) -> list[str]:
+        return sorted(self._detectors)
+
+    def keyframes(self, robot: str) -> list[wire.Keyframe]:
+        return [kf for (r, _), kf in sorted(self._keyframes.items()) if r == robot]
+
+    def add(self, keyframe: wire.Keyframe) -> list[InterRobotLoop]:
+        """Store a keyframe (this robot's or another's) and return the loops it closes with the other side:
+        own keyframes are matched against every other robot, others' against this robot's."""
+        key = (keyframe.robot, keyframe.keyframe_id)
+        if key in self._keyframes:
+            return []
+        database_keyframe = to_database(self.model, keyframe)
+        if keyframe.robot == self.robot:
+            others = [self._detectors[r] for r in self.robots() if r != self.robot]
+        else:
+            others = [self._detector(self.robot)]
+        loops = []
+        for detector in others:
+            if len(detector.database):
+                matches = detector.query(database_keyframe)
+                loops += self._verify(keyframe, detector.database.path.stem, matches)
+        self._detector(keyframe.robot).add(database_keyframe)
+        self._keyframes[key] = keyframe
+        return loops
 
     def decoded_dem(self, keyframe: wire.Keyframe) -> np.ndarray:
-        """The DEM the receiver reconstructs from the latent (heights >= 0, as rasterised DEMs)."""
-        key = self._key(keyframe)
+        """The DEM reconstructed from the latent (heights >= 0, like a rasterised DEM)."""
+        key = (keyframe.robot, keyframe.keyframe_id)
         if key not in self._dems:
-            with torch.no_grad():
-                dem = self.model.decode(self._tensor([keyframe]))[0, 0].cpu().numpy()
-            self._dems[key] = np.clip(dem, 0.0, None).astype(np.float32)
+            with torch.inference_mode():
+                dem = self.model.decode(torch.from_numpy(keyframe.latent)[None].to(self.model.device))
+            self._dems[key] = np.clip(dem[0, 0].cpu().numpy(), 0.0, None).astype(np.float32)
         return self._dems[key]
 
-    def score(self, database: list[wire.Keyframe], query: wire.Keyframe) -> list[Candidate]:
-        """The top-k database keyframes by descriptor, re-ranked by the learned distance (best first)."""
-        if not database:
-            return []
-        similarity = np.stack([self.descriptor(k) for k in database]) @ self.descriptor(query)
-        order = np.argsort(-similarity, kind="stable")[: self.top_k]
-        chosen = [database[i] for i in order]
-        with torch.no_grad():
-            latent_a = self._tensor(chosen)
-            latent_b = self._tensor([query]).expand(len(chosen), -1, -1, -1)
-            yaw, rotated = self.model.align(latent_a, latent_b)
-            distance = self.model.distance_aligned(rotated, latent_b)
-        scored = [Candidate(a, query, float(d), float(y)) for a, d, y in
-                  zip(chosen, distance.cpu().numpy().reshape(-1), yaw.cpu().numpy().reshape(-1), strict=True)]
-        return sorted(scored, key=lambda c: c.distance)
-
-    def close(self, candidate: Candidate) -> LoopClosure:
-        """Relative pose from the decoded DEMs, seeded with the DYT yaw unless ``dyt_prior`` is off (seed 7.5.3)."""
-        return close(candidate.a, candidate.b, self.decoded_dem(candidate.a), self.decoded_dem(candidate.b),
-                     yaw_prior=candidate.yaw if self.dyt_prior else None, config=self.closure_config,
+    def close(self, query: wire.Keyframe, match: wire.Keyframe, yaw: float | None) -> LoopClosure:
+        """T mapping the match's points into the query's frame, from the decoded DEMs (seed 7.5.3)."""
+        return close(query, match, self.decoded_dem(query), self.decoded_dem(match),
+                     yaw_prior=yaw if self.dyt_prior else None, config=self.closure_config,
                      resolution=self.model.config.dem.resolution)
 
-    def loops(self, database: list[wire.Keyframe], query: wire.Keyframe) -> list[InterRobotLoop]:
-        """Candidates within the distance threshold (all top-k when there is none) that pass closure
-        verification; each is a loop."""
-        found = []
-        for candidate in self.score(database, query):
-            if self.threshold is not None and candidate.distance > self.threshold:
+    def _verify(self, query: wire.Keyframe, robot: str, matches: list[Match]) -> list[InterRobotLoop]:
+        loops = []
+        for match in [m for m in matches if m.is_loop][: self.max_closures]:
+            candidate = self._keyframes[robot, match.candidate_id]
+            try:
+                closure = self.close(query, candidate, match.yaw)
+            except ClosureError as exc:
+                log.info("%s/%d vs %s/%d: no closure (%s)", query.robot, query.keyframe_id, robot,
+                         match.candidate_id, exc)
                 continue
-            closure = self.close(candidate)
             if closure.accepted:
-                found.append(InterRobotLoop(candidate, closure))
-        return found
+                loops.append(InterRobotLoop(query, candidate, match.distance, closure))
+        return loops
+
+    def close_stores(self) -> None:
+        for detector in self._detectors.values():
+            detector.database.close()
+

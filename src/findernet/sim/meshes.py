@@ -8,29 +8,32 @@ are scaled, rotated and translated with numpy and appended to one vertex/face bu
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import trimesh
 
-# Material id -> (name, albedo at normal incidence). Intensity and return probability derive from it.
-MATERIALS: dict[int, tuple[str, float]] = {
-    0: ("asphalt", 0.18),
-    1: ("grass", 0.42),
-    2: ("concrete", 0.45),
-    3: ("facade", 0.55),
-    4: ("foliage", 0.60),
-    5: ("bark", 0.35),
-    6: ("metal", 0.70),
-    7: ("car_paint", 0.30),
-    8: ("glass", 0.08),
-    9: ("roof", 0.35),
+# Material id -> (name, albedo at normal incidence, penetration depth in m). Intensity and return
+# probability derive from the albedo; porous surfaces (foliage, grass) return from a random depth
+# behind the mesh surface (exponential with that mean), as real beams do inside a tree crown.
+MATERIALS: dict[int, tuple[str, float, float]] = {
+    0: ("asphalt", 0.32, 0.0),
+    1: ("grass", 0.42, 0.03),
+    2: ("concrete", 0.45, 0.0),
+    3: ("facade", 0.55, 0.0),
+    4: ("foliage", 0.60, 0.35),
+    5: ("bark", 0.35, 0.0),
+    6: ("metal", 0.70, 0.0),
+    7: ("car_paint", 0.30, 0.0),
+    8: ("glass", 0.08, 0.0),
+    9: ("roof", 0.35, 0.0),
 }
-MATERIAL_IDS = {name: mid for mid, (name, _) in MATERIALS.items()}
+MATERIAL_IDS = {name: mid for mid, (name, _, _) in MATERIALS.items()}
 ALBEDO = np.array([MATERIALS[k][1] for k in sorted(MATERIALS)], dtype=np.float32)
+PENETRATION = np.array([MATERIALS[k][2] for k in sorted(MATERIALS)], dtype=np.float32)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _unit_box() -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned box spanning [-0.5, 0.5]^2 x [0, 1] (base on z = 0)."""
     box = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
@@ -38,7 +41,7 @@ def _unit_box() -> tuple[np.ndarray, np.ndarray]:
     return vertices, np.asarray(box.faces, dtype=np.int64)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _unit_cylinder(sections: int) -> tuple[np.ndarray, np.ndarray]:
     """Cylinder of radius 1 from z = 0 to z = 1."""
     cyl = trimesh.creation.cylinder(radius=1.0, height=1.0, sections=sections)
@@ -46,7 +49,7 @@ def _unit_cylinder(sections: int) -> tuple[np.ndarray, np.ndarray]:
     return vertices, np.asarray(cyl.faces, dtype=np.int64)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _unit_sphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     sphere = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
     return np.asarray(sphere.vertices), np.asarray(sphere.faces, dtype=np.int64)

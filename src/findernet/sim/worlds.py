@@ -33,7 +33,7 @@ class WorldConfig:
     margin: float = 60.0  # m of world beyond the outermost road
     relief: float = 1.5  # m, amplitude of the terrain undulation
     max_slope: float = 0.02  # steepest global tilt, m per m
-    ground_roughness: float = 0.05  # m, off-road ground jitter
+    ground_roughness: float = 0.12  # m, off-road ground jitter (grass, soil)
     vegetation: float = 1.0  # multiplier on the style's tree / bush density
     clutter: float = 1.0  # multiplier on street furniture (lamps, bins, bollards, walls)
     repeat_types: int = 0  # > 0: buildings drawn from this many look-alike types (hard preset)
@@ -61,7 +61,7 @@ class WorldConfig:
     def half_width(self) -> float:
         if self.road_half_width > 0:
             return self.road_half_width
-        return {"town": 5.0, "suburb": 4.0, "park": 2.5, "forest": 2.5}[self.style]
+        return {"town": 6.5, "suburb": 5.5, "park": 2.5, "forest": 2.5}[self.style]
 
     def to_dict(self) -> dict:
         out = asdict(self)
@@ -134,15 +134,16 @@ class _Style:
     car_spacing: float
     scatter_trees: float  # per 100 m^2
     scatter_bushes: float
+    scatter_tufts: float  # low vegetation (weeds, grass clumps, shrubs below knee height)
     hedges: bool
     sidewalk: float  # m of concrete beside the road (0 = grass verge)
 
 
 STYLES = {
-    "town": _Style("block", (2.5, 5.0), (0.0, 6.0), 14.0, 28.0, 7.0, 0.05, 0.10, False, 3.0),
-    "suburb": _Style("house", (6.0, 10.0), (7.0, 14.0), 18.0, 35.0, 12.0, 0.10, 0.25, True, 1.5),
-    "park": _Style("none", (0, 0), (0, 0), 10.0, 30.0, 0.0, 0.6, 0.8, True, 0.0),
-    "forest": _Style("none", (0, 0), (0, 0), 0.0, 0.0, 0.0, 2.2, 1.2, False, 0.0),
+    "town": _Style("block", (3.0, 7.0), (0.0, 6.0), 9.0, 28.0, 14.0, 0.08, 0.6, 3.0, True, 3.0),
+    "suburb": _Style("house", (6.0, 10.0), (7.0, 14.0), 18.0, 35.0, 12.0, 0.10, 0.25, 2.0, True, 1.5),
+    "park": _Style("none", (0, 0), (0, 0), 10.0, 30.0, 0.0, 0.6, 0.8, 4.0, True, 0.0),
+    "forest": _Style("none", (0, 0), (0, 0), 0.0, 0.0, 0.0, 2.2, 1.2, 5.0, False, 0.0),
 }
 
 
@@ -235,10 +236,15 @@ class _Builder:
         self.catalogue = self._catalogue() if config.repeat_types > 0 else None
 
     # --- helpers --------------------------------------------------------------------------------
+    def ground_z(self, x, y) -> float:
+        """Surface height at (x, y): terrain plus the road's cross profile."""
+        dist = self.road_index.distance((x, y))
+        return float(self.terrain.height(x, y) + self.cross_profile(dist)[0])
+
     def _base(self, x, y, extent: float) -> float:
         """Ground height under an object's footprint, sunk so that slopes never show a gap below it."""
         gx, gy = self.terrain.gradient(x, y)
-        return float(self.terrain.height(x, y)) - np.hypot(gx, gy) * extent / 2 - 0.2
+        return self.ground_z(x, y) - np.hypot(gx, gy) * extent / 2 - 0.2
 
     def _free_of_roads(self, center, length, width, yaw, clearance: float) -> bool:
         c, s = np.cos(yaw), np.sin(yaw)
@@ -279,6 +285,14 @@ class _Builder:
         base = self._base(xy[0], xy[1], r)
         self.static.blob((xy[0], xy[1], base + r * 0.6), (r, r * rng.uniform(0.7, 1.3), r * 0.8), rng,
                          roughness=0.35, subdivisions=1)
+
+    def tuft(self, xy):
+        """Low vegetation: a coarse, flattened blob 0.1-0.6 m high."""
+        rng = self.rng
+        r = rng.uniform(0.2, 0.7)
+        height = rng.uniform(0.1, 0.6)
+        self.static.blob((xy[0], xy[1], self.ground_z(xy[0], xy[1]) - 0.05), (r, r, height), rng,
+                         roughness=0.4, subdivisions=0)
 
     def hedge(self, start, direction, length: float):
         """A hedge of short segments with varying height and width (irregular top)."""
@@ -335,7 +349,8 @@ class _Builder:
                     "height": rng.uniform(6.0, 22.0), "roof": 0.0}
         spec["details"] = [(rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), rng.uniform(0.8, 3.0),
                             rng.uniform(0.8, 3.0), rng.uniform(0.4, 2.0)) for _ in range(rng.integers(0, 5))]
-        spec["wing"] = (rng.uniform(0.3, 0.8), rng.uniform(0.3, 0.7), rng.uniform(0.4, 1.0)) if rng.random() < 0.5 else None
+        wing = (rng.uniform(0.3, 0.8), rng.uniform(0.3, 0.7), rng.uniform(0.4, 1.0))
+        spec["wing"] = wing if rng.random() < 0.5 else None
         spec["balconies"] = rng.random() < 0.5
         spec["setback"] = rng.uniform(*self.style.frontage_setback)
         spec["gap"] = rng.uniform(*self.style.frontage_gap)
@@ -388,14 +403,13 @@ class _Builder:
                 for k in range(3, len(road) - 3, 6):
                     xy = road[k] + side * normal[k] * (self.half + 0.15)
                     if self._on_own_road(xy, self.half + 0.15):
-                        kerb = rng.uniform(0.12, 0.16)
-                        self.static.box(xy, self._base(xy[0], xy[1], 3.0) + 0.2 - 0.3, (3.05, 0.3, 0.3 + kerb),
-                                        yaw[k], "concrete")
+                        top = float(self.terrain.height(xy[0], xy[1])) + rng.uniform(0.12, 0.16) - 0.015 * self.half
+                        self.static.box(xy, top - 0.45, (3.05, 0.3, 0.45), yaw[k], "concrete")
             for spacing, offset, kind in ((style.lamp_spacing / max(cfg.clutter, 1e-6), self.half + 0.7, "lamp"),
                                           (style.street_tree_spacing / max(cfg.vegetation, 1e-6),
                                            self.half + 1.6, "tree"),
                                           (5.0 / max(cfg.clutter, 1e-6), self.half + 1.0, "clutter"),
-                                          (style.car_spacing / max(cfg.parked_cars, 1e-6), self.half - 1.1, "car")):
+                                          (style.car_spacing / max(cfg.parked_cars, 1e-6), self.half - 1.2, "car")):
                 if spacing <= 0 or not np.isfinite(spacing) or (kind == "clutter" and style.sidewalk == 0):
                     continue
                 s = rng.uniform(0, spacing)
@@ -448,21 +462,34 @@ class _Builder:
         while s < arc[-1] - 8.0:
             spec = self.catalogue[slot % len(self.catalogue)] if self.catalogue else self._building_spec()
             slot += 1
-            length, depth = spec["length"], spec["depth"]
+            length = spec["length"]
             k = min(int((s + length / 2) / 0.5), len(road) - 1)
             yaw = float(np.arctan2(tangent[k, 1], tangent[k, 0])) + (np.pi if side < 0 else 0.0)
             if not self.catalogue:
                 yaw += rng.normal(0.0, np.radians(3.0))
-            offset = self.half + spec["setback"] + depth / 2
-            xy = road[k] + side * normal[k] * offset
             gap = spec["gap"]
-            if self._free_of_roads(xy, length, depth, yaw, self.half + 1.5) and \
-                    self.occupancy.try_claim(xy, length + 0.5, depth + 0.5, yaw):
-                self.building(xy, yaw, spec)
-                if style.hedges and spec["setback"] > 3.0:
-                    start = road[k] + side * normal[k] * (self.half + 1.2) - tangent[k] * (length / 2 + gap / 2)
-                    if self._free_of_roads(start, 0.5, 0.5, 0.0, self.half + 0.8):
+            placed = False
+            # a plot too shallow for this building (the block's far side is built up) gets a shallower one
+            for shrink in (1.0,) if self.catalogue else (1.0, 0.7, 0.5):
+                depth = spec["depth"] * shrink
+                xy = road[k] + side * normal[k] * (self.half + spec["setback"] + depth / 2)
+                if self._free_of_roads(xy, length, depth, yaw, self.half + 1.5) and \
+                        self.occupancy.try_claim(xy, length + 0.5, depth + 0.5, yaw):
+                    placed = True
+                    break
+            if placed:
+                self.building(xy, yaw, {**spec, "depth": depth})
+                inner, outer = self.half + style.sidewalk + 0.4, self.half + spec["setback"] - 0.4
+                if style.hedges and outer - inner > 1.0 and rng.random() < 0.6:
+                    start = road[k] + side * normal[k] * inner - tangent[k] * (length / 2 + gap / 2)
+                    if self._free_of_roads(start, 0.5, 0.5, 0.0, self.half + style.sidewalk):
                         self.hedge(start, tangent[k], length + gap * 0.8)
+                if outer - inner > 0.5:  # front garden: shrubs and low vegetation
+                    for _ in range(rng.poisson(length * 0.8 * self.config.vegetation)):
+                        u, v = rng.uniform(-length / 2, length / 2), rng.uniform(inner, outer)
+                        p = road[k] + side * normal[k] * v + tangent[k] * u
+                        if self._free_of_roads(p, 0.5, 0.5, 0.0, self.half + style.sidewalk):
+                            self.bush(p) if rng.random() < 0.4 else self.tuft(p)
                 if style.building == "house" and gap > 3.0 and rng.random() < 0.6:
                     start = xy - tangent[k] * (length / 2 + gap / 2) - side * normal[k] * (depth / 2)
                     self.fence(start, side * normal[k], depth + spec["setback"] - 1.5)
@@ -481,14 +508,16 @@ class _Builder:
         rng, style, cfg = self.rng, self.style, self.config
         xmin, ymin, xmax, ymax = self.bounds
         area = (xmax - xmin) * (ymax - ymin)
-        for kind, density in (("tree", style.scatter_trees), ("bush", style.scatter_bushes)):
+        for kind, density in (("tree", style.scatter_trees), ("bush", style.scatter_bushes),
+                              ("tuft", style.scatter_tufts)):
             count = rng.poisson(density * cfg.vegetation * area / 100.0)
             xy = np.stack([rng.uniform(xmin + 2, xmax - 2, count), rng.uniform(ymin + 2, ymax - 2, count)], 1)
-            clear = self.road_index.distance(xy) > self.half + 1.5
+            clear = self.road_index.distance(xy) > self.half + style.sidewalk + 0.5
+            place = {"tree": self.tree, "bush": self.bush, "tuft": self.tuft}[kind]
+            size = {"tree": 1.6, "bush": 1.0, "tuft": 0.5}[kind]
             for p in xy[clear]:
-                size = 1.6 if kind == "tree" else 1.0
                 if self.occupancy.try_claim(p, size, size, 0.0):
-                    self.tree(p) if kind == "tree" else self.bush(p)
+                    place(p)
         if style.building == "none" and cfg.clutter > 0:
             for _ in range(rng.poisson(area / 20000.0 * cfg.clutter)):
                 p = np.array([rng.uniform(xmin, xmax), rng.uniform(ymin, ymax)])
@@ -499,13 +528,24 @@ class _Builder:
                     self.static.box(p, self._base(p[0], p[1], size.max()), (size[0], size[1], rng.uniform(2.5, 4.0)),
                                     yaw, "facade")
 
+    def cross_profile(self, dist: np.ndarray) -> np.ndarray:
+        """Height offset by distance from the road centre: camber, a raised sidewalk, rising verges."""
+        edge = self.half + self.style.sidewalk
+        kerb = 0.14 if self.style.sidewalk > 0 else 0.0
+        camber = -0.015 * np.minimum(dist, self.half)
+        verge = np.where(dist > self.half, kerb, 0.0) + np.clip(0.03 * (dist - edge), 0.0, 0.4)
+        return camber + verge
+
     def ground(self):
         """Terrain mesh: asphalt on the roads, concrete sidewalks, rough grass elsewhere."""
         cfg = self.config
         vertices, faces = self.terrain.mesh(self.bounds, cfg.terrain_cell)
         dist = self.road_index.distance(vertices[:, :2])
+        vertices[:, 2] += self.cross_profile(dist)
         off_road = dist > self.half + self.style.sidewalk
         vertices[off_road, 2] += self.rng.uniform(-cfg.ground_roughness, cfg.ground_roughness, off_road.sum())
+        paved = ~off_road  # patches and wear: a few centimetres
+        vertices[paved, 2] += self.rng.uniform(-0.02, 0.02, paved.sum())
         face_dist = dist[faces].mean(axis=1)
         for material, mask in (("asphalt", face_dist <= self.half),
                                ("concrete", (face_dist > self.half) & (face_dist <= self.half + self.style.sidewalk)),

@@ -1,0 +1,235 @@
+"""Closure evaluation (SPEC section 3): every ground-truth loop pair < 4 m outside the exclusion window.
+
+For each pair (query i, earlier scan j) the closure estimates T_ij = relative_pose(pose_i, pose_j) from
+the DEMs alone and after GICP; success = translation error < 2 m and rotation error < 5 deg. Pairs
+are also binned by the ground-truth yaw between the two visits (same direction, ~90 deg, opposite).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from findernet.closure import ClosureConfig, close_inputs, prepare_scan, refine_closure
+from findernet.errors import FinderNetError, SequenceError
+from findernet.eval.metrics import Exclusion
+from findernet.geometry import matrix_rpy, pose_error, relative_pose
+
+SUCCESS_M = 2.0
+SUCCESS_DEG = 5.0
+STAGES = ("dem", "icp")
+
+
+def loop_pairs(positions: np.ndarray, frame_ids, times, exclusion: Exclusion, max_distance: float = 4.0):
+    """(i, j) index pairs, i later than j, closer than max_distance and allowed by the exclusion window."""
+    pairs = cKDTree(positions).query_pairs(max_distance, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    frame_ids = np.asarray(frame_ids, dtype=np.int64)
+    pairs = np.where((frame_ids[pairs[:, 0]] > frame_ids[pairs[:, 1]])[:, None], pairs, pairs[:, ::-1])
+    if exclusion.seconds is not None:
+        if times is None:
+            raise SequenceError("a time-based exclusion needs times.txt, and the sequence has none")
+        keep = np.abs(times[pairs[:, 0]] - times[pairs[:, 1]]) > exclusion.seconds
+    else:
+        keep = np.abs(frame_ids[pairs[:, 0]] - frame_ids[pairs[:, 1]]) > exclusion.frames
+    pairs = pairs[keep]
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))].astype(np.int64)
+
+
+def subsample_pairs(pairs: np.ndarray, max_pairs: int | None, seed: int = 0) -> np.ndarray:
+    """At most max_pairs pairs, drawn uniformly with a fixed seed and kept in sequence order."""
+    if max_pairs is None or len(pairs) <= max_pairs:
+        return pairs
+    keep = np.sort(np.random.default_rng(seed).choice(len(pairs), size=max_pairs, replace=False))
+    return pairs[keep]
+
+
+def heading_class(yaw_deg: float) -> str:
+    """same (< 45 deg), orthogonal (45-135 deg) or opposite (> 135 deg) revisit direction."""
+    yaw = abs(yaw_deg)
+    return "same" if yaw < 45 else "orthogonal" if yaw <= 135 else "opposite"
+
+
+def summarise(errors: np.ndarray, accepted: np.ndarray | None = None) -> dict:
+    """SPEC section 4 closure block from N x 2 (m, deg) errors; NaN rows (failed closures) count as failures."""
+    n = len(errors)
+    finite = np.all(np.isfinite(errors), axis=1)
+    success = finite & (errors[:, 0] < SUCCESS_M) & (errors[:, 1] < SUCCESS_DEG)
+
+    def mean(values):
+        return float(np.mean(values)) if len(values) else float("nan")
+
+    out = {
+        "success_rate": float(success.mean()) if n else float("nan"),
+        "rte_m": mean(errors[success, 0]),
+        "rre_deg": mean(errors[success, 1]),
+        "rte_all_m": mean(errors[finite, 0]),
+        "rre_all_deg": mean(errors[finite, 1]),
+        "rte_median_m": float(np.median(errors[finite, 0])) if finite.any() else float("nan"),
+        "rre_median_deg": float(np.median(errors[finite, 1])) if finite.any() else float("nan"),
+        "n_success": int(success.sum()),
+        "n_failed_closure": int((~finite).sum()),
+    }
+    if accepted is not None:
+        out["accept_rate"] = float(accepted.mean()) if n else float("nan")
+        out["accepted_correct"] = int((accepted & success).sum())
+        out["accepted_wrong"] = int((accepted & ~success).sum())
+        out["rejected_correct"] = int((~accepted & success).sum())
+    return out
+
+
+def plot_histograms(errors: dict[str, np.ndarray], path: Path, title: str) -> Path:
+    """Translation and rotation error histograms (log bins) of each stage, success thresholds marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
+    for column, (ax, unit, threshold) in enumerate(zip(axes, ("m", "deg"), (SUCCESS_M, SUCCESS_DEG), strict=True)):
+        values = [errors[stage][:, column] for stage in STAGES]
+        finite = np.concatenate([v[np.isfinite(v)] for v in values])
+        low = max(1e-4, float(finite.min()) if len(finite) else 1e-3)
+        high = max(threshold * 10, float(finite.max()) if len(finite) else 1.0)
+        bins = np.logspace(np.log10(low), np.log10(high), 40)
+        for stage, v in zip(STAGES, values, strict=True):
+            ax.hist(np.clip(v[np.isfinite(v)], low, high), bins=bins, alpha=0.6,
+                    label=f"{'DEM only' if stage == 'dem' else 'DEM + GICP'} (n={np.isfinite(v).sum()})")
+        ax.axvline(threshold, color="k", ls="--", lw=1, label=f"success < {threshold:g} {unit}")
+        ax.set_xscale("log")
+        ax.set_xlabel(f"{'translation' if unit == 'm' else 'rotation'} error ({unit})")
+        ax.set_ylabel("pairs")
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+class _InputCache:
+    """Prepared scans by index; loop pairs come in sequence order, so a small LRU covers most reuse."""
+
+    def __init__(self, sequence, model, config: ClosureConfig, dem_config, capacity: int = 128):
+        self.sequence, self.model, self.config, self.dem_config = sequence, model, config, dem_config
+        self.capacity = capacity
+        self.items: dict[int, object] = {}
+        self.prepare_s = 0.0
+        self.prepared = 0
+
+    def __call__(self, k: int):
+        """The prepared scan k; a scan that cannot be prepared raises its FinderNetError every time."""
+        if k not in self.items:
+            start = time.perf_counter()
+            try:
+                self.items[k] = prepare_scan(self.sequence.scan(k), self.model, self.config, self.dem_config,
+                                             name=str(self.sequence.scan_paths[k]))
+            except FinderNetError as exc:
+                self.items[k] = exc
+            self.prepare_s += time.perf_counter() - start
+            self.prepared += 1
+            if len(self.items) > self.capacity:
+                self.items.pop(next(iter(self.items)))
+        item = self.items[k] = self.items.pop(k)  # most recently used last
+        if isinstance(item, FinderNetError):
+            raise item
+        return item
+
+
+def evaluate_closure(sequence_path, out_dir, model_name: str = "none", config: ClosureConfig = ClosureConfig(),
+                     exclusion: Exclusion = Exclusion(), max_distance: float = 4.0, max_pairs: int | None = None,
+                     seed: int = 0, device: str = "cpu", weights=None, grid: str = "cpu",
+                     progress: bool = True) -> dict:
+    """Run DEM-only and DEM+GICP closure on the sequence's loop pairs; write report.json and histograms.
+
+    ``model_name`` "none" registers raw DEMs on the ``grid`` configuration's grid (cpu | paper);
+    "cpu" / "paper" load that model (shipped weights or ``weights``) and close on decoded DEMs.
+    """
+    from dataclasses import replace
+
+    from tqdm import tqdm
+
+    from findernet import __version__
+    from findernet.eval.detection import json_safe
+    from findernet.io import Sequence
+
+    sequence = Sequence.open(sequence_path)
+    poses = sequence.require_poses()
+    from findernet.models import ModelConfig, load_model
+
+    model = None if model_name == "none" else load_model(model_name, device=device, weights=weights)
+    dem_config = model.config.dem if model is not None else ModelConfig.named(grid).dem
+    dem_only = replace(config, icp=False)
+    all_pairs = loop_pairs(sequence.positions, sequence.frame_ids, sequence.times, exclusion, max_distance)
+    if len(all_pairs) == 0:
+        raise SequenceError(f"{sequence.root}: no ground-truth loop pairs closer than {max_distance} m outside "
+                            f"the exclusion window ({exclusion.describe()})")
+    pairs = subsample_pairs(all_pairs, max_pairs, seed)
+
+    config = replace(config, icp=True)
+    cache = _InputCache(sequence, model, config, dem_config)
+    errors = {stage: np.full((len(pairs), 2), np.nan) for stage in STAGES}
+    accepted = {stage: np.zeros(len(pairs), dtype=bool) for stage in STAGES}
+    timing = {stage: [] for stage in STAGES}
+    classes, rows = [], []
+    for n, (i, j) in enumerate(tqdm(pairs, desc="closure", unit="pair", disable=not progress)):
+        truth = relative_pose(poses[i], poses[j])
+        yaw_true = float(np.degrees(matrix_rpy(truth[:3, :3])[2]))
+        classes.append(heading_class(yaw_true))
+        row = {"query": int(sequence.frame_ids[i]), "match": int(sequence.frame_ids[j]),
+               "distance_m": float(np.linalg.norm(truth[:3, 3])), "yaw_true_deg": yaw_true}
+        try:
+            a, b = cache(int(i)), cache(int(j))
+            start = time.perf_counter()
+            closure = close_inputs(a, b, model, dem_only)
+            middle = time.perf_counter()
+            refined = refine_closure(closure, a.cloud, b.cloud, config)
+            end = time.perf_counter()
+        except FinderNetError as exc:  # e.g. no ground plane: the pair counts as a failed closure
+            rows.append({**row, "error": f"{type(exc).__name__}: {exc}"})
+            continue
+        timing["dem"].append(middle - start)
+        timing["icp"].append(end - start)
+        for stage, result in (("dem", closure), ("icp", refined)):
+            errors[stage][n] = pose_error(result.T, truth)
+            accepted[stage][n] = result.accepted
+        rows.append({**row, "dem_error": errors["dem"][n].tolist(), "icp_error": errors["icp"][n].tolist(),
+                     "dem_fitness": closure.dem_fitness, "peak": closure.peak, "icp_fitness": refined.fitness})
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    classes = np.array(classes)
+    report = {
+        "sequence": str(sequence.root),
+        "config": {"closure": config.to_dict(), "dem": dem_config.to_dict(), "model": model_name,
+                   "weights": None if weights is None else str(weights), "max_distance_m": max_distance,
+                   "exclusion": exclusion.describe(), "max_pairs": max_pairs,
+                   "seed": seed, "success": f"translation < {SUCCESS_M:g} m and rotation < {SUCCESS_DEG:g} deg"},
+        "findernet_version": __version__,
+        "n_pairs": int(len(pairs)),
+        "n_pairs_total": int(len(all_pairs)),
+        "dem": summarise(errors["dem"], accepted["dem"]),
+        "icp": summarise(errors["icp"], accepted["icp"]),
+        "by_heading": {
+            name: {"n_pairs": int((classes == name).sum()),
+                   **{stage: summarise(errors[stage][classes == name]) for stage in STAGES}}
+            for name in ("same", "orthogonal", "opposite") if (classes == name).any()
+        },
+        "ms_per_pair": {stage: {"mean": 1e3 * float(np.mean(timing[stage])) if timing[stage] else None,
+                                "median": 1e3 * float(np.median(timing[stage])) if timing[stage] else None}
+                        for stage in STAGES},
+        "ms_prepare_per_scan": 1e3 * cache.prepare_s / max(1, cache.prepared),
+        "timing_note": "ms_per_pair excludes per-scan preparation (canonicalise, rasterise, encode, GICP "
+                       "preprocessing), which ms_prepare_per_scan reports; icp includes the DEM stage",
+    }
+    report = json_safe(report)
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2))
+    (out_dir / "pairs.json").write_text(json.dumps(json_safe(rows), indent=1))
+    plot_histograms(errors, out_dir / "closure_errors.png",
+                    f"{sequence.root.name}: closure errors over {len(pairs)} loop pairs < {max_distance:g} m")
+    return report

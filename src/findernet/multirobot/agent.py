@@ -1,0 +1,405 @@
+"""A robot's multi-robot agent over Zenoh (seed 7.5.3): share keyframes, detect and close inter-robot loops.
+
+Key expressions (``<robot>`` = the robot id, ``<id>`` = keyframe id)::
+
+    findernet/<robot>/keyframes/<id>   one wire message per keyframe (pub/sub, and a queryable)
+    findernet/<robot>/manifest         queryable: JSON list of the keyframe ids this robot can serve
+    findernet/<robot>/loops            the robot's verified inter-robot loops (pub, and a queryable)
+    findernet/<robot>/alive/<token>    liveliness token; two agents with one robot id are refused
+
+Catch-up: every agent watches the liveliness tokens; whenever another robot appears, and then every
+``sync_period`` seconds, it asks that robot's manifest and fetches exactly the keyframes it lacks, so a
+late or restarted agent misses none; keyframes are keyed by (robot, id) so none is processed twice. With
+``state`` every robot's keyframes persist in PlaceDatabases, and a restarted agent resumes from them.
+
+Network: peer mode on loopback by default, multicast scouting off (nothing leaves the machine unless an
+endpoint says so). Give one agent ``--listen tcp/127.0.0.1:7447`` and the others ``--connect
+tcp/127.0.0.1:7447``; gossip completes the mesh. For deployments, ``--connect`` a Zenoh router.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import re
+import shutil
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from findernet.detect import DetectionConfig
+from findernet.errors import AgentError, WireFormatError
+from findernet.io import Sequence
+from findernet.multirobot import wire
+from findernet.multirobot.keyframes import InterRobotDetector, model_fingerprint, round_trip, to_wire
+
+log = logging.getLogger("findernet.agent")
+
+PREFIX = "findernet"
+KEYFRAME_KEY = re.compile(rf"{PREFIX}/([A-Za-z0-9_-]{{1,32}})/keyframes/([0-9]{{1,10}})")
+ALIVE_KEY = re.compile(rf"{PREFIX}/([A-Za-z0-9_-]{{1,32}})/alive/([0-9]+)_([0-9a-f]+)")
+DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
+
+
+def keyframe_key(robot: str, keyframe_id: int) -> str:
+    return f"{PREFIX}/{robot}/keyframes/{keyframe_id}"
+
+
+def zenoh_config(mode: str = "peer", listen=DEFAULT_LISTEN, connect=()) -> zenoh.Config:
+    """Peer (or client) configuration with multicast scouting off: only the given endpoints are used."""
+    if mode not in ("peer", "client"):
+        raise AgentError(f"zenoh mode must be 'peer' or 'client', got {mode!r}")
+    if mode == "client" and not connect:
+        raise AgentError("client mode needs at least one --connect endpoint (a Zenoh router)")
+    for endpoint in (*listen, *connect):
+        if not re.fullmatch(r"(tcp|udp|quic|tls|unixsock-stream)/\S+", endpoint):
+            raise AgentError(f"bad Zenoh endpoint {endpoint!r}; expected e.g. tcp/127.0.0.1:7447")
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("listen/endpoints", json.dumps(list(listen) if mode == "peer" else []))
+    config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return config
+
+
+class EventLog:
+    """Machine-readable JSON lines (one per event) beside the human log, for scripts and tests."""
+
+    def __init__(self, path=None):
+        self._file = None if path is None else open(path, "a", buffering=1, encoding="utf-8")
+
+    def __call__(self, event: str, **fields) -> None:
+        if self._file is not None:
+            self._file.write(json.dumps({"event": event, "time": time.time(), **fields}) + "\n")
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+
+
+@dataclass
+class AgentOptions:
+    """Everything an agent needs; the CLI fills it from ``findernet agent`` flags."""
+
+    robot: str
+    sequence: Path | None = None
+    publish: bool = False
+    detect: bool = False
+    model: str = "cpu"
+    weights: Path | None = None
+    mode: str = "peer"
+    listen: tuple = DEFAULT_LISTEN
+    connect: tuple = ()
+    bits: int = wire.DEFAULT_BITS
+    period: float = 0.0  # s between own keyframes (0: as fast as the front-end goes)
+    every: int = 1  # one keyframe every N scans
+    sync_period: float = 2.0
+    duration: float | None = None  # s; None: until stopped
+    state: Path | None = None  # folder of PlaceDatabases that survives restarts; None: a temporary one
+    events: Path | None = None
+    detection: DetectionConfig = field(default_factory=DetectionConfig)
+    dyt_prior: bool = True
+    max_closures: int = 3  # closures tried per keyframe, best distances first
+
+
+class Agent:
+    """One robot on the Zenoh network: publishes its keyframes, serves catch-up queries, detects loops."""
+
+    def __init__(self, options: AgentOptions, model):
+        self.options = options
+        self.robot = wire.check_robot_id(options.robot)
+        self.model = model
+        self.model_tag = model_fingerprint(model)
+        self.events = EventLog(options.events)
+        self._temporary = None if options.state else tempfile.mkdtemp(prefix=f"findernet-{self.robot}-")
+        state = Path(options.state or self._temporary)
+        self.detector = InterRobotDetector(model, self.robot, state, options.detection, dyt_prior=options.dyt_prior,
+                                           max_closures=options.max_closures)
+        self._inbox: queue.Queue = queue.Queue()
+        self._own: dict[int, bytes] = {}
+        self._loops: list[dict] = []
+        self._live: dict[str, str] = {}  # robot -> liveliness token
+        self._requested: dict[tuple[str, int], float] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.session = None
+        self.sequence = None
+        self.rejected = 0
+        for robot in self.detector.robots():
+            self.events("restored", robot=robot, ids=sorted(self.detector.known(robot)))
+        for keyframe in self.detector.keyframes(self.robot):
+            self._own[keyframe.keyframe_id] = wire.encode(keyframe, options.bits)
+
+    @property
+    def own_ids(self) -> list[int]:
+        """Ids of this robot's keyframes (published or restored)."""
+        with self._lock:
+            return sorted(self._own)
+
+    @property
+    def loops(self) -> list[dict]:
+        """Every verified loop found so far, as published on findernet/<robot>/loops."""
+        with self._lock:
+            return list(self._loops)
+
+    # --- set-up ----------------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Open the session and declare every entity; subscriptions first, so nothing falls in a gap."""
+        options = self.options
+        self.session = zenoh.open(zenoh_config(options.mode, options.listen, options.connect))
+        self.token = f"{time.time_ns()}_{self.session.zid()}"
+        if options.detect:
+            self._subscriber = self.session.declare_subscriber(
+                f"{PREFIX}/*/keyframes/*", lambda s: self._incoming("subscriber", s),
+                allowed_origin=zenoh.Locality.REMOTE)
+        self._queryables = [
+            self.session.declare_queryable(f"{PREFIX}/{self.robot}/keyframes/*", self._serve_keyframes),
+            self.session.declare_queryable(f"{PREFIX}/{self.robot}/manifest", self._serve_manifest),
+            self.session.declare_queryable(f"{PREFIX}/{self.robot}/loops", self._serve_loops),
+        ]
+        self._liveliness = self.session.liveliness().declare_subscriber(
+            f"{PREFIX}/*/alive/*", lambda s: self._inbox.put(("alive", s.kind, str(s.key_expr))), history=True)
+        self._token = self.session.liveliness().declare_token(f"{PREFIX}/{self.robot}/alive/{self.token}")
+        self.events("started", robot=self.robot, zid=str(self.session.zid()), publish=options.publish,
+                    detect=options.detect, listen=list(options.listen), connect=list(options.connect))
+        log.info("agent %s up (zenoh id %s), listening on %s, connecting to %s", self.robot, self.session.zid(),
+                 list(options.listen), list(options.connect))
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> None:
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        self.detector.close_stores()
+        self.events.close()
+        if self._temporary:
+            shutil.rmtree(self._temporary, ignore_errors=True)
+
+    # --- zenoh callbacks (zenoh threads: only queue work for the main loop) ---------------------------
+    def _incoming(self, via: str, sample) -> None:
+        size = len(sample.payload)
+        if size > wire.MAX_MESSAGE_BYTES:  # dropped before it is even copied out of Zenoh
+            self._inbox.put(("reject", str(sample.key_expr), size, f"oversized message: {size} bytes > limit "
+                             f"{wire.MAX_MESSAGE_BYTES}"))
+            return
+        self._inbox.put(("keyframe", via, str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _reply(self, reply) -> None:
+        if reply.ok is not None:
+            self._incoming("query", reply.ok)
+
+    def _serve_keyframes(self, query) -> None:
+        wanted = query.parameters.get("ids")
+        with self._lock:
+            own = list(self._own.items())
+        ids = None if wanted is None else {int(i) for i in wanted.split(",") if i.isdigit()}
+        for keyframe_id, message in own:
+            key = keyframe_key(self.robot, keyframe_id)
+            if (ids is None or keyframe_id in ids) and query.key_expr.intersects(zenoh.KeyExpr(key)):
+                query.reply(key, message)
+
+    def _serve_manifest(self, query) -> None:
+        with self._lock:
+            ids = sorted(self._own)
+        query.reply(f"{PREFIX}/{self.robot}/manifest", json.dumps({"robot": self.robot, "ids": ids}))
+
+    def _serve_loops(self, query) -> None:
+        with self._lock:
+            loops = list(self._loops)
+        query.reply(f"{PREFIX}/{self.robot}/loops", json.dumps(loops))
+
+    # --- main loop ------------------------------------------------------------------------------------
+    def _own_scans(self) -> list[int]:
+        if self.options.sequence is None:
+            return []
+        self.sequence = Sequence.open(self.options.sequence)
+        known = self.detector.known(self.robot)
+        indices = range(0, len(self.sequence), max(1, self.options.every))
+        return [k for k in indices if int(self.sequence.frame_ids[k]) not in known]
+
+    def run(self) -> None:
+        """Serve until stopped or ``duration`` elapsed; own scans are processed one per ``period``."""
+        started = time.monotonic()
+        pending = self._own_scans()
+        next_scan = next_sync = started
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self.options.duration is not None and now - started >= self.options.duration:
+                break
+            if pending and now >= next_scan:
+                self._own_keyframe(pending.pop(0))
+                next_scan = now + self.options.period
+                if not pending:
+                    self.events("own_done", robot=self.robot, keyframes=len(self._own))
+            if now >= next_sync:
+                self._sync()
+                next_sync = now + self.options.sync_period
+            self._drain(0.0 if pending and next_scan <= time.monotonic() else 0.05)
+
+    def _drain(self, wait: float) -> None:
+        try:
+            item = self._inbox.get(timeout=wait) if wait > 0 else self._inbox.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            self._handle(item)
+            try:
+                item = self._inbox.get_nowait()
+            except queue.Empty:
+                return
+
+    def _handle(self, item) -> None:
+        kind = item[0]
+        if kind == "keyframe":
+            self._receive(*item[1:])
+        elif kind == "reject":
+            self._reject(item[1], item[2], item[3])
+        elif kind == "alive":
+            self._alive(item[1], item[2])
+        elif kind == "manifest":
+            self._manifest(item[1])
+
+    def _own_keyframe(self, index: int) -> None:
+        frame_id = int(self.sequence.frame_ids[index])
+        poses, times = self.sequence.poses, self.sequence.times
+        try:
+            keyframe = self.detector.make_keyframe(self.sequence.scan(index), frame_id,
+                                                   None if poses is None else poses[index],
+                                                   float(times[index]) if times is not None else float(frame_id))
+        except Exception as exc:  # a scan the front-end cannot use is skipped, the agent keeps running
+            log.warning("%s: scan %d skipped: %s", self.robot, frame_id, exc)
+            self.events("skipped", robot=self.robot, keyframe=frame_id, reason=str(exc))
+            return
+        message, decoded = round_trip(to_wire(keyframe, self.robot, self.model_tag), self.options.bits)
+        with self._lock:
+            self._own[frame_id] = message
+        if self.options.publish:
+            self.session.put(keyframe_key(self.robot, frame_id), message)
+            self.events("published", robot=self.robot, keyframe=frame_id, bytes=len(message))
+        self._detected(self.detector.add(decoded))
+
+    def _receive(self, via: str, key: str, message: bytes) -> None:
+        match = KEYFRAME_KEY.fullmatch(key)
+        if match is None:
+            self._reject(key, len(message), "key expression is not findernet/<robot>/keyframes/<id>")
+            return
+        robot, keyframe_id = match.group(1), int(match.group(2))
+        self._requested.pop((robot, keyframe_id), None)
+        if robot == self.robot:
+            self._reject(key, len(message), f"another agent publishes keyframes as robot {robot!r} (this one)")
+            return
+        if keyframe_id in self.detector.known(robot):
+            return
+        try:
+            keyframe = wire.decode(message)
+        except WireFormatError as exc:
+            self._reject(key, len(message), str(exc))
+            return
+        if (keyframe.robot, keyframe.keyframe_id) != (robot, keyframe_id):
+            self._reject(key, len(message), f"message is keyframe {keyframe.robot}/{keyframe.keyframe_id}, "
+                                            f"published under {key}")
+            return
+        if keyframe.model_tag != self.model_tag:
+            self._reject(key, len(message), f"latent from another model (tag {keyframe.model_tag:08x}, this "
+                                            f"robot runs {self.model_tag:08x})")
+            return
+        self.events("keyframe", robot=robot, keyframe=keyframe_id, via=via, bytes=len(message))
+        self._detected(self.detector.add(keyframe))
+
+    def _reject(self, key: str, size: int, reason: str) -> None:
+        self.rejected += 1
+        log.warning("rejected message on %s (%d bytes): %s", key, size, reason)
+        self.events("rejected", key=key, bytes=size, reason=reason)
+
+    def _detected(self, loops) -> None:
+        for loop in loops:
+            record = {"robot": self.robot, **loop.to_dict()}
+            with self._lock:
+                self._loops.append(record)
+            self.session.put(f"{PREFIX}/{self.robot}/loops", json.dumps(record))
+            self.events("loop", **record)
+            log.info("loop: %s/%d <-> %s/%d, distance %.3f, t = %s m", record["query_robot"],
+                     record["query_keyframe"], record["match_robot"], record["match_keyframe"], loop.distance,
+                     np.round(loop.closure.T[:3, 3], 2).tolist())
+
+    # --- catch-up and duplicate ids ---------------------------------------------------------------------
+    def _alive(self, kind, key: str) -> None:
+        match = ALIVE_KEY.fullmatch(key)
+        if match is None:
+            return
+        robot, token = match.group(1), f"{match.group(2)}_{match.group(3)}"
+        if kind == zenoh.SampleKind.DELETE:
+            if self._live.get(robot) == token:
+                del self._live[robot]
+            return
+        if robot == self.robot:
+            if token != self.token:
+                self._duplicate(token)
+            return
+        self._live[robot] = token
+        self.events("peer", robot=robot)
+        if self.options.detect:
+            self._ask_manifest(robot)
+
+    def _duplicate(self, other: str) -> None:
+        """Two agents claim one robot id: the one that started later stops with an error."""
+        mine, theirs = self.token.split("_"), other.split("_")
+        if (int(theirs[0]), theirs[1]) < (int(mine[0]), mine[1]):
+            self.events("duplicate_robot", robot=self.robot, other=other)
+            raise AgentError(f"robot id {self.robot!r} is already used by another agent on this Zenoh network "
+                             f"(zenoh id {theirs[1]}); give every robot a unique --robot")
+        log.error("another agent (zenoh id %s) started later with robot id %r; it will stop", theirs[1], self.robot)
+
+    def _sync(self) -> None:
+        if self.options.detect:
+            for robot in list(self._live):
+                self._ask_manifest(robot)
+
+    def _ask_manifest(self, robot: str) -> None:
+        def on_reply(reply):
+            if reply.ok is not None:
+                self._inbox.put(("manifest", reply.ok.payload.to_bytes()))
+        self.session.get(f"{PREFIX}/{robot}/manifest", on_reply, timeout=5.0)
+
+    def _manifest(self, payload: bytes) -> None:
+        try:
+            manifest = json.loads(payload)
+            robot = wire.check_robot_id(manifest["robot"])
+            ids = {int(i) for i in manifest["ids"]}
+        except (ValueError, KeyError, TypeError, WireFormatError) as exc:
+            log.warning("ignoring a malformed manifest: %s", exc)
+            return
+        now = time.monotonic()
+        missing = sorted(i for i in ids - self.detector.known(robot)
+                         if now - self._requested.get((robot, i), -1e9) > 2 * self.options.sync_period)
+        if not missing:
+            return
+        for keyframe_id in missing:
+            self._requested[robot, keyframe_id] = now
+        self.events("catch_up", robot=robot, missing=missing)
+        for start in range(0, len(missing), 256):
+            ids = ",".join(map(str, missing[start:start + 256]))
+            self.session.get(f"{PREFIX}/{robot}/keyframes/*?ids={ids}", self._reply, timeout=10.0)
+
+
+def run_agent(options: AgentOptions, model) -> Agent:
+    """Start an agent, serve until stopped (SIGINT/SIGTERM) or ``duration`` elapses, and close it."""
+    import signal
+
+    agent = Agent(options, model)
+    previous = signal.signal(signal.SIGTERM, lambda *_: agent.stop())
+    try:
+        agent.start()
+        agent.run()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        agent.close()
+    return agent

@@ -1,0 +1,218 @@
+"""Simulate a whole sequence into a KITTI-layout folder (SPEC section 2) plus ``world.json``.
+
+Scans are ray-cast in a process pool (one Embree scene per worker and world epoch) and every worker
+writes its scans straight to disk, so memory stays flat however long the sequence is. Each frame's
+noise comes from its own generator seeded by (seed, robot, frame): the output is byte-identical
+whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from findernet import __version__
+from findernet.errors import ConfigError
+from findernet.io.kitti import write_kitti_bin
+from findernet.io.sequence import write_poses
+from findernet.sim.raycast import Raycaster
+from findernet.sim.sensors import Sensor, get_sensor
+from findernet.sim.trajectories import (
+    Trajectory,
+    car_loop,
+    car_on_path,
+    drone_flight,
+    find_kitti_poses,
+    read_kitti_path,
+)
+from findernet.sim.worlds import WORLD_STYLES, World, WorldConfig, build_world
+
+TRAJECTORIES = ("loop", "kitti:NN", "drone", "multi")
+
+# Presets: world options, default sensor and trajectory options. "hard" = look-alike streets of repeated
+# house types, dense vegetation, parked cars changing between passes, other-lane revisits, sparse VLP-16.
+PRESETS: dict[str, dict] = {
+    "default": {"sensor": "hdl64", "world": {}, "trajectory": {}},
+    "hard": {"sensor": "vlp16",
+             "world": {"repeat_types": 3, "vegetation": 2.0, "scene_change": 0.4, "parked_cars": 1.3},
+             "trajectory": {"lane": (0.0, 2.0)}},
+}
+
+ROBOT_NAMES = ("robot_a", "robot_b", "robot_c")
+
+
+@dataclass
+class _Job:
+    """What a worker needs: the world's meshes per epoch and the sensor."""
+
+    meshes: list  # per epoch: (vertices, faces, materials)
+    sensor: Sensor
+    seed: int
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(job: _Job) -> None:
+    _WORKER["job"] = job
+    _WORKER["casters"] = {}
+
+
+def _caster(epoch: int) -> Raycaster:
+    casters = _WORKER["casters"]
+    if epoch not in casters:
+        job = _WORKER["job"]
+        casters[epoch] = Raycaster(*job.meshes[epoch], albedo_seed=job.seed)
+    return casters[epoch]
+
+
+def _render(task) -> tuple[int, int]:
+    """Ray-cast frame ``index`` and write it; returns (index, points)."""
+    robot, index, pose, previous, epoch, path = task
+    job = _WORKER["job"]
+    rng = np.random.default_rng([job.seed, robot, index])
+    points = _caster(epoch).scan(job.sensor, pose, rng, previous)
+    write_kitti_bin(path, points)
+    return index, len(points)
+
+
+def _check_out_dir(out_dir: Path) -> None:
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / ".findernet_write_test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"output folder {out_dir} is not writable ({exc.strerror or exc})") from exc
+
+
+def _write_folder(folder: Path, trajectory: Trajectory, world: World, sensor: Sensor, meta: dict,
+                  robot: int, pool, progress) -> dict:
+    """Write one robot's sequence folder; scans go through the pool (or inline)."""
+    (folder / "velodyne").mkdir(parents=True, exist_ok=True)
+    write_poses(folder / "poses.txt", trajectory.poses)
+    (folder / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    np.savetxt(folder / "times.txt", trajectory.times, fmt="%.6f")
+    tasks = [(robot, k, trajectory.poses[k], trajectory.poses[k - 1] if k else None,
+              int(trajectory.epochs[k]), folder / "velodyne" / f"{k:06d}.bin") for k in range(len(trajectory))]
+    counts = np.zeros(len(trajectory), dtype=np.int64)
+    results = pool.imap_unordered(_render, tasks, chunksize=2) if pool else map(_render, tasks)
+    for index, n in results:
+        counts[index] = n
+        if progress is not None:
+            progress.update(1)
+    info = {**meta, "sensor": sensor.to_dict(), "trajectory": trajectory.params, "frames": len(trajectory),
+            "scene_change_frame": int(np.argmax(trajectory.epochs > 0)) if trajectory.epochs.any() else None,
+            "points_per_scan_mean": float(counts.mean())}
+    (folder / "world.json").write_text(json.dumps(info, indent=1))
+    return info
+
+
+def _parse_trajectory(trajectory: str) -> tuple[str, str | None]:
+    if trajectory in ("loop", "drone", "multi"):
+        return trajectory, None
+    if trajectory.startswith("kitti:") and len(trajectory) > 6:
+        return "kitti", trajectory[6:]
+    raise ConfigError(f"unknown trajectory {trajectory!r}; choose loop, drone, multi or kitti:NN (kitti:PATH)")
+
+
+def simulate_sequence(out_dir, world: str = "town", sensor: str | None = None, trajectory: str = "loop",
+                      frames: int = 1000, seed: int = 0, workers: int = 2, preset: str = "default",
+                      world_options: dict | None = None, sensor_options: dict | None = None,
+                      trajectory_options: dict | None = None, kitti_poses=None, stride: int = 1,
+                      robots: int = 3, progress: bool = False) -> Path:
+    """Simulate ``frames`` scans and write the SPEC section 2 folder(s) under ``out_dir``; returns out_dir.
+
+    world: town | suburb | park | forest; sensor: hdl64 | vlp16 | os0-128 (default: the preset's);
+    trajectory: ``loop`` (car on the street grid with revisits), ``kitti:NN`` / ``kitti:PATH`` (a car on
+    a KITTI ground-truth path, every ``stride``-th pose, in a world laid out along it), ``drone`` (6-DOF
+    flight) or ``multi`` (``robots`` = 2-3 platforms - car, car, drone - in one world, one folder each:
+    robot_a/, robot_b/, robot_c/, poses in the shared world frame). ``world_options`` /
+    ``sensor_options`` / ``trajectory_options`` override fields of WorldConfig / Sensor / the
+    trajectory function. Raises ConfigError on any bad parameter.
+    """
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    if world not in WORLD_STYLES:
+        raise ConfigError(f"unknown world {world!r}; choose one of {', '.join(WORLD_STYLES)}")
+    if not isinstance(frames, (int, np.integer)) or frames < 1:
+        raise ConfigError(f"frames must be a positive integer, got {frames!r}")
+    if workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    kind, kitti_spec = _parse_trajectory(trajectory)
+    if kind == "multi" and robots not in (2, 3):
+        raise ConfigError(f"multi needs 2 or 3 robots, got {robots}")
+    settings = PRESETS[preset]
+    sensor_model = get_sensor(sensor or settings["sensor"], **(sensor_options or {}))
+    world_config = WorldConfig.from_dict({**settings["world"], **(world_options or {}), "style": world,
+                                          "seed": int(seed)})
+    traj_options = {**settings["trajectory"], **(trajectory_options or {})}
+    out_dir = Path(out_dir)
+    _check_out_dir(out_dir)
+
+    scene_change = world_config.scene_change > 0
+    rng = np.random.default_rng([int(seed), 0x7EA1])
+    if kind == "kitti":
+        pose_file = find_kitti_poses(kitti_spec, kitti_poses)
+        xy, yaw = read_kitti_path(pose_file, frames, stride)
+        world_model = build_world(world_config, xy)
+        trajectories = [car_on_path(xy, yaw, world_model.terrain, scene_change=scene_change,
+                                    params={"pose_file": str(pose_file), "stride": stride})]
+    else:
+        world_model = build_world(world_config)
+        lane = traj_options.get("lane", (0.5, 2.0))
+        if kind == "loop":
+            trajectories = [car_loop(world_model.grid, world_model.terrain, frames, rng, lane=lane,
+                                     scene_change=scene_change)]
+        elif kind == "drone":
+            trajectories = [drone_flight(world_model.grid, world_model.terrain, frames, rng,
+                                         scene_change=scene_change)]
+        else:
+            trajectories = [car_loop(world_model.grid, world_model.terrain, frames, rng, lane=lane,
+                                     scene_change=scene_change, start_block=(0, 0)),
+                            car_loop(world_model.grid, world_model.terrain, frames, rng, lane=lane,
+                                     scene_change=scene_change),
+                            drone_flight(world_model.grid, world_model.terrain, frames, rng,
+                                         scene_change=scene_change)][:robots]
+    meta = {"findernet_version": __version__, "generator": "findernet.sim", "seed": int(seed), "preset": preset,
+            "world_name": world, "trajectory_spec": trajectory, "world": world_model.summary()}
+    meshes = [world_model.mesh(e) for e in range(world_model.epochs)]
+    job = _Job(meshes, sensor_model, int(seed))
+    total = sum(len(t) for t in trajectories)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="scan", desc=f"simulate {world}/{sensor_model.name}/{trajectory}")
+    pool = None
+    try:
+        if workers > 1:
+            method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+            pool = multiprocessing.get_context(method).Pool(min(workers, os.cpu_count() or 1),
+                                                            initializer=_init_worker, initargs=(job,))
+        else:
+            _init_worker(job)
+        if kind == "multi":
+            robots_info = []
+            for r, traj in enumerate(trajectories):
+                folder = out_dir / ROBOT_NAMES[r]
+                info = _write_folder(folder, traj, world_model, sensor_model, {**meta, "robot": ROBOT_NAMES[r]}, r,
+                                     pool, bar)
+                robots_info.append({"robot": ROBOT_NAMES[r], "folder": folder.name, "frames": info["frames"],
+                                    "trajectory": traj.params["kind"]})
+            (out_dir / "world.json").write_text(json.dumps({**meta, "sensor": sensor_model.to_dict(),
+                                                            "robots": robots_info}, indent=1))
+        else:
+            _write_folder(out_dir, trajectories[0], world_model, sensor_model, meta, 0, pool, bar)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+        if bar is not None:
+            bar.close()
+    return out_dir

@@ -1,0 +1,123 @@
+"""``findernet eval detection`` end to end on a tiny synthetic circuit (and on real KITTI frames)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from findernet.cli import main
+from findernet.errors import ConfigError
+from findernet.eval.methods import MethodOptions, build_methods
+
+REPORT_KEYS = {"ap_p1", "max_f1_p1", "recall_at_1", "ap_p2", "max_f1_logg3d"}
+
+
+def test_eval_detection_end_to_end_with_scan_context(circuit_sequence, tmp_path):
+    out = tmp_path / "report"
+    code = main(["eval", "detection", "--sequence", str(circuit_sequence), "--methods",
+                 "scancontext,scancontext-levelled", "--exclusion", "10", "--out", str(out)])
+    assert code == 0
+    report = json.loads((out / "report.json").read_text())
+    assert {"sequence", "config", "findernet_version", "n_queries", "n_revisits", "methods"} <= set(report)
+    assert report["n_queries"] == 32 and report["n_revisits"] == 32  # frame k revisits frame k +- 16
+    for name in ("scancontext", "scancontext-levelled"):
+        metrics = report["methods"][name]
+        assert REPORT_KEYS <= set(metrics)
+        assert metrics["ap_p2"] > 0.9, metrics
+        assert metrics["ap_p1"] > 0.7 and metrics["recall_at_1"] > 0.7, metrics
+    assert (out / "pr_curves.png").stat().st_size > 1000
+
+
+def test_stride_and_max_frames(circuit_sequence, tmp_path):
+    from findernet.eval.detection import evaluate_detection
+    from findernet.eval.metrics import Exclusion
+
+    # every 2nd frame of 32: 16 frames; frame 2k revisits 2k + 16 -> indices 8 apart
+    report = evaluate_detection(circuit_sequence, "m2dp", Exclusion(frames=10), stride=2, progress=False)
+    assert report["n_frames"] == 16 and report["n_revisits"] == 16
+    report = evaluate_detection(circuit_sequence, "m2dp", Exclusion(frames=10), max_frames=16, progress=False)
+    assert report["n_revisits"] == 0 and report["methods"]["m2dp"]["ap_p1"] is None
+
+
+def test_findernet_method_runs_with_given_weights(circuit_sequence, tmp_path):
+    torch = pytest.importorskip("torch")
+    from findernet.models import FinderNet, ModelConfig, save_weights
+
+    torch.manual_seed(0)
+    weights = save_weights(FinderNet(ModelConfig.cpu()), tmp_path / "random.safetensors")
+    out = tmp_path / "fn"
+    code = main(["eval", "detection", "--sequence", str(circuit_sequence), "--methods", "findernet",
+                 "--exclusion", "10", "--stride", "4", "--candidates", "2", "--weights", str(weights),
+                 "--p2-max-model-pairs", "10", "--out", str(out)])
+    assert code == 0
+    report = json.loads((out / "report.json").read_text())
+    metrics = report["methods"]["findernet"]
+    assert 0.0 <= metrics["ap_p1"] <= 1.0  # random weights: any value, but computed
+    assert metrics["ap_p2"] is None  # 8 x 8 pairs exceed the budget of 10
+    assert report["method_details"]["findernet"]["p2"].startswith("skipped")
+
+
+def test_shipped_findernet_weights(circuit_sequence, tmp_path):
+    from findernet.errors import CheckpointError
+
+    try:
+        build_methods("findernet", MethodOptions())
+    except CheckpointError as exc:
+        pytest.skip(f"no shipped FinderNet weights yet: {exc}")
+    code = main(["eval", "detection", "--sequence", str(circuit_sequence), "--methods", "findernet",
+                 "--exclusion", "10", "--out", str(tmp_path)])
+    assert code == 0
+    assert json.loads((tmp_path / "report.json").read_text())["methods"]["findernet"]["ap_p1"] > 0.5
+
+
+def test_real_kitti_frames_without_revisits_give_null_metrics(kitti_head, tmp_path):
+    code = main(["eval", "detection", "--sequence", str(kitti_head), "--methods", "scancontext",
+                 "--exclusion", "8", "--out", str(tmp_path)])
+    assert code == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    # 12 frames at 0.86 m per frame: frames more than 8 apart are >= 7.7 m apart, so no revisit
+    assert report["n_queries"] == 12 and report["n_revisits"] == 0
+    assert report["methods"]["scancontext"]["ap_p1"] is None
+
+
+def test_bad_input_is_a_clear_error(circuit_sequence, tmp_path, capsys):
+    with pytest.raises(ConfigError, match="unknown detection method"):
+        build_methods("scancontext,nope")
+    code = main(["eval", "detection", "--sequence", str(circuit_sequence), "--methods", "m2dp",
+                 "--exclusion-seconds", "30", "--out", str(tmp_path)])
+    assert code == 0  # times.txt exists: the time window is accepted
+    code = main(["eval", "detection", "--sequence", str(tmp_path / "missing"), "--out", str(tmp_path)])
+    assert code == 2 and "not a folder" in capsys.readouterr().err
+
+
+def test_a_failing_scan_never_matches(circuit_sequence):
+    from findernet.eval.detection import describe_frames, score_method
+    from findernet.eval.metrics import Exclusion
+    from findernet.io import Sequence
+
+    class FailsOnOdd:
+        name = "fails-on-odd"
+        max_p2_pairs = 10**6
+
+        def __init__(self):
+            self.inner = build_methods("scancontext")[0]
+            self.calls = 0
+
+        def describe(self, points):
+            self.calls += 1
+            if self.calls % 2 == 0:
+                raise ConfigError("synthetic failure")
+            return self.inner.describe(points)
+
+        def __getattr__(self, item):
+            return getattr(self.inner, item)
+
+    sequence = Sequence.open(circuit_sequence)
+    indices = np.arange(len(sequence))
+    described = describe_frames(sequence, indices, [FailsOnOdd()], progress=False)[0]
+    assert described.valid.sum() == 16 and len(described.failures) == 16
+    allowed = Exclusion(frames=10).allowed(sequence.frame_ids)
+    result = score_method(described, sequence.positions, allowed, progress=False)
+    # odd frames failed; their revisit partners (k + 16, also odd when k is) are gone too
+    assert result.metrics["recall_at_1"] <= 0.5
+    assert result.details["n_failed"] == 16

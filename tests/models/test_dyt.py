@@ -1,0 +1,96 @@
+"""The Differentiable Yaw Transformer recovers known yaws (sign of relative_pose) and is differentiable."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch.nn import functional as F
+
+from findernet.models.dyt import YawTransformer, cyclic_correlation, rotate
+
+from town import dem_at, sensor_pose, yaw_of
+
+SIZE, RESOLUTION = 200, 0.25  # the cpu DEM; latents are 4x max-pooled: 50 x 50 at 1 m
+
+
+def _latents(world, poses) -> torch.Tensor:
+    dems = np.stack([dem_at(world, pose, SIZE, RESOLUTION) for pose in poses])
+    return F.max_pool2d(torch.from_numpy(dems)[:, None], 4)
+
+
+def _errors_deg(estimate: torch.Tensor, truth) -> np.ndarray:
+    delta = estimate.detach().numpy() - np.asarray(truth)
+    return np.degrees(np.abs((delta + np.pi) % (2 * np.pi) - np.pi))
+
+
+@pytest.mark.parametrize("variant", ["polar", "spectral"])
+def test_recovers_every_whole_degree_within_one_bin(town, variant):
+    yaws = np.arange(360)
+    origin = sensor_pose(0.0, 0.0, 0.0)
+    poses_b = [sensor_pose(0.0, 0.0, float(y)) for y in yaws]
+    truth = [yaw_of(origin, pose) for pose in poses_b]
+    latent_a = _latents(town, [origin]).expand(len(yaws), -1, -1, -1)
+    dyt = YawTransformer(50, variant, n_angles=360, n_radii=24)
+    with torch.no_grad():
+        yaw, rotated, probabilities = dyt(latent_a, _latents(town, poses_b))
+    errors = _errors_deg(yaw, truth)
+    # One 1-degree bin; the spectral variant sees the 1 m cells' aliasing a little more (mean 0.4 deg).
+    tolerance = 1.0 if variant == "polar" else 1.5
+    assert errors.max() < tolerance, f"worst {errors.max():.2f} deg at {yaws[errors.argmax()]} deg"
+    assert errors.mean() < 0.5
+    assert np.allclose(probabilities.sum(-1).numpy(), 1.0, atol=1e-4)
+
+
+def test_sign_follows_relative_pose_with_translation(town):
+    """B is 2.5 m away and turned: the spectral variant still returns the yaw of T_ab."""
+    pose_a = sensor_pose(1.0, 2.0, 20.0)
+    poses_b = [sensor_pose(3.0, 0.5, 20.0 + d) for d in (-135.0, -90.0, -30.0, 45.0, 90.0, 180.0)]
+    truth = [yaw_of(pose_a, pose) for pose in poses_b]
+    dyt = YawTransformer(50, "spectral", n_angles=360, n_radii=24)
+    with torch.no_grad():
+        yaw, _, _ = dyt(_latents(town, [pose_a] * len(poses_b)), _latents(town, poses_b))
+    assert _errors_deg(yaw, truth).max() < 1.5
+
+
+def test_rotated_latent_matches_b(town):
+    origin = sensor_pose(0.0, 0.0, 0.0)
+    pose_b = sensor_pose(0.0, 0.0, 90.0)
+    latent_a, latent_b = _latents(town, [origin]), _latents(town, [pose_b])
+    dyt = YawTransformer(50, "polar", n_angles=360, n_radii=24)
+    with torch.no_grad():
+        _, rotated, _ = dyt(latent_a, latent_b)
+    disc = torch.from_numpy(np.hypot(*np.meshgrid(np.arange(50) - 24.5, np.arange(50) - 24.5)) < 22)
+    before = (latent_a - latent_b).abs()[..., disc].mean()
+    after = (rotated - latent_b).abs()[..., disc].mean()
+    assert after < 0.25 * before
+
+
+def test_rotate_is_a_quarter_turn_permutation():
+    image = torch.arange(16.0).reshape(1, 1, 4, 4)
+    # out(p) = in(Rz(90) p): out(x, y) = in(-y, x); with row ~ x, col ~ y: out[r, c] = in[3 - c, r]
+    expected = image[0, 0].flip(0).T
+    assert torch.allclose(rotate(image, torch.tensor([math.pi / 2]))[0, 0], expected, atol=1e-5)
+
+
+def test_fft_correlation_equals_concatenated_sliding_product():
+    a, b = torch.randn(2, 6, 36), torch.randn(2, 6, 36)
+    a_cat = torch.cat([a, a], dim=-1)
+    slid = torch.stack([(a_cat[:, :, s:s + 36] * b).sum((1, 2)) for s in range(36)], dim=-1)
+    assert torch.allclose(cyclic_correlation(a, b), slid, atol=1e-4)
+
+
+@pytest.mark.parametrize("variant", ["polar", "spectral"])
+def test_gradient_flows_through_yaw_and_rotation(town, variant):
+    latent_a = _latents(town, [sensor_pose(0.0, 0.0, 0.0)]).requires_grad_(True)
+    latent_b = _latents(town, [sensor_pose(0.5, 0.0, 33.3)])
+    dyt = YawTransformer(50, variant, n_angles=360, n_radii=24)
+    yaw, rotated, _ = dyt(latent_a, latent_b)
+    (yaw.sum() + rotated.sum()).backward()
+    assert latent_a.grad is not None and latent_a.grad.abs().sum() > 0
+    latent_a.grad = None
+    yaw, _, _ = dyt(latent_a, latent_b)
+    yaw.sum().backward()
+    assert latent_a.grad.abs().sum() > 0

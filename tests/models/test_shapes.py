@@ -1,0 +1,92 @@
+"""Layer output shapes against seed Tables 4 and 5, for the paper and cpu configurations."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from findernet.errors import ShapeMismatchError
+from findernet.models import FinderNet, ModelConfig
+
+
+@pytest.fixture(scope="module")
+def paper():
+    torch.manual_seed(0)
+    return FinderNet(ModelConfig.paper()).eval()
+
+
+@pytest.fixture(scope="module")
+def cpu():
+    torch.manual_seed(0)
+    return FinderNet(ModelConfig.cpu()).eval()
+
+
+def _layer_shapes(sequential: torch.nn.Sequential, x: torch.Tensor) -> list[tuple]:
+    shapes = []
+    for layer in sequential:
+        x = layer(x)
+        if not isinstance(layer, torch.nn.ReLU):
+            shapes.append(tuple(x.shape[1:]))
+    return shapes
+
+
+def test_paper_autoencoder_matches_table_4(paper):
+    dem = torch.rand(1, 1, 500, 500)
+    with torch.no_grad():
+        encoder = _layer_shapes(paper.autoencoder.encoder, dem)
+        latent = paper.encode(dem)
+        decoder = _layer_shapes(paper.autoencoder.decoder, latent)
+    assert encoder == [(16, 500, 500), (16, 250, 250), (4, 250, 250), (4, 125, 125)]
+    assert decoder == [(16, 250, 250), (1, 500, 500)]
+    assert tuple(paper.decode(latent).shape) == (1, 1, 500, 500)
+
+
+def test_paper_difference_cnn_matches_table_5(paper):
+    latent = torch.rand(1, 4, 125, 125)
+    with torch.no_grad():
+        features = paper.features(latent)
+        assert tuple(features.shape) == (1, 10, 32, 32)
+        volume = paper.difference(features, paper.features(torch.rand(1, 4, 125, 125)))
+        assert tuple(volume.shape) == (1, 10, 1024, 1024)
+        convs = _layer_shapes(paper.distance_cnn.convs, volume)
+        assert convs == [(64, 510, 510), (32, 253, 253), (4, 127, 127)]
+        linear = [layer.out_features for layer in paper.distance_cnn.mlp if isinstance(layer, torch.nn.Linear)]
+        assert paper.distance_cnn.mlp[0].in_features == 64516
+        assert linear == [100, 10, 1]
+        distance = paper.distance_cnn(volume)
+    assert tuple(distance.shape) == (1,) and float(distance) >= 0
+
+
+def test_difference_layer_is_elementwise_abs_difference(cpu):
+    a, b = torch.rand(2, 10, 8, 8), torch.rand(2, 10, 8, 8)
+    volume = cpu.difference(a, b)
+    assert tuple(volume.shape) == (2, 10, 64, 64)
+    assert torch.isclose(volume[1, 3, 5, 17], (a[1, 3].flatten()[5] - b[1, 3].flatten()[17]).abs())
+
+
+def test_cpu_config_full_pipeline_shapes(cpu):
+    config = cpu.config
+    assert (config.dem.size, config.dem.resolution, config.latent_size) == (200, 0.25, 50)
+    dems = torch.rand(3, 1, 200, 200)
+    with torch.no_grad():
+        latents = cpu.encode(dems)
+        assert tuple(latents.shape) == (3, 4, 50, 50)
+        assert tuple(cpu.decode(latents).shape) == (3, 1, 200, 200)
+        yaw, rotated = cpu.align(latents, latents.flip(0))
+        assert tuple(yaw.shape) == (3,) and tuple(rotated.shape) == (3, 4, 50, 50)
+        distance = cpu.distance(latents, latents.flip(0))
+        descriptor = cpu.global_descriptor(latents)
+    assert tuple(distance.shape) == (3,) and (distance >= 0).all()
+    assert torch.allclose(descriptor.norm(dim=1), torch.ones(3))
+
+
+def test_wrong_dem_size_is_rejected(cpu):
+    with pytest.raises(ShapeMismatchError, match="200 x 200"):
+        cpu.encode(torch.rand(1, 1, 500, 500))
+    with pytest.raises(ShapeMismatchError, match="latent"):
+        cpu.distance(torch.rand(1, 4, 125, 125), torch.rand(1, 4, 125, 125))
+
+
+def test_config_round_trips_through_dict():
+    for config in (ModelConfig.cpu(), ModelConfig.paper(), ModelConfig.cpu(dyt="polar")):
+        assert ModelConfig.from_dict(config.to_dict()) == config

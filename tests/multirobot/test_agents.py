@@ -1,0 +1,237 @@
+"""Agents as separate processes on loopback Zenoh: inter-robot loops, catch-up, malformed input, duplicate ids."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import zlib
+
+import numpy as np
+import pytest
+import zenoh
+from multirobot_world import free_ports, pooling_model
+
+from findernet.geometry import pose_error, relative_pose
+from findernet.io import Sequence
+from findernet.multirobot import wire
+from findernet.multirobot.agent import zenoh_config
+from findernet.multirobot.keyframes import model_fingerprint
+
+pytestmark = pytest.mark.timeout(240)
+ENDPOINT = "tcp/127.0.0.1:{}"
+
+
+class Agents:
+    """Starts ``findernet agent`` processes and reads their JSON-lines event logs."""
+
+    def __init__(self, tmp_path, weights):
+        self.tmp_path, self.weights = tmp_path, weights
+        self.processes: list[subprocess.Popen] = []
+
+    def start(self, name: str, robot: str, *flags: str) -> tuple[subprocess.Popen, object]:
+        events = self.tmp_path / f"{name}.jsonl"
+        command = [sys.executable, "-m", "findernet.cli", "agent", "--robot", robot, "--weights", str(self.weights),
+                   "--threshold", "1e9", "--max-closures", "10", "--sync-period", "0.5", "--events", str(events),
+                   "--duration", "200", *flags]
+        log = open(self.tmp_path / f"{name}.log", "w")
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env={**os.environ,
+                                   "OMP_NUM_THREADS": "1"})
+        self.processes.append(process)
+        return process, events
+
+    @staticmethod
+    def events(path, kind: str | None = None) -> list[dict]:
+        if not path.exists():
+            return []
+        lines = [json.loads(line) for line in path.read_text().splitlines() if line.endswith("}")]
+        return [e for e in lines if kind is None or e["event"] == kind]
+
+    def wait(self, path, predicate, timeout: float = 90.0, what: str = "event"):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            found = predicate(self.events(path))
+            if found:
+                return found
+            for process in self.processes:
+                if process.poll() not in (None, 0, -signal.SIGKILL, -signal.SIGTERM):
+                    pytest.fail(f"an agent died (rc {process.returncode}): "
+                                + "".join(p.read_text()[-2000:] for p in self.tmp_path.glob("*.log")))
+            time.sleep(0.2)
+        pytest.fail(f"timed out waiting for {what} in {path.name}: {self.events(path)[-5:]}")
+
+    def stop(self):
+        for process in self.processes:
+            if process.poll() is None:
+                process.terminate()
+        for process in self.processes:
+            try:
+                process.wait(10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+
+
+@pytest.fixture
+def agents(tmp_path, model_weights):
+    runner = Agents(tmp_path, model_weights)
+    yield runner
+    runner.stop()
+
+
+def _loop_between(events, robot_1, id_1, robot_2, id_2):
+    for e in events:
+        if e["event"] == "loop":
+            ends = {(e["query_robot"], e["query_keyframe"]), (e["match_robot"], e["match_keyframe"])}
+            if ends == {(robot_1, id_1), (robot_2, id_2)}:
+                return e
+    return None
+
+
+def _check_pose(loop, sequences):
+    """The loop's T (match points -> query frame) agrees with the ground truth of the two sequences."""
+    query = Sequence.open(sequences[loop["query_robot"]]).poses[loop["query_keyframe"]]
+    match = Sequence.open(sequences[loop["match_robot"]]).poses[loop["match_keyframe"]]
+    metres, degrees = pose_error(np.array(loop["T"]), relative_pose(query, match))
+    assert metres < 1.5 and degrees < 5.0, (metres, degrees)
+
+
+def test_two_agents_find_the_planted_loop_and_a_late_agent_catches_up(agents, robot_sequences):
+    port_a, port_b = free_ports(2)
+    _, events_a = agents.start("A", "A", "--sequence", str(robot_sequences["A"]), "--publish",
+                               "--listen", ENDPOINT.format(port_a))
+    agents.wait(events_a, lambda ev: [e for e in ev if e["event"] == "own_done"], what="A's keyframes")
+    _, events_b = agents.start("B", "B", "--sequence", str(robot_sequences["B"]), "--detect",
+                               "--listen", ENDPOINT.format(port_b), "--connect", ENDPOINT.format(port_a))
+    loop = agents.wait(events_b, lambda ev: _loop_between(ev, "B", 2, "A", 3), what="loop B/2 - A/3")
+    _check_pose(loop, robot_sequences)
+    received = agents.events(events_b, "keyframe")
+    assert sorted(e["keyframe"] for e in received) == list(range(6)), "late agent must get every keyframe once"
+    assert {e["via"] for e in received} == {"query"}, "A published before B started: all came by catch-up"
+    assert all(e["bytes"] <= 2048 for e in received)
+    with zenoh.open(zenoh_config(listen=(), connect=(ENDPOINT.format(port_b),))) as session:
+        deadline, loops = time.monotonic() + 20, []
+        while not loops and time.monotonic() < deadline:
+            for reply in session.get("findernet/B/loops", timeout=3.0):
+                if reply.ok is not None:
+                    loops = json.loads(reply.ok.payload.to_bytes())
+        assert _loop_between([{"event": "loop", **record} for record in loops], "B", 2, "A", 3)
+
+
+def test_three_agents_find_both_planted_loops(agents, robot_sequences):
+    port_a, port_b, port_c = free_ports(3)
+    _, events_a = agents.start("A", "A", "--sequence", str(robot_sequences["A"]), "--detect",
+                               "--listen", ENDPOINT.format(port_a))
+    for name, port in (("B", port_b), ("C", port_c)):
+        agents.start(name, name, "--sequence", str(robot_sequences[name]), "--publish",
+                     "--listen", ENDPOINT.format(port), "--connect", ENDPOINT.format(port_a))
+    both = agents.wait(events_a, lambda ev: (_loop_between(ev, "A", 3, "B", 2), _loop_between(ev, "A", 1, "C", 1))
+                       if _loop_between(ev, "A", 3, "B", 2) and _loop_between(ev, "A", 1, "C", 1) else None,
+                       what="loops A/3 - B/2 and A/1 - C/1")
+    for loop in both:
+        _check_pose(loop, robot_sequences)
+    far = [e for e in agents.events(events_a, "loop")
+           if "B" in (e["query_robot"], e["match_robot"]) and 2 not in (e["query_keyframe"], e["match_keyframe"])]
+    assert not far, f"B's other scans are 90 m away from A's: no loop expected, got {far}"
+
+
+def test_killed_and_restarted_agent_catches_up_without_gaps_or_duplicates(agents, robot_sequences, tmp_path):
+    port_a, port_b = free_ports(2)
+    _, events_a = agents.start("A", "A", "--sequence", str(robot_sequences["A"]), "--publish", "--period", "1.0",
+                               "--listen", ENDPOINT.format(port_a))
+    state = tmp_path / "state_B"
+    first, events_1 = agents.start("B1", "B", "--detect", "--state", str(state), "--listen", ENDPOINT.format(port_b),
+                                   "--connect", ENDPOINT.format(port_a))
+    agents.wait(events_1, lambda ev: len([e for e in ev if e["event"] == "keyframe"]) >= 2, what="2 keyframes")
+    first.send_signal(signal.SIGKILL)
+    first.wait(10)
+    _, events_2 = agents.start("B2", "B", "--detect", "--state", str(state), "--listen", ENDPOINT.format(port_b),
+                               "--connect", ENDPOINT.format(port_a))
+    agents.wait(events_a, lambda ev: [e for e in ev if e["event"] == "own_done"], what="A done")
+
+    def complete(ev):
+        restored = [i for e in ev if e["event"] == "restored" and e["robot"] == "A" for i in e["ids"]]
+        received = [e["keyframe"] for e in ev if e["event"] == "keyframe"]
+        return (restored, received) if len(restored) + len(received) >= 6 else None
+
+    restored, received = agents.wait(events_2, complete, what="all 6 keyframes after the restart")
+    time.sleep(1.5)  # a few more sync rounds: nothing may arrive twice
+    received = [e["keyframe"] for e in agents.events(events_2, "keyframe")]
+    assert len(restored) >= 2, "the keyframes stored before the kill are restored from the state folder"
+    assert sorted(restored + received) == list(range(6)), (restored, received)
+
+
+def _malformed_batch(valid: bytes, n: int, seed: int = 0) -> list[bytes]:
+    """Seeded corruptions: flips, truncations, insertions, garbage, re-CRC'd structural damage."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        data = bytearray(valid)
+        kind = k % 4
+        if kind == 0:
+            for i in rng.integers(0, len(data), rng.integers(1, 6)):
+                data[i] ^= int(rng.integers(1, 256))
+        elif kind == 1:
+            data = data[: int(rng.integers(0, len(data) - 1))]
+        elif kind == 2:
+            data = bytearray(rng.integers(0, 256, int(rng.integers(1, 600)), dtype=np.uint8).tobytes())
+        else:
+            body = data[:-4]
+            body[int(rng.integers(4, 60))] ^= int(rng.integers(1, 256))
+            data = body + zlib.crc32(bytes(body)).to_bytes(4, "little")
+            if wire_ok(bytes(data)):
+                data = data[:-5]
+        out.append(bytes(data))
+    return out
+
+
+def wire_ok(message: bytes) -> bool:
+    try:
+        wire.decode(message)
+    except wire.WireFormatError:
+        return False
+    return True
+
+
+def test_malformed_and_oversized_messages_are_rejected_and_the_agent_keeps_serving(agents):
+    (port,) = free_ports(1)
+    _, events = agents.start("B", "B", "--detect", "--listen", ENDPOINT.format(port))
+    tag = model_fingerprint(pooling_model())
+    latent = np.maximum(np.random.default_rng(1).normal(size=(4, 50, 50)), 0).astype(np.float32)
+    valid = wire.encode(wire.Keyframe("X", 7, 1.0, latent, model_tag=tag))
+    batch = _malformed_batch(valid, 1000)
+    assert not any(wire_ok(m) for m in batch)
+    with zenoh.open(zenoh_config(listen=(), connect=(ENDPOINT.format(port),))) as session:
+        deadline = time.monotonic() + 60
+        while not [r for r in session.get("findernet/B/manifest", timeout=2.0) if r.ok is not None]:
+            assert time.monotonic() < deadline, "agent B never answered"
+        block = {"congestion_control": zenoh.CongestionControl.BLOCK}  # every message must arrive
+        for i, message in enumerate(batch):
+            session.put(f"findernet/X/keyframes/{i}", message, **block)
+        session.put("findernet/X/keyframes/5000", b"\0" * (wire.MAX_MESSAGE_BYTES + 1), **block)
+        session.put("findernet/X/keyframes/not-a-number", valid, **block)
+        session.put("findernet/X/keyframes/8", valid, **block)  # valid bytes under another keyframe's key
+        session.put("findernet/X/keyframes/7", valid, **block)
+        agents.wait(events, lambda ev: [e for e in ev if e["event"] == "keyframe" and e["keyframe"] == 7],
+                    what="the valid keyframe after the malformed batch")
+    rejected = agents.events(events, "rejected")
+    assert len(rejected) >= 1000 + 2
+    assert all(e["reason"] for e in rejected)
+    assert any(e["reason"].startswith("oversized message") and e["bytes"] > wire.MAX_MESSAGE_BYTES for e in rejected)
+    assert any("published under" in e["reason"] for e in rejected)
+
+
+def test_two_agents_with_the_same_robot_id_give_a_clear_error(agents, robot_sequences):
+    (port,) = free_ports(1)
+    _, events = agents.start("A1", "A", "--sequence", str(robot_sequences["A"]), "--publish",
+                             "--listen", ENDPOINT.format(port))
+    agents.wait(events, lambda ev: [e for e in ev if e["event"] == "started"], what="first agent A")
+    second, _ = agents.start("A2", "A", "--detect", "--connect", ENDPOINT.format(port))
+    agents.processes.remove(second)
+    assert second.wait(90) == 2
+    output = (agents.tmp_path / "A2.log").read_text()
+    assert "robot id 'A' is already used by another agent" in output
+    assert agents.processes[0].poll() is None, "the first agent keeps running"

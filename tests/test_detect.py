@@ -1,0 +1,184 @@
+"""LoopDetector: add/query round trip, two-stage search, exclusion, reopen, and its bad-input errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from findernet.cli import main
+from findernet.database import Keyframe, PlaceDatabase
+from findernet.detect import DetectionConfig, LoopDetector, detect_sequence
+from findernet.errors import DatabaseError, NoGroundPlaneError
+from findernet.geometry import rpy_matrix, transform_points
+from findernet.io import Sequence
+from findernet.io.kitti import write_kitti_bin
+from findernet.io.sequence import write_poses
+from findernet.models import FinderNet, ModelConfig, save_weights
+
+KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti00_head"
+if not KITTI.is_dir():
+    KITTI = Path("/work/shared/data/kitti00_head")
+
+
+def synthetic_scan(place: int, n_ground: int = 12000, seed: int = 0) -> np.ndarray:
+    """A flat ground disc 1.7 m below the sensor with a few boxes whose layout depends on ``place``."""
+    layout = np.random.default_rng(1000 + place)
+    noise = np.random.default_rng(seed)
+    radius = 24 * np.sqrt(noise.random(n_ground))
+    angle = noise.random(n_ground) * 2 * np.pi
+    ground = np.c_[radius * np.cos(angle), radius * np.sin(angle), np.full(n_ground, -1.7)]
+    parts = [ground]
+    for _ in range(10):
+        centre = layout.uniform(-20, 20, 2)
+        size = layout.uniform(1, 5, 2)
+        height = layout.uniform(1, 6)
+        pts = noise.random((800, 3)) * [size[0], size[1], height] + [*(centre - size / 2), -1.7]
+        parts.append(pts)
+    xyz = np.concatenate(parts)
+    xyz += noise.normal(scale=0.01, size=xyz.shape)
+    return np.c_[xyz, np.zeros(len(xyz))].astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return FinderNet(ModelConfig.cpu()).eval()
+
+
+@pytest.fixture
+def detector(model, tmp_path):
+    database = PlaceDatabase(tmp_path / "places.db")
+    detector = LoopDetector(model, database, DetectionConfig(top_k=2, threshold=1e9))
+    for place in range(4):
+        pose = np.eye(4)
+        pose[:3, 3] = [30.0 * place, 0, 0]
+        detector.add_scan(synthetic_scan(place), pose_prior=pose, timestamp=float(place), keyframe_id=10 + place)
+    yield detector
+    database.close()
+
+
+def test_query_finds_its_own_reobservation_and_its_yaw(detector):
+    yaw = math.radians(30.0)
+    rotated = transform_points(np.block([[rpy_matrix(0, 0, yaw), np.zeros((3, 1))], [np.zeros((1, 3)), 1]]),
+                               synthetic_scan(2, seed=5))
+    matches = detector.query(rotated)
+    assert 1 <= len(matches) <= 2 and matches == sorted(matches, key=lambda m: m.distance)
+    by_similarity = max(matches, key=lambda m: m.similarity)
+    assert by_similarity.candidate_id == 12 and by_similarity.similarity > 0.95
+    own = next(m for m in matches if m.candidate_id == 12)
+    assert abs(math.degrees(math.remainder(own.yaw - yaw, 2 * math.pi))) < 5.0
+    assert own.is_loop and math.isfinite(own.distance) and own.query_id is None
+    seconds = detector.timings.seconds
+    assert seconds["total"] >= seconds["canonicalise"] + seconds["encode"] + seconds["rerank"] > 0
+
+
+def test_pose_prior_limits_candidates_to_the_radius(detector):
+    prior = np.eye(4)
+    prior[:3, 3] = [62.0, 5.0, 0.0]
+    matches = detector.query(synthetic_scan(2, seed=9), pose_prior=prior)
+    assert [m.candidate_id for m in matches] == [12]
+    assert matches[0].prior_distance == pytest.approx(math.hypot(2.0, 5.0))
+    far = np.eye(4)
+    far[:3, 3] = [500.0, 0, 0]
+    assert detector.query(synthetic_scan(2, seed=9), pose_prior=far) == []
+
+
+def test_exclusion_and_exhaustive_and_reopen(detector, model):
+    keyframe = detector.database.get(13)  # has a stored prior, which a query does not use implicitly
+    recent_excluded = detector.query(keyframe, exclude_recent=1, exhaustive=True)
+    assert sorted(m.candidate_id for m in recent_excluded) == [10, 11, 12]
+    assert detector.query(keyframe, exclude_recent=4) == []
+    path = detector.database.path
+    detector.database.close()
+    with PlaceDatabase(path, create=False) as reopened:
+        again = LoopDetector(model, reopened, detector.config)
+        assert again.index.ntotal == 4
+        first = again.query(keyframe)
+        assert max(first, key=lambda m: m.similarity).candidate_id == 13
+
+
+def test_empty_database_and_ground_less_scan_are_clear_errors(model, tmp_path):
+    with PlaceDatabase(tmp_path / "empty.db") as database:
+        detector = LoopDetector(model, database)
+        with pytest.raises(DatabaseError, match="empty"):
+            detector.query(synthetic_scan(0))
+        rng = np.random.default_rng(0)
+        sky = rng.normal(size=(5000, 3)) * 10
+        sky[:, 2] = np.abs(sky[:, 2]) + 1.0  # everything above the sensor: no ground below it
+        path = tmp_path / "no_ground.bin"
+        write_kitti_bin(path, np.c_[sky, np.zeros(len(sky))].astype(np.float32))
+        with pytest.raises(NoGroundPlaneError, match="no_ground.bin"):
+            detector.add_scan(path)
+        assert len(database) == 0
+
+
+def test_database_of_another_configuration_is_refused(model, tmp_path):
+    with PlaceDatabase(tmp_path / "other.db") as database:
+        database.add(Keyframe(id=0, latent=np.zeros((4, 125, 125), np.float32), descriptor=np.ones(8, np.float32)))
+        with pytest.raises(DatabaseError, match="125"):
+            LoopDetector(model, database)
+
+
+@pytest.fixture
+def revisit_sequence(tmp_path) -> Path:
+    """Seven synthetic scans 30 m apart along x; the last one revisits place 1."""
+    places = [0, 1, 2, 3, 4, 5, 1]
+    root = tmp_path / "seq"
+    (root / "velodyne").mkdir(parents=True)
+    poses = []
+    for k, place in enumerate(places):
+        write_kitti_bin(root / "velodyne" / f"{k:06d}.bin", synthetic_scan(place, seed=k))
+        pose = np.eye(4)
+        pose[:3, 3] = [30.0 * place, 0, 0]
+        poses.append(pose)
+    write_poses(root / "poses.txt", np.array(poses))
+    return root
+
+
+def test_detect_sequence_finds_the_revisit(model, revisit_sequence, tmp_path):
+    sequence = Sequence.open(revisit_sequence)
+    with PlaceDatabase(tmp_path / "seq.db") as database:
+        detector = LoopDetector(model, database, DetectionConfig(top_k=1, threshold=1e9))
+        run = detect_sequence(detector, sequence, exclusion=2, progress=False)
+    assert run.best[:3] == [None, None, None]
+    assert run.best[-1].candidate_id == 1 and run.best[-1].query_id == 6
+    assert len(run.timings) == len(sequence) - 3
+
+
+def test_detect_command_writes_loops_and_report(model, revisit_sequence, tmp_path):
+    weights = save_weights(model, tmp_path / "random.safetensors")
+    out = tmp_path / "out"
+    argv = ["detect", "--sequence", str(revisit_sequence), "--out", str(out), "--weights", str(weights),
+            "--exclusion", "2", "--threshold", "1e9", "--use-poses"]
+    assert main(argv) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert {"sequence", "config", "findernet_version", "n_queries", "loops", "median_ms"} <= set(report)
+    # pose priors 30 m apart and a 15 m radius: only the revisit has a candidate at all
+    assert report["n_queries"] == 4 and report["loops"] == 1 and report["loops_correct"] == 1
+    assert report["n_revisits"] == 1 and report["p1"]["recall_at_1"] == 1.0
+    with open(out / "loops.csv") as handle:
+        rows = list(csv.reader(handle))
+    assert rows[0] == ["query", "match", "distance", "yaw_deg"] and rows[-1][:2] == ["6", "1"]
+    assert main(argv) == 2  # the database from the first run is not silently reused
+
+
+@pytest.mark.skipif(not KITTI.is_dir(), reason="shared KITTI frames not present")
+def test_real_kitti_frame_against_a_perturbed_copy(model, tmp_path):
+    sequence = Sequence.open(KITTI)
+    with PlaceDatabase(tmp_path / "kitti.db") as database:
+        detector = LoopDetector(model, database, DetectionConfig(top_k=3, threshold=1e9))
+        for k in (0, 5, 11):
+            detector.add_scan(sequence.scan_paths[k], keyframe_id=int(sequence.frame_ids[k]))
+        points = sequence.scan(5)
+        rng = np.random.default_rng(0)
+        copy = points[rng.permutation(len(points))[: int(0.9 * len(points))]].copy()
+        copy[:, :3] += rng.normal(scale=0.02, size=(len(copy), 3))
+        matches = detector.query(copy)
+    best = max(matches, key=lambda m: m.similarity)
+    assert best.candidate_id == 5 and abs(best.yaw_deg) < 3.0

@@ -1,0 +1,218 @@
+"""The LiDAR simulator: determinism, geometry, trajectories with revisits, KITTI paths, errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from findernet.errors import ConfigError
+from findernet.geometry import revisit_pairs
+from findernet.io import Sequence
+from findernet.sim import (
+    Raycaster,
+    Terrain,
+    WorldConfig,
+    build_world,
+    car_loop,
+    car_on_path,
+    drone_flight,
+    get_sensor,
+    read_kitti_path,
+    simulate_sequence,
+)
+from findernet.sim.worlds import StreetGrid
+
+TINY = {"blocks": 2, "block_size": (30.0, 30.0), "margin": 15.0, "terrain_cell": 2.0}
+
+
+def _heading_differences(poses: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    yaw = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
+    return np.degrees(np.abs((yaw[pairs[:, 0]] - yaw[pairs[:, 1]] + np.pi) % (2 * np.pi) - np.pi))
+
+
+def test_same_seed_gives_byte_identical_sequences_whatever_the_workers(tmp_path):
+    a = simulate_sequence(tmp_path / "a", frames=3, seed=5, workers=1, world_options=TINY)
+    b = simulate_sequence(tmp_path / "b", frames=3, seed=5, workers=2, world_options=TINY)
+    c = simulate_sequence(tmp_path / "c", frames=3, seed=6, workers=1, world_options=TINY)
+    for k in range(3):
+        name = f"velodyne/{k:06d}.bin"
+        assert (a / name).read_bytes() == (b / name).read_bytes()
+        assert (a / name).read_bytes() != (c / name).read_bytes()
+    assert (a / "poses.txt").read_text() == (b / "poses.txt").read_text()
+
+
+def test_sequence_folder_follows_the_kitti_layout(tmp_path):
+    out = simulate_sequence(tmp_path / "seq", frames=4, seed=2, workers=1, world_options=TINY)
+    seq = Sequence.open(out)
+    assert len(seq) == 4 and np.allclose(seq.tr, np.eye(4))
+    assert seq.poses.shape == (4, 4, 4) and np.allclose(np.diff(seq.times), 0.1)
+    scan = seq.scan(0)
+    assert scan.dtype == np.float32 and scan.shape[1] == 4 and len(scan) > 10000
+    assert 0.0 <= scan[:, 3].min() and scan[:, 3].max() <= 0.99
+    # a sensor 1.73 m above the ground sees the ground about 1.73 m below it
+    assert np.median(scan[np.linalg.norm(scan[:, :2], axis=1) < 8, 2]) == pytest.approx(-1.73, abs=0.25)
+    info = json.loads((out / "world.json").read_text())
+    assert info["seed"] == 2 and info["world"]["config"]["blocks"] == 2
+    assert info["sensor"]["name"] == "hdl64" and info["sensor"]["beams"] == 64
+    assert info["trajectory"]["kind"] == "loop" and info["frames"] == 4
+
+
+def test_a_single_box_returns_points_at_the_analytic_distance():
+    box = trimesh.creation.box(extents=(2.0, 6.0, 6.0))
+    box.apply_translation((10.0, 0.0, 0.0))  # front face at x = 9
+    caster = Raycaster(box.vertices, box.faces, np.full(len(box.faces), 3, np.int8))
+    sensor = get_sensor("hdl64", range_noise=0.0, dropout=0.0, beam_bias=0.0, power_range=1e6, ego_box=None)
+    points = caster.scan(sensor, np.eye(4), np.random.default_rng(0))
+    assert len(points) > 100
+    np.testing.assert_allclose(points[:, 0], 9.0, atol=1e-3)
+    assert np.abs(points[:, 1]).max() <= 3.0 + 1e-3 and np.abs(points[:, 2]).max() <= 3.0 + 1e-3
+    # the ray straight ahead (azimuth 0, elevation ~0) hits the face centre
+    assert np.min(np.linalg.norm(points[:, 1:3], axis=1)) < 0.05
+
+
+def test_range_noise_and_dropout_follow_the_sensor_model():
+    box = trimesh.creation.box(extents=(2.0, 30.0, 30.0))
+    box.apply_translation((21.0, 0.0, 0.0))
+    caster = Raycaster(box.vertices, box.faces, np.full(len(box.faces), 3, np.int8))
+    clean = get_sensor("hdl64", range_noise=0.0, dropout=0.0, beam_bias=0.0, power_range=1e6, ego_box=None)
+    noisy = clean.with_options(range_noise=0.05, dropout=0.3)
+    a = caster.scan(clean, np.eye(4), np.random.default_rng(0))
+    b = caster.scan(noisy, np.eye(4), np.random.default_rng(0))
+    assert len(b) == pytest.approx(0.7 * len(a), rel=0.05)
+    measured = np.linalg.norm(b[:, :3], axis=1)
+    true = 20.0 * measured / b[:, 0]  # the direction is exact: only the range is noisy
+    assert np.std(measured - true) == pytest.approx(0.05, rel=0.1)
+    assert abs(np.mean(measured - true)) < 0.005
+
+
+def test_far_dark_surfaces_return_sparsely():
+    sensor = get_sensor("hdl64")
+    caster_near, caster_far = [Raycaster(*(lambda m: (m.vertices, m.faces, np.full(len(m.faces), 0, np.int8)))(
+        trimesh.creation.box(extents=(1.0, 200.0, 200.0)).apply_translation((d, 0.0, 0.0)))) for d in (15.0, 100.0)]
+    near = caster_near.scan(sensor, np.eye(4), np.random.default_rng(0))
+    far = caster_far.scan(sensor, np.eye(4), np.random.default_rng(0))
+    assert len(far) < 0.5 * len(near)
+
+
+def test_ego_vehicle_hides_the_ground_right_in_front_and_behind():
+    sensor = get_sensor("hdl64")
+    d = sensor.directions[~sensor.ego_blocked]
+    low = np.degrees(np.arcsin(d[:, 2])) < -22.0
+    azimuth = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
+    assert not np.any(low & (np.abs(azimuth) < 10.0))
+    assert np.any(low & (np.abs(azimuth - 90.0) < 10.0))
+
+
+def test_loop_trajectory_revisits_in_same_and_opposite_direction_and_at_right_angles():
+    grid = StreetGrid(np.array([-90.0, -20.0, 50.0, 120.0]), np.array([-80.0, -15.0, 60.0, 130.0]))
+    traj = car_loop(grid, Terrain.random(np.random.default_rng(0)), 900, np.random.default_rng(3))
+    pairs = revisit_pairs(traj.positions, 4.0, exclusion=50)
+    assert len(pairs) > 100
+    turn = _heading_differences(traj.poses, pairs)
+    assert np.sum(turn < 20) > 20, "same-direction revisits"
+    assert np.sum(turn > 160) > 20, "opposite-direction revisits"
+    assert np.sum((turn > 70) & (turn < 110)) > 0, "90-degree crossings"
+    lateral = np.linalg.norm(traj.positions[pairs[:, 0]] - traj.positions[pairs[:, 1]], axis=1)
+    assert lateral.max() > 2.5  # other-lane revisits as well as same-lane ones
+    steps = np.linalg.norm(np.diff(traj.positions, axis=0), axis=1)
+    assert np.allclose(steps, 0.9, atol=0.05)
+
+
+def test_car_stands_on_the_terrain_with_its_slope():
+    terrain = Terrain((0.05, 0.0), np.zeros((0, 2)), np.zeros(0), np.zeros(0))  # 5 % uphill along x
+    xy = np.stack([np.linspace(0, 50, 20), np.zeros(20)], axis=1)
+    traj = car_on_path(xy, np.zeros(20), terrain, sensor_height=1.73)
+    pitch = np.degrees(np.arcsin(-traj.poses[:, 2, 0]))
+    np.testing.assert_allclose(pitch, -np.degrees(np.arctan(0.05)), atol=1e-6)  # nose up = negative pitch
+    np.testing.assert_allclose(traj.positions[:, 2] - 0.05 * xy[:, 0], 1.73 / np.cos(np.arctan(0.05)) * 1.0,
+                               atol=0.01)
+
+
+def test_kitti_00_path_keeps_the_pose_files_revisits(kitti_head):
+    xy, yaw = read_kitti_path(kitti_head / "poses" / "00.txt", stride=2)
+    traj = car_on_path(xy, yaw, Terrain.random(np.random.default_rng(1)))
+    rows = np.loadtxt(kitti_head / "poses" / "00.txt")[::2]
+    truth = revisit_pairs(rows.reshape(-1, 3, 4)[:, :, 3], 4.0, exclusion=50)
+    simulated = revisit_pairs(traj.positions, 4.0, exclusion=50)
+    assert len(truth) > 1000
+    kept = {tuple(p) for p in simulated.tolist()}
+    assert np.mean([tuple(p) in kept for p in truth.tolist()]) > 0.99
+    # KITTI's first frames face +x (forward) in the z-up frame and move forward
+    assert abs(yaw[0]) < np.radians(5) and xy[20, 0] > xy[0, 0] + 5
+
+
+def test_world_along_a_kitti_path_keeps_the_road_clear(kitti_head, tmp_path):
+    out = simulate_sequence(tmp_path / "k", trajectory="kitti:00", frames=3, stride=10, seed=0, workers=1,
+                            kitti_poses=kitti_head / "poses", world_options={"margin": 25.0, "terrain_cell": 2.0})
+    seq = Sequence.open(out)
+    assert len(seq) == 3
+    scan = seq.scan(1)
+    ahead = (scan[:, 0] > 2) & (scan[:, 0] < 12) & (np.abs(scan[:, 1]) < 1.0)
+    assert np.all(scan[ahead, 2] < -1.2), "nothing stands on the driven road"
+
+
+def test_drone_flight_is_six_dof_within_its_limits():
+    grid = StreetGrid(np.array([-60.0, 0.0, 60.0]), np.array([-60.0, 0.0, 60.0]))
+    terrain = Terrain.flat()
+    traj = drone_flight(grid, terrain, 600, np.random.default_rng(0), altitude=(2.0, 30.0), max_tilt_deg=60.0)
+    height = traj.positions[:, 2]
+    assert 2.0 - 1e-6 <= height.min() and height.max() <= 30.0 + 1e-6 and np.ptp(height) > 5.0
+    tilt = np.degrees(np.arccos(np.clip(traj.poses[:, 2, 2], -1, 1)))
+    assert 15.0 < tilt.max() <= 85.0
+
+
+def test_scene_change_moves_parked_cars_between_epochs():
+    world = build_world(WorldConfig(seed=3, scene_change=0.5, **TINY))
+    assert world.epochs == 2
+    cars0, cars1 = world.cars
+    assert len(cars0[1]) > 0 and not (len(cars0[0]) == len(cars1[0]) and np.allclose(cars0[0], cars1[0]))
+    np.testing.assert_array_equal(world.mesh(0)[0][: len(world.static[0])], world.static[0])
+
+
+def test_multi_robot_writes_one_folder_per_robot(tmp_path):
+    out = simulate_sequence(tmp_path / "m", trajectory="multi", frames=2, seed=1, workers=1, robots=2,
+                            world_options=TINY)
+    info = json.loads((out / "world.json").read_text())
+    assert [r["folder"] for r in info["robots"]] == ["robot_a", "robot_b"]
+    a, b = Sequence.open(out / "robot_a"), Sequence.open(out / "robot_b")
+    assert len(a) == len(b) == 2 and not np.allclose(a.poses, b.poses)
+
+
+def test_hard_preset_uses_sparse_lidar_and_changing_look_alike_world(tmp_path):
+    out = simulate_sequence(tmp_path / "h", frames=2, seed=1, workers=1, preset="hard", world_options=TINY)
+    info = json.loads((out / "world.json").read_text())
+    assert info["sensor"]["name"] == "vlp16"
+    assert info["world"]["config"]["repeat_types"] > 0 and info["world"]["config"]["scene_change"] > 0
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"world": "moon"}, "unknown world 'moon'"),
+    ({"sensor": "hdl32"}, "unknown sensor 'hdl32'"),
+    ({"trajectory": "spiral"}, "unknown trajectory 'spiral'"),
+    ({"frames": 0}, "frames must be a positive integer"),
+    ({"preset": "extreme"}, "unknown preset 'extreme'"),
+    ({"world_options": {"blocks": 0}}, "blocks must be >= 1"),
+    ({"world_options": {"colour": 1}}, "unknown keys ['colour']"),
+    ({"trajectory": "kitti:/no/such/poses.txt"}, "does not exist"),
+])
+def test_bad_parameters_raise_clear_config_errors(tmp_path, kwargs, message):
+    with pytest.raises(ConfigError) as info:
+        simulate_sequence(tmp_path / "x", **{"frames": 2, "workers": 1, **kwargs})
+    assert message in str(info.value)
+
+
+def test_unwritable_output_is_a_config_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(ConfigError, match="not writable"):
+        simulate_sequence(blocker / "seq", frames=2, workers=1, world_options=TINY)
+
+
+def test_cli_simulate_reports_bad_parameters(tmp_path, capsys):
+    from findernet.cli import main
+
+    assert main(["simulate", "--world", "moon", "--frames", "2", "--out", str(tmp_path / "s")]) == 2
+    assert "unknown world 'moon'" in capsys.readouterr().err

@@ -1,0 +1,89 @@
+"""A tiny training run on a synthetic sequence lowers the loss, writes its outputs and resumes."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from findernet.geometry import rpy_matrix, se3
+from findernet.io.kitti import write_kitti_bin
+from findernet.io.sequence import write_poses
+from findernet.train import TrainConfig, TripletMiner, load_sequence, train
+
+
+def _world(seed: int = 5) -> np.ndarray:
+    """Box tops (x, y, height) scattered over 80 x 40 m, 0.2 m apart."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for _ in range(90):
+        cx, cy = rng.uniform(-25, 50), rng.uniform(-20, 20)
+        sx, sy, h = rng.uniform(1, 5), rng.uniform(1, 5), rng.uniform(0.8, 6)
+        gx, gy = np.meshgrid(np.arange(cx, cx + sx, 0.2), np.arange(cy, cy + sy, 0.2), indexing="ij")
+        parts.append(np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, h)], 1))
+    return np.concatenate(parts)
+
+
+def write_sequence(root, frames: int = 32, sensor_height: float = 1.7):
+    """Out along +x at 1.5 m per frame, then back on a 1 m offset lane facing -x (revisits)."""
+    world = _world()
+    ground = np.stack(np.meshgrid(np.arange(-30, 30, 0.4), np.arange(-30, 30, 0.4)), -1).reshape(-1, 2)
+    half = frames // 2
+    poses = []
+    (root / "velodyne").mkdir(parents=True)
+    for k in range(frames):
+        out = k < half
+        x = 1.5 * k if out else 1.5 * (frames - 1 - k) + 0.5
+        pose = se3(rpy_matrix(0, 0, 0.0 if out else np.pi), [x, 0.0 if out else 1.0, sensor_height])
+        local = (world - pose[:3, 3] * [1, 1, 0]) @ pose[:3, :3]  # heights stay heights (yaw only)
+        local = local[np.hypot(local[:, 0], local[:, 1]) < 30]
+        points = np.concatenate([np.c_[ground, np.zeros(len(ground))], local])
+        points[:, 2] -= sensor_height
+        write_kitti_bin(root / "velodyne" / f"{k:06d}.bin",
+                        np.c_[points, np.zeros(len(points))].astype(np.float32))
+        poses.append(pose)
+    write_poses(root / "poses.txt", np.array(poses))
+    return root
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory):
+    return write_sequence(tmp_path_factory.mktemp("train") / "seq")
+
+
+TINY = TrainConfig(epochs=3, batch_size=4, triplets_per_epoch=16, lr=3e-3, hard_after=1, hard_candidates=2,
+                   val_exclusion=4, val_max_frames=32, seed=1)
+
+
+def test_miner_respects_distances(sequence):
+    from findernet.models import ModelConfig
+
+    data = load_sequence(sequence, ModelConfig.cpu().dem, progress=False)
+    miner = TripletMiner([data], TINY)
+    for s, a, p, negatives in miner.sample(50, np.random.default_rng(0), candidates=3):
+        assert np.linalg.norm(data.positions[a] - data.positions[p]) < TINY.positive_m
+        assert abs(int(data.frame_ids[a]) - int(data.frame_ids[p])) >= TINY.positive_gap
+        for n in negatives:
+            assert np.linalg.norm(data.positions[a, :2] - data.positions[n, :2]) > TINY.negative_m
+
+
+def test_tiny_training_lowers_loss_and_resumes(sequence, tmp_path):
+    report = train([sequence], sequence, tmp_path, "cpu", TINY, progress=False)
+    rows = report["metrics"]
+    assert len(rows) == 3
+    assert rows[-1]["loss"] < rows[0]["loss"]
+    assert 0.0 <= rows[-1]["val_ap_p1"] <= 1.0
+    for name in ("checkpoint.safetensors", "optimizer.safetensors", "state.json", "metrics.csv", "curves.png",
+                 "report.json"):
+        assert (tmp_path / name).is_file(), name
+    assert list(csv.DictReader(open(tmp_path / "metrics.csv")))[-1]["epoch"] == "3"
+    assert any(p.suffix == ".npy" for p in (tmp_path / "cache").iterdir())
+    longer = TrainConfig(**{**TINY.__dict__, "epochs": 4})
+    state = json.loads((tmp_path / "state.json").read_text())
+    state["train_config"] = longer.__dict__
+    (tmp_path / "state.json").write_text(json.dumps(state))
+    resumed = train([sequence], sequence, tmp_path, "cpu", longer, resume=True, progress=False)
+    assert [r["epoch"] for r in resumed["metrics"]] == [1, 2, 3, 4]
+    assert resumed["metrics"][:3] == rows
