@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from findernet.closure import ClosureConfig, close_inputs, prepare_scan, refine_closure, refine_icp, structure_fitness
+from findernet.errors import FinderNetError
 from findernet.eval.closure import heading_class, loop_pairs, subsample_pairs
 from findernet.eval.metrics import Exclusion
 from findernet.geometry import matrix_rpy, pose_error, relative_pose, rpy_matrix, se3, se3_inverse, transform_points
@@ -71,13 +72,18 @@ def multi_start_icp(a, b, config: ClosureConfig, starts: int = 8) -> np.ndarray:
 
 
 def timed(repeats: int, fn, *args):
-    """(result, median ms) of fn(*args) over repeats calls."""
-    times, result = [], None
+    """(result, median wall ms, median process-CPU ms) of fn(*args) over repeats calls.
+
+    CPU time is what the call costs when it has a core to itself (wall time on a shared, oversubscribed
+    machine includes waiting for one); both are reported.
+    """
+    wall, cpu, result = [], [], None
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         result = fn(*args)
-        times.append((time.perf_counter() - start) * 1000)
-    return result, float(np.median(times))
+        wall.append((time.perf_counter() - start) * 1000)
+        cpu.append((time.process_time() - start_cpu) * 1000)
+    return result, float(np.median(wall)), float(np.median(cpu))
 
 
 def main(argv=None) -> int:
@@ -99,18 +105,22 @@ def main(argv=None) -> int:
     methods = ("dem", "dem+gicp", "gicp-identity", "gicp-8-starts")
     ms = {m: [] for m in methods}
     errors = {m: [] for m in methods}
-    headings, prepare_ms = [], []
+    headings, prepare_ms, skipped = [], [], []
     for scan_a, scan_b, truth in pairs:
         start = time.perf_counter()
-        a = prepare_scan(scan_a, None, config, grid)
-        b = prepare_scan(scan_b, None, config, grid)
+        try:
+            a = prepare_scan(scan_a, None, config, grid)
+            b = prepare_scan(scan_b, None, config, grid)
+        except FinderNetError as exc:  # a scan the front-end rejects (e.g. no ground plane): not timed
+            skipped.append(f"{type(exc).__name__}: {exc}")
+            continue
         prepare_ms.append((time.perf_counter() - start) * 500)
         headings.append(heading_class(np.degrees(matrix_rpy(truth[:3, :3])[2])))
-        closure, ms_dem = timed(args.repeats, close_inputs, a, b, None, dem_only)
-        refined, ms_icp = timed(args.repeats, refine_closure, closure, a.cloud, b.cloud, config)
-        identity, ms_identity = timed(args.repeats, refine_icp, a.cloud, b.cloud, np.eye(4), config)
-        multi, ms_multi = timed(1, multi_start_icp, a, b, config)
-        for method, T, t in (("dem", closure.T, ms_dem), ("dem+gicp", refined.T, ms_dem + ms_icp),
+        closure, *ms_dem = timed(args.repeats, close_inputs, a, b, None, dem_only)
+        refined, *ms_icp = timed(args.repeats, refine_closure, closure, a.cloud, b.cloud, config)
+        identity, *ms_identity = timed(args.repeats, refine_icp, a.cloud, b.cloud, np.eye(4), config)
+        multi, *ms_multi = timed(1, multi_start_icp, a, b, config)
+        for method, T, t in (("dem", closure.T, ms_dem), ("dem+gicp", refined.T, np.add(ms_dem, ms_icp)),
                              ("gicp-identity", identity.T_target_source, ms_identity),
                              ("gicp-8-starts", multi, ms_multi)):
             ms[method].append(t)
@@ -121,25 +131,27 @@ def main(argv=None) -> int:
     print(f"closure benchmark on {source}: {len(headings)} pairs, grid {args.grid} ({grid.size} x {grid.size} at "
           f"{grid.resolution} m), GICP threads {args.threads}; prepare {np.median(prepare_ms):.0f} ms per scan "
           "(canonicalise + DEM + GICP preprocessing, not in the times below)")
+    if skipped:
+        print(f"skipped {len(skipped)} pairs whose scans the front-end rejected, e.g. {skipped[0]}")
     classes = [c for c in ("same", "orthogonal", "opposite") if (headings == c).any()]
-    print(f"{'method':<15}{'median ms':>10}{'x DEM':>8}{'success':>9}" + "".join(f"{c:>12}" for c in classes)
+    print(f"{'method':<15}{'wall ms':>9}{'cpu ms':>8}{'x DEM':>7}{'success':>9}" + "".join(f"{c:>12}" for c in classes)
           + f"{'mean m':>9}{'mean deg':>9}")
     results = {"source": source, "n_pairs": int(len(headings)), "grid": args.grid, "threads": args.threads,
-               "prepare_ms_per_scan": float(np.median(prepare_ms)), "methods": {}}
-    base = float(np.median(ms["dem"]))
+               "prepare_ms_per_scan": float(np.median(prepare_ms)), "skipped": skipped, "methods": {}}
+    base = float(np.median(np.array(ms["dem"])[:, 0]))
     for method in methods:
         e = np.array(errors[method])
         ok = (e[:, 0] < 2.0) & (e[:, 1] < 5.0)
         per_class = {c: float(ok[headings == c].mean()) for c in classes}
-        median = float(np.median(ms[method]))
+        median, median_cpu = np.median(np.array(ms[method]), axis=0).tolist()
         mean_m = float(e[ok, 0].mean()) if ok.any() else float("nan")
         mean_deg = float(e[ok, 1].mean()) if ok.any() else float("nan")
-        print(f"{method:<15}{median:>10.1f}{median / base:>8.1f}{ok.mean():>9.1%}"
+        print(f"{method:<15}{median:>9.1f}{median_cpu:>8.1f}{median / base:>7.1f}{ok.mean():>9.1%}"
               + "".join(f"{per_class[c]:>12.0%}" for c in classes) + f"{mean_m:>9.3f}{mean_deg:>9.3f}")
-        results["methods"][method] = {"median_ms": median, "ratio_to_dem": median / base,
+        results["methods"][method] = {"median_ms": median, "median_cpu_ms": median_cpu, "ratio_to_dem": median / base,
                                       "success_rate": float(ok.mean()), "success_by_heading": per_class,
                                       "mean_error_successful": [mean_m, mean_deg]}
-    print("(per-heading columns: success rate; mean errors over successful pairs)")
+    print("(ratio on wall ms; per-heading columns: success rate; mean errors over successful pairs)")
     if args.out:
         args.out.write_text(json.dumps(results, indent=2))
     return 0

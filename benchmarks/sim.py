@@ -123,7 +123,7 @@ def _figures(folder: Path, real_stats, sim_stats, result) -> None:
         ax.set_xticks([])
         ax.set_yticks([])
     fig.suptitle("DEMs, 500 x 500 cells at 0.1 m (heights 0-4 m); sensor at the centre, +x down the rows")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
     fig.savefig(folder / "realism_dem.png", dpi=80)
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -165,7 +165,7 @@ def main() -> None:
           f"worker {t['peak_rss_mb_worker']:.0f} MB;  "
           f"{t['mb_per_scan_on_disk']:.2f} MB per scan on disk")
     if args.realism:
-        r = realism(args.real, args.figures, (1, 2, 3), 300)
+        r = realism(args.real, args.figures, (1, 2, 3), 240)
         report["realism"] = r
         print(f"realism ({r['real']['scans']} real vs {r['sim']['scans']} simulated scans, medians):")
         for key in ("points", "range_median_m", "ground_fraction", "dem_occupancy", "dem_zstd_bytes",

@@ -163,7 +163,7 @@ def test_fourier_mellin_respects_the_yaw_prior(world):
     _, dem_a = dem_from_points(observe(world, POSE_A, 1), GRID)
     _, dem_b = dem_from_points(observe(world, pose_b, 2), GRID)
     config = ClosureConfig()
-    spectra = [np.fft.fft2(d.heights * np.outer(np.hanning(200), np.hanning(200))) for d in (dem_a, dem_b)]
+    spectra = [np.fft.rfft2(d.heights * np.outer(np.hanning(200), np.hanning(200))) for d in (dem_a, dem_b)]
     free = fourier_mellin_yaw(*spectra, config)
     assert abs(np.degrees(wrap_angle(2 * (free - np.radians(70)))) / 2) < 1.0
     guided = fourier_mellin_yaw(*spectra, config, prior=np.radians(70 + 180 + 5))  # prior is modulo 180 deg

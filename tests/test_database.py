@@ -7,6 +7,7 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
+import warnings
 
 import numpy as np
 import pytest
@@ -191,3 +192,32 @@ def test_blank_file_from_a_killed_creation_becomes_a_new_store(tmp_path):
     assert path.stat().st_size == 0 or path.read_bytes().startswith(b"SQLite format 3")
     with PlaceDatabase(path) as db:
         assert len(db) == 0 and db.meta["version"] == "1"
+
+
+def test_random_damage_is_either_refused_or_fully_accounted_for(tmp_path):
+    """Garbage written anywhere in the file (or a truncated file) never loses a record silently."""
+    rng = np.random.default_rng(7)
+    base = tmp_path / "base.db"
+    with PlaceDatabase(base) as db:
+        for k in range(12):
+            db.add(make_keyframe(k, rng))
+    original = base.read_bytes()
+    for trial in range(16):
+        data = bytearray(original)
+        if trial % 4 == 0:
+            data = data[: int(rng.integers(100, len(data)))]
+        else:
+            at = int(rng.integers(100, len(data) - 64))
+            data[at:at + 64] = rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
+        damaged = tmp_path / f"damaged{trial}.db"
+        damaged.write_bytes(bytes(data))
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                db = PlaceDatabase(damaged, on_corrupt="skip")
+        except DatabaseError as exc:
+            assert str(damaged) in str(exc)
+            continue
+        with db:
+            assert len(db) + len(db.corrupt_ids) + len(db.missing_seqs) >= 12
+            assert len(db.get_many(db.ids)) == len(db)

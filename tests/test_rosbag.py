@@ -161,3 +161,9 @@ def test_pointcloud2_padding_nan_and_missing_intensity():
     message.fields = message.fields[1:]
     with pytest.raises(ScanReadError, match=r"lacks field\(s\) \['x'\]"):
         pointcloud2_to_array(message)
+
+
+def test_ros2_storage_file_inside_the_bag_folder_is_accepted(tmp_path, scans):
+    bag = write_bag(_bag_path(tmp_path, "ros2-mcap"), "ros2-mcap", scans[:3])
+    storage = next(bag.glob("*.mcap"))
+    assert len(list(read_bag_scans(storage, "/points"))) == 3

@@ -216,3 +216,31 @@ def test_cli_simulate_reports_bad_parameters(tmp_path, capsys):
 
     assert main(["simulate", "--world", "moon", "--frames", "2", "--out", str(tmp_path / "s")]) == 2
     assert "unknown world 'moon'" in capsys.readouterr().err
+
+
+def test_motion_distortion_shifts_early_columns_by_the_motion_during_the_sweep():
+    box = trimesh.creation.box(extents=(2.0, 8.0, 8.0))
+    box.apply_translation((10.0, 0.0, 0.0))  # front face at x = 9
+    caster = Raycaster(box.vertices, box.faces, np.full(len(box.faces), 3, np.int8))
+    sensor = get_sensor("hdl64", range_noise=0.0, dropout=0.0, beam_bias=0.0, power_range=1e6, ego_box=None,
+                        motion_distortion=True)
+    previous = np.eye(4)
+    previous[0, 3] = -1.0  # 1 m behind: the sensor drove 1 m forward during the sweep
+    points = caster.scan(sensor, np.eye(4), np.random.default_rng(0), previous)
+    azimuth = np.degrees(np.arctan2(points[:, 1], points[:, 0])) % 360
+    early, late = points[azimuth < 10], points[azimuth > 350]
+    assert np.median(early[:, 0]) > 9.9  # fired from ~1 m behind, reported as if from the end pose
+    np.testing.assert_allclose(late[:, 0], 9.0, atol=0.05)
+    undistorted = caster.scan(sensor.with_options(motion_distortion=False), np.eye(4), np.random.default_rng(0))
+    np.testing.assert_allclose(undistorted[:, 0], 9.0, atol=1e-3)
+
+
+def test_cli_simulate_writes_a_sequence(tmp_path, capsys):
+    from findernet.cli import main
+
+    out = tmp_path / "seq"
+    assert main(["simulate", "--world", "town", "--trajectory", "drone", "--sensor", "os0-128", "--frames", "2",
+                 "--seed", "4", "--workers", "1", "--blocks", "1", "--out", str(out)]) == 0
+    info = json.loads((out / "world.json").read_text())
+    assert info["trajectory"]["kind"] == "drone" and info["sensor"]["name"] == "os0-128"
+    assert len(Sequence.open(out)) == 2

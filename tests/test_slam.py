@@ -5,19 +5,26 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
+from conftest import synthetic_scene
 from findernet.errors import ConfigError
 from findernet.eval.trajectory import align_trajectory, ate_rmse, umeyama_alignment, write_g2o
-from findernet.geometry import relative_pose, rpy_matrix, se3
+from findernet.geometry import pose_error, relative_pose, rpy_matrix, se3, se3_inverse, transform_points
 from findernet.io.kitti import write_kitti_bin
 from findernet.io.sequence import write_poses
+from findernet.models import FinderNet, ModelConfig
 from findernet.odometry import DriftedOdometry, KissOdometry, KissOdometryConfig
 from findernet.slam import (
     Closure,
+    FinderNetLoops,
     GroundTruthCloser,
     GroundTruthProposer,
+    Keyframe,
     SlamConfig,
     SlamPipeline,
+    make_odometry,
+    open_source,
     run_slam,
     write_slam_outputs,
 )
@@ -144,7 +151,7 @@ def test_closures_that_fail_verification_add_no_factor(drive):
 
 
 def test_proposer_threshold_filters_candidates(drive):
-    config = SlamConfig(distance_threshold=0.0)  # no GT distance is below 0 m
+    config = SlamConfig(distance_threshold=-1.0)  # no distance is negative
     pipeline = oracle_pipeline(drive, config=config)
     result = run_slam(empty_scans(len(drive)), pipeline, drive, len(drive), progress=False)
     assert result.loops == []
@@ -296,3 +303,44 @@ def test_cli_slam_errors_are_clear(tmp_path, capsys):
     assert "needs ground-truth poses" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["slam", "--sequence", str(seq), "--drift", "lots"])
+
+
+# ---------------------------------------------------------------------- FinderNet as loop source
+def test_findernet_loops_close_a_known_motion_and_skip_scans_without_ground():
+    torch.manual_seed(0)  # an untrained model: the distance is arbitrary, the closure is geometric
+    loops = FinderNetLoops(FinderNet(ModelConfig.cpu()), dyt_yaw=False)
+    truth = se3(rpy_matrix(0.0, 0.0, np.radians(10.0)), [1.5, -0.8, 0.0])
+    scene = synthetic_scene(0)
+    no_ground = np.random.default_rng(0).normal(0, 10, (5000, 4)).astype(np.float32)
+    keyframes = [Keyframe(i, i, 0.0, points, np.eye(4), 0.0)
+                 for i, points in enumerate([scene, transform_points(se3_inverse(truth), scene), no_ground])]
+    for keyframe in keyframes:
+        loops.add(keyframe)
+    distances = loops.distances(keyframes[1], [keyframes[0], keyframes[2]])
+    assert np.isfinite(distances[0]) and distances[1] == np.inf
+    closure = loops(keyframes[0], keyframes[1], np.eye(4))
+    metres, degrees = pose_error(closure.transform, truth)
+    assert closure.accepted and closure.stage == "icp"
+    assert metres < 0.05 and degrees < 0.5
+
+
+@pytest.mark.slow
+def test_simulated_town_loop_with_drift_is_closed_without_false_loops(tmp_path):
+    """End to end on the simulator: 1% drift, FinderNet front-end and closure, >= 70% lower ATE, no false loop.
+
+    The model is untrained (fixed seed) and its threshold open, so every candidate near the estimate is
+    closed and only the geometric verification and the back-end's gate keep the map clean.
+    """
+    from findernet.sim import simulate_sequence
+
+    seq = simulate_sequence(tmp_path / "town", world="town", sensor="hdl64", trajectory="loop", frames=500, seed=1)
+    source = open_source(sequence=seq)
+    torch.manual_seed(0)
+    loops = FinderNetLoops(FinderNet(ModelConfig.cpu()), threshold=float("inf"), dyt_yaw=False)
+    pipeline = SlamPipeline(make_odometry("poses", source, drift=0.01), loops, loops)
+    result = run_slam(source.scans(), pipeline, source.ground_truth, source.total, progress=False)
+    ate_odometry, ate_optimized = result.ate()
+    accepted = [i for i, r in enumerate(result.loops) if r.status == "accepted"]
+    assert len(accepted) > 20
+    assert all(result.loop_correct[i] for i in accepted)
+    assert ate_optimized < 0.3 * ate_odometry

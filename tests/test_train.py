@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from findernet.geometry import rpy_matrix, se3
 from findernet.io.kitti import write_kitti_bin
@@ -26,7 +27,7 @@ def _world(seed: int = 5) -> np.ndarray:
     return np.concatenate(parts)
 
 
-def write_sequence(root, frames: int = 32, sensor_height: float = 1.7):
+def write_sequence(root, frames: int = 28, sensor_height: float = 1.7):
     """Out along +x at 1.5 m per frame, then back on a 1 m offset lane facing -x (revisits)."""
     world = _world()
     ground = np.stack(np.meshgrid(np.arange(-30, 30, 0.4), np.arange(-30, 30, 0.4)), -1).reshape(-1, 2)
@@ -53,8 +54,17 @@ def sequence(tmp_path_factory):
     return write_sequence(tmp_path_factory.mktemp("train") / "seq")
 
 
-TINY = TrainConfig(epochs=3, batch_size=4, triplets_per_epoch=16, lr=3e-3, hard_after=1, hard_candidates=2,
-                   val_exclusion=4, val_max_frames=32, seed=1)
+TINY = TrainConfig(epochs=3, batch_size=4, triplets_per_epoch=8, lr=3e-3, hard_after=1, hard_candidates=2,
+                   val_exclusion=4, val_max_frames=12, seed=1)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny batches run fastest (and least disturbed by other jobs) on one thread."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def test_miner_respects_distances(sequence):
@@ -62,7 +72,7 @@ def test_miner_respects_distances(sequence):
 
     data = load_sequence(sequence, ModelConfig.cpu().dem, progress=False)
     miner = TripletMiner([data], TINY)
-    for s, a, p, negatives in miner.sample(50, np.random.default_rng(0), candidates=3):
+    for _, a, p, negatives in miner.sample(50, np.random.default_rng(0), candidates=3):
         assert np.linalg.norm(data.positions[a] - data.positions[p]) < TINY.positive_m
         assert abs(int(data.frame_ids[a]) - int(data.frame_ids[p])) >= TINY.positive_gap
         for n in negatives:

@@ -233,6 +233,8 @@ def _add_slam(commands, experiment, evaluate):
                    help="place-distance threshold of a loop (default: the detector's calibrated one)")
     p.add_argument("--closure-dem", choices=["raw", "decoded"], default="raw",
                    help="close loops on the rasterised DEMs or on the autoencoder's decoded ones (seed 7.5.3)")
+    p.add_argument("--yaw-search", action="store_true",
+                   help="closure searches every yaw (Fourier-Mellin) instead of a window around DYT's estimate")
     p.add_argument("--kernel", choices=["cauchy", "dcs", "none"], default="cauchy",
                    help="robust kernel of loop factors (default cauchy)")
     p.add_argument("--keyframe-distance", type=float, default=2.0, help="metres between keyframes (default 2)")
@@ -255,7 +257,7 @@ def _run_slam(args):
     kiss = KissOdometryConfig(max_range=args.max_range, voxel_size=args.voxel_size)
     _, report = slam(source, args.out, odometry=args.odometry, drift=args.drift, loops=args.loops, config=config,
                      model=args.model, device=args.device, seed=args.seed, closure_dem=args.closure_dem,
-                     kiss_config=kiss, progress=not args.quiet)
+                     dyt_yaw=not args.yaw_search, kiss_config=kiss, progress=not args.quiet)
     print(f"{source.name}: {report['frames']} scans, {report['keyframes']} keyframes, "
           f"{report['loops_accepted']} loops accepted ({report['loops_rejected']} rejected)")
     if report["ate_odometry_m"] is not None:
@@ -287,6 +289,8 @@ def _add_simulate(commands, experiment, evaluate):
     p.add_argument("--stride", type=int, default=1, help="kitti trajectories: use every STRIDE-th pose")
     p.add_argument("--kitti-poses", type=Path, default=None, help="folder holding KITTI poses NN.txt")
     p.add_argument("--robots", type=int, default=3, help="multi: number of robots, 2 or 3 (default 3)")
+    p.add_argument("--blocks", type=int, default=None, help="street-grid blocks per side (default 4; fewer = "
+                   "smaller, faster world)")
     p.add_argument("--motion-distortion", action="store_true", help="fire each column from the pose along "
                    "the sweep (uncorrected rolling-shutter scans); off by default")
     p.set_defaults(func=_run_simulate)
@@ -298,6 +302,7 @@ def _run_simulate(args):
     out = simulate_sequence(args.out, world=args.world, sensor=args.sensor, trajectory=args.trajectory,
                             frames=args.frames, seed=args.seed, workers=args.workers, preset=args.preset,
                             sensor_options={"motion_distortion": True} if args.motion_distortion else None,
+                            world_options={"blocks": args.blocks} if args.blocks else None,
                             kitti_poses=args.kitti_poses, stride=args.stride, robots=args.robots, progress=True)
     print(f"wrote {out} (world.json holds every parameter)")
 
@@ -435,6 +440,8 @@ def _add_agent(commands, experiment, evaluate):
     p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
     p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
     p.add_argument("--bits", type=int, default=4, help="latent quantisation bits on the wire, 1-8 (default 4)")
+    p.add_argument("--max-bytes", type=int, default=None,
+                   help="per-keyframe budget: quantise more coarsely (down to 1 bit) when a message would exceed it")
     p.add_argument("--every", type=int, default=1, help="one keyframe every N scans (default 1)")
     p.add_argument("--period", type=float, default=0.0,
                    help="seconds between own keyframes (default 0: as fast as the front-end runs)")
@@ -452,7 +459,7 @@ def _add_agent(commands, experiment, evaluate):
                    help="folder keeping every robot's keyframes across restarts (default: a temporary one)")
     p.add_argument("--events", type=Path, default=None, help="append machine-readable events (JSON lines) here")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
-    p.add_argument("-v", "--verbose", action="store_true", help="log every keyframe and catch-up")
+    p.add_argument("-v", "--verbose", action="store_true", help="also log every keyframe received and catch-up")
     p.set_defaults(func=_run_agent)
 
 
@@ -468,16 +475,18 @@ def _run_agent(args):
 
     if not (args.publish or args.detect):
         raise ConfigError("agent: give --publish, --detect or both")
+    if not 1 <= args.bits <= 8:
+        raise ConfigError(f"agent: --bits must lie in 1..8, got {args.bits}")
     if args.publish and args.sequence is None:
         raise ConfigError("agent: --publish needs --sequence (the keyframes to publish)")
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
-    logging.getLogger("findernet.agent").setLevel(logging.INFO)
+    logging.getLogger("findernet.agent").setLevel(logging.DEBUG if args.verbose else logging.INFO)
     torch.set_num_threads(args.threads)
     options = AgentOptions(
-        robot=args.robot, sequence=args.sequence, publish=args.publish, detect=args.detect, model=args.config,
-        weights=args.weights, mode=args.mode, listen=tuple(args.listen or ("tcp/127.0.0.1:0",)),
-        connect=tuple(args.connect), bits=args.bits, period=args.period, every=args.every,
+        robot=args.robot, sequence=args.sequence, publish=args.publish, detect=args.detect, mode=args.mode,
+        listen=tuple(args.listen or ("tcp/127.0.0.1:0",)), connect=tuple(args.connect), bits=args.bits,
+        max_bytes=args.max_bytes, period=args.period, every=args.every,
         sync_period=args.sync_period, duration=args.duration, state=args.state, events=args.events,
         detection=DetectionConfig(top_k=args.top_k, threshold=args.threshold), dyt_prior=not args.no_dyt_prior,
         max_closures=args.max_closures)
@@ -502,6 +511,8 @@ def _add_bandwidth(commands, experiment, evaluate):
     p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
     p.add_argument("--bits", type=int, default=4, help="wire quantisation bits reported as latent_wire (default 4)")
     p.add_argument("--bits-sweep", default="8,6,4,3,2", help="other widths measured (default 8,6,4,3,2)")
+    p.add_argument("--budget", type=int, default=2048,
+                   help="also report the widths rate control picks to fit this many bytes (default 2048)")
     p.add_argument("--ap-sequence", type=Path, default=None, help="sequence with revisits for the P1 AP comparison")
     p.add_argument("--ap-stride", type=int, default=1, help="use every K-th scan of the AP sequence (default 1)")
     p.add_argument("--ap-max-frames", type=int, default=None, help="at most N scans of the AP sequence")
@@ -532,13 +543,110 @@ def _run_bandwidth(args):
     model = get_model(args.config, args.weights)
     report = run_bandwidth(args.sequence, model, args.scans, args.bits, sweep, args.ap_sequence, args.ap_stride,
                            args.ap_max_frames, Exclusion(frames=args.exclusion), args.top_k,
-                           str(args.weights or f"shipped {args.config}"))
+                           str(args.weights or f"shipped {args.config}"), args.budget)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.json").write_text(json.dumps(report, indent=2))
     table = markdown_table(report)
     (args.out / "table.md").write_text(table)
     print(table)
     print(f"wrote {args.out}/report.json and table.md")
+
+
+def _add_multi_robot(commands, experiment, evaluate):
+    p = experiment.add_parser(
+        "multi-robot", help="inter-robot loop detection and closure: robot A's database, robot B's queries",
+        description="Seed 7.5.3: every scan of both robots goes through the front-end and the wire format; "
+        "each query of B is matched against all of A's keyframes (P1 AP, no exclusion), and loops are "
+        "closed on the decoded DEMs (DYT yaw prior, no raw clouds). Both folders need poses in one shared "
+        "world frame (e.g. 'findernet simulate --trajectory multi' writes robot_a/ and robot_b/). Writes "
+        "report.json and summary.md.")
+    p.add_argument("--database", type=Path, required=True, help="robot A's sequence folder (the database)")
+    p.add_argument("--queries", type=Path, required=True, help="robot B's sequence folder (the queries)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
+    p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
+    p.add_argument("--bits", type=int, default=4, help="wire quantisation bits, 1-8 (default 4)")
+    p.add_argument("--top-k", type=int, default=5, help="descriptor candidates re-ranked per query (default 5)")
+    p.add_argument("--stride", type=int, default=1, help="use every K-th scan of both robots (default 1)")
+    p.add_argument("--max-frames", type=int, default=None, help="at most N scans per robot (after --stride)")
+    p.add_argument("--no-dyt-prior", action="store_true", help="closure yaw searched over the full circle")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.set_defaults(func=_run_multi_robot)
+
+
+def _run_multi_robot(args):
+    import json
+
+    import torch
+
+    from findernet.errors import ConfigError
+    from findernet.experiments.multi_robot import markdown_summary, run_multi_robot
+    from findernet.multirobot.keyframes import get_model
+
+    if not 1 <= args.bits <= 8:
+        raise ConfigError(f"--bits must lie in 1..8, got {args.bits}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model = get_model(args.config, args.weights)
+    report = run_multi_robot(args.database, args.queries, model, args.bits, args.top_k, args.stride,
+                             args.max_frames, dyt_prior=not args.no_dyt_prior,
+                             weights=str(args.weights or f"shipped {args.config}"))
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "report.json").write_text(json.dumps(report, indent=2))
+    summary = markdown_summary(report)
+    (args.out / "summary.md").write_text(summary)
+    print(summary)
+    print(f"wrote {args.out}/report.json and summary.md")
+
+
+def _add_train(commands, experiment, evaluate):
+    from findernet.train import add_train_arguments
+
+    p = commands.add_parser("train", help="train FinderNet on sequences with poses (triplet + reconstruction loss)",
+                            description="Triplets from ground-truth poses (positive < 3 m, negative > 20 m), "
+                            "AdamW, per-epoch protocol-1 AP on --val, resumable checkpoints in --out.")
+    add_train_arguments(p)
+    p.add_argument("--threads", type=int, help="torch CPU threads (1 is fastest on a busy machine)")
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args):
+    import torch
+
+    from findernet.train import run_train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    run_train(args)
+
+
+def _add_dyt(commands, experiment, evaluate):
+    p = experiment.add_parser("dyt", help="yaw error of both DYT variants on revisit pairs + known yaws (seed 7.5.1)")
+    p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder with poses")
+    p.add_argument("--pairs", type=int, default=100, help="scan pairs < 4 m apart (default 100)")
+    p.add_argument("--synthetic", type=int, default=20,
+                   help="scans turned by a known yaw (0, 45, 90, 135, 180, 270 deg, then random; default 20)")
+    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
+    p.add_argument("--weights", type=Path, help="safetensors weights (default: the shipped ones)")
+    p.add_argument("--exclusion", type=int, default=50, help="revisits are > this many frames apart (default 50)")
+    p.add_argument("--max-distance", type=float, default=4.0, help="pair distance limit in metres (default 4)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", type=Path, default=Path("dyt"), help="output folder")
+    p.set_defaults(func=_run_dyt)
+
+
+def _run_dyt(args):
+    from findernet.experiments.dyt import run_dyt_experiment
+
+    r = run_dyt_experiment(args.sequence, args.pairs, args.out, args.config, args.weights, args.seed,
+                           args.max_distance, args.exclusion, args.synthetic, args.device)
+    print(f"{r['n']} pairs ({r['pairs']}), {r['n_synthetic']} known yaws; mean / p95 |yaw error| in deg:")
+    for variant, sets in r["variants"].items():
+        line = "  ".join(f"{name} {s['mean_deg']:.2f} / {s['p95_deg']:.2f}" for name, s in sets.items() if s["n"])
+        print(f"  {variant:9s}{' (default)' if variant == r['default_variant'] else '          '}  {line}")
+    print("  seed paper: 3.12 deg mean")
+    print(f"wrote {args.out}/report.json and fig9_dyt.png")
 
 
 COMMANDS = [
@@ -554,6 +662,9 @@ COMMANDS = [
     _add_eval_closure,
     _add_agent,
     _add_bandwidth,
+    _add_multi_robot,
+    _add_train,
+    _add_dyt,
     # findernet: more commands are registered here
 ]
 

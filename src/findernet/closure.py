@@ -138,13 +138,14 @@ def _hann(size: int) -> np.ndarray:
 
 @lru_cache(maxsize=8)
 def _polar_grid(size: int, angle_bins: int, band: tuple[float, float]) -> tuple[np.ndarray, int]:
-    """Sampling coordinates (2 x A x R) of the fftshift-ed spectrum on angles [0, pi) and the band's radii."""
+    """Sampling coordinates (2 x A x R) on angles [0, pi) and the band's radii of a half (rfft2) spectrum
+    whose rows are fftshift-ed: angles in [0, pi) need only the non-negative column frequencies."""
     nyquist = size / 2.0
     radial_bins = max(8, int(round((band[1] - band[0]) * nyquist)))
     radii = np.linspace(band[0] * nyquist, band[1] * nyquist, radial_bins)
     angles = np.arange(angle_bins) * np.pi / angle_bins
-    rows = size / 2.0 + np.cos(angles)[:, None] * radii[None, :]
-    cols = size / 2.0 + np.sin(angles)[:, None] * radii[None, :]
+    rows = size // 2 + np.cos(angles)[:, None] * radii[None, :]
+    cols = np.sin(angles)[:, None] * radii[None, :]
     return np.stack([rows, cols]), radial_bins
 
 
@@ -166,7 +167,7 @@ def rotate_dem(heights: np.ndarray, yaw: float, shift=(0.0, 0.0), fill: float = 
 
 def _log_polar_spectrum(spectrum: np.ndarray, config: ClosureConfig) -> np.ndarray:
     """log(1 + |F|) of a (windowed) DEM spectrum on the polar grid, each ring made zero-mean."""
-    magnitude = np.log1p(np.abs(fft.fftshift(spectrum)))
+    magnitude = np.log1p(np.abs(fft.fftshift(spectrum, axes=0)))
     low, high = config.spectrum_band
     if config.frequency_limit is not None:
         high = min(high, config.frequency_limit)
@@ -186,7 +187,7 @@ def _parabola_offset(left: float, centre: float, right: float) -> float:
 
 def fourier_mellin_yaw(spectrum_a: np.ndarray, spectrum_b: np.ndarray, config: ClosureConfig,
                        prior: float | None = None) -> float:
-    """Yaw modulo pi (radians) with A(x) ~ B(Rz(-yaw) x - t), from the polar magnitude spectra.
+    """Yaw modulo pi (radians) with A(x) ~ B(Rz(-yaw) x - t), from the rfft2 spectra of the windowed DEMs.
 
     |F_A|(k) = |F_B|(Rz(-yaw) k) whatever t is, so the yaw is the cyclic lag that best correlates
     the two polar spectra along the angle axis. A prior restricts the lag to yaw_window_deg around it.
@@ -207,15 +208,15 @@ def fourier_mellin_yaw(spectrum_a: np.ndarray, spectrum_b: np.ndarray, config: C
 
 
 def _spectrum(heights: np.ndarray) -> np.ndarray:
-    """2-D FFT of the Hann-windowed DEM (the window tames the wrap-around of the periodic FFT)."""
-    return fft.fft2(heights * _hann(heights.shape[0]))
+    """Half (rfft2) spectrum of the Hann-windowed DEM (the window tames the wrap-around of the FFT)."""
+    return fft.rfft2(heights * _hann(heights.shape[0]))
 
 
 @lru_cache(maxsize=8)
 def _low_pass(size: int, limit: float) -> np.ndarray:
-    """Mask of the (unshifted) frequencies below limit x Nyquist."""
-    f = np.fft.fftfreq(size) * 2.0
-    return (np.hypot(f[:, None], f[None, :]) < limit).astype(np.float64)
+    """Mask of the half-spectrum frequencies below limit x Nyquist."""
+    rows, cols = np.fft.fftfreq(size) * 2.0, np.fft.rfftfreq(size) * 2.0
+    return (np.hypot(rows[:, None], cols[None, :]) < limit).astype(np.float64)
 
 
 def _normalised_cross_power(spectrum_a: np.ndarray, spectrum_b: np.ndarray, limit: float | None = None):
@@ -232,12 +233,16 @@ def _upsampled_peak(cross: np.ndarray, coarse: np.ndarray, upsample: int) -> tup
     The products use numpy's own loops (einsum, optimize=False), not BLAS: a multi-threaded BLAS on a
     busy 2-core machine made this 1 ms step take ~100 ms.
     """
-    n, m = cross.shape
+    n = m = cross.shape[0]  # a half spectrum of a square grid
     span = int(np.ceil(1.5 * upsample)) | 1  # odd, so that the coarse peak is a sample
     offsets = (np.arange(span) - span // 2) / upsample
     rows, cols = coarse[0] + offsets, coarse[1] + offsets
+    weights = np.full(cross.shape[1], 2.0)  # Hermitian symmetry: each kept column stands for two ...
+    weights[0] = 1.0
+    if m % 2 == 0:
+        weights[-1] = 1.0  # ... except the zero and Nyquist columns
     kernel_r = np.exp(2j * np.pi * np.outer(rows, np.fft.fftfreq(n)))
-    kernel_c = np.exp(2j * np.pi * np.outer(np.fft.fftfreq(m), cols))
+    kernel_c = weights[:, None] * np.exp(2j * np.pi * np.outer(np.fft.rfftfreq(m), cols))
     partial = np.einsum("ij,jk->ik", kernel_r, cross, optimize=False)
     local = np.einsum("ij,jk->ik", partial, kernel_c, optimize=False).real / (n * m)
     r, c = np.unravel_index(int(np.argmax(local)), local.shape)
@@ -248,7 +253,7 @@ def _upsampled_peak(cross: np.ndarray, coarse: np.ndarray, upsample: int) -> tup
 
 def _correlation_peak(cross: np.ndarray) -> tuple[np.ndarray, float]:
     """Integer peak (signed shift) of the phase-correlation surface and its height."""
-    surface = fft.ifft2(cross).real
+    surface = fft.irfft2(cross, s=(cross.shape[0], cross.shape[0]))
     flat = int(np.argmax(surface))
     peak = np.array(np.unravel_index(flat, surface.shape), dtype=np.float64)
     size = np.array(surface.shape)

@@ -38,7 +38,7 @@ class SlamConfig(_Config):
     loop_radius: float = 15.0  # m around the current estimate (seed 7.3)
     loop_exclusion_m: float = 40.0  # keyframes less than this much path behind are "recent"
     max_candidates: int = 10  # the nearest this many (by current estimate) are scored by the network
-    distance_threshold: float | None = None  # place distance below which a candidate is closed;
+    distance_threshold: float | None = None  # place distance at or below which a candidate is closed;
     # None: the proposer's own calibrated threshold
     max_closures: int = 3  # closure attempts per keyframe, best place distance first
     min_fitness: float = 0.3  # closure verification: minimum fitness the closer reports
@@ -179,12 +179,13 @@ class SlamPipeline:
                 keyframe.points = keyframe.points[:0]
             # 3. Loop candidates: old keyframes within loop_radius of the current estimate, recent ones excluded.
             candidates = self.candidates(keyframe)
-            # 4. Learned place distance below the threshold, best first.
+            # 4. Learned place distance at or below the threshold, best first (inf: not describable).
             proposals = []
             if candidates:
                 distances = np.asarray(self.proposer.distances(keyframe, candidates), dtype=np.float64)
-                order = np.argsort(distances)
-                proposals = [(candidates[i], float(distances[i])) for i in order if distances[i] < self.threshold]
+                order = np.argsort(distances, kind="stable")
+                proposals = [(candidates[i], float(distances[i])) for i in order
+                             if np.isfinite(distances[i]) and distances[i] <= self.threshold]
             # 5. Closure: relative pose from the two scans, seeded with the current estimate.
             closures = []
             for candidate, place_distance in proposals[: self.config.max_closures]:
@@ -713,7 +714,7 @@ def make_odometry(kind: str, source: SlamSource, drift: float = 0.01, seed: int 
 
 
 def make_loops(kind: str, source: SlamSource, model: str = "cpu", device: str = "cpu", seed: int = 0,
-               closure_dem: str = "raw"):
+               closure_dem: str = "raw", dyt_yaw: bool = True, threshold: float | None = None):
     """(proposer, closer): ``findernet`` (shipped weights), ``ground-truth`` (oracle), or ``none``."""
     if kind == "none":
         return None, None
@@ -724,21 +725,23 @@ def make_loops(kind: str, source: SlamSource, model: str = "cpu", device: str = 
     if kind == "findernet":
         from findernet.models import load_model
 
-        loops = FinderNetLoops(load_model(model, device=device), closure_dem=closure_dem)
+        loops = FinderNetLoops(load_model(model, device=device), threshold, closure_dem=closure_dem, dyt_yaw=dyt_yaw)
         return loops, loops
     raise ConfigError(f"loops must be 'findernet', 'ground-truth' or 'none', got {kind!r}")
 
 
 def slam(source: SlamSource, out_dir=None, odometry: str = "kiss", drift: float = 0.01, loops: str = "findernet",
          config: SlamConfig = SlamConfig(), model: str = "cpu", device: str = "cpu", seed: int = 0,
-         closure_dem: str = "raw", kiss_config=None, progress: bool = True) -> tuple[SlamResult, dict]:
+         closure_dem: str = "raw", dyt_yaw: bool = True, kiss_config=None,
+         progress: bool = True) -> tuple[SlamResult, dict]:
     """Run the whole pipeline on a source; with ``out_dir`` write every output. Returns (result, report)."""
     pipeline = SlamPipeline(make_odometry(odometry, source, drift, seed, kiss_config),
-                            *make_loops(loops, source, model, device, seed, closure_dem), config=config)
+                            *make_loops(loops, source, model, device, seed, closure_dem, dyt_yaw), config=config)
     result = run_slam(source.scans(), pipeline, source.ground_truth, source.total, progress)
     run_config = {"slam": config.to_dict(), "odometry": odometry, "drift": drift if odometry == "poses" else None,
                   "loops": loops, "model": model if loops == "findernet" else None,
-                  "closure_dem": closure_dem if loops == "findernet" else None, "seed": seed,
+                  "closure_dem": closure_dem if loops == "findernet" else None,
+                  "dyt_yaw": dyt_yaw if loops == "findernet" else None, "seed": seed,
                   "kiss": (kiss_config.to_dict() if kiss_config else None) if odometry == "kiss" else None}
     if out_dir is not None:
         report = write_slam_outputs(result, out_dir, source.name, run_config)

@@ -21,12 +21,14 @@ import math
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-from torch.nn import functional as F
 
 from findernet.errors import ConfigError, FinderNetError, SequenceError
+
+if TYPE_CHECKING:
+    import torch
 
 STATE_FORMAT = "findernet-train-1"
 
@@ -59,7 +61,8 @@ class TrainConfig:
         if self.epochs < 1 or self.batch_size < 1 or self.triplets_per_epoch < self.batch_size:
             raise ConfigError("TrainConfig: epochs >= 1, batch_size >= 1 and triplets_per_epoch >= batch_size")
         if not 0 < self.positive_m < self.negative_m:
-            raise ConfigError(f"TrainConfig: need 0 < positive_m < negative_m, got {self.positive_m}, {self.negative_m}")
+            raise ConfigError(f"TrainConfig: need 0 < positive_m < negative_m, got {self.positive_m}, "
+                              f"{self.negative_m}")
 
 
 # ---------------------------------------------------------------------------------------------- data
@@ -165,6 +168,8 @@ class TripletMiner:
 
 def validation_ap(model, sequence: TrainingSequence, config: TrainConfig, device) -> dict:
     """Protocol 1 (top-1, SPEC section 3) AP, max F1 and Recall@1 of the model on a sequence."""
+    import torch
+
     from findernet.eval.metrics import Exclusion, evaluate_top1
 
     index = np.arange(len(sequence.dems))
@@ -175,6 +180,7 @@ def validation_ap(model, sequence: TrainingSequence, config: TrainConfig, device
         latents = torch.cat([model.encode(torch.from_numpy(sequence.dems[index[k:k + 16]].astype(np.float32))
                                           .to(device)[:, None]) for k in range(0, len(index), 16)])
         descriptors = model.global_descriptor(latents) if config.val_candidates else None
+        features = model.features(latents)
         allowed = Exclusion(frames=config.val_exclusion).allowed(sequence.frame_ids[index])
         best_index = np.full(len(index), -1)
         best_distance = np.full(len(index), np.inf)
@@ -185,8 +191,11 @@ def validation_ap(model, sequence: TrainingSequence, config: TrainConfig, device
             if config.val_candidates and len(cands) > config.val_candidates:
                 similarity = (descriptors[cands] @ descriptors[q]).cpu().numpy()
                 cands = cands[np.argsort(-similarity)[: config.val_candidates]]
-            distances = torch.cat([model.distance(latents[[q]].expand(len(c), -1, -1, -1), latents[c])
-                                   for c in np.array_split(cands, max(1, len(cands) // 64))]).cpu().numpy()
+            distances = []
+            for c in np.array_split(cands, max(1, len(cands) // 64)):
+                _, rotated = model.align(latents[[q]].expand(len(c), -1, -1, -1), latents[c])
+                distances.append(model.distance_aligned(rotated, latents[c], features[c]))
+            distances = torch.cat(distances).cpu().numpy()
             best_index[q] = cands[distances.argmin()]
             best_distance[q] = distances.min()
     result = evaluate_top1(best_index, best_distance, sequence.positions[index], allowed)
@@ -224,6 +233,7 @@ def plot_curves(rows: list[dict], path: Path) -> Path:
 
 
 def _save_optimizer(optimizer: torch.optim.Optimizer, path: Path) -> None:
+    import torch
     from safetensors.torch import save_file
 
     state = optimizer.state_dict()
@@ -239,9 +249,9 @@ def _save_optimizer(optimizer: torch.optim.Optimizer, path: Path) -> None:
 
 
 def _load_optimizer(optimizer: torch.optim.Optimizer, path: Path) -> None:
-    from findernet.errors import CheckpointError
-
     from safetensors import safe_open
+
+    from findernet.errors import CheckpointError
 
     try:
         with safe_open(str(path), framework="pt") as handle:
@@ -265,12 +275,16 @@ def _load_optimizer(optimizer: torch.optim.Optimizer, path: Path) -> None:
 
 
 def _batch(sequences, items, dems_of) -> torch.Tensor:
+    import torch
+
     return torch.from_numpy(np.stack([dems_of(sequences[s], k) for s, k in items]).astype(np.float32))[:, None]
 
 
 def train(sequences, val, out_dir, model_config="cpu", config: TrainConfig = TrainConfig(), device="cpu",
           resume: bool = False, progress: bool = True, init_weights=None) -> dict:
     """Train (or resume) and return the summary also written to DIR/report.json."""
+    import torch
+    from torch.nn import functional as F
     from tqdm import tqdm
 
     from findernet import __version__
@@ -415,14 +429,107 @@ def run_train(args) -> dict:
     return report
 
 
+# -------------------------------------------------------------------------------------------- recipe
+
+# The shipped weights' data: simulator sequences (name, simulate_sequence arguments); the last is validation.
+RECIPE_SEQUENCES = [
+    ("train_town_hdl64_loop", dict(world="town", sensor="hdl64", trajectory="loop", frames=500, seed=11)),
+    ("train_suburb_vlp16_loop", dict(world="suburb", sensor="vlp16", trajectory="loop", frames=500, seed=12)),
+    ("train_town_os0_drone", dict(world="town", sensor="os0-128", trajectory="drone", frames=200, seed=13)),
+    ("val_town_hdl64_loop", dict(world="town", sensor="hdl64", trajectory="loop", frames=500, seed=14)),
+]
+RECIPE_TRAINING = {
+    "cpu": TrainConfig(epochs=8, batch_size=8, triplets_per_epoch=384, val_max_frames=150, val_candidates=10,
+                       seed=0),
+    "paper": TrainConfig(epochs=1, batch_size=2, triplets_per_epoch=64, lr=3e-4, hard_after=99,
+                         val_max_frames=60, val_candidates=5, seed=0),
+}
+RECIPE_HALF = {"cpu": False, "paper": True}  # paper: the 64516 x 100 Linear alone is 26 MB in fp32
+
+
+def recipe_data(data_dir: Path, progress: bool = True) -> list[Path]:
+    """Simulate the recipe's sequences into data_dir (skipping those already there)."""
+    from findernet.sim import simulate_sequence
+
+    folders = []
+    for name, spec in RECIPE_SEQUENCES:
+        folder = data_dir / name
+        if not (folder / "poses.txt").is_file():
+            simulate_sequence(folder, workers=2, progress=progress, **spec)
+        folders.append(folder)
+    return folders
+
+
+def model_card(name: str, report: dict, half: bool, command: str) -> dict:
+    import torch
+
+    final = report["metrics"][-1]
+    return {
+        "name": name, "format": "safetensors", "dtype": "float16" if half else "float32",
+        "findernet_version": report["findernet_version"], "config": report["model_config"],
+        "training": {"command": command, "train_config": report["train_config"], "epochs": report["epochs"],
+                     "wall_s": round(report["wall_s"], 1), "threads": torch.get_num_threads(),
+                     "triplet_anchors": report["triplet_anchors"], "revisit_anchors": report["revisit_anchors"],
+                     "frames": report["train_frames"]},
+        "data": {"generator": "findernet.sim.simulate_sequence",
+                 "train": [dict(name=n, **spec) for n, spec in RECIPE_SEQUENCES[:-1]],
+                 "validation": dict(name=RECIPE_SEQUENCES[-1][0], **RECIPE_SEQUENCES[-1][1])},
+        "validation": {"protocol": "P1 top-1, positive < 4 m, exclusion 50 frames (SPEC section 3); "
+                       f"{report['train_config']['val_max_frames']} evenly spaced frames, top-"
+                       f"{report['train_config']['val_candidates'] or 'all'} descriptor candidates re-ranked",
+                       "ap_p1": final["val_ap_p1"], "max_f1_p1": final["val_max_f1_p1"],
+                       "recall_at_1": final["val_recall_at_1"]},
+        "loss": {"first_epoch": report["metrics"][0]["loss"], "last_epoch": final["loss"]},
+    }
+
+
+def run_recipe(args) -> dict:
+    """Simulate, train each configuration, and install weights + model cards into findernet/weights."""
+    import shutil
+
+    import torch
+
+    from findernet.models import WEIGHTS_DIR, load_weights, save_weights
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    folders = recipe_data(Path(args.data) if args.data else out / "data")
+    train_folders, val_folder = folders[:-1], folders[-1]
+    cards = {}
+    for name in args.configs:
+        config = RECIPE_TRAINING[name]
+        if args.epochs:
+            config = TrainConfig(**{**asdict(config), "epochs": args.epochs})
+        report = train(train_folders, val_folder, out / name, name, config, device=args.device, resume=True)
+        from findernet.models import FinderNet, ModelConfig
+
+        model = load_weights(FinderNet(ModelConfig.named(name)), out / name / "checkpoint.safetensors")
+        install = Path(args.install) if args.install else WEIGHTS_DIR
+        weights = save_weights(model, install / f"{name}.safetensors", half=RECIPE_HALF[name])
+        command = "python -m findernet.train recipe --out " + str(args.out)
+        cards[name] = model_card(name, report, RECIPE_HALF[name], command)
+        (install / f"{name}.json").write_text(json.dumps(cards[name], indent=1))
+        shutil.copy(out / name / "curves.png", out / f"{name}_curves.png")
+        print(f"installed {weights} ({weights.stat().st_size / 1e6:.1f} MB) and {name}.json")
+    return cards
+
+
+def add_recipe_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, required=True, help="work folder (data, checkpoints, metrics)")
+    parser.add_argument("--data", type=Path, help="where the simulated sequences live (default OUT/data)")
+    parser.add_argument("--configs", nargs="+", choices=["cpu", "paper"], default=["cpu", "paper"])
+    parser.add_argument("--epochs", type=int, help="override the recipe's epochs")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (1 is fastest on a busy machine)")
+    parser.add_argument("--install", type=Path, help="where to write the weights (default: the package)")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m findernet.train", description=__doc__.split("\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
     add_train_arguments(commands.add_parser("train", help="same as 'findernet train'"))
-    recipe = commands.add_parser("recipe", help="regenerate the shipped weights (simulate, train cpu + paper)")
-    from findernet.experiments.recipe import add_recipe_arguments, run_recipe
-
-    add_recipe_arguments(recipe)
+    add_recipe_arguments(commands.add_parser("recipe", help="regenerate the shipped weights (simulate, train)"))
     args = parser.parse_args(argv)
     try:
         run_train(args) if args.command == "train" else run_recipe(args)

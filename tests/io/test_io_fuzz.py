@@ -2,8 +2,8 @@
 
 Each reader gets random bytes, truncations, byte mutations, mutated header numbers and lines, and
 mutated binary count fields of valid seed files.  The default suite runs FINDERNET_FUZZ_EXAMPLES
-(200) examples per reader; a long run is e.g. ``FINDERNET_FUZZ_EXAMPLES=10000 pytest
-tests/io/test_io_fuzz.py --hypothesis-show-statistics``.
+(default 200) examples per reader; ``--run-slow`` adds 10,000 per reader (about 8 minutes on two
+cores): ``pytest tests/io/test_io_fuzz.py --run-slow -k long --hypothesis-show-statistics``.
 """
 
 from __future__ import annotations
@@ -26,7 +26,8 @@ from findernet.io.pcd import write_pcd
 from findernet.io.ply import write_ply
 
 EXAMPLES = int(os.environ.get("FINDERNET_FUZZ_EXAMPLES", "200"))
-FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
+LONG_EXAMPLES = 10_000
+FUZZ = settings(deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 RNG = np.random.default_rng(11)
@@ -209,43 +210,31 @@ def test_seeds_are_valid(folder, suffix):
         assert len(read_scan(folder / f"seed{suffix}")) > 0
 
 
-@FUZZ
-@given(data=mutated(".pcd"))
-def test_fuzz_pcd(folder, data):
-    assert_only_findernet_errors(folder, ".pcd", data)
+STRATEGIES = {suffix: mutated(suffix) for suffix in SEEDS}
+STRATEGIES[".npz"] = st.one_of(mutated(".npz"), npz_with_mutated_member())
 
 
-@FUZZ
-@given(data=mutated(".ply"))
-def test_fuzz_ply(folder, data):
-    assert_only_findernet_errors(folder, ".ply", data)
+def _fuzz(folder, suffix: str, examples: int) -> None:
+    """Run ``examples`` fuzzed files through read_scan and check every one was tried."""
+    survived = []
+
+    @settings(FUZZ, max_examples=examples)
+    @given(data=STRATEGIES[suffix])
+    def reader_survives(data):
+        assert_only_findernet_errors(folder, suffix, data)
+        survived.append(len(data))
+
+    reader_survives()
+    print(f"{suffix}: {len(survived)} fuzzed inputs survived (sizes {min(survived)}-{max(survived)} bytes)")
+    assert len(survived) >= examples
 
 
-@FUZZ
-@given(data=mutated(".npy"))
-def test_fuzz_npy(folder, data):
-    assert_only_findernet_errors(folder, ".npy", data)
+@pytest.mark.parametrize("suffix", sorted(SEEDS))
+def test_fuzz(folder, suffix):
+    _fuzz(folder, suffix, EXAMPLES)
 
 
-@FUZZ
-@given(data=st.one_of(mutated(".npz"), npz_with_mutated_member()))
-def test_fuzz_npz(folder, data):
-    assert_only_findernet_errors(folder, ".npz", data)
-
-
-@FUZZ
-@given(data=mutated(".las"))
-def test_fuzz_las(folder, data):
-    assert_only_findernet_errors(folder, ".las", data)
-
-
-@FUZZ
-@given(data=mutated(".laz"))
-def test_fuzz_laz(folder, data):
-    assert_only_findernet_errors(folder, ".laz", data)
-
-
-@FUZZ
-@given(data=mutated(".bin"))
-def test_fuzz_kitti_bin(folder, data):
-    assert_only_findernet_errors(folder, ".bin", data)
+@pytest.mark.slow
+@pytest.mark.parametrize("suffix", sorted(SEEDS))
+def test_fuzz_long(folder, suffix):
+    _fuzz(folder, suffix, max(EXAMPLES, LONG_EXAMPLES))

@@ -17,10 +17,6 @@ from findernet.io.kitti import write_kitti_bin
 from findernet.io.pcd import lzf_compress, lzf_decompress, write_pcd
 from findernet.io.ply import write_ply
 
-KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti00_head"
-if not KITTI.is_dir():
-    KITTI = Path("/work/shared/data/kitti00_head")
-
 
 @pytest.fixture
 def cloud() -> np.ndarray:
@@ -201,17 +197,15 @@ def test_every_format_is_registered():
     assert {".bin", ".pcd", ".ply", ".npy", ".npz", ".las", ".laz"} <= set(supported_extensions())
 
 
-@pytest.mark.skipif(not KITTI.is_dir(), reason="shared KITTI frames not present")
-def test_real_kitti_frame_zero():
-    points = read_scan(KITTI / "velodyne" / "000000.bin")
+def test_real_kitti_frame_zero(kitti_head):
+    points = read_scan(kitti_head / "velodyne" / "000000.bin")
     assert points.shape == (124668, 4) and points.dtype == np.float32
     assert -78.2 < points[:, 0].min() < -78.0 and 0 <= points[:, 3].min() and points[:, 3].max() < 1
 
 
-@pytest.mark.skipif(not KITTI.is_dir(), reason="shared KITTI frames not present")
 @pytest.mark.parametrize("data", ["binary", "binary_compressed"])
-def test_real_kitti_frame_through_pcd(tmp_path, data):
-    points = read_scan(KITTI / "velodyne" / "000000.bin")
+def test_real_kitti_frame_through_pcd(tmp_path, kitti_head, data):
+    points = read_scan(kitti_head / "velodyne" / "000000.bin")
     write_pcd(tmp_path / "k.pcd", points, data)
     np.testing.assert_array_equal(read_scan(tmp_path / "k.pcd"), points)
 
@@ -429,3 +423,40 @@ def test_writers_reject_unknown_layouts(tmp_path, cloud):
         write_pcd(tmp_path / "c.pcd", cloud, "zip")
     with pytest.raises(ConfigError, match="binary_big_endian"):
         write_ply(tmp_path / "c.ply", cloud, "binary")
+
+
+def _laz_bytes(tmp_path, cloud) -> bytearray:
+    las = laspy.LasData(laspy.LasHeader(point_format=3, version="1.2"))
+    las.x, las.y, las.z = cloud[:, 0], cloud[:, 1], cloud[:, 2]
+    las.write(tmp_path / "seed.laz")
+    return bytearray((tmp_path / "seed.laz").read_bytes())
+
+
+def test_laz_without_items_is_an_error_not_a_rust_panic(tmp_path, cloud):
+    raw = _laz_bytes(tmp_path, cloud)
+    record_data = raw.index(b"laszip encoded") - 2 + 54
+    struct.pack_into("<H", raw, record_data + 32, 0)  # LASzip VLR: number of items
+    (tmp_path / "p.laz").write_bytes(bytes(raw))
+    with pytest.raises(ScanReadError, match="p.laz: corrupt LAZ"):
+        read_scan(tmp_path / "p.laz")
+
+
+def test_laz_corrupt_chunk_count_is_refused_before_allocation(tmp_path, cloud):
+    raw = _laz_bytes(tmp_path, cloud)
+    point_offset = struct.unpack_from("<I", raw, 96)[0]
+    table_offset = struct.unpack_from("<q", raw, point_offset)[0]
+    struct.pack_into("<I", raw, table_offset + 4, 3_000_000_000)
+    (tmp_path / "c.laz").write_bytes(bytes(raw))
+    with pytest.raises(ScanReadError, match="chunk table lists 3000000000 chunks"):
+        read_scan(tmp_path / "c.laz")
+
+
+def test_las_far_from_origin_warns_about_float32(tmp_path, cloud, caplog):
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.offsets = np.array([500000.0, 4000000.0, 0.0])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = cloud[:, 0] + 500000.0, cloud[:, 1] + 4000000.0, cloud[:, 2]
+    las.write(tmp_path / "utm.las")
+    with caplog.at_level(logging.WARNING, logger="findernet.io"):
+        assert len(read_scan(tmp_path / "utm.las")) == len(cloud)
+    assert "lose precision as float32" in caplog.text

@@ -14,33 +14,26 @@ from findernet.io.kitti import write_kitti_bin
 from findernet.io.pcd import write_pcd
 from findernet.io.sequence import write_poses
 
-KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti00_head"
-if not KITTI.is_dir():
-    KITTI = Path("/work/shared/data/kitti00_head")
-needs_kitti = pytest.mark.skipif(not KITTI.is_dir(), reason="shared KITTI frames not present")
 
-
-@needs_kitti
-def test_kitti00_head_scans_poses_and_times():
-    seq = Sequence.open(KITTI)
+def test_kitti00_head_scans_poses_and_times(kitti_head):
+    seq = Sequence.open(kitti_head)
     assert len(seq) == 12
     np.testing.assert_array_equal(seq.frame_ids, [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 15])
-    cam = np.loadtxt(KITTI / "poses" / "00.txt").reshape(-1, 3, 4)
-    tr_text = (KITTI / "calib.txt").read_text().split("Tr:")[1].split()[:12]
+    cam = np.loadtxt(kitti_head / "poses" / "00.txt").reshape(-1, 3, 4)
+    tr_text = (kitti_head / "calib.txt").read_text().split("Tr:")[1].split()[:12]
     tr = np.vstack([np.array(tr_text, float).reshape(3, 4), [0, 0, 0, 1]])
     for k, frame in enumerate(seq.frame_ids):
         expected = np.vstack([cam[frame], [0, 0, 0, 1]]) @ tr
         np.testing.assert_allclose(seq.poses[k], expected, atol=1e-12)
-    np.testing.assert_allclose(seq.times, np.loadtxt(KITTI / "times.txt")[seq.frame_ids])
+    np.testing.assert_allclose(seq.times, np.loadtxt(kitti_head / "times.txt")[seq.frame_ids])
     assert seq.scan(0).shape == (124668, 4)
     assert seq.scan(11).shape == (121023, 4)  # frame 15, after the gap
     steps = np.linalg.norm(np.diff(seq.positions[:11], axis=0), axis=1)
     assert np.all((steps > 0.5) & (steps < 1.2))  # about 0.86 m per frame at the start of sequence 00
 
 
-@needs_kitti
-def test_kitti00_sensor_frame_is_level_at_start():
-    seq = Sequence.open(KITTI)
+def test_kitti00_sensor_frame_is_level_at_start(kitti_head):
+    seq = Sequence.open(kitti_head)
     # P.Tr maps Velodyne axes into the cam0 frame: Velodyne z (up) is camera -y.
     np.testing.assert_allclose(seq.poses[0][:3, 2], [0, -1, 0], atol=0.02)
 

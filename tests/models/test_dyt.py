@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 import torch
 from torch.nn import functional as F
+from town import dem_at, sensor_pose, yaw_of
 
 from findernet.models.dyt import YawTransformer, cyclic_correlation, rotate
-
-from town import dem_at, sensor_pose, yaw_of
 
 SIZE, RESOLUTION = 200, 0.25  # the cpu DEM; latents are 4x max-pooled: 50 x 50 at 1 m
 
@@ -26,20 +25,25 @@ def _errors_deg(estimate: torch.Tensor, truth) -> np.ndarray:
     return np.degrees(np.abs((delta + np.pi) % (2 * np.pi) - np.pi))
 
 
-@pytest.mark.parametrize("variant", ["polar", "spectral"])
-def test_recovers_every_whole_degree_within_one_bin(town, variant):
-    yaws = np.arange(360)
+@pytest.fixture(scope="module")
+def turned(town):
+    """Latent of a sensor at the origin, and of the same sensor turned by every whole degree 0..359."""
     origin = sensor_pose(0.0, 0.0, 0.0)
-    poses_b = [sensor_pose(0.0, 0.0, float(y)) for y in yaws]
+    poses_b = [sensor_pose(0.0, 0.0, float(y)) for y in range(360)]
     truth = [yaw_of(origin, pose) for pose in poses_b]
-    latent_a = _latents(town, [origin]).expand(len(yaws), -1, -1, -1)
+    return _latents(town, [origin]).expand(360, -1, -1, -1), _latents(town, poses_b), truth
+
+
+@pytest.mark.parametrize("variant", ["polar", "spectral"])
+def test_recovers_every_whole_degree_within_one_bin(turned, variant):
+    latent_a, latents_b, truth = turned
     dyt = YawTransformer(50, variant, n_angles=360, n_radii=24)
     with torch.no_grad():
-        yaw, rotated, probabilities = dyt(latent_a, _latents(town, poses_b))
+        yaw, rotated, probabilities = dyt(latent_a, latents_b)
     errors = _errors_deg(yaw, truth)
     # One 1-degree bin; the spectral variant sees the 1 m cells' aliasing a little more (mean 0.4 deg).
     tolerance = 1.0 if variant == "polar" else 1.5
-    assert errors.max() < tolerance, f"worst {errors.max():.2f} deg at {yaws[errors.argmax()]} deg"
+    assert errors.max() < tolerance, f"worst {errors.max():.2f} deg at {errors.argmax()} deg"
     assert errors.mean() < 0.5
     assert np.allclose(probabilities.sum(-1).numpy(), 1.0, atol=1e-4)
 

@@ -7,7 +7,7 @@ import numpy as np
 from findernet.geometry import relative_pose, rpy_matrix, se3
 
 
-def box_town(seed: int = 0, boxes: int = 60, extent: float = 40.0, spacing: float = 0.1) -> np.ndarray:
+def box_town(seed: int = 0, boxes: int = 60, extent: float = 40.0, spacing: float = 0.125) -> np.ndarray:
     """World points (N x 3) sampled densely on the tops of random boxes: x, y, height."""
     rng = np.random.default_rng(seed)
     parts = []
@@ -27,8 +27,13 @@ def rasterise(points_sensor: np.ndarray, size: int, resolution: float) -> np.nda
     half = size * resolution / 2
     rc = np.floor((points_sensor[:, :2] + half) / resolution).astype(np.int64)
     inside = (rc >= 0).all(1) & (rc < size).all(1)
+    cells = rc[inside, 0] * size + rc[inside, 1]
+    z = points_sensor[inside, 2].astype(np.float32)
+    order = np.lexsort((z, cells))  # by cell, then height: the last of each cell is its maximum
+    cells, z = cells[order], z[order]
+    last = np.r_[cells[1:] != cells[:-1], True]
     heights = np.zeros(size * size, dtype=np.float32)
-    np.maximum.at(heights, rc[inside, 0] * size + rc[inside, 1], points_sensor[inside, 2].astype(np.float32))
+    heights[cells[last]] = z[last]
     return heights.reshape(size, size)
 
 

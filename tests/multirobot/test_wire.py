@@ -60,6 +60,15 @@ def test_fewer_bits_give_smaller_messages():
     assert sizes[0] > sizes[1] > sizes[2]
 
 
+def test_rate_control_picks_the_finest_width_within_the_budget():
+    sizes = {b: len(wire.encode(_keyframe(), bits=b)) for b in range(1, 9)}
+    budget = (sizes[4] + sizes[5]) // 2
+    message, bits = wire.encode_within(_keyframe(), budget)
+    assert bits == 4 and len(message) == sizes[4] and wire.decode(message).keyframe_id == 42
+    with pytest.raises(WireFormatError, match="budget"):
+        wire.encode_within(_keyframe(), sizes[1] - 1)
+
+
 def test_encoder_rejects_bad_robot_ids_and_latents():
     for robot in ["", "a/b", "x" * 33, "é", "a*"]:
         with pytest.raises(WireFormatError, match="robot id"):

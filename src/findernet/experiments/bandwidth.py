@@ -116,7 +116,7 @@ def _ap(model, latents, positions, allowed, top_k, desc) -> float:
 
 def run_bandwidth(sequence_dir, model: FinderNet, scans: int = 100, bits: int = wire.DEFAULT_BITS,
                   bits_sweep=(8, 6, 4, 3, 2), ap_sequence=None, ap_stride: int = 1, ap_max_frames: int | None = None,
-                  exclusion: Exclusion = Exclusion(), top_k: int = 5, weights: str = "") -> dict:
+                  exclusion: Exclusion = Exclusion(), top_k: int = 5, weights: str = "", budget: int = 2048) -> dict:
     """Bytes per keyframe of every representation on ``scans`` scans of ``sequence_dir``, and P1 AP of
     the wire latent vs the float latent on ``ap_sequence`` (default: ``sequence_dir`` if it has revisits)."""
     from findernet import __version__
@@ -124,16 +124,26 @@ def run_bandwidth(sequence_dir, model: FinderNet, scans: int = 100, bits: int = 
     sequence = Sequence.open(sequence_dir)
     indices = list(range(min(int(scans), len(sequence))))
     sweep = sorted({int(b) for b in (*bits_sweep, bits)}, reverse=True)
-    raw, ranges, paper_dems = [], [], []
+    raw, ranges, paper_dems, dems = [], [], [], []
     paper_grid = DEMConfig()
     for k in tqdm(indices, desc="representations", unit="scan"):
         points = sequence.scan(k)
         raw.append(Path(sequence.scan_paths[k]).stat().st_size if sequence.scan_paths[k].suffix == ".bin"
                    else points.astype(np.float32).nbytes)
         ranges.append(_zstd(range_image(points).tobytes()))
-        paper_dems.append(dem_bytes(rasterize(canonicalize(points), paper_grid).heights))
-    dems, latents = _front_end(model, sequence, indices, "encode")
+        canonical = canonicalize(points)
+        paper_dems.append(dem_bytes(rasterize(canonical, paper_grid).heights))
+        dems.append(rasterize(canonical, model.config.dem))
+    latents = encode_dems(model, dems)
     wire_sizes = {b: wire_latents(latents, b)[0] for b in sweep}
+    fitted = []
+    for k, latent in enumerate(latents):
+        try:
+            message, fitted_bits = wire.encode_within(wire.Keyframe("bandwidth", k, 0.0, latent), budget)
+            fitted.append((len(message), fitted_bits))
+        except wire.WireFormatError:
+            fitted.append((None, None))
+    fits = [f for f in fitted if f[0] is not None]
     per_keyframe = {
         "raw": float(np.mean(raw)),
         "range_image": float(np.mean(ranges)),
@@ -157,6 +167,10 @@ def run_bandwidth(sequence_dir, model: FinderNet, scans: int = 100, bits: int = 
         "ratio_to_raw": {key: per_keyframe["raw"] / value for key, value in per_keyframe.items()},
         "wire_by_bits": {str(b): {"bytes": float(np.mean(wire_sizes[b])), "max_bytes": int(np.max(wire_sizes[b]))}
                          for b in sweep},
+        "within_budget": {"max_bytes": budget, "fits": len(fits), "of": len(fitted),
+                          "bytes_mean": float(np.mean([f[0] for f in fits])) if fits else None,
+                          "bits_mean": float(np.mean([f[1] for f in fits])) if fits else None,
+                          "bits_min": int(min(f[1] for f in fits)) if fits else None},
         "ap_sequence": None, "ap_p1_float": None, "ap_p1_wire": None, "n_queries": 0, "n_revisits": 0,
     }
     ap_dir = ap_sequence if ap_sequence is not None else sequence_dir
@@ -203,6 +217,10 @@ def markdown_table(report: dict) -> str:
         lines.append(f"| {label} | {_kb(b[key])} | {b[key] * 100 / 1000:.0f} | {b['raw'] / b[key]:.0f}x |")
     lines.append(f"| DEM 500^2 x 0.1 m (seed grid) uint8 + zstd-19 | {_kb(report['dem_paper_grid'])} | "
                  f"{report['dem_paper_grid'] * 100 / 1000:.0f} | {b['raw'] / report['dem_paper_grid']:.0f}x |")
+    fit = report["within_budget"]
+    if fit["bits_mean"] is not None:
+        lines.append(f"\nRate control to {fit['max_bytes']} bytes: {fit['fits']}/{fit['of']} keyframes fit, "
+                     f"{fit['bits_mean']:.1f} bits on average (min {fit['bits_min']}), {fit['bytes_mean']:.0f} bytes.")
     lines += ["", "| bits | bytes / keyframe (mean) | max | P1 AP | AP loss vs float |", "|---:|---:|---:|---:|---:|"]
     base = report.get("ap_p1_float")
     for bits, row in report["wire_by_bits"].items():

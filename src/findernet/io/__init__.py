@@ -61,9 +61,10 @@ def read_scan(path, *, return_dropped: bool = False):
     except (ValueError, OSError, EOFError, KeyError, IndexError, TypeError, OverflowError, MemoryError) as exc:
         raise ScanReadError(path, f"malformed file ({type(exc).__name__}: {exc})") from exc
     points = as_xyzi(points, path)
-    finite = np.isfinite(points).all(axis=1)
-    dropped = int(len(points) - np.count_nonzero(finite))
-    if dropped:
+    dropped = 0
+    if not np.isfinite(points).all():  # one flat pass; the per-row mask only when something is wrong
+        finite = np.isfinite(points).all(axis=1)
+        dropped = int(len(points) - np.count_nonzero(finite))
         points = points[finite]
         logger.warning("%s: dropped %d of %d points with NaN or Inf values", path, dropped, len(finite))
     return ScanReadResult(points, dropped) if return_dropped else points

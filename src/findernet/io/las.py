@@ -100,12 +100,18 @@ def read_las(path: Path) -> np.ndarray:
             chunks = []
             for chunk in reader.chunk_iterator(_CHUNK_POINTS):
                 intensity = np.asarray(chunk.intensity, dtype=np.float64) / 65535.0
-                chunks.append(np.stack([np.asarray(chunk.x), np.asarray(chunk.y), np.asarray(chunk.z), intensity],
-                                       axis=1))
+                with np.errstate(over="ignore", invalid="ignore"):  # absurd scales give Inf, dropped later
+                    xyz = [np.asarray(chunk.x), np.asarray(chunk.y), np.asarray(chunk.z)]
+                chunks.append(np.stack([*xyz, intensity], axis=1))
     except ScanReadError:
         raise
     except _errors() as exc:
         raise ScanReadError(path, f"corrupt LAS/LAZ file ({type(exc).__name__}: {exc})") from None
+    except BaseException as exc:
+        # A Rust panic inside lazrs surfaces as pyo3's PanicException, which derives from BaseException.
+        if type(exc).__name__ != "PanicException":
+            raise
+        raise ScanReadError(path, f"corrupt LAZ data (lazrs: {exc})") from None
     points = np.concatenate(chunks) if chunks else np.zeros((0, 4))
     if len(points) != declared:
         raise ScanReadError(path, f"wrong counts: header declares {declared} points, the file holds {len(points)}")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import lzma
 import tokenize
+import warnings
 import zipfile
 import zlib
 from pathlib import Path
@@ -27,12 +28,14 @@ def _read_npy_stream(path, stream, available: int, what: str) -> np.ndarray:
     fmt = np.lib.format
     try:
         version = fmt.read_magic(stream)
-        if version == (1, 0):
-            shape, fortran, dtype = fmt.read_array_header_1_0(stream)
-        elif version in ((2, 0), (3, 0)):
-            shape, fortran, dtype = fmt.read_array_header_2_0(stream)
-        else:
+        if version not in ((1, 0), (2, 0), (3, 0)):
             raise ScanReadError(path, f"{what}: unsupported .npy format version {version}")
+        with warnings.catch_warnings():  # numpy warns while it repairs old or odd header literals
+            warnings.simplefilter("ignore", (UserWarning, DeprecationWarning, SyntaxWarning))
+            if version == (1, 0):
+                shape, fortran, dtype = fmt.read_array_header_1_0(stream)
+            else:
+                shape, fortran, dtype = fmt.read_array_header_2_0(stream)
     except (ValueError, SyntaxError, TypeError, RecursionError, tokenize.TokenError) as exc:
         # numpy parses the header as a Python literal, so a corrupt one can fail in any of these ways
         raise ScanReadError(path, f"{what}: not a valid .npy array header ({type(exc).__name__})") from None

@@ -161,7 +161,7 @@ def _read_ascii(path, header: PlyHeader, body: bytes, vertex_index: int) -> np.n
     skip = sum(e.count for e in header.elements[:vertex_index])
     vertex = header.elements[vertex_index]
     columns = _vertex_columns(path, vertex)
-    lines = body.split(b"\n", skip + vertex.count)
+    lines = body.split(b"\n", min(skip + vertex.count, len(body) + 1))
     if len(lines) < skip + vertex.count:
         raise ScanReadError(path, f"truncated PLY ascii data: fewer than {skip + vertex.count} element lines")
     tokens = b" ".join(lines[skip:skip + vertex.count]).split()

@@ -152,12 +152,21 @@ class FinderNet(nn.Module):
         """(yaw of T_ab = relative_pose(pose_a, pose_b) in radians (B), A resampled into B's orientation)."""
         self._check_latents(latent_a, "latent_a")
         self._check_latents(latent_b, "latent_b")
+        if latent_a.shape[0] != latent_b.shape[0]:
+            raise ShapeMismatchError(f"align compares pairs: latent_a holds {latent_a.shape[0]} latents, "
+                                     f"latent_b {latent_b.shape[0]}; expand the single one to match")
         yaw, rotated, _ = self.yaw_transformer(latent_a, latent_b)
         return yaw, rotated
 
-    def distance_aligned(self, rotated_a: torch.Tensor, latent_b: torch.Tensor) -> torch.Tensor:
-        """Distance (B) between yaw-aligned latents: FeatureNet -> Difference Layer -> Table 5 CNN."""
-        return self.distance_cnn(self.difference(self.features(rotated_a), self.features(latent_b)))
+    def distance_aligned(self, rotated_a: torch.Tensor, latent_b: torch.Tensor,
+                         features_b: torch.Tensor | None = None) -> torch.Tensor:
+        """Distance (B) between yaw-aligned latents: FeatureNet -> Difference Layer -> Table 5 CNN.
+
+        ``features_b`` = self.features(latent_b) when already computed (a database's features are reusable).
+        """
+        if features_b is None:
+            features_b = self.features(latent_b)
+        return self.distance_cnn(self.difference(self.features(rotated_a), features_b))
 
     def distance(self, latent_a: torch.Tensor, latent_b: torch.Tensor) -> torch.Tensor:
         """Learned distance (B), small = same place; aligns A onto B with the DYT first."""

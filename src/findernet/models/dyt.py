@@ -124,11 +124,13 @@ def magnitude_spectrum(latents: torch.Tensor, window: torch.Tensor, pad: int = 2
 
 
 def phase_correlation_peak(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Height of the phase-correlation peak between two latents (B): high when a is a translate of b."""
-    fa, fb = torch.fft.fft2(a), torch.fft.fft2(b)
-    cross = (fa * fb.conj()).sum(dim=1)
-    surface = torch.fft.ifft2(cross / cross.abs().clamp_min(1e-8)).real
-    return surface.flatten(1).max(dim=1).values
+    """Height of the phase-correlation peak of each of K x B latents ``a`` against the B latents ``b``
+    (K x B): high when a is a translate of b."""
+    fa = torch.fft.rfft2(a)
+    fb = torch.fft.rfft2(b)
+    cross = (fa * fb.conj().unsqueeze(0)).sum(dim=2)
+    surface = torch.fft.irfft2(cross / cross.abs().clamp_min(1e-8), s=a.shape[-2:])
+    return surface.flatten(2).max(dim=2).values
 
 
 class YawTransformer(nn.Module):
@@ -173,8 +175,6 @@ class YawTransformer(nn.Module):
         candidates = torch.stack([yaw, flipped[0], other, flipped[1]])  # 4 x B
         count, batch = candidates.shape
         rotated = rotate(latent_a.repeat(count, 1, 1, 1), candidates.reshape(-1))
-        score = phase_correlation_peak(rotated, latent_b.repeat(count, 1, 1, 1)).reshape(count, batch)
-        best = score.argmax(dim=0)
-        chosen = torch.arange(batch, device=best.device)
-        rotated = rotated.reshape(count, *latent_a.shape)[best, chosen]
-        return candidates[best, chosen], rotated, probabilities
+        score = phase_correlation_peak(rotated.reshape(count, *latent_a.shape), latent_b)
+        pick = score.argmax(dim=0) * batch + torch.arange(batch, device=score.device)
+        return candidates.reshape(-1)[pick], rotated.index_select(0, pick), probabilities

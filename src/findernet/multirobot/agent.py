@@ -37,7 +37,7 @@ from findernet.detect import DetectionConfig
 from findernet.errors import AgentError, WireFormatError
 from findernet.io import Sequence
 from findernet.multirobot import wire
-from findernet.multirobot.keyframes import InterRobotDetector, model_fingerprint, round_trip, to_wire
+from findernet.multirobot.keyframes import InterRobotDetector, model_fingerprint, to_wire
 
 log = logging.getLogger("findernet.agent")
 
@@ -85,18 +85,17 @@ class EventLog:
 
 @dataclass
 class AgentOptions:
-    """Everything an agent needs; the CLI fills it from ``findernet agent`` flags."""
+    """How an agent runs (the model is passed beside it); the CLI fills it from ``findernet agent`` flags."""
 
     robot: str
     sequence: Path | None = None
     publish: bool = False
     detect: bool = False
-    model: str = "cpu"
-    weights: Path | None = None
     mode: str = "peer"
     listen: tuple = DEFAULT_LISTEN
     connect: tuple = ()
     bits: int = wire.DEFAULT_BITS
+    max_bytes: int | None = None  # per-keyframe budget: fewer bits (down to 1) when a message would exceed it
     period: float = 0.0  # s between own keyframes (0: as fast as the front-end goes)
     every: int = 1  # one keyframe every N scans
     sync_period: float = 2.0
@@ -134,7 +133,13 @@ class Agent:
         for robot in self.detector.robots():
             self.events("restored", robot=robot, ids=sorted(self.detector.known(robot)))
         for keyframe in self.detector.keyframes(self.robot):
-            self._own[keyframe.keyframe_id] = wire.encode(keyframe, options.bits)
+            self._own[keyframe.keyframe_id] = self._encode(keyframe)
+
+    def _encode(self, keyframe: wire.Keyframe) -> bytes:
+        """The wire message of an own keyframe: ``bits`` wide, or narrower to fit ``max_bytes``."""
+        if self.options.max_bytes is None:
+            return wire.encode(keyframe, self.options.bits)
+        return wire.encode_within(keyframe, self.options.max_bytes, max_bits=self.options.bits)[0]
 
     @property
     def own_ids(self) -> list[int]:
@@ -278,7 +283,13 @@ class Agent:
             log.warning("%s: scan %d skipped: %s", self.robot, frame_id, exc)
             self.events("skipped", robot=self.robot, keyframe=frame_id, reason=str(exc))
             return
-        message, decoded = round_trip(to_wire(keyframe, self.robot, self.model_tag), self.options.bits)
+        try:
+            message = self._encode(to_wire(keyframe, self.robot, self.model_tag))
+        except WireFormatError as exc:
+            log.warning("%s: keyframe %d not sent: %s", self.robot, frame_id, exc)
+            self.events("skipped", robot=self.robot, keyframe=frame_id, reason=str(exc))
+            return
+        decoded = wire.decode(message)
         with self._lock:
             self._own[frame_id] = message
         if self.options.publish:
@@ -312,6 +323,7 @@ class Agent:
                                             f"robot runs {self.model_tag:08x})")
             return
         self.events("keyframe", robot=robot, keyframe=keyframe_id, via=via, bytes=len(message))
+        log.debug("keyframe %s/%d via %s (%d bytes)", robot, keyframe_id, via, len(message))
         self._detected(self.detector.add(keyframe))
 
     def _reject(self, key: str, size: int, reason: str) -> None:
@@ -385,6 +397,7 @@ class Agent:
         for keyframe_id in missing:
             self._requested[robot, keyframe_id] = now
         self.events("catch_up", robot=robot, missing=missing)
+        log.debug("catching up on %d keyframes of robot %s", len(missing), robot)
         for start in range(0, len(missing), 256):
             ids = ",".join(map(str, missing[start:start + 256]))
             self.session.get(f"{PREFIX}/{robot}/keyframes/*?ids={ids}", self._reply, timeout=10.0)

@@ -18,11 +18,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from findernet.canonical import canonicalize
 from findernet.closure import ClosureConfig, LoopClosure, close
 from findernet.database import Keyframe, PlaceDatabase
+from findernet.dem import rasterize
 from findernet.detect import DetectionConfig, LoopDetector, Match
-from findernet.errors import ClosureError
-from findernet.models import FinderNet, ModelConfig, load_model, weights_path
+from findernet.errors import ClosureError, InvalidScanError, NoGroundPlaneError
+from findernet.models import FinderNet, ModelConfig, encode_dems, load_model, weights_path
 from findernet.multirobot import wire
 
 log = logging.getLogger("findernet.multirobot")
@@ -68,11 +70,28 @@ def to_database(model: FinderNet, keyframe: wire.Keyframe) -> Keyframe:
                     source=keyframe.robot)
 
 
-def round_trip(keyframe: wire.Keyframe, bits: int) -> tuple[bytes, wire.Keyframe]:
-    """(message, what the receiver decodes): a robot matches its own keyframes with the same latents
-    the others see, so two robots score a pair identically."""
-    message = wire.encode(keyframe, bits)
-    return message, wire.decode(message)
+def make_wire_keyframes(model: FinderNet, sequence, indices, robot: str, bits: int = wire.DEFAULT_BITS,
+                        progress: bool = True) -> tuple[list[wire.Keyframe], list[int]]:
+    """A robot's scans as the other robots decode them (front-end, then the wire round trip).
+    Scans without a usable ground plane are skipped; returns (keyframes, indices kept)."""
+    from tqdm import tqdm
+
+    tag = model_fingerprint(model)
+    keyframes, kept = [], []
+    times = sequence.times
+    for k in tqdm(indices, desc=f"robot {robot}: front-end + wire", unit="scan", disable=not progress):
+        try:
+            canonical = canonicalize(sequence.scan(k))
+        except (NoGroundPlaneError, InvalidScanError) as exc:
+            log.warning("robot %s, scan %d skipped: %s", robot, k, exc)
+            continue
+        latent = encode_dems(model, [rasterize(canonical, model.config.dem)])[0]
+        keyframe = wire.Keyframe(robot, int(sequence.frame_ids[k]), float(times[k]) if times is not None else 0.0,
+                                 latent, canonical.roll_deg, canonical.pitch_deg,
+                                 np.asarray(canonical.plane, np.float32), canonical.sensor_height, model_tag=tag)
+        keyframes.append(wire.decode(wire.encode(keyframe, bits)))  # what the other robots see
+        kept.append(k)
+    return keyframes, kept
 
 
 @dataclass(frozen=True)

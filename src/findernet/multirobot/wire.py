@@ -141,6 +141,18 @@ def encode(keyframe: Keyframe, bits: int = DEFAULT_BITS, level: int = ZSTD_LEVEL
     return message
 
 
+def encode_within(keyframe: Keyframe, max_bytes: int, max_bits: int = 8, min_bits: int = 1,
+                  level: int = ZSTD_LEVEL) -> tuple[bytes, int]:
+    """(message, bits): the finest quantisation from ``max_bits`` down whose message fits ``max_bytes``
+    (rate control for a radio budget); WireFormatError when even ``min_bits`` does not fit."""
+    for bits in range(max_bits, min_bits - 1, -1):
+        message = encode(keyframe, bits, level)
+        if len(message) <= max_bytes:
+            return message, bits
+    raise WireFormatError(f"keyframe {keyframe.robot}/{keyframe.keyframe_id} needs {len(message)} bytes at "
+                          f"{min_bits} bit(s), above the {max_bytes}-byte budget")
+
+
 class _Reader:
     """Bounded cursor over a message: every read checks the remaining length."""
 

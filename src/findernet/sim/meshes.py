@@ -21,7 +21,7 @@ MATERIALS: dict[int, tuple[str, float, float]] = {
     1: ("grass", 0.42, 0.03),
     2: ("concrete", 0.45, 0.0),
     3: ("facade", 0.55, 0.0),
-    4: ("foliage", 0.60, 0.35),
+    4: ("foliage", 0.60, 0.7),
     5: ("bark", 0.35, 0.0),
     6: ("metal", 0.70, 0.0),
     7: ("car_paint", 0.30, 0.0),
@@ -73,11 +73,6 @@ class MeshBuilder:
         self._faces.append(np.asarray(faces, dtype=np.int64))
         self._materials.append(np.full(len(faces), MATERIAL_IDS[material], dtype=np.int8))
 
-    def extend(self, other: MeshBuilder) -> None:
-        self._vertices.extend(other._vertices)
-        self._faces.extend(other._faces)
-        self._materials.extend(other._materials)
-
     def box(self, center_xy, base_z: float, size, yaw: float = 0.0, material: str = "facade") -> None:
         """Box of size (length along yaw, width, height) standing on base_z."""
         vertices, faces = _unit_box()
@@ -106,7 +101,3 @@ class MeshBuilder:
         offsets = np.cumsum([0] + [len(v) for v in self._vertices[:-1]])
         faces = np.concatenate([f + o for f, o in zip(self._faces, offsets, strict=True)])
         return np.concatenate(self._vertices), faces, np.concatenate(self._materials)
-
-    @property
-    def face_count(self) -> int:
-        return sum(len(f) for f in self._faces)

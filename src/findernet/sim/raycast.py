@@ -49,8 +49,8 @@ class Raycaster:
         """One sweep from ``pose`` (4 x 4 sensor -> world): N x 4 float32 (x, y, z, intensity).
 
         With ``sensor.motion_distortion`` and a ``previous_pose``, every column is fired from the pose
-        interpolated along the sweep and the points are expressed in the frame at the sweep's end,
-        as an uncorrected spinning LiDAR on a moving vehicle delivers them.
+        interpolated along the sweep (previous pose -> pose) but reported in its own firing frame as if
+        all were taken at ``pose``: the uncompensated scan a spinning LiDAR on a moving vehicle gives.
         """
         fired = sensor.fired
         dirs_sensor = sensor.directions[fired]
@@ -82,10 +82,6 @@ class Raycaster:
         noisy = ranges[detected] + depth + sensor.range_offsets[fired[rays]] + np.float32(sensor.range_noise) * noise[0]
         intensity = albedo[detected] * (0.5 + 0.5 * cos_inc[detected]) + np.float32(sensor.intensity_noise) * noise[1]
         points = np.empty((len(detected), 4), dtype=np.float32)
-        if distorted:
-            world = origins[rays] + dirs_world[rays] * noisy[:, None]
-            points[:, :3] = (world - pose[:3, 3]) @ pose[:3, :3]
-        else:
-            points[:, :3] = dirs_sensor[rays] * noisy[:, None]
+        points[:, :3] = dirs_sensor[rays] * noisy[:, None]
         points[:, 3] = np.round(np.clip(intensity, 0.0, 0.99), 2)
         return points

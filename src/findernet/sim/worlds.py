@@ -9,7 +9,7 @@ Parked cars are kept apart from the static mesh so that they can change between 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -140,7 +140,7 @@ class _Style:
 
 
 STYLES = {
-    "town": _Style("block", (3.0, 7.0), (0.0, 6.0), 9.0, 28.0, 14.0, 0.08, 0.6, 3.0, True, 3.0),
+    "town": _Style("block", (3.0, 7.0), (0.0, 6.0), 9.0, 28.0, 10.0, 0.08, 0.6, 3.0, True, 3.0),
     "suburb": _Style("house", (6.0, 10.0), (7.0, 14.0), 18.0, 35.0, 12.0, 0.10, 0.25, 2.0, True, 1.5),
     "park": _Style("none", (0, 0), (0, 0), 10.0, 30.0, 0.0, 0.6, 0.8, 4.0, True, 0.0),
     "forest": _Style("none", (0, 0), (0, 0), 0.0, 0.0, 0.0, 2.2, 1.2, 5.0, False, 0.0),
@@ -366,15 +366,20 @@ class _Builder:
         c, s = np.cos(yaw), np.sin(yaw)
         along, across = np.array([c, s]), np.array([-s, c])  # across points away from the road
         if spec["roof"] > 0:
-            for k, frac in enumerate((0.25, 0.5, 0.75)):
+            for frac in (0.25, 0.5, 0.75):  # a stepped gable: half height at the eaves, full at the ridge
                 self.static.box(xy + across * depth * (frac - 0.5) * 0.8, top,
-                                (length, depth * 0.3, spec["roof"] * (1 - abs(frac - 0.5) * 1.6 * k / 2)), yaw, "roof")
+                                (length, depth * 0.3, spec["roof"] * (1 - 2 * abs(frac - 0.5))), yaw, "roof")
         for du, dv, lu, lv, h in spec["details"]:
             self.static.box(xy + along * du * length + across * dv * depth, top, (lu, lv, h), yaw, "roof")
         if spec["wing"] is not None:
             fl, fd, fh = spec["wing"]
             wing_xy = xy + across * depth * (0.5 + fd / 2) + along * length * (0.5 - fl / 2) * rng.choice([-1, 1])
             self.static.box(wing_xy, base, (length * fl, depth * fd, (top - base) * fh), yaw, "facade")
+        # windows on the street side: glass returns little, so the facade shows holes by floor
+        for floor in np.arange(0.9, height - 1.0, 3.0):
+            for u in np.arange(-length / 2 + 1.5, length / 2 - 1.0, 2.6):
+                w_xy = xy + along * (u + 0.6) - across * (depth / 2 + 0.05)
+                self.static.box(w_xy, base + 0.2 + floor, (1.2, 0.06, 1.4), yaw, "glass")
         if spec["balconies"] and height > 5:
             for floor in np.arange(3.0, height - 1.0, 3.0):
                 for u in np.linspace(-0.35, 0.35, max(1, int(length / 6))):
@@ -480,10 +485,14 @@ class _Builder:
             if placed:
                 self.building(xy, yaw, {**spec, "depth": depth})
                 inner, outer = self.half + style.sidewalk + 0.4, self.half + spec["setback"] - 0.4
-                if style.hedges and outer - inner > 1.0 and rng.random() < 0.6:
+                boundary = rng.random()  # the plot's front boundary: hedge, fence / low wall, or open
+                if style.hedges and outer - inner > 1.0 and boundary < 0.8:
                     start = road[k] + side * normal[k] * inner - tangent[k] * (length / 2 + gap / 2)
                     if self._free_of_roads(start, 0.5, 0.5, 0.0, self.half + style.sidewalk):
-                        self.hedge(start, tangent[k], length + gap * 0.8)
+                        if boundary < 0.45:
+                            self.hedge(start, tangent[k], length + gap * 0.8)
+                        else:
+                            self.fence(start, tangent[k], length + gap * 0.8)
                 if outer - inner > 0.5:  # front garden: shrubs and low vegetation
                     for _ in range(rng.poisson(length * 0.8 * self.config.vegetation)):
                         u, v = rng.uniform(-length / 2, length / 2), rng.uniform(inner, outer)
@@ -622,8 +631,3 @@ def build_world(config: WorldConfig, path_xy: np.ndarray | None = None) -> World
     builder.scatter()
     builder.ground()
     return World(config, terrain, bounds, builder.roads, grid, builder.static.build(), builder.parked_cars())
-
-
-def with_overrides(config: WorldConfig, **values) -> WorldConfig:
-    """A copy of config with some fields replaced (validated again)."""
-    return replace(config, **values)

@@ -1,0 +1,104 @@
+"""Runtime of every FinderNet stage (seed 7.4) for the cpu and paper configurations, batch 1 and batched.
+
+    python benchmarks/model.py [--threads 2] [--repeat 5] [--batch 16] [--configs cpu paper] [--out model.json]
+
+Milliseconds per call and per item, median of --repeat runs after one warm-up, random latents/DEMs
+(timing does not depend on the weights). Machine noise is large on shared cores, so every figure is
+also given as a ratio to a baseline measured in the same run: one 512 x 512 fp32 matmul.
+The seed's GPU figures for reference: encoder 1 ms, decoder 0.7 ms, complete LDC 223 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from findernet.models import FinderNet, ModelConfig
+from findernet.models.dyt import YawTransformer
+
+
+def timed(fn, repeat: int) -> float:
+    """Median wall time of fn() in ms after one warm-up call."""
+    with torch.no_grad():
+        fn()
+        runs = []
+        for _ in range(repeat):
+            start = time.perf_counter()
+            fn()
+            runs.append((time.perf_counter() - start) * 1000)
+    return statistics.median(runs)
+
+
+def baseline_ms(repeat: int) -> float:
+    a, b = torch.rand(512, 512), torch.rand(512, 512)
+    return timed(lambda: a @ b, max(repeat, 20))
+
+
+def stage_functions(model: FinderNet, batch: int) -> dict:
+    """{stage: callable} on random inputs of one batch size."""
+    config = model.config
+    size, latent = config.dem.size, config.latent_size
+    dems = torch.rand(batch, 1, size, size) * 3
+    la, lb = torch.rand(batch, 4, latent, latent), torch.rand(batch, 4, latent, latent)
+    fa = model.features(la)
+    fb = model.features(lb)
+    volume = model.difference(fa, fb)
+    dyts = {v: YawTransformer(latent, v, config.yaw_bins, config.polar_radii, config.dyt_window)
+            for v in ("polar", "spectral")}
+    return {
+        "encoder": lambda: model.encode(dems),
+        "decoder": lambda: model.decode(la),
+        "dyt_polar": lambda: dyts["polar"](la, lb),
+        "dyt_spectral": lambda: dyts["spectral"](la, lb),
+        "features": lambda: model.features(la),
+        "difference_volume": lambda: model.difference(fa, fb),
+        "distance_cnn": lambda: model.distance_cnn(volume),
+        "global_descriptor": lambda: model.global_descriptor(la),
+        "full_pair": lambda: model.distance(la, lb),  # DYT + features of both + difference + CNN
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--configs", nargs="+", default=["cpu", "paper"], choices=["cpu", "paper"])
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--batch", type=int, default=16, help="batched size for cpu (paper uses batch // 8)")
+    parser.add_argument("--out", type=Path, help="write the figures as JSON here")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    results = {"threads": args.threads, "repeat": args.repeat, "baseline": "512x512 fp32 matmul",
+               "baseline_ms": baseline_ms(args.repeat), "configs": {}}
+    print(f"threads {args.threads}, baseline 512x512 matmul {results['baseline_ms']:.3f} ms")
+    for name in args.configs:
+        model = FinderNet(ModelConfig.named(name)).eval()
+        batched = args.batch if name == "cpu" else max(2, args.batch // 8)
+        results["configs"][name] = {}
+        for batch in (1, batched):
+            stages = stage_functions(model, batch)
+            row = {}
+            for stage, fn in stages.items():
+                ms = timed(fn, args.repeat)
+                row[stage] = {"ms_per_call": ms, "ms_per_item": ms / batch, "x_baseline": ms / results["baseline_ms"]}
+            results["configs"][name][f"batch_{batch}"] = row
+            print(f"\n{name} config, batch {batch}:  ms/call  ms/item  x baseline")
+            for stage, r in row.items():
+                print(f"  {stage:18s} {r['ms_per_call']:9.2f} {r['ms_per_item']:8.2f} {r['x_baseline']:9.1f}")
+    if "cpu" in results["configs"] and "paper" in results["configs"]:
+        cpu, paper = results["configs"]["cpu"]["batch_1"], results["configs"]["paper"]["batch_1"]
+        print("\npaper / cpu time at batch 1: " + ", ".join(
+            f"{s} {paper[s]['ms_per_call'] / cpu[s]['ms_per_call']:.1f}x" for s in ("encoder", "full_pair")))
+    if args.out:
+        args.out.write_text(json.dumps(results, indent=1))
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
