@@ -4,7 +4,7 @@ from findernet.cli import main
 
 
 def test_demo_writes_a_report(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path)]) == 0
+    assert main(["demo", "--out", str(tmp_path), "--frontend-only"]) == 0
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["findernet_version"]
     assert "frontend" in report and report["frontend"][0]["points"] == 124668

@@ -239,7 +239,7 @@ def test_closure_on_decoded_dems_with_dyt_prior(world):
     truth = relative_pose(POSE_A, pose_b)
     a = prepare_scan(observe(world, POSE_A, 1), model, config)
     b = prepare_scan(observe(world, pose_b, 2), model, config)
-    assert a.heights.shape == (200, 200) and tuple(a.latent.shape) == (1, 4, 50, 50)
+    assert a.heights.shape == (200, 200) and tuple(a.latent.shape) == (1, 4, 50, 50) and a.decoded
     raw = rasterize(a.canonical, GRID).heights
     assert np.abs(a.heights - raw).max() > 0.5  # really the decoded (1 m, blocky) DEM, not the raw one
     closure = close_inputs(a, b, model, config)

@@ -186,6 +186,7 @@ def test_hard_preset_uses_sparse_lidar_and_changing_look_alike_world(tmp_path):
     info = json.loads((out / "world.json").read_text())
     assert info["sensor"]["name"] == "vlp16"
     assert info["world"]["config"]["repeat_types"] > 0 and info["world"]["config"]["scene_change"] > 0
+    assert info["scene_change_frame"] == 1  # the second half of the drive sees the changed parked cars
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
@@ -197,6 +198,9 @@ def test_hard_preset_uses_sparse_lidar_and_changing_look_alike_world(tmp_path):
     ({"world_options": {"blocks": 0}}, "blocks must be >= 1"),
     ({"world_options": {"colour": 1}}, "unknown keys ['colour']"),
     ({"trajectory": "kitti:/no/such/poses.txt"}, "does not exist"),
+    ({"trajectory_options": {"speed": 2}}, "unknown trajectory options ['speed']"),
+    ({"trajectory_options": {"step": 0}, "world_options": TINY}, "step must be positive"),
+    ({"trajectory": "multi", "robots": 4}, "multi needs 2 or 3 robots"),
 ])
 def test_bad_parameters_raise_clear_config_errors(tmp_path, kwargs, message):
     with pytest.raises(ConfigError) as info:
@@ -244,3 +248,17 @@ def test_cli_simulate_writes_a_sequence(tmp_path, capsys):
     info = json.loads((out / "world.json").read_text())
     assert info["trajectory"]["kind"] == "drone" and info["sensor"]["name"] == "os0-128"
     assert len(Sequence.open(out)) == 2
+
+
+def test_second_robot_shares_part_of_the_first_robots_streets():
+    from scipy.spatial import cKDTree
+
+    grid = StreetGrid(np.array([-90.0, -20.0, 50.0, 120.0]), np.array([-80.0, -15.0, 60.0, 130.0]))
+    terrain = Terrain.flat()
+    rng = np.random.default_rng(0)
+    first = car_loop(grid, terrain, 600, rng)
+    middle = [tuple(n) for n in first.params["route"][3:7]]
+    second = car_loop(grid, terrain, 600, rng, prefix=middle[::-1])
+    assert [tuple(n) for n in second.params["route"][:4]] == middle[::-1]
+    near = cKDTree(first.positions).query(second.positions)[0] < 4.0
+    assert 0.2 < near.mean() < 1.0 and near[:100].all()

@@ -41,13 +41,16 @@ def _run_dem(args):
 def _add_demo(commands, experiment, evaluate):
     p = commands.add_parser("demo", help="run findernet end to end on bundled data (no network needed)")
     p.add_argument("--out", type=Path, default=Path("findernet-demo"), help="output folder (default findernet-demo/)")
+    p.add_argument("--frames", type=int, default=600, help="scans in the simulated town drive (default 600)")
+    p.add_argument("--seed", type=int, default=3, help="seed of the simulated world and drive (default 3)")
+    p.add_argument("--frontend-only", action="store_true", help="only canonicalise and rasterise the KITTI frames")
     p.set_defaults(func=_run_demo)
 
 
 def _run_demo(args):
     from findernet.demo import run_demo
 
-    run_demo(args.out)
+    run_demo(args.out, frames=args.frames, seed=args.seed, full=not args.frontend_only)
 
 
 def _add_canonicalizer(commands, experiment, evaluate):

@@ -89,6 +89,7 @@ class LoopClosure:
     T_dem: np.ndarray
     dem_fitness: float
     peak: float  # phase-correlation peak of the chosen yaw, in (0, 1]
+    psr: float  # its peak-to-sidelobe ratio (standard deviations above the rest of the surface)
     translation_xy: tuple[float, float]  # m, canonical-frame translation from the DEM
     yaw_prior: float | None = None
     icp_iterations: int = 0
@@ -106,7 +107,7 @@ class LoopClosure:
             "T": np.round(self.T, 9).tolist(),
             "x_m": x, "y_m": y, "z_m": z, "roll_deg": roll, "pitch_deg": pitch, "yaw_deg": yaw,
             "stage": self.stage, "fitness": self.fitness, "accepted": self.accepted,
-            "dem_fitness": self.dem_fitness, "peak": self.peak,
+            "dem_fitness": self.dem_fitness, "peak": self.peak, "psr": self.psr,
             "T_dem": np.round(self.T_dem, 9).tolist(),
             "yaw_prior_deg": None if self.yaw_prior is None else float(np.degrees(self.yaw_prior)),
             "icp_iterations": self.icp_iterations,
@@ -121,6 +122,7 @@ class DemRegistration:
     translation: np.ndarray  # (tx, ty) metres
     peak: float
     fitness: float
+    psr: float  # peak-to-sidelobe ratio of the phase correlation
 
     @property
     def matrix(self) -> np.ndarray:
@@ -251,19 +253,26 @@ def _upsampled_peak(cross: np.ndarray, coarse: np.ndarray, upsample: int) -> tup
     return np.array([rows[r] + dr / upsample, cols[c] + dc / upsample]), float(local[r, c])
 
 
-def _correlation_peak(cross: np.ndarray) -> tuple[np.ndarray, float]:
-    """Integer peak (signed shift) of the phase-correlation surface and its height."""
+def _correlation_peak(cross: np.ndarray, sidelobe: int = 5) -> tuple[np.ndarray, float, float]:
+    """Integer peak (signed shift) of the phase-correlation surface, its height and its peak-to-sidelobe
+    ratio (height above the mean of the surface outside +-sidelobe cells, in standard deviations)."""
     surface = fft.irfft2(cross, s=(cross.shape[0], cross.shape[0]))
     flat = int(np.argmax(surface))
-    peak = np.array(np.unravel_index(flat, surface.shape), dtype=np.float64)
+    r, c = np.unravel_index(flat, surface.shape)
+    height = float(surface[r, c])
+    rolled = np.roll(surface, (sidelobe - r, sidelobe - c), axis=(0, 1))  # peak window at the corner
+    rest = rolled[2 * sidelobe + 1:].ravel()
+    rest = np.concatenate([rest, rolled[: 2 * sidelobe + 1, 2 * sidelobe + 1:].ravel()])
+    psr = (height - float(rest.mean())) / (float(rest.std()) + 1e-12)
+    peak = np.array([r, c], dtype=np.float64)
     size = np.array(surface.shape)
-    return np.where(peak > size / 2, peak - size, peak), float(surface.flat[flat])
+    return np.where(peak > size / 2, peak - size, peak), height, psr
 
 
 def phase_correlate(a: np.ndarray, b: np.ndarray, upsample: int = 20) -> tuple[np.ndarray, float]:
     """Shift d (cells, signed, sub-cell) with A(p) ~ B(p - d), and the correlation peak height."""
     cross = _normalised_cross_power(_spectrum(a), _spectrum(b))
-    peak, height = _correlation_peak(cross)
+    peak, height, _ = _correlation_peak(cross)
     if upsample <= 1:
         return peak, height
     return _upsampled_peak(cross, peak, upsample)
@@ -327,13 +336,13 @@ def register_dems(dem_a, dem_b, resolution: float | None = None, yaw_prior: floa
     best = None
     for theta, candidate in ((yaw, rotated), (yaw + np.pi, rotated[::-1, ::-1])):  # flip = 180 deg about the centre
         cross = _normalised_cross_power(spectrum_a, _spectrum(candidate), config.frequency_limit)
-        peak, height = _correlation_peak(cross)
+        peak, height, psr = _correlation_peak(cross)
         if best is None or height > best[0]:
-            best = (height, theta, cross, peak)
-    _, yaw, cross, peak = best
+            best = (height, theta, cross, peak, psr)
+    _, yaw, cross, peak, psr = best
     shift, height = _upsampled_peak(cross, peak, config.upsample)
     fitness = dem_fitness(a, b, yaw, shift, config)
-    return DemRegistration(float(wrap_angle(yaw)), shift * resolution, height, fitness)
+    return DemRegistration(float(wrap_angle(yaw)), shift * resolution, height, fitness, psr)
 
 
 # --------------------------------------------------------------------------------------------- point side
@@ -405,7 +414,7 @@ def refine_icp(cloud_a: IcpCloud, cloud_b: IcpCloud, T_init: np.ndarray, config:
 
 def close(canonical_a, canonical_b, dem_a, dem_b, yaw_prior: float | None = None,
           config: ClosureConfig = ClosureConfig(), resolution: float | None = None,
-          clouds: tuple[IcpCloud, IcpCloud] | None = None) -> LoopClosure:
+          clouds: tuple[IcpCloud, IcpCloud] | None = None, decoded: bool = False) -> LoopClosure:
     """Relative pose T_ab (maps points of scan b into sensor frame a) of two canonicalised scans.
 
     ``dem_a``/``dem_b`` are their DEMs (raw or decoded; DEM objects, or arrays plus ``resolution``).
@@ -413,13 +422,18 @@ def close(canonical_a, canonical_b, dem_a, dem_b, yaw_prior: float | None = None
     ``yaw_window_deg`` around it. With ``config.icp`` the pose is refined by GICP on the clouds
     (``clouds`` from ``prepare_cloud``, built here when not given) and verified by the structure
     inlier ratio; otherwise the DEM structure agreement and correlation peak verify it.
+    ``decoded=True`` (DEMs reconstructed by the autoencoder) registers only frequencies below
+    ``decoded_frequency_limit``: the decoder's up-sampling leaves a 4-cell pattern locked to the
+    grid that would otherwise pull yaw and shift towards zero.
     """
+    if decoded and config.frequency_limit is None:
+        config = replace(config, frequency_limit=config.decoded_frequency_limit)
     registration = register_dems(dem_a, dem_b, resolution, yaw_prior, config)
     T_dem = compose(canonical_a, canonical_b, registration.matrix)
     closure = LoopClosure(
         T=T_dem, yaw=registration.yaw, fitness=registration.fitness, stage="dem",
         accepted=registration.fitness >= config.min_dem_fitness and registration.peak >= config.min_peak,
-        T_dem=T_dem, dem_fitness=registration.fitness, peak=registration.peak,
+        T_dem=T_dem, dem_fitness=registration.fitness, peak=registration.peak, psr=registration.psr,
         translation_xy=(float(registration.translation[0]), float(registration.translation[1])),
         yaw_prior=None if yaw_prior is None else float(yaw_prior),
     )
@@ -452,6 +466,7 @@ class ClosureInput:
     resolution: float
     latent: object = None  # torch tensor 1 x C x h x w when a model encoded the scan
     cloud: IcpCloud | None = None
+    decoded: bool = False  # heights are the autoencoder's reconstruction
 
 
 def default_dem_config(model=None):
@@ -483,15 +498,11 @@ def prepare_scan(points: np.ndarray, model=None, config: ClosureConfig = Closure
             latent = model.encode(batch.to(model.device))
             heights = model.decode(latent)[0, 0].clamp_min(0.0).cpu().numpy()
     cloud = prepare_cloud(canonical, config, name) if config.icp else None
-    return ClosureInput(canonical, heights, dem.resolution, latent, cloud)
+    return ClosureInput(canonical, heights, dem.resolution, latent, cloud, decoded=model is not None)
 
 
 def close_inputs(a: ClosureInput, b: ClosureInput, model=None, config: ClosureConfig = ClosureConfig()) -> LoopClosure:
-    """Close two prepared scans: DYT yaw prior when both carry latents and a model is given.
-
-    Decoded DEMs are registered below ``decoded_frequency_limit`` (their up-sampling leaves a 4-cell
-    pattern locked to the grid that would otherwise pull yaw and shift towards zero).
-    """
+    """Close two prepared scans: DYT yaw prior when both carry latents and a model is given."""
     yaw_prior = None
     if model is not None and a.latent is not None and b.latent is not None:
         import torch
@@ -499,9 +510,8 @@ def close_inputs(a: ClosureInput, b: ClosureInput, model=None, config: ClosureCo
         with torch.no_grad():
             yaw_prior = float(model.align(a.latent, b.latent)[0][0])
     clouds = (a.cloud, b.cloud) if a.cloud is not None and b.cloud is not None else None
-    if a.latent is not None or b.latent is not None:
-        config = replace(config, frequency_limit=config.decoded_frequency_limit)
-    return close(a.canonical, b.canonical, a.heights, b.heights, yaw_prior, config, a.resolution, clouds)
+    return close(a.canonical, b.canonical, a.heights, b.heights, yaw_prior, config, a.resolution, clouds,
+                 decoded=a.decoded or b.decoded)
 
 
 def close_scans(points_a: np.ndarray, points_b: np.ndarray, model=None,

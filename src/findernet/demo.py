@@ -1,4 +1,11 @@
-"""``findernet demo``: the pipeline end to end on data that ships inside the package (no network)."""
+"""``findernet demo``: the pipeline end to end on data it makes or ships (no network, no GPU).
+
+1. the front-end on two real KITTI frames bundled in the package;
+2. a small simulated town drive with revisits (same and opposite direction, other lane);
+3. loop detection on it with the shipped cpu weights, beside levelled Scan Context in the same run;
+4. loop closure (decoded-DEM registration, then GICP) on its ground-truth loop pairs;
+5. pose-graph SLAM with drifting odometry, before and after FinderNet loop closures.
+"""
 
 from __future__ import annotations
 
@@ -41,17 +48,89 @@ def run_frontend(out_dir: Path) -> list[dict]:
     return rows
 
 
-def run_demo(out_dir: Path) -> dict:
+def _stage(name: str):
+    print(f"\n== {name}", flush=True)
+    return time.perf_counter()
+
+
+def run_demo(out_dir: Path, frames: int = 600, seed: int = 3, full: bool = True) -> dict:
+    """Run every stage into ``out_dir``; ``full=False`` stops after the front-end (a quick check)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    frontend = run_frontend(out_dir)
-    report = {"sequence": str(sample_sequence_path()), "config": "default", "findernet_version": __version__,
-              "frontend": frontend}
+    report = {"sequence": str(sample_sequence_path()), "config": {"model": "cpu", "frames": frames, "seed": seed},
+              "findernet_version": __version__, "stages_s": {}}
+    start = _stage("front-end on bundled real KITTI frames")
+    report["frontend"] = run_frontend(out_dir)
+    report["stages_s"]["frontend"] = round(time.perf_counter() - start, 1)
+    if full:
+        _run_pipeline(out_dir, frames, seed, report)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2))
-    print("front-end on the bundled real KITTI frames (sequence 00):")
-    print(f"{'frame':>6} {'points':>8} {'roll':>7} {'pitch':>7} {'height':>7} {'DEM occ':>8} {'ms':>6}")
-    for r in frontend:
-        print(f"{r['frame']:>6} {r['points']:>8} {r['roll_deg']:>+7.2f} {r['pitch_deg']:>+7.2f} "
-              f"{r['sensor_height_m']:>7.2f} {r['dem_occupancy']:>8.1%} {r['frontend_ms']:>6.1f}")
-    print(f"wrote {out_dir}/report.json and the DEM pictures")
+    _write_markdown(report, out_dir / "report.md")
+    print()
+    print((out_dir / "report.md").read_text())
+    print(f"wrote {out_dir}/report.json, report.md and the pictures")
     return report
+
+
+def _run_pipeline(out_dir: Path, frames: int, seed: int, report: dict) -> None:
+    from findernet.eval.closure import evaluate_closure
+    from findernet.eval.detection import evaluate_detection
+    from findernet.sim import simulate_sequence
+    from findernet.slam import open_source, slam
+
+    sequence_dir = out_dir / "town_drive"
+    start = _stage(f"simulating a {frames}-scan HDL-64 town drive with revisits (seed {seed})")
+    if not (sequence_dir / "poses.txt").is_file():
+        simulate_sequence(sequence_dir, world="town", sensor="hdl64", trajectory="loop", frames=frames, seed=seed,
+                          progress=True)
+    report["simulation"] = {"folder": str(sequence_dir), "frames": frames}
+    report["stages_s"]["simulate"] = round(time.perf_counter() - start, 1)
+
+    start = _stage("loop detection: FinderNet (shipped cpu weights) vs levelled Scan Context")
+    detection = evaluate_detection(sequence_dir, methods="findernet,scancontext-levelled", out=out_dir / "detection")
+    report["detection"] = {"n_queries": detection["n_queries"], "n_revisits": detection["n_revisits"],
+                           "methods": detection["methods"]}
+    report["stages_s"]["detection"] = round(time.perf_counter() - start, 1)
+
+    start = _stage("loop closure on the ground-truth loop pairs (decoded DEMs, then GICP)")
+    closure = evaluate_closure(sequence_dir, out_dir / "closure", model_name="cpu", max_pairs=40)
+    report["closure"] = {key: closure[key] for key in ("n_pairs", "dem", "icp")}
+    report["stages_s"]["closure"] = round(time.perf_counter() - start, 1)
+
+    start = _stage("SLAM: odometry with 2% drift + FinderNet loop factors in an iSAM2 pose graph")
+    _, slam_report = slam(open_source(sequence=sequence_dir), out_dir / "slam", odometry="poses", drift=0.02,
+                          loops="findernet")
+    report["slam"] = {key: slam_report[key] for key in
+                      ("ate_odometry_m", "ate_optimized_m", "loops_accepted", "loops_correct", "keyframes")}
+    report["stages_s"]["slam"] = round(time.perf_counter() - start, 1)
+
+
+def _write_markdown(report: dict, path: Path) -> None:
+    lines = ["# findernet demo", "", "## Front-end on real KITTI frames", "",
+             "| frame | points | roll (deg) | pitch (deg) | sensor height (m) | DEM occupied | ms |",
+             "|---|---|---|---|---|---|---|"]
+    for r in report["frontend"]:
+        lines.append(f"| {r['frame']} | {r['points']} | {r['roll_deg']:+.2f} | {r['pitch_deg']:+.2f} | "
+                     f"{r['sensor_height_m']:.2f} | {r['dem_occupancy']:.1%} | {r['frontend_ms']:.0f} |")
+    if "detection" in report:
+        d = report["detection"]
+        lines += ["", f"## Loop detection ({d['n_queries']} queries, {d['n_revisits']} with a true revisit)", "",
+                  "| method | P1 AP | P1 max F1 | Recall@1 |", "|---|---|---|---|"]
+        for name, m in d["methods"].items():
+            lines.append(f"| {name} | {m['ap_p1']:.3f} | {m['max_f1_p1']:.3f} | {m['recall_at_1']:.3f} |")
+        c = report["closure"]
+        lines += ["", f"## Loop closure ({c['n_pairs']} ground-truth loop pairs)", "",
+                  "| stage | success (< 2 m, < 5 deg) | mean t error (m) | mean r error (deg) |", "|---|---|---|---|"]
+        for stage in ("dem", "icp"):
+            s = c[stage]
+            lines.append(f"| {stage} | {s['success_rate']:.1%} | {s['rte_m']:.3f} | {s['rre_deg']:.3f} |")
+        s = report["slam"]
+        reduction = 1 - s["ate_optimized_m"] / s["ate_odometry_m"] if s["ate_odometry_m"] else 0.0
+        lines += ["", "## SLAM (odometry with 2% injected drift)", "",
+                  "| keyframes | loops accepted | loops correct | ATE odometry (m) | ATE optimized (m) | reduction |",
+                  "|---|---|---|---|---|---|",
+                  f"| {s['keyframes']} | {s['loops_accepted']} | {s['loops_correct']} | {s['ate_odometry_m']:.2f} | "
+                  f"{s['ate_optimized_m']:.2f} | {reduction:.0%} |",
+                  "", "Pictures: `detection/`, `closure/`, `slam/` (top view with loop edges)."]
+    lines += ["", "Stage times (s): " + ", ".join(f"{k} {v}" for k, v in report["stages_s"].items())]
+    path.write_text("\n".join(lines) + "\n")

@@ -108,6 +108,8 @@ def test_two_agents_find_the_planted_loop_and_a_late_agent_catches_up(agents, ro
                                "--listen", ENDPOINT.format(port_b), "--connect", ENDPOINT.format(port_a))
     loop = agents.wait(events_b, lambda ev: _loop_between(ev, "B", 2, "A", 3), what="loop B/2 - A/3")
     _check_pose(loop, robot_sequences)
+    agents.wait(events_b, lambda ev: len([e for e in ev if e["event"] == "keyframe"]) >= 6, what="6 keyframes")
+    time.sleep(1.5)  # a few more catch-up rounds: nothing may arrive twice
     received = agents.events(events_b, "keyframe")
     assert sorted(e["keyframe"] for e in received) == list(range(6)), "late agent must get every keyframe once"
     assert {e["via"] for e in received} == {"query"}, "A published before B started: all came by catch-up"
@@ -214,14 +216,17 @@ def test_malformed_and_oversized_messages_are_rejected_and_the_agent_keeps_servi
         session.put("findernet/X/keyframes/5000", b"\0" * (wire.MAX_MESSAGE_BYTES + 1), **block)
         session.put("findernet/X/keyframes/not-a-number", valid, **block)
         session.put("findernet/X/keyframes/8", valid, **block)  # valid bytes under another keyframe's key
+        reshaped = wire.encode(wire.Keyframe("X", 9, 1.0, latent.reshape(4, 25, 100), model_tag=tag))
+        session.put("findernet/X/keyframes/9", reshaped, **block)  # well-formed, but not this model's shape
         session.put("findernet/X/keyframes/7", valid, **block)
         agents.wait(events, lambda ev: [e for e in ev if e["event"] == "keyframe" and e["keyframe"] == 7],
                     what="the valid keyframe after the malformed batch")
     rejected = agents.events(events, "rejected")
-    assert len(rejected) >= 1000 + 2
+    assert len(rejected) >= 1000 + 4
     assert all(e["reason"] for e in rejected)
     assert any(e["reason"].startswith("oversized message") and e["bytes"] > wire.MAX_MESSAGE_BYTES for e in rejected)
     assert any("published under" in e["reason"] for e in rejected)
+    assert any(e["reason"].startswith("latent shape (4, 25, 100)") for e in rejected)
 
 
 def test_two_agents_with_the_same_robot_id_give_a_clear_error(agents, robot_sequences):
@@ -235,3 +240,18 @@ def test_two_agents_with_the_same_robot_id_give_a_clear_error(agents, robot_sequ
     output = (agents.tmp_path / "A2.log").read_text()
     assert "robot id 'A' is already used by another agent" in output
     assert agents.processes[0].poll() is None, "the first agent keeps running"
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--robot", "A", "--publish"], "--publish needs --sequence"),
+    (["--robot", "A"], "give --publish, --detect or both"),
+    (["--robot", "A/b", "--detect"], "robot id 'A/b'"),
+    (["--robot", "A", "--detect", "--connect", "http://127.0.0.1:7447"], "bad Zenoh endpoint"),
+    (["--robot", "A", "--detect", "--mode", "client"], "client mode needs"),
+    (["--robot", "A", "--detect", "--bits", "0"], "--bits must lie in 1..8"),
+])
+def test_agent_command_rejects_bad_options_clearly(flags, message, model_weights, capsys):
+    from findernet.cli import main
+
+    assert main(["agent", "--weights", str(model_weights), "--duration", "1", *flags]) == 2
+    assert message in capsys.readouterr().err

@@ -34,7 +34,7 @@ import numpy as np
 import zenoh
 
 from findernet.detect import DetectionConfig
-from findernet.errors import AgentError, WireFormatError
+from findernet.errors import AgentError, FinderNetError, WireFormatError
 from findernet.io import Sequence
 from findernet.multirobot import wire
 from findernet.multirobot.keyframes import InterRobotDetector, model_fingerprint, to_wire
@@ -115,6 +115,8 @@ class Agent:
         self.robot = wire.check_robot_id(options.robot)
         self.model = model
         self.model_tag = model_fingerprint(model)
+        config = model.config
+        self._latent_shape = (config.latent_channels, config.latent_size, config.latent_size)
         self.events = EventLog(options.events)
         self._temporary = None if options.state else tempfile.mkdtemp(prefix=f"findernet-{self.robot}-")
         state = Path(options.state or self._temporary)
@@ -322,9 +324,18 @@ class Agent:
             self._reject(key, len(message), f"latent from another model (tag {keyframe.model_tag:08x}, this "
                                             f"robot runs {self.model_tag:08x})")
             return
+        if keyframe.latent.shape != self._latent_shape:
+            self._reject(key, len(message), f"latent shape {keyframe.latent.shape}, this robot's model uses "
+                                            f"{self._latent_shape}")
+            return
+        try:
+            loops = self.detector.add(keyframe)
+        except FinderNetError as exc:  # a keyframe the pipeline cannot use must not stop the agent
+            self._reject(key, len(message), f"keyframe could not be processed: {exc}")
+            return
         self.events("keyframe", robot=robot, keyframe=keyframe_id, via=via, bytes=len(message))
         log.debug("keyframe %s/%d via %s (%d bytes)", robot, keyframe_id, via, len(message))
-        self._detected(self.detector.add(keyframe))
+        self._detected(loops)
 
     def _reject(self, key: str, size: int, reason: str) -> None:
         self.rejected += 1

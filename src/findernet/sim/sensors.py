@@ -120,7 +120,7 @@ SENSORS = {
                     _CAR_BOX, beam_bias=0.03),
     "vlp16": Sensor("vlp16", tuple(np.linspace(-15.0, 15.0, 16)), 0.2, 0.5, 100.0, 0.03, 0.01, 95.0, 0.6, 0.5,
                     0.05, _CAR_BOX, beam_bias=0.02),
-    "os0-128": Sensor("os0-128", tuple(np.linspace(-45.0, 45.0, 128)), 0.35, 0.3, 60.0, 0.03, 0.01, 55.0, 0.6,
+    "os0-128": Sensor("os0-128", tuple(np.linspace(-45.0, 45.0, 128)), 0.35, 0.3, 100.0, 0.03, 0.01, 115.0, 0.6,
                       0.5, 0.05, _DRONE_BOX, beam_bias=0.015),
 }
 

@@ -113,6 +113,15 @@ def _write_folder(folder: Path, trajectory: Trajectory, world: World, sensor: Se
     return info
 
 
+def _shared_part(trajectory: Trajectory, rng: np.random.Generator) -> list[tuple]:
+    """Robot B opens with the middle of robot A's route (either way round), then goes its own way:
+    the two paths overlap for about half of B's drive, in the same or the opposite direction."""
+    route = [tuple(n) for n in trajectory.params["route"]]
+    middle = len(route) // 3
+    part = route[middle: middle + max(2, (len(route) - middle) // 2)]
+    return part[::-1] if rng.random() < 0.5 else part
+
+
 def _parse_trajectory(trajectory: str) -> tuple[str, str | None]:
     if trajectory in ("loop", "drone", "multi"):
         return trajectory, None
@@ -152,33 +161,35 @@ def simulate_sequence(out_dir, world: str = "town", sensor: str | None = None, t
     world_config = WorldConfig.from_dict({**settings["world"], **(world_options or {}), "style": world,
                                           "seed": int(seed)})
     traj_options = {**settings["trajectory"], **(trajectory_options or {})}
+    unknown = sorted(set(traj_options) - {"lane", "step"})
+    if unknown:
+        raise ConfigError(f"unknown trajectory options {unknown}; known: lane (car lane offsets, m), step (m/frame)")
+    if kind == "kitti":
+        pose_file = find_kitti_poses(kitti_spec, kitti_poses)
+        xy, yaw = read_kitti_path(pose_file, frames, stride)
     out_dir = Path(out_dir)
     _check_out_dir(out_dir)
 
     scene_change = world_config.scene_change > 0
     rng = np.random.default_rng([int(seed), 0x7EA1])
     if kind == "kitti":
-        pose_file = find_kitti_poses(kitti_spec, kitti_poses)
-        xy, yaw = read_kitti_path(pose_file, frames, stride)
         world_model = build_world(world_config, xy)
-        trajectories = [car_on_path(xy, yaw, world_model.terrain, scene_change=scene_change,
+        trajectories = [car_on_path(xy, yaw, world_model.terrain, rate_hz=10.0 / stride, scene_change=scene_change,
                                     params={"pose_file": str(pose_file), "stride": stride})]
     else:
         world_model = build_world(world_config)
-        lane = traj_options.get("lane", (0.5, 2.0))
+        car = {"lane": tuple(traj_options.get("lane", (0.5, 2.0))), "step": traj_options.get("step", 0.9),
+               "scene_change": scene_change}
+        drone = {"step": traj_options.get("step", 1.0), "scene_change": scene_change}
+        grid, terrain = world_model.grid, world_model.terrain
         if kind == "loop":
-            trajectories = [car_loop(world_model.grid, world_model.terrain, frames, rng, lane=lane,
-                                     scene_change=scene_change)]
+            trajectories = [car_loop(grid, terrain, frames, rng, **car)]
         elif kind == "drone":
-            trajectories = [drone_flight(world_model.grid, world_model.terrain, frames, rng,
-                                         scene_change=scene_change)]
+            trajectories = [drone_flight(grid, terrain, frames, rng, **drone)]
         else:
-            trajectories = [car_loop(world_model.grid, world_model.terrain, frames, rng, lane=lane,
-                                     scene_change=scene_change, start_block=(0, 0)),
-                            car_loop(world_model.grid, world_model.terrain, frames, rng, lane=lane,
-                                     scene_change=scene_change),
-                            drone_flight(world_model.grid, world_model.terrain, frames, rng,
-                                         scene_change=scene_change)][:robots]
+            first = car_loop(grid, terrain, frames, rng, **car)
+            trajectories = [first, car_loop(grid, terrain, frames, rng, prefix=_shared_part(first, rng), **car),
+                            drone_flight(grid, terrain, frames, rng, **drone)][:robots]
     meta = {"findernet_version": __version__, "generator": "findernet.sim", "seed": int(seed), "preset": preset,
             "world_name": world, "trajectory_spec": trajectory, "world": world_model.summary()}
     meshes = [world_model.mesh(e) for e in range(world_model.epochs)]
@@ -209,6 +220,10 @@ def simulate_sequence(out_dir, world: str = "town", sensor: str | None = None, t
                                                             "robots": robots_info}, indent=1))
         else:
             _write_folder(out_dir, trajectories[0], world_model, sensor_model, meta, 0, pool, bar)
+    except BaseException:
+        if pool is not None:
+            pool.terminate()
+        raise
     finally:
         if pool is not None:
             pool.close()

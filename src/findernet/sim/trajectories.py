@@ -77,13 +77,15 @@ def _epochs(count: int, scene_change: bool) -> np.ndarray:
     return epochs
 
 
-def grid_route(grid: StreetGrid, length: float, rng: np.random.Generator, start_block=None) -> list[tuple]:
+def grid_route(grid: StreetGrid, length: float, rng: np.random.Generator, start_block=None,
+               prefix: list[tuple] | None = None) -> list[tuple]:
     """Node sequence of a drive over the street grid, at least ``length`` metres long.
 
     It opens with the revisits that matter: a loop around one block, its first street again in the
     same direction (after ~4 blocks of driving), a turn round the block below, then the first loop
     driven backwards (opposite direction, other lane, after ~8 blocks) - passing its start at 90 deg
-    to the first pass. A random walk without U-turns follows.
+    to the first pass. A random walk without U-turns follows. With ``prefix`` (a node sequence, e.g.
+    part of another robot's route) the drive opens with that instead.
     """
     nx, ny = len(grid.xs), len(grid.ys)
     if start_block is None:
@@ -93,6 +95,10 @@ def grid_route(grid: StreetGrid, length: float, rng: np.random.Generator, start_
     route = [a, b, c, d, a, b]
     if j >= 1:
         route += [(i + 1, j - 1), (i, j - 1), a, d, c, b]
+    if prefix is not None:
+        if len(prefix) < 2:
+            raise ConfigError("a route prefix needs at least two nodes")
+        route = [tuple(n) for n in prefix]
 
     def route_length(r):
         return sum(np.linalg.norm(grid.node(*a) - grid.node(*b)) for a, b in zip(r[:-1], r[1:], strict=True))
@@ -129,17 +135,19 @@ def _lane_polyline(grid: StreetGrid, route: list[tuple], lane: tuple[float, floa
 
 def car_loop(grid: StreetGrid, terrain: Terrain, frames: int, rng: np.random.Generator, step: float = 0.9,
              sensor_height: float = 1.73, lane: tuple[float, float] = (0.5, 2.0), rate_hz: float = 10.0,
-             scene_change: bool = False, start_block=None) -> Trajectory:
-    """A car driving the street grid (``grid_route``) at ``step`` metres per frame.
+             scene_change: bool = False, start_block=None, prefix=None) -> Trajectory:
+    """A car driving the street grid (``grid_route``, optionally opening with ``prefix``) at ``step`` m/frame.
 
     Lane offsets of 0.5-2 m right of the centre line make same-direction revisits 0-1.5 m apart and
     opposite-direction ones 1-4 m apart (the other lane).
     """
     if frames < 1:
         raise ConfigError(f"frames must be >= 1, got {frames}")
+    if step <= 0:
+        raise ConfigError(f"step must be positive (m per frame), got {step}")
     if not 0 <= lane[0] <= lane[1]:
         raise ConfigError(f"lane offsets must satisfy 0 <= min <= max, got {lane}")
-    route = grid_route(grid, frames * step + 50.0, rng, start_block)
+    route = grid_route(grid, frames * step + 50.0, rng, start_block, prefix)
     path = _lane_polyline(grid, route, lane, rng, smoothing=3.0)
     xy = _resample_by_arc(path, step, frames)
     poses = ground_poses(xy, _headings(xy), terrain, sensor_height)
@@ -221,6 +229,8 @@ def drone_flight(grid: StreetGrid, terrain: Terrain, frames: int, rng: np.random
     """
     if frames < 1:
         raise ConfigError(f"frames must be >= 1, got {frames}")
+    if step <= 0:
+        raise ConfigError(f"step must be positive (m per frame), got {step}")
     if not 0 < altitude[0] <= altitude[1]:
         raise ConfigError(f"drone altitude range must satisfy 0 < min <= max, got {altitude}")
     if not 0 <= max_tilt_deg <= 89:
