@@ -322,6 +322,6 @@ def test_cli_close_and_eval_closure(tmp_path, world, capsys):
         assert {"success_rate", "rte_m", "rre_deg", "rte_all_m", "rre_all_deg"} <= set(report[stage])
         assert report[stage]["success_rate"] == 1.0
     assert report["icp"]["rte_all_m"] < ICP_TARGET[0] and report["dem"]["rte_all_m"] < DEM_TARGET[0]
-    assert (tmp_path / "e" / "closure_errors.png").is_file()
+    assert (tmp_path / "e" / "closure_errors.png").is_file() and "verification" in report
     assert main(["eval", "closure", "--sequence", str(sequence), "--out", str(tmp_path / "f"),
                  "--exclusion", "100", "--quiet"]) == 2  # no pair outside the window: a typed error

@@ -365,7 +365,8 @@ def _run_close(args):
     print(f"x {x:+.3f} m  y {y:+.3f} m  z {z:+.3f} m  roll {roll:+.2f} deg  pitch {pitch:+.2f} deg  "
           f"yaw {yaw:+.2f} deg")
     print(f"stage {closure.stage}: fitness {closure.fitness:.3f} -> {'ACCEPTED' if closure.accepted else 'REJECTED'}"
-          f" (DEM structure agreement {closure.dem_fitness:.3f}, correlation peak {closure.peak:.3f})")
+          f" (DEM structure agreement {closure.dem_fitness:.3f}, correlation peak {closure.peak:.3f}, "
+          f"peak-to-sidelobe {closure.psr:.1f})")
     args.out.mkdir(parents=True, exist_ok=True)
     figure = plot_registration(points_a, points_b, closure.T, args.out / "registration.png",
                                f"{args.scan_a.name} (orange) + {args.scan_b.name} (blue), {closure.stage}, "
@@ -393,7 +394,10 @@ def _add_eval_closure(commands, experiment, evaluate):
     p.add_argument("--exclusion", type=int, default=50, help="skip pairs within N frames (default 50)")
     p.add_argument("--exclusion-seconds", type=float, default=None,
                    help="skip pairs within this many seconds instead of frames (needs times.txt)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the --max-pairs draw (default 0)")
+    p.add_argument("--negatives", type=int, default=100,
+                   help="also close N random pairs > 20 m apart and report how often verification accepts "
+                   "them (default 100; 0 = skip)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the --max-pairs and --negatives draws (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_closure_model_arguments(p)
     p.set_defaults(func=_run_eval_closure)
@@ -409,7 +413,8 @@ def _run_eval_closure(args):
     report = evaluate_closure(args.sequence, args.out, model_name=args.model, config=ClosureConfig(),
                               exclusion=Exclusion(args.exclusion, args.exclusion_seconds),
                               max_distance=args.max_distance, max_pairs=args.max_pairs, seed=args.seed,
-                              device=args.device, weights=args.weights, grid=args.grid, progress=not args.quiet)
+                              device=args.device, weights=args.weights, grid=args.grid,
+                              negatives=args.negatives, progress=not args.quiet)
     print(f"{args.sequence}: {report['n_pairs']} of {report['n_pairs_total']} loop pairs "
           f"(< {args.max_distance:g} m, {report['config']['exclusion']})")
     for stage, label in (("dem", "DEM only  "), ("icp", "DEM + GICP")):
@@ -417,6 +422,11 @@ def _run_eval_closure(args):
         print(f"{label}: success {s['success_rate']:.1%}, mean error {s['rte_m']:.3f} m / {s['rre_deg']:.3f} deg "
               f"(successful), {s['rte_all_m']:.3f} m / {s['rre_all_deg']:.3f} deg (all), "
               f"{report['ms_per_pair'][stage]['median']:.1f} ms per pair")
+    if report["verification"] and report["verification"]["n_negatives"]:
+        v = report["verification"]
+        print(f"verification on {v['n_negatives']} unrelated pairs > {v['min_distance_m']:g} m: false accepts "
+              f"DEM only {v['dem_false_accept_rate']:.1%}, DEM + GICP {v['icp_false_accept_rate']:.1%}; on the "
+              f"loop pairs accepted {report['dem']['accept_rate']:.1%} / {report['icp']['accept_rate']:.1%}")
     print(f"wrote {args.out}/report.json and closure_errors.png")
 
 

@@ -39,8 +39,8 @@ class ClosureConfig(_Config):
     upsample: int = 10  # sub-cell grid of the phase-correlation peak (then a parabola)
     structure_height: float = 0.3  # m; DEM cells / points above this are structure, not ground
     height_tolerance: float = 0.5  # m; two structure cells agree when their heights differ less
-    min_dem_fitness: float = 0.4  # DEM-only loops with a lower structure agreement are rejected ...
-    min_peak: float = 0.12  # ... and so are those with a lower phase-correlation peak
+    min_dem_fitness: float = 0.25  # DEM-only loops with a lower structure agreement are rejected ...
+    min_psr: float = 12.0  # ... and so are those with a less distinct correlation peak (peak-to-sidelobe)
     icp: bool = True
     icp_method: str = "GICP"  # small_gicp registration type: ICP, PLANE_ICP, GICP, VGICP
     icp_voxel: float = 0.25  # m, downsampling before GICP
@@ -49,7 +49,7 @@ class ClosureConfig(_Config):
     icp_max_iterations: int = 30
     fitness_distance: float = 0.3  # m, a structure point of b is an inlier within this of a's
     fitness_range: float = 30.0  # m, structure scored within this horizontal range of both sensors
-    min_icp_fitness: float = 0.5  # GICP loops with a lower structure inlier ratio are rejected
+    min_icp_fitness: float = 0.45  # GICP loops with a lower structure inlier ratio are rejected
     num_threads: int = 1
 
     def __post_init__(self):
@@ -432,7 +432,7 @@ def close(canonical_a, canonical_b, dem_a, dem_b, yaw_prior: float | None = None
     T_dem = compose(canonical_a, canonical_b, registration.matrix)
     closure = LoopClosure(
         T=T_dem, yaw=registration.yaw, fitness=registration.fitness, stage="dem",
-        accepted=registration.fitness >= config.min_dem_fitness and registration.peak >= config.min_peak,
+        accepted=registration.fitness >= config.min_dem_fitness and registration.psr >= config.min_psr,
         T_dem=T_dem, dem_fitness=registration.fitness, peak=registration.peak, psr=registration.psr,
         translation_xy=(float(registration.translation[0]), float(registration.translation[1])),
         yaw_prior=None if yaw_prior is None else float(yaw_prior),

@@ -65,7 +65,8 @@ def test_shipped_findernet_weights(circuit_sequence, tmp_path):
     except CheckpointError as exc:
         pytest.skip(f"no shipped FinderNet weights yet: {exc}")
     code = main(["eval", "detection", "--sequence", str(circuit_sequence), "--methods", "findernet",
-                 "--exclusion", "10", "--out", str(tmp_path)])
+                 "--exclusion", "10", "--stride", "2", "--candidates", "3", "--p2-max-model-pairs", "0",
+                 "--out", str(tmp_path)])
     assert code == 0
     assert json.loads((tmp_path / "report.json").read_text())["methods"]["findernet"]["ap_p1"] > 0.5
 

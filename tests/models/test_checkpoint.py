@@ -9,7 +9,7 @@ import torch
 from safetensors.torch import save_file
 
 from findernet.errors import CheckpointError
-from findernet.models import FinderNet, ModelConfig, load_model, read_weights, save_weights
+from findernet.models import FinderNet, ModelConfig, load_model, load_weights, read_weights, save_weights
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +44,15 @@ def test_config_mismatch(model, tmp_path):
     path = save_weights(model, tmp_path / "w.safetensors")
     with pytest.raises(CheckpointError, match="config mismatch: name"):
         load_model("paper", weights=path)
+
+
+def test_settings_that_do_not_shape_the_weights_come_from_the_file(tmp_path):
+    torch.manual_seed(0)
+    model = FinderNet(ModelConfig.cpu(dyt="polar"))
+    path = save_weights(model, tmp_path / "polar.safetensors")
+    assert load_model("cpu", weights=path).config.dyt == "polar"
+    with pytest.raises(CheckpointError, match="config mismatch"):
+        load_weights(FinderNet(ModelConfig.cpu()), path)  # exact loading (resuming training) stays strict
 
 
 def _metadata(model):

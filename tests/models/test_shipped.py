@@ -27,7 +27,9 @@ def test_shipped_weights_load_and_match_their_card(name):
     model = load_model(name)
     assert not model.training
     card = json.loads(path.with_suffix(".json").read_text())
-    assert card["config"] == ModelConfig.named(name).to_dict()
+    assert card["config"] == model.config.to_dict()
+    expected = ModelConfig.named(name)
+    assert (model.config.dem.size, model.config.dem.resolution) == (expected.dem.size, expected.dem.resolution)
     assert card["training"]["epochs"] >= 1 and "ap_p1" in card["validation"]
     assert all(torch.isfinite(p).all() for p in model.parameters())
 

@@ -21,6 +21,7 @@ from findernet.geometry import matrix_rpy, pose_error, relative_pose
 
 SUCCESS_M = 2.0
 SUCCESS_DEG = 5.0
+NEGATIVE_M = 20.0  # unrelated pairs for the verification check are farther apart than this
 STAGES = ("dem", "icp")
 
 
@@ -141,14 +142,50 @@ class _InputCache:
         return item
 
 
+def _false_accepts(sequence, cache, model, config: ClosureConfig, negatives: int, seed: int, progress: bool):
+    """Share of unrelated pairs (> NEGATIVE_M apart) that each stage's verification accepts."""
+    from dataclasses import replace
+
+    from tqdm import tqdm
+
+    if negatives <= 0:
+        return None
+    rng = np.random.default_rng(seed + 1)
+    positions = sequence.positions
+    accepted = {stage: [] for stage in STAGES}
+    scores = {"dem_fitness": [], "psr": [], "icp_fitness": []}
+    draws = rng.integers(0, len(sequence), size=(50 * negatives, 2))
+    far = draws[np.linalg.norm(positions[draws[:, 0]] - positions[draws[:, 1]], axis=1) > NEGATIVE_M][:negatives]
+    if len(far) == 0:
+        return None
+    for i, j in tqdm(far, desc="negatives", unit="pair", disable=not progress):
+        try:
+            a, b = cache(int(i)), cache(int(j))
+            closure = close_inputs(a, b, model, replace(config, icp=False))
+            refined = refine_closure(closure, a.cloud, b.cloud, config)
+        except FinderNetError:
+            continue
+        accepted["dem"].append(closure.accepted)
+        accepted["icp"].append(refined.accepted)
+        for key, value in (("dem_fitness", closure.dem_fitness), ("psr", closure.psr),
+                           ("icp_fitness", refined.fitness)):
+            scores[key].append(value)
+    return {"n_negatives": len(accepted["dem"]), "min_distance_m": NEGATIVE_M,
+            **{f"{stage}_false_accept_rate": float(np.mean(accepted[stage])) if accepted[stage] else None
+               for stage in STAGES},
+            **{f"{key}_max": float(np.max(v)) if v else None for key, v in scores.items()}}
+
+
 def evaluate_closure(sequence_path, out_dir, model_name: str = "none", config: ClosureConfig = ClosureConfig(),
                      exclusion: Exclusion = Exclusion(), max_distance: float = 4.0, max_pairs: int | None = None,
-                     seed: int = 0, device: str = "cpu", weights=None, grid: str = "cpu",
+                     seed: int = 0, device: str = "cpu", weights=None, grid: str = "cpu", negatives: int = 0,
                      progress: bool = True) -> dict:
     """Run DEM-only and DEM+GICP closure on the sequence's loop pairs; write report.json and histograms.
 
     ``model_name`` "none" registers raw DEMs on the ``grid`` configuration's grid (cpu | paper);
     "cpu" / "paper" load that model (shipped weights or ``weights``) and close on decoded DEMs.
+    ``negatives`` > 0 also closes that many random pairs > NEGATIVE_M apart, to measure how often the
+    verification score accepts a wrong loop.
     """
     from dataclasses import replace
 
@@ -199,8 +236,10 @@ def evaluate_closure(sequence_path, out_dir, model_name: str = "none", config: C
             errors[stage][n] = pose_error(result.T, truth)
             accepted[stage][n] = result.accepted
         rows.append({**row, "dem_error": errors["dem"][n].tolist(), "icp_error": errors["icp"][n].tolist(),
-                     "dem_fitness": closure.dem_fitness, "peak": closure.peak, "icp_fitness": refined.fitness})
+                     "dem_fitness": closure.dem_fitness, "peak": closure.peak, "psr": closure.psr,
+                     "icp_fitness": refined.fitness})
 
+    verification = _false_accepts(sequence, cache, model, config, negatives, seed, progress)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     classes = np.array(classes)
@@ -220,6 +259,7 @@ def evaluate_closure(sequence_path, out_dir, model_name: str = "none", config: C
                    **{stage: summarise(errors[stage][classes == name]) for stage in STAGES}}
             for name in ("same", "orthogonal", "opposite") if (classes == name).any()
         },
+        "verification": verification,
         "ms_per_pair": {stage: {"mean": 1e3 * float(np.mean(timing[stage])) if timing[stage] else None,
                                 "median": 1e3 * float(np.median(timing[stage])) if timing[stage] else None}
                         for stage in STAGES},

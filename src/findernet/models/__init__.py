@@ -238,21 +238,31 @@ def read_weights(path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
     return tensors, metadata
 
 
-def _config_differences(a: ModelConfig, b: ModelConfig) -> list[str]:
-    da, db = a.to_dict(), b.to_dict()
-    return [f"{key}: file {da[key]!r} vs expected {db[key]!r}" for key in da if da[key] != db[key]]
+# What the weights are tied to; the rest (DYT variant, descriptor, DEM height settings) comes from the file.
+_WEIGHT_FIELDS = ("name", "hidden_channels", "latent_channels", "height_scale", "feature_width", "feature_stages",
+                  "feature_channels", "feature_grid", "cnn_channels", "hidden")
 
 
-def load_weights(model: FinderNet, path) -> FinderNet:
-    """Load a safetensors file into ``model``; every mismatch is a CheckpointError naming it."""
-    tensors, metadata = read_weights(path)
+def _config_differences(found: ModelConfig, expected: ModelConfig, strict: bool) -> list[str]:
+    a, b = found.to_dict(), expected.to_dict()
+    if strict:
+        keys = list(a)
+    else:
+        keys = list(_WEIGHT_FIELDS)
+        a.update(dem_grid=(found.dem.size, found.dem.resolution))
+        b.update(dem_grid=(expected.dem.size, expected.dem.resolution))
+        keys.append("dem_grid")
+    return [f"{key}: file {a[key]!r} vs expected {b[key]!r}" for key in keys if a[key] != b[key]]
+
+
+def _file_config(path, metadata: dict) -> ModelConfig:
     try:
-        file_config = ModelConfig.from_dict(json.loads(metadata["config"]))
+        return ModelConfig.from_dict(json.loads(metadata["config"]))
     except (KeyError, ValueError, TypeError, ConfigError) as exc:
         raise CheckpointError(f"{path}: config metadata missing or invalid: {exc}") from exc
-    differences = _config_differences(file_config, model.config)
-    if differences:
-        raise CheckpointError(f"{path}: config mismatch: " + "; ".join(differences))
+
+
+def _assign(model: FinderNet, tensors: dict, path) -> FinderNet:
     expected = model.state_dict()
     missing = sorted(set(expected) - set(tensors))
     unexpected = sorted(set(tensors) - set(expected))
@@ -270,16 +280,34 @@ def load_weights(model: FinderNet, path) -> FinderNet:
     return model
 
 
+def load_weights(model: FinderNet, path) -> FinderNet:
+    """Load a safetensors file into ``model`` (its config must equal the file's exactly, as when resuming
+    training); every mismatch is a CheckpointError naming it."""
+    tensors, metadata = read_weights(path)
+    differences = _config_differences(_file_config(path, metadata), model.config, strict=True)
+    if differences:
+        raise CheckpointError(f"{path}: config mismatch: " + "; ".join(differences))
+    return _assign(model, tensors, path)
+
+
 def weights_path(name: str) -> Path:
     return WEIGHTS_DIR / f"{name}.safetensors"
 
 
 def load_model(name: str = "cpu", device: str = "cpu", weights=None) -> FinderNet:
-    """The ``name`` configuration (cpu | paper) with its shipped weights (or ``weights``), in eval mode."""
-    config = ModelConfig.named(name)
-    model = FinderNet(config)
-    load_weights(model, weights if weights is not None else weights_path(name))
-    return model.to(device).eval()
+    """The ``name`` configuration (cpu | paper) with its shipped weights (or ``weights``), in eval mode.
+
+    The file must hold weights of that architecture (CheckpointError otherwise); the model's config is
+    the file's, so ``model.config.dem`` rasterises DEMs exactly as during training.
+    """
+    expected = ModelConfig.named(name)
+    path = weights if weights is not None else weights_path(name)
+    tensors, metadata = read_weights(path)
+    found = _file_config(path, metadata)
+    differences = _config_differences(found, expected, strict=False)
+    if differences:
+        raise CheckpointError(f"{path}: config mismatch: " + "; ".join(differences))
+    return _assign(FinderNet(found), tensors, path).to(device).eval()
 
 
 def encode_dems(model: FinderNet, dems, batch_size: int = 32) -> np.ndarray:
