@@ -25,6 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import faiss
 import numpy as np
 import torch
 
@@ -195,6 +196,7 @@ def main(argv=None) -> int:
     torch.manual_seed(args.seed)
     if args.threads:
         torch.set_num_threads(args.threads)
+        faiss.omp_set_num_threads(args.threads)
     try:
         model, weights = build_model(args)
         print(f"findernet {__version__}, config {args.config}, weights {weights}, torch threads "
@@ -208,7 +210,8 @@ def main(argv=None) -> int:
     sizes = result["sizes"]
     n_real = result["real_keyframes"]
     print(f"\ndatabases: {n_real} real keyframes from {args.scans} + perturbed copies of their latents "
-          f"(random yaw, noise, gain) up to {max(sizes)} keyframes; queries: {args.queries} perturbed real scans")
+          f"(random yaw, noise, gain) up to {max(sizes)} keyframes; queries: {args.queries} perturbed real scans; "
+          "'same place' = the query's own source scan or a copy of it")
     print_table("two-stage (FAISS top-k + re-rank)", sizes)
     if result["exhaustive"]:
         print_table("exhaustive re-ranking", result["exhaustive"])

@@ -82,3 +82,12 @@ def test_ground_above_the_sensor_is_not_ground():
     ceiling = np.column_stack([rng.uniform(-10, 10, (5000, 2)), np.full(5000, 2.5)])
     with pytest.raises(NoGroundPlaneError):
         canonicalize(ceiling.astype(np.float32), CanonicalConfig(min_height=0.2))
+
+
+def test_a_dense_roof_beside_the_sensor_is_not_the_ground():
+    """A parked van's roof 0.35 m below the sensor, right beside it, holds more returns than the ground."""
+    rng = np.random.default_rng(3)
+    roof = np.column_stack([rng.uniform(-3, 3, 30000), rng.uniform(1.2, 3.2, 30000), np.full(30000, -0.35)])
+    roof = np.column_stack([roof, np.zeros(30000)]).astype(np.float32)
+    canonical = canonicalize(np.concatenate([synthetic_scene(), roof]))
+    assert canonical.sensor_height == pytest.approx(1.7, abs=0.05)

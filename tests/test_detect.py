@@ -14,12 +14,12 @@ import torch
 from findernet.cli import main
 from findernet.database import Keyframe, PlaceDatabase
 from findernet.detect import DetectionConfig, LoopDetector, detect_sequence
-from findernet.errors import DatabaseError, NoGroundPlaneError
-from findernet.geometry import rpy_matrix, transform_points
+from findernet.errors import CheckpointError, DatabaseError, NoGroundPlaneError
+from findernet.geometry import rpy_matrix, se3, transform_points
 from findernet.io import Sequence
 from findernet.io.kitti import write_kitti_bin
 from findernet.io.sequence import write_poses
-from findernet.models import FinderNet, ModelConfig, save_weights
+from findernet.models import FinderNet, ModelConfig, load_model, save_weights
 
 KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti00_head"
 if not KITTI.is_dir():
@@ -65,8 +65,7 @@ def detector(model, tmp_path):
 
 def test_query_finds_its_own_reobservation_and_its_yaw(detector):
     yaw = math.radians(30.0)
-    rotated = transform_points(np.block([[rpy_matrix(0, 0, yaw), np.zeros((3, 1))], [np.zeros((1, 3)), 1]]),
-                               synthetic_scan(2, seed=5))
+    rotated = transform_points(se3(rpy_matrix(0, 0, yaw)), synthetic_scan(2, seed=5))
     matches = detector.query(rotated)
     assert 1 <= len(matches) <= 2 and matches == sorted(matches, key=lambda m: m.distance)
     by_similarity = max(matches, key=lambda m: m.similarity)
@@ -168,17 +167,53 @@ def test_detect_command_writes_loops_and_report(model, revisit_sequence, tmp_pat
     assert main(argv) == 2  # the database from the first run is not silently reused
 
 
+@pytest.fixture(scope="module")
+def trained():
+    """The shipped cpu weights (skipped where they are not installed)."""
+    try:
+        return load_model("cpu")
+    except CheckpointError as exc:
+        pytest.skip(f"no shipped weights: {exc}")
+
+
+def test_trained_rerank_puts_the_reobservation_first(trained, tmp_path):
+    with PlaceDatabase(tmp_path / "trained.db") as database:
+        detector = LoopDetector(trained, database, DetectionConfig(top_k=4))
+        for place in range(4):
+            detector.add_scan(synthetic_scan(place), keyframe_id=place)
+        query = transform_points(se3(rpy_matrix(0, 0, math.radians(30.0))), synthetic_scan(2, seed=5))
+        matches = detector.query(query)
+    assert [m.candidate_id for m in matches][0] == 2 and len(matches) == 4
+    assert abs(matches[0].yaw_deg - 30.0) < 3.0 and matches[0].distance < matches[1].distance
+
+
 @pytest.mark.skipif(not KITTI.is_dir(), reason="shared KITTI frames not present")
 def test_real_kitti_frame_against_a_perturbed_copy(model, tmp_path):
+    """Stage (a) alone (random re-ranking weights): the descriptor finds the frame and the DYT its yaw."""
     sequence = Sequence.open(KITTI)
     with PlaceDatabase(tmp_path / "kitti.db") as database:
         detector = LoopDetector(model, database, DetectionConfig(top_k=3, threshold=1e9))
         for k in (0, 5, 11):
             detector.add_scan(sequence.scan_paths[k], keyframe_id=int(sequence.frame_ids[k]))
-        points = sequence.scan(5)
-        rng = np.random.default_rng(0)
-        copy = points[rng.permutation(len(points))[: int(0.9 * len(points))]].copy()
-        copy[:, :3] += rng.normal(scale=0.02, size=(len(copy), 3))
-        matches = detector.query(copy)
+        matches = detector.query(perturbed_copy(sequence.scan(5), yaw_deg=0.0))
     best = max(matches, key=lambda m: m.similarity)
     assert best.candidate_id == 5 and abs(best.yaw_deg) < 3.0
+
+
+@pytest.mark.skipif(not KITTI.is_dir(), reason="shared KITTI frames not present")
+def test_trained_real_kitti_frame_against_a_rotated_perturbed_copy(trained, tmp_path):
+    sequence = Sequence.open(KITTI)
+    with PlaceDatabase(tmp_path / "kitti.db") as database:
+        detector = LoopDetector(trained, database, DetectionConfig(top_k=3))
+        for k in (0, 5, 11):  # frames 0 and 11 are 4.3 m and 8.6 m from frame 5
+            detector.add_scan(sequence.scan_paths[k], keyframe_id=int(sequence.frame_ids[k]))
+        matches = detector.query(perturbed_copy(sequence.scan(5), yaw_deg=-60.0))
+    assert matches[0].candidate_id == 5 and abs(matches[0].yaw_deg + 60.0) < 3.0
+
+
+def perturbed_copy(points: np.ndarray, yaw_deg: float) -> np.ndarray:
+    """90 % of the points, 2 cm noise, the sensor turned by ``yaw_deg``."""
+    rng = np.random.default_rng(0)
+    copy = points[rng.permutation(len(points))[: int(0.9 * len(points))]].copy()
+    copy[:, :3] += rng.normal(scale=0.02, size=(len(copy), 3))
+    return transform_points(se3(rpy_matrix(0, 0, math.radians(yaw_deg))), copy)

@@ -102,8 +102,15 @@ def _finite_points(points: np.ndarray, config: CanonicalConfig) -> tuple[np.ndar
 
 
 def _ransac(xyz: np.ndarray, config: CanonicalConfig, rng: np.random.Generator) -> np.ndarray | None:
-    """Best plane (n, d) among random 3-point hypotheses below the sensor, scored on a subsample."""
+    """The ground among random 3-point plane hypotheses below the sensor, scored on a subsample.
+
+    Inliers within 10 m are weighted by range, undoing the LiDAR's density fall-off, so that a car
+    roof or hedge top right beside the sensor does not outscore the ground. Among the well-supported
+    hypotheses parallel to the best one (score >= lowest_plane_support x best, within 5 deg) the
+    lowest layer is the ground; its best-scored plane wins.
+    """
     sample = xyz[rng.choice(len(xyz), size=min(config.ransac_sample, len(xyz)), replace=False)]
+    weights = np.clip(np.linalg.norm(sample, axis=1), 1.0, 10.0)
     triplets = sample[rng.integers(0, len(sample), size=(config.ransac_hypotheses, 3))]
     normals = np.cross(triplets[:, 1] - triplets[:, 0], triplets[:, 2] - triplets[:, 0])
     norms = np.linalg.norm(normals, axis=1)
@@ -118,8 +125,12 @@ def _ransac(xyz: np.ndarray, config: CanonicalConfig, rng: np.random.Generator) 
         return None
     normals, d = normals[plausible], d[plausible]
     residuals = np.abs(sample @ normals.T + d)
-    scores = (residuals < config.inlier_threshold).sum(axis=0)
-    best = int(np.argmax(scores))
+    scores = weights @ (residuals < config.inlier_threshold)
+    top = int(np.argmax(scores))
+    parallel = normals @ normals[top] >= np.cos(np.radians(5.0))
+    supported = parallel & (scores >= config.lowest_plane_support * scores[top])
+    lowest_layer = supported & (d >= d[supported].max() - 2 * config.inlier_threshold)
+    best = int(np.argmax(np.where(lowest_layer, scores, -1.0)))
     return np.append(normals[best], d[best])
 
 
@@ -179,8 +190,8 @@ def canonicalize(points: np.ndarray, config: CanonicalConfig = CanonicalConfig()
             f"best ground plane has {coarse_inliers} inliers, fewer than min_inliers={config.min_inliers}"
         )
     fine_plane, fine_inliers = _refine_near_foot(candidates, coarse_plane, config)
-    if fine_inliers < 3 or fine_plane[3] < 0 or fine_plane[2] < np.cos(np.radians(config.max_tilt_deg)):
-        raise NoGroundPlaneError("least-squares refit of the ground plane diverged")
+    if fine_inliers < 3 or fine_plane[:3] @ coarse_plane[:3] < np.cos(np.radians(10.0)):
+        fine_plane, fine_inliers = coarse_plane, coarse_inliers  # too few points near the foot to refit
     coarse = PlaneEstimate(coarse_plane, levelling_rotation(coarse_plane[:3]), coarse_inliers)
     fine = PlaneEstimate(fine_plane, levelling_rotation(fine_plane[:3]), fine_inliers)
     out = np.empty((len(points), 4), dtype=np.float32)

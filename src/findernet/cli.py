@@ -86,8 +86,9 @@ def _add_detect(commands, experiment, evaluate):
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
     p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
-    p.add_argument("--threshold", type=float, default=1.0,
-                   help="learned distance at or below which the best match is a loop (default 1.0)")
+    p.add_argument("--threshold", type=float, default=None,
+                   help="learned distance at or below which the best match is a loop (default: "
+                   "DetectionConfig's, 3.5 for the shipped cpu weights)")
     p.add_argument("--top-k", type=int, default=10, help="FAISS candidates re-ranked per query (default 10)")
     p.add_argument("--radius", type=float, default=15.0, help="pose-prior search radius in m (default 15)")
     p.add_argument("--exclusion", type=int, default=50,
@@ -102,6 +103,7 @@ def _add_detect(commands, experiment, evaluate):
 
 
 def _run_detect(args):
+    import faiss
     import torch
 
     from findernet.detect import DetectionConfig, run_detect
@@ -109,13 +111,15 @@ def _run_detect(args):
 
     if args.threads:
         torch.set_num_threads(args.threads)
+        faiss.omp_set_num_threads(args.threads)
     model = load_model(args.config, device=args.device, weights=args.weights)
-    detection = DetectionConfig(radius=args.radius, top_k=args.top_k, threshold=args.threshold)
+    threshold = DetectionConfig().threshold if args.threshold is None else args.threshold
+    detection = DetectionConfig(radius=args.radius, top_k=args.top_k, threshold=threshold)
     report = run_detect(args.sequence, args.out, model, args.config, detection, args.exclusion, args.db,
                         args.use_poses)
     timing = report["median_ms"]["total"]
     print(f"{report['n_scans']} scans, {report['n_queries']} queries, {report['loops']} loops at distance <= "
-          f"{args.threshold:g}" + (f", {report['loops_correct']} within 4 m" if "loops_correct" in report else ""))
+          f"{threshold:g}" + (f", {report['loops_correct']} within 4 m" if "loops_correct" in report else ""))
     if timing is not None:
         print(f"median query {timing:.1f} ms; {report['bytes_per_keyframe']:.0f} bytes per keyframe")
     print(f"wrote {args.out}/loops.csv, best_matches.csv and report.json")
@@ -424,9 +428,10 @@ def _run_eval_closure(args):
               f"{report['ms_per_pair'][stage]['median']:.1f} ms per pair")
     if report["verification"] and report["verification"]["n_negatives"]:
         v = report["verification"]
-        print(f"verification on {v['n_negatives']} unrelated pairs > {v['min_distance_m']:g} m: false accepts "
-              f"DEM only {v['dem_false_accept_rate']:.1%}, DEM + GICP {v['icp_false_accept_rate']:.1%}; on the "
-              f"loop pairs accepted {report['dem']['accept_rate']:.1%} / {report['icp']['accept_rate']:.1%}")
+        print(f"verification on {v['n_negatives']} pairs > {v['min_distance_m']:g} m apart: accepted with a wrong "
+              f"pose DEM only {v['dem_false_accept_rate']:.1%}, DEM + GICP {v['icp_false_accept_rate']:.1%} "
+              f"(accepted at all {v['dem_accept_rate']:.1%} / {v['icp_accept_rate']:.1%}); loop pairs accepted "
+              f"{report['dem']['accept_rate']:.1%} / {report['icp']['accept_rate']:.1%}")
     print(f"wrote {args.out}/report.json and closure_errors.png")
 
 
@@ -452,9 +457,10 @@ def _add_agent(commands, experiment, evaluate):
                    help="Zenoh mode: peer (default) or client of a router given by --connect")
     p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
     p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
-    p.add_argument("--bits", type=int, default=4, help="latent quantisation bits on the wire, 1-8 (default 4)")
-    p.add_argument("--max-bytes", type=int, default=None,
-                   help="per-keyframe budget: quantise more coarsely (down to 1 bit) when a message would exceed it")
+    p.add_argument("--bits", type=int, default=8, help="latent quantisation bits on the wire, 1-8 (default 8)")
+    p.add_argument("--max-bytes", type=int, default=2048,
+                   help="per-keyframe budget: quantise more coarsely (down to 1 bit) when a message would exceed "
+                   "it (default 2048; 0 = no budget)")
     p.add_argument("--every", type=int, default=1, help="one keyframe every N scans (default 1)")
     p.add_argument("--period", type=float, default=0.0,
                    help="seconds between own keyframes (default 0: as fast as the front-end runs)")
@@ -499,7 +505,7 @@ def _run_agent(args):
     options = AgentOptions(
         robot=args.robot, sequence=args.sequence, publish=args.publish, detect=args.detect, mode=args.mode,
         listen=tuple(args.listen or ("tcp/127.0.0.1:0",)), connect=tuple(args.connect), bits=args.bits,
-        max_bytes=args.max_bytes, period=args.period, every=args.every,
+        max_bytes=args.max_bytes or None, period=args.period, every=args.every,
         sync_period=args.sync_period, duration=args.duration, state=args.state, events=args.events,
         detection=DetectionConfig(top_k=args.top_k, threshold=args.threshold), dyt_prior=not args.no_dyt_prior,
         max_closures=args.max_closures)
@@ -522,7 +528,7 @@ def _add_bandwidth(commands, experiment, evaluate):
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
     p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
-    p.add_argument("--bits", type=int, default=4, help="wire quantisation bits reported as latent_wire (default 4)")
+    p.add_argument("--bits", type=int, default=8, help="wire quantisation bits reported as latent_wire (default 8)")
     p.add_argument("--bits-sweep", default="8,6,4,3,2", help="other widths measured (default 8,6,4,3,2)")
     p.add_argument("--budget", type=int, default=2048,
                    help="also report the widths rate control picks to fit this many bytes (default 2048)")
@@ -578,7 +584,7 @@ def _add_multi_robot(commands, experiment, evaluate):
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
     p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
-    p.add_argument("--bits", type=int, default=4, help="wire quantisation bits, 1-8 (default 4)")
+    p.add_argument("--bits", type=int, default=8, help="wire quantisation bits, 1-8 (default 8)")
     p.add_argument("--top-k", type=int, default=5, help="descriptor candidates re-ranked per query (default 5)")
     p.add_argument("--stride", type=int, default=1, help="use every K-th scan of both robots (default 1)")
     p.add_argument("--max-frames", type=int, default=None, help="at most N scans per robot (after --stride)")

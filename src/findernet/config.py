@@ -34,9 +34,10 @@ class CanonicalConfig(_Config):
     fine_threshold: float = 0.08  # m, least-squares refit
     fit_radius: float = 15.0  # m, ground candidates around the sensor's foot
     max_range: float = 60.0  # m, points beyond are ignored for the fit
-    max_tilt_deg: float = 80.0  # a ground normal further than this from sensor z is not ground (60+60 deg roll+pitch = 75.5 deg)
+    max_tilt_deg: float = 80.0  # normals further from sensor z are not ground (60 deg roll + 60 deg pitch = 75.5 deg)
     min_height: float = 0.2  # m, the sensor must be at least this far above the plane
     min_inliers: int = 200
+    lowest_plane_support: float = 0.5  # a plane this well supported (vs the best) and lower is the ground
     min_points: int = 100
     seed: int = 0
 

@@ -44,7 +44,9 @@ class DetectionConfig(_Config):
     radius: float = 15.0  # m, pose-prior search radius (seed 7.3)
     top_k: int = 10  # FAISS candidates re-ranked when there is no pose prior
     max_radius_candidates: int = 32  # the closest this many keyframes inside the radius are re-ranked
-    threshold: float = 1.0  # learned distance at or below which a match is a loop
+    # learned distance at or below which a match is a loop: shipped cpu weights, held-out simulated town
+    # (seed 0, every 4th of 1000 scans): P1 precision 0.99 / recall 0.68 here, max F1 0.90 at 4.38
+    threshold: float = 3.5
     batch_size: int = 16  # candidate pairs per network pass
 
     def __post_init__(self):

@@ -441,8 +441,8 @@ RECIPE_SEQUENCES = [
 RECIPE_TRAINING = {
     "cpu": TrainConfig(epochs=8, batch_size=8, triplets_per_epoch=384, val_max_frames=150, val_candidates=10,
                        seed=0),
-    "paper": TrainConfig(epochs=1, batch_size=2, triplets_per_epoch=128, lr=3e-4, hard_after=99,
-                         val_max_frames=60, val_candidates=5, seed=0),
+    "paper": TrainConfig(epochs=1, batch_size=2, triplets_per_epoch=32, lr=3e-4, hard_after=99,
+                         val_max_frames=40, val_candidates=3, seed=0),
 }
 RECIPE_HALF = {"cpu": False, "paper": True}  # paper: the 64516 x 100 Linear alone is 26 MB in fp32
 

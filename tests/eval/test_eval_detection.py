@@ -84,6 +84,8 @@ def test_real_kitti_frames_without_revisits_give_null_metrics(kitti_head, tmp_pa
 def test_bad_input_is_a_clear_error(circuit_sequence, tmp_path, capsys):
     with pytest.raises(ConfigError, match="unknown detection method"):
         build_methods("scancontext,nope")
+    with pytest.raises(ConfigError, match="candidates"):
+        MethodOptions(candidates=0)
     code = main(["eval", "detection", "--sequence", str(circuit_sequence), "--methods", "scancontext",
                  "--exclusion-seconds", "30", "--out", str(tmp_path)])
     assert code == 0  # times.txt exists: the time window is accepted; the 3.2 s drive leaves no pair

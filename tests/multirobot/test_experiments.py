@@ -53,8 +53,8 @@ def test_bandwidth_command_writes_report_and_table(tmp_path, revisit_sequence, m
     assert set(report["bytes"]) == {"raw", "range_image", "dem", "latent_fp32", "latent_wire"}
     assert report["n_scans"] == 7 and report["n_revisits"] >= 1
     assert 0.0 <= report["ap_p1_wire"] <= 1.0 and 0.0 <= report["ap_p1_float"] <= 1.0
-    assert set(report["wire_by_bits"]) == {"4", "2"}
-    assert "| latent on the wire (4-bit) |" in (out / "table.md").read_text()
+    assert set(report["wire_by_bits"]) == {"8", "2"}
+    assert "| latent on the wire (8-bit) |" in (out / "table.md").read_text()
 
 
 def test_bandwidth_command_rejects_bad_bit_widths(tmp_path, revisit_sequence, capsys):

@@ -32,7 +32,7 @@ def _keyframe(pose: bool = True, seed: int = 0) -> wire.Keyframe:
         covariance=np.diag([0.1, 0.1, 0.2, 0.01, 0.01, 0.02]) if pose else None, model_tag=0xDEADBEEF)
 
 
-VALID = wire.encode(_keyframe())
+VALID = wire.encode(_keyframe(), bits=4)
 
 
 @pytest.mark.parametrize("bits", [8, 6, 4, 2])

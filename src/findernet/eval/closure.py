@@ -143,7 +143,11 @@ class _InputCache:
 
 
 def _false_accepts(sequence, cache, model, config: ClosureConfig, negatives: int, seed: int, progress: bool):
-    """Share of unrelated pairs (> NEGATIVE_M apart) that each stage's verification accepts."""
+    """Share of distant pairs (> NEGATIVE_M apart) that a stage accepts with a wrong pose.
+
+    Scans 20-40 m apart may still overlap and close correctly; accepting those is no error, so a false
+    accept is an accepted pair whose pose misses the success thresholds against the ground truth.
+    """
     from dataclasses import replace
 
     from tqdm import tqdm
@@ -151,8 +155,10 @@ def _false_accepts(sequence, cache, model, config: ClosureConfig, negatives: int
     if negatives <= 0:
         return None
     rng = np.random.default_rng(seed + 1)
-    positions = sequence.positions
+    positions, poses = sequence.positions, sequence.require_poses()
     accepted = {stage: [] for stage in STAGES}
+    wrong = {stage: [] for stage in STAGES}
+    rows = []
     scores = {"dem_fitness": [], "psr": [], "icp_fitness": []}
     draws = rng.integers(0, len(sequence), size=(50 * negatives, 2))
     far = draws[np.linalg.norm(positions[draws[:, 0]] - positions[draws[:, 1]], axis=1) > NEGATIVE_M][:negatives]
@@ -165,13 +171,22 @@ def _false_accepts(sequence, cache, model, config: ClosureConfig, negatives: int
             refined = refine_closure(closure, a.cloud, b.cloud, config)
         except FinderNetError:
             continue
-        accepted["dem"].append(closure.accepted)
-        accepted["icp"].append(refined.accepted)
+        truth = relative_pose(poses[i], poses[j])
+        for stage, result in (("dem", closure), ("icp", refined)):
+            metres, degrees = pose_error(result.T, truth)
+            accepted[stage].append(result.accepted)
+            wrong[stage].append(result.accepted and not (metres < SUCCESS_M and degrees < SUCCESS_DEG))
+        rows.append({"query": int(sequence.frame_ids[i]), "match": int(sequence.frame_ids[j]),
+                     "distance_m": float(np.linalg.norm(truth[:3, 3])), "dem_fitness": closure.dem_fitness,
+                     "psr": closure.psr, "icp_fitness": refined.fitness, "dem_accepted": closure.accepted,
+                     "icp_accepted": refined.accepted, "dem_wrong": wrong["dem"][-1], "icp_wrong": wrong["icp"][-1]})
         for key, value in (("dem_fitness", closure.dem_fitness), ("psr", closure.psr),
                            ("icp_fitness", refined.fitness)):
             scores[key].append(value)
-    return {"n_negatives": len(accepted["dem"]), "min_distance_m": NEGATIVE_M,
-            **{f"{stage}_false_accept_rate": float(np.mean(accepted[stage])) if accepted[stage] else None
+    return {"n_negatives": len(accepted["dem"]), "min_distance_m": NEGATIVE_M, "pairs": rows,
+            **{f"{stage}_false_accept_rate": float(np.mean(wrong[stage])) if wrong[stage] else None
+               for stage in STAGES},
+            **{f"{stage}_accept_rate": float(np.mean(accepted[stage])) if accepted[stage] else None
                for stage in STAGES},
             **{f"{key}_max": float(np.max(v)) if v else None for key, v in scores.items()}}
 
@@ -240,6 +255,7 @@ def evaluate_closure(sequence_path, out_dir, model_name: str = "none", config: C
                      "icp_fitness": refined.fitness})
 
     verification = _false_accepts(sequence, cache, model, config, negatives, seed, progress)
+    negative_rows = verification.pop("pairs") if verification else []
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     classes = np.array(classes)
@@ -270,6 +286,8 @@ def evaluate_closure(sequence_path, out_dir, model_name: str = "none", config: C
     report = json_safe(report)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2))
     (out_dir / "pairs.json").write_text(json.dumps(json_safe(rows), indent=1))
+    if negative_rows:
+        (out_dir / "negatives.json").write_text(json.dumps(json_safe(negative_rows), indent=1))
     plot_histograms(errors, out_dir / "closure_errors.png",
                     f"{sequence.root.name}: closure errors over {len(pairs)} loop pairs < {max_distance:g} m")
     return report

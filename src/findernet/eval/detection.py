@@ -101,14 +101,20 @@ def top1_matches(described: Described, allowed: np.ndarray, progress: bool = Tru
         return best_index, best_distance
     allowed_bank = allowed[np.ix_(frames, frames)]
     method = described.method
-    for q in tqdm(range(len(frames)), desc=f"P1 {method.name}", unit="query", disable=not progress):
-        candidates = method.candidates(described.bank, q, allowed_bank[q])
-        if len(candidates) == 0:
-            continue
-        dist = method.distances(described.bank, np.array([q]), np.asarray(candidates))[0]
-        k = int(np.argmin(dist))
-        best_index[frames[q]] = frames[candidates[k]]
-        best_distance[frames[q]] = dist[k]
+    candidates = [np.asarray(method.candidates(described.bank, q, allowed_bank[q]), dtype=np.int64)
+                  for q in tqdm(range(len(frames)), desc=f"P1 {method.name}", unit="query", disable=not progress)]
+    counts = np.array([len(c) for c in candidates])
+    if counts.sum() == 0:
+        return best_index, best_distance
+    queries = np.repeat(np.arange(len(frames)), counts)
+    targets = np.concatenate(candidates)
+    # every (query, candidate) pair in one call, so a learned distance runs in full batches
+    distances = method.pair_distances(described.bank, queries, targets, progress=progress)
+    for q, (start, count) in enumerate(zip(np.cumsum(counts) - counts, counts, strict=True)):
+        if count:
+            k = start + int(np.argmin(distances[start:start + count]))
+            best_index[frames[q]] = frames[targets[k]]
+            best_distance[frames[q]] = distances[k]
     return best_index, best_distance
 
 

@@ -31,6 +31,12 @@ class MethodOptions:
     max_p2_pairs: int = 5_000_000  # P2 budget for cheap distances
     max_p2_model_pairs: int = 20_000  # P2 budget for the learned distance (one network pass per pair)
 
+    def __post_init__(self):
+        if self.candidates < 1:
+            raise ConfigError(f"--candidates must be >= 1, got {self.candidates}")
+        if self.max_p2_pairs < 0 or self.max_p2_model_pairs < 0:
+            raise ConfigError("P2 pair budgets must be >= 0")
+
 
 class DetectionMethod(ABC):
     """One loop-detection method; descriptors may be any object, the bank whatever ``collate`` builds."""
@@ -53,6 +59,14 @@ class DetectionMethod(ABC):
     def candidates(self, bank, query: int, allowed: np.ndarray) -> np.ndarray:
         """Bank indices to re-rank for ``query`` among the ``allowed`` mask; default: all of them."""
         return np.nonzero(allowed)[0]
+
+    def pair_distances(self, bank, a: np.ndarray, b: np.ndarray, progress: bool = False) -> np.ndarray:
+        """Distances of the pairs (a[k], b[k]) of bank indices; default: one ``distances`` row per query."""
+        out = np.empty(len(a))
+        for query in np.unique(a):
+            selected = a == query
+            out[selected] = self.distances(bank, np.array([query]), b[selected])[0]
+        return out
 
     def summary(self) -> dict:
         """How the method searches, for the report."""
@@ -163,19 +177,25 @@ class FinderNetMethod(DetectionMethod):
         return torch.stack([d[0] for d in descriptors]), np.stack([d[1] for d in descriptors])
 
     def distances(self, bank, rows, cols):
+        rows, cols = np.asarray(rows), np.asarray(cols)
+        a, b = (m.ravel() for m in np.meshgrid(rows, cols, indexing="ij"))
+        return self.pair_distances(bank, a, b).reshape(len(rows), len(cols))
+
+    def pair_distances(self, bank, a, b, progress=False):
+        """The learned distance of each pair, in batches of ``batch_pairs`` (one network pass each)."""
         import torch
+        from tqdm import tqdm
 
         latents, _ = bank
-        rows, cols = np.asarray(rows), np.asarray(cols)
-        a_idx, b_idx = (m.ravel() for m in np.meshgrid(rows, cols, indexing="ij"))
-        out = np.empty(len(a_idx))
+        out = np.empty(len(a))
         device = self.model.device
+        starts = range(0, len(a), self.batch_pairs)
         with torch.no_grad():
-            for start in range(0, len(a_idx), self.batch_pairs):
-                a = latents[a_idx[start:start + self.batch_pairs]].to(device)
-                b = latents[b_idx[start:start + self.batch_pairs]].to(device)
-                out[start:start + len(a)] = self.model.distance(a, b).reshape(-1).cpu().numpy()
-        return out.reshape(len(rows), len(cols))
+            for start in tqdm(starts, desc="findernet pairs", unit="batch", disable=not progress or len(starts) < 2):
+                batch_a = latents[a[start:start + self.batch_pairs]].to(device)
+                batch_b = latents[b[start:start + self.batch_pairs]].to(device)
+                out[start:start + len(batch_a)] = self.model.distance(batch_a, batch_b).reshape(-1).cpu().numpy()
+        return out
 
     def candidates(self, bank, query, allowed):
         allowed_idx = np.nonzero(allowed)[0]

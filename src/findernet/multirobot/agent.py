@@ -95,7 +95,7 @@ class AgentOptions:
     listen: tuple = DEFAULT_LISTEN
     connect: tuple = ()
     bits: int = wire.DEFAULT_BITS
-    max_bytes: int | None = None  # per-keyframe budget: fewer bits (down to 1) when a message would exceed it
+    max_bytes: int | None = wire.DEFAULT_BUDGET  # fewer bits (down to 1) when a message would exceed it
     period: float = 0.0  # s between own keyframes (0: as fast as the front-end goes)
     every: int = 1  # one keyframe every N scans
     sync_period: float = 2.0

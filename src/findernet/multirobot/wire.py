@@ -45,7 +45,8 @@ MAX_LATENT_VALUES = 4 * 256 * 256
 MAX_CHANNELS = 64
 MAX_ROBOT_ID = 32
 ROBOT_ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,32}")
-DEFAULT_BITS = 4
+DEFAULT_BITS = 8  # measured: 4 bits cost 0.046 inter-robot P1 AP, 6 bits 0.015 (cpu config, simulated cars)
+DEFAULT_BUDGET = 2048  # bytes per keyframe the agents aim for (rate control: fewer bits when needed)
 ZSTD_LEVEL = 19
 
 _HEAD = struct.Struct("<4sBBBB")
