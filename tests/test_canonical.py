@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from conftest import synthetic_scene
 from findernet.canonical import canonicalize
 from findernet.config import CanonicalConfig
 from findernet.errors import InvalidScanError, NoGroundPlaneError
 from findernet.geometry import matrix_rpy, rotation_angle_deg, rpy_matrix, se3, transform_points
+from scenes import synthetic_scene
 
 
 def _tilt_error_deg(estimated_rotation, truth_rotation):

@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from conftest import synthetic_scene
 from findernet.canonical import canonicalize
 from findernet.config import DEMConfig
 from findernet.dem import DEM, cell_indices, check_dem, dem_from_points, rasterize, save_dem_png
 from findernet.errors import ConfigError, InvalidScanError
+from scenes import synthetic_scene
 
 
 def _naive_dem(points, config):

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import synthetic_scene
 from findernet.errors import ConfigError
 from findernet.eval.trajectory import align_trajectory, ate_rmse, umeyama_alignment, write_g2o
 from findernet.geometry import pose_error, relative_pose, rpy_matrix, se3, se3_inverse, transform_points
@@ -28,6 +27,7 @@ from findernet.slam import (
     run_slam,
     write_slam_outputs,
 )
+from scenes import synthetic_scene
 
 
 def rectangle_drive(laps: float = 1.3, step: float = 1.0, width: float = 50.0, height: float = 30.0) -> np.ndarray:

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import csv
-import json
 
 import numpy as np
 import pytest
 import torch
 
+from findernet.errors import ConfigError
 from findernet.geometry import rpy_matrix, se3
 from findernet.io.kitti import write_kitti_bin
 from findernet.io.sequence import write_poses
@@ -91,9 +91,9 @@ def test_tiny_training_lowers_loss_and_resumes(sequence, tmp_path):
     assert list(csv.DictReader(open(tmp_path / "metrics.csv")))[-1]["epoch"] == "3"
     assert any(p.suffix == ".npy" for p in (tmp_path / "cache").iterdir())
     longer = TrainConfig(**{**TINY.__dict__, "epochs": 4})
-    state = json.loads((tmp_path / "state.json").read_text())
-    state["train_config"] = longer.__dict__
-    (tmp_path / "state.json").write_text(json.dumps(state))
     resumed = train([sequence], sequence, tmp_path, "cpu", longer, resume=True, progress=False)
     assert [r["epoch"] for r in resumed["metrics"]] == [1, 2, 3, 4]
     assert resumed["metrics"][:3] == rows
+    with pytest.raises(ConfigError, match="other settings"):
+        train([sequence], sequence, tmp_path, "cpu", TrainConfig(**{**TINY.__dict__, "lr": 0.1}), resume=True,
+              progress=False)

@@ -308,9 +308,11 @@ def train(sequences, val, out_dir, model_config="cpu", config: TrainConfig = Tra
     rows, start_epoch, wall_before = [], 0, 0.0
     if resume and state_path.is_file():
         state = json.loads(state_path.read_text())
-        if state.get("format") != STATE_FORMAT or state.get("train_config") != asdict(config) \
-                or state.get("model_config") != mconfig.to_dict():
-            raise ConfigError(f"{state_path}: the checkpoint was made with other settings; use another --out")
+        saved = {k: v for k, v in state.get("train_config", {}).items() if k != "epochs"}
+        wanted = {k: v for k, v in asdict(config).items() if k != "epochs"}
+        if state.get("format") != STATE_FORMAT or saved != wanted or state.get("model_config") != mconfig.to_dict():
+            raise ConfigError(f"{state_path}: the checkpoint was made with other settings (only --epochs may "
+                              "change on --resume); use another --out")
         load_weights(model, weights_file)
         _load_optimizer(optimizer, optimizer_file)
         rows, start_epoch, wall_before = state["metrics"], state["epoch"], state["wall_s"]
@@ -441,7 +443,7 @@ RECIPE_SEQUENCES = [
 RECIPE_TRAINING = {
     "cpu": TrainConfig(epochs=8, batch_size=8, triplets_per_epoch=384, val_max_frames=150, val_candidates=10,
                        seed=0),
-    "paper": TrainConfig(epochs=1, batch_size=2, triplets_per_epoch=32, lr=3e-4, hard_after=99,
+    "paper": TrainConfig(epochs=4, batch_size=2, triplets_per_epoch=32, lr=3e-4, hard_after=99,
                          val_max_frames=40, val_candidates=3, seed=0),
 }
 RECIPE_HALF = {"cpu": False, "paper": True}  # paper: the 64516 x 100 Linear alone is 26 MB in fp32
