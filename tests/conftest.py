@@ -1,7 +1,9 @@
 """Shared fixtures: the real KITTI frames (skipped when ../shared is absent) and the --run-slow switch."""
+# ruff: noqa: I001  (findernet is imported first so its thread defaults apply before numpy loads)
 
 from pathlib import Path
 
+import findernet  # noqa: F401
 import numpy as np
 import pytest
 

@@ -55,11 +55,13 @@ class TrainConfig:
     val_exclusion: int = 50
     val_max_frames: int = 200
     val_candidates: int = 0  # 0: score every allowed pair; k > 0: re-rank the descriptor's top k
+    val_every: int = 1  # validate every n-th epoch (and always after the last)
     seed: int = 0
 
     def __post_init__(self):
-        if self.epochs < 1 or self.batch_size < 1 or self.triplets_per_epoch < self.batch_size:
-            raise ConfigError("TrainConfig: epochs >= 1, batch_size >= 1 and triplets_per_epoch >= batch_size")
+        if self.epochs < 1 or self.batch_size < 1 or self.triplets_per_epoch < self.batch_size or self.val_every < 1:
+            raise ConfigError("TrainConfig: epochs >= 1, batch_size >= 1, val_every >= 1 and "
+                              "triplets_per_epoch >= batch_size required")
         if not 0 < self.positive_m < self.negative_m:
             raise ConfigError(f"TrainConfig: need 0 < positive_m < negative_m, got {self.positive_m}, "
                               f"{self.negative_m}")
@@ -80,7 +82,11 @@ class TrainingSequence:
 
 
 def _cache_key(root: Path, dem_config) -> str:
-    text = json.dumps({"root": str(root.resolve()), "dem": dem_config.to_dict()}, sort_keys=True)
+    """Hash of what determines the cached DEMs: the folder, the DEM and the canonicalisation settings."""
+    from findernet.config import CanonicalConfig
+
+    text = json.dumps({"root": str(root.resolve()), "dem": dem_config.to_dict(),
+                       "canonical": CanonicalConfig().to_dict()}, sort_keys=True)
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
@@ -308,11 +314,13 @@ def train(sequences, val, out_dir, model_config="cpu", config: TrainConfig = Tra
     rows, start_epoch, wall_before = [], 0, 0.0
     if resume and state_path.is_file():
         state = json.loads(state_path.read_text())
-        saved = {k: v for k, v in state.get("train_config", {}).items() if k != "epochs"}
-        wanted = {k: v for k, v in asdict(config).items() if k != "epochs"}
+        def training_settings(values: dict) -> dict:  # what shapes the weights: not epochs or validation
+            return {k: v for k, v in values.items() if k != "epochs" and not k.startswith("val_")}
+
+        saved, wanted = training_settings(state.get("train_config", {})), training_settings(asdict(config))
         if state.get("format") != STATE_FORMAT or saved != wanted or state.get("model_config") != mconfig.to_dict():
-            raise ConfigError(f"{state_path}: the checkpoint was made with other settings (only --epochs may "
-                              "change on --resume); use another --out")
+            raise ConfigError(f"{state_path}: the checkpoint was made with other settings (only --epochs and "
+                              "--val-* may change on --resume); use another --out")
         load_weights(model, weights_file)
         _load_optimizer(optimizer, optimizer_file)
         rows, start_epoch, wall_before = state["metrics"], state["epoch"], state["wall_s"]
@@ -366,7 +374,8 @@ def train(sequences, val, out_dir, model_config="cpu", config: TrainConfig = Tra
             totals += [loss.item(), triplet.item(), recon.item()]
             bar.set_postfix(loss=f"{totals[0] / (step + 1):.4f}", triplet=f"{totals[1] / (step + 1):.3f}")
         bar.close()
-        val_metrics = validation_ap(model, val_data, config, device) if val_data is not None else {}
+        validate = val_data is not None and ((epoch + 1) % config.val_every == 0 or epoch + 1 == config.epochs)
+        val_metrics = validation_ap(model, val_data, config, device) if validate else {}
         row = {"epoch": epoch + 1, "loss": totals[0] / steps, "triplet_loss": totals[1] / steps,
                "recon_loss": totals[2] / steps, "val_ap_p1": val_metrics.get("ap_p1", float("nan")),
                "val_max_f1_p1": val_metrics.get("max_f1_p1", float("nan")),
@@ -443,8 +452,8 @@ RECIPE_SEQUENCES = [
 RECIPE_TRAINING = {
     "cpu": TrainConfig(epochs=8, batch_size=8, triplets_per_epoch=384, val_max_frames=150, val_candidates=10,
                        seed=0),
-    "paper": TrainConfig(epochs=4, batch_size=2, triplets_per_epoch=32, lr=3e-4, hard_after=99,
-                         val_max_frames=40, val_candidates=3, seed=0),
+    "paper": TrainConfig(epochs=10, batch_size=2, triplets_per_epoch=32, lr=3e-4, hard_after=99,
+                         val_max_frames=150, val_candidates=3, val_every=10, seed=0),
 }
 RECIPE_HALF = {"cpu": False, "paper": True}  # paper: the 64516 x 100 Linear alone is 26 MB in fp32
 
@@ -509,6 +518,7 @@ def run_recipe(args) -> dict:
         model = load_weights(FinderNet(ModelConfig.named(name)), out / name / "checkpoint.safetensors")
         install = Path(args.install) if args.install else WEIGHTS_DIR
         weights = save_weights(model, install / f"{name}.safetensors", half=RECIPE_HALF[name])
+        weights.chmod(0o644)  # safetensors writes owner-only files; the package's data must be readable
         command = "python -m findernet.train recipe --out " + str(args.out)
         cards[name] = model_card(name, report, RECIPE_HALF[name], command)
         (install / f"{name}.json").write_text(json.dumps(cards[name], indent=1))
