@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from findernet import limit_threads
 from findernet.closure import ClosureConfig, close_inputs, prepare_scan, refine_closure, refine_icp, structure_fitness
 from findernet.errors import FinderNetError
 from findernet.eval.closure import heading_class, loop_pairs, subsample_pairs
@@ -87,6 +88,7 @@ def timed(repeats: int, fn, *args):
 
 
 def main(argv=None) -> int:
+    limit_threads()  # single-threaded BLAS/OpenMP: numpy was imported before findernet
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sequence", type=Path, default=None, help="sequence with ground-truth loops")
     parser.add_argument("--max-pairs", type=int, default=40)

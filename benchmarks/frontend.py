@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from findernet import limit_threads
 from findernet.canonical import canonicalize
 from findernet.config import DEMConfig
 from findernet.dem import rasterize
@@ -41,6 +42,7 @@ def timed(fn, *args, repeats: int):
 
 
 def main() -> None:
+    limit_threads()  # single-threaded BLAS/OpenMP: numpy was imported before findernet
     parser = argparse.ArgumentParser(description=__doc__)
     default = DEFAULT if DEFAULT.is_dir() else sample_sequence_path()
     parser.add_argument("sequence", nargs="?", type=Path, default=default)

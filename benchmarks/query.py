@@ -29,7 +29,7 @@ import faiss
 import numpy as np
 import torch
 
-from findernet import __version__
+from findernet import __version__, limit_threads
 from findernet.database import Keyframe, PlaceDatabase
 from findernet.detect import STAGES, DetectionConfig, LoopDetector, detect_sequence, p1_summary
 from findernet.errors import CheckpointError, FinderNetError
@@ -175,6 +175,7 @@ def sequence_ap(args, model, workdir: Path) -> dict:
 
 
 def main(argv=None) -> int:
+    limit_threads()  # single-threaded BLAS/OpenMP: numpy was imported before findernet
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", choices=["cpu", "paper"], default="cpu")
     parser.add_argument("--weights", type=Path, default=None)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from findernet import limit_threads
 from findernet.io import Sequence
 from findernet.sim import simulate_sequence
 from findernet.sim.realism import RANGE_BINS, scan_statistics, summarise
@@ -140,6 +141,7 @@ def _figures(folder: Path, real_stats, sim_stats, result) -> None:
 
 
 def main() -> None:
+    limit_threads()  # single-threaded BLAS/OpenMP: numpy was imported before findernet
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=200, help="frames per throughput run (default 200)")
     parser.add_argument("--warmup", type=int, default=20, help="frames of the short run subtracted (default 20)")

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from findernet import __version__
+from findernet import __version__, limit_threads
 from findernet.errors import FinderNetError
 
 
@@ -712,6 +712,7 @@ def main(argv=None) -> int:
         parser.print_help()
         return 1
     try:
+        limit_threads()
         result = args.func(args)
     except FinderNetError as exc:
         print(f"findernet: error: {exc}", file=sys.stderr)
