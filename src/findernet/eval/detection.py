@@ -204,18 +204,24 @@ def plot_pr_curves(results: list[MethodResult], path: Path, title: str) -> Path:
     return path
 
 
-def evaluate_detection(sequence_path, methods="findernet,scancontext,scancontext-levelled,m2dp",
-                       exclusion: Exclusion = Exclusion(), stride: int = 1, max_frames: int | None = None,
-                       options: MethodOptions = MethodOptions(), out=None, progress: bool = True) -> dict:
-    """Run ``eval detection``; returns the report (SPEC section 4 keys) and writes it under ``out``."""
+def prepare_run(sequence_path, methods, exclusion: Exclusion, stride: int, max_frames: int | None,
+                options: MethodOptions):
+    """(sequence, frame indices, methods, query x database mask, positions) shared by the detection runs."""
     sequence = Sequence.open(sequence_path)
     sequence.require_poses()
     indices = select_frames(sequence, stride, max_frames)
     detectors = build_methods(methods, options)
-    frame_ids = sequence.frame_ids[indices]
     times = sequence.times[indices] if sequence.times is not None else None
-    allowed = exclusion.allowed(frame_ids, times)
-    positions = sequence.positions[indices]
+    allowed = exclusion.allowed(sequence.frame_ids[indices], times)
+    return sequence, indices, detectors, allowed, sequence.positions[indices]
+
+
+def evaluate_detection(sequence_path, methods="findernet,scancontext,scancontext-levelled,m2dp",
+                       exclusion: Exclusion = Exclusion(), stride: int = 1, max_frames: int | None = None,
+                       options: MethodOptions = MethodOptions(), out=None, progress: bool = True) -> dict:
+    """Run ``eval detection``; returns the report (SPEC section 4 keys) and writes it under ``out``."""
+    sequence, indices, detectors, allowed, positions = prepare_run(sequence_path, methods, exclusion, stride,
+                                                                   max_frames, options)
     described = describe_frames(sequence, indices, detectors, progress=progress)
     results = [score_method(d, positions, allowed, progress) for d in described]
     reference = evaluate_top1(np.full(len(indices), -1), np.full(len(indices), np.inf), positions, allowed)

@@ -15,11 +15,10 @@ import numpy as np
 
 from findernet import __version__
 from findernet.errors import ConfigError
-from findernet.eval.detection import describe_frames, json_safe, protocol_summary, score_method, select_frames
-from findernet.eval.methods import MethodOptions, build_methods
+from findernet.eval.detection import describe_frames, json_safe, prepare_run, protocol_summary, score_method
+from findernet.eval.methods import MethodOptions
 from findernet.eval.metrics import Exclusion, evaluate_top1
 from findernet.geometry import rpy_matrix
-from findernet.io import Sequence
 
 METRICS = ("ap_p1", "max_f1_p1", "recall_at_1", "ap_p2", "max_f1_logg3d")
 
@@ -71,14 +70,8 @@ def run_six_dof(sequence_path, levels=(0, 10, 20, 30, 40, 50, 60),
                 options: MethodOptions = MethodOptions(), out=None, progress: bool = True) -> dict:
     """Every method at every level; report with ``levels`` and one list per metric (SPEC section 4)."""
     levels = parse_levels(levels)
-    sequence = Sequence.open(sequence_path)
-    sequence.require_poses()
-    indices = select_frames(sequence, stride, max_frames)
-    detectors = build_methods(methods, options)
-    frame_ids = sequence.frame_ids[indices]
-    times = sequence.times[indices] if sequence.times is not None else None
-    allowed = exclusion.allowed(frame_ids, times)
-    positions = sequence.positions[indices]
+    sequence, indices, detectors, allowed, positions = prepare_run(sequence_path, methods, exclusion, stride,
+                                                                   max_frames, options)
     per_method = {m.name: {key: [] for key in METRICS} for m in detectors}
     failures = {m.name: [] for m in detectors}
     for level in levels:
