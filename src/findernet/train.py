@@ -456,6 +456,13 @@ RECIPE_TRAINING = {
                          val_max_frames=150, val_candidates=3, val_every=10, seed=0),
 }
 RECIPE_HALF = {"cpu": False, "paper": True}  # paper: the 64516 x 100 Linear alone is 26 MB in fp32
+RECIPE_NOTES = {
+    "cpu": "Trained to convergence on this data within a 35-minute CPU budget; the recommended model.",
+    "paper": "A deliberately short CPU run (10 epochs x 32 triplets, batch 2: ~320 triplets, no hard negatives): "
+             "the seed's shapes cost ~6 s per training step on one core. The distance head is far from "
+             "converged; use it for the paper's shapes and timings, the cpu model for results. Stored as "
+             "float16 (loaded as float32).",
+}
 
 
 def recipe_data(data_dir: Path, progress: bool = True) -> list[Path]:
@@ -491,6 +498,7 @@ def model_card(name: str, report: dict, half: bool, command: str) -> dict:
                        "ap_p1": final["val_ap_p1"], "max_f1_p1": final["val_max_f1_p1"],
                        "recall_at_1": final["val_recall_at_1"]},
         "loss": {"first_epoch": report["metrics"][0]["loss"], "last_epoch": final["loss"]},
+        "notes": RECIPE_NOTES[name],
     }
 
 
@@ -519,7 +527,7 @@ def run_recipe(args) -> dict:
         install = Path(args.install) if args.install else WEIGHTS_DIR
         weights = save_weights(model, install / f"{name}.safetensors", half=RECIPE_HALF[name])
         weights.chmod(0o644)  # safetensors writes owner-only files; the package's data must be readable
-        command = "python -m findernet.train recipe --out " + str(args.out)
+        command = f"python -m findernet.train recipe --out {args.out} --threads {torch.get_num_threads()}"
         cards[name] = model_card(name, report, RECIPE_HALF[name], command)
         (install / f"{name}.json").write_text(json.dumps(cards[name], indent=1))
         shutil.copy(out / name / "curves.png", out / f"{name}_curves.png")

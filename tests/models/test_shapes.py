@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -90,3 +91,16 @@ def test_wrong_dem_size_is_rejected(cpu):
 def test_config_round_trips_through_dict():
     for config in (ModelConfig.cpu(), ModelConfig.paper(), ModelConfig.cpu(dyt="polar")):
         assert ModelConfig.from_dict(config.to_dict()) == config
+
+
+def test_encode_dems_takes_dem_objects_and_arrays(cpu):
+    from findernet.dem import DEM
+    from findernet.models import encode_dems
+
+    heights = np.random.default_rng(0).uniform(0, 3, (3, 200, 200)).astype(np.float32)
+    latents = encode_dems(cpu, [DEM(heights[0], 0.25), heights[1], heights[2]], batch_size=2)
+    assert latents.shape == (3, 4, 50, 50) and latents.dtype == np.float32
+    with torch.no_grad():
+        assert np.allclose(latents[1], cpu.encode(torch.from_numpy(heights[1:2])[:, None])[0].numpy(), atol=1e-5)
+    with pytest.raises(ShapeMismatchError):
+        encode_dems(cpu, [np.zeros((500, 500), np.float32)])
