@@ -10,6 +10,12 @@ from findernet import __version__, limit_threads
 from findernet.errors import FinderNetError
 
 
+def _add_model_options(p):
+    """--config and --weights, shared by every command that runs the FinderNet model."""
+    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
+    p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
+
+
 def _add_dem(commands, experiment, evaluate):
     p = commands.add_parser("dem", help="canonicalise one scan and write its Digital Elevation Map")
     p.add_argument("scan", type=Path, help="point-cloud file (.bin .pcd .ply .npy .npz .las .laz)")
@@ -84,8 +90,7 @@ def _add_detect(commands, experiment, evaluate):
         "best_matches.csv and report.json.")
     p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
-    p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
+    _add_model_options(p)
     p.add_argument("--threshold", type=float, default=None,
                    help="learned distance at or below which the best match is a loop (default: "
                    "DetectionConfig's, 3.5 for the shipped cpu weights)")
@@ -139,8 +144,7 @@ def _add_detection_arguments(p):
     p.add_argument("--max-frames", type=int, default=None, help="use at most N scans (after --stride)")
     p.add_argument("--candidates", type=int, default=10,
                    help="candidates pre-selected per query by ring key / global descriptor (default 10)")
-    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="FinderNet model configuration")
-    p.add_argument("--weights", type=Path, default=None, help="FinderNet safetensors weights (default: shipped)")
+    _add_model_options(p)
     p.add_argument("--device", default="cpu", help="torch device for FinderNet (default cpu)")
     p.add_argument("--p2-max-pairs", type=int, default=5_000_000,
                    help="compute a baseline's P2 (full distance matrix) only up to this many pairs")
@@ -455,8 +459,7 @@ def _add_agent(commands, experiment, evaluate):
                    help="peer or router endpoint to connect to, repeatable (e.g. tcp/127.0.0.1:7447)")
     p.add_argument("--mode", choices=["peer", "client"], default="peer",
                    help="Zenoh mode: peer (default) or client of a router given by --connect")
-    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
-    p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
+    _add_model_options(p)
     p.add_argument("--bits", type=int, default=8, help="latent quantisation bits on the wire, 1-8 (default 8)")
     p.add_argument("--max-bytes", type=int, default=2048,
                    help="per-keyframe budget: quantise more coarsely (down to 1 bit) when a message would exceed "
@@ -526,8 +529,7 @@ def _add_bandwidth(commands, experiment, evaluate):
     p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout folder whose scans are measured")
     p.add_argument("--scans", type=int, default=100, help="scans measured from the start (default 100)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
-    p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
+    _add_model_options(p)
     p.add_argument("--bits", type=int, default=8, help="wire quantisation bits reported as latent_wire (default 8)")
     p.add_argument("--bits-sweep", default="8,6,4,3,2", help="other widths measured (default 8,6,4,3,2)")
     p.add_argument("--budget", type=int, default=2048,
@@ -582,8 +584,7 @@ def _add_multi_robot(commands, experiment, evaluate):
     p.add_argument("--database", type=Path, required=True, help="robot A's sequence folder (the database)")
     p.add_argument("--queries", type=Path, required=True, help="robot B's sequence folder (the queries)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
-    p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
+    _add_model_options(p)
     p.add_argument("--bits", type=int, default=8, help="wire quantisation bits, 1-8 (default 8)")
     p.add_argument("--top-k", type=int, default=5, help="descriptor candidates re-ranked per query (default 5)")
     p.add_argument("--stride", type=int, default=1, help="use every K-th scan of both robots (default 1)")
@@ -645,8 +646,7 @@ def _add_dyt(commands, experiment, evaluate):
     p.add_argument("--pairs", type=int, default=100, help="scan pairs < 4 m apart (default 100)")
     p.add_argument("--synthetic", type=int, default=20,
                    help="scans turned by a known yaw (0, 45, 90, 135, 180, 270 deg, then random; default 20)")
-    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
-    p.add_argument("--weights", type=Path, help="safetensors weights (default: the shipped ones)")
+    _add_model_options(p)
     p.add_argument("--exclusion", type=int, default=50, help="revisits are > this many frames apart (default 50)")
     p.add_argument("--max-distance", type=float, default=4.0, help="pair distance limit in metres (default 4)")
     p.add_argument("--seed", type=int, default=0)
