@@ -467,8 +467,9 @@ def _add_agent(commands, experiment, evaluate):
     p.add_argument("--every", type=int, default=1, help="one keyframe every N scans (default 1)")
     p.add_argument("--period", type=float, default=0.0,
                    help="seconds between own keyframes (default 0: as fast as the front-end runs)")
-    p.add_argument("--threshold", type=float, default=1.0,
-                   help="learned distance at or below which a candidate is closed and verified (default 1.0)")
+    p.add_argument("--threshold", type=float, default=None,
+                   help="learned distance at or below which a candidate is closed and verified "
+                   "(default: the detector's calibrated one)")
     p.add_argument("--top-k", type=int, default=10, help="descriptor candidates re-ranked per keyframe (default 10)")
     p.add_argument("--max-closures", type=int, default=3,
                    help="closures tried per keyframe, best distances first (default 3)")
@@ -510,7 +511,8 @@ def _run_agent(args):
         listen=tuple(args.listen or ("tcp/127.0.0.1:0",)), connect=tuple(args.connect), bits=args.bits,
         max_bytes=args.max_bytes or None, period=args.period, every=args.every,
         sync_period=args.sync_period, duration=args.duration, state=args.state, events=args.events,
-        detection=DetectionConfig(top_k=args.top_k, threshold=args.threshold), dyt_prior=not args.no_dyt_prior,
+        detection=DetectionConfig(top_k=args.top_k, threshold=DetectionConfig().threshold if args.threshold is None
+                                  else args.threshold), dyt_prior=not args.no_dyt_prior,
         max_closures=args.max_closures)
     agent = run_agent(options, get_model(args.config, args.weights))
     received = ", ".join(f"{r}: {len(agent.detector.known(r))}" for r in agent.detector.robots() if r != args.robot)
