@@ -686,7 +686,6 @@ COMMANDS = [
     _add_multi_robot,
     _add_train,
     _add_dyt,
-    # findernet: more commands are registered here
 ]
 
 

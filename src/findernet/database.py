@@ -26,6 +26,7 @@ import zstandard
 
 from findernet.errors import CorruptRecordError, DatabaseError
 from findernet.geometry import rpy_matrix, se3
+from findernet.quantization import dequantize_latent, quantize_latent
 
 FORMAT_NAME = "findernet-place-database"
 FORMAT_VERSION = 1
@@ -80,21 +81,6 @@ class Keyframe:
     @property
     def position(self) -> np.ndarray | None:
         return None if self.pose_prior is None else np.asarray(self.pose_prior)[:3, 3]
-
-
-def quantize_latent(latent: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """uint8 codes with one (scale, offset) per channel: latent ~= codes * scale + offset."""
-    latent = np.asarray(latent, dtype=np.float32)
-    flat = latent.reshape(latent.shape[0], -1)
-    low = flat.min(axis=1)
-    span = flat.max(axis=1) - low
-    scale = np.where(span > 0, span / 255.0, 1.0).astype(np.float32)
-    codes = np.clip(np.rint((flat - low[:, None]) / scale[:, None]), 0, 255).astype(np.uint8)
-    return codes.reshape(latent.shape), scale, low.astype(np.float32)
-
-
-def dequantize_latent(codes: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
-    return codes.astype(np.float32) * scale[:, None, None] + offset[:, None, None]
 
 
 def _position(pose: bytes | None) -> np.ndarray:

@@ -35,6 +35,7 @@ import zstandard
 
 from findernet.errors import WireFormatError
 from findernet.geometry import rpy_matrix, se3
+from findernet.quantization import dequantize_latent, quantize_latent
 
 MAGIC = b"FNKF"
 VERSION = 1
@@ -89,26 +90,13 @@ class Keyframe:
 
 
 def quantize(latent: np.ndarray, bits: int = DEFAULT_BITS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-channel affine quantisation of a C x h x w latent to ``bits``-bit uint8 codes, with the same
-    (codes, scale, offset) convention as ``findernet.database.quantize_latent`` (which is bits = 8)."""
+    """Quantise a finite C x h x w latent for the wire (findernet.quantization, 1..8 bits)."""
     if not 1 <= bits <= 8:
         raise WireFormatError(f"quantisation bits must be 1..8, got {bits}")
     values = np.asarray(latent, dtype=np.float32)
     if values.ndim != 3 or not np.all(np.isfinite(values)):
         raise WireFormatError(f"latent must be a finite C x h x w array, got shape {values.shape}")
-    flat = values.reshape(values.shape[0], -1)
-    offset = flat.min(axis=1) if flat.shape[1] else np.zeros(len(flat), np.float32)
-    span = (flat.max(axis=1) if flat.shape[1] else offset) - offset
-    levels = (1 << bits) - 1
-    scale = np.where(span > 0, span / levels, 1.0).astype(np.float32)
-    codes = np.rint((flat - offset[:, None]) / scale[:, None])
-    codes = np.clip(codes, 0, levels).astype(np.uint8).reshape(values.shape)
-    return codes, scale, offset.astype(np.float32)
-
-
-def dequantize(codes: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
-    """Invert :func:`quantize`: float32 latent from codes and per-channel offset/scale."""
-    return (offset[:, None, None] + scale[:, None, None] * codes.astype(np.float32)).astype(np.float32)
+    return quantize_latent(values, bits)
 
 
 def encode(keyframe: Keyframe, bits: int = DEFAULT_BITS, level: int = ZSTD_LEVEL) -> bytes:
@@ -253,7 +241,7 @@ def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> Keyframe:
     codes = np.frombuffer(raw, np.uint8).reshape(channels, lat_h, lat_w)
     if int(codes.max()) >= 1 << bits:
         raise WireFormatError(f"code {int(codes.max())} does not fit in {bits} bits")
-    latent = dequantize(codes, scale, offset)
+    latent = dequantize_latent(codes, scale, offset)
     _finite(latent, "latent")
     return Keyframe(robot=robot, keyframe_id=keyframe_id, timestamp=timestamp, latent=latent,
                     roll_deg=roll, pitch_deg=pitch, plane=np.array([a, b, c, d], np.float32),
