@@ -28,15 +28,13 @@ def _add_dem(commands, experiment, evaluate):
 
 
 def _run_dem(args):
-    from findernet.canonical import canonicalize
     from findernet.config import DEMConfig
-    from findernet.dem import rasterize, save_dem_png
+    from findernet.dem import dem_from_points, save_dem_png
     from findernet.io import read_scan
 
     points = read_scan(args.scan)
-    canonical = canonicalize(points)
-    dem = rasterize(canonical, DEMConfig(size=args.size, resolution=args.resolution,
-                                         height_reference=args.height_reference))
+    canonical, dem = dem_from_points(points, DEMConfig(size=args.size, resolution=args.resolution,
+                                                       height_reference=args.height_reference))
     save_dem_png(dem, args.out)
     print(f"{args.scan}: {len(points)} points, roll {canonical.roll_deg:+.2f} deg, "
           f"pitch {canonical.pitch_deg:+.2f} deg, sensor {canonical.sensor_height:.2f} m above ground, "

@@ -479,16 +479,14 @@ def default_dem_config(model=None):
 def prepare_scan(points: np.ndarray, model=None, config: ClosureConfig = ClosureConfig(), dem_config=None,
                  canonical_config=None, name: str = "scan") -> ClosureInput:
     """Canonicalise and rasterise a raw scan; with a model, encode it and keep the decoded DEM."""
-    from findernet.canonical import canonicalize
     from findernet.config import CanonicalConfig
-    from findernet.dem import rasterize
+    from findernet.dem import dem_from_points
 
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3 or len(points) == 0:
         raise InvalidScanError(f"{name}: expected a non-empty N x 3 or N x 4 cloud, got shape {points.shape}")
     dem_config = dem_config or default_dem_config(model)
-    canonical = canonicalize(points, canonical_config or CanonicalConfig())
-    dem = rasterize(canonical, dem_config)
+    canonical, dem = dem_from_points(points, dem_config, canonical_config or CanonicalConfig())
     heights, latent = dem.heights, None
     if model is not None:
         import torch

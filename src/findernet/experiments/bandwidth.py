@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from findernet.canonical import canonicalize
 from findernet.config import DEMConfig
-from findernet.dem import rasterize
+from findernet.dem import dem_from_points, rasterize
 from findernet.eval.metrics import POSITIVE_M, Exclusion, evaluate_top1, ground_truth_distances
 from findernet.io import Sequence
 from findernet.models import FinderNet, encode_dems
@@ -104,7 +104,7 @@ def wire_latents(latents: np.ndarray, bits: int, robot: str = "bandwidth") -> tu
 
 def _front_end(model: FinderNet, sequence: Sequence, indices, desc: str):
     """(DEMs, latents) of the chosen scans, in order."""
-    dems = [rasterize(canonicalize(sequence.scan(k)), model.config.dem)
+    dems = [dem_from_points(sequence.scan(k), model.config.dem)[1]
             for k in tqdm(indices, desc=desc, unit="scan")]
     return dems, encode_dems(model, dems)
 

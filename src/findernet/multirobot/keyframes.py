@@ -18,10 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from findernet.canonical import canonicalize
 from findernet.closure import ClosureConfig, LoopClosure, close
 from findernet.database import Keyframe, PlaceDatabase
-from findernet.dem import rasterize
+from findernet.dem import dem_from_points
 from findernet.detect import DetectionConfig, LoopDetector, Match
 from findernet.errors import ClosureError, InvalidScanError, NoGroundPlaneError
 from findernet.models import FinderNet, ModelConfig, encode_dems, load_model, weights_path
@@ -81,11 +80,11 @@ def make_wire_keyframes(model: FinderNet, sequence, indices, robot: str, bits: i
     times = sequence.times
     for k in tqdm(indices, desc=f"robot {robot}: front-end + wire", unit="scan", disable=not progress):
         try:
-            canonical = canonicalize(sequence.scan(k))
+            canonical, dem = dem_from_points(sequence.scan(k), model.config.dem)
         except (NoGroundPlaneError, InvalidScanError) as exc:
             log.warning("robot %s, scan %d skipped: %s", robot, k, exc)
             continue
-        latent = encode_dems(model, [rasterize(canonical, model.config.dem)])[0]
+        latent = encode_dems(model, [dem])[0]
         keyframe = wire.Keyframe(robot, int(sequence.frame_ids[k]), float(times[k]) if times is not None else 0.0,
                                  latent, canonical.roll_deg, canonical.pitch_deg,
                                  np.asarray(canonical.plane, np.float32), canonical.sensor_height, model_tag=tag)

@@ -12,7 +12,7 @@ import numpy as np
 import zstandard
 
 from findernet.config import DEMConfig
-from findernet.dem import rasterize
+from findernet.dem import dem_from_points
 
 RANGE_BINS = (0.0, 5.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 80.0, 120.0)
 
@@ -25,13 +25,10 @@ def dem_compressed_bytes(heights: np.ndarray, step: float = 0.1, level: int = 19
 
 def scan_statistics(points: np.ndarray, dem_config: DEMConfig = DEMConfig()) -> dict:
     """Statistics of one N x 4 scan (sensor frame); see the module docstring."""
-    from findernet.canonical import canonicalize
-
     ranges = np.linalg.norm(points[:, :3], axis=1)
     histogram, _ = np.histogram(ranges, bins=RANGE_BINS)
-    canonical = canonicalize(points)
+    canonical, dem = dem_from_points(points, dem_config)
     ground = np.abs(canonical.points[:, 2]) < 0.25
-    dem = rasterize(canonical, dem_config)
     return {"points": int(len(points)), "range_median_m": float(np.median(ranges)),
             "range_histogram": (histogram / max(len(points), 1)).tolist(), "ground_fraction": float(ground.mean()),
             "dem_occupancy": dem.occupancy, "dem_zstd_bytes": dem_compressed_bytes(dem.heights),
