@@ -91,3 +91,20 @@ def test_a_dense_roof_beside_the_sensor_is_not_the_ground():
     roof = np.column_stack([roof, np.zeros(30000)]).astype(np.float32)
     canonical = canonicalize(np.concatenate([synthetic_scene(), roof]))
     assert canonical.sensor_height == pytest.approx(1.7, abs=0.05)
+
+
+def test_drone_over_a_roof_levels_on_the_ground_not_the_roof():
+    """A sensor 20 m up, tilted 40 deg, right above a wide roof: most returns are roof, the ground
+    (sparser, all around and below it) is still the plane the scene stands on."""
+    rng = np.random.default_rng(3)
+    roof = np.column_stack([rng.uniform(-15, 15, (12000, 2)), np.full(12000, -8.0)])
+    ring = rng.uniform(-45, 45, (20000, 2))
+    ring = ring[np.abs(ring).max(axis=1) > 16][:5000]
+    ground = np.column_stack([ring, np.full(len(ring), -20.0)])
+    walls = np.column_stack([rng.uniform(-15, 15, 3000), np.full(3000, 15.0), rng.uniform(-20, -8, 3000)])
+    scene = np.concatenate([roof, ground, walls]) + rng.normal(0, 0.02, (12000 + len(ring) + 3000, 3))
+    tilt = rpy_matrix(*np.radians([25.0, -30.0, 60.0]))
+    tilted = transform_points(se3(tilt.T), np.column_stack([scene, np.zeros(len(scene))]).astype(np.float32))
+    canonical = canonicalize(tilted)
+    assert canonical.sensor_height == pytest.approx(20.0, abs=0.2)
+    assert abs(canonical.rotation @ tilt.T)[2, 2] == pytest.approx(1.0, abs=1e-3)

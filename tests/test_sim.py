@@ -201,6 +201,8 @@ def test_hard_preset_uses_sparse_lidar_and_changing_look_alike_world(tmp_path):
     ({"trajectory_options": {"speed": 2}}, "unknown trajectory options ['speed']"),
     ({"trajectory_options": {"step": 0}, "world_options": TINY}, "step must be positive"),
     ({"trajectory": "multi", "robots": 4}, "multi needs 2 or 3 robots"),
+    ({"trajectory": "multi", "robots": 2, "platforms": ("drone", "boat")}, "one platform per robot"),
+    ({"trajectory": "multi", "robots": 2, "platforms": ("drone",)}, "one platform per robot"),
 ])
 def test_bad_parameters_raise_clear_config_errors(tmp_path, kwargs, message):
     with pytest.raises(ConfigError) as info:
@@ -262,3 +264,19 @@ def test_second_robot_shares_part_of_the_first_robots_streets():
     assert [tuple(n) for n in second.params["route"][:4]] == middle[::-1]
     near = cKDTree(first.positions).query(second.positions)[0] < 4.0
     assert 0.2 < near.mean() < 1.0 and near[:100].all()
+
+
+def test_two_drones_share_streets_and_fly_each_place_at_its_height(tmp_path):
+    from scipy.spatial import cKDTree
+
+    out = simulate_sequence(tmp_path / "dd", trajectory="multi", frames=300, seed=4, workers=1, robots=2,
+                            platforms=("drone", "drone"), trajectory_options={"altitude": (4.0, 12.0)},
+                            world_options={"blocks": 2}, sensor="vlp16")
+    info = json.loads((out / "world.json").read_text())
+    assert [r["trajectory"] for r in info["robots"]] == ["drone", "drone"]
+    a, b = Sequence.open(out / "robot_a").positions, Sequence.open(out / "robot_b").positions
+    gaps, nearest = cKDTree(a[:, :2]).query(b[:, :2])
+    shared = gaps < 3.0
+    assert shared.mean() > 0.1  # robot_b opens with part of robot_a's route
+    assert np.abs(a[nearest[shared], 2] - b[shared, 2]).mean() < 2.5  # same place, about the same height
+    assert 3.0 < b[:, 2].min() and b[:, 2].max() < 15.0

@@ -105,7 +105,9 @@ def _ransac(xyz: np.ndarray, config: CanonicalConfig, rng: np.random.Generator) 
     """The ground among random 3-point plane hypotheses below the sensor, scored on a subsample.
 
     Inliers within 10 m are weighted by range, undoing the LiDAR's density fall-off, so that a car
-    roof or hedge top right beside the sensor does not outscore the ground. Among the well-supported
+    roof or hedge top right beside the sensor does not outscore the ground. The ground supports the
+    scene, so points more than below_margin beneath a hypothesis count against it: a roof or wall
+    seen from a drone has the streets beyond it. Among the well-supported
     hypotheses parallel to the best one (score >= lowest_plane_support x best, within 5 deg) the
     lowest layer is the ground; its best-scored plane wins.
     """
@@ -124,11 +126,13 @@ def _ransac(xyz: np.ndarray, config: CanonicalConfig, rng: np.random.Generator) 
     if not plausible.any():
         return None
     normals, d = normals[plausible], d[plausible]
-    residuals = np.abs(sample @ normals.T + d)
-    scores = weights @ (residuals < config.inlier_threshold)
+    signed = sample @ normals.T + d
+    scores = weights @ (np.abs(signed) < config.inlier_threshold)
+    scores = scores - weights @ (signed < -config.below_margin)
     top = int(np.argmax(scores))
     parallel = normals @ normals[top] >= np.cos(np.radians(5.0))
     supported = parallel & (scores >= config.lowest_plane_support * scores[top])
+    supported[top] = True
     lowest_layer = supported & (d >= d[supported].max() - 2 * config.inlier_threshold)
     best = int(np.argmax(np.where(lowest_layer, scores, -1.0)))
     return np.append(normals[best], d[best])

@@ -16,6 +16,19 @@ def _add_model_options(p):
     p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
 
 
+def _float_list(text: str, flag: str, count: int) -> list[float]:
+    """``count`` comma-separated numbers of a command-line flag, or a ConfigError naming it."""
+    from findernet.errors import ConfigError
+
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != count:
+        raise ConfigError(f"{flag} takes {count} comma-separated numbers, got {text!r}")
+    return values
+
+
 def _add_dem(commands, experiment, evaluate):
     p = commands.add_parser("dem", help="canonicalise one scan and write its Digital Elevation Map")
     p.add_argument("scan", type=Path, help="point-cloud file (.bin .pcd .ply .npy .npz .las .laz)")
@@ -298,6 +311,12 @@ def _add_simulate(commands, experiment, evaluate):
     p.add_argument("--stride", type=int, default=1, help="kitti trajectories: use every STRIDE-th pose")
     p.add_argument("--kitti-poses", type=Path, default=None, help="folder holding KITTI poses NN.txt")
     p.add_argument("--robots", type=int, default=3, help="multi: number of robots, 2 or 3 (default 3)")
+    p.add_argument("--platforms", default=None, help="multi: one of car | drone per robot, comma-separated "
+                   "(default car,car,drone); later robots of robot_a's kind share part of its route")
+    p.add_argument("--drone-altitude", default=None, metavar="MIN,MAX",
+                   help="drone altitude range above the terrain in metres (default 2,30)")
+    p.add_argument("--drone-tilt", type=float, default=None, metavar="DEG",
+                   help="drone maximum roll and pitch in degrees (default 60)")
     p.add_argument("--blocks", type=int, default=None, help="street-grid blocks per side (default 4; fewer = "
                    "smaller, faster world)")
     p.add_argument("--motion-distortion", action="store_true", help="fire each column from the pose along "
@@ -308,11 +327,18 @@ def _add_simulate(commands, experiment, evaluate):
 def _run_simulate(args):
     from findernet.sim import simulate_sequence
 
+    trajectory_options = {}
+    if args.drone_altitude:
+        trajectory_options["altitude"] = tuple(_float_list(args.drone_altitude, "--drone-altitude", count=2))
+    if args.drone_tilt is not None:
+        trajectory_options["max_tilt_deg"] = args.drone_tilt
+    platforms = tuple(p.strip() for p in args.platforms.split(",")) if args.platforms else None
     out = simulate_sequence(args.out, world=args.world, sensor=args.sensor, trajectory=args.trajectory,
                             frames=args.frames, seed=args.seed, workers=args.workers, preset=args.preset,
                             sensor_options={"motion_distortion": True} if args.motion_distortion else None,
                             world_options={"blocks": args.blocks} if args.blocks else None,
-                            kitti_poses=args.kitti_poses, stride=args.stride, robots=args.robots, progress=True)
+                            trajectory_options=trajectory_options or None, kitti_poses=args.kitti_poses,
+                            stride=args.stride, robots=args.robots, platforms=platforms, progress=True)
     print(f"wrote {out} (world.json holds every parameter)")
 
 

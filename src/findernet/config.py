@@ -38,6 +38,7 @@ class CanonicalConfig(_Config):
     min_height: float = 0.2  # m, the sensor must be at least this far above the plane
     min_inliers: int = 200
     lowest_plane_support: float = 0.5  # a plane this well supported (vs the best) and lower is the ground
+    below_margin: float = 1.0  # m, points further beneath a plane hypothesis count against it
     min_points: int = 100
     seed: int = 0
 

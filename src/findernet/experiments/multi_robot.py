@@ -24,15 +24,9 @@ from findernet.geometry import pose_error, relative_pose
 from findernet.io import Sequence
 from findernet.models import FinderNet
 from findernet.multirobot import wire
-from findernet.multirobot.keyframes import make_wire_keyframes
+from findernet.multirobot.keyframes import decode_dem, make_wire_keyframes
 
 SUCCESS_M, SUCCESS_DEG = 2.0, 5.0  # SPEC section 3 closure success
-
-
-def _decoded_dem(model: FinderNet, latent: np.ndarray) -> np.ndarray:
-    with torch.inference_mode():
-        dem = model.decode(torch.from_numpy(latent)[None].to(model.device))[0, 0].cpu().numpy()
-    return np.clip(dem, 0.0, None)
 
 
 def _close_pair(model, query: wire.Keyframe, match: wire.Keyframe, truth: np.ndarray, config: ClosureConfig,
@@ -43,8 +37,8 @@ def _close_pair(model, query: wire.Keyframe, match: wire.Keyframe, truth: np.nda
         with torch.inference_mode():
             yaw = float(model.align(torch.from_numpy(query.latent)[None], torch.from_numpy(match.latent)[None])[0])
     try:
-        closure = close(query, match, _decoded_dem(model, query.latent), _decoded_dem(model, match.latent),
-                        yaw_prior=yaw, config=config, resolution=model.config.dem.resolution)
+        closure = close(query, match, decode_dem(model, query.latent), decode_dem(model, match.latent),
+                        yaw_prior=yaw, config=config, resolution=model.config.dem.resolution, decoded=True)
     except ClosureError as exc:
         return {"metres": float("inf"), "degrees": float("inf"), "accepted": False, "error": str(exc)}
     metres, degrees = pose_error(closure.T, truth)

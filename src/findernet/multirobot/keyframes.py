@@ -48,6 +48,13 @@ def model_fingerprint(model: FinderNet) -> int:
     return crc
 
 
+def decode_dem(model: FinderNet, latent: np.ndarray) -> np.ndarray:
+    """The DEM the autoencoder reconstructs from a latent (heights >= 0, like a rasterised DEM)."""
+    with torch.inference_mode():
+        dem = model.decode(torch.from_numpy(latent)[None].to(model.device))
+    return np.clip(dem[0, 0].cpu().numpy(), 0.0, None).astype(np.float32)
+
+
 def to_wire(keyframe: Keyframe, robot: str, model_tag: int, covariance=None) -> wire.Keyframe:
     """A database keyframe (from ``LoopDetector.make_keyframe``) as the message another robot receives."""
     return wire.Keyframe(
@@ -176,16 +183,14 @@ class InterRobotDetector:
         """The DEM reconstructed from the latent (heights >= 0, like a rasterised DEM)."""
         key = (keyframe.robot, keyframe.keyframe_id)
         if key not in self._dems:
-            with torch.inference_mode():
-                dem = self.model.decode(torch.from_numpy(keyframe.latent)[None].to(self.model.device))
-            self._dems[key] = np.clip(dem[0, 0].cpu().numpy(), 0.0, None).astype(np.float32)
+            self._dems[key] = decode_dem(self.model, keyframe.latent)
         return self._dems[key]
 
     def close(self, query: wire.Keyframe, match: wire.Keyframe, yaw: float | None) -> LoopClosure:
         """T mapping the match's points into the query's frame, from the decoded DEMs (seed 7.5.3)."""
         return close(query, match, self.decoded_dem(query), self.decoded_dem(match),
                      yaw_prior=yaw if self.dyt_prior else None, config=self.closure_config,
-                     resolution=self.model.config.dem.resolution)
+                     resolution=self.model.config.dem.resolution, decoded=True)
 
     def _verify(self, query: wire.Keyframe, robot: str, matches: list[Match]) -> list[InterRobotLoop]:
         loops = []

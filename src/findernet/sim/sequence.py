@@ -24,6 +24,7 @@ from findernet.sim.raycast import Raycaster
 from findernet.sim.sensors import Sensor, get_sensor
 from findernet.sim.trajectories import (
     Trajectory,
+    altitude_field_for,
     car_loop,
     car_on_path,
     drone_flight,
@@ -44,6 +45,8 @@ PRESETS: dict[str, dict] = {
 }
 
 ROBOT_NAMES = ("robot_a", "robot_b", "robot_c")
+PLATFORMS = ("car", "drone")
+DEFAULT_PLATFORMS = ("car", "car", "drone")
 
 
 @dataclass
@@ -122,6 +125,17 @@ def _shared_part(trajectory: Trajectory, rng: np.random.Generator) -> list[tuple
     return part[::-1] if rng.random() < 0.5 else part
 
 
+def _multi_trajectories(platforms: tuple[str, ...], grid, terrain, frames: int, rng: np.random.Generator,
+                        car: dict, drone: dict) -> list[Trajectory]:
+    """One trajectory per platform; those of robot_a's kind open with part of its route."""
+    drone = {**drone, "altitude_field": altitude_field_for(rng)}
+    fly = {"car": lambda **extra: car_loop(grid, terrain, frames, rng, **car, **extra),
+           "drone": lambda **extra: drone_flight(grid, terrain, frames, rng, **drone, **extra)}
+    first = fly[platforms[0]]()
+    return [first] + [fly[kind](prefix=_shared_part(first, rng)) if kind == platforms[0] else fly[kind]()
+                      for kind in platforms[1:]]
+
+
 def _parse_trajectory(trajectory: str) -> tuple[str, str | None]:
     if trajectory in ("loop", "drone", "multi"):
         return trajectory, None
@@ -134,16 +148,18 @@ def simulate_sequence(out_dir, world: str = "town", sensor: str | None = None, t
                       frames: int = 1000, seed: int = 0, workers: int = 2, preset: str = "default",
                       world_options: dict | None = None, sensor_options: dict | None = None,
                       trajectory_options: dict | None = None, kitti_poses=None, stride: int = 1,
-                      robots: int = 3, progress: bool = False) -> Path:
+                      robots: int = 3, platforms: tuple[str, ...] | None = None, progress: bool = False) -> Path:
     """Simulate ``frames`` scans and write the SPEC section 2 folder(s) under ``out_dir``; returns out_dir.
 
     world: town | suburb | park | forest; sensor: hdl64 | vlp16 | os0-128 (default: the preset's);
     trajectory: ``loop`` (car on the street grid with revisits), ``kitti:NN`` / ``kitti:PATH`` (a car on
     a KITTI ground-truth path, every ``stride``-th pose, in a world laid out along it), ``drone`` (6-DOF
-    flight) or ``multi`` (``robots`` = 2-3 platforms - car, car, drone - in one world, one folder each:
-    robot_a/, robot_b/, robot_c/, poses in the shared world frame). ``world_options`` /
+    flight) or ``multi`` (``robots`` = 2-3 ``platforms``, default car, car, drone, in one world, one
+    folder each: robot_a/, robot_b/, robot_c/, poses in the shared world frame; every later platform
+    of robot_a's kind opens with part of its route, drones share one altitude field). ``world_options`` /
     ``sensor_options`` / ``trajectory_options`` override fields of WorldConfig / Sensor / the
-    trajectory function. Raises ConfigError on any bad parameter.
+    trajectory function (cars: lane, step; drones: step, altitude, max_tilt_deg). Raises ConfigError
+    on any bad parameter.
     """
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
@@ -156,14 +172,19 @@ def simulate_sequence(out_dir, world: str = "town", sensor: str | None = None, t
     kind, kitti_spec = _parse_trajectory(trajectory)
     if kind == "multi" and robots not in (2, 3):
         raise ConfigError(f"multi needs 2 or 3 robots, got {robots}")
+    platforms = tuple(platforms or DEFAULT_PLATFORMS[:robots])
+    if kind == "multi" and (len(platforms) != robots or not set(platforms) <= set(PLATFORMS)):
+        raise ConfigError(f"multi needs one platform per robot from {PLATFORMS}, got {list(platforms)} "
+                          f"for {robots} robots")
     settings = PRESETS[preset]
     sensor_model = get_sensor(sensor or settings["sensor"], **(sensor_options or {}))
     world_config = WorldConfig.from_dict({**settings["world"], **(world_options or {}), "style": world,
                                           "seed": int(seed)})
     traj_options = {**settings["trajectory"], **(trajectory_options or {})}
-    unknown = sorted(set(traj_options) - {"lane", "step"})
+    unknown = sorted(set(traj_options) - {"lane", "step", "altitude", "max_tilt_deg"})
     if unknown:
-        raise ConfigError(f"unknown trajectory options {unknown}; known: lane (car lane offsets, m), step (m/frame)")
+        raise ConfigError(f"unknown trajectory options {unknown}; known: lane (car lane offsets, m), step (m/frame), "
+                          "altitude (drone min, max m), max_tilt_deg (drone roll/pitch)")
     if kind == "kitti":
         pose_file = find_kitti_poses(kitti_spec, kitti_poses)
         xy, yaw = read_kitti_path(pose_file, frames, stride)
@@ -180,16 +201,19 @@ def simulate_sequence(out_dir, world: str = "town", sensor: str | None = None, t
         world_model = build_world(world_config)
         car = {"lane": tuple(traj_options.get("lane", (0.5, 2.0))), "step": traj_options.get("step", 0.9),
                "scene_change": scene_change}
-        drone = {"step": traj_options.get("step", 1.0), "scene_change": scene_change}
+        drone = {"step": traj_options.get("step", 1.0), "scene_change": scene_change,
+                 **{k: traj_options[k] for k in ("altitude", "max_tilt_deg") if k in traj_options}}
         grid, terrain = world_model.grid, world_model.terrain
         if kind == "loop":
             trajectories = [car_loop(grid, terrain, frames, rng, **car)]
         elif kind == "drone":
             trajectories = [drone_flight(grid, terrain, frames, rng, **drone)]
-        else:
+        elif platforms == DEFAULT_PLATFORMS[:robots]:
             first = car_loop(grid, terrain, frames, rng, **car)
             trajectories = [first, car_loop(grid, terrain, frames, rng, prefix=_shared_part(first, rng), **car),
                             drone_flight(grid, terrain, frames, rng, **drone)][:robots]
+        else:
+            trajectories = _multi_trajectories(platforms, grid, terrain, frames, rng, car, drone)
     meta = {"findernet_version": __version__, "generator": "findernet.sim", "seed": int(seed), "preset": preset,
             "world_name": world, "trajectory_spec": trajectory, "world": world_model.summary()}
     meshes = [world_model.mesh(e) for e in range(world_model.epochs)]

@@ -135,7 +135,8 @@ def _lane_polyline(grid: StreetGrid, route: list[tuple], lane: tuple[float, floa
 
 def car_loop(grid: StreetGrid, terrain: Terrain, frames: int, rng: np.random.Generator, step: float = 0.9,
              sensor_height: float = 1.73, lane: tuple[float, float] = (0.5, 2.0), rate_hz: float = 10.0,
-             scene_change: bool = False, start_block=None, prefix=None) -> Trajectory:
+             scene_change: bool = False, start_block=None, prefix=None,
+                 altitude_field: Terrain | None = None) -> Trajectory:
     """A car driving the street grid (``grid_route``, optionally opening with ``prefix``) at ``step`` m/frame.
 
     Lane offsets of 0.5-2 m right of the centre line make same-direction revisits 0-1.5 m apart and
@@ -219,13 +220,21 @@ def _smooth_noise(count: int, rng: np.random.Generator, periods: tuple[float, fl
     return signal / modes
 
 
+def altitude_field_for(rng: np.random.Generator) -> Terrain:
+    """A smooth field in [-1, 1] over the plane: where in its altitude range a drone flies at each place."""
+    return Terrain.random(rng, relief=1.0, max_slope=0.0, modes=3)
+
+
 def drone_flight(grid: StreetGrid, terrain: Terrain, frames: int, rng: np.random.Generator, step: float = 1.0,
                  altitude: tuple[float, float] = (2.0, 30.0), max_tilt_deg: float = 60.0,
-                 rate_hz: float = 10.0, scene_change: bool = False, start_block=None) -> Trajectory:
+                 rate_hz: float = 10.0, scene_change: bool = False, start_block=None, prefix=None,
+                 altitude_field: Terrain | None = None) -> Trajectory:
     """A 6-DOF flight over the streets: altitude 2-30 m, roll/pitch up to +-max_tilt, any yaw.
 
     Altitude is a smooth function of the place (plus +-1 m over time), so revisits of a place come
     back near the same height; attitude varies smoothly in time and is independent of the place.
+    The route is ``grid_route``'s (opening with ``prefix`` when given); drones sharing one
+    ``altitude_field`` (``altitude_field(rng)``) fly the same place at the same height.
     """
     if frames < 1:
         raise ConfigError(f"frames must be >= 1, got {frames}")
@@ -235,10 +244,10 @@ def drone_flight(grid: StreetGrid, terrain: Terrain, frames: int, rng: np.random
         raise ConfigError(f"drone altitude range must satisfy 0 < min <= max, got {altitude}")
     if not 0 <= max_tilt_deg <= 89:
         raise ConfigError(f"drone max_tilt_deg must be in [0, 89], got {max_tilt_deg}")
-    route = grid_route(grid, frames * step + 50.0, rng, start_block)
+    route = grid_route(grid, frames * step + 50.0, rng, start_block, prefix)
     path = _lane_polyline(grid, route, (-3.0, 3.0), rng, smoothing=8.0)
     xy = _resample_by_arc(path, step, frames)
-    field = Terrain.random(rng, relief=1.0, max_slope=0.0, modes=3)
+    field = altitude_field or altitude_field_for(rng)
     level = (field.height(xy[:, 0], xy[:, 1]) + 1.0) / 2.0
     alt = altitude[0] + (altitude[1] - altitude[0]) * np.clip(level, 0, 1) + _smooth_noise(frames, rng, (40, 120))
     alt = np.clip(alt, altitude[0], altitude[1])
