@@ -280,3 +280,11 @@ def test_two_drones_share_streets_and_fly_each_place_at_its_height(tmp_path):
     assert shared.mean() > 0.1  # robot_b opens with part of robot_a's route
     assert np.abs(a[nearest[shared], 2] - b[shared, 2]).mean() < 2.5  # same place, about the same height
     assert 3.0 < b[:, 2].min() and b[:, 2].max() < 15.0
+
+
+def test_drones_default_to_the_wide_field_of_view_sensor(tmp_path):
+    drone = simulate_sequence(tmp_path / "d", trajectory="drone", frames=2, workers=1,
+                              world_options={"blocks": 2})
+    car = simulate_sequence(tmp_path / "c", frames=1, workers=1, world_options=TINY)
+    assert json.loads((drone / "world.json").read_text())["sensor"]["name"] == "os0-128"
+    assert json.loads((car / "world.json").read_text())["sensor"]["name"] == "hdl64"

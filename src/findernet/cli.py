@@ -296,7 +296,8 @@ def _add_simulate(commands, experiment, evaluate):
         description="Ray-cast a seeded procedural world and write SEQ/velodyne/*.bin, poses.txt, calib.txt, "
         "times.txt and world.json (every parameter and the seed). Same seed -> byte-identical output.")
     p.add_argument("--world", default="town", help="town | suburb | park | forest (default town)")
-    p.add_argument("--sensor", default=None, help="hdl64 | vlp16 | os0-128 (default: hdl64, hard preset: vlp16)")
+    p.add_argument("--sensor", default=None, help="hdl64 | vlp16 | os0-128 (default: hdl64, hard preset: vlp16, drones only: "
+                   "os0-128)")
     p.add_argument("--trajectory", default="loop",
                    help="loop (car on the street grid, revisits same/opposite direction and at 90 deg), "
                    "kitti:NN or kitti:PATH (a car on a KITTI ground-truth path), drone (6-DOF flight), "
@@ -612,7 +613,8 @@ def _add_multi_robot(commands, experiment, evaluate):
     p.add_argument("--out", type=Path, required=True, help="output folder")
     _add_model_options(p)
     p.add_argument("--bits", type=int, default=8, help="wire quantisation bits, 1-8 (default 8)")
-    p.add_argument("--top-k", type=int, default=5, help="descriptor candidates re-ranked per query (default 5)")
+    p.add_argument("--top-k", type=int, default=10, help="descriptor candidates re-ranked per query (default 10, "
+                   "as the agents' detector)")
     p.add_argument("--stride", type=int, default=1, help="use every K-th scan of both robots (default 1)")
     p.add_argument("--max-frames", type=int, default=None, help="at most N scans per robot (after --stride)")
     p.add_argument("--no-dyt-prior", action="store_true", help="closure yaw searched over the full circle")

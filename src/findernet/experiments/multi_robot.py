@@ -62,7 +62,7 @@ def _summary(errors: list[dict]) -> dict:
             "n_failed": int((~finite).sum())}
 
 
-def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wire.DEFAULT_BITS, top_k: int = 5,
+def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wire.DEFAULT_BITS, top_k: int = 10,
                     stride: int = 1, max_frames: int | None = None, closure: ClosureConfig | None = None,
                     dyt_prior: bool = True, weights: str = "") -> dict:
     """Inter-robot P1 AP of B's queries against A's database, and closure errors; the report dict."""

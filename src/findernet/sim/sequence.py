@@ -47,6 +47,7 @@ PRESETS: dict[str, dict] = {
 ROBOT_NAMES = ("robot_a", "robot_b", "robot_c")
 PLATFORMS = ("car", "drone")
 DEFAULT_PLATFORMS = ("car", "car", "drone")
+DRONE_SENSOR = "os0-128"  # +-45 deg vertical field of view: a drone sees the ground below it
 
 
 @dataclass
@@ -151,7 +152,8 @@ def simulate_sequence(out_dir, world: str = "town", sensor: str | None = None, t
                       robots: int = 3, platforms: tuple[str, ...] | None = None, progress: bool = False) -> Path:
     """Simulate ``frames`` scans and write the SPEC section 2 folder(s) under ``out_dir``; returns out_dir.
 
-    world: town | suburb | park | forest; sensor: hdl64 | vlp16 | os0-128 (default: the preset's);
+    world: town | suburb | park | forest; sensor: hdl64 | vlp16 | os0-128 (default: the preset's; os0-128
+    when only drones fly);
     trajectory: ``loop`` (car on the street grid with revisits), ``kitti:NN`` / ``kitti:PATH`` (a car on
     a KITTI ground-truth path, every ``stride``-th pose, in a world laid out along it), ``drone`` (6-DOF
     flight) or ``multi`` (``robots`` = 2-3 ``platforms``, default car, car, drone, in one world, one
@@ -177,7 +179,8 @@ def simulate_sequence(out_dir, world: str = "town", sensor: str | None = None, t
         raise ConfigError(f"multi needs one platform per robot from {PLATFORMS}, got {list(platforms)} "
                           f"for {robots} robots")
     settings = PRESETS[preset]
-    sensor_model = get_sensor(sensor or settings["sensor"], **(sensor_options or {}))
+    flying = kind == "drone" or (kind == "multi" and set(platforms) == {"drone"})
+    sensor_model = get_sensor(sensor or (DRONE_SENSOR if flying else settings["sensor"]), **(sensor_options or {}))
     world_config = WorldConfig.from_dict({**settings["world"], **(world_options or {}), "style": world,
                                           "seed": int(seed)})
     traj_options = {**settings["trajectory"], **(trajectory_options or {})}

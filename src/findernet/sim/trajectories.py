@@ -49,6 +49,8 @@ def _resample_by_arc(points: np.ndarray, step: float, count: int) -> np.ndarray:
 
 
 def _headings(xy: np.ndarray) -> np.ndarray:
+    if len(xy) < 2:  # a single frame has no direction of travel: face +x
+        return np.zeros(len(xy))
     d = np.gradient(xy, axis=0)
     return np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
 
