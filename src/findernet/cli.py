@@ -296,8 +296,8 @@ def _add_simulate(commands, experiment, evaluate):
         description="Ray-cast a seeded procedural world and write SEQ/velodyne/*.bin, poses.txt, calib.txt, "
         "times.txt and world.json (every parameter and the seed). Same seed -> byte-identical output.")
     p.add_argument("--world", default="town", help="town | suburb | park | forest (default town)")
-    p.add_argument("--sensor", default=None, help="hdl64 | vlp16 | os0-128 (default: hdl64, hard preset: vlp16, drones only: "
-                   "os0-128)")
+    p.add_argument("--sensor", default=None,
+                   help="hdl64 | vlp16 | os0-128 (default: hdl64, hard preset: vlp16, drones only: os0-128)")
     p.add_argument("--trajectory", default="loop",
                    help="loop (car on the street grid, revisits same/opposite direction and at 90 deg), "
                    "kitti:NN or kitti:PATH (a car on a KITTI ground-truth path), drone (6-DOF flight), "
