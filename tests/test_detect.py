@@ -54,7 +54,7 @@ def model():
 @pytest.fixture
 def detector(model, tmp_path):
     database = PlaceDatabase(tmp_path / "places.db")
-    detector = LoopDetector(model, database, DetectionConfig(top_k=2, threshold=1e9))
+    detector = LoopDetector(model, database, DetectionConfig(top_k=2, threshold=1e9, verify=0))
     for place in range(4):
         pose = np.eye(4)
         pose[:3, 3] = [30.0 * place, 0, 0]
@@ -75,6 +75,22 @@ def test_query_finds_its_own_reobservation_and_its_yaw(detector):
     assert own.is_loop and math.isfinite(own.distance) and own.query_id is None
     seconds = detector.timings.seconds
     assert seconds["total"] >= seconds["canonicalise"] + seconds["encode"] + seconds["rerank"] > 0
+
+
+def test_verification_keeps_the_revisit_and_rejects_a_new_place(tmp_path):
+    with PlaceDatabase(tmp_path / "places.db") as database:
+        detector = LoopDetector(load_model("cpu"), database, DetectionConfig(top_k=4, threshold=1e9, verify=3))
+        for place in range(4):
+            detector.add_scan(synthetic_scan(place), keyframe_id=10 + place)
+        moved = se3(rpy_matrix(0, 0, 0.5), [1.0, -0.5, 0])
+        revisit = detector.query(transform_points(moved, synthetic_scan(2, seed=5)))
+        elsewhere = detector.query(synthetic_scan(7, seed=5))
+        seconds = detector.timings.seconds
+    assert revisit[0].candidate_id == 12 and revisit[0].is_loop and revisit[0].fitness > 0.5
+    assert [m.score for m in revisit[:3]] == sorted(m.score for m in revisit[:3])
+    assert all(math.isfinite(m.fitness) for m in revisit[:3]) and not any(m.is_loop for m in revisit[3:])
+    assert not any(m.is_loop for m in elsewhere) and elsewhere[0].fitness < revisit[0].fitness
+    assert seconds["verify"] > 0
 
 
 def test_pose_prior_limits_candidates_to_the_radius(detector):
@@ -143,7 +159,7 @@ def revisit_sequence(tmp_path) -> Path:
 def test_detect_sequence_finds_the_revisit(model, revisit_sequence, tmp_path):
     sequence = Sequence.open(revisit_sequence)
     with PlaceDatabase(tmp_path / "seq.db") as database:
-        detector = LoopDetector(model, database, DetectionConfig(top_k=1, threshold=1e9))
+        detector = LoopDetector(model, database, DetectionConfig(top_k=1, threshold=1e9, verify=0))
         run = detect_sequence(detector, sequence, exclusion=2, progress=False)
     assert run.best[:3] == [None, None, None]
     assert run.best[-1].candidate_id == 1 and run.best[-1].query_id == 6
@@ -154,7 +170,7 @@ def test_detect_command_writes_loops_and_report(model, revisit_sequence, tmp_pat
     weights = save_weights(model, tmp_path / "random.safetensors")
     out = tmp_path / "out"
     argv = ["detect", "--sequence", str(revisit_sequence), "--out", str(out), "--weights", str(weights),
-            "--exclusion", "2", "--threshold", "1e9", "--use-poses"]
+            "--exclusion", "2", "--threshold", "1e9", "--use-poses", "--verify", "0"]
     assert main(argv) == 0
     report = json.loads((out / "report.json").read_text())
     assert {"sequence", "config", "findernet_version", "n_queries", "loops", "median_ms"} <= set(report)
@@ -163,7 +179,7 @@ def test_detect_command_writes_loops_and_report(model, revisit_sequence, tmp_pat
     assert report["n_revisits"] == 1 and report["p1"]["recall_at_1"] == 1.0
     with open(out / "loops.csv") as handle:
         rows = list(csv.reader(handle))
-    assert rows[0] == ["query", "match", "distance", "yaw_deg"] and rows[-1][:2] == ["6", "1"]
+    assert rows[0] == ["query", "match", "distance", "yaw_deg", "fitness"] and rows[-1][:2] == ["6", "1"]
     assert main(argv) == 2  # the database from the first run is not silently reused
 
 

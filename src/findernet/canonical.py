@@ -127,8 +127,9 @@ def _ransac(xyz: np.ndarray, config: CanonicalConfig, rng: np.random.Generator) 
         return None
     normals, d = normals[plausible], d[plausible]
     signed = sample @ normals.T + d
-    scores = weights @ (np.abs(signed) < config.inlier_threshold)
-    scores = scores - weights @ (signed < -config.below_margin)
+    votes = np.abs(signed) < config.inlier_threshold
+    votes = votes.view(np.int8) - (signed < -config.below_margin).view(np.int8)
+    scores = weights @ votes
     top = int(np.argmax(scores))
     parallel = normals @ normals[top] >= np.cos(np.radians(5.0))
     supported = parallel & (scores >= config.lowest_plane_support * scores[top])

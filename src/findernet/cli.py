@@ -96,9 +96,9 @@ def _add_detect(commands, experiment, evaluate):
         "detect", help="find loops in a sequence: query each scan against the older ones, then store it",
         description="Process a KITTI-layout sequence in order. Each scan is canonicalised, rasterised and "
         "encoded, queried against the stored keyframes outside the exclusion window (FAISS top-k on the "
-        "global descriptor, or the pose-prior radius with --use-poses; then DYT + Difference-CNN re-ranking), "
-        "and added to the place database. Writes loops.csv (query, match, distance, yaw_deg), "
-        "best_matches.csv and report.json.")
+        "global descriptor, or the pose-prior radius with --use-poses; then DYT + Difference-CNN re-ranking, "
+        "then DEM-registration verification of the best --verify), and added to the place database. Writes "
+        "loops.csv (query, match, distance, yaw_deg, fitness), best_matches.csv and report.json.")
     p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     _add_model_options(p)
@@ -106,6 +106,8 @@ def _add_detect(commands, experiment, evaluate):
                    help="learned distance at or below which the best match is a loop (default: "
                    "DetectionConfig's, 3.5 for the shipped cpu weights)")
     p.add_argument("--top-k", type=int, default=10, help="FAISS candidates re-ranked per query (default 10)")
+    p.add_argument("--verify", type=int, default=3, help="best re-ranked candidates verified by registering "
+                   "their decoded DEMs; a loop must pass (default 3; 0 = the network's distance alone)")
     p.add_argument("--radius", type=float, default=15.0, help="pose-prior search radius in m (default 15)")
     p.add_argument("--exclusion", type=int, default=50,
                    help="the most recent scans a query may not match (default 50 frames)")
@@ -130,7 +132,7 @@ def _run_detect(args):
         faiss.omp_set_num_threads(args.threads)
     model = load_model(args.config, device=args.device, weights=args.weights)
     threshold = DetectionConfig().threshold if args.threshold is None else args.threshold
-    detection = DetectionConfig(radius=args.radius, top_k=args.top_k, threshold=threshold)
+    detection = DetectionConfig(radius=args.radius, top_k=args.top_k, threshold=threshold, verify=args.verify)
     report = run_detect(args.sequence, args.out, model, args.config, detection, args.exclusion, args.db,
                         args.use_poses)
     timing = report["median_ms"]["total"]
@@ -615,6 +617,8 @@ def _add_multi_robot(commands, experiment, evaluate):
     p.add_argument("--bits", type=int, default=8, help="wire quantisation bits, 1-8 (default 8)")
     p.add_argument("--top-k", type=int, default=10, help="descriptor candidates re-ranked per query (default 10, "
                    "as the agents' detector)")
+    p.add_argument("--verify", type=int, default=3, help="best re-ranked candidates verified on their decoded DEMs "
+                   "(default 3, as the agents' detector; 0 = the network's distance alone)")
     p.add_argument("--stride", type=int, default=1, help="use every K-th scan of both robots (default 1)")
     p.add_argument("--max-frames", type=int, default=None, help="at most N scans per robot (after --stride)")
     p.add_argument("--no-dyt-prior", action="store_true", help="closure yaw searched over the full circle")
@@ -638,7 +642,7 @@ def _run_multi_robot(args):
     model = get_model(args.config, args.weights)
     report = run_multi_robot(args.database, args.queries, model, args.bits, args.top_k, args.stride,
                              args.max_frames, dyt_prior=not args.no_dyt_prior,
-                             weights=str(args.weights or f"shipped {args.config}"))
+                             weights=str(args.weights or f"shipped {args.config}"), verify=args.verify)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.json").write_text(json.dumps(report, indent=2))
     summary = markdown_summary(report)

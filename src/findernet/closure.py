@@ -412,6 +412,18 @@ def refine_icp(cloud_a: IcpCloud, cloud_b: IcpCloud, T_init: np.ndarray, config:
     )
 
 
+def decoded_config(config: ClosureConfig) -> ClosureConfig:
+    """The configuration for DEMs the autoencoder reconstructed: frequencies below decoded_frequency_limit."""
+    if config.frequency_limit is not None:
+        return config
+    return replace(config, frequency_limit=config.decoded_frequency_limit)
+
+
+def registration_verified(registration: DemRegistration, config: ClosureConfig) -> bool:
+    """The DEM stage's own check: enough structure agrees and the correlation peak is distinct."""
+    return registration.fitness >= config.min_dem_fitness and registration.psr >= config.min_psr
+
+
 def close(canonical_a, canonical_b, dem_a, dem_b, yaw_prior: float | None = None,
           config: ClosureConfig = ClosureConfig(), resolution: float | None = None,
           clouds: tuple[IcpCloud, IcpCloud] | None = None, decoded: bool = False) -> LoopClosure:
@@ -426,13 +438,13 @@ def close(canonical_a, canonical_b, dem_a, dem_b, yaw_prior: float | None = None
     ``decoded_frequency_limit``: the decoder's up-sampling leaves a 4-cell pattern locked to the
     grid that would otherwise pull yaw and shift towards zero.
     """
-    if decoded and config.frequency_limit is None:
-        config = replace(config, frequency_limit=config.decoded_frequency_limit)
+    if decoded:
+        config = decoded_config(config)
     registration = register_dems(dem_a, dem_b, resolution, yaw_prior, config)
     T_dem = compose(canonical_a, canonical_b, registration.matrix)
     closure = LoopClosure(
         T=T_dem, yaw=registration.yaw, fitness=registration.fitness, stage="dem",
-        accepted=registration.fitness >= config.min_dem_fitness and registration.psr >= config.min_psr,
+        accepted=registration_verified(registration, config),
         T_dem=T_dem, dem_fitness=registration.fitness, peak=registration.peak, psr=registration.psr,
         translation_xy=(float(registration.translation[0]), float(registration.translation[1])),
         yaw_prior=None if yaw_prior is None else float(yaw_prior),

@@ -4,15 +4,18 @@ Stage (a) picks candidates: the keyframes whose pose prior lies within ``radius`
 (the seed's 15 m factor-graph search, 7.3), or, without a prior, the ``top_k`` nearest global
 descriptors in a FAISS inner-product index (descriptors are L2-normalised and yaw-invariant, so this
 is cosine similarity). Stage (b) re-ranks the candidates, in batches, by DYT alignment followed by the
-Difference-CNN distance; a match at or below ``threshold`` is a loop.  The per-query cost is therefore
-one encoder pass, one FAISS search and ``top_k`` network passes, whatever the database size.
+Difference-CNN distance; a match at or below ``threshold`` is a loop.  Stage (c) verifies the ``verify``
+best of them geometrically: their DEMs, decoded from the stored latents, are registered to the query's
+(the closure's DEM stage, DYT's yaw as prior); the structure agreement (fitness) orders them and a loop
+must also pass the closure's own check.  The per-query cost is therefore one encoder pass, one FAISS
+search, ``top_k`` network passes and ``verify`` DEM registrations, whatever the database size.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import faiss
@@ -20,14 +23,15 @@ import numpy as np
 import torch
 
 from findernet.canonical import canonicalize
+from findernet.closure import ClosureConfig, decoded_config, register_dems, registration_verified
 from findernet.config import CanonicalConfig, _Config
 from findernet.database import Keyframe, PlaceDatabase
 from findernet.dem import rasterize
-from findernet.errors import ConfigError, DatabaseError, NoGroundPlaneError
+from findernet.errors import ClosureError, ConfigError, DatabaseError, NoGroundPlaneError
 from findernet.io import as_xyzi, read_scan
 
 FRONT_END = ("canonicalise", "dem", "encode")
-STAGES = (*FRONT_END, "candidates", "rerank", "total")
+STAGES = (*FRONT_END, "candidates", "rerank", "verify", "total")
 
 
 def _unit_rows(descriptors) -> np.ndarray:
@@ -48,11 +52,14 @@ class DetectionConfig(_Config):
     # (seed 0, every 4th of 1000 scans): P1 precision 0.99 / recall 0.68 here, max F1 0.90 at 4.38
     threshold: float = 3.5
     batch_size: int = 16  # candidate pairs per network pass
+    verify: int = 3  # best re-ranked candidates verified by DEM registration (0: the network's order only)
 
     def __post_init__(self):
         if self.radius <= 0 or self.top_k < 1 or self.max_radius_candidates < 1 or self.batch_size < 1:
             raise ConfigError("DetectionConfig: radius > 0, top_k >= 1, max_radius_candidates >= 1 and "
                               "batch_size >= 1 required")
+        if self.verify < 0:
+            raise ConfigError(f"DetectionConfig: verify must be >= 0, got {self.verify}")
 
 
 @dataclass(frozen=True)
@@ -67,10 +74,47 @@ class Match:
     is_loop: bool
     similarity: float = math.nan  # descriptor cosine similarity (FAISS stage), NaN when not computed
     prior_distance: float = math.nan  # m between the pose priors, NaN without priors
+    fitness: float = math.nan  # DEM structure agreement of the verification stage, NaN when not verified
+    psr: float = math.nan  # its correlation peak-to-sidelobe ratio
 
     @property
     def yaw_deg(self) -> float:
         return math.degrees(self.yaw)
+
+    @property
+    def score(self) -> float:
+        """What matches are ranked by, small = confident: 1 - fitness when verified, else the distance
+        (so every verified match ranks before every unverified one)."""
+        return 1.0 - self.fitness if math.isfinite(self.fitness) else self.distance
+
+
+@dataclass(frozen=True)
+class Verification:
+    """Stage (c) for one candidate: its decoded DEM's registration to the query's."""
+
+    fitness: float  # structure agreement, 0 when the registration failed
+    psr: float
+    accepted: bool  # the closure's DEM check passed
+
+
+def verify_candidates(model, query_latent, candidate_latents, yaws, config: ClosureConfig) -> list[Verification]:
+    """Decode the query's and the candidates' latents (C x h x w, B x C x h x w) and register each
+    candidate DEM to the query's with its DYT yaw (of T_query,candidate) as prior; ``config`` should
+    come from ``closure.decoded_config``."""
+    latents = torch.cat([torch.as_tensor(np.asarray(query_latent, dtype=np.float32))[None],
+                         torch.as_tensor(np.asarray(candidate_latents, dtype=np.float32))])
+    with torch.inference_mode():
+        dems = model.decode(latents.to(model.device))[:, 0].clamp_min(0.0).float().cpu().numpy()
+    results = []
+    for dem, yaw in zip(dems[1:], yaws, strict=True):
+        try:
+            registration = register_dems(dems[0], dem, model.config.dem.resolution, float(yaw), config)
+        except ClosureError:
+            results.append(Verification(0.0, 0.0, False))
+            continue
+        results.append(Verification(float(registration.fitness), float(registration.psr),
+                                    registration_verified(registration, config)))
+    return results
 
 
 @dataclass
@@ -93,11 +137,12 @@ class LoopDetector:
     """
 
     def __init__(self, model, database: PlaceDatabase, config: DetectionConfig | None = None,
-                 canonical_config: CanonicalConfig | None = None):
+                 canonical_config: CanonicalConfig | None = None, closure: ClosureConfig | None = None):
         self.model = model.eval()
         self.database = database
         self.config = config or DetectionConfig()
         self.canonical_config = canonical_config or CanonicalConfig()
+        self.registration_config = decoded_config(closure or ClosureConfig(icp=False))
         model_config = model.config
         expected = (model_config.latent_channels, model_config.latent_size, model_config.latent_size)
         if database.latent_shape is not None and database.latent_shape != expected:
@@ -192,12 +237,15 @@ class LoopDetector:
         started = timings.add("candidates", started)
         query_id = None if keyframe.id < 0 else keyframe.id
         matches = self._rerank(keyframe, positions, similarity, prior_distance, query_id)
-        timings.add("rerank", started)
+        started = timings.add("rerank", started)
+        if self.config.verify and matches:
+            matches = self._verify(keyframe, matches)
+            timings.add("verify", started)
         timings.seconds["total"] = time.perf_counter() - total_started
         return matches
 
     def best_loop(self, query, pose_prior=None, exclude_recent: int = 0) -> Match | None:
-        """The best match if it is a loop (distance <= threshold), else None."""
+        """The best match if it is a loop (distance <= threshold, and verified when verification is on)."""
         matches = self.query(query, pose_prior, exclude_recent)
         return matches[0] if matches and matches[0].is_loop else None
 
@@ -244,6 +292,18 @@ class LoopDetector:
                   float(similarity[k]), float(prior_distance[k]))
             for k in order
         ]
+
+    def _verify(self, keyframe: Keyframe, matches: list[Match]) -> list[Match]:
+        """Stage (c): register the decoded DEMs of the query and of its ``verify`` best candidates, with
+        DYT's yaw as prior; those re-ordered by fitness first, then the unverified rest (never a loop)."""
+        head, rest = matches[: self.config.verify], matches[self.config.verify:]
+        registrations = verify_candidates(self.model, keyframe.latent,
+                                          self.database.latents(np.array([m.candidate_id for m in head])),
+                                          [m.yaw for m in head], self.registration_config)
+        verified = [replace(m, fitness=r.fitness, psr=r.psr, is_loop=m.is_loop and r.accepted)
+                    for m, r in zip(head, registrations, strict=True)]
+        verified.sort(key=lambda m: m.score)
+        return verified + [replace(m, is_loop=False) for m in rest]
 
 
 @dataclass
@@ -300,7 +360,7 @@ def p1_summary(run: SequenceRun, sequence, exclusion: int) -> dict:
 
     frame_to_index = {int(f): i for i, f in enumerate(run.frame_ids)}
     best_index = np.array([-1 if m is None else frame_to_index[m.candidate_id] for m in run.best])
-    best_distance = np.array([math.inf if m is None else m.distance for m in run.best])
+    best_distance = np.array([math.inf if m is None else m.score for m in run.best])
     n = len(run.frame_ids)
     order = np.arange(n)
     allowed = order[None, :] < order[:, None] - exclusion  # what detect_sequence searched: older, outside window
@@ -332,10 +392,12 @@ def run_detect(sequence_path, out, model, config_name: str, detection: Detection
     for name, matches in (("loops.csv", run.loops), ("best_matches.csv", rows)):
         with open(out / name, "w", newline="") as handle:
             writer = csv.writer(handle)
-            writer.writerow(["query", "match", "distance", "yaw_deg"] + (["is_loop"] if name != "loops.csv" else []))
+            writer.writerow(["query", "match", "distance", "yaw_deg", "fitness"]
+                            + (["is_loop"] if name != "loops.csv" else []))
             for m in matches:
                 extra = [int(m.is_loop)] if name != "loops.csv" else []
-                writer.writerow([m.query_id, m.candidate_id, f"{m.distance:.6g}", f"{m.yaw_deg:.3f}", *extra])
+                writer.writerow([m.query_id, m.candidate_id, f"{m.distance:.6g}", f"{m.yaw_deg:.3f}",
+                                 f"{m.fitness:.4f}", *extra])
     timing_ms = {stage: float(np.median([t[stage] for t in run.timings]) * 1e3) if run.timings else None
                  for stage in STAGES}
     report = {
@@ -365,5 +427,5 @@ def run_detect(sequence_path, out, model, config_name: str, detection: Detection
     return report
 
 
-__all__ = ["DetectionConfig", "LoopDetector", "Match", "QueryTimings", "SequenceRun", "detect_sequence",
-           "p1_summary", "run_detect"]
+__all__ = ["DetectionConfig", "LoopDetector", "Match", "QueryTimings", "SequenceRun", "Verification",
+           "detect_sequence", "p1_summary", "run_detect", "verify_candidates"]

@@ -110,11 +110,13 @@ def top1_matches(described: Described, allowed: np.ndarray, progress: bool = Tru
     targets = np.concatenate(candidates)
     # every (query, candidate) pair in one call, so a learned distance runs in full batches
     distances = method.pair_distances(described.bank, queries, targets, progress=progress)
-    for q, (start, count) in enumerate(zip(np.cumsum(counts) - counts, counts, strict=True)):
+    slices = tqdm(list(enumerate(zip(np.cumsum(counts) - counts, counts, strict=True))), unit="query",
+                  desc=f"P1 {method.name} pick", disable=not progress)
+    for q, (start, count) in slices:
         if count:
-            k = start + int(np.argmin(distances[start:start + count]))
-            best_index[frames[q]] = frames[targets[k]]
-            best_distance[frames[q]] = distances[k]
+            k, score = method.choose(described.bank, q, targets[start:start + count], distances[start:start + count])
+            best_index[frames[q]] = frames[targets[start + k]]
+            best_distance[frames[q]] = score
     return best_index, best_distance
 
 

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from findernet.closure import ClosureConfig, decoded_config
+from findernet.detect import DetectionConfig, verify_candidates
 from findernet.errors import ConfigError
 from findernet.eval import m2dp as m2dp_lib
 from findernet.eval import scancontext as sc
@@ -59,6 +61,12 @@ class DetectionMethod(ABC):
     def candidates(self, bank, query: int, allowed: np.ndarray) -> np.ndarray:
         """Bank indices to re-rank for ``query`` among the ``allowed`` mask; default: all of them."""
         return np.nonzero(allowed)[0]
+
+    def choose(self, bank, query: int, candidates: np.ndarray, distances: np.ndarray) -> tuple[int, float]:
+        """P1's pick among a query's candidates: (position in ``candidates``, score, small = confident);
+        default: the smallest distance."""
+        best = int(np.argmin(distances))
+        return best, float(distances[best])
 
     def pair_distances(self, bank, a: np.ndarray, b: np.ndarray, progress: bool = False) -> np.ndarray:
         """Distances of the pairs (a[k], b[k]) of bank indices; default: one ``distances`` row per query."""
@@ -141,12 +149,14 @@ class M2DPMethod(DetectionMethod):
 
 class FinderNetMethod(DetectionMethod):
     """FinderNet: canonicalise -> DEM -> latent; candidates by the global descriptor (top-k, L2), then
-    the learned distance (DYT alignment + Difference Layer CNN) on each candidate pair."""
+    the learned distance (DYT alignment + Difference Layer CNN) on each candidate pair, then, as
+    ``LoopDetector`` does, the ``verify`` nearest by that distance re-ordered by the fitness of their
+    decoded DEMs' registration (score 1 - fitness). ``findernet-network`` is the network alone."""
 
     name = "findernet"
     batch_pairs = 64
 
-    def __init__(self, options: MethodOptions):
+    def __init__(self, options: MethodOptions, verify: int | None = None):
         from findernet.errors import CheckpointError
         from findernet.models import load_model
 
@@ -158,6 +168,8 @@ class FinderNetMethod(DetectionMethod):
         self.weights = str(options.weights) if options.weights else f"shipped ({options.config})"
         self.k = options.candidates
         self.max_p2_pairs = options.max_p2_model_pairs
+        self.verify = DetectionConfig().verify if verify is None else verify
+        self.registration = decoded_config(ClosureConfig(icp=False))
 
     def describe(self, points):
         import torch
@@ -197,6 +209,23 @@ class FinderNetMethod(DetectionMethod):
                 out[start:start + len(batch_a)] = self.model.distance(batch_a, batch_b).reshape(-1).cpu().numpy()
         return out
 
+    def choose(self, bank, query, candidates, distances):
+        """The network's order, then the ``verify`` best re-ordered by DEM registration fitness."""
+        if not self.verify:
+            return super().choose(bank, query, candidates, distances)
+        import torch
+
+        head = np.argsort(distances, kind="stable")[: self.verify]
+        latents = bank[0]
+        chosen = latents[candidates[head]]
+        with torch.no_grad():
+            query_latent = latents[[query]].expand(len(head), -1, -1, -1)
+            yaws = self.model.align(query_latent.to(self.model.device), chosen.to(self.model.device))[0].cpu()
+        fitness = [v.fitness for v in verify_candidates(self.model, latents[query], chosen, yaws.numpy(),
+                                                        self.registration)]
+        best = int(np.argmax(fitness))
+        return int(head[best]), float(1.0 - fitness[best])
+
     def candidates(self, bank, query, allowed):
         allowed_idx = np.nonzero(allowed)[0]
         if len(allowed_idx) <= self.k:
@@ -205,13 +234,15 @@ class FinderNetMethod(DetectionMethod):
         return allowed_idx[np.argpartition(gaps, self.k - 1)[: self.k]]
 
     def summary(self):
-        return {"preselection": f"global descriptor, {self.k} nearest (L2)", "rerank": "model.distance (DYT)",
+        verify = f", then DEM-registration fitness of the best {self.verify}" if self.verify else ""
+        return {"preselection": f"global descriptor, {self.k} nearest (L2)", "rerank": f"model.distance (DYT){verify}",
                 "model_config": self.model.config.name, "weights": self.weights}
 
 
 METHODS: dict[str, Callable[[MethodOptions], DetectionMethod]] = {
     cls.name: cls for cls in (FinderNetMethod, ScanContextMethod, LevelledScanContextMethod, M2DPMethod)
 }
+METHODS["findernet-network"] = lambda options: FinderNetMethod(options, verify=0)
 
 
 def register_method(name: str, factory: Callable[[MethodOptions], DetectionMethod]) -> None:

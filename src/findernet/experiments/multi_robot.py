@@ -3,7 +3,8 @@
 Both robots' scans go through the robot's own front-end and then the wire format (quantised latent +
 canonicalisation), so detection and closure only ever see what a receiving robot would decode.
 Detection: every query of B against all of A's keyframes (no temporal exclusion: different robots),
-top-k by the global descriptor, re-ranked by the learned distance; P1 AP as in SPEC section 3.
+top-k by the global descriptor, re-ranked by the learned distance, the best ``verify`` re-ordered by
+the registration fitness of their decoded DEMs (as the agents' LoopDetector); P1 AP as in SPEC section 3.
 Closure: on the decoded DEMs with the DYT yaw prior (no raw clouds cross between robots, so no ICP),
 for every query with a ground-truth revisit (its nearest database scan, < 4 m) and for the detected
 true loops; errors against the shared-world ground truth, as the seed's ATE / ARE.
@@ -17,6 +18,7 @@ from scipy.spatial.distance import cdist
 from tqdm import tqdm
 
 from findernet.closure import ClosureConfig, close
+from findernet.detect import DetectionConfig
 from findernet.errors import ClosureError, SequenceError
 from findernet.eval.metrics import POSITIVE_M, evaluate_top1
 from findernet.experiments.bandwidth import best_matches
@@ -64,7 +66,7 @@ def _summary(errors: list[dict]) -> dict:
 
 def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wire.DEFAULT_BITS, top_k: int = 10,
                     stride: int = 1, max_frames: int | None = None, closure: ClosureConfig | None = None,
-                    dyt_prior: bool = True, weights: str = "") -> dict:
+                    dyt_prior: bool = True, weights: str = "", verify: int = DetectionConfig().verify) -> dict:
     """Inter-robot P1 AP of B's queries against A's database, and closure errors; the report dict."""
     from findernet import __version__
 
@@ -84,7 +86,8 @@ def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wir
     positions = np.concatenate([db_poses[:, :3, 3], query_poses[:, :3, 3]])
     allowed = np.zeros((n_db + n_query, n_db + n_query), bool)
     allowed[n_db:, :n_db] = True
-    best_index, best_distance = best_matches(model, latents, allowed, top_k, progress=True, desc="inter-robot P1")
+    best_index, best_distance = best_matches(model, latents, allowed, top_k, progress=True, desc="inter-robot P1",
+                                             verify=verify)
     result = evaluate_top1(best_index, best_distance, positions, allowed)
 
     gt = cdist(query_poses[:, :3, 3], db_poses[:, :3, 3])
@@ -103,7 +106,8 @@ def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wir
     on_gt = _summary(gt_errors)
     return {
         "sequence": {"database": str(database_dir), "queries": str(queries_dir)},
-        "config": {"model": model.config.name, "weights": weights, "bits": bits, "top_k": top_k, "stride": stride,
+        "config": {"model": model.config.name, "weights": weights, "bits": bits, "top_k": top_k, "verify": verify,
+                   "stride": stride,
                    "max_frames": max_frames, "dyt_prior": dyt_prior, "closure": closure.to_dict(),
                    "protocol": "P1: each query of B against every keyframe of A, no exclusion; TP < 4 m"},
         "findernet_version": __version__,
