@@ -64,11 +64,14 @@ def test_shipped_findernet_weights(circuit_sequence, tmp_path):
         build_methods("findernet", MethodOptions())
     except CheckpointError as exc:
         pytest.skip(f"no shipped FinderNet weights yet: {exc}")
-    code = main(["eval", "detection", "--sequence", str(circuit_sequence), "--methods", "findernet",
+    code = main(["eval", "detection", "--sequence", str(circuit_sequence), "--methods", "findernet,findernet-network",
                  "--exclusion", "10", "--stride", "2", "--candidates", "3", "--p2-max-model-pairs", "0",
                  "--out", str(tmp_path)])
     assert code == 0
-    assert json.loads((tmp_path / "report.json").read_text())["methods"]["findernet"]["ap_p1"] > 0.5
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["methods"]["findernet"]["ap_p1"] > 0.5 and report["methods"]["findernet-network"]["ap_p1"] > 0.5
+    assert "DEM-registration fitness of the best 3" in report["method_details"]["findernet"]["rerank"]
+    assert "fitness" not in report["method_details"]["findernet-network"]["rerank"]
 
 
 def test_real_kitti_frames_without_revisits_give_null_metrics(kitti_head, tmp_path):
