@@ -288,3 +288,16 @@ def test_drones_default_to_the_wide_field_of_view_sensor(tmp_path):
     car = simulate_sequence(tmp_path / "c", frames=1, workers=1, world_options=TINY)
     assert json.loads((drone / "world.json").read_text())["sensor"]["name"] == "os0-128"
     assert json.loads((car / "world.json").read_text())["sensor"]["name"] == "hdl64"
+
+
+def test_a_drone_sees_the_ground_below_it_and_its_body_hides_the_sky_above():
+    from findernet.sim.sensors import PLATFORM_BOXES, on_platform
+
+    sensor = get_sensor("os0-128")
+    drone, car = on_platform(sensor, "drone"), on_platform(sensor, "car")
+    elevation = np.degrees(np.arcsin(sensor.directions[:, 2]))
+    assert not drone.ego_blocked[elevation < -10].any() and drone.ego_blocked[elevation > 15].all()
+    assert car.ego_blocked[elevation < -40].any() and not car.ego_blocked[elevation > 0].any()
+    assert drone.ego_box == PLATFORM_BOXES["drone"]
+    with pytest.raises(ConfigError, match="unknown platform 'boat'"):
+        on_platform(sensor, "boat")

@@ -110,10 +110,11 @@ class Sensor:
         return out
 
 
-# The car body below the roof-mounted sensor (sensor frame, m): it hides the ground close to the car
-# in front and behind (fitted to the azimuths of the lowest KITTI beams, kitti00_head).
-_CAR_BOX = (-2.4, 2.2, -1.0, 1.0, -1.8, -0.78)
-_DRONE_BOX = (-0.35, 0.35, -0.35, 0.35, -0.25, -0.05)
+# What the carrying platform hides (sensor frame, m). A car's body below its roof-mounted sensor hides the
+# ground close in front and behind (fitted to the azimuths of the lowest KITTI beams, kitti00_head); a
+# mapping drone carries its LiDAR under its body, which hides the sky straight above.
+PLATFORM_BOXES = {"car": (-2.4, 2.2, -1.0, 1.0, -1.8, -0.78), "drone": (-0.35, 0.35, -0.35, 0.35, 0.05, 0.25)}
+_CAR_BOX = PLATFORM_BOXES["car"]
 
 SENSORS = {
     "hdl64": Sensor("hdl64", tuple(_hdl64_elevations()), 0.2, 0.9, 120.0, 0.03, 0.01, 110.0, 0.6, 0.5, 0.04,
@@ -121,8 +122,15 @@ SENSORS = {
     "vlp16": Sensor("vlp16", tuple(np.linspace(-15.0, 15.0, 16)), 0.2, 0.5, 100.0, 0.03, 0.01, 95.0, 0.6, 0.5,
                     0.05, _CAR_BOX, beam_bias=0.02),
     "os0-128": Sensor("os0-128", tuple(np.linspace(-45.0, 45.0, 128)), 0.35, 0.3, 100.0, 0.03, 0.01, 115.0, 0.6,
-                      0.5, 0.05, _DRONE_BOX, beam_bias=0.015),
+                      0.5, 0.05, _CAR_BOX, beam_bias=0.015),
 }
+
+
+def on_platform(sensor: Sensor, platform: str) -> Sensor:
+    """The sensor as mounted on a car or a drone: the platform's body hides part of its view."""
+    if platform not in PLATFORM_BOXES:
+        raise ConfigError(f"unknown platform {platform!r}; choose one of {', '.join(PLATFORM_BOXES)}")
+    return sensor.with_options(ego_box=PLATFORM_BOXES[platform])
 
 
 def get_sensor(name: str, **options) -> Sensor:

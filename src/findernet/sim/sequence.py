@@ -21,7 +21,7 @@ from findernet.errors import ConfigError
 from findernet.io.kitti import write_kitti_bin
 from findernet.io.sequence import write_poses
 from findernet.sim.raycast import Raycaster
-from findernet.sim.sensors import Sensor, get_sensor
+from findernet.sim.sensors import Sensor, get_sensor, on_platform
 from findernet.sim.trajectories import (
     Trajectory,
     altitude_field_for,
@@ -55,7 +55,7 @@ class _Job:
     """What a worker needs: the world's meshes per epoch and the sensor."""
 
     meshes: list  # per epoch: (vertices, faces, materials)
-    sensor: Sensor
+    sensors: list  # per robot: the sensor as mounted on its platform
     seed: int
 
 
@@ -80,7 +80,7 @@ def _render(task) -> tuple[int, int]:
     robot, index, pose, previous, epoch, path = task
     job = _WORKER["job"]
     rng = np.random.default_rng([job.seed, robot, index])
-    points = _caster(epoch).scan(job.sensor, pose, rng, previous)
+    points = _caster(epoch).scan(job.sensors[robot], pose, rng, previous)
     write_kitti_bin(path, points)
     return index, len(points)
 
@@ -220,7 +220,9 @@ def simulate_sequence(out_dir, world: str = "town", sensor: str | None = None, t
     meta = {"findernet_version": __version__, "generator": "findernet.sim", "seed": int(seed), "preset": preset,
             "world_name": world, "trajectory_spec": trajectory, "world": world_model.summary()}
     meshes = [world_model.mesh(e) for e in range(world_model.epochs)]
-    job = _Job(meshes, sensor_model, int(seed))
+    kinds = platforms if kind == "multi" else ("drone",) if kind == "drone" else ("car",)
+    mounted = [on_platform(sensor_model, platform) for platform in kinds[:len(trajectories)]]
+    job = _Job(meshes, mounted, int(seed))
     total = sum(len(t) for t in trajectories)
     bar = None
     if progress:
@@ -239,14 +241,14 @@ def simulate_sequence(out_dir, world: str = "town", sensor: str | None = None, t
             robots_info = []
             for r, traj in enumerate(trajectories):
                 folder = out_dir / ROBOT_NAMES[r]
-                info = _write_folder(folder, traj, world_model, sensor_model, {**meta, "robot": ROBOT_NAMES[r]}, r,
+                info = _write_folder(folder, traj, world_model, mounted[r], {**meta, "robot": ROBOT_NAMES[r]}, r,
                                      pool, bar)
                 robots_info.append({"robot": ROBOT_NAMES[r], "folder": folder.name, "frames": info["frames"],
                                     "trajectory": traj.params["kind"]})
             (out_dir / "world.json").write_text(json.dumps({**meta, "sensor": sensor_model.to_dict(),
                                                             "robots": robots_info}, indent=1))
         else:
-            _write_folder(out_dir, trajectories[0], world_model, sensor_model, meta, 0, pool, bar)
+            _write_folder(out_dir, trajectories[0], world_model, mounted[0], meta, 0, pool, bar)
     except BaseException:
         if pool is not None:
             pool.terminate()
