@@ -117,6 +117,17 @@ def verify_candidates(model, query_latent, candidate_latents, yaws, config: Clos
     return results
 
 
+def pick_verified(model, query_latent, candidate_latents, yaws, distances, verify: int,
+                  config: ClosureConfig) -> tuple[int, float]:
+    """Stage (c) for a query of the evaluation code: of the ``verify`` candidates nearest by learned
+    distance, the one whose decoded DEM registers best; returns (its position, score 1 - fitness)."""
+    head = np.argsort(distances, kind="stable")[:verify]
+    checks = verify_candidates(model, query_latent, np.asarray(candidate_latents)[head], np.asarray(yaws)[head],
+                               config)
+    best = int(np.argmax([c.fitness for c in checks]))
+    return int(head[best]), 1.0 - checks[best].fitness
+
+
 @dataclass
 class QueryTimings:
     """Seconds spent per stage by the last query (or add_scan) of a LoopDetector."""
@@ -428,4 +439,4 @@ def run_detect(sequence_path, out, model, config_name: str, detection: Detection
 
 
 __all__ = ["DetectionConfig", "LoopDetector", "Match", "QueryTimings", "SequenceRun", "Verification",
-           "detect_sequence", "p1_summary", "run_detect", "verify_candidates"]
+           "detect_sequence", "p1_summary", "pick_verified", "run_detect", "verify_candidates"]

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from findernet.closure import ClosureConfig, decoded_config
-from findernet.detect import DetectionConfig, verify_candidates
+from findernet.detect import DetectionConfig, pick_verified
 from findernet.errors import ConfigError
 from findernet.eval import m2dp as m2dp_lib
 from findernet.eval import scancontext as sc
@@ -215,16 +215,13 @@ class FinderNetMethod(DetectionMethod):
             return super().choose(bank, query, candidates, distances)
         import torch
 
-        head = np.argsort(distances, kind="stable")[: self.verify]
-        latents = bank[0]
-        chosen = latents[candidates[head]]
+        latents, device = bank[0], self.model.device
+        chosen = latents[candidates]
         with torch.no_grad():
-            query_latent = latents[[query]].expand(len(head), -1, -1, -1)
-            yaws = self.model.align(query_latent.to(self.model.device), chosen.to(self.model.device))[0].cpu()
-        fitness = [v.fitness for v in verify_candidates(self.model, latents[query], chosen, yaws.numpy(),
-                                                        self.registration)]
-        best = int(np.argmax(fitness))
-        return int(head[best]), float(1.0 - fitness[best])
+            query_latent = latents[[query]].expand(len(candidates), -1, -1, -1)
+            yaws = self.model.align(query_latent.to(device), chosen.to(device))[0].cpu().numpy()
+        return pick_verified(self.model, latents[query], chosen.numpy(), yaws, distances, self.verify,
+                             self.registration)
 
     def candidates(self, bank, query, allowed):
         allowed_idx = np.nonzero(allowed)[0]

@@ -28,7 +28,7 @@ from findernet.canonical import canonicalize
 from findernet.closure import ClosureConfig, decoded_config
 from findernet.config import DEMConfig
 from findernet.dem import dem_from_points, rasterize
-from findernet.detect import verify_candidates
+from findernet.detect import pick_verified
 from findernet.eval.metrics import POSITIVE_M, Exclusion, evaluate_top1, ground_truth_distances
 from findernet.io import Sequence
 from findernet.models import FinderNet, encode_dems
@@ -77,7 +77,7 @@ def best_matches(model: FinderNet, latents: np.ndarray, allowed: np.ndarray, top
                  progress: bool = False, desc: str = "P1", verify: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Each query's top-1 among its allowed scans: top-k by descriptor, re-ranked by the learned distance
     and, with ``verify``, the best ``verify`` of those re-ordered by the fitness of their decoded DEMs'
-    registration (``detect.verify_candidates``; score 1 - fitness, as ``LoopDetector``).
+    registration (``detect.pick_verified``; score 1 - fitness, as ``LoopDetector``).
     Returns (index, score), -1 / inf where a query has no allowed scan."""
     descriptors = _descriptors(model, latents)
     registration = decoded_config(ClosureConfig(icp=False))
@@ -94,14 +94,11 @@ def best_matches(model: FinderNet, latents: np.ndarray, allowed: np.ndarray, top
             yaw, rotated = model.align(query, torch.from_numpy(latents[candidates]))
             distance = model.distance_aligned(rotated, torch.from_numpy(latents[candidates])).numpy().reshape(-1)
             if verify:
-                head = np.argsort(distance, kind="stable")[:verify]
-                checks = verify_candidates(model, latents[i], latents[candidates[head]], yaw.numpy()[head],
-                                           registration)
-                best = int(np.argmax([c.fitness for c in checks]))
-                best_index[i], best_distance[i] = candidates[head[best]], 1.0 - checks[best].fitness
-                continue
-            best = int(np.argmin(distance))
-            best_index[i], best_distance[i] = candidates[best], distance[best]
+                best, score = pick_verified(model, latents[i], latents[candidates], yaw.numpy(), distance, verify,
+                                            registration)
+            else:
+                best, score = int(np.argmin(distance)), distance[int(np.argmin(distance))]
+            best_index[i], best_distance[i] = candidates[best], score
     return best_index, best_distance
 
 
