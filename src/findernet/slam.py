@@ -550,13 +550,10 @@ def run_slam(scans: Iterable[tuple[float, np.ndarray]], pipeline: SlamPipeline,
 
 
 # ---------------------------------------------------------------------- outputs
-def _finite_or_none(value: float):
-    return None if value is None or not np.isfinite(value) else float(value)
-
-
 def slam_report(result: SlamResult, sequence: str, config: dict) -> dict:
     """The report.json content (SPEC section 4 keys for ``slam``)."""
     from findernet import __version__
+    from findernet.eval.detection import json_safe
 
     ate_odometry, ate_optimized = result.ate()
     accepted = [i for i, r in enumerate(result.loops) if r.status == "accepted"]
@@ -564,15 +561,15 @@ def slam_report(result: SlamResult, sequence: str, config: dict) -> dict:
     correct = sum(result.loop_correct[i] for i in accepted) if has_truth else None
     backend = result.backend_ms
     reduction = 1.0 - ate_optimized / ate_odometry if has_truth and ate_odometry > 0 else float("nan")
-    return {
+    return json_safe({
         "sequence": sequence,
         "config": config,
         "findernet_version": __version__,
         "frames": int(len(result.odometry)),
         "keyframes": int(len(result.keyframe_frames)),
-        "ate_odometry_m": _finite_or_none(ate_odometry),
-        "ate_optimized_m": _finite_or_none(ate_optimized),
-        "ate_reduction": _finite_or_none(reduction),
+        "ate_odometry_m": ate_odometry,
+        "ate_optimized_m": ate_optimized,
+        "ate_reduction": reduction,
         "loops_accepted": len(accepted),
         "loops_correct": correct,
         "loops_false": None if correct is None else len(accepted) - correct,
@@ -583,7 +580,7 @@ def slam_report(result: SlamResult, sequence: str, config: dict) -> dict:
         "loop_ms": {"mean": float(result.loop_ms.mean()), "max": float(result.loop_ms.max())},
         "ate_convention": "RMSE of positions after SE(3) Umeyama alignment (no scale), every scan",
         "loop_correct_convention": "T_ab within 2 m and 5 deg of the ground-truth relative pose",
-    }
+    })
 
 
 def write_slam_outputs(result: SlamResult, out_dir, sequence: str, config: dict) -> dict:
