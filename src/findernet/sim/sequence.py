@@ -21,7 +21,7 @@ from findernet.errors import ConfigError
 from findernet.io.kitti import write_kitti_bin
 from findernet.io.sequence import write_poses
 from findernet.sim.raycast import Raycaster
-from findernet.sim.sensors import Sensor, get_sensor, on_platform
+from findernet.sim.sensors import PLATFORM_BOXES, Sensor, get_sensor, on_platform
 from findernet.sim.trajectories import (
     Trajectory,
     altitude_field_for,
@@ -45,14 +45,14 @@ PRESETS: dict[str, dict] = {
 }
 
 ROBOT_NAMES = ("robot_a", "robot_b", "robot_c")
-PLATFORMS = ("car", "drone")
+PLATFORMS = tuple(PLATFORM_BOXES)
 DEFAULT_PLATFORMS = ("car", "car", "drone")
 DRONE_SENSOR = "os0-128"  # +-45 deg vertical field of view: a drone sees the ground below it
 
 
 @dataclass
 class _Job:
-    """What a worker needs: the world's meshes per epoch and the sensor."""
+    """What a worker needs: the world's meshes per epoch and each robot's mounted sensor."""
 
     meshes: list  # per epoch: (vertices, faces, materials)
     sensors: list  # per robot: the sensor as mounted on its platform
