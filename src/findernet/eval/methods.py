@@ -15,8 +15,6 @@ from pathlib import Path
 
 import numpy as np
 
-from findernet.closure import ClosureConfig, decoded_config
-from findernet.detect import DetectionConfig, pick_verified
 from findernet.errors import ConfigError
 from findernet.eval import m2dp as m2dp_lib
 from findernet.eval import scancontext as sc
@@ -157,6 +155,8 @@ class FinderNetMethod(DetectionMethod):
     batch_pairs = 64
 
     def __init__(self, options: MethodOptions, verify: int | None = None):
+        from findernet.closure import ClosureConfig, decoded_config
+        from findernet.detect import DetectionConfig
         from findernet.errors import CheckpointError
         from findernet.models import load_model
 
@@ -215,13 +215,17 @@ class FinderNetMethod(DetectionMethod):
             return super().choose(bank, query, candidates, distances)
         import torch
 
+        from findernet.detect import pick_verified
+
+        head = np.argsort(distances, kind="stable")[: self.verify]  # only these need DYT's yaw
         latents, device = bank[0], self.model.device
-        chosen = latents[candidates]
+        chosen = latents[candidates[head]]
         with torch.no_grad():
-            query_latent = latents[[query]].expand(len(candidates), -1, -1, -1)
+            query_latent = latents[[query]].expand(len(head), -1, -1, -1)
             yaws = self.model.align(query_latent.to(device), chosen.to(device))[0].cpu().numpy()
-        return pick_verified(self.model, latents[query], chosen.numpy(), yaws, distances, self.verify,
-                             self.registration)
+        best, score = pick_verified(self.model, latents[query], chosen.numpy(), yaws, distances[head], self.verify,
+                                    self.registration)
+        return int(head[best]), score
 
     def candidates(self, bank, query, allowed):
         allowed_idx = np.nonzero(allowed)[0]

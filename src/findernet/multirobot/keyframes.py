@@ -139,7 +139,7 @@ class InterRobotDetector:
         """The robot's detector; opening its store restores what an earlier run had received."""
         if robot not in self._detectors:
             database = PlaceDatabase(self.state_dir / f"{wire.check_robot_id(robot)}.sqlite")
-            self._detectors[robot] = LoopDetector(self.model, database, self.detection)
+            self._detectors[robot] = LoopDetector(self.model, database, self.detection, closure=self.closure_config)
             tag = model_fingerprint(self.model)
             for stored in database.get_many(database.ids):
                 self._keyframes[robot, stored.id] = to_wire(stored, robot, tag)

@@ -178,8 +178,9 @@ def simulate_sequence(out_dir, world: str = "town", sensor: str | None = None, t
     if kind == "multi" and (len(platforms) != robots or not set(platforms) <= set(PLATFORMS)):
         raise ConfigError(f"multi needs one platform per robot from {PLATFORMS}, got {list(platforms)} "
                           f"for {robots} robots")
+    mounts = platforms if kind == "multi" else ("drone",) if kind == "drone" else ("car",)  # one per robot
     settings = PRESETS[preset]
-    flying = kind == "drone" or (kind == "multi" and set(platforms) == {"drone"})
+    flying = set(mounts) == {"drone"}
     sensor_model = get_sensor(sensor or (DRONE_SENSOR if flying else settings["sensor"]), **(sensor_options or {}))
     world_config = WorldConfig.from_dict({**settings["world"], **(world_options or {}), "style": world,
                                           "seed": int(seed)})
@@ -220,8 +221,7 @@ def simulate_sequence(out_dir, world: str = "town", sensor: str | None = None, t
     meta = {"findernet_version": __version__, "generator": "findernet.sim", "seed": int(seed), "preset": preset,
             "world_name": world, "trajectory_spec": trajectory, "world": world_model.summary()}
     meshes = [world_model.mesh(e) for e in range(world_model.epochs)]
-    kinds = platforms if kind == "multi" else ("drone",) if kind == "drone" else ("car",)
-    mounted = [on_platform(sensor_model, platform) for platform in kinds[:len(trajectories)]]
+    mounted = [on_platform(sensor_model, platform) for platform in mounts]
     job = _Job(meshes, mounted, int(seed))
     total = sum(len(t) for t in trajectories)
     bar = None
