@@ -13,8 +13,8 @@ import torch
 
 from findernet.cli import main
 from findernet.database import Keyframe, PlaceDatabase
-from findernet.detect import DetectionConfig, LoopDetector, detect_sequence
-from findernet.errors import CheckpointError, DatabaseError, NoGroundPlaneError
+from findernet.detect import DetectionConfig, LoopDetector, Verification, detect_sequence
+from findernet.errors import CheckpointError, ConfigError, DatabaseError, NoGroundPlaneError
 from findernet.geometry import rpy_matrix, se3, transform_points
 from findernet.io import Sequence
 from findernet.io.kitti import write_kitti_bin
@@ -91,6 +91,34 @@ def test_verification_keeps_the_revisit_and_rejects_a_new_place(tmp_path):
     assert all(math.isfinite(m.fitness) for m in revisit[:3]) and not any(m.is_loop for m in revisit[3:])
     assert not any(m.is_loop for m in elsewhere) and elsewhere[0].fitness < revisit[0].fitness
     assert seconds["verify"] > 0
+
+
+def test_verification_score_puts_accepted_and_nearer_places_first():
+    weight = DetectionConfig().offset_weight
+    near, far = Verification(0.6, 20.0, 1.0, True), Verification(0.65, 20.0, 9.0, True)
+    rejected = Verification(0.9, 5.0, 0.0, False)
+    assert near.score(weight) < far.score(weight) < rejected.score(weight)
+    assert far.score(0.0) < near.score(0.0)  # without the offset term the farther view would win
+    assert near.score(weight) == pytest.approx(1.0 - 0.6 + weight * 1.0)
+
+
+def test_verification_ranks_the_nearer_view_of_a_place_first_and_decides_loops_by_its_score(tmp_path):
+    config = DetectionConfig(top_k=4, threshold=0.0, verify=3, verified_threshold=1.0)  # no loop by distance
+    with PlaceDatabase(tmp_path / "places.db") as database:
+        detector = LoopDetector(load_model("cpu"), database, config)
+        detector.add_scan(synthetic_scan(2), keyframe_id=0)
+        detector.add_scan(transform_points(se3(translation=[-8.0, 0.0, 0.0]), synthetic_scan(2, seed=3)),
+                          keyframe_id=1)  # the same place seen from 8 m away
+        detector.add_scan(synthetic_scan(5), keyframe_id=2)
+        revisit = detector.query(transform_points(se3(translation=[0.5, 0.0, 0.0]), synthetic_scan(2, seed=5)))
+        elsewhere = detector.query(synthetic_scan(7, seed=5))
+    by_id = {m.candidate_id: m for m in revisit}
+    assert by_id[0].offset == pytest.approx(0.5, abs=0.3) and by_id[1].offset == pytest.approx(8.5, abs=0.5)
+    assert revisit[0].candidate_id == 0 and revisit[0].is_loop and revisit[0].distance > config.threshold
+    assert revisit[0].score == pytest.approx(revisit[0].verification)
+    assert not any(m.is_loop for m in elsewhere)
+    with pytest.raises(ConfigError, match="verified_threshold"):
+        DetectionConfig(verified_threshold=math.nan)
 
 
 def test_pose_prior_limits_candidates_to_the_radius(detector):
@@ -179,7 +207,7 @@ def test_detect_command_writes_loops_and_report(model, revisit_sequence, tmp_pat
     assert report["n_revisits"] == 1 and report["p1"]["recall_at_1"] == 1.0
     with open(out / "loops.csv") as handle:
         rows = list(csv.reader(handle))
-    assert rows[0] == ["query", "match", "distance", "yaw_deg", "fitness"] and rows[-1][:2] == ["6", "1"]
+    assert rows[0] == ["query", "match", "distance", "yaw_deg", "fitness", "offset_m"] and rows[-1][:2] == ["6", "1"]
     assert main(argv) == 2  # the database from the first run is not silently reused
 
 

@@ -496,9 +496,16 @@ def _add_agent(commands, experiment, evaluate):
     p.add_argument("--period", type=float, default=0.0,
                    help="seconds between own keyframes (default 0: as fast as the front-end runs)")
     p.add_argument("--threshold", type=float, default=None,
-                   help="learned distance at or below which a candidate is closed and verified "
-                   "(default: the detector's calibrated one)")
-    p.add_argument("--top-k", type=int, default=10, help="descriptor candidates re-ranked per keyframe (default 10)")
+                   help="learned distance at or below which a candidate is a loop when nothing is verified "
+                   "(--verify 0; default: the detector's calibrated one)")
+    p.add_argument("--verified-threshold", type=float, default=None,
+                   help="verification score (1 - DEM fitness + 0.05 per metre of offset) at or below which a "
+                   "verified candidate is closed (default 0.75, the inter-robot detector's)")
+    p.add_argument("--top-k", type=int, default=None,
+                   help="descriptor candidates re-ranked per keyframe (default 100, the inter-robot detector's)")
+    p.add_argument("--verify", type=int, default=None,
+                   help="best re-ranked candidates verified on their decoded DEMs (default 30, the inter-robot "
+                   "detector's)")
     p.add_argument("--max-closures", type=int, default=3,
                    help="closures tried per keyframe, best distances first (default 3)")
     p.add_argument("--no-dyt-prior", action="store_true",
@@ -514,12 +521,21 @@ def _add_agent(commands, experiment, evaluate):
     p.set_defaults(func=_run_agent)
 
 
+def _inter_robot_detection(args):
+    """The inter-robot detector's settings, with whichever of --top-k, --verify and the thresholds were given."""
+    from dataclasses import replace
+
+    from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION
+
+    given = {name: getattr(args, name, None) for name in ("top_k", "verify", "threshold", "verified_threshold")}
+    return replace(INTER_ROBOT_DETECTION, **{name: value for name, value in given.items() if value is not None})
+
+
 def _run_agent(args):
     import logging
 
     import torch
 
-    from findernet.detect import DetectionConfig
     from findernet.errors import ConfigError
     from findernet.multirobot.agent import AgentOptions, run_agent
     from findernet.multirobot.keyframes import get_model
@@ -539,8 +555,7 @@ def _run_agent(args):
         listen=tuple(args.listen or ("tcp/127.0.0.1:0",)), connect=tuple(args.connect), bits=args.bits,
         max_bytes=args.max_bytes or None, period=args.period, every=args.every,
         sync_period=args.sync_period, duration=args.duration, state=args.state, events=args.events,
-        detection=DetectionConfig(top_k=args.top_k, threshold=DetectionConfig().threshold if args.threshold is None
-                                  else args.threshold), dyt_prior=not args.no_dyt_prior,
+        detection=_inter_robot_detection(args), dyt_prior=not args.no_dyt_prior,
         max_closures=args.max_closures)
     agent = run_agent(options, get_model(args.config, args.weights))
     received = ", ".join(f"{r}: {len(agent.detector.known(r))}" for r in agent.detector.robots() if r != args.robot)
@@ -616,10 +631,10 @@ def _add_multi_robot(commands, experiment, evaluate):
     p.add_argument("--out", type=Path, required=True, help="output folder")
     _add_model_options(p)
     p.add_argument("--bits", type=int, default=8, help="wire quantisation bits, 1-8 (default 8)")
-    p.add_argument("--top-k", type=int, default=10, help="descriptor candidates re-ranked per query (default 10, "
-                   "as the agents' detector)")
-    p.add_argument("--verify", type=int, default=3, help="best re-ranked candidates verified on their decoded DEMs "
-                   "(default 3, as the agents' detector; 0 = the network's distance alone)")
+    p.add_argument("--top-k", type=int, default=None, help="descriptor candidates re-ranked per query (default "
+                   "100, as the agents' detector)")
+    p.add_argument("--verify", type=int, default=None, help="best re-ranked candidates verified on their decoded "
+                   "DEMs (default 30, as the agents' detector; 0 = the network's distance alone)")
     p.add_argument("--stride", type=int, default=1, help="use every K-th scan of both robots (default 1)")
     p.add_argument("--max-frames", type=int, default=None, help="at most N scans per robot (after --stride)")
     p.add_argument("--no-dyt-prior", action="store_true", help="closure yaw searched over the full circle")
@@ -641,9 +656,10 @@ def _run_multi_robot(args):
     if args.threads:
         torch.set_num_threads(args.threads)
     model = get_model(args.config, args.weights)
-    report = run_multi_robot(args.database, args.queries, model, args.bits, args.top_k, args.stride,
+    detection = _inter_robot_detection(args)
+    report = run_multi_robot(args.database, args.queries, model, args.bits, detection.top_k, args.stride,
                              args.max_frames, dyt_prior=not args.no_dyt_prior,
-                             weights=str(args.weights or f"shipped {args.config}"), verify=args.verify)
+                             weights=str(args.weights or f"shipped {args.config}"), verify=detection.verify)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.json").write_text(json.dumps(report, indent=2))
     summary = markdown_summary(report)

@@ -6,9 +6,11 @@ descriptors in a FAISS inner-product index (descriptors are L2-normalised and ya
 is cosine similarity). Stage (b) re-ranks the candidates, in batches, by DYT alignment followed by the
 Difference-CNN distance; a match at or below ``threshold`` is a loop.  Stage (c) verifies the ``verify``
 best of them geometrically: their DEMs, decoded from the stored latents, are registered to the query's
-(the closure's DEM stage, DYT's yaw as prior); the structure agreement (fitness) orders them and a loop
-must also pass the closure's own check.  The per-query cost is therefore one encoder pass, one FAISS
-search, ``top_k`` network passes and ``verify`` DEM registrations, whatever the database size.
+(the closure's DEM stage, DYT's yaw as prior); the structure agreement (fitness), less a penalty per
+metre of registered offset (of two candidates that register alike, the nearer place is the better loop),
+orders them, and a loop must also pass the closure's own check.  The per-query cost is therefore one
+encoder pass, one FAISS search, ``top_k`` network passes and ``verify`` DEM registrations, whatever the
+database size.
 """
 
 from __future__ import annotations
@@ -53,13 +55,22 @@ class DetectionConfig(_Config):
     threshold: float = 3.5
     batch_size: int = 16  # candidate pairs per network pass
     verify: int = 3  # best re-ranked candidates verified by DEM registration (0: the network's order only)
+    # verification score per metre of registered offset: 20 m weighs as much as all the structure agreement
+    offset_weight: float = 0.05
+    # with verification, a loop is a match the closure's check accepts and whose Verification.score is at or
+    # below this, whatever its learned distance; None: the learned distance's threshold decides as well
+    verified_threshold: float | None = None
 
     def __post_init__(self):
         if self.radius <= 0 or self.top_k < 1 or self.max_radius_candidates < 1 or self.batch_size < 1:
             raise ConfigError("DetectionConfig: radius > 0, top_k >= 1, max_radius_candidates >= 1 and "
                               "batch_size >= 1 required")
-        if self.verify < 0:
-            raise ConfigError(f"DetectionConfig: verify must be >= 0, got {self.verify}")
+        if self.verify < 0 or self.offset_weight < 0:
+            raise ConfigError(f"DetectionConfig: verify and offset_weight must be >= 0, got {self.verify} and "
+                              f"{self.offset_weight}")
+        if self.verified_threshold is not None and not math.isfinite(self.verified_threshold):
+            raise ConfigError(f"DetectionConfig: verified_threshold must be finite or None, got "
+                              f"{self.verified_threshold}")
 
 
 @dataclass(frozen=True)
@@ -76,6 +87,8 @@ class Match:
     prior_distance: float = math.nan  # m between the pose priors, NaN without priors
     fitness: float = math.nan  # DEM structure agreement of the verification stage, NaN when not verified
     psr: float = math.nan  # its correlation peak-to-sidelobe ratio
+    offset: float = math.nan  # m, the registered planar offset between the two canonical frames
+    verification: float = math.nan  # Verification.score, NaN when not verified
 
     @property
     def yaw_deg(self) -> float:
@@ -83,9 +96,9 @@ class Match:
 
     @property
     def score(self) -> float:
-        """What matches are ranked by, small = confident: 1 - fitness when verified, else the distance
-        (so every verified match ranks before every unverified one)."""
-        return 1.0 - self.fitness if math.isfinite(self.fitness) else self.distance
+        """What matches are ranked by, small = confident: the verification score when verified, else the
+        distance."""
+        return self.verification if math.isfinite(self.verification) else self.distance
 
 
 @dataclass(frozen=True)
@@ -94,7 +107,13 @@ class Verification:
 
     fitness: float  # structure agreement, 0 when the registration failed
     psr: float
+    offset: float  # m, registered planar offset of the candidate's canonical frame, 0 when it failed
     accepted: bool  # the closure's DEM check passed
+
+    def score(self, offset_weight: float) -> float:
+        """Small = confident: 1 - fitness, plus ``offset_weight`` per metre of offset, plus 1 when the
+        closure's check rejects the registration (so accepted ones come first)."""
+        return 1.0 - self.fitness + offset_weight * self.offset + (0.0 if self.accepted else 1.0)
 
 
 def verify_candidates(model, query_latent, candidate_latents, yaws, config: ClosureConfig) -> list[Verification]:
@@ -110,22 +129,24 @@ def verify_candidates(model, query_latent, candidate_latents, yaws, config: Clos
         try:
             registration = register_dems(dems[0], dem, model.config.dem.resolution, float(yaw), config)
         except ClosureError:
-            results.append(Verification(0.0, 0.0, False))
+            results.append(Verification(0.0, 0.0, 0.0, False))
             continue
         results.append(Verification(float(registration.fitness), float(registration.psr),
+                                    float(np.hypot(*registration.translation)),
                                     registration_verified(registration, config)))
     return results
 
 
-def pick_verified(model, query_latent, candidate_latents, yaws, distances, verify: int,
-                  config: ClosureConfig) -> tuple[int, float]:
+def pick_verified(model, query_latent, candidate_latents, yaws, distances, verify: int, config: ClosureConfig,
+                  offset_weight: float = DetectionConfig.offset_weight) -> tuple[int, float]:
     """Stage (c) for a query of the evaluation code: of the ``verify`` candidates nearest by learned
-    distance, the one whose decoded DEM registers best; returns (its position, score 1 - fitness)."""
+    distance, the one whose decoded DEM verifies best; returns (its position, its Verification.score)."""
     head = np.argsort(distances, kind="stable")[:verify]
     checks = verify_candidates(model, query_latent, np.asarray(candidate_latents)[head], np.asarray(yaws)[head],
                                config)
-    best = int(np.argmax([c.fitness for c in checks]))
-    return int(head[best]), 1.0 - checks[best].fitness
+    scores = [c.score(offset_weight) for c in checks]
+    best = int(np.argmin(scores))
+    return int(head[best]), scores[best]
 
 
 @dataclass
@@ -306,13 +327,19 @@ class LoopDetector:
 
     def _verify(self, keyframe: Keyframe, matches: list[Match]) -> list[Match]:
         """Stage (c): register the decoded DEMs of the query and of its ``verify`` best candidates, with
-        DYT's yaw as prior; those re-ordered by fitness first, then the unverified rest (never a loop)."""
+        DYT's yaw as prior; those re-ordered by Verification.score first, then the unverified rest (never a
+        loop)."""
         head, rest = matches[: self.config.verify], matches[self.config.verify:]
         registrations = verify_candidates(self.model, keyframe.latent,
                                           self.database.latents(np.array([m.candidate_id for m in head])),
                                           [m.yaw for m in head], self.registration_config)
-        verified = [replace(m, fitness=r.fitness, psr=r.psr, is_loop=m.is_loop and r.accepted)
-                    for m, r in zip(head, registrations, strict=True)]
+        weight, threshold = self.config.offset_weight, self.config.verified_threshold
+        verified = []
+        for match, check in zip(head, registrations, strict=True):
+            score = check.score(weight)
+            decided = match.is_loop if threshold is None else score <= threshold
+            verified.append(replace(match, fitness=check.fitness, psr=check.psr, offset=check.offset,
+                                    verification=score, is_loop=check.accepted and decided))
         verified.sort(key=lambda m: m.score)
         return verified + [replace(m, is_loop=False) for m in rest]
 
@@ -403,12 +430,12 @@ def run_detect(sequence_path, out, model, config_name: str, detection: Detection
     for name, matches in (("loops.csv", run.loops), ("best_matches.csv", rows)):
         with open(out / name, "w", newline="") as handle:
             writer = csv.writer(handle)
-            writer.writerow(["query", "match", "distance", "yaw_deg", "fitness"]
+            writer.writerow(["query", "match", "distance", "yaw_deg", "fitness", "offset_m"]
                             + (["is_loop"] if name != "loops.csv" else []))
             for m in matches:
                 extra = [int(m.is_loop)] if name != "loops.csv" else []
                 writer.writerow([m.query_id, m.candidate_id, f"{m.distance:.6g}", f"{m.yaw_deg:.3f}",
-                                 f"{m.fitness:.4f}", *extra])
+                                 f"{m.fitness:.4f}", f"{m.offset:.3f}", *extra])
     timing_ms = {stage: float(np.median([t[stage] for t in run.timings]) * 1e3) if run.timings else None
                  for stage in STAGES}
     report = {

@@ -70,7 +70,7 @@ def test_shipped_findernet_weights(circuit_sequence, tmp_path):
     assert code == 0
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["methods"]["findernet"]["ap_p1"] > 0.5 and report["methods"]["findernet-network"]["ap_p1"] > 0.5
-    assert "DEM-registration fitness of the best 3" in report["method_details"]["findernet"]["rerank"]
+    assert "DEM registration of the best 3" in report["method_details"]["findernet"]["rerank"]
     assert "fitness" not in report["method_details"]["findernet-network"]["rerank"]
 
 

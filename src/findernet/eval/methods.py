@@ -148,8 +148,8 @@ class M2DPMethod(DetectionMethod):
 class FinderNetMethod(DetectionMethod):
     """FinderNet: canonicalise -> DEM -> latent; candidates by the global descriptor (top-k, L2), then
     the learned distance (DYT alignment + Difference Layer CNN) on each candidate pair, then, as
-    ``LoopDetector`` does, the ``verify`` nearest by that distance re-ordered by the fitness of their
-    decoded DEMs' registration (score 1 - fitness). ``findernet-network`` is the network alone."""
+    ``LoopDetector`` does, the ``verify`` nearest by that distance re-ordered by their decoded DEMs'
+    registration (``Verification.score``). ``findernet-network`` is the network alone."""
 
     name = "findernet"
     batch_pairs = 64
@@ -169,6 +169,7 @@ class FinderNetMethod(DetectionMethod):
         self.k = options.candidates
         self.max_p2_pairs = options.max_p2_model_pairs
         self.verify = DetectionConfig().verify if verify is None else verify
+        self.offset_weight = DetectionConfig().offset_weight
         self.registration = decoded_config(ClosureConfig(icp=False))
 
     def describe(self, points):
@@ -210,7 +211,7 @@ class FinderNetMethod(DetectionMethod):
         return out
 
     def choose(self, bank, query, candidates, distances):
-        """The network's order, then the ``verify`` best re-ordered by DEM registration fitness."""
+        """The network's order, then the ``verify`` best re-ordered by their DEM registration."""
         if not self.verify:
             return super().choose(bank, query, candidates, distances)
         import torch
@@ -224,7 +225,7 @@ class FinderNetMethod(DetectionMethod):
             query_latent = latents[[query]].expand(len(head), -1, -1, -1)
             yaws = self.model.align(query_latent.to(device), chosen.to(device))[0].cpu().numpy()
         best, score = pick_verified(self.model, latents[query], chosen.numpy(), yaws, distances[head], self.verify,
-                                    self.registration)
+                                    self.registration, self.offset_weight)
         return int(head[best]), score
 
     def candidates(self, bank, query, allowed):
@@ -235,7 +236,8 @@ class FinderNetMethod(DetectionMethod):
         return allowed_idx[np.argpartition(gaps, self.k - 1)[: self.k]]
 
     def summary(self):
-        verify = f", then DEM-registration fitness of the best {self.verify}" if self.verify else ""
+        verify = (f", then DEM registration of the best {self.verify} (fitness - {self.offset_weight} per m of "
+                  "offset)") if self.verify else ""
         return {"preselection": f"global descriptor, {self.k} nearest (L2)", "rerank": f"model.distance (DYT){verify}",
                 "model_config": self.model.config.name, "weights": self.weights}
 

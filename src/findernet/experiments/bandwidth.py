@@ -28,7 +28,7 @@ from findernet.canonical import canonicalize
 from findernet.closure import ClosureConfig, decoded_config
 from findernet.config import DEMConfig
 from findernet.dem import dem_from_points, rasterize
-from findernet.detect import pick_verified
+from findernet.detect import DetectionConfig, pick_verified
 from findernet.eval.metrics import POSITIVE_M, Exclusion, evaluate_top1, ground_truth_distances
 from findernet.io import Sequence
 from findernet.models import FinderNet, encode_dems
@@ -74,10 +74,11 @@ def _descriptors(model: FinderNet, latents: np.ndarray, batch: int = 64) -> np.n
 
 
 def best_matches(model: FinderNet, latents: np.ndarray, allowed: np.ndarray, top_k: int = 5,
-                 progress: bool = False, desc: str = "P1", verify: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                 progress: bool = False, desc: str = "P1", verify: int = 0,
+                 offset_weight: float = DetectionConfig.offset_weight) -> tuple[np.ndarray, np.ndarray]:
     """Each query's top-1 among its allowed scans: top-k by descriptor, re-ranked by the learned distance
-    and, with ``verify``, the best ``verify`` of those re-ordered by the fitness of their decoded DEMs'
-    registration (``detect.pick_verified``; score 1 - fitness, as ``LoopDetector``).
+    and, with ``verify``, the best ``verify`` of those re-ordered by their decoded DEMs' registration
+    (``detect.pick_verified``, as ``LoopDetector``).
     Returns (index, score), -1 / inf where a query has no allowed scan."""
     descriptors = _descriptors(model, latents)
     registration = decoded_config(ClosureConfig(icp=False))
@@ -95,7 +96,7 @@ def best_matches(model: FinderNet, latents: np.ndarray, allowed: np.ndarray, top
             distance = model.distance_aligned(rotated, torch.from_numpy(latents[candidates])).numpy().reshape(-1)
             if verify:
                 best, score = pick_verified(model, latents[i], latents[candidates], yaw.numpy(), distance, verify,
-                                            registration)
+                                            registration, offset_weight)
             else:
                 best, score = int(np.argmin(distance)), distance[int(np.argmin(distance))]
             best_index[i], best_distance[i] = candidates[best], score

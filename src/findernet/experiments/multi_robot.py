@@ -4,7 +4,8 @@ Both robots' scans go through the robot's own front-end and then the wire format
 canonicalisation), so detection and closure only ever see what a receiving robot would decode.
 Detection: every query of B against all of A's keyframes (no temporal exclusion: different robots),
 top-k by the global descriptor, re-ranked by the learned distance, the best ``verify`` re-ordered by
-the registration fitness of their decoded DEMs (as the agents' LoopDetector); P1 AP as in SPEC section 3.
+the registration of their decoded DEMs (``INTER_ROBOT_DETECTION``, the agents' settings); P1 AP as in
+SPEC section 3.
 Closure: on the decoded DEMs with the DYT yaw prior (no raw clouds cross between robots, so no ICP),
 for every query with a ground-truth revisit (its nearest database scan, < 4 m) and for the detected
 true loops; errors against the shared-world ground truth, as the seed's ATE / ARE.
@@ -18,7 +19,6 @@ from scipy.spatial.distance import cdist
 from tqdm import tqdm
 
 from findernet.closure import ClosureConfig, close
-from findernet.detect import DetectionConfig
 from findernet.errors import ClosureError, SequenceError
 from findernet.eval.metrics import POSITIVE_M, evaluate_top1
 from findernet.experiments.bandwidth import best_matches
@@ -26,7 +26,7 @@ from findernet.geometry import pose_error, relative_pose
 from findernet.io import Sequence
 from findernet.models import FinderNet
 from findernet.multirobot import wire
-from findernet.multirobot.keyframes import decode_dem, make_wire_keyframes
+from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, decode_dem, make_wire_keyframes
 
 SUCCESS_M, SUCCESS_DEG = 2.0, 5.0  # SPEC section 3 closure success
 
@@ -64,9 +64,10 @@ def _summary(errors: list[dict]) -> dict:
             "n_failed": int((~finite).sum())}
 
 
-def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wire.DEFAULT_BITS, top_k: int = 10,
-                    stride: int = 1, max_frames: int | None = None, closure: ClosureConfig | None = None,
-                    dyt_prior: bool = True, weights: str = "", verify: int = DetectionConfig().verify) -> dict:
+def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wire.DEFAULT_BITS,
+                    top_k: int = INTER_ROBOT_DETECTION.top_k, stride: int = 1, max_frames: int | None = None,
+                    closure: ClosureConfig | None = None, dyt_prior: bool = True, weights: str = "",
+                    verify: int = INTER_ROBOT_DETECTION.verify) -> dict:
     """Inter-robot P1 AP of B's queries against A's database, and closure errors; the report dict."""
     from findernet import __version__
 

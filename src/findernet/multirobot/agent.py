@@ -27,7 +27,7 @@ import shutil
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +37,7 @@ from findernet.detect import DetectionConfig
 from findernet.errors import AgentError, FinderNetError, WireFormatError
 from findernet.io import Sequence
 from findernet.multirobot import wire
-from findernet.multirobot.keyframes import InterRobotDetector, model_fingerprint, to_wire
+from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, InterRobotDetector, model_fingerprint, to_wire
 
 log = logging.getLogger("findernet.agent")
 
@@ -102,7 +102,7 @@ class AgentOptions:
     duration: float | None = None  # s; None: until stopped
     state: Path | None = None  # folder of PlaceDatabases that survives restarts; None: a temporary one
     events: Path | None = None
-    detection: DetectionConfig = field(default_factory=DetectionConfig)
+    detection: DetectionConfig = INTER_ROBOT_DETECTION
     dyt_prior: bool = True
     max_closures: int = 3  # closures tried per keyframe, best distances first
 

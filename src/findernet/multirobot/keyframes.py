@@ -28,6 +28,14 @@ from findernet.multirobot import wire
 
 log = logging.getLogger("findernet.multirobot")
 
+# Between robots there is no shared pose prior and the viewpoints differ more than along one robot's
+# drive (another platform, another altitude), so the learned stages rank the true place lower: more
+# descriptor candidates go to the network, and more of those to DEM verification, than within one robot.
+# The learned distance is no loop test for drones (it was trained on cars); the verification score is:
+# 0.75 keeps every detected loop correct on a held-out two-drone flight (simulate --trajectory multi
+# --robots 2 --platforms drone,drone --drone-altitude 3,12 --drone-tilt 30 --frames 300 --seed 6).
+INTER_ROBOT_DETECTION = DetectionConfig(top_k=100, verify=30, verified_threshold=0.75)
+
 
 def get_model(name: str = "cpu", weights=None, device: str = "cpu", seed: int = 0) -> FinderNet:
     """The shipped model ``name`` (or ``weights``); while no weights ship, a seeded random model, with a warning."""
@@ -125,7 +133,7 @@ class InterRobotDetector:
         self.robot = wire.check_robot_id(robot)
         self.state_dir = Path(state_dir)
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        self.detection = detection or DetectionConfig()
+        self.detection = detection or INTER_ROBOT_DETECTION
         self.closure_config = closure or ClosureConfig(icp=False)
         self.dyt_prior = dyt_prior
         self.max_closures = max_closures
