@@ -88,7 +88,7 @@ def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wir
     allowed = np.zeros((n_db + n_query, n_db + n_query), bool)
     allowed[n_db:, :n_db] = True
     best_index, best_distance = best_matches(model, latents, allowed, top_k, progress=True, desc="inter-robot P1",
-                                             verify=verify)
+                                             verify=verify, offset_weight=INTER_ROBOT_DETECTION.offset_weight)
     result = evaluate_top1(best_index, best_distance, positions, allowed)
 
     gt = cdist(query_poses[:, :3, 3], db_poses[:, :3, 3])
@@ -108,7 +108,7 @@ def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wir
     return {
         "sequence": {"database": str(database_dir), "queries": str(queries_dir)},
         "config": {"model": model.config.name, "weights": weights, "bits": bits, "top_k": top_k, "verify": verify,
-                   "stride": stride,
+                   "offset_weight": INTER_ROBOT_DETECTION.offset_weight, "stride": stride,
                    "max_frames": max_frames, "dyt_prior": dyt_prior, "closure": closure.to_dict(),
                    "protocol": "P1: each query of B against every keyframe of A, no exclusion; TP < 4 m"},
         "findernet_version": __version__,
