@@ -16,6 +16,20 @@ def _add_model_options(p):
     p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
 
 
+def _add_submap_options(p):
+    """--submap-scans and --submap-step: keyframes merged from several of the robot's scans."""
+    p.add_argument("--submap-scans", type=int, default=1,
+                   help="scans merged into each keyframe, the newest included, moved into its frame by the "
+                   "sequence's poses (default 1: each scan alone; drones at altitude: 10)")
+    p.add_argument("--submap-step", type=int, default=1, help="scans between two merged scans (default 1)")
+
+
+def _submap_config(args):
+    from findernet.config import SubmapConfig
+
+    return SubmapConfig(scans=args.submap_scans, step=args.submap_step)
+
+
 def _float_list(text: str, flag: str, count: int) -> list[float]:
     """``count`` comma-separated numbers of a command-line flag, or a ConfigError naming it."""
     from findernet.errors import ConfigError
@@ -508,6 +522,7 @@ def _add_agent(commands, experiment, evaluate):
                    "detector's)")
     p.add_argument("--max-closures", type=int, default=3,
                    help="closures tried per keyframe, best distances first (default 3)")
+    _add_submap_options(p)
     p.add_argument("--no-dyt-prior", action="store_true",
                    help="search the closure yaw over the full circle instead of around the DYT yaw")
     p.add_argument("--sync-period", type=float, default=2.0,
@@ -556,7 +571,7 @@ def _run_agent(args):
         max_bytes=args.max_bytes or None, period=args.period, every=args.every,
         sync_period=args.sync_period, duration=args.duration, state=args.state, events=args.events,
         detection=_inter_robot_detection(args), dyt_prior=not args.no_dyt_prior,
-        max_closures=args.max_closures)
+        max_closures=args.max_closures, submap=_submap_config(args))
     agent = run_agent(options, get_model(args.config, args.weights))
     received = ", ".join(f"{r}: {len(agent.detector.known(r))}" for r in agent.detector.robots() if r != args.robot)
     print(f"agent {args.robot}: {len(agent.own_ids)} own keyframes; received {received or 'none'}; "
@@ -638,6 +653,7 @@ def _add_multi_robot(commands, experiment, evaluate):
     p.add_argument("--stride", type=int, default=1, help="use every K-th scan of both robots (default 1)")
     p.add_argument("--max-frames", type=int, default=None, help="at most N scans per robot (after --stride)")
     p.add_argument("--no-dyt-prior", action="store_true", help="closure yaw searched over the full circle")
+    _add_submap_options(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.set_defaults(func=_run_multi_robot)
 
@@ -659,7 +675,8 @@ def _run_multi_robot(args):
     detection = _inter_robot_detection(args)
     report = run_multi_robot(args.database, args.queries, model, args.bits, detection.top_k, args.stride,
                              args.max_frames, dyt_prior=not args.no_dyt_prior,
-                             weights=str(args.weights or f"shipped {args.config}"), verify=detection.verify)
+                             weights=str(args.weights or f"shipped {args.config}"), verify=detection.verify,
+                             submap=_submap_config(args))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.json").write_text(json.dumps(report, indent=2))
     summary = markdown_summary(report)

@@ -50,6 +50,24 @@ class CanonicalConfig(_Config):
 
 
 @dataclass(frozen=True)
+class SubmapConfig(_Config):
+    """Keyframes from several scans (``findernet.submap``): the newest scan and ``scans - 1`` earlier ones,
+    ``step`` scans apart, merged in the newest scan's frame by the robot's own poses."""
+
+    scans: int = 1  # scans merged per keyframe, the newest included (1: the scan alone)
+    step: int = 1  # scans between two merged scans
+
+    def __post_init__(self):
+        if self.scans < 1 or self.step < 1:
+            raise ConfigError(f"SubmapConfig: scans and step must be >= 1, got {self.scans} and {self.step}")
+
+    @property
+    def span(self) -> int:
+        """How many scans back the oldest merged scan lies."""
+        return (self.scans - 1) * self.step
+
+
+@dataclass(frozen=True)
 class DEMConfig(_Config):
     """Digital Elevation Map (SPEC 1.2): max height above ground per cell of a square grid."""
 

@@ -74,3 +74,15 @@ def test_multi_robot_command_detects_and_closes_the_planted_revisit(tmp_path, ro
     closure = report["closure_ground_truth_pairs"]
     assert closure["success_rate"] == 1.0 and report["rte_m"] < 1.0 and report["rre_deg"] < 2.0
     assert report["bytes_per_keyframe"]["queries"] < 2048
+
+
+def test_multi_robot_command_builds_submap_keyframes_when_asked(tmp_path, robot_sequences, model_weights):
+    out = tmp_path / "out"
+    assert main(["experiment", "multi-robot", "--database", str(robot_sequences["A"]), "--queries",
+                 str(robot_sequences["B"]), "--weights", str(model_weights), "--submap-scans", "2",
+                 "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["config"]["submap"] == {"scans": 2, "step": 1} and report["n_queries"] == 5
+    assert "keyframes of 2 scans, 1 apart" in (out / "summary.md").read_text()
+    assert main(["experiment", "multi-robot", "--database", str(robot_sequences["A"]), "--queries",
+                 str(robot_sequences["B"]), "--submap-step", "0", "--out", str(out)]) == 2

@@ -1,7 +1,8 @@
 """Multi-robot experiment (seed 7.5.3): robot A holds the database, robot B queries it, through the wire.
 
-Both robots' scans go through the robot's own front-end and then the wire format (quantised latent +
-canonicalisation), so detection and closure only ever see what a receiving robot would decode.
+Both robots' scans (or submaps of several scans, ``findernet.submap``) go through the robot's own
+front-end and then the wire format (quantised latent + canonicalisation), so detection and closure only
+ever see what a receiving robot would decode.
 Detection: every query of B against all of A's keyframes (no temporal exclusion: different robots),
 top-k by the global descriptor, re-ranked by the learned distance, the best ``verify`` re-ordered by
 the registration of their decoded DEMs (``INTER_ROBOT_DETECTION``, the agents' settings); P1 AP as in
@@ -19,6 +20,7 @@ from scipy.spatial.distance import cdist
 from tqdm import tqdm
 
 from findernet.closure import ClosureConfig, close
+from findernet.config import SubmapConfig
 from findernet.errors import ClosureError, SequenceError
 from findernet.eval.metrics import POSITIVE_M, evaluate_top1
 from findernet.experiments.bandwidth import best_matches
@@ -67,7 +69,7 @@ def _summary(errors: list[dict]) -> dict:
 def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wire.DEFAULT_BITS,
                     top_k: int = INTER_ROBOT_DETECTION.top_k, stride: int = 1, max_frames: int | None = None,
                     closure: ClosureConfig | None = None, dyt_prior: bool = True, weights: str = "",
-                    verify: int = INTER_ROBOT_DETECTION.verify) -> dict:
+                    verify: int = INTER_ROBOT_DETECTION.verify, submap: SubmapConfig = SubmapConfig()) -> dict:
     """Inter-robot P1 AP of B's queries against A's database, and closure errors; the report dict."""
     from findernet import __version__
 
@@ -77,7 +79,7 @@ def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wir
         sequence = Sequence.open(folder)
         poses = sequence.require_poses()
         indices = list(range(0, len(sequence), max(1, stride)))[:max_frames]
-        keyframes, kept = make_wire_keyframes(model, sequence, indices, robot, bits)
+        keyframes, kept = make_wire_keyframes(model, sequence, indices, robot, bits, submap=submap)
         if not keyframes:
             raise SequenceError(f"{folder}: no usable scan (every one failed canonicalisation)")
         robots[robot] = (keyframes, poses[kept], sum(len(wire.encode(k, bits)) for k in keyframes) / len(keyframes))
@@ -108,7 +110,7 @@ def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wir
     return {
         "sequence": {"database": str(database_dir), "queries": str(queries_dir)},
         "config": {"model": model.config.name, "weights": weights, "bits": bits, "top_k": top_k, "verify": verify,
-                   "offset_weight": INTER_ROBOT_DETECTION.offset_weight, "stride": stride,
+                   "offset_weight": INTER_ROBOT_DETECTION.offset_weight, "submap": submap.to_dict(), "stride": stride,
                    "max_frames": max_frames, "dyt_prior": dyt_prior, "closure": closure.to_dict(),
                    "protocol": "P1: each query of B against every keyframe of A, no exclusion; TP < 4 m"},
         "findernet_version": __version__,
@@ -129,6 +131,11 @@ def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wir
     }
 
 
+def _submap_words(report: dict) -> str:
+    submap = report["config"]["submap"]
+    return "" if submap["scans"] == 1 else f"; keyframes of {submap['scans']} scans, {submap['step']} apart"
+
+
 def markdown_summary(report: dict) -> str:
     gt, det = report["closure_ground_truth_pairs"], report["closure_detected_loops"]
 
@@ -139,7 +146,7 @@ def markdown_summary(report: dict) -> str:
         f"Multi-robot: database {report['sequence']['database']} ({report['n_database']} keyframes), queries "
         f"{report['sequence']['queries']} ({report['n_queries']}, {report['n_revisits']} with a revisit < 4 m); "
         f"model {report['config']['model']}, {report['config']['bits']}-bit wire latents "
-        f"({report['bytes_per_keyframe']['queries']:.0f} B per keyframe)", "",
+        f"({report['bytes_per_keyframe']['queries']:.0f} B per keyframe){_submap_words(report)}", "",
         "| metric | value |", "|---|---:|",
         f"| P1 AP | {num(report['ap_p1'])} |", f"| max F1 (P1) | {num(report['max_f1_p1'])} |",
         f"| Recall@1 | {num(report['recall_at_1'])} |",

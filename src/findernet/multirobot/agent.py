@@ -33,11 +33,13 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from findernet.config import SubmapConfig
 from findernet.detect import DetectionConfig
 from findernet.errors import AgentError, FinderNetError, WireFormatError
 from findernet.io import Sequence
 from findernet.multirobot import wire
 from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, InterRobotDetector, model_fingerprint, to_wire
+from findernet.submap import submap_scan
 
 log = logging.getLogger("findernet.agent")
 
@@ -103,6 +105,7 @@ class AgentOptions:
     state: Path | None = None  # folder of PlaceDatabases that survives restarts; None: a temporary one
     events: Path | None = None
     detection: DetectionConfig = INTER_ROBOT_DETECTION
+    submap: SubmapConfig = SubmapConfig()  # own keyframes from several scans (findernet.submap)
     dyt_prior: bool = True
     max_closures: int = 3  # closures tried per keyframe, best distances first
 
@@ -278,7 +281,7 @@ class Agent:
         frame_id = int(self.sequence.frame_ids[index])
         poses, times = self.sequence.poses, self.sequence.times
         try:
-            keyframe = self.detector.make_keyframe(self.sequence.scan(index), frame_id,
+            keyframe = self.detector.make_keyframe(submap_scan(self.sequence, index, self.options.submap), frame_id,
                                                    None if poses is None else poses[index],
                                                    float(times[index]) if times is not None else float(frame_id))
         except Exception as exc:  # a scan the front-end cannot use is skipped, the agent keeps running

@@ -19,12 +19,14 @@ import numpy as np
 import torch
 
 from findernet.closure import ClosureConfig, LoopClosure, close
+from findernet.config import SubmapConfig
 from findernet.database import Keyframe, PlaceDatabase
 from findernet.dem import dem_from_points
 from findernet.detect import DetectionConfig, LoopDetector, Match
 from findernet.errors import ClosureError, InvalidScanError, NoGroundPlaneError
 from findernet.models import FinderNet, ModelConfig, encode_dems, load_model, weights_path
 from findernet.multirobot import wire
+from findernet.submap import submap_scan
 
 log = logging.getLogger("findernet.multirobot")
 
@@ -85,9 +87,10 @@ def to_database(model: FinderNet, keyframe: wire.Keyframe) -> Keyframe:
 
 
 def make_wire_keyframes(model: FinderNet, sequence, indices, robot: str, bits: int = wire.DEFAULT_BITS,
-                        progress: bool = True) -> tuple[list[wire.Keyframe], list[int]]:
-    """A robot's scans as the other robots decode them (front-end, then the wire round trip).
-    Scans without a usable ground plane are skipped; returns (keyframes, indices kept)."""
+                        progress: bool = True, submap: SubmapConfig = SubmapConfig()
+                        ) -> tuple[list[wire.Keyframe], list[int]]:
+    """A robot's scans (or submaps, ``findernet.submap``) as the other robots decode them (front-end, then
+    the wire round trip). Scans without a usable ground plane are skipped; returns (keyframes, indices kept)."""
     from tqdm import tqdm
 
     tag = model_fingerprint(model)
@@ -95,7 +98,7 @@ def make_wire_keyframes(model: FinderNet, sequence, indices, robot: str, bits: i
     times = sequence.times
     for k in tqdm(indices, desc=f"robot {robot}: front-end + wire", unit="scan", disable=not progress):
         try:
-            canonical, dem = dem_from_points(sequence.scan(k), model.config.dem)
+            canonical, dem = dem_from_points(submap_scan(sequence, k, submap), model.config.dem)
         except (NoGroundPlaneError, InvalidScanError) as exc:
             log.warning("robot %s, scan %d skipped: %s", robot, k, exc)
             continue

@@ -1,0 +1,34 @@
+"""Submap keyframes: a scan merged with the robot's preceding scans, moved by the robot's own poses.
+
+One scan from a drone at altitude sees no ground near its foot (a level OS0-128's lowest beam meets the
+ground as far out as the drone is high) and, tilted, little on one side; the scans taken along the last
+metres of flight fill the DEM in. The merged cloud, in the newest scan's sensor frame, then goes through
+the usual front-end, so a keyframe still costs one latent on the wire. The poses only need to be right
+relative to each other over ``SubmapConfig.span`` scans: odometry is enough.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from findernet.config import SubmapConfig
+from findernet.errors import SequenceError
+from findernet.geometry import relative_pose, transform_points
+
+
+def submap_indices(index: int, config: SubmapConfig) -> list[int]:
+    """The scans merged into keyframe ``index``, newest first (fewer at the start of a sequence)."""
+    return [index - j * config.step for j in range(config.scans) if index - j * config.step >= 0]
+
+
+def submap_scan(sequence, index: int, config: SubmapConfig = SubmapConfig()) -> np.ndarray:
+    """Scan ``index`` of a Sequence, with its submap's earlier scans moved into its sensor frame."""
+    scan = sequence.scan(index)
+    if config.scans == 1:
+        return scan
+    if sequence.poses is None:
+        raise SequenceError(f"{sequence.root}: submap keyframes ({config.scans} scans) need the robot's poses")
+    poses = sequence.poses
+    parts = [scan] + [transform_points(relative_pose(poses[index], poses[k]), sequence.scan(k))
+                      for k in submap_indices(index, config)[1:]]
+    return np.concatenate(parts)

@@ -1,0 +1,59 @@
+"""Submap keyframes: which scans are merged, and that they land in the newest scan's frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from findernet.config import SubmapConfig
+from findernet.errors import ConfigError, SequenceError
+from findernet.geometry import rpy_matrix, se3, transform_points
+from findernet.io import Sequence
+from findernet.io.kitti import write_kitti_bin
+from findernet.io.sequence import write_poses
+from findernet.submap import submap_indices, submap_scan
+
+LANDMARKS = np.array([[5.0, 2.0, 1.0], [-3.0, 4.0, 0.5], [8.0, -6.0, 2.0]])
+
+
+def moving_sequence(root, with_poses: bool = True) -> list[np.ndarray]:
+    """Five scans of three fixed world landmarks (one scan each), from a sensor that moves and turns."""
+    (root / "velodyne").mkdir(parents=True)
+    poses = [se3(rpy_matrix(0.05 * k, -0.03 * k, 0.2 * k), [1.5 * k, 0.4 * k, 0.1 * k]) for k in range(5)]
+    for k, pose in enumerate(poses):
+        world = LANDMARKS[k % 3][None]
+        local = transform_points(np.linalg.inv(pose), np.c_[world, [[float(k)]]])
+        write_kitti_bin(root / "velodyne" / f"{k:06d}.bin", local)
+    if with_poses:
+        write_poses(root / "poses.txt", np.array(poses))
+    return poses
+
+
+def test_submap_indices_walk_back_by_step_and_stop_at_the_start():
+    assert submap_indices(9, SubmapConfig(scans=4, step=3)) == [9, 6, 3, 0]
+    assert submap_indices(4, SubmapConfig(scans=4, step=3)) == [4, 1]
+    assert submap_indices(2, SubmapConfig()) == [2]
+    assert SubmapConfig(scans=10, step=3).span == 27
+    with pytest.raises(ConfigError, match="scans and step"):
+        SubmapConfig(scans=0)
+
+
+def test_submap_scan_moves_earlier_scans_into_the_newest_frame(tmp_path):
+    poses = moving_sequence(tmp_path)
+    sequence = Sequence.open(tmp_path)
+    merged = submap_scan(sequence, 4, SubmapConfig(scans=3, step=1))
+    assert len(merged) == 3 and merged.shape[1] == 4
+    assert np.array_equal(merged[0], sequence.scan(4)[0])  # the newest scan first, untouched
+    for row in merged:  # each merged point is its scan's landmark, seen from the newest pose
+        k = int(round(row[3]))
+        expected = transform_points(np.linalg.inv(poses[4]), LANDMARKS[k % 3][None])[0]
+        np.testing.assert_allclose(row[:3], expected, atol=1e-4)
+    assert np.array_equal(submap_scan(sequence, 4), sequence.scan(4))
+
+
+def test_submap_without_poses_is_a_clear_error(tmp_path):
+    moving_sequence(tmp_path, with_poses=False)
+    sequence = Sequence.open(tmp_path)
+    with pytest.raises(SequenceError, match="need the robot's poses"):
+        submap_scan(sequence, 3, SubmapConfig(scans=2))
+    assert len(submap_scan(sequence, 3)) == 1
