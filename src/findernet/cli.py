@@ -20,7 +20,7 @@ def _add_submap_options(p):
     """--submap-scans and --submap-step: keyframes merged from several of the robot's scans."""
     p.add_argument("--submap-scans", type=int, default=1,
                    help="scans merged into each keyframe, the newest included, moved into its frame by the "
-                   "sequence's poses (default 1: each scan alone; drones at altitude: 10)")
+                   "sequence's poses (default 1: each scan alone; drones at altitude: 20 with --submap-step 2)")
     p.add_argument("--submap-step", type=int, default=1, help="scans between two merged scans (default 1)")
 
 
