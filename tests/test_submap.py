@@ -33,7 +33,6 @@ def test_submap_indices_walk_back_by_step_and_stop_at_the_start():
     assert submap_indices(9, SubmapConfig(scans=4, step=3)) == [9, 6, 3, 0]
     assert submap_indices(4, SubmapConfig(scans=4, step=3)) == [4, 1]
     assert submap_indices(2, SubmapConfig()) == [2]
-    assert SubmapConfig(scans=10, step=3).span == 27
     with pytest.raises(ConfigError, match="scans and step"):
         SubmapConfig(scans=0)
 

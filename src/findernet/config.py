@@ -61,11 +61,6 @@ class SubmapConfig(_Config):
         if self.scans < 1 or self.step < 1:
             raise ConfigError(f"SubmapConfig: scans and step must be >= 1, got {self.scans} and {self.step}")
 
-    @property
-    def span(self) -> int:
-        """How many scans back the oldest merged scan lies."""
-        return (self.scans - 1) * self.step
-
 
 @dataclass(frozen=True)
 class DEMConfig(_Config):

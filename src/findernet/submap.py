@@ -4,7 +4,7 @@ One scan from a drone at altitude sees no ground near its foot (a level OS0-128'
 ground as far out as the drone is high) and, tilted, little on one side; the scans taken along the last
 metres of flight fill the DEM in. The merged cloud, in the newest scan's sensor frame, then goes through
 the usual front-end, so a keyframe still costs one latent on the wire. The poses only need to be right
-relative to each other over ``SubmapConfig.span`` scans: odometry is enough.
+relative to each other over the few seconds a submap spans, as a robot's odometry is.
 """
 
 from __future__ import annotations

@@ -255,3 +255,14 @@ def test_agent_command_rejects_bad_options_clearly(flags, message, model_weights
 
     assert main(["agent", "--weights", str(model_weights), "--duration", "1", *flags]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_agent_refuses_submap_keyframes_without_poses(tmp_path, robot_sequences, model_weights, capsys):
+    from findernet.cli import main
+
+    (tmp_path / "velodyne").mkdir()
+    scan = Sequence.open(robot_sequences["A"]).scan_paths[0]
+    (tmp_path / "velodyne" / scan.name).write_bytes(scan.read_bytes())
+    assert main(["agent", "--weights", str(model_weights), "--duration", "1", "--robot", "A", "--publish",
+                 "--sequence", str(tmp_path), "--submap-scans", "2"]) == 2
+    assert "--submap-scans 2 needs the robot's poses" in capsys.readouterr().err

@@ -231,6 +231,9 @@ class Agent:
         if self.options.sequence is None:
             return []
         self.sequence = Sequence.open(self.options.sequence)
+        if self.options.submap.scans > 1 and self.sequence.poses is None:
+            raise AgentError(f"{self.options.sequence}: --submap-scans {self.options.submap.scans} needs the "
+                             "robot's poses (poses.txt) to merge its scans")
         known = self.detector.known(self.robot)
         indices = range(0, len(self.sequence), max(1, self.options.every))
         return [k for k in indices if int(self.sequence.frame_ids[k]) not in known]
