@@ -503,10 +503,12 @@ def prepare_scan(points: np.ndarray, model=None, config: ClosureConfig = Closure
     if model is not None:
         import torch
 
+        from findernet.models import decode_latents
+
         with torch.no_grad():
             batch = torch.from_numpy(np.ascontiguousarray(dem.heights, dtype=np.float32))[None, None]
             latent = model.encode(batch.to(model.device))
-            heights = model.decode(latent)[0, 0].clamp_min(0.0).cpu().numpy()
+        heights = decode_latents(model, latent)[0]
     cloud = prepare_cloud(canonical, config, name) if config.icp else None
     return ClosureInput(canonical, heights, dem.resolution, latent, cloud, decoded=model is not None)
 

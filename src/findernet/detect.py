@@ -120,10 +120,10 @@ def verify_candidates(model, query_latent, candidate_latents, yaws, config: Clos
     """Decode the query's and the candidates' latents (C x h x w, B x C x h x w) and register each
     candidate DEM to the query's with its DYT yaw (of T_query,candidate) as prior; ``config`` should
     come from ``closure.decoded_config``."""
-    latents = torch.cat([torch.as_tensor(np.asarray(query_latent, dtype=np.float32))[None],
-                         torch.as_tensor(np.asarray(candidate_latents, dtype=np.float32))])
-    with torch.inference_mode():
-        dems = model.decode(latents.to(model.device))[:, 0].clamp_min(0.0).float().cpu().numpy()
+    from findernet.models import decode_latents
+
+    dems = decode_latents(model, np.concatenate([np.asarray(query_latent, dtype=np.float32)[None],
+                                                 np.asarray(candidate_latents, dtype=np.float32)]))
     results = []
     for dem, yaw in zip(dems[1:], yaws, strict=True):
         try:

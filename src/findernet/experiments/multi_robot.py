@@ -26,9 +26,9 @@ from findernet.eval.metrics import POSITIVE_M, evaluate_top1
 from findernet.experiments.bandwidth import best_matches
 from findernet.geometry import pose_error, relative_pose
 from findernet.io import Sequence
-from findernet.models import FinderNet
+from findernet.models import FinderNet, decode_latents
 from findernet.multirobot import wire
-from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, decode_dem, make_wire_keyframes
+from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, make_wire_keyframes
 
 SUCCESS_M, SUCCESS_DEG = 2.0, 5.0  # SPEC section 3 closure success
 
@@ -40,9 +40,10 @@ def _close_pair(model, query: wire.Keyframe, match: wire.Keyframe, truth: np.nda
     if dyt_prior:
         with torch.inference_mode():
             yaw = float(model.align(torch.from_numpy(query.latent)[None], torch.from_numpy(match.latent)[None])[0])
+    query_dem, match_dem = decode_latents(model, np.stack([query.latent, match.latent]))
     try:
-        closure = close(query, match, decode_dem(model, query.latent), decode_dem(model, match.latent),
-                        yaw_prior=yaw, config=config, resolution=model.config.dem.resolution, decoded=True)
+        closure = close(query, match, query_dem, match_dem, yaw_prior=yaw, config=config,
+                        resolution=model.config.dem.resolution, decoded=True)
     except ClosureError as exc:
         return {"metres": float("inf"), "degrees": float("inf"), "accepted": False, "error": str(exc)}
     metres, degrees = pose_error(closure.T, truth)

@@ -324,6 +324,15 @@ def encode_dems(model: FinderNet, dems, batch_size: int = 32) -> np.ndarray:
     return np.concatenate(out)
 
 
-__all__ = ["ModelConfig", "FinderNet", "load_model", "encode_dems", "save_weights", "load_weights",
+def decode_latents(model: FinderNet, latents) -> np.ndarray:
+    """The DEMs the autoencoder reconstructs from a B x C x h x w batch of latents (numpy or torch):
+    float32 heights B x H x W, clamped at 0 like a rasterised DEM."""
+    batch = latents if torch.is_tensor(latents) else torch.from_numpy(np.asarray(latents, dtype=np.float32))
+    with torch.inference_mode():
+        dems = model.decode(batch.to(model.device))
+    return dems[:, 0].clamp_min(0.0).float().cpu().numpy()
+
+
+__all__ = ["ModelConfig", "FinderNet", "load_model", "encode_dems", "decode_latents", "save_weights", "load_weights",
            "read_weights", "weights_path", "Autoencoder", "YawTransformer", "FeatureNet", "DifferenceLayer",
            "DistanceCNN"]

@@ -24,7 +24,7 @@ from findernet.database import Keyframe, PlaceDatabase
 from findernet.dem import dem_from_points
 from findernet.detect import DetectionConfig, LoopDetector, Match
 from findernet.errors import ClosureError, InvalidScanError, NoGroundPlaneError
-from findernet.models import FinderNet, ModelConfig, encode_dems, load_model, weights_path
+from findernet.models import FinderNet, ModelConfig, decode_latents, encode_dems, load_model, weights_path
 from findernet.multirobot import wire
 from findernet.submap import submap_scan
 
@@ -56,13 +56,6 @@ def model_fingerprint(model: FinderNet) -> int:
         if key.startswith("autoencoder."):
             crc = zlib.crc32(value.detach().cpu().contiguous().numpy().tobytes(), zlib.crc32(key.encode(), crc))
     return crc
-
-
-def decode_dem(model: FinderNet, latent: np.ndarray) -> np.ndarray:
-    """The DEM the autoencoder reconstructs from a latent (heights >= 0, like a rasterised DEM)."""
-    with torch.inference_mode():
-        dem = model.decode(torch.from_numpy(latent)[None].to(model.device))
-    return np.clip(dem[0, 0].cpu().numpy(), 0.0, None).astype(np.float32)
 
 
 def to_wire(keyframe: Keyframe, robot: str, model_tag: int, covariance=None) -> wire.Keyframe:
@@ -194,7 +187,7 @@ class InterRobotDetector:
         """The DEM reconstructed from the latent (heights >= 0, like a rasterised DEM)."""
         key = (keyframe.robot, keyframe.keyframe_id)
         if key not in self._dems:
-            self._dems[key] = decode_dem(self.model, keyframe.latent)
+            self._dems[key] = decode_latents(self.model, keyframe.latent[None])[0]
         return self._dems[key]
 
     def close(self, query: wire.Keyframe, match: wire.Keyframe, yaw: float | None) -> LoopClosure:
