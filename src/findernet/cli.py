@@ -516,9 +516,9 @@ def _add_agent(commands, experiment, evaluate):
                    help="verification score (1 - DEM fitness + 0.05 per metre of offset) at or below which a "
                    "verified candidate is closed (default 0.75, the inter-robot detector's)")
     p.add_argument("--top-k", type=int, default=None,
-                   help="descriptor candidates re-ranked per keyframe (default 100, the inter-robot detector's)")
+                   help="descriptor candidates re-ranked per keyframe (default 300, the inter-robot detector's)")
     p.add_argument("--verify", type=int, default=None,
-                   help="best re-ranked candidates verified on their decoded DEMs (default 30, the inter-robot "
+                   help="best re-ranked candidates verified on their decoded DEMs (default 60, the inter-robot "
                    "detector's)")
     p.add_argument("--max-closures", type=int, default=3,
                    help="closures tried per keyframe, best distances first (default 3)")
@@ -647,9 +647,9 @@ def _add_multi_robot(commands, experiment, evaluate):
     _add_model_options(p)
     p.add_argument("--bits", type=int, default=8, help="wire quantisation bits, 1-8 (default 8)")
     p.add_argument("--top-k", type=int, default=None, help="descriptor candidates re-ranked per query (default "
-                   "100, as the agents' detector)")
+                   "300, as the agents' detector)")
     p.add_argument("--verify", type=int, default=None, help="best re-ranked candidates verified on their decoded "
-                   "DEMs (default 30, as the agents' detector; 0 = the network's distance alone)")
+                   "DEMs (default 60, as the agents' detector; 0 = the network's distance alone)")
     p.add_argument("--stride", type=int, default=1, help="use every K-th scan of both robots (default 1)")
     p.add_argument("--max-frames", type=int, default=None, help="at most N scans per robot (after --stride)")
     p.add_argument("--no-dyt-prior", action="store_true", help="closure yaw searched over the full circle")

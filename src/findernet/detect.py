@@ -309,8 +309,7 @@ class LoopDetector:
         with torch.inference_mode():
             for start in range(0, len(ids), step):
                 batch = torch.from_numpy(self.database.latents(ids[start:start + step])).to(self.model.device)
-                query_batch = query_latent.expand(len(batch), -1, -1, -1)
-                yaw, rotated = self.model.align(query_batch, batch)
+                yaw, rotated = self.model.align(query_latent, batch)
                 distances.append(self.model.distance_aligned(rotated, batch).float().cpu().numpy())
                 yaws.append(yaw.float().cpu().numpy())
         distances, yaws = np.concatenate(distances), np.concatenate(yaws)

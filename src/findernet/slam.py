@@ -464,7 +464,7 @@ class FinderNetLoops:
             for start in range(0, len(known), self.batch_size):
                 chunk = known[start:start + self.batch_size]
                 batch = torch.cat([self._places[candidates[i].id].latent for i in chunk])
-                _, rotated = self.model.align(query_latent.expand(len(chunk), -1, -1, -1), batch)
+                _, rotated = self.model.align(query_latent, batch)
                 distances[chunk] = self.model.distance_aligned(rotated, batch).float().cpu().numpy()
         return distances
 

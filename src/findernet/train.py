@@ -199,7 +199,7 @@ def validation_ap(model, sequence: TrainingSequence, config: TrainConfig, device
                 cands = cands[np.argsort(-similarity)[: config.val_candidates]]
             distances = []
             for c in np.array_split(cands, max(1, len(cands) // 64)):
-                _, rotated = model.align(latents[[q]].expand(len(c), -1, -1, -1), latents[c])
+                _, rotated = model.align(latents[[q]], latents[c])
                 distances.append(model.distance_aligned(rotated, latents[c], features[c]))
             distances = torch.cat(distances).cpu().numpy()
             best_index[q] = cands[distances.argmin()]

@@ -98,3 +98,14 @@ def test_gradient_flows_through_yaw_and_rotation(town, variant):
     yaw, _, _ = dyt(latent_a, latent_b)
     yaw.sum().backward()
     assert latent_a.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("variant", ["polar", "spectral"])
+def test_one_latent_against_many_equals_the_paired_form(turned, variant):
+    latent_a, latents_b, _ = turned
+    dyt = YawTransformer(50, variant, n_angles=360, n_radii=24)
+    with torch.no_grad():
+        yaw_one, rotated_one, _ = dyt(latent_a[:1], latents_b[::30])
+        yaw_pairs, rotated_pairs, _ = dyt(latent_a[:12], latents_b[::30])
+    assert torch.allclose(yaw_one, yaw_pairs, atol=1e-6)
+    assert torch.allclose(rotated_one, rotated_pairs, atol=1e-6)

@@ -104,3 +104,12 @@ def test_encode_dems_takes_dem_objects_and_arrays(cpu):
         assert np.allclose(latents[1], cpu.encode(torch.from_numpy(heights[1:2])[:, None])[0].numpy(), atol=1e-5)
     with pytest.raises(ShapeMismatchError):
         encode_dems(cpu, [np.zeros((500, 500), np.float32)])
+
+
+def test_align_takes_one_query_or_as_many_as_candidates(cpu):
+    latents = torch.rand(3, 4, 50, 50)
+    with torch.no_grad():
+        yaw, rotated = cpu.align(latents[:1], latents)
+    assert tuple(yaw.shape) == (3,) and tuple(rotated.shape) == (3, 4, 50, 50)
+    with pytest.raises(ShapeMismatchError, match="one latent_a or as many"):
+        cpu.align(latents[:2], latents)

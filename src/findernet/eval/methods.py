@@ -222,8 +222,7 @@ class FinderNetMethod(DetectionMethod):
         latents, device = bank[0], self.model.device
         chosen = latents[candidates[head]]
         with torch.no_grad():
-            query_latent = latents[[query]].expand(len(head), -1, -1, -1)
-            yaws = self.model.align(query_latent.to(device), chosen.to(device))[0].cpu().numpy()
+            yaws = self.model.align(latents[[query]].to(device), chosen.to(device))[0].cpu().numpy()
         best, score = pick_verified(self.model, latents[query], chosen.numpy(), yaws, distances[head], self.verify,
                                     self.registration, self.offset_weight)
         return int(head[best]), score

@@ -91,8 +91,7 @@ def best_matches(model: FinderNet, latents: np.ndarray, allowed: np.ndarray, top
             candidates = candidates[np.isfinite(similarity[i, candidates])]
             if not len(candidates):
                 continue
-            query = torch.from_numpy(latents[i:i + 1]).expand(len(candidates), -1, -1, -1)
-            yaw, rotated = model.align(query, torch.from_numpy(latents[candidates]))
+            yaw, rotated = model.align(torch.from_numpy(latents[i:i + 1]), torch.from_numpy(latents[candidates]))
             distance = model.distance_aligned(rotated, torch.from_numpy(latents[candidates])).numpy().reshape(-1)
             if verify:
                 best, score = pick_verified(model, latents[i], latents[candidates], yaw.numpy(), distance, verify,

@@ -149,12 +149,16 @@ class FinderNet(nn.Module):
         return self.autoencoder.decode(latents) * self.config.height_scale
 
     def align(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
-        """(yaw of T_ab = relative_pose(pose_a, pose_b) in radians (B), A resampled into B's orientation)."""
+        """(yaw of T_ab = relative_pose(pose_a, pose_b) in radians (B), A resampled into B's orientation).
+
+        Pairs latent_a[i] with latent_b[i]; a single latent_a (1 x ...) is aligned onto every latent_b, its
+        spectrum computed once (a query against its candidates).
+        """
         self._check_latents(latent_a, "latent_a")
         self._check_latents(latent_b, "latent_b")
-        if latent_a.shape[0] != latent_b.shape[0]:
+        if latent_a.shape[0] not in (1, latent_b.shape[0]):
             raise ShapeMismatchError(f"align compares pairs: latent_a holds {latent_a.shape[0]} latents, "
-                                     f"latent_b {latent_b.shape[0]}; expand the single one to match")
+                                     f"latent_b {latent_b.shape[0]}; pass one latent_a or as many as latent_b")
         yaw, rotated, _ = self.yaw_transformer(latent_a, latent_b)
         return yaw, rotated
 

@@ -163,8 +163,12 @@ class YawTransformer(nn.Module):
         return cyclic_correlation(_ring_normalise(polar_a), _ring_normalise(polar_b))
 
     def forward(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
-        """(yaw B radians, A rotated into B's orientation, softmax over yaw bins B x n_angles)."""
+        """(yaw B radians, A rotated into B's orientation, softmax over yaw bins B x n_angles).
+
+        A single latent_a (batch 1) is compared against every latent_b: its polar spectrum is computed once.
+        """
         corr = self.correlation(latent_a, latent_b)
+        latent_a = latent_a.expand(latent_b.shape[0], -1, -1, -1)
         yaw, probabilities = soft_argmax(corr, self.window)
         if self.variant == "polar":
             return yaw, rotate(latent_a, yaw), probabilities

@@ -33,10 +33,14 @@ log = logging.getLogger("findernet.multirobot")
 # Between robots there is no shared pose prior and the viewpoints differ more than along one robot's
 # drive (another platform, another altitude), so the learned stages rank the true place lower: more
 # descriptor candidates go to the network, and more of those to DEM verification, than within one robot.
+# The hand-made global descriptor is the weak stage between drones (true place in its top 100 of 300 for
+# 89 % of one flight's queries) while the network still ranks it among its best 60 for all of them, so
+# up to 300 candidates are re-ranked (a 300-keyframe database whole, about 2 ms each) and 60 verified
+# (about 9 ms each).
 # The learned distance is no loop test for drones (it was trained on cars); the verification score is:
 # 0.75 keeps every detected loop correct on a held-out two-drone flight (simulate --trajectory multi
 # --robots 2 --platforms drone,drone --drone-altitude 3,12 --drone-tilt 30 --frames 300 --seed 6).
-INTER_ROBOT_DETECTION = DetectionConfig(top_k=100, verify=30, verified_threshold=0.75)
+INTER_ROBOT_DETECTION = DetectionConfig(top_k=300, verify=60, verified_threshold=0.75)
 
 
 def get_model(name: str = "cpu", weights=None, device: str = "cpu", seed: int = 0) -> FinderNet:
