@@ -19,6 +19,7 @@ from findernet.closure import (
     prepare_scan,
     register_dems,
     rotate_dem,
+    undo_decoder_offset,
 )
 from findernet.config import DEMConfig
 from findernet.dem import rasterize
@@ -134,6 +135,29 @@ def test_dem_registration_convention_rows_are_x():
     registration = register_dems(heights, moved, resolution=0.5)
     assert abs(np.degrees(wrap_angle(registration.yaw - yaw))) < 0.3
     np.testing.assert_allclose(registration.translation, shift * 0.5, atol=0.1)
+
+
+def test_decoder_offset_is_undone_on_an_opposite_direction_pair():
+    """Both DEMs displaced by the same offset in their own frames (as a decoder does) register with an
+    error (I - R) offset, 2 x offset for a 180-degree revisit; undo_decoder_offset removes it."""
+    from scipy.ndimage import shift as displace
+
+    rng = np.random.default_rng(5)
+    heights = np.zeros((160, 160))
+    for _ in range(60):
+        r, c = rng.integers(20, 140, 2)
+        heights[r:r + rng.integers(2, 8), c:c + rng.integers(2, 8)] = rng.uniform(0.5, 5)
+    yaw, shift = np.radians(178.0), np.array([2.5, -3.0])
+    moved = rotate_dem(heights, -yaw, -rotate_vector(-yaw, shift))
+    offset = (1.0, -2.0)  # cells (whole ones: a fractional bilinear shift also blurs)
+    decoded = [displace(dem, offset, order=1) for dem in (heights, moved)]
+    config = ClosureConfig(icp=False)
+    raw = register_dems(heights, moved, 0.5, config=config)
+    biased = register_dems(*decoded, 0.5, config=config)
+    assert np.linalg.norm(biased.translation - raw.translation) > 1.5  # 2 x 2.24 cells x 0.5 m for a 180-degree pair
+    fixed = undo_decoder_offset(biased, offset, 0.5)
+    np.testing.assert_allclose(fixed.translation, raw.translation, atol=0.1)
+    assert fixed.yaw == biased.yaw and fixed.fitness == biased.fitness
 
 
 def rotate_vector(angle: float, v: np.ndarray) -> np.ndarray:

@@ -269,9 +269,11 @@ def _correlation_peak(cross: np.ndarray, sidelobe: int = 5) -> tuple[np.ndarray,
     return np.where(peak > size / 2, peak - size, peak), height, psr
 
 
-def phase_correlate(a: np.ndarray, b: np.ndarray, upsample: int = 20) -> tuple[np.ndarray, float]:
-    """Shift d (cells, signed, sub-cell) with A(p) ~ B(p - d), and the correlation peak height."""
-    cross = _normalised_cross_power(_spectrum(a), _spectrum(b))
+def phase_correlate(a: np.ndarray, b: np.ndarray, upsample: int = 20, limit: float | None = None
+                    ) -> tuple[np.ndarray, float]:
+    """Shift d (cells, signed, sub-cell) with A(p) ~ B(p - d), and the correlation peak height;
+    ``limit`` keeps only frequencies below it (cycles per cell)."""
+    cross = _normalised_cross_power(_spectrum(a), _spectrum(b), limit)
     peak, height, _ = _correlation_peak(cross)
     if upsample <= 1:
         return peak, height
@@ -424,9 +426,19 @@ def registration_verified(registration: DemRegistration, config: ClosureConfig) 
     return registration.fitness >= config.min_dem_fitness and registration.psr >= config.min_psr
 
 
+def undo_decoder_offset(registration: DemRegistration, offset_cells, resolution: float) -> DemRegistration:
+    """The registration of the DEMs two decoded ones were reconstructed from: a decoder that displaces
+    content by o (``offset_cells``, row and col, in each DEM's own frame) turns p_a = R p_b + t into a
+    registration t' = t - (R - I) o, which a 180-degree revisit doubles."""
+    offset = np.asarray(offset_cells, dtype=np.float64) * resolution
+    rotation = rpy_matrix(0.0, 0.0, registration.yaw)[:2, :2]
+    return replace(registration, translation=registration.translation + rotation @ offset - offset)
+
+
 def close(canonical_a, canonical_b, dem_a, dem_b, yaw_prior: float | None = None,
           config: ClosureConfig = ClosureConfig(), resolution: float | None = None,
-          clouds: tuple[IcpCloud, IcpCloud] | None = None, decoded: bool = False) -> LoopClosure:
+          clouds: tuple[IcpCloud, IcpCloud] | None = None, decoded: bool = False,
+          decoder_offset=(0.0, 0.0)) -> LoopClosure:
     """Relative pose T_ab (maps points of scan b into sensor frame a) of two canonicalised scans.
 
     ``dem_a``/``dem_b`` are their DEMs (raw or decoded; DEM objects, or arrays plus ``resolution``).
@@ -436,11 +448,15 @@ def close(canonical_a, canonical_b, dem_a, dem_b, yaw_prior: float | None = None
     inlier ratio; otherwise the DEM structure agreement and correlation peak verify it.
     ``decoded=True`` (DEMs reconstructed by the autoencoder) registers only frequencies below
     ``decoded_frequency_limit``: the decoder's up-sampling leaves a 4-cell pattern locked to the
-    grid that would otherwise pull yaw and shift towards zero.
+    grid that would otherwise pull yaw and shift towards zero; ``decoder_offset`` (cells, the model's
+    ``config.decoder_offset``) is the displacement the decoder leaves in both, compensated here.
     """
     if decoded:
         config = decoded_config(config)
     registration = register_dems(dem_a, dem_b, resolution, yaw_prior, config)
+    if decoded and any(decoder_offset):
+        cell = resolution if resolution is not None else _heights(dem_a, "dem_a")[1]
+        registration = undo_decoder_offset(registration, decoder_offset, cell)
     T_dem = compose(canonical_a, canonical_b, registration.matrix)
     closure = LoopClosure(
         T=T_dem, yaw=registration.yaw, fitness=registration.fitness, stage="dem",
@@ -522,8 +538,10 @@ def close_inputs(a: ClosureInput, b: ClosureInput, model=None, config: ClosureCo
         with torch.no_grad():
             yaw_prior = float(model.align(a.latent, b.latent)[0][0])
     clouds = (a.cloud, b.cloud) if a.cloud is not None and b.cloud is not None else None
+    both_decoded = model is not None and a.decoded and b.decoded
     return close(a.canonical, b.canonical, a.heights, b.heights, yaw_prior, config, a.resolution, clouds,
-                 decoded=a.decoded or b.decoded)
+                 decoded=a.decoded or b.decoded,
+                 decoder_offset=model.config.decoder_offset if both_decoded else (0.0, 0.0))
 
 
 def close_scans(points_a: np.ndarray, points_b: np.ndarray, model=None,

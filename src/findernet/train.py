@@ -19,7 +19,7 @@ import hashlib
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -478,13 +478,13 @@ def recipe_data(data_dir: Path, progress: bool = True) -> list[Path]:
     return folders
 
 
-def model_card(name: str, report: dict, half: bool, command: str) -> dict:
+def model_card(name: str, report: dict, half: bool, command: str, config: dict) -> dict:
     import torch
 
     final = report["metrics"][-1]
     return {
         "name": name, "format": "safetensors", "dtype": "float16" if half else "float32",
-        "findernet_version": report["findernet_version"], "config": report["model_config"],
+        "findernet_version": report["findernet_version"], "config": config,
         "training": {"command": command, "train_config": report["train_config"], "epochs": report["epochs"],
                      "wall_s": round(report["wall_s"], 1), "threads": torch.get_num_threads(),
                      "triplet_anchors": report["triplet_anchors"], "revisit_anchors": report["revisit_anchors"],
@@ -500,6 +500,17 @@ def model_card(name: str, report: dict, half: bool, command: str) -> dict:
         "loss": {"first_epoch": report["metrics"][0]["loss"], "last_epoch": final["loss"]},
         "notes": RECIPE_NOTES[name],
     }
+
+
+def calibrate_decoder(model, sequence_root: Path, cache_dir: Path | None = None, frames: int = 100):
+    """The model's config with ``decoder_offset`` measured on (up to ``frames`` evenly spaced) DEMs of a
+    sequence it was not trained on, so that closure on decoded DEMs can compensate it."""
+    from findernet.models import measure_decoder_offset
+
+    sequence = load_sequence(sequence_root, model.config.dem, cache_dir, progress=False)
+    picks = np.linspace(0, len(sequence.dems) - 1, min(frames, len(sequence.dems))).round().astype(int)
+    offset = measure_decoder_offset(model, sequence.dems[picks].astype(np.float32))
+    return replace(model.config, decoder_offset=offset)
 
 
 def run_recipe(args) -> dict:
@@ -524,11 +535,12 @@ def run_recipe(args) -> dict:
         from findernet.models import FinderNet, ModelConfig
 
         model = load_weights(FinderNet(ModelConfig.named(name)), out / name / "checkpoint.safetensors")
+        model.config = calibrate_decoder(model, val_folder, out / name / "cache")
         install = Path(args.install) if args.install else WEIGHTS_DIR
         weights = save_weights(model, install / f"{name}.safetensors", half=RECIPE_HALF[name])
         weights.chmod(0o644)  # safetensors writes owner-only files; the package's data must be readable
         command = f"python -m findernet.train recipe --out {args.out} --threads {torch.get_num_threads()}"
-        cards[name] = model_card(name, report, RECIPE_HALF[name], command)
+        cards[name] = model_card(name, report, RECIPE_HALF[name], command, model.config.to_dict())
         (install / f"{name}.json").write_text(json.dumps(cards[name], indent=1))
         shutil.copy(out / name / "curves.png", out / f"{name}_curves.png")
         print(f"installed {weights} ({weights.stat().st_size / 1e6:.1f} MB) and {name}.json")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from findernet.errors import ShapeMismatchError
+from findernet.errors import ConfigError, ShapeMismatchError
 from findernet.models import FinderNet, ModelConfig
 
 
@@ -113,3 +113,48 @@ def test_align_takes_one_query_or_as_many_as_candidates(cpu):
     assert tuple(yaw.shape) == (3,) and tuple(rotated.shape) == (3, 4, 50, 50)
     with pytest.raises(ShapeMismatchError, match="one latent_a or as many"):
         cpu.align(latents[:2], latents)
+
+
+class _ShiftingAutoencoder(torch.nn.Module):
+    """Encodes to the DEM itself and decodes it displaced by a known offset (cells): a biased decoder."""
+
+    def __init__(self, offset):
+        super().__init__()
+        self.offset = offset
+        self.anchor = torch.nn.Parameter(torch.zeros(1))  # gives the module a device
+
+    @property
+    def device(self):
+        return self.anchor.device
+
+    def encode(self, dems):
+        return dems
+
+    def decode(self, latents):
+        from scipy.ndimage import shift as displace
+
+        return torch.from_numpy(np.stack([displace(x[0].numpy(), self.offset, order=1)[None] for x in latents]))
+
+
+def test_measure_decoder_offset_finds_a_known_displacement():
+    from findernet.models import measure_decoder_offset
+
+    rng = np.random.default_rng(2)
+    dems = []
+    for _ in range(5):
+        heights = np.zeros((200, 200), np.float32)
+        for _ in range(80):
+            r, c = rng.integers(10, 190, 2)
+            heights[r:r + rng.integers(3, 10), c:c + rng.integers(3, 10)] = rng.uniform(0.5, 5)
+        dems.append(heights)
+    row, col = measure_decoder_offset(_ShiftingAutoencoder((0.5, -1.25)), dems)
+    assert abs(row - 0.5) < 0.1 and abs(col + 1.25) < 0.1, (row, col)
+    with pytest.raises(ConfigError):
+        measure_decoder_offset(_ShiftingAutoencoder((0.0, 0.0)), [])
+
+
+def test_shipped_cpu_weights_carry_their_decoder_offset():
+    from findernet.models import load_model
+
+    row, col = load_model("cpu").config.decoder_offset
+    assert abs(col) > 0.5 and abs(row) < 0.5  # measured: the decoder moves content about one cell along columns

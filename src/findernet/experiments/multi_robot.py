@@ -43,7 +43,8 @@ def _close_pair(model, query: wire.Keyframe, match: wire.Keyframe, truth: np.nda
     query_dem, match_dem = decode_latents(model, np.stack([query.latent, match.latent]))
     try:
         closure = close(query, match, query_dem, match_dem, yaw_prior=yaw, config=config,
-                        resolution=model.config.dem.resolution, decoded=True)
+                        resolution=model.config.dem.resolution, decoded=True,
+                        decoder_offset=model.config.decoder_offset)
     except ClosureError as exc:
         return {"metres": float("inf"), "degrees": float("inf"), "accepted": False, "error": str(exc)}
     metres, degrees = pose_error(closure.T, truth)

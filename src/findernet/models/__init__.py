@@ -46,6 +46,9 @@ class ModelConfig:
     hidden: tuple = (100, 10)
     descriptor_rings: int = 16
     descriptor_harmonics: int = 8
+    # DEM cells (row, col) by which the trained decoder displaces what it reconstructs; measured after
+    # training (measure_decoder_offset) and compensated by closure on decoded DEMs.
+    decoder_offset: tuple = (0.0, 0.0)
 
     def __post_init__(self):
         if self.dyt not in VARIANTS:
@@ -54,6 +57,9 @@ class ModelConfig:
             raise ConfigError("ModelConfig: yaw_bins >= 8, dyt_window >= 1 and polar_radii >= 2 required")
         object.__setattr__(self, "cnn_channels", tuple(self.cnn_channels))
         object.__setattr__(self, "hidden", tuple(self.hidden))
+        object.__setattr__(self, "decoder_offset", tuple(float(v) for v in self.decoder_offset))
+        if len(self.decoder_offset) != 2:
+            raise ConfigError(f"ModelConfig: decoder_offset needs (row, col) cells, got {self.decoder_offset}")
         if len(self.cnn_channels) != 3:
             raise ConfigError(f"ModelConfig: cnn_channels needs 3 entries (Table 5), got {self.cnn_channels}")
 
@@ -85,6 +91,7 @@ class ModelConfig:
         values = asdict(self)
         values["cnn_channels"] = list(self.cnn_channels)
         values["hidden"] = list(self.hidden)
+        values["decoder_offset"] = list(self.decoder_offset)
         return values
 
     @classmethod
@@ -337,6 +344,20 @@ def decode_latents(model: FinderNet, latents) -> np.ndarray:
     return dems[:, 0].clamp_min(0.0).float().cpu().numpy()
 
 
-__all__ = ["ModelConfig", "FinderNet", "load_model", "encode_dems", "decode_latents", "save_weights", "load_weights",
-           "read_weights", "weights_path", "Autoencoder", "YawTransformer", "FeatureNet", "DifferenceLayer",
-           "DistanceCNN"]
+def measure_decoder_offset(model: FinderNet, dems, batch_size: int = 32) -> tuple[float, float]:
+    """Median shift (cells, row and col) from DEMs to their reconstructions: the decoded DEM holds the
+    content of ``dem`` at p displaced by this offset. Registration as on decoded DEMs (low frequencies)."""
+    from findernet.closure import ClosureConfig, phase_correlate
+
+    limit = ClosureConfig().decoded_frequency_limit
+    heights = [np.asarray(getattr(d, "heights", d), dtype=np.float32) for d in dems]
+    if not heights:
+        raise ConfigError("measure_decoder_offset needs at least one DEM")
+    decoded = decode_latents(model, encode_dems(model, heights, batch_size))
+    shifts = [phase_correlate(dec, raw, limit=limit)[0] for raw, dec in zip(heights, decoded, strict=True)]
+    return tuple(float(v) for v in np.median(shifts, axis=0))
+
+
+__all__ = ["ModelConfig", "FinderNet", "load_model", "encode_dems", "decode_latents", "measure_decoder_offset",
+           "save_weights", "load_weights", "read_weights", "weights_path", "Autoencoder", "YawTransformer",
+           "FeatureNet", "DifferenceLayer", "DistanceCNN"]

@@ -198,7 +198,8 @@ class InterRobotDetector:
         """T mapping the match's points into the query's frame, from the decoded DEMs (seed 7.5.3)."""
         return close(query, match, self.decoded_dem(query), self.decoded_dem(match),
                      yaw_prior=yaw if self.dyt_prior else None, config=self.closure_config,
-                     resolution=self.model.config.dem.resolution, decoded=True)
+                     resolution=self.model.config.dem.resolution, decoded=True,
+                     decoder_offset=self.model.config.decoder_offset)
 
     def _verify(self, query: wire.Keyframe, robot: str, matches: list[Match]) -> list[InterRobotLoop]:
         loops = []
