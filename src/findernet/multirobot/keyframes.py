@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import zlib
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +42,9 @@ log = logging.getLogger("findernet.multirobot")
 # 0.75 keeps every detected loop correct on a held-out two-drone flight (simulate --trajectory multi
 # --robots 2 --platforms drone,drone --drone-altitude 3,12 --drone-tilt 30 --frames 300 --seed 6).
 INTER_ROBOT_DETECTION = DetectionConfig(top_k=300, verify=60, verified_threshold=0.75)
+
+
+DECODED_CACHE = 256  # decoded DEMs kept for closure (cpu: 160 kB each, 41 MB in all)
 
 
 def get_model(name: str = "cpu", weights=None, device: str = "cpu", seed: int = 0) -> FinderNet:
@@ -139,7 +143,7 @@ class InterRobotDetector:
         self.max_closures = max_closures
         self._detectors: dict[str, LoopDetector] = {}
         self._keyframes: dict[tuple[str, int], wire.Keyframe] = {}
-        self._dems: dict[tuple[str, int], np.ndarray] = {}
+        self._dems: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()  # the DECODED_CACHE last used
         for path in sorted(self.state_dir.glob("*.sqlite")):
             self._detector(path.stem)
 
@@ -190,8 +194,12 @@ class InterRobotDetector:
     def decoded_dem(self, keyframe: wire.Keyframe) -> np.ndarray:
         """The DEM reconstructed from the latent (heights >= 0, like a rasterised DEM)."""
         key = (keyframe.robot, keyframe.keyframe_id)
-        if key not in self._dems:
+        if key in self._dems:
+            self._dems.move_to_end(key)
+        else:
             self._dems[key] = decode_latents(self.model, keyframe.latent[None])[0]
+            if len(self._dems) > DECODED_CACHE:
+                self._dems.popitem(last=False)
         return self._dems[key]
 
     def close(self, query: wire.Keyframe, match: wire.Keyframe, yaw: float | None) -> LoopClosure:
