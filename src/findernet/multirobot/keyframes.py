@@ -37,7 +37,7 @@ log = logging.getLogger("findernet.multirobot")
 # The hand-made global descriptor is the weak stage between drones (true place in its top 100 of 300 for
 # 89 % of one flight's queries) while the network still ranks it among its best 60 for all of them, so
 # up to 300 candidates are re-ranked (a 300-keyframe database whole, about 2 ms each) and 60 verified
-# (about 9 ms each).
+# (about 8 ms each).
 # The learned distance is no loop test for drones (it was trained on cars); the verification score is:
 # 0.75 keeps every detected loop correct on a held-out two-drone flight (simulate --trajectory multi
 # --robots 2 --platforms drone,drone --drone-altitude 3,12 --drone-tilt 30 --frames 300 --seed 6).
