@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
 from findernet import __version__, limit_threads
+from findernet.arguments import BITS, COUNT, METRES, NON_NEGATIVE, SECONDS, check_output, integer, number
+from findernet.config import MAX_DEM_SIZE
 from findernet.errors import FinderNetError
+
+# Output options every command checks before it starts: destination -> what it must be.
+OUTPUT_OPTIONS = {"out": "folder", "db": "file", "state": "folder", "events": "file"}
 
 
 def _add_model_options(p):
@@ -18,10 +24,10 @@ def _add_model_options(p):
 
 def _add_submap_options(p):
     """--submap-scans and --submap-step: keyframes merged from several of the robot's scans."""
-    p.add_argument("--submap-scans", type=int, default=1,
+    p.add_argument("--submap-scans", type=COUNT, default=1,
                    help="scans merged into each keyframe, the newest included, moved into its frame by the "
                    "sequence's poses (default 1: each scan alone; drones at altitude: 20 with --submap-step 2)")
-    p.add_argument("--submap-step", type=int, default=1, help="scans between two merged scans (default 1)")
+    p.add_argument("--submap-step", type=COUNT, default=1, help="scans between two merged scans (default 1)")
 
 
 def _submap_config(args):
@@ -46,33 +52,40 @@ def _float_list(text: str, flag: str, count: int) -> list[float]:
 def _add_dem(commands, experiment, evaluate):
     p = commands.add_parser("dem", help="canonicalise one scan and write its Digital Elevation Map")
     p.add_argument("scan", type=Path, help="point-cloud file (.bin .pcd .ply .npy .npz .las .laz)")
-    p.add_argument("--out", type=Path, default=Path("dem.png"), help="PNG path; the raw heights go beside it as .npy")
-    p.add_argument("--size", type=int, default=500, help="cells per side (default 500)")
-    p.add_argument("--resolution", type=float, default=0.1, help="metres per cell (default 0.1)")
+    p.add_argument("--out", type=Path, default=Path("dem.png"),
+                   help="PNG path, or an existing folder to write SCAN-NAME.png into; the raw heights go beside "
+                   "it as .npy (default dem.png)")
+    p.add_argument("--size", type=integer(8, MAX_DEM_SIZE), default=500,
+                   help=f"cells per side, a multiple of 4 up to {MAX_DEM_SIZE} (default 500)")
+    p.add_argument("--resolution", type=METRES, default=0.1, help="metres per cell (default 0.1)")
     p.add_argument("--height-reference", choices=["local", "plane"], default="local",
                    help="heights above a local ground grid (robust to slopes) or above the fitted plane")
-    p.set_defaults(func=_run_dem)
+    p.set_defaults(func=_run_dem, out_kind="any")
 
 
 def _run_dem(args):
     from findernet.config import DEMConfig
     from findernet.dem import dem_from_points, save_dem_png
+    from findernet.errors import ConfigError
     from findernet.io import read_scan
 
+    out = args.out / f"{args.scan.stem}.png" if args.out.is_dir() else args.out
+    if out.suffix.lower() != ".png":
+        raise ConfigError(f"--out {args.out}: give a .png path or an existing folder")
     points = read_scan(args.scan)
     canonical, dem = dem_from_points(points, DEMConfig(size=args.size, resolution=args.resolution,
                                                        height_reference=args.height_reference))
-    save_dem_png(dem, args.out)
+    save_dem_png(dem, out)
     print(f"{args.scan}: {len(points)} points, roll {canonical.roll_deg:+.2f} deg, "
           f"pitch {canonical.pitch_deg:+.2f} deg, sensor {canonical.sensor_height:.2f} m above ground, "
           f"{dem.occupancy:.1%} cells occupied")
-    print(f"wrote {args.out} and {args.out.with_suffix('.npy')}")
+    print(f"wrote {out} and {out.with_suffix('.npy')}")
 
 
 def _add_demo(commands, experiment, evaluate):
     p = commands.add_parser("demo", help="run findernet end to end on bundled data (no network needed)")
     p.add_argument("--out", type=Path, default=Path("findernet-demo"), help="output folder (default findernet-demo/)")
-    p.add_argument("--frames", type=int, default=600, help="scans in the simulated town drive (default 600)")
+    p.add_argument("--frames", type=COUNT, default=600, help="scans in the simulated town drive (default 600)")
     p.add_argument("--seed", type=int, default=3, help="seed of the simulated world and drive (default 3)")
     p.add_argument("--frontend-only", action="store_true", help="only canonicalise and rasterise the KITTI frames")
     p.set_defaults(func=_run_demo)
@@ -87,8 +100,9 @@ def _run_demo(args):
 def _add_canonicalizer(commands, experiment, evaluate):
     p = experiment.add_parser("canonicalizer", help="roll/pitch error of coarse vs fine ground alignment (seed 7.5.1)")
     p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder")
-    p.add_argument("--pairs", type=int, default=100, help="pairs of scans < 4 m apart to rotate (default 100)")
-    p.add_argument("--max-deg", type=float, default=60.0, help="roll/pitch drawn uniformly in +-this (default 60)")
+    p.add_argument("--pairs", type=COUNT, default=100, help="pairs of scans < 4 m apart to rotate (default 100)")
+    p.add_argument("--max-deg", type=number(0, 90), default=60.0,
+                   help="roll/pitch drawn uniformly in +-this, 0-90 (default 60)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("canonicalizer"), help="output folder")
     p.set_defaults(func=_run_canonicalizer)
@@ -116,13 +130,13 @@ def _add_detect(commands, experiment, evaluate):
     p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     _add_model_options(p)
-    p.add_argument("--threshold", type=float, default=None,
+    p.add_argument("--threshold", type=number(), default=None,
                    help="learned distance at or below which the best match is a loop (default: "
                    "DetectionConfig's, 3.5 for the shipped cpu weights)")
     p.add_argument("--top-k", type=int, default=10, help="FAISS candidates re-ranked per query (default 10)")
     p.add_argument("--verify", type=int, default=3, help="best re-ranked candidates verified by registering "
                    "their decoded DEMs; a loop must pass (default 3; 0 = the network's distance alone)")
-    p.add_argument("--radius", type=float, default=15.0, help="pose-prior search radius in m (default 15)")
+    p.add_argument("--radius", type=METRES, default=15.0, help="pose-prior search radius in m (default 15)")
     p.add_argument("--exclusion", type=int, default=50,
                    help="the most recent scans a query may not match (default 50 frames)")
     p.add_argument("--use-poses", action="store_true",
@@ -164,20 +178,20 @@ def _add_detection_arguments(p):
                    help="comma-separated methods: findernet, findernet-network (without the DEM verification), "
                    "scancontext (as its authors' released code: mean-height ring key, sector-key shift window), "
                    "scancontext-paper (occupancy ring key, every shift), scancontext-levelled, m2dp")
-    p.add_argument("--exclusion", type=int, default=50,
+    p.add_argument("--exclusion", type=NON_NEGATIVE, default=50,
                    help="a query may not match scans within this many frames of it (default 50)")
-    p.add_argument("--exclusion-seconds", type=float, default=None,
+    p.add_argument("--exclusion-seconds", type=SECONDS, default=None,
                    help="exclude by time instead (e.g. 30; needs times.txt)")
     p.add_argument("--past-only", action="store_true", help="match only earlier scans (online SLAM setting)")
-    p.add_argument("--stride", type=int, default=1, help="use every K-th scan (default 1)")
-    p.add_argument("--max-frames", type=int, default=None, help="use at most N scans (after --stride)")
-    p.add_argument("--candidates", type=int, default=10,
+    p.add_argument("--stride", type=COUNT, default=1, help="use every K-th scan (default 1)")
+    p.add_argument("--max-frames", type=COUNT, default=None, help="use at most N scans (after --stride)")
+    p.add_argument("--candidates", type=COUNT, default=10,
                    help="candidates pre-selected per query by ring key / global descriptor (default 10)")
     _add_model_options(p)
     p.add_argument("--device", default="cpu", help="torch device for FinderNet (default cpu)")
-    p.add_argument("--p2-max-pairs", type=int, default=5_000_000,
+    p.add_argument("--p2-max-pairs", type=NON_NEGATIVE, default=5_000_000,
                    help="compute a baseline's P2 (full distance matrix) only up to this many pairs")
-    p.add_argument("--p2-max-model-pairs", type=int, default=20000,
+    p.add_argument("--p2-max-model-pairs", type=NON_NEGATIVE, default=20000,
                    help="compute FinderNet's P2 (all pairs, one network pass each) only up to this many pairs")
     p.add_argument("--out", type=Path, required=True, help="output folder for report.json and the plot")
 
@@ -269,7 +283,7 @@ def _add_slam(commands, experiment, evaluate):
                    "truth, or none (odometry only)")
     p.add_argument("--model", default="cpu", help="model configuration with shipped weights: cpu | paper")
     p.add_argument("--device", default="cpu", help="torch device for the model (default cpu)")
-    p.add_argument("--threshold", type=float, default=None,
+    p.add_argument("--threshold", type=number(), default=None,
                    help="place-distance threshold of a loop (default: the detector's calibrated one)")
     p.add_argument("--closure-dem", choices=["raw", "decoded"], default="raw",
                    help="close loops on the rasterised DEMs or on the autoencoder's decoded ones (seed 7.5.3)")
@@ -277,10 +291,10 @@ def _add_slam(commands, experiment, evaluate):
                    help="closure searches every yaw (Fourier-Mellin) instead of a window around DYT's estimate")
     p.add_argument("--kernel", choices=["cauchy", "dcs", "none"], default="cauchy",
                    help="robust kernel of loop factors (default cauchy)")
-    p.add_argument("--keyframe-distance", type=float, default=2.0, help="metres between keyframes (default 2)")
-    p.add_argument("--loop-radius", type=float, default=15.0, help="candidate search radius in metres (default 15)")
-    p.add_argument("--max-range", type=float, default=100.0, help="KISS-ICP max range in metres (default 100)")
-    p.add_argument("--voxel-size", type=float, default=None, help="KISS-ICP voxel size (default max-range / 100)")
+    p.add_argument("--keyframe-distance", type=METRES, default=2.0, help="metres between keyframes (default 2)")
+    p.add_argument("--loop-radius", type=METRES, default=15.0, help="candidate search radius in metres (default 15)")
+    p.add_argument("--max-range", type=METRES, default=100.0, help="KISS-ICP max range in metres (default 100)")
+    p.add_argument("--voxel-size", type=METRES, default=None, help="KISS-ICP voxel size (default max-range / 100)")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N scans")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected drift and oracle noise")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -321,29 +335,30 @@ def _add_simulate(commands, experiment, evaluate):
                    help="loop (car on the street grid, revisits same/opposite direction and at 90 deg), "
                    "kitti:NN or kitti:PATH (a car on a KITTI ground-truth path), drone (6-DOF flight), "
                    "multi (2-3 robots, one folder each)")
-    p.add_argument("--frames", type=int, default=1000, help="scans per robot (default 1000; kitti: at most the "
+    p.add_argument("--frames", type=COUNT, default=1000, help="scans per robot (default 1000; kitti: at most the "
                    "pose file's length / stride)")
     p.add_argument("--seed", type=int, default=0, help="fixes the world, the route and all noise (default 0)")
     p.add_argument("--out", type=Path, required=True, help="output sequence folder SEQ")
     p.add_argument("--preset", default="default", help="default | hard (look-alike houses, dense vegetation, "
                    "scene change, other-lane revisits, VLP-16)")
-    p.add_argument("--workers", type=int, default=2, help="ray-casting processes (default 2)")
-    p.add_argument("--stride", type=int, default=1, help="kitti trajectories: use every STRIDE-th pose")
+    p.add_argument("--workers", type=COUNT, default=2, help="ray-casting processes (default 2)")
+    p.add_argument("--stride", type=COUNT, default=1, help="kitti trajectories: use every STRIDE-th pose")
     p.add_argument("--kitti-poses", type=Path, default=None, help="folder holding KITTI poses NN.txt")
-    p.add_argument("--robots", type=int, default=3, help="multi: number of robots, 2 or 3 (default 3)")
+    p.add_argument("--robots", type=integer(2, 3), default=3, help="multi: number of robots, 2 or 3 (default 3)")
     p.add_argument("--platforms", default=None, help="multi: one of car | drone per robot, comma-separated "
                    "(default car,car,drone); later robots of robot_a's kind share part of its route")
     p.add_argument("--drone-altitude", default=None, metavar="MIN,MAX",
                    help="drone altitude range above the terrain in metres (default 2,30)")
-    p.add_argument("--drone-tilt", type=float, default=None, metavar="DEG",
+    p.add_argument("--drone-tilt", type=number(0, 90), default=None, metavar="DEG",
                    help="drone maximum roll and pitch in degrees (default 60)")
-    p.add_argument("--blocks", type=int, default=None, help="street-grid blocks per side (default 4; fewer = "
+    p.add_argument("--blocks", type=COUNT, default=None, help="street-grid blocks per side (default 4; fewer = "
                    "smaller, faster world)")
     p.add_argument("--motion-distortion", action="store_true", help="fire each column from the pose along "
                    "the sweep (uncorrected rolling-shutter scans); off by default")
     p.add_argument("--terrain", default=None, help="rolling (default) | flat | hilly (~9 m relief, ~10 %% grades)")
-    p.add_argument("--voxel", type=float, default=0.0, metavar="M", help="write every scan voxel-downsampled to "
-                   "one point per M-metre voxel (sparse keyframe-like clouds; default 0 = every point)")
+    p.add_argument("--voxel", type=number(low=0.0), default=0.0, metavar="M",
+                   help="write every scan voxel-downsampled to one point per M-metre voxel (sparse keyframe-like "
+                   "clouds; default 0 = every point)")
     p.set_defaults(func=_run_simulate)
 
 
@@ -445,12 +460,12 @@ def _add_eval_closure(commands, experiment, evaluate):
         "(same, orthogonal, opposite). Writes report.json, pairs.json and closure_errors.png to --out.")
     p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder with poses")
     p.add_argument("--out", type=Path, default=Path("closure-eval"), help="output folder (default closure-eval)")
-    p.add_argument("--max-pairs", type=int, default=None, help="evaluate at most N pairs (seeded uniform draw)")
-    p.add_argument("--max-distance", type=float, default=4.0, help="loop pairs closer than this, m (default 4)")
-    p.add_argument("--exclusion", type=int, default=50, help="skip pairs within N frames (default 50)")
-    p.add_argument("--exclusion-seconds", type=float, default=None,
+    p.add_argument("--max-pairs", type=COUNT, default=None, help="evaluate at most N pairs (seeded uniform draw)")
+    p.add_argument("--max-distance", type=METRES, default=4.0, help="loop pairs closer than this, m (default 4)")
+    p.add_argument("--exclusion", type=NON_NEGATIVE, default=50, help="skip pairs within N frames (default 50)")
+    p.add_argument("--exclusion-seconds", type=SECONDS, default=None,
                    help="skip pairs within this many seconds instead of frames (needs times.txt)")
-    p.add_argument("--negatives", type=int, default=100,
+    p.add_argument("--negatives", type=NON_NEGATIVE, default=100,
                    help="also close N random pairs > 20 m apart and report how often verification accepts "
                    "them (default 100; 0 = skip)")
     p.add_argument("--seed", type=int, default=0, help="seed of the --max-pairs and --negatives draws (default 0)")
@@ -464,8 +479,6 @@ def _run_eval_closure(args):
     from findernet.eval.closure import evaluate_closure
     from findernet.eval.metrics import Exclusion
 
-    if args.max_pairs is not None and args.max_pairs < 1:
-        raise FinderNetError(f"--max-pairs must be >= 1, got {args.max_pairs}")
     report = evaluate_closure(args.sequence, args.out, model_name=args.model, config=ClosureConfig(),
                               exclusion=Exclusion(args.exclusion, args.exclusion_seconds),
                               max_distance=args.max_distance, max_pairs=args.max_pairs, seed=args.seed,
@@ -513,12 +526,12 @@ def _add_agent(commands, experiment, evaluate):
                    help="per-keyframe budget: quantise more coarsely (down to 1 bit) when a message would exceed "
                    "it (default 2048; 0 = no budget)")
     p.add_argument("--every", type=int, default=1, help="one keyframe every N scans (default 1)")
-    p.add_argument("--period", type=float, default=0.0,
+    p.add_argument("--period", type=SECONDS, default=0.0,
                    help="seconds between own keyframes (default 0: as fast as the front-end runs)")
-    p.add_argument("--threshold", type=float, default=None,
+    p.add_argument("--threshold", type=number(), default=None,
                    help="learned distance at or below which a candidate is a loop when nothing is verified "
                    "(--verify 0; default: the detector's calibrated one)")
-    p.add_argument("--verified-threshold", type=float, default=None,
+    p.add_argument("--verified-threshold", type=number(), default=None,
                    help="verification score (1 - DEM fitness + 0.05 per metre of offset) at or below which a "
                    "verified candidate is closed (default 0.75, the inter-robot detector's)")
     p.add_argument("--top-k", type=int, default=None,
@@ -531,9 +544,9 @@ def _add_agent(commands, experiment, evaluate):
     _add_submap_options(p)
     p.add_argument("--no-dyt-prior", action="store_true",
                    help="search the closure yaw over the full circle instead of around the DYT yaw")
-    p.add_argument("--sync-period", type=float, default=2.0,
+    p.add_argument("--sync-period", type=number(positive=True), default=2.0,
                    help="seconds between catch-up checks of the other robots' manifests (default 2)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: never)")
+    p.add_argument("--duration", type=SECONDS, default=None, help="stop after this many seconds (default: never)")
     p.add_argument("--state", type=Path, default=None,
                    help="folder keeping every robot's keyframes across restarts (default: a temporary one)")
     p.add_argument("--events", type=Path, default=None, help="append machine-readable events (JSON lines) here")
@@ -593,19 +606,19 @@ def _add_bandwidth(commands, experiment, evaluate):
         "quantisation width, on --ap-sequence (default: --sequence, if it has revisits). Writes report.json "
         "and table.md.")
     p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout folder whose scans are measured")
-    p.add_argument("--scans", type=int, default=100, help="scans measured from the start (default 100)")
+    p.add_argument("--scans", type=COUNT, default=100, help="scans measured from the start (default 100)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     _add_model_options(p)
-    p.add_argument("--bits", type=int, default=8, help="wire quantisation bits reported as latent_wire (default 8)")
+    p.add_argument("--bits", type=BITS, default=8, help="wire quantisation bits reported as latent_wire (default 8)")
     p.add_argument("--bits-sweep", default="8,6,4,3,2", help="other widths measured (default 8,6,4,3,2)")
-    p.add_argument("--budget", type=int, default=2048,
+    p.add_argument("--budget", type=NON_NEGATIVE, default=2048,
                    help="also report the widths rate control picks to fit this many bytes (default 2048)")
     p.add_argument("--ap-sequence", type=Path, default=None, help="sequence with revisits for the P1 AP comparison")
-    p.add_argument("--ap-stride", type=int, default=1, help="use every K-th scan of the AP sequence (default 1)")
-    p.add_argument("--ap-max-frames", type=int, default=None, help="at most N scans of the AP sequence")
-    p.add_argument("--exclusion", type=int, default=50, help="P1 exclusion window in frames (default 50)")
-    p.add_argument("--top-k", type=int, default=5, help="descriptor candidates re-ranked per query (default 5)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--ap-stride", type=COUNT, default=1, help="use every K-th scan of the AP sequence (default 1)")
+    p.add_argument("--ap-max-frames", type=COUNT, default=None, help="at most N scans of the AP sequence")
+    p.add_argument("--exclusion", type=NON_NEGATIVE, default=50, help="P1 exclusion window in frames (default 50)")
+    p.add_argument("--top-k", type=COUNT, default=5, help="descriptor candidates re-ranked per query (default 5)")
+    p.add_argument("--threads", type=COUNT, default=None, help="torch CPU threads")
     p.set_defaults(func=_run_bandwidth)
 
 
@@ -625,7 +638,7 @@ def _run_bandwidth(args):
         sweep = [int(b) for b in args.bits_sweep.split(",") if b.strip()]
     except ValueError as exc:
         raise ConfigError(f"--bits-sweep must be comma-separated integers, got {args.bits_sweep!r}") from exc
-    if not all(1 <= b <= 8 for b in (*sweep, args.bits)):
+    if not all(1 <= b <= 8 for b in sweep):
         raise ConfigError("quantisation widths must lie in 1..8 bits")
     model = get_model(args.config, args.weights)
     report = run_bandwidth(args.sequence, model, args.scans, args.bits, sweep, args.ap_sequence, args.ap_stride,
@@ -651,16 +664,17 @@ def _add_multi_robot(commands, experiment, evaluate):
     p.add_argument("--queries", type=Path, required=True, help="robot B's sequence folder (the queries)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     _add_model_options(p)
-    p.add_argument("--bits", type=int, default=8, help="wire quantisation bits, 1-8 (default 8)")
-    p.add_argument("--top-k", type=int, default=None, help="descriptor candidates re-ranked per query (default "
+    p.add_argument("--bits", type=BITS, default=8, help="wire quantisation bits, 1-8 (default 8)")
+    p.add_argument("--top-k", type=COUNT, default=None, help="descriptor candidates re-ranked per query (default "
                    "300, as the agents' detector)")
-    p.add_argument("--verify", type=int, default=None, help="best re-ranked candidates verified on their decoded "
-                   "DEMs (default 60, as the agents' detector; 0 = the network's distance alone)")
-    p.add_argument("--stride", type=int, default=1, help="use every K-th scan of both robots (default 1)")
-    p.add_argument("--max-frames", type=int, default=None, help="at most N scans per robot (after --stride)")
+    p.add_argument("--verify", type=NON_NEGATIVE, default=None,
+                   help="best re-ranked candidates verified on their decoded DEMs (default 60, as the agents' "
+                   "detector; 0 = the network's distance alone)")
+    p.add_argument("--stride", type=COUNT, default=1, help="use every K-th scan of both robots (default 1)")
+    p.add_argument("--max-frames", type=COUNT, default=None, help="at most N scans per robot (after --stride)")
     p.add_argument("--no-dyt-prior", action="store_true", help="closure yaw searched over the full circle")
     _add_submap_options(p)
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--threads", type=COUNT, default=None, help="torch CPU threads")
     p.set_defaults(func=_run_multi_robot)
 
 
@@ -669,12 +683,9 @@ def _run_multi_robot(args):
 
     import torch
 
-    from findernet.errors import ConfigError
     from findernet.experiments.multi_robot import markdown_summary, run_multi_robot
     from findernet.multirobot.keyframes import get_model
 
-    if not 1 <= args.bits <= 8:
-        raise ConfigError(f"--bits must lie in 1..8, got {args.bits}")
     if args.threads:
         torch.set_num_threads(args.threads)
     model = get_model(args.config, args.weights)
@@ -698,7 +709,7 @@ def _add_train(commands, experiment, evaluate):
                             description="Triplets from ground-truth poses (positive < 3 m, negative > 20 m), "
                             "AdamW, per-epoch protocol-1 AP on --val, resumable checkpoints in --out.")
     add_train_arguments(p)
-    p.add_argument("--threads", type=int, help="torch CPU threads (1 is fastest on a busy machine)")
+    p.add_argument("--threads", type=COUNT, help="torch CPU threads (1 is fastest on a busy machine)")
     p.set_defaults(func=_run_train)
 
 
@@ -715,12 +726,13 @@ def _run_train(args):
 def _add_dyt(commands, experiment, evaluate):
     p = experiment.add_parser("dyt", help="yaw error of both DYT variants on revisit pairs + known yaws (seed 7.5.1)")
     p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder with poses")
-    p.add_argument("--pairs", type=int, default=100, help="scan pairs < 4 m apart (default 100)")
-    p.add_argument("--synthetic", type=int, default=20,
+    p.add_argument("--pairs", type=COUNT, default=100, help="scan pairs < 4 m apart (default 100)")
+    p.add_argument("--synthetic", type=NON_NEGATIVE, default=20,
                    help="scans turned by a known yaw (0, 45, 90, 135, 180, 270 deg, then random; default 20)")
     _add_model_options(p)
-    p.add_argument("--exclusion", type=int, default=50, help="revisits are > this many frames apart (default 50)")
-    p.add_argument("--max-distance", type=float, default=4.0, help="pair distance limit in metres (default 4)")
+    p.add_argument("--exclusion", type=NON_NEGATIVE, default=50,
+                   help="revisits are > this many frames apart (default 50)")
+    p.add_argument("--max-distance", type=METRES, default=4.0, help="pair distance limit in metres (default 4)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", type=Path, default=Path("dyt"), help="output folder")
@@ -756,7 +768,8 @@ def _add_eval_suite(commands, experiment, evaluate):
     p.add_argument("--data", type=Path, default=None,
                    help="folder holding nclt_keyframes/ and kitti00_head/ (default: ../shared/data beside the "
                    "checkout)")
-    p.add_argument("--pairs", type=int, default=100, help="pairs for the canonicaliser, DYT and closure (default 100)")
+    p.add_argument("--pairs", type=COUNT, default=100,
+                   help="pairs for the canonicaliser, DYT and closure (default 100)")
     _add_model_options(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_eval_suite)
@@ -827,15 +840,34 @@ def main(argv=None) -> int:
         parser.print_help()
         return 1
     try:
+        _check_outputs(args)
         limit_threads()
         result = args.func(args)
     except FinderNetError as exc:
         print(f"findernet: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        print(f"findernet: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("findernet: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a library's own failure: one line, the traceback only on request
+        if os.environ.get("FINDERNET_TRACEBACK"):
+            raise
+        print(f"findernet: error: unexpected {type(exc).__name__}: {exc} (a bug: please report it; "
+              "FINDERNET_TRACEBACK=1 shows the traceback)", file=sys.stderr)
+        return 3
     return int(result or 0)
+
+
+def _check_outputs(args) -> None:
+    """Every output path given is writable as what it must be, before any work starts."""
+    for dest, kind in OUTPUT_OPTIONS.items():
+        path = getattr(args, dest, None)
+        if isinstance(path, Path):
+            kind = getattr(args, "out_kind", kind) if dest == "out" else kind
+            check_output(path, kind, "--" + dest)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 
 from findernet.errors import ConfigError
@@ -72,6 +73,10 @@ class SubmapConfig(_Config):
             raise ConfigError(f"SubmapConfig: scans and step must be >= 1, got {self.scans} and {self.step}")
 
 
+# Cells per side of the largest DEM: 4096^2 float32 heights are 64 MiB, a few of them held at once.
+MAX_DEM_SIZE = 4096
+
+
 @dataclass(frozen=True)
 class DEMConfig(_Config):
     """Digital Elevation Map (SPEC 1.2): max height above ground per cell of a square grid."""
@@ -83,10 +88,13 @@ class DEMConfig(_Config):
     max_height: float = 25.0  # m, heights are clipped to this
 
     def __post_init__(self):
-        if self.size < 8 or self.size % 4:
-            raise ConfigError(f"DEMConfig: size must be a multiple of 4 and >= 8, got {self.size}")
-        if self.resolution <= 0:
-            raise ConfigError(f"DEMConfig: resolution must be positive, got {self.resolution}")
+        if not 8 <= self.size <= MAX_DEM_SIZE or self.size % 4:
+            raise ConfigError(f"DEMConfig: size must be a multiple of 4 in 8..{MAX_DEM_SIZE}, got {self.size}")
+        if not (math.isfinite(self.resolution) and self.resolution > 0):
+            raise ConfigError(f"DEMConfig: resolution must be a positive number, got {self.resolution}")
+        if not (math.isfinite(self.ground_cell) and self.ground_cell > 0 and math.isfinite(self.max_height)
+                and self.max_height > 0):
+            raise ConfigError("DEMConfig: ground_cell and max_height must be positive numbers")
         if self.height_reference not in ("plane", "local"):
             raise ConfigError(f"DEMConfig: height_reference must be 'plane' or 'local', got {self.height_reference!r}")
 

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from findernet.arguments import number
 from findernet.errors import ConfigError, FinderNetError, SequenceError
 
 if TYPE_CHECKING:
@@ -427,8 +428,10 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     for f in fields(TrainConfig):
         if f.name in ("augment_rotation",):
             continue
-        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=type(getattr(defaults, f.name)),
-                            default=None, help=f"default {getattr(defaults, f.name)}")
+        default = getattr(defaults, f.name)
+        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name,
+                            type=number() if isinstance(default, float) else type(default), default=None,
+                            help=f"default {default}")
 
 
 def run_train(args) -> dict:

@@ -1,0 +1,84 @@
+"""Checked command-line values: numbers finite and in range, output paths writable, before any work starts."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from pathlib import Path
+
+from findernet.errors import ConfigError
+
+
+def integer(low: int | None = None, high: int | None = None):
+    """An argparse type: an integer in [low, high] (either bound may be open)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        _check_range(value, low, high, text)
+        return value
+
+    return parse
+
+
+def number(low: float | None = None, high: float | None = None, positive: bool = False):
+    """An argparse type: a finite float in [low, high]; ``positive`` excludes zero as well."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        if positive and value <= 0:
+            raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+        _check_range(value, low, high, text)
+        return value
+
+    return parse
+
+
+def _check_range(value, low, high, text: str) -> None:
+    if (low is not None and value < low) or (high is not None and value > high):
+        if high is None:
+            bounds = f">= {low}"
+        elif low is None:
+            bounds = f"<= {high}"
+        else:
+            bounds = f"in {low}..{high}"
+        raise argparse.ArgumentTypeError(f"must be {bounds}, got {text!r}")
+
+
+COUNT = integer(1)  # frames, pairs, threads, strides: at least one
+NON_NEGATIVE = integer(0)  # exclusion windows, optional counts where 0 means "none"
+BITS = integer(1, 8)
+METRES = number(positive=True)
+SECONDS = number(low=0.0)
+
+
+def check_output(path: Path, kind: str, option: str) -> None:
+    """Refuse an output the command could not write, before it computes anything.
+
+    ``kind`` is "folder", "file" or "any". An existing path must be of that kind and writable; a new one needs its
+    nearest existing parent to be a writable folder. Raises ConfigError naming the option and the path.
+    """
+    path = Path(path)
+    if path.exists():
+        if kind == "folder" and not path.is_dir():
+            raise ConfigError(f"{option} {path}: exists and is not a folder")
+        if kind == "file" and path.is_dir():
+            raise ConfigError(f"{option} {path}: is a folder, expected a file")
+        if not os.access(path, os.W_OK):
+            raise ConfigError(f"{option} {path}: not writable")
+        return
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ConfigError(f"{option} {path}: cannot be created, {parent} is a file")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"{option} {path}: cannot be created, {parent} is not writable")
