@@ -1,4 +1,5 @@
-"""PlaceDatabase: round trip, quantisation error, crash safety (SIGKILL), corruption, version checks."""
+"""PlaceDatabase: round trip, notes and metadata, quantisation error, crash safety (SIGKILL), corruption,
+version checks."""
 
 from __future__ import annotations
 
@@ -86,6 +87,35 @@ def test_rejects_duplicates_and_shape_changes(tmp_path):
         assert len(db) == 1
 
 
+def test_notes_and_metadata(tmp_path):
+    rng = np.random.default_rng(2)
+    path = tmp_path / "p.db"
+    with PlaceDatabase(path) as db:
+        assert db.notes() == {}  # no notes table until the first note
+        db.add(make_keyframe(0, rng))
+        db.add(make_keyframe(1, rng), note={"match": None, "score": float("nan")})
+        db.add_note(7, {"skipped": "unreadable"})
+        with pytest.raises(DatabaseError, match="note 7"):
+            db.add_note(7, {"again": True})
+        with pytest.raises(DatabaseError, match="JSON"):
+            db.add(make_keyframe(2, rng), note={"array": np.zeros(2)})
+        assert len(db) == 2  # the keyframe of the refused note was not stored either
+        db.set_meta({"detect_settings": '{"a": 1}'})
+        with pytest.raises(DatabaseError, match="kept by the database"):
+            db.set_meta({"latent_shape": "1x1x1"})
+    with PlaceDatabase(path, create=False) as db:
+        notes = db.notes()
+        assert list(notes) == [7, 101]  # id order
+        assert notes[7] == {"skipped": "unreadable"} and np.isnan(notes[101]["score"])
+        assert db.meta["detect_settings"] == '{"a": 1}' and db.meta["latent_shape"] == "4x12x12"
+    with sqlite3.connect(path) as conn:
+        conn.execute("UPDATE notes SET note = '{\"skipped\": \"readable\"}' WHERE id = 7")
+    conn.close()
+    with PlaceDatabase(path, create=False) as db, pytest.raises(CorruptRecordError, match="note.*7") as info:
+        db.notes()
+    assert info.value.record_ids == [7]
+
+
 CRASH_SCRIPT = textwrap.dedent(
     """
     import sys
@@ -95,7 +125,7 @@ CRASH_SCRIPT = textwrap.dedent(
     db = PlaceDatabase(sys.argv[1])
     for k in range(100000):
         latent = rng.random((4, 50, 50), dtype=np.float32)
-        db.add(Keyframe(id=k, latent=latent, descriptor=rng.random(64, dtype=np.float32)))
+        db.add(Keyframe(id=k, latent=latent, descriptor=rng.random(64, dtype=np.float32)), note={"k": k})
         print(k, flush=True)
     """
 )
@@ -119,6 +149,7 @@ def test_sigkill_while_adding_keeps_every_returned_add(tmp_path):
         stored = set(db.ids.tolist())
         assert set(printed) <= stored
         assert stored == set(range(len(stored)))  # nothing torn: the ids are consecutive from 0
+        assert db.notes() == {k: {"k": k} for k in stored}  # each note committed with its keyframe
         assert db.verify().ok
         db.get(printed[-1])
 

@@ -125,8 +125,10 @@ def _add_detect(commands, experiment, evaluate):
         description="Process a KITTI-layout sequence in order. Each scan is canonicalised, rasterised and "
         "encoded, queried against the stored keyframes outside the exclusion window (FAISS top-k on the "
         "global descriptor, or the pose-prior radius with --use-poses; then DYT + Difference-CNN re-ranking, "
-        "then DEM-registration verification of the best --verify), and added to the place database. Writes "
-        "loops.csv (query, match, distance, yaw_deg, fitness), best_matches.csv and report.json.")
+        "then DEM-registration verification of the best --verify), and added to the place database together with "
+        "what it found. loops.csv (query, match, distance, yaw_deg, fitness) and best_matches.csv grow as scans "
+        "are processed; report.json says whether the run completed and which scans were skipped. An interrupted "
+        "run continues with --resume and ends as an uninterrupted one would.")
     p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     _add_model_options(p)
@@ -141,7 +143,14 @@ def _add_detect(commands, experiment, evaluate):
                    help="the most recent scans a query may not match (default 50 frames)")
     p.add_argument("--use-poses", action="store_true",
                    help="use the sequence's poses as pose priors (radius search) instead of FAISS")
-    p.add_argument("--db", type=Path, default=None, help="place database to create (default OUT/places.db)")
+    p.add_argument("--db", type=Path, default=None,
+                   help="place database to create, or to continue with --resume (default OUT/places.db)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run that left the place database (same model and detection options "
+                   "required); the scans it stored are not processed again")
+    p.add_argument("--skip-invalid", action=argparse.BooleanOptionalAction, default=True,
+                   help="skip scans that cannot be read or levelled, listed in report.json (default); "
+                   "--no-skip-invalid stops at the first one")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice; 1 is faster on a busy machine)")
@@ -162,7 +171,15 @@ def _run_detect(args):
     threshold = DetectionConfig().threshold if args.threshold is None else args.threshold
     detection = DetectionConfig(radius=args.radius, top_k=args.top_k, threshold=threshold, verify=args.verify)
     report = run_detect(args.sequence, args.out, model, args.config, detection, args.exclusion, args.db,
-                        args.use_poses)
+                        args.use_poses, skip_invalid=args.skip_invalid, resume=args.resume)
+    if report["resumed_scans"]:
+        print(f"resumed: {report['resumed_scans']} scans were already processed in {report['database']}")
+    skipped = report["skipped"]
+    if skipped["count"]:
+        from collections import Counter
+
+        kinds = ", ".join(f"{n} {kind}" for kind, n in Counter(s["error"] for s in skipped["scans"]).most_common())
+        print(f"skipped {skipped['count']} of {report['n_scans']} scans ({kinds}); reasons in report.json")
     timing = report["median_ms"]["total"]
     print(f"{report['n_scans']} scans, {report['n_queries']} queries, {report['loops']} loops at distance <= "
           f"{threshold:g}" + (f", {report['loops_correct']} within 4 m" if "loops_correct" in report else ""))
@@ -295,6 +312,11 @@ def _add_slam(commands, experiment, evaluate):
     p.add_argument("--loop-radius", type=METRES, default=15.0, help="candidate search radius in metres (default 15)")
     p.add_argument("--max-range", type=METRES, default=100.0, help="KISS-ICP max range in metres (default 100)")
     p.add_argument("--voxel-size", type=METRES, default=None, help="KISS-ICP voxel size (default max-range / 100)")
+    p.add_argument("--max-speed", type=number(positive=True), default=40.0,
+                   help="odometry health: a step faster than this (m/s) is suspect (default 40)")
+    p.add_argument("--max-residual", type=METRES, default=1.5,
+                   help="odometry health: KISS-ICP median registration residual (m) above which a step is suspect "
+                   "(default 1.5)")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N scans")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected drift and oracle noise")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -302,18 +324,26 @@ def _add_slam(commands, experiment, evaluate):
 
 
 def _run_slam(args):
-    from findernet.odometry import KissOdometryConfig
+    from findernet.odometry import KissOdometryConfig, OdometryHealthConfig
     from findernet.slam import SlamConfig, open_source, slam
 
     source = open_source(sequence=args.sequence, bag=args.bag, topic=args.topic, max_frames=args.max_frames)
     config = SlamConfig(keyframe_distance=args.keyframe_distance, loop_radius=args.loop_radius, kernel=args.kernel,
                         distance_threshold=args.threshold)
     kiss = KissOdometryConfig(max_range=args.max_range, voxel_size=args.voxel_size)
+    health = OdometryHealthConfig(max_speed_mps=args.max_speed, max_residual_m=args.max_residual)
     _, report = slam(source, args.out, odometry=args.odometry, drift=args.drift, loops=args.loops, config=config,
                      model=args.model, device=args.device, seed=args.seed, closure_dem=args.closure_dem,
-                     dyt_yaw=not args.yaw_search, kiss_config=kiss, progress=not args.quiet)
+                     dyt_yaw=not args.yaw_search, kiss_config=kiss, health=health, progress=not args.quiet)
+    odometry_health = report["odometry_health"]
+    for segment in odometry_health["suspect_segments"]:
+        print(f"findernet: warning: odometry suspect at frames {segment['first_frame']}-{segment['last_frame']} "
+              f"({', '.join(segment['reasons'])}; largest step {segment['max_step_m']:.2f} m): the trajectory there "
+              "may have diverged", file=sys.stderr)
     print(f"{source.name}: {report['frames']} scans, {report['keyframes']} keyframes, "
           f"{report['loops_accepted']} loops accepted ({report['loops_rejected']} rejected)")
+    print(f"odometry health {odometry_health['status']}: {len(odometry_health['suspect_segments'])} suspect "
+          f"segments, {odometry_health['n_suspect_steps']} suspect steps")
     if report["ate_odometry_m"] is not None:
         print(f"ATE odometry {report['ate_odometry_m']:.3f} m -> optimized {report['ate_optimized_m']:.3f} m "
               f"({report['ate_reduction']:.1%} lower); loops correct {report['loops_correct']}"
@@ -509,17 +539,27 @@ def _add_agent(commands, experiment, evaluate):
         "missed ones through their queryables, matches them against its own (--detect), closes loops on "
         "the decoded DEMs and publishes them on findernet/<robot>/loops. Peer mode on loopback by default "
         "with multicast scouting off: start one agent with --listen tcp/127.0.0.1:7447 and the others with "
-        "--connect tcp/127.0.0.1:7447, or --connect a Zenoh router.")
+        "--connect tcp/127.0.0.1:7447, or --connect a Zenoh router. Without --trust the exchange is "
+        "unauthenticated; see docs/multirobot-security.md for signed messages (--key, --trust; keys from "
+        "'findernet keys') and TLS with mutual authentication and access control (--zenoh-config).")
     p.add_argument("--robot", required=True, help="this robot's id (1-32 of A-Z a-z 0-9 _ -), unique on the network")
     p.add_argument("--sequence", type=Path, default=None, help="this robot's KITTI-layout sequence folder")
     p.add_argument("--publish", action="store_true", help="publish this robot's keyframes")
     p.add_argument("--detect", action="store_true", help="receive the others' keyframes and detect loops")
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                   help="Zenoh endpoint to listen on, repeatable (default tcp/127.0.0.1:0, loopback only)")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, repeatable (default tcp/127.0.0.1:0, loopback only, or the "
+                   "--zenoh-config file's)")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="peer or router endpoint to connect to, repeatable (e.g. tcp/127.0.0.1:7447)")
-    p.add_argument("--mode", choices=["peer", "client"], default="peer",
+    p.add_argument("--mode", choices=["peer", "client"], default=None,
                    help="Zenoh mode: peer (default) or client of a router given by --connect")
+    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                   help="Zenoh json5 configuration (TLS certificates, mutual authentication, access control); "
+                   "--mode, --listen and --connect override its settings when given")
+    p.add_argument("--key", type=Path, default=None, metavar="FILE",
+                   help="this robot's Ed25519 private key (findernet keys): sign every keyframe, manifest and loop")
+    p.add_argument("--trust", type=Path, default=None, metavar="FILE",
+                   help="trust file (robot id -> public key): accept only messages signed by the robots it lists")
     _add_model_options(p)
     p.add_argument("--bits", type=int, default=8, help="latent quantisation bits on the wire, 1-8 (default 8)")
     p.add_argument("--max-bytes", type=int, default=2048,
@@ -584,9 +624,14 @@ def _run_agent(args):
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     logging.getLogger("findernet.agent").setLevel(logging.DEBUG if args.verbose else logging.INFO)
     torch.set_num_threads(args.threads)
+    if args.trust is None:
+        print("findernet: warning: no --trust file: the multi-robot exchange is unauthenticated (any peer can "
+              "publish as any robot)", file=sys.stderr)
     options = AgentOptions(
         robot=args.robot, sequence=args.sequence, publish=args.publish, detect=args.detect, mode=args.mode,
-        listen=tuple(args.listen or ("tcp/127.0.0.1:0",)), connect=tuple(args.connect), bits=args.bits,
+        listen=None if args.listen is None else tuple(args.listen),
+        connect=None if args.connect is None else tuple(args.connect), zenoh_config=args.zenoh_config,
+        key=args.key, trust=args.trust, bits=args.bits,
         max_bytes=args.max_bytes or None, period=args.period, every=args.every,
         sync_period=args.sync_period, duration=args.duration, state=args.state, events=args.events,
         detection=_inter_robot_detection(args), dyt_prior=not args.no_dyt_prior,
@@ -594,7 +639,34 @@ def _run_agent(args):
     agent = run_agent(options, get_model(args.config, args.weights))
     received = ", ".join(f"{r}: {len(agent.detector.known(r))}" for r in agent.detector.robots() if r != args.robot)
     print(f"agent {args.robot}: {len(agent.own_ids)} own keyframes; received {received or 'none'}; "
-          f"{len(agent.loops)} loops; {agent.rejected} messages rejected")
+          f"{len(agent.loops)} loops; {agent.rejected} messages rejected; {agent.conflicts} conflicting copies")
+
+
+def _add_keys(commands, experiment, evaluate):
+    p = commands.add_parser(
+        "keys", help="generate a robot's Ed25519 signing key and add its public key to a trust file",
+        description="Write a new Ed25519 private key for a robot (PEM, mode 0600; an existing file is never "
+        "overwritten) and print its public key; with --trust, also add or replace the robot's entry in that "
+        "trust file (created when absent). Give the key to the robot's agent (--key) and the trust file to "
+        "every agent (--trust). See docs/multirobot-security.md.")
+    p.add_argument("--robot", required=True, help="the robot's id (1-32 of A-Z a-z 0-9 _ -)")
+    p.add_argument("--key", type=Path, required=True, metavar="FILE", help="private key file to create")
+    p.add_argument("--trust", type=Path, default=None, metavar="FILE", help="trust file to add the public key to")
+    p.set_defaults(func=_run_keys)
+
+
+def _run_keys(args):
+    from findernet.multirobot.signing import add_to_trust, generate_key, load_trust, public_key_text
+    from findernet.multirobot.wire import check_robot_id
+
+    robot = check_robot_id(args.robot)
+    if args.trust is not None and args.trust.exists():
+        load_trust(args.trust)  # a malformed trust file fails before any key is written
+    public_key = public_key_text(generate_key(args.key).public_key())
+    if args.trust is not None:
+        add_to_trust(args.trust, robot, public_key)
+    print(f"robot {robot}: private key {args.key} (mode 0600), public key {public_key}"
+          + (f", added to {args.trust}" if args.trust is not None else ""))
 
 
 def _add_bandwidth(commands, experiment, evaluate):
@@ -813,6 +885,7 @@ COMMANDS = [
     _add_multi_robot,
     _add_train,
     _add_dyt,
+    _add_keys,
 ]
 
 

@@ -9,15 +9,21 @@ is reported by id (``CorruptRecordError``, ``verify()``) while every other recor
 
 Latents are stored quantised to uint8 with one scale/offset per channel (error <= scale / 2) and then
 zstd-compressed; the L2-normalised global descriptor is stored as float32 for the FAISS index.
+
+Notes are small checksummed JSON records by id, written in the keyframe's own transaction or alone: what
+``detect`` found for each scan (or why it skipped one), so that an interrupted run resumes where its last
+commit left it.  Their table is created by the first note, so stores made before notes existed still open.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import sqlite3
 import struct
 import warnings
 import zlib
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,6 +57,9 @@ CREATE TABLE keyframes (
 );
 """
 _COLUMNS = "seq, id, timestamp, source, canonical, pose, descriptor, scale, offset, latent, crc"
+# created by the first note; crc: CRC-32 of (id, note)
+_NOTES_SCHEMA = "CREATE TABLE IF NOT EXISTS notes (id INTEGER PRIMARY KEY, note TEXT NOT NULL, crc INTEGER NOT NULL)"
+_RESERVED_META = ("format", "version", "latent_shape", "descriptor_dim")  # kept by the store itself
 
 
 @dataclass
@@ -261,8 +270,23 @@ class PlaceDatabase:
         return int(row[0]) if row else 0
 
     # --- writing -----------------------------------------------------------------------------------
-    def add(self, keyframe: Keyframe) -> None:
-        """Store one keyframe durably: when this returns the keyframe survives a crash of the process."""
+    @contextmanager
+    def _transaction(self, what: str):
+        """One atomic write: committed whole when the block ends, rolled back on any exception."""
+        try:
+            self._conn.execute("BEGIN IMMEDIATE")
+            yield self._conn
+            self._conn.execute("COMMIT")
+        except BaseException as exc:
+            if self._conn.in_transaction:
+                self._conn.execute("ROLLBACK")
+            if isinstance(exc, sqlite3.DatabaseError):
+                raise DatabaseError(f"{self.path}: could not {what} ({exc})") from exc
+            raise
+
+    def add(self, keyframe: Keyframe, note: dict | None = None) -> None:
+        """Store one keyframe durably: when this returns the keyframe survives a crash of the process.
+        ``note`` (JSON-able) is stored under the keyframe's id in the same transaction: both or neither."""
         latent = np.asarray(keyframe.latent, dtype=np.float32)
         descriptor = np.ascontiguousarray(keyframe.descriptor, dtype=np.float32).ravel()
         if latent.ndim != 3:
@@ -292,24 +316,47 @@ class PlaceDatabase:
             offset.tobytes(),
             self._cctx.compress(codes.tobytes()),
         )
-        try:
-            self._conn.execute("BEGIN IMMEDIATE")
-            self._conn.executemany("INSERT INTO meta VALUES (?, ?)", new_meta.items())
-            self._conn.execute(
+        note_row = None if note is None else self._note_row(keyframe.id, note)
+        with self._transaction(f"store keyframe {keyframe.id}") as conn:
+            conn.executemany("INSERT INTO meta VALUES (?, ?)", new_meta.items())
+            conn.execute(
                 f"INSERT INTO keyframes ({_COLUMNS.removeprefix('seq, ')}) VALUES ({', '.join('?' * 10)})",
                 (*fields, _record_crc(fields)),
             )
-            self._conn.execute("COMMIT")
-        except sqlite3.DatabaseError as exc:
-            if self._conn.in_transaction:
-                self._conn.execute("ROLLBACK")
-            raise DatabaseError(f"{self.path}: could not store keyframe {keyframe.id} ({exc})") from exc
+            if note_row is not None:
+                conn.execute(_NOTES_SCHEMA)
+                conn.execute("INSERT INTO notes VALUES (?, ?, ?)", note_row)
         self.meta.update(new_meta)
         self._id_set()[int(keyframe.id)] = len(self._ids)
         self._ids.append(int(keyframe.id))
         self._timestamps.append(math.nan if keyframe.timestamp is None else float(keyframe.timestamp))
         self._descriptors.append(descriptor)
         self._positions.append(_position(pose))
+
+    def add_note(self, note_id: int, note: dict) -> None:
+        """Store a JSON-able note under an id, durably (e.g. why a scan became no keyframe); one per id."""
+        row = self._note_row(note_id, note)
+        with self._transaction(f"store note {note_id}") as conn:
+            conn.execute(_NOTES_SCHEMA)
+            conn.execute("INSERT INTO notes VALUES (?, ?, ?)", row)
+
+    @staticmethod
+    def _note_row(note_id, note: dict) -> tuple:
+        try:
+            text = json.dumps(note, sort_keys=True)
+        except (TypeError, ValueError) as exc:
+            raise DatabaseError(f"note {note_id}: not JSON-serialisable ({exc})") from exc
+        return int(note_id), text, _record_crc((int(note_id), text))
+
+    def set_meta(self, values: dict) -> None:
+        """Store (or replace) string metadata entries, e.g. the settings a store was built with."""
+        reserved = sorted(set(values) & set(_RESERVED_META))
+        if reserved:
+            raise DatabaseError(f"{self.path}: metadata {reserved} is kept by the database itself")
+        values = {str(key): str(value) for key, value in values.items()}
+        with self._transaction("store metadata") as conn:
+            conn.executemany("INSERT OR REPLACE INTO meta VALUES (?, ?)", values.items())
+        self.meta.update(values)
 
     def _check_shapes(self, keyframe_id, latent_shape, descriptor_dim) -> dict:
         """The first keyframe fixes the latent shape and descriptor size (returned as new meta entries);
@@ -385,6 +432,20 @@ class PlaceDatabase:
     def latents(self, keyframe_ids) -> np.ndarray:
         """B x C x h x w float32 dequantised latents of the given ids."""
         return np.stack([k.latent for k in self.get_many(keyframe_ids)])
+
+    def notes(self) -> dict[int, dict]:
+        """Every note by id, in id order; damaged ones raise CorruptRecordError naming them."""
+        try:
+            if self._conn.execute("SELECT 1 FROM sqlite_master WHERE name = 'notes'").fetchone() is None:
+                return {}
+            rows = self._conn.execute("SELECT id, note, crc FROM notes ORDER BY id").fetchall()
+        except sqlite3.DatabaseError as exc:
+            raise DatabaseError(f"{self.path}: could not read the notes ({exc})") from exc
+        bad = [note_id for note_id, text, crc in rows if _record_crc((note_id, text)) != crc]
+        if bad:
+            raise CorruptRecordError(self.path, bad, [], f"{self.path}: note(s) {_listing(bad)} damaged "
+                                     "(checksum mismatch)")
+        return {note_id: json.loads(text) for note_id, text, _ in rows}
 
     def _decode(self, row) -> Keyframe:
         if _record_crc(row[1:10]) != row[10]:

@@ -11,13 +11,23 @@ metre of registered offset (of two candidates that register alike, the nearer pl
 orders them, and a loop must also pass the closure's own check.  The per-query cost is therefore one
 encoder pass, one FAISS search, ``top_k`` network passes and ``verify`` DEM registrations, whatever the
 database size.
+
+``detect_sequence`` stores each scan's keyframe together with what its query found (a database note, one
+transaction), and a scan it skips as a note alone, so a run killed at any point resumes from its last
+commit and ends with the results of an uninterrupted run.
 """
 
 from __future__ import annotations
 
+import bisect
+import csv
+import hashlib
+import json
+import logging
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import faiss
@@ -29,11 +39,23 @@ from findernet.closure import ClosureConfig, decoded_config, register_dems, regi
 from findernet.config import CanonicalConfig, _Config
 from findernet.database import Keyframe, PlaceDatabase
 from findernet.dem import rasterize
-from findernet.errors import ClosureError, ConfigError, DatabaseError, NoGroundPlaneError
+from findernet.errors import (
+    ClosureError,
+    ConfigError,
+    DatabaseError,
+    InvalidScanError,
+    NoGroundPlaneError,
+    ScanReadError,
+)
 from findernet.io import as_xyzi, read_scan
 
 FRONT_END = ("canonicalise", "dem", "encode")
 STAGES = (*FRONT_END, "candidates", "rerank", "verify", "total")
+SKIPPABLE = (ScanReadError, InvalidScanError, NoGroundPlaneError)  # a scan that cannot be read or levelled
+SETTINGS_KEY = "detect_settings"  # database metadata: what a run's results depend on besides the scans
+CSV_HEADER = ["query", "match", "distance", "yaw_deg", "fitness", "offset_m"]
+
+log = logging.getLogger(__name__)
 
 
 def _unit_rows(descriptors) -> np.ndarray:
@@ -218,9 +240,10 @@ class LoopDetector:
         timings.add("encode", started)
         return keyframe
 
-    def add(self, keyframe: Keyframe) -> None:
-        """Store a ready keyframe durably and index its descriptor."""
-        self.database.add(keyframe)
+    def add(self, keyframe: Keyframe, note: dict | None = None) -> None:
+        """Store a ready keyframe durably (with an optional note, in the same transaction) and index its
+        descriptor."""
+        self.database.add(keyframe, note)
         if self.index is None:
             self.index = faiss.IndexFlatIP(np.size(keyframe.descriptor))
         self.index.add(_unit_rows(keyframe.descriptor))
@@ -343,98 +366,268 @@ class LoopDetector:
         return verified + [replace(m, is_loop=False) for m in rest]
 
 
+@dataclass(frozen=True)
+class SkippedScan:
+    """A scan ``detect_sequence`` left out because it could not be read or levelled: no keyframe, no query."""
+
+    frame: int
+    file: str
+    error: str  # the exception's type name
+    reason: str
+
+
 @dataclass
 class SequenceRun:
-    """What ``detect_sequence`` found: one best match (or None) per scan, and per-query stage timings."""
+    """What ``detect_sequence`` found, per processed scan in sequence order: its frame id and best match
+    (None: no query, no candidate, or skipped), the per-query stage timings and the skipped scans; the first
+    ``resumed`` scans came from the database's notes."""
 
-    frame_ids: np.ndarray
-    best: list
-    timings: list
-    keyframes_added: int
+    frame_ids: list = field(default_factory=list)
+    best: list = field(default_factory=list)
+    timings: list = field(default_factory=list)
+    keyframes_added: int = 0
+    skipped: list = field(default_factory=list)
+    resumed: int = 0
 
     @property
     def loops(self) -> list[Match]:
         return [m for m in self.best if m is not None and m.is_loop]
 
+    def record(self, frame: int, match: Match | None = None, seconds: dict | None = None,
+               skipped: SkippedScan | None = None) -> None:
+        """Append one processed scan."""
+        self.frame_ids.append(int(frame))
+        self.best.append(match)
+        if seconds is not None:
+            self.timings.append(seconds)
+        if skipped is not None:
+            self.skipped.append(skipped)
+
+
+def _note(match: Match | None = None, seconds: dict | None = None, skipped: SkippedScan | None = None) -> dict:
+    """The database note of one processed scan, from which ``_from_note`` rebuilds its ``record`` call."""
+    if skipped is not None:
+        return {"skipped": {k: v for k, v in asdict(skipped).items() if k != "frame"}}
+    return {"match": None if match is None else asdict(match), "seconds": seconds}
+
+
+def _from_note(frame: int, note: dict) -> dict:
+    if "skipped" in note:
+        return {"skipped": SkippedScan(frame, **note["skipped"])}
+    return {"match": None if note["match"] is None else Match(**note["match"]), "seconds": note["seconds"]}
+
+
+def detection_settings(detector: LoopDetector, exclusion: int, use_poses: bool, exhaustive: bool) -> dict:
+    """Everything a run's matches depend on besides the scans (JSON types): a resumed run must agree."""
+    digest = hashlib.sha256()
+    for key, value in sorted(detector.model.state_dict().items()):
+        digest.update(key.encode())
+        digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+    settings = {"model": asdict(detector.model.config), "weights_sha256": digest.hexdigest(),
+                "detection": detector.config.to_dict(), "canonical": detector.canonical_config.to_dict(),
+                "registration": detector.registration_config.to_dict(), "exclusion_frames": int(exclusion),
+                "use_poses": bool(use_poses), "exhaustive": bool(exhaustive)}
+    return json.loads(json.dumps(settings))
+
+
+def _differences(old, new, prefix: str = "") -> list[str]:
+    """'key: old -> new' for every leaf where two JSON trees differ."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        return [line for key in sorted(set(old) | set(new), key=str)
+                for line in _differences(old.get(key), new.get(key), f"{prefix}{key}.")]
+    return [] if old == new else [f"{prefix.rstrip('.')}: {old} -> {new}"]
+
+
+def _check_settings(database: PlaceDatabase, settings: dict, resume: bool) -> None:
+    """Record the run's settings in the database, or on resuming check that they are those it was built with."""
+    stored = database.meta.get(SETTINGS_KEY)
+    if resume and stored is not None:
+        changed = _differences(json.loads(stored), settings)
+        if changed:
+            raise DatabaseError(f"{database.path}: built with other settings than this run's ({'; '.join(changed)}); "
+                                "resume with the model and detection options it was made with, or start a new "
+                                "database")
+        return
+    if resume and len(database):
+        raise DatabaseError(f"{database.path}: holds {len(database)} keyframes but no detect settings (not made by "
+                            "'findernet detect', or by a version that could not resume); it cannot be resumed")
+    database.set_meta({SETTINGS_KEY: json.dumps(settings, sort_keys=True)})
+
+
+def _resumed_run(database: PlaceDatabase, frame_ids: list[int]) -> SequenceRun:
+    """The processed first scans of a sequence as the database's notes hold them (what a resumed run continues)."""
+    notes = database.notes()
+    done = 0
+    while done < len(frame_ids) and frame_ids[done] in notes:
+        done += 1
+    stray = sorted(set(notes) - set(frame_ids[:done]))
+    if stray:
+        raise DatabaseError(f"{database.path}: holds results of frames {stray[:10]} that are not among this "
+                            f"sequence's first {done} scans: made from another sequence, or scans were renamed")
+    run = SequenceRun(resumed=done)
+    for frame in frame_ids[:done]:
+        run.record(frame, **_from_note(frame, notes[frame]))
+    skipped = {s.frame for s in run.skipped}
+    if database.ids.tolist() != [f for f in run.frame_ids if f not in skipped]:
+        raise DatabaseError(f"{database.path}: its keyframes and its per-scan results disagree; it cannot be "
+                            "resumed")
+    return run
+
 
 def detect_sequence(detector: LoopDetector, sequence, exclusion: int = 50, use_poses: bool = False,
-                    exhaustive: bool = False, progress: bool = True, keyframes=None) -> SequenceRun:
-    """Process a sequence in order: query each scan against the older keyframes outside the exclusion
-    window (the ``exclusion`` most recent are skipped), then add it.  ``keyframes`` (one per scan) skips
-    the front-end, e.g. to replay the same latents with another search mode."""
+                    exhaustive: bool = False, progress: bool = True, keyframes=None, skip_invalid: bool = False,
+                    resume: bool = False, on_scan=None) -> SequenceRun:
+    """Process a sequence in order: query each scan against the stored keyframes of scans more than
+    ``exclusion`` frames (positions in the sequence) older, then store it with what it found.
+
+    ``keyframes`` (one per scan) skips the front-end, e.g. to replay the same latents with another search
+    mode.  ``skip_invalid``: a scan that cannot be read or levelled is recorded as skipped (no keyframe;
+    still a frame of the window, so skips do not shift which scans the others may match) instead of raising.
+    ``resume``: continue the run the database holds (its settings must match), so that the result is that of
+    an uninterrupted run.  ``on_scan(run)`` is called after each scan is committed, and once at the start.
+    """
     from tqdm import tqdm
 
-    best, timings = [], []
-    poses = sequence.poses if use_poses else None
-    if use_poses:
-        sequence.require_poses()
+    database = detector.database
+    poses = sequence.require_poses() if use_poses else None
     times = sequence.times
-    for k in tqdm(range(len(sequence)), desc="detect", unit="scan", disable=not progress):
-        frame_id = int(sequence.frame_ids[k])
+    frame_ids = [int(f) for f in sequence.frame_ids]
+    _check_settings(database, detection_settings(detector, exclusion, use_poses, exhaustive), resume)
+    run = _resumed_run(database, frame_ids) if resume else SequenceRun()
+    position = {frame: k for k, frame in enumerate(frame_ids)}
+    # sequence position of each stored keyframe, in insertion order (keyframes from elsewhere come first)
+    stored = [position[i] for i in database.ids.tolist()] if resume else [-math.inf] * len(database)
+    if on_scan is not None:
+        on_scan(run)
+    start = len(run.frame_ids)
+    for k in tqdm(range(start, len(sequence)), desc="detect", unit="scan", initial=start, total=len(sequence),
+                  disable=not progress):
+        frame_id = frame_ids[k]
         if keyframes is None:
             path = sequence.scan_paths[k]
-            keyframe = detector.make_keyframe(path, frame_id, None if poses is None else poses[k],
-                                              None if times is None else float(times[k]), str(path))
+            try:
+                keyframe = detector.make_keyframe(path, frame_id, None if poses is None else poses[k],
+                                                  None if times is None else float(times[k]), str(path))
+            except SKIPPABLE as exc:
+                if not skip_invalid:
+                    raise
+                skipped = SkippedScan(frame_id, str(path), type(exc).__name__, str(exc))
+                log.warning("scan %d skipped: %s", frame_id, exc)
+                database.add_note(frame_id, _note(skipped=skipped))
+                run.record(frame_id, skipped=skipped)
+                if on_scan is not None:
+                    on_scan(run)
+                continue
         else:
             keyframe = keyframes[k]
         front = {name: detector.timings.seconds[name] if keyframes is None else 0.0 for name in FRONT_END}
-        match = None
-        if len(detector.database) > exclusion:
+        match = seconds = None
+        eligible = bisect.bisect_left(stored, k - exclusion)
+        if eligible:
             matches = detector.query(keyframe, keyframe.pose_prior if use_poses else None,
-                                     exclude_recent=exclusion, exhaustive=exhaustive)
+                                     exclude_recent=len(stored) - eligible, exhaustive=exhaustive)
             match = matches[0] if matches else None
-            stage = {**detector.timings.seconds, **front}
-            stage["total"] += sum(front.values())
-            timings.append(stage)
-        best.append(match)
-        detector.add(keyframe)
-    return SequenceRun(np.asarray(sequence.frame_ids), best, timings, len(sequence))
+            seconds = {**detector.timings.seconds, **front}
+            seconds["total"] += sum(front.values())
+        detector.add(keyframe, _note(match, seconds))
+        stored.append(k)
+        run.keyframes_added += 1
+        run.record(frame_id, match, seconds)
+        if on_scan is not None:
+            on_scan(run)
+    return run
 
 
 def p1_summary(run: SequenceRun, sequence, exclusion: int) -> dict:
-    """P1 AP / max F1 / Recall@1 of a run's best matches against the sequence's ground truth."""
+    """P1 AP / max F1 / Recall@1 of a run's best matches against the sequence's ground truth, over the scans
+    it processed: a skipped scan is no candidate, and as a query it found nothing."""
     from findernet.eval.metrics import evaluate_top1
 
-    frame_to_index = {int(f): i for i, f in enumerate(run.frame_ids)}
-    best_index = np.array([-1 if m is None else frame_to_index[m.candidate_id] for m in run.best])
+    position = {int(f): k for k, f in enumerate(sequence.frame_ids)}
+    row = {f: r for r, f in enumerate(run.frame_ids)}
+    best_index = np.array([-1 if m is None else row[m.candidate_id] for m in run.best], dtype=np.int64)
     best_distance = np.array([math.inf if m is None else m.score for m in run.best])
-    n = len(run.frame_ids)
-    order = np.arange(n)
+    order = np.array([position[f] for f in run.frame_ids], dtype=np.int64)
     allowed = order[None, :] < order[:, None] - exclusion  # what detect_sequence searched: older, outside window
-    result = evaluate_top1(best_index, best_distance, sequence.positions, allowed)
+    allowed[:, [row[s.frame] for s in run.skipped]] = False
+    result = evaluate_top1(best_index, best_distance, sequence.positions[order], allowed)
     return {**result.summary(), "n_revisits": result.n_revisits}
 
 
-def run_detect(sequence_path, out, model, config_name: str, detection: DetectionConfig, exclusion: int = 50,
-               db_path=None, use_poses: bool = False, progress: bool = True) -> dict:
-    """``findernet detect``: process a sequence in order, write loops.csv, best_matches.csv, report.json."""
-    import csv
-    import json
+class _ResultFiles:
+    """loops.csv and best_matches.csv of a run, kept up to date as its scans are committed (an ``on_scan``
+    callback): the first call writes every row so far (a resumed run's included), later calls append."""
 
-    from findernet import __version__
+    def __init__(self, out: Path):
+        self.out = out
+        self.run: SequenceRun | None = None  # the run as of the last call
+        self.written = 0  # entries of run.best already in the files
+
+    def __call__(self, run: SequenceRun) -> None:
+        mode = "a" if self.run is not None else "w"
+        new = [m for m in run.best[self.written:] if m is not None]
+        for name, matches, flag in (("loops.csv", [m for m in new if m.is_loop], False),
+                                    ("best_matches.csv", new, True)):
+            with open(self.out / name, mode, newline="") as handle:
+                writer = csv.writer(handle)
+                if mode == "w":
+                    writer.writerow(CSV_HEADER + (["is_loop"] if flag else []))
+                writer.writerows([m.query_id, m.candidate_id, f"{m.distance:.6g}", f"{m.yaw_deg:.3f}",
+                                  f"{m.fitness:.4f}", f"{m.offset:.3f}", *([int(m.is_loop)] if flag else [])]
+                                 for m in matches)
+        self.run, self.written = run, len(run.best)
+
+
+def run_detect(sequence_path, out, model, config_name: str, detection: DetectionConfig, exclusion: int = 50,
+               db_path=None, use_poses: bool = False, progress: bool = True, skip_invalid: bool = True,
+               resume: bool = False) -> dict:
+    """``findernet detect``: process a sequence in order; loops.csv and best_matches.csv grow as it goes and
+    report.json (written at the start, and at the end whatever ended the run) says whether it completed.
+    ``resume`` continues the database an interrupted run left (a fresh one when there is none)."""
     from findernet.io import Sequence
 
     sequence = Sequence.open(sequence_path)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     db_path = Path(db_path) if db_path is not None else out / "places.db"
-    if db_path.is_file() and db_path.stat().st_size > 0:
-        raise DatabaseError(f"{db_path}: already exists; detect builds a new place database: delete it or "
-                            "pass another --db")
+    if not resume and db_path.is_file() and db_path.stat().st_size > 0:
+        raise DatabaseError(f"{db_path}: already exists; continue that run with --resume, or delete it or pass "
+                            "another --db to start a new one")
+    files = _ResultFiles(out)
     with PlaceDatabase(db_path) as database:
         detector = LoopDetector(model, database, detection)
-        run = detect_sequence(detector, sequence, exclusion, use_poses=use_poses, progress=progress)
-        storage = database.stats()
-    rows = [m for m in run.best if m is not None]
-    for name, matches in (("loops.csv", run.loops), ("best_matches.csv", rows)):
-        with open(out / name, "w", newline="") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(["query", "match", "distance", "yaw_deg", "fitness", "offset_m"]
-                            + (["is_loop"] if name != "loops.csv" else []))
-            for m in matches:
-                extra = [int(m.is_loop)] if name != "loops.csv" else []
-                writer.writerow([m.query_id, m.candidate_id, f"{m.distance:.6g}", f"{m.yaw_deg:.3f}",
-                                 f"{m.fitness:.4f}", f"{m.offset:.3f}", *extra])
+        write_report = partial(_write_report, sequence=sequence, out=out, config_name=config_name,
+                               detection=detection, exclusion=exclusion, use_poses=use_poses, database=database)
+
+        def on_scan(run: SequenceRun) -> None:
+            first = files.run is None
+            files(run)
+            if first:  # from now on report.json describes this run, complete or not
+                write_report(run, error=None, completed=False)
+
+        error = None
+        try:
+            detect_sequence(detector, sequence, exclusion, use_poses=use_poses, progress=progress,
+                            skip_invalid=skip_invalid, resume=resume, on_scan=on_scan)
+        except BaseException as exc:
+            error = f"{type(exc).__name__}: {exc}"
+            raise
+        finally:
+            if files.run is not None:
+                report = write_report(files.run, error=error, completed=error is None)
+                if error is not None:
+                    log.warning("%s: stopped after %d of %d scans (%s); results so far written, continue with "
+                                "--resume", out, len(files.run.frame_ids), len(sequence), error)
+    return report
+
+
+def _write_report(run: SequenceRun, sequence, out: Path, config_name: str, detection: DetectionConfig,
+                  exclusion: int, use_poses: bool, database: PlaceDatabase, error: str | None,
+                  completed: bool) -> dict:
+    """report.json of a (possibly partial) run; returns it."""
+    from findernet import __version__
+
+    storage = database.stats()
     timing_ms = {stage: float(np.median([t[stage] for t in run.timings]) * 1e3) if run.timings else None
                  for stage in STAGES}
     report = {
@@ -442,14 +635,20 @@ def run_detect(sequence_path, out, model, config_name: str, detection: Detection
         "config": {"model": config_name, "detection": detection.to_dict(), "exclusion_frames": exclusion,
                    "candidates": "pose-prior radius" if use_poses else "faiss top-k global descriptor"},
         "findernet_version": __version__,
+        "completed": completed,
+        "error": error,
         "n_scans": len(sequence),
+        "n_processed": len(run.frame_ids),
+        "resumed_scans": run.resumed,
+        "n_keyframes": len(database),
+        "skipped": {"count": len(run.skipped), "scans": [asdict(s) for s in run.skipped]},
         "n_queries": len(run.timings),
         "loops": len(run.loops),
         "threshold": detection.threshold,
         "median_ms": timing_ms,
         "bytes_per_keyframe": storage["bytes_per_keyframe"],
         "file_bytes_per_keyframe": storage["file_bytes_per_keyframe"],
-        "database": str(db_path),
+        "database": str(database.path),
     }
     if sequence.poses is not None:
         positions = sequence.positions
@@ -464,5 +663,5 @@ def run_detect(sequence_path, out, model, config_name: str, detection: Detection
     return report
 
 
-__all__ = ["DetectionConfig", "LoopDetector", "Match", "QueryTimings", "SequenceRun", "Verification",
-           "detect_sequence", "p1_summary", "pick_verified", "run_detect", "verify_candidates"]
+__all__ = ["DetectionConfig", "LoopDetector", "Match", "QueryTimings", "SequenceRun", "SkippedScan", "Verification",
+           "detect_sequence", "detection_settings", "p1_summary", "pick_verified", "run_detect", "verify_candidates"]

@@ -72,3 +72,15 @@ class BagTopicError(ScanReadError):
 
 class AgentError(FinderNetError):
     """A multi-robot agent cannot run: its robot id is already taken, or its network options are invalid."""
+
+
+class KeyFileError(ConfigError):
+    """A signing key or trust file is missing, malformed, or readable by other users."""
+
+
+class SignatureError(FinderNetError):
+    """A multi-robot message is unsigned, signed by a robot outside the trust list, or fails verification."""
+
+
+class SlamError(FinderNetError):
+    """SLAM cannot go on: odometry gave an invalid pose, or the pose graph cannot be solved."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+from agent_runner import Agents
 from multirobot_world import box_world, pooling_model, sensor_pose, write_sequence
 
 from findernet.models import save_weights
@@ -27,3 +28,10 @@ def robot_sequences(tmp_path_factory):
     c[1] = sensor_pose(a[1][0, 3] - 0.8, -0.5, 185.0)
     return {name: write_sequence(root / name, world, poses, seed)
             for seed, (name, poses) in enumerate({"A": a, "B": b, "C": c}.items())}
+
+
+@pytest.fixture
+def agents(tmp_path, model_weights):
+    runner = Agents(tmp_path, model_weights)
+    yield runner
+    runner.stop()

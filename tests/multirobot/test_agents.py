@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
 import time
 import zlib
 
 import numpy as np
 import pytest
 import zenoh
+from agent_runner import ENDPOINT, loop_between
 from multirobot_world import free_ports, pooling_model
 
 from findernet.geometry import pose_error, relative_pose
@@ -22,73 +20,6 @@ from findernet.multirobot.agent import zenoh_config
 from findernet.multirobot.keyframes import model_fingerprint
 
 pytestmark = pytest.mark.timeout(240)
-ENDPOINT = "tcp/127.0.0.1:{}"
-
-
-class Agents:
-    """Starts ``findernet agent`` processes and reads their JSON-lines event logs."""
-
-    def __init__(self, tmp_path, weights):
-        self.tmp_path, self.weights = tmp_path, weights
-        self.processes: list[subprocess.Popen] = []
-
-    def start(self, name: str, robot: str, *flags: str) -> tuple[subprocess.Popen, object]:
-        events = self.tmp_path / f"{name}.jsonl"
-        command = [sys.executable, "-m", "findernet.cli", "agent", "--robot", robot, "--weights", str(self.weights),
-                   "--threshold", "1e9", "--max-closures", "10", "--sync-period", "0.5", "--events", str(events),
-                   "--duration", "200", *flags]
-        log = open(self.tmp_path / f"{name}.log", "w")
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env={**os.environ,
-                                   "OMP_NUM_THREADS": "1"})
-        self.processes.append(process)
-        return process, events
-
-    @staticmethod
-    def events(path, kind: str | None = None) -> list[dict]:
-        if not path.exists():
-            return []
-        lines = [json.loads(line) for line in path.read_text().splitlines() if line.endswith("}")]
-        return [e for e in lines if kind is None or e["event"] == kind]
-
-    def wait(self, path, predicate, timeout: float = 90.0, what: str = "event"):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            found = predicate(self.events(path))
-            if found:
-                return found
-            for process in self.processes:
-                if process.poll() not in (None, 0, -signal.SIGKILL, -signal.SIGTERM):
-                    pytest.fail(f"an agent died (rc {process.returncode}): "
-                                + "".join(p.read_text()[-2000:] for p in self.tmp_path.glob("*.log")))
-            time.sleep(0.2)
-        pytest.fail(f"timed out waiting for {what} in {path.name}: {self.events(path)[-5:]}")
-
-    def stop(self):
-        for process in self.processes:
-            if process.poll() is None:
-                process.terminate()
-        for process in self.processes:
-            try:
-                process.wait(10)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
-
-
-@pytest.fixture
-def agents(tmp_path, model_weights):
-    runner = Agents(tmp_path, model_weights)
-    yield runner
-    runner.stop()
-
-
-def _loop_between(events, robot_1, id_1, robot_2, id_2):
-    for e in events:
-        if e["event"] == "loop":
-            ends = {(e["query_robot"], e["query_keyframe"]), (e["match_robot"], e["match_keyframe"])}
-            if ends == {(robot_1, id_1), (robot_2, id_2)}:
-                return e
-    return None
 
 
 def _check_pose(loop, sequences):
@@ -106,7 +37,7 @@ def test_two_agents_find_the_planted_loop_and_a_late_agent_catches_up(agents, ro
     agents.wait(events_a, lambda ev: [e for e in ev if e["event"] == "own_done"], what="A's keyframes")
     _, events_b = agents.start("B", "B", "--sequence", str(robot_sequences["B"]), "--detect",
                                "--listen", ENDPOINT.format(port_b), "--connect", ENDPOINT.format(port_a))
-    loop = agents.wait(events_b, lambda ev: _loop_between(ev, "B", 2, "A", 3), what="loop B/2 - A/3")
+    loop = agents.wait(events_b, lambda ev: loop_between(ev, "B", 2, "A", 3), what="loop B/2 - A/3")
     _check_pose(loop, robot_sequences)
     agents.wait(events_b, lambda ev: len([e for e in ev if e["event"] == "keyframe"]) >= 6, what="6 keyframes")
     time.sleep(1.5)  # a few more catch-up rounds: nothing may arrive twice
@@ -120,7 +51,7 @@ def test_two_agents_find_the_planted_loop_and_a_late_agent_catches_up(agents, ro
             for reply in session.get("findernet/B/loops", timeout=3.0):
                 if reply.ok is not None:
                     loops = json.loads(reply.ok.payload.to_bytes())
-        assert _loop_between([{"event": "loop", **record} for record in loops], "B", 2, "A", 3)
+        assert loop_between([{"event": "loop", **record} for record in loops], "B", 2, "A", 3)
 
 
 def test_three_agents_find_both_planted_loops(agents, robot_sequences):
@@ -130,8 +61,8 @@ def test_three_agents_find_both_planted_loops(agents, robot_sequences):
     for name, port in (("B", port_b), ("C", port_c)):
         agents.start(name, name, "--sequence", str(robot_sequences[name]), "--publish",
                      "--listen", ENDPOINT.format(port), "--connect", ENDPOINT.format(port_a))
-    both = agents.wait(events_a, lambda ev: (_loop_between(ev, "A", 3, "B", 2), _loop_between(ev, "A", 1, "C", 1))
-                       if _loop_between(ev, "A", 3, "B", 2) and _loop_between(ev, "A", 1, "C", 1) else None,
+    both = agents.wait(events_a, lambda ev: (loop_between(ev, "A", 3, "B", 2), loop_between(ev, "A", 1, "C", 1))
+                       if loop_between(ev, "A", 3, "B", 2) and loop_between(ev, "A", 1, "C", 1) else None,
                        what="loops A/3 - B/2 and A/1 - C/1")
     for loop in both:
         _check_pose(loop, robot_sequences)

@@ -58,7 +58,10 @@ def test_bandwidth_command_writes_report_and_table(tmp_path, revisit_sequence, m
 
 
 def test_bandwidth_command_rejects_bad_bit_widths(tmp_path, revisit_sequence, capsys):
-    assert main(["experiment", "bandwidth", "--sequence", str(revisit_sequence), "--bits", "9",
+    with pytest.raises(SystemExit) as exit_:
+        main(["experiment", "bandwidth", "--sequence", str(revisit_sequence), "--bits", "9", "--out", str(tmp_path)])
+    assert exit_.value.code == 2 and "--bits: must be in 1..8" in capsys.readouterr().err
+    assert main(["experiment", "bandwidth", "--sequence", str(revisit_sequence), "--bits-sweep", "8,9",
                  "--out", str(tmp_path)]) == 2
     assert "1..8 bits" in capsys.readouterr().err
 
@@ -84,5 +87,7 @@ def test_multi_robot_command_builds_submap_keyframes_when_asked(tmp_path, robot_
     report = json.loads((out / "report.json").read_text())
     assert report["config"]["submap"] == {"scans": 2, "step": 1} and report["n_queries"] == 5
     assert "keyframes of 2 scans, 1 apart" in (out / "summary.md").read_text()
-    assert main(["experiment", "multi-robot", "--database", str(robot_sequences["A"]), "--queries",
-                 str(robot_sequences["B"]), "--submap-step", "0", "--out", str(out)]) == 2
+    with pytest.raises(SystemExit) as exit_:
+        main(["experiment", "multi-robot", "--database", str(robot_sequences["A"]), "--queries",
+              str(robot_sequences["B"]), "--submap-step", "0", "--out", str(out)])
+    assert exit_.value.code == 2

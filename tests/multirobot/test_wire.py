@@ -188,3 +188,39 @@ def test_fuzzed_messages_with_a_valid_crc_never_crash_the_parser(edits):
 def test_random_bytes_are_rejected(data):
     with pytest.raises(WireFormatError):
         wire.decode(data)
+
+
+def _with_pose_value(message: bytes, index: int, value: float) -> bytes:
+    """``message`` (from ``_keyframe()``) with pose-prior value ``index`` (0-11 pose, 12-32 covariance) set."""
+    start = 8 + 1 + message[8] + 16 + 28
+    offset = start + (8 * index if index < 12 else 96 + 4 * (index - 12))
+    packed = struct.pack("<d", value) if index < 12 else struct.pack("<f", value)
+    return _recrc(message[:offset] + packed + message[offset + len(packed):-4])
+
+
+@pytest.mark.parametrize("index, value", [(3, 1e300), (7, -2e6), (0, float("nan")), (12, 1e30), (15, float("inf"))])
+def test_pose_priors_out_of_bounds_are_rejected(index, value):
+    with pytest.raises(WireFormatError, match="pose prior"):
+        wire.decode(_with_pose_value(VALID, index, value))
+    keyframe = _keyframe()
+    if index < 12:
+        keyframe.pose[index // 4, index % 4] = value
+    else:
+        keyframe.covariance[0, 3] = keyframe.covariance[3, 0] = value
+    with pytest.raises(WireFormatError, match="pose prior"):
+        wire.encode(keyframe)
+
+
+def test_pose_priors_within_bounds_are_kept():
+    decoded = wire.decode(_with_pose_value(VALID, 3, -wire.MAX_POSE_ABS))
+    assert decoded.pose[0, 3] == -wire.MAX_POSE_ABS
+
+
+def test_differences_ignore_requantisation_and_name_what_changed():
+    original = wire.decode(wire.encode(_keyframe(), bits=8))
+    assert wire.differences(original, wire.decode(wire.encode(original, bits=1))) == []
+    other = wire.decode(wire.encode(_keyframe(seed=5), bits=8))
+    assert wire.differences(original, other) == ["latent"]
+    moved = _keyframe()
+    moved.timestamp, moved.pose = 99.0, None
+    assert wire.differences(original, wire.decode(wire.encode(moved, bits=8))) == ["timestamp", "pose prior"]

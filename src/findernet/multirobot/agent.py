@@ -5,12 +5,22 @@ Key expressions (``<robot>`` = the robot id, ``<id>`` = keyframe id)::
     findernet/<robot>/keyframes/<id>   one wire message per keyframe (pub/sub, and a queryable)
     findernet/<robot>/manifest         queryable: JSON list of the keyframe ids this robot can serve
     findernet/<robot>/loops            the robot's verified inter-robot loops (pub, and a queryable)
-    findernet/<robot>/alive/<token>    liveliness token; two agents with one robot id are refused
+    findernet/<robot>/alive/<token>    liveliness token; two agents with one robot id are refused (advisory
+                                       only with a trust list: a token proves nothing)
 
 Catch-up: every agent watches the liveliness tokens; whenever another robot appears, and then every
-``sync_period`` seconds, it asks that robot's manifest and fetches exactly the keyframes it lacks, so a
-late or restarted agent misses none; keyframes are keyed by (robot, id) so none is processed twice. With
-``state`` every robot's keyframes persist in PlaceDatabases, and a restarted agent resumes from them.
+``sync_period`` seconds, it asks that robot's manifest and fetches the keyframes it lacks (at most
+``MAX_CATCH_UP_IDS`` per robot and period, from a manifest of at most ``MAX_MANIFEST_IDS`` ids), so a
+late or restarted agent misses none; keyframes are keyed by (robot, id) so none is processed twice, and
+a second copy that differs from the first is logged as a conflict (the first stays). With ``state`` every
+robot's keyframes persist in PlaceDatabases, and a restarted agent resumes from them.
+
+Security (docs/multirobot-security.md): with ``key`` the agent signs every keyframe, manifest and loop it
+publishes or serves (findernet.multirobot.signing); with ``trust`` it accepts only messages that carry a
+valid signature of the robot their key names, and refuses the rest with a logged reason. Link
+authentication and access control (TLS with mutual authentication, ACL by certificate name) come from a
+Zenoh configuration file (``zenoh_config``). Without a trust list the exchange is unauthenticated, and the
+agent logs so. No exception escapes a Zenoh callback: each is logged as a ``callback_error`` event.
 
 Network: peer mode on loopback by default, multicast scouting off (nothing leaves the machine unless an
 endpoint says so). Give one agent ``--listen tcp/127.0.0.1:7447`` and the others ``--connect
@@ -35,10 +45,11 @@ import zenoh
 
 from findernet.config import SubmapConfig
 from findernet.detect import DetectionConfig
-from findernet.errors import AgentError, FinderNetError, WireFormatError
+from findernet.errors import AgentError, FinderNetError, KeyFileError, SignatureError, WireFormatError
 from findernet.io import Sequence
 from findernet.multirobot import wire
 from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, InterRobotDetector, model_fingerprint, to_wire
+from findernet.multirobot.signing import load_signer, load_trust
 from findernet.submap import submap_scan
 
 log = logging.getLogger("findernet.agent")
@@ -47,42 +58,66 @@ PREFIX = "findernet"
 KEYFRAME_KEY = re.compile(rf"{PREFIX}/([A-Za-z0-9_-]{{1,32}})/keyframes/([0-9]{{1,10}})")
 ALIVE_KEY = re.compile(rf"{PREFIX}/([A-Za-z0-9_-]{{1,32}})/alive/([0-9]+)_([0-9a-f]+)")
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
+MAX_MANIFEST_IDS = 50_000  # a larger manifest is refused whole (a fake one must not flood the catch-up)
+MAX_MANIFEST_BYTES = 12 * MAX_MANIFEST_IDS + 256
+MAX_CATCH_UP_IDS = 256  # keyframes requested per robot and sync period, and ids accepted in one query
+IDS_SELECTOR = re.compile(rf"[0-9]{{1,10}}(?:,[0-9]{{1,10}}){{0,{MAX_CATCH_UP_IDS - 1}}}")
 
 
 def keyframe_key(robot: str, keyframe_id: int) -> str:
     return f"{PREFIX}/{robot}/keyframes/{keyframe_id}"
 
 
-def zenoh_config(mode: str = "peer", listen=DEFAULT_LISTEN, connect=()) -> zenoh.Config:
-    """Peer (or client) configuration with multicast scouting off: only the given endpoints are used."""
-    if mode not in ("peer", "client"):
+def zenoh_config(mode: str | None = None, listen=None, connect=None, file=None) -> zenoh.Config:
+    """The session's Zenoh configuration. Without ``file``: peer mode, ``DEFAULT_LISTEN``, no connect
+    endpoint and multicast scouting off, so only the given endpoints are used. With ``file`` (a Zenoh
+    json5 configuration: TLS certificates, access control, ...), every setting is the file's except the
+    mode and endpoints given here (None: keep the file's)."""
+    if file is None:
+        config = zenoh.Config()
+        config.insert_json5("scouting/multicast/enabled", "false")
+        mode, connect = mode or "peer", connect or ()
+        listen = DEFAULT_LISTEN if listen is None else listen
+    else:
+        try:
+            config = zenoh.Config.from_file(str(file))
+        except Exception as exc:  # zenoh raises its own ZError on missing files and bad json5 alike
+            raise AgentError(f"{file}: not a usable Zenoh configuration: {str(exc).splitlines()[0]}") from None
+    if mode not in (None, "peer", "client"):
         raise AgentError(f"zenoh mode must be 'peer' or 'client', got {mode!r}")
-    if mode == "client" and not connect:
+    if mode == "client" and file is None and not connect:
         raise AgentError("client mode needs at least one --connect endpoint (a Zenoh router)")
-    for endpoint in (*listen, *connect):
+    for endpoint in (*(listen or ()), *(connect or ())):
         if not re.fullmatch(r"(tcp|udp|quic|tls|unixsock-stream)/\S+", endpoint):
             raise AgentError(f"bad Zenoh endpoint {endpoint!r}; expected e.g. tcp/127.0.0.1:7447")
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
-    config.insert_json5("listen/endpoints", json.dumps(list(listen) if mode == "peer" else []))
-    config.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    config.insert_json5("scouting/multicast/enabled", "false")
+    if mode is not None:
+        config.insert_json5("mode", json.dumps(mode))
+    if listen is not None:
+        config.insert_json5("listen/endpoints", json.dumps(list(listen) if mode != "client" else []))
+    if connect is not None:
+        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return config
 
 
 class EventLog:
-    """Machine-readable JSON lines (one per event) beside the human log, for scripts and tests."""
+    """Machine-readable JSON lines (one per event) beside the human log, for scripts and tests; Zenoh
+    callback threads write to it too, so lines are written under a lock."""
 
     def __init__(self, path=None):
         self._file = None if path is None else open(path, "a", buffering=1, encoding="utf-8")
+        self._lock = threading.Lock()
 
     def __call__(self, event: str, **fields) -> None:
         if self._file is not None:
-            self._file.write(json.dumps({"event": event, "time": time.time(), **fields}) + "\n")
+            line = json.dumps({"event": event, "time": time.time(), **fields}) + "\n"
+            with self._lock:
+                self._file.write(line)
 
     def close(self) -> None:
         if self._file is not None:
-            self._file.close()
+            with self._lock:
+                self._file.close()
+                self._file = None
 
 
 @dataclass
@@ -93,9 +128,12 @@ class AgentOptions:
     sequence: Path | None = None
     publish: bool = False
     detect: bool = False
-    mode: str = "peer"
-    listen: tuple = DEFAULT_LISTEN
-    connect: tuple = ()
+    mode: str | None = None  # None, listen None, connect None: the zenoh_config file's, or findernet's defaults
+    listen: tuple | None = None
+    connect: tuple | None = None
+    zenoh_config: Path | None = None  # Zenoh json5 configuration (TLS, access control)
+    key: Path | None = None  # this robot's Ed25519 private key: sign what it publishes and serves
+    trust: Path | None = None  # trust file: accept only messages signed by the robots it lists
     bits: int = wire.DEFAULT_BITS
     max_bytes: int | None = wire.DEFAULT_BUDGET  # fewer bits (down to 1) when a message would exceed it
     period: float = 0.0  # s between own keyframes (0: as fast as the front-end goes)
@@ -120,31 +158,54 @@ class Agent:
         self.model_tag = model_fingerprint(model)
         config = model.config
         self._latent_shape = (config.latent_channels, config.latent_size, config.latent_size)
+        self.signer = None if options.key is None else load_signer(options.key, self.robot)
+        self.trust = None if options.trust is None else load_trust(options.trust)
+        if self.signer and self.trust and self.trust.public_key(self.robot) not in (None, self.signer.public_key):
+            raise KeyFileError(f"{options.trust}: robot {self.robot!r} is listed with another public key than "
+                               f"the one of {options.key}")
         self.events = EventLog(options.events)
         self._temporary = None if options.state else tempfile.mkdtemp(prefix=f"findernet-{self.robot}-")
         state = Path(options.state or self._temporary)
         self.detector = InterRobotDetector(model, self.robot, state, options.detection, dyt_prior=options.dyt_prior,
                                            max_closures=options.max_closures)
         self._inbox: queue.Queue = queue.Queue()
-        self._own: dict[int, bytes] = {}
+        self._own: dict[int, tuple[bytes, bytes | None]] = {}  # id -> (message, signature)
         self._loops: list[dict] = []
         self._live: dict[str, str] = {}  # robot -> liveliness token
         self._requested: dict[tuple[str, int], float] = {}
+        self._asked: dict[str, int] = {}  # robot -> keyframes requested this sync period
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.session = None
         self.sequence = None
         self.rejected = 0
+        self.conflicts = 0
         for robot in self.detector.robots():
             self.events("restored", robot=robot, ids=sorted(self.detector.known(robot)))
         for keyframe in self.detector.keyframes(self.robot):
-            self._own[keyframe.keyframe_id] = self._encode(keyframe)
+            message = self._encode(keyframe)
+            self._own[keyframe.keyframe_id] = (message, self._sign(keyframe_key(self.robot, keyframe.keyframe_id),
+                                                                   message))
 
     def _encode(self, keyframe: wire.Keyframe) -> bytes:
         """The wire message of an own keyframe: ``bits`` wide, or narrower to fit ``max_bytes``."""
         if self.options.max_bytes is None:
             return wire.encode(keyframe, self.options.bits)
         return wire.encode_within(keyframe, self.options.max_bytes, max_bits=self.options.bits)[0]
+
+    def _sign(self, key: str, payload: bytes) -> bytes | None:
+        """This robot's signature of (key, payload), the attachment of what it sends; None without a key."""
+        return None if self.signer is None else self.signer.sign(key, payload)
+
+    def _unverified(self, robot: str, key: str, payload: bytes, signature: bytes | None) -> str | None:
+        """Why a message claiming to be ``robot``'s must be refused (None: verified, or no trust list)."""
+        if self.trust is None:
+            return None
+        try:
+            self.trust.verify(robot, key, payload, signature)
+        except SignatureError as exc:
+            return str(exc)
+        return None
 
     @property
     def own_ids(self) -> list[int]:
@@ -162,24 +223,40 @@ class Agent:
     def start(self) -> None:
         """Open the session and declare every entity; subscriptions first, so nothing falls in a gap."""
         options = self.options
-        self.session = zenoh.open(zenoh_config(options.mode, options.listen, options.connect))
+        config = zenoh_config(options.mode, options.listen, options.connect, options.zenoh_config)
+        self.session = zenoh.open(config)
         self.token = f"{time.time_ns()}_{self.session.zid()}"
+        guard = self._guard
         if options.detect:
             self._subscriber = self.session.declare_subscriber(
-                f"{PREFIX}/*/keyframes/*", lambda s: self._incoming("subscriber", s),
+                f"{PREFIX}/*/keyframes/*", guard("keyframe subscriber", lambda s: self._incoming("subscriber", s)),
                 allowed_origin=zenoh.Locality.REMOTE)
         self._queryables = [
-            self.session.declare_queryable(f"{PREFIX}/{self.robot}/keyframes/*", self._serve_keyframes),
-            self.session.declare_queryable(f"{PREFIX}/{self.robot}/manifest", self._serve_manifest),
-            self.session.declare_queryable(f"{PREFIX}/{self.robot}/loops", self._serve_loops),
+            self.session.declare_queryable(f"{PREFIX}/{self.robot}/keyframes/*",
+                                           guard("keyframe queryable", self._serve_keyframes)),
+            self.session.declare_queryable(f"{PREFIX}/{self.robot}/manifest",
+                                           guard("manifest queryable", self._serve_manifest)),
+            self.session.declare_queryable(f"{PREFIX}/{self.robot}/loops", guard("loops queryable", self._serve_loops)),
         ]
         self._liveliness = self.session.liveliness().declare_subscriber(
-            f"{PREFIX}/*/alive/*", lambda s: self._inbox.put(("alive", s.kind, str(s.key_expr))), history=True)
+            f"{PREFIX}/*/alive/*", guard("liveliness", lambda s: self._inbox.put(("alive", s.kind, str(s.key_expr)))),
+            history=True)
         self._token = self.session.liveliness().declare_token(f"{PREFIX}/{self.robot}/alive/{self.token}")
+        endpoints = {name: json.loads(config.get_json(f"{name}/endpoints")) for name in ("listen", "connect")}
         self.events("started", robot=self.robot, zid=str(self.session.zid()), publish=options.publish,
-                    detect=options.detect, listen=list(options.listen), connect=list(options.connect))
-        log.info("agent %s up (zenoh id %s), listening on %s, connecting to %s", self.robot, self.session.zid(),
-                 list(options.listen), list(options.connect))
+                    detect=options.detect, signed=self.signer is not None, verified=self.trust is not None,
+                    **endpoints)
+        if self.trust is None:
+            self._insecure("unauthenticated", "no trust list (--trust): keyframes from any peer are accepted, "
+                           "and any peer can claim any robot id")
+        if self.signer is None:
+            self._insecure("unsigned", "no private key (--key): this robot's messages are unsigned, so agents "
+                           "with a trust list refuse them")
+        log.info("agent %s up (zenoh id %s), endpoints %s", self.robot, self.session.zid(), endpoints)
+
+    def _insecure(self, event: str, reason: str) -> None:
+        log.warning("%s: %s", self.robot, reason)
+        self.events(event, robot=self.robot, reason=reason)
 
     def stop(self) -> None:
         self._stop.set()
@@ -194,13 +271,23 @@ class Agent:
             shutil.rmtree(self._temporary, ignore_errors=True)
 
     # --- zenoh callbacks (zenoh threads: only queue work for the main loop) ---------------------------
+    def _guard(self, name: str, callback):
+        """``callback`` that logs, never raises: an exception escaping into Zenoh would kill its thread."""
+        def guarded(argument) -> None:
+            try:
+                callback(argument)
+            except Exception as exc:  # whatever went wrong, the Zenoh thread must survive
+                log.error("%s callback failed: %r", name, exc)
+                self.events("callback_error", callback=name, error=repr(exc))
+        return guarded
+
     def _incoming(self, via: str, sample) -> None:
         size = len(sample.payload)
         if size > wire.MAX_MESSAGE_BYTES:  # dropped before it is even copied out of Zenoh
             self._inbox.put(("reject", str(sample.key_expr), size, f"oversized message: {size} bytes > limit "
                              f"{wire.MAX_MESSAGE_BYTES}"))
             return
-        self._inbox.put(("keyframe", via, str(sample.key_expr), sample.payload.to_bytes()))
+        self._inbox.put(("keyframe", via, str(sample.key_expr), sample.payload.to_bytes(), _attachment(sample)))
 
     def _reply(self, reply) -> None:
         if reply.ok is not None:
@@ -208,23 +295,31 @@ class Agent:
 
     def _serve_keyframes(self, query) -> None:
         wanted = query.parameters.get("ids")
+        if wanted is not None and not IDS_SELECTOR.fullmatch(wanted):
+            self._inbox.put(("reject", str(query.selector)[:200], len(wanted), "catch-up query: ids must be 1 to "
+                             f"{MAX_CATCH_UP_IDS} comma-separated decimal keyframe ids"))
+            return
         with self._lock:
             own = list(self._own.items())
-        ids = None if wanted is None else {int(i) for i in wanted.split(",") if i.isdigit()}
-        for keyframe_id, message in own:
+        ids = None if wanted is None else {int(i) for i in wanted.split(",")}
+        for keyframe_id, (message, signature) in own:
             key = keyframe_key(self.robot, keyframe_id)
             if (ids is None or keyframe_id in ids) and query.key_expr.intersects(zenoh.KeyExpr(key)):
-                query.reply(key, message)
+                query.reply(key, message, attachment=signature)
 
     def _serve_manifest(self, query) -> None:
         with self._lock:
             ids = sorted(self._own)
-        query.reply(f"{PREFIX}/{self.robot}/manifest", json.dumps({"robot": self.robot, "ids": ids}))
+        key = f"{PREFIX}/{self.robot}/manifest"
+        payload = json.dumps({"robot": self.robot, "ids": ids}).encode()
+        query.reply(key, payload, attachment=self._sign(key, payload))
 
     def _serve_loops(self, query) -> None:
         with self._lock:
             loops = list(self._loops)
-        query.reply(f"{PREFIX}/{self.robot}/loops", json.dumps(loops))
+        key = f"{PREFIX}/{self.robot}/loops"
+        payload = json.dumps(loops).encode()
+        query.reply(key, payload, attachment=self._sign(key, payload))
 
     # --- main loop ------------------------------------------------------------------------------------
     def _own_scans(self) -> list[int]:
@@ -274,11 +369,11 @@ class Agent:
         if kind == "keyframe":
             self._receive(*item[1:])
         elif kind == "reject":
-            self._reject(item[1], item[2], item[3])
+            self._reject(*item[1:])
         elif kind == "alive":
-            self._alive(item[1], item[2])
+            self._alive(*item[1:])
         elif kind == "manifest":
-            self._manifest(item[1])
+            self._manifest(*item[1:])
 
     def _own_keyframe(self, index: int) -> None:
         frame_id = int(self.sequence.frame_ids[index])
@@ -298,14 +393,17 @@ class Agent:
             self.events("skipped", robot=self.robot, keyframe=frame_id, reason=str(exc))
             return
         decoded = wire.decode(message)
+        key = keyframe_key(self.robot, frame_id)
+        signature = self._sign(key, message)
         with self._lock:
-            self._own[frame_id] = message
+            self._own[frame_id] = (message, signature)
         if self.options.publish:
-            self.session.put(keyframe_key(self.robot, frame_id), message)
+            self.session.put(key, message, attachment=signature)
             self.events("published", robot=self.robot, keyframe=frame_id, bytes=len(message))
         self._detected(self.detector.add(decoded))
 
-    def _receive(self, via: str, key: str, message: bytes) -> None:
+    def _receive(self, via: str, key: str, message: bytes, signature: bytes | None) -> None:
+        """Check a keyframe (key, signature, format, model), then store it and detect loops with it."""
         match = KEYFRAME_KEY.fullmatch(key)
         if match is None:
             self._reject(key, len(message), "key expression is not findernet/<robot>/keyframes/<id>")
@@ -315,7 +413,9 @@ class Agent:
         if robot == self.robot:
             self._reject(key, len(message), f"another agent publishes keyframes as robot {robot!r} (this one)")
             return
-        if keyframe_id in self.detector.known(robot):
+        reason = self._unverified(robot, key, message, signature)
+        if reason:
+            self._reject(key, len(message), reason)
             return
         try:
             keyframe = wire.decode(message)
@@ -325,6 +425,10 @@ class Agent:
         if (keyframe.robot, keyframe.keyframe_id) != (robot, keyframe_id):
             self._reject(key, len(message), f"message is keyframe {keyframe.robot}/{keyframe.keyframe_id}, "
                                             f"published under {key}")
+            return
+        held = self.detector.get(robot, keyframe_id)
+        if held is not None:
+            self._conflict(key, via, wire.differences(held, keyframe))
             return
         if keyframe.model_tag != self.model_tag:
             self._reject(key, len(message), f"latent from another model (tag {keyframe.model_tag:08x}, this "
@@ -343,17 +447,29 @@ class Agent:
         log.debug("keyframe %s/%d via %s (%d bytes)", robot, keyframe_id, via, len(message))
         self._detected(loops)
 
+    def _conflict(self, key: str, via: str, fields: list[str]) -> None:
+        """A second copy of a held keyframe: the same one again is dropped; a different one is logged (the
+        first copy stays: with a trust list both are signed by their robot, without one either may be forged)."""
+        if not fields:
+            return
+        self.conflicts += 1
+        log.warning("conflicting copy of %s via %s (differs in %s): the first copy is kept", key, via,
+                    ", ".join(fields))
+        self.events("conflict", key=key, via=via, fields=fields)
+
     def _reject(self, key: str, size: int, reason: str) -> None:
         self.rejected += 1
         log.warning("rejected message on %s (%d bytes): %s", key, size, reason)
         self.events("rejected", key=key, bytes=size, reason=reason)
 
     def _detected(self, loops) -> None:
+        key = f"{PREFIX}/{self.robot}/loops"
         for loop in loops:
             record = {"robot": self.robot, **loop.to_dict()}
             with self._lock:
                 self._loops.append(record)
-            self.session.put(f"{PREFIX}/{self.robot}/loops", json.dumps(record))
+            payload = json.dumps(record).encode()
+            self.session.put(key, payload, attachment=self._sign(key, payload))
             self.events("loop", **record)
             log.info("loop: %s/%d <-> %s/%d, distance %.3f, t = %s m", record["query_robot"],
                      record["query_keyframe"], record["match_robot"], record["match_keyframe"], loop.distance,
@@ -373,14 +489,22 @@ class Agent:
             if token != self.token:
                 self._duplicate(token)
             return
+        if self.trust is not None and robot not in self.trust.keys:
+            return  # nothing it sends would be accepted: no manifest to ask
         self._live[robot] = token
         self.events("peer", robot=robot)
         if self.options.detect:
             self._ask_manifest(robot)
 
     def _duplicate(self, other: str) -> None:
-        """Two agents claim one robot id: the one that started later stops with an error."""
+        """Two agents claim one robot id: without a trust list the one that started later stops with an error.
+        With one, a liveliness token proves nothing (any peer may declare one), so it is only logged."""
         mine, theirs = self.token.split("_"), other.split("_")
+        if self.trust is not None:
+            log.warning("a peer (zenoh id %s) declares robot id %r too; not stopping: with a trust list only "
+                        "signed messages count", theirs[1], self.robot)
+            self.events("duplicate_robot", robot=self.robot, other=other, advisory=True)
+            return
         if (int(theirs[0]), theirs[1]) < (int(mine[0]), mine[1]):
             self.events("duplicate_robot", robot=self.robot, other=other)
             raise AgentError(f"robot id {self.robot!r} is already used by another agent on this Zenoh network "
@@ -388,36 +512,57 @@ class Agent:
         log.error("another agent (zenoh id %s) started later with robot id %r; it will stop", theirs[1], self.robot)
 
     def _sync(self) -> None:
+        now, horizon = time.monotonic(), 2 * self.options.sync_period
+        self._requested = {k: t for k, t in self._requested.items() if now - t <= horizon}
+        self._asked.clear()
         if self.options.detect:
             for robot in list(self._live):
                 self._ask_manifest(robot)
 
     def _ask_manifest(self, robot: str) -> None:
         def on_reply(reply):
-            if reply.ok is not None:
-                self._inbox.put(("manifest", reply.ok.payload.to_bytes()))
-        self.session.get(f"{PREFIX}/{robot}/manifest", on_reply, timeout=5.0)
+            if reply.ok is None:
+                return
+            sample, size = reply.ok, len(reply.ok.payload)
+            if size > MAX_MANIFEST_BYTES:
+                self._inbox.put(("reject", str(sample.key_expr), size, f"oversized manifest: {size} bytes > limit "
+                                 f"{MAX_MANIFEST_BYTES}"))
+                return
+            self._inbox.put(("manifest", robot, str(sample.key_expr), sample.payload.to_bytes(), _attachment(sample)))
+        self.session.get(f"{PREFIX}/{robot}/manifest", self._guard("manifest reply", on_reply), timeout=5.0)
 
-    def _manifest(self, payload: bytes) -> None:
+    def _manifest(self, robot: str, key: str, payload: bytes, signature: bytes | None) -> None:
+        """Request the keyframes of ``robot``'s manifest this agent lacks, at most MAX_CATCH_UP_IDS per period."""
+        reason = None if key == f"{PREFIX}/{robot}/manifest" else f"manifest reply for robot {robot!r} on {key}"
+        reason = reason or self._unverified(robot, key, payload, signature)
         try:
             manifest = json.loads(payload)
-            robot = wire.check_robot_id(manifest["robot"])
-            ids = {int(i) for i in manifest["ids"]}
-        except (ValueError, KeyError, TypeError, WireFormatError) as exc:
-            log.warning("ignoring a malformed manifest: %s", exc)
+            ids = manifest["ids"]
+            if manifest["robot"] != robot or not isinstance(ids, list) or len(ids) > MAX_MANIFEST_IDS or \
+                    not all(type(i) is int and 0 <= i < 2**32 for i in ids):
+                raise ValueError(f"not robot {robot!r}'s list of at most {MAX_MANIFEST_IDS} 32-bit ids")
+        except (ValueError, KeyError, TypeError) as exc:
+            reason = reason or f"malformed manifest: {exc}"
+        if reason:
+            self._reject(key, len(payload), reason)
             return
-        now = time.monotonic()
-        missing = sorted(i for i in ids - self.detector.known(robot)
-                         if now - self._requested.get((robot, i), -1e9) > 2 * self.options.sync_period)
+        now, budget = time.monotonic(), MAX_CATCH_UP_IDS - self._asked.get(robot, 0)
+        missing = sorted(i for i in set(ids) if self.detector.get(robot, i) is None
+                         and now - self._requested.get((robot, i), -1e9) > 2 * self.options.sync_period)[:budget]
         if not missing:
             return
         for keyframe_id in missing:
             self._requested[robot, keyframe_id] = now
+        self._asked[robot] = self._asked.get(robot, 0) + len(missing)
         self.events("catch_up", robot=robot, missing=missing)
         log.debug("catching up on %d keyframes of robot %s", len(missing), robot)
-        for start in range(0, len(missing), 256):
-            ids = ",".join(map(str, missing[start:start + 256]))
-            self.session.get(f"{PREFIX}/{robot}/keyframes/*?ids={ids}", self._reply, timeout=10.0)
+        self.session.get(f"{PREFIX}/{robot}/keyframes/*?ids={','.join(map(str, missing))}",
+                         self._guard("keyframe reply", self._reply), timeout=10.0)
+
+
+def _attachment(sample) -> bytes | None:
+    """A sample's attachment (the sender's signature) as bytes, None when it has none."""
+    return None if sample.attachment is None else sample.attachment.to_bytes()
 
 
 def run_agent(options: AgentOptions, model) -> Agent:

@@ -168,6 +168,10 @@ class InterRobotDetector:
     def robots(self) -> list[str]:
         return sorted(self._detectors)
 
+    def get(self, robot: str, keyframe_id: int) -> wire.Keyframe | None:
+        """The keyframe held for (robot, id), or None."""
+        return self._keyframes.get((robot, keyframe_id))
+
     def keyframes(self, robot: str) -> list[wire.Keyframe]:
         return [kf for (r, _), kf in sorted(self._keyframes.items()) if r == robot]
 

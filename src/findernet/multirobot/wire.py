@@ -19,7 +19,9 @@ the long zero runs of empty DEM regions.
 
 The parser is strict and bounded: a message longer than ``MAX_MESSAGE_BYTES``, a declared shape above
 ``MAX_LATENT_VALUES``, a bad CRC, or a zstd frame whose declared content size differs from the shape
-is rejected before any decompression, so a compression bomb never allocates memory.
+is rejected before any decompression, so a compression bomb never allocates memory. Pose prior entries
+must be finite and within ``MAX_POSE_ABS`` (metres; rotation entries lie in [-1, 1]), covariance entries
+within ``MAX_COVARIANCE_ABS``: a prior of 1e300 m would wreck any pose graph it reached.
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ MAX_LATENT_VALUES = 4 * 256 * 256
 MAX_CHANNELS = 64
 MAX_ROBOT_ID = 32
 ROBOT_ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,32}")
+MAX_POSE_ABS = 1e6  # m: no map frame is a thousand kilometres wide
+MAX_COVARIANCE_ABS = 1e12  # m^2, rad^2 and m rad
 DEFAULT_BITS = 8  # measured: 4 bits cost 0.046 inter-robot P1 AP, 6 bits 0.015 (cpu config, simulated cars)
 DEFAULT_BUDGET = 2048  # bytes per keyframe the agents aim for (rate control: fewer bits when needed)
 ZSTD_LEVEL = 19
@@ -119,7 +123,9 @@ def encode(keyframe: Keyframe, bits: int = DEFAULT_BITS, level: int = ZSTD_LEVEL
     if has_pose:
         pose = np.asarray(keyframe.pose, float).reshape(4, 4)[:3]
         cov = np.zeros((6, 6)) if keyframe.covariance is None else np.asarray(keyframe.covariance, float)
-        parts.append(_POSE.pack(*pose.reshape(-1), *cov.reshape(6, 6)[_TRIU]))
+        values = (*pose.reshape(-1), *cov.reshape(6, 6)[_TRIU])
+        _check_pose_prior(values)
+        parts.append(_POSE.pack(*values))
     payload = zstandard.ZstdCompressor(level=level, write_content_size=True).compress(codes.tobytes())
     parts += [_SHAPE.pack(channels, height, width), offset.astype("<f4").tobytes(),
               scale.astype("<f4").tobytes(), _U32.pack(len(payload)), payload]
@@ -171,6 +177,15 @@ def _finite(values, what: str) -> None:
         raise WireFormatError(f"non-finite value in {what}")
 
 
+def _check_pose_prior(values) -> None:
+    """12 pose then 21 covariance values: finite and within MAX_POSE_ABS / MAX_COVARIANCE_ABS."""
+    _finite(values, "pose prior")
+    pose, covariance = np.abs(values[:12]), np.abs(values[12:])
+    if pose.max() > MAX_POSE_ABS or covariance.max() > MAX_COVARIANCE_ABS:
+        raise WireFormatError(f"pose prior out of bounds: |pose| {pose.max():.3g} (limit {MAX_POSE_ABS:g} m), "
+                              f"|covariance| {covariance.max():.3g} (limit {MAX_COVARIANCE_ABS:g})")
+
+
 def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> Keyframe:
     """Parse and validate one wire message; anything malformed raises :class:`WireFormatError`."""
     if not isinstance(message, bytes | bytearray | memoryview):
@@ -204,7 +219,7 @@ def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> Keyframe:
     pose = covariance = None
     if flags & FLAG_POSE_PRIOR:
         values = reader.unpack(_POSE, "pose prior")
-        _finite(values, "pose prior")
+        _check_pose_prior(values)
         pose = np.vstack([np.array(values[:12]).reshape(3, 4), [0.0, 0.0, 0.0, 1.0]])
         covariance = np.zeros((6, 6))
         covariance[_TRIU] = values[12:]
@@ -246,3 +261,28 @@ def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> Keyframe:
     return Keyframe(robot=robot, keyframe_id=keyframe_id, timestamp=timestamp, latent=latent,
                     roll_deg=roll, pitch_deg=pitch, plane=np.array([a, b, c, d], np.float32),
                     sensor_height=height, pose=pose, covariance=covariance, model_tag=model_tag)
+
+
+def differences(a: Keyframe, b: Keyframe) -> list[str]:
+    """Fields in which two copies of one keyframe differ beyond re-quantisation (empty: the same keyframe).
+
+    A genuine copy re-encoded at any 1..8 bits (e.g. after its robot restarted) differs from the first
+    by at most half its channel's span per latent value, so a latent counts as different beyond 0.6 span.
+    """
+    out = [name for name, x, y in (("robot", a.robot, b.robot), ("keyframe id", a.keyframe_id, b.keyframe_id),
+                                   ("timestamp", a.timestamp, b.timestamp), ("model tag", a.model_tag, b.model_tag))
+           if x != y]
+    canon = [a.roll_deg, a.pitch_deg, a.sensor_height, *np.asarray(a.plane).reshape(-1)]
+    other = [b.roll_deg, b.pitch_deg, b.sensor_height, *np.asarray(b.plane).reshape(-1)]
+    if not np.array_equal(np.float32(canon), np.float32(other)):
+        out.append("canonicalisation")
+    if (a.pose is None) != (b.pose is None) or (a.pose is not None and not np.allclose(a.pose, b.pose, 1e-9, 1e-9)):
+        out.append("pose prior")
+    if a.latent.shape != b.latent.shape:
+        out.append("latent shape")
+    else:
+        flat_a, flat_b = a.latent.reshape(len(a.latent), -1), b.latent.reshape(len(b.latent), -1)
+        span = np.maximum(np.ptp(flat_a, axis=1), np.ptp(flat_b, axis=1))
+        if np.any(np.abs(flat_a - flat_b).max(axis=1) > 0.6 * span + 1e-6):
+            out.append("latent")
+    return out
