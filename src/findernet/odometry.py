@@ -1,8 +1,9 @@
 """LiDAR odometry front-ends for the SLAM pipeline: KISS-ICP, and ground truth with injected drift.
 
 Both expose ``step(points, timestamp) -> 4 x 4 sensor pose`` in the odometry frame, so the pipeline
-does not care which one runs. The drifted ground truth gives controlled experiments a known,
-reproducible drift.
+does not care which one runs, and ``residual_m``: the last step's registration residual (None when
+the front-end registers nothing). The drifted ground truth gives controlled experiments a known,
+reproducible drift. ``OdometryHealthConfig`` bounds what a healthy step may look like.
 """
 
 from __future__ import annotations
@@ -12,8 +13,49 @@ from dataclasses import dataclass
 import numpy as np
 
 from findernet.config import _Config
-from findernet.errors import ConfigError, InvalidScanError
+from findernet.errors import ConfigError, InvalidScanError, SlamError
 from findernet.geometry import relative_pose, rpy_matrix, se3
+
+ROTATION_TOLERANCE = 1e-4  # max |R^T R - I| and |det R - 1| of a pose accepted as a rotation
+
+
+@dataclass(frozen=True)
+class OdometryHealthConfig(_Config):
+    """Bounds of a healthy odometry step; a step beyond one is suspect (divergence, not ordinary drift).
+
+    Motion bounds are physics: no road vehicle or walking robot exceeds ``max_speed_mps`` or
+    ``max_turn_rate_dps`` (checked when the step's time difference is positive). The registration bound is
+    KISS-ICP's: the median distance of the registered scan's points to the previous scan's points. On
+    simulated drives (town, HDL-64 dense and HDL-32 at 0.5 m voxels, 0.9-3.5 m per step) correct steps stay
+    below 0.8 m and diverged ones (off by > 0.5 m) above 1.6 m. Suspect steps at most ``merge_gap`` scans
+    apart form one segment; a large residual alone can be a view change, so a segment of residuals only
+    needs ``min_residual_steps`` steps, a motion bound counts at once.
+    """
+
+    max_speed_mps: float = 40.0  # 144 km/h
+    max_turn_rate_dps: float = 180.0  # half a turn per second
+    max_residual_m: float = 1.5  # median registration residual
+    min_residual_steps: int = 2
+    merge_gap: int = 2  # scans
+
+    def __post_init__(self):
+        bad = [name for name in ("max_speed_mps", "max_turn_rate_dps", "max_residual_m")
+               if not (getattr(self, name) > 0 and np.isfinite(getattr(self, name)))]
+        if bad or self.min_residual_steps < 1 or self.merge_gap < 1:
+            raise ConfigError(f"OdometryHealthConfig: {bad or ''} must be positive and finite, "
+                              "min_residual_steps and merge_gap >= 1")
+
+
+def check_pose(pose: np.ndarray, what: str) -> np.ndarray:
+    """``pose`` as a float 4 x 4 rigid transform, or SlamError: a NaN or a non-rotation would break the graph."""
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        raise SlamError(f"{what}: pose is not a finite 4 x 4 matrix")
+    rotation = pose[:3, :3]
+    if (np.abs(rotation.T @ rotation - np.eye(3)).max() > ROTATION_TOLERANCE
+            or abs(np.linalg.det(rotation) - 1.0) > ROTATION_TOLERANCE or np.any(pose[3] != (0, 0, 0, 1))):
+        raise SlamError(f"{what}: pose rotation is not orthonormal with determinant 1")
+    return pose
 
 
 @dataclass(frozen=True)
@@ -37,7 +79,8 @@ class KissOdometryConfig(_Config):
 class KissOdometry:
     """KISS-ICP (Vizzo et al. 2023) point-to-point ICP against a local voxel map, no deskewing.
 
-    Scans without per-point timestamps cannot be deskewed, so deskewing is off.
+    Scans without per-point timestamps cannot be deskewed, so deskewing is off. ``residual_m``: median
+    distance of the last registered scan (KISS-ICP's downsampled source) to the previous scan's points.
     """
 
     def __init__(self, config: KissOdometryConfig = KissOdometryConfig()):
@@ -53,14 +96,25 @@ class KissOdometry:
         kiss.registration.max_num_threads = config.max_num_threads
         self.config = config
         self._icp = KissICP(kiss)
+        self._previous = None  # cKDTree of the previous scan's points (downsampled at half a voxel)
+        self.residual_m: float | None = None
 
     def step(self, points: np.ndarray, timestamp: float) -> np.ndarray:
         """Register one scan; returns its sensor pose (first scan = identity)."""
+        from scipy.spatial import cKDTree
+
         xyz = np.asarray(points, dtype=np.float64)[:, :3]
         if len(xyz) < 10:
             raise InvalidScanError(f"KISS-ICP needs a scan with points, got {len(xyz)} at t={timestamp}")
-        self._icp.register_frame(np.ascontiguousarray(xyz), np.empty(0))
-        return np.array(self._icp.last_pose, dtype=np.float64)
+        last_pose = self._icp.last_pose
+        frame, source = self._icp.register_frame(np.ascontiguousarray(xyz), np.empty(0))
+        pose = np.array(self._icp.last_pose, dtype=np.float64)
+        if self._previous is not None and len(source):
+            step = relative_pose(last_pose, pose)
+            distances, _ = self._previous.query(source @ step[:3, :3].T + step[:3, 3])
+            self.residual_m = float(np.median(distances))
+        self._previous = cKDTree(self._icp.voxelize(frame)[1])
+        return pose
 
 
 class DriftedOdometry:
@@ -73,10 +127,12 @@ class DriftedOdometry:
     ``drift = 0.01`` is "1% drift". There is no scale error: a loop closure cannot observe one.
     """
 
+    residual_m = None  # registers nothing
+
     def __init__(self, poses: np.ndarray, drift: float = 0.01, yaw_drift: float | None = None, seed: int = 0):
         if drift < 0 or not np.isfinite(drift):
             raise ConfigError(f"DriftedOdometry: drift must be a non-negative fraction, got {drift}")
-        self.poses = np.asarray(poses, dtype=np.float64)
+        self.poses = np.stack([check_pose(p, f"DriftedOdometry: ground-truth pose {k}") for k, p in enumerate(poses)])
         self.drift = float(drift)
         self.yaw_drift = 2.0 * drift / 100.0 if yaw_drift is None else float(yaw_drift)
         self._rng = np.random.default_rng(seed)

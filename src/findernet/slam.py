@@ -9,6 +9,11 @@ FinderNet ones plugged in by ``findernet_loops``.
 Frames: every pose is a sensor pose in the odometry / map frame; a loop measurement ``T_ab`` maps
 points of keyframe b into keyframe a (``geometry.relative_pose`` convention), the
 ``BetweenFactorPose3(a, b, T_ab)`` measurement.
+
+Odometry health: every step is checked against ``OdometryHealthConfig`` (speed, turn rate, KISS-ICP's
+registration residual) and suspect steps are grouped into segments for the report. A GTSAM failure
+(RuntimeError from iSAM2) never escapes: the loop that caused it is dropped and the graph rebuilt from
+its factors, or, when even that fails, a ``SlamError`` stops the run (``slam`` writes the outputs so far).
 """
 
 from __future__ import annotations
@@ -21,9 +26,9 @@ from typing import Protocol
 import numpy as np
 
 from findernet.config import _Config
-from findernet.errors import ConfigError
+from findernet.errors import ConfigError, SlamError
 from findernet.geometry import pose_error, relative_pose, rpy_matrix, se3, se3_inverse
-from findernet.odometry import KissOdometryConfig
+from findernet.odometry import KissOdometryConfig, OdometryHealthConfig, check_pose
 
 KERNELS = ("cauchy", "dcs", "none")
 CHI2_6DOF_999 = 22.458  # 99.9% quantile of chi-square with 6 degrees of freedom
@@ -99,9 +104,57 @@ class LoopRecord:
     transform: np.ndarray  # T_ab
     fitness: float
     place_distance: float
-    status: str  # accepted | rejected_closure | rejected_gate | rejected_residual
+    status: str  # accepted | rejected_closure | rejected_gate | rejected_residual | rejected_solver
     gate_chi2: float = float("nan")
     factor_index: int = -1
+
+
+class OdometryHealth:
+    """Checks each odometry step against an ``OdometryHealthConfig`` and groups suspect steps into segments."""
+
+    def __init__(self, config: OdometryHealthConfig = OdometryHealthConfig()):
+        self.config = config
+        self.suspect: list[dict] = []  # one per suspect step: frame, reasons and the measured values
+
+    def check(self, frame: int, previous: np.ndarray, pose: np.ndarray, dt: float, residual_m: float | None) -> None:
+        """Record the step from ``previous`` to ``pose`` (frame ``frame``, ``dt`` seconds) if it is suspect."""
+        c = self.config
+        step_m, turn_deg = pose_error(pose, previous)
+        speed, turn_rate = (step_m / dt, turn_deg / dt) if dt > 0 else (None, None)
+        reasons = [name for name, value, bound in (("speed", speed, c.max_speed_mps),
+                                                   ("turn_rate", turn_rate, c.max_turn_rate_dps),
+                                                   ("residual", residual_m, c.max_residual_m))
+                   if value is not None and value > bound]
+        if reasons:
+            self.suspect.append({"frame": frame, "reasons": reasons, "step_m": step_m, "speed_mps": speed,
+                                 "turn_rate_dps": turn_rate, "residual_m": residual_m})
+
+    def segments(self) -> list[dict]:
+        """Suspect steps at most ``merge_gap`` frames apart, as segments; residual-only segments need
+        ``min_residual_steps`` steps (one large residual can be a view change)."""
+        groups: list[list[dict]] = []
+        for step in self.suspect:
+            if groups and step["frame"] - groups[-1][-1]["frame"] <= self.config.merge_gap:
+                groups[-1].append(step)
+            else:
+                groups.append([step])
+        segments = []
+        for steps in groups:
+            reasons = sorted({r for s in steps for r in s["reasons"]})
+            if reasons == ["residual"] and len(steps) < self.config.min_residual_steps:
+                continue
+            segments.append({"first_frame": steps[0]["frame"], "last_frame": steps[-1]["frame"], "reasons": reasons,
+                             "n_steps": len(steps),
+                             **{f"max_{key}": max((s[key] for s in steps if s[key] is not None), default=None)
+                                for key in ("step_m", "speed_mps", "turn_rate_dps", "residual_m")}})
+        return segments
+
+    def report(self) -> dict:
+        """The report.json ``odometry_health`` entry."""
+        segments = self.segments()
+        return {"status": "degraded" if segments else "ok", "n_suspect_steps": sum(s["n_steps"] for s in segments),
+                "suspect_segments": segments, "bounds": self.config.to_dict(),
+                "convention": "a step (frame k-1 -> k) is suspect beyond a bound; frames are scan indices"}
 
 
 class LoopProposer(Protocol):
@@ -126,7 +179,7 @@ class SlamPipeline:
     """KISS-ICP-style top-level object: feed scans to ``step``; read ``trajectory()`` and ``loops``."""
 
     def __init__(self, odometry, proposer: LoopProposer | None = None, closer: LoopCloser | None = None,
-                 config: SlamConfig = SlamConfig()):
+                 config: SlamConfig = SlamConfig(), health: OdometryHealthConfig = OdometryHealthConfig()):
         import gtsam
 
         if (proposer is None) != (closer is None):
@@ -142,23 +195,30 @@ class SlamPipeline:
         self.backend_ms: list[float] = []  # graph work (gating, iSAM2 updates) per keyframe
         self.loop_ms: list[float] = []  # place distances and closures per keyframe
         self.odometry_poses: list[np.ndarray] = []  # one per scan
+        self.health = OdometryHealth(health)
+        self._last_timestamp = float("nan")
         self._frame_keyframe: list[int] = []  # keyframe each scan hangs from
         self._path_length = 0.0
         self._gtsam = gtsam
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(0.01)
-        params.relinearizeSkip = 1
-        self._isam = gtsam.ISAM2(params)
+        self._params = gtsam.ISAM2Params()
+        self._params.setRelinearizeThreshold(0.01)
+        self._params.relinearizeSkip = 1
+        self._isam = gtsam.ISAM2(self._params)
         self._estimate = np.zeros((0, 4, 4))  # optimised keyframe poses
 
     # ------------------------------------------------------------------ the algorithm, one scan
     def step(self, points: np.ndarray, timestamp: float) -> np.ndarray:
         """Process one scan; returns its current best pose estimate in the map frame."""
-        # 1. Odometry: the scan's pose in the odometry frame.
-        pose = self.odometry.step(points, timestamp)
+        # 1. Odometry: the scan's pose in the odometry frame, its step checked for divergence.
+        frame = len(self.odometry_poses)
+        pose = check_pose(self.odometry.step(points, timestamp), f"odometry at frame {frame} (t={timestamp})")
+        path_before = self._path_length
         if self.odometry_poses:
+            self.health.check(frame, self.odometry_poses[-1], pose, float(timestamp) - self._last_timestamp,
+                              getattr(self.odometry, "residual_m", None))
             self._path_length += float(np.linalg.norm(pose[:3, 3] - self.odometry_poses[-1][:3, 3]))
         self.odometry_poses.append(pose)
+        self._last_timestamp = float(timestamp)
 
         # 2. Keyframe decision: enough motion since the last keyframe (or the very first scan).
         if not self._is_keyframe(pose):
@@ -167,7 +227,12 @@ class SlamPipeline:
         keyframe = Keyframe(len(self.keyframes), len(self.odometry_poses) - 1, float(timestamp),
                             np.asarray(points), pose, self._path_length)
         started = time.perf_counter()
-        self._add_keyframe(keyframe)
+        try:
+            self._add_keyframe(keyframe)
+        except SlamError:  # the scan is dropped, so the state stays that of the scans before
+            self.odometry_poses.pop()
+            self._path_length = path_before
+            raise
         backend = time.perf_counter() - started
         self._frame_keyframe.append(keyframe.id)
 
@@ -196,11 +261,11 @@ class SlamPipeline:
             loop_work = time.perf_counter() - started
             # 6. Verified, robust loop BetweenFactorPose3 factors, then 7. iSAM2 update.
             started = time.perf_counter()
-            for candidate, place_distance, closure in closures:
-                self.add_loop(candidate.id, keyframe.id, closure.transform, closure.fitness, place_distance,
-                              verified=closure.accepted, optimise=False)
-            if any(r.status == "accepted" for r in self.loops[len(self.loops) - len(closures):]):
-                self._optimise_loops()
+            records = [self.add_loop(candidate.id, keyframe.id, closure.transform, closure.fitness, place_distance,
+                                     verified=closure.accepted, optimise=False)
+                       for candidate, place_distance, closure in closures]
+            if any(r.status == "accepted" for r in records):
+                self._optimise_loops(records)
             backend += time.perf_counter() - started
         self.backend_ms.append(backend * 1e3)
         self.loop_ms.append(loop_work * 1e3)
@@ -219,22 +284,61 @@ class SlamPipeline:
         """A new node: a prior on the first, an odometry BetweenFactorPose3 from the previous one after."""
         gtsam = self._gtsam
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        key = gtsam.symbol("x", keyframe.id)
-        if keyframe.id == 0:
-            initial = keyframe.odometry_pose
-            prior = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
-            graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(initial), prior))
-        else:
-            previous = self.keyframes[-1]
-            increment = relative_pose(previous.odometry_pose, keyframe.odometry_pose)
-            length = keyframe.path_length - previous.path_length
-            graph.add(gtsam.BetweenFactorPose3(gtsam.symbol("x", previous.id), key, gtsam.Pose3(increment),
-                                               self._odometry_noise(length)))
-            initial = self._estimate[previous.id] @ increment
-        values.insert(key, gtsam.Pose3(initial))
-        self._isam.update(graph, values)
+        previous = self.keyframes[-1] if self.keyframes else None
+        self._add_odometry_factor(graph, previous, keyframe)
+        initial = keyframe.odometry_pose if previous is None else (
+            self._estimate[previous.id] @ relative_pose(previous.odometry_pose, keyframe.odometry_pose))
+        values.insert(gtsam.symbol("x", keyframe.id), gtsam.Pose3(initial))
         self.keyframes.append(keyframe)
-        self._refresh_estimate()
+        try:
+            self._isam.update(graph, values)
+            self._refresh_estimate()
+        except RuntimeError:  # GTSAM's exceptions, e.g. IndeterminateLinearSystem: solve afresh
+            try:
+                self._rebuild(np.concatenate([self._estimate[: keyframe.id], initial[None]]))
+            except SlamError:
+                self.keyframes.pop()
+                raise
+
+    def _add_odometry_factor(self, graph, previous: Keyframe | None, keyframe: Keyframe) -> None:
+        """The first keyframe's prior, or the odometry BetweenFactorPose3 from the previous keyframe."""
+        gtsam = self._gtsam
+        key = gtsam.symbol("x", keyframe.id)
+        if previous is None:
+            prior = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+            graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(keyframe.odometry_pose), prior))
+            return
+        increment = relative_pose(previous.odometry_pose, keyframe.odometry_pose)
+        graph.add(gtsam.BetweenFactorPose3(gtsam.symbol("x", previous.id), key, gtsam.Pose3(increment),
+                                           self._odometry_noise(keyframe.path_length - previous.path_length)))
+
+    def _loop_factor(self, record: LoopRecord):
+        gtsam = self._gtsam
+        return gtsam.BetweenFactorPose3(gtsam.symbol("x", record.a), gtsam.symbol("x", record.b),
+                                        gtsam.Pose3(record.transform), self._loop_noise())
+
+    def _rebuild(self, initial: np.ndarray) -> None:
+        """A fresh iSAM2 holding every keyframe's factor and the accepted loops, started at ``initial``
+        (one pose per keyframe): recovers from an update GTSAM could not solve; SlamError if this fails too."""
+        gtsam = self._gtsam
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for previous, keyframe in zip([None, *self.keyframes[:-1]], self.keyframes, strict=True):
+            self._add_odometry_factor(graph, previous, keyframe)
+            values.insert(gtsam.symbol("x", keyframe.id), gtsam.Pose3(initial[keyframe.id]))
+        loops = self.accepted_loops()
+        for record in loops:
+            graph.add(self._loop_factor(record))
+        try:
+            self._isam = gtsam.ISAM2(self._params)
+            indices = self._isam.update(graph, values).getNewFactorsIndices()
+            for _ in range(self.config.loop_iterations):
+                self._isam.update()
+            self._refresh_estimate()
+        except RuntimeError as exc:
+            raise SlamError(f"the pose graph cannot be solved at keyframe {self.keyframes[-1].id} "
+                            f"(frame {self.keyframes[-1].frame}): {exc}") from exc
+        for record, index in zip(loops, list(indices)[len(self.keyframes):], strict=True):
+            record.factor_index = int(index)
 
     def _odometry_noise(self, length: float):
         """Diagonal noise of an odometry increment: a random walk, variance proportional to length."""
@@ -272,17 +376,24 @@ class SlamPipeline:
         if not verified or fitness < self.config.min_fitness:
             record.status = "rejected_closure"
             return record
-        record.gate_chi2 = self._innovation_chi2(a, b, record.transform)
+        try:
+            record.gate_chi2 = self._innovation_chi2(a, b, record.transform)
+        except RuntimeError:  # no marginal covariance: the graph cannot judge this loop
+            record.status = "rejected_solver"
+            return record
         if not record.gate_chi2 < self.config.gate_chi2:
             record.status = "rejected_gate"
             return record
         graph = gtsam.NonlinearFactorGraph()
-        graph.add(gtsam.BetweenFactorPose3(gtsam.symbol("x", a), gtsam.symbol("x", b),
-                                           gtsam.Pose3(record.transform), self._loop_noise()))
-        result = self._isam.update(graph, gtsam.Values())
-        record.factor_index = int(result.getNewFactorsIndices()[0])
+        graph.add(self._loop_factor(record))
+        try:
+            record.factor_index = int(self._isam.update(graph, gtsam.Values()).getNewFactorsIndices()[0])
+        except RuntimeError:
+            record.status = "rejected_solver"
+            self._rebuild(self._estimate)
+            return record
         if optimise:
-            self._optimise_loops()
+            self._optimise_loops([record])
         return record
 
     def _loop_noise(self):
@@ -315,20 +426,28 @@ class SlamPipeline:
                       + np.diag(self._loop_sigmas() ** 2))
         return float(innovation @ np.linalg.solve(covariance, innovation))
 
-    def _optimise_loops(self) -> None:
-        """Relinearise a few times, then drop loop factors the optimum does not agree with."""
-        for _ in range(self.config.loop_iterations):
-            self._isam.update()
-        self._refresh_estimate()
-        outliers = [r for r in self.accepted_loops() if self._residual_chi2(r) > self.config.inlier_chi2]
-        if outliers:
-            for record in outliers:
-                record.status = "rejected_residual"
-            self._isam.update(self._gtsam.NonlinearFactorGraph(), self._gtsam.Values(),
-                              [r.factor_index for r in outliers])
+    def _optimise_loops(self, new: list[LoopRecord]) -> None:
+        """Relinearise a few times, then drop loop factors the optimum does not agree with; if GTSAM fails,
+        the ``new`` loops are dropped and the graph rebuilt from the estimate before them."""
+        before = self._estimate
+        try:
             for _ in range(self.config.loop_iterations):
                 self._isam.update()
             self._refresh_estimate()
+            outliers = [r for r in self.accepted_loops() if self._residual_chi2(r) > self.config.inlier_chi2]
+            if outliers:
+                for record in outliers:
+                    record.status = "rejected_residual"
+                self._isam.update(self._gtsam.NonlinearFactorGraph(), self._gtsam.Values(),
+                                  [r.factor_index for r in outliers])
+                for _ in range(self.config.loop_iterations):
+                    self._isam.update()
+                self._refresh_estimate()
+        except RuntimeError:
+            for record in new:
+                if record.status == "accepted":
+                    record.status = "rejected_solver"
+            self._rebuild(before)
 
     def _residual_chi2(self, record: LoopRecord) -> float:
         estimate_ab = relative_pose(self._estimate[record.a], self._estimate[record.b])
@@ -497,6 +616,7 @@ class SlamResult:
     pipeline: SlamPipeline
     ground_truth: np.ndarray | None = None
     loop_correct: list[bool] = field(default_factory=list)  # per loop, vs ground truth (empty without)
+    stopped: str | None = None  # why the run stopped before the last scan (a SlamError), None if it did not
 
     def ate(self) -> tuple[float, float]:
         """(ATE odometry, ATE optimised) in metres after SE(3) alignment; NaN without ground truth."""
@@ -517,20 +637,29 @@ def loop_is_correct(record: LoopRecord, keyframe_frames: np.ndarray, ground_trut
 
 def run_slam(scans: Iterable[tuple[float, np.ndarray]], pipeline: SlamPipeline,
              ground_truth: np.ndarray | None = None, total: int | None = None,
-             progress: bool = True) -> SlamResult:
+             progress: bool = True, partial: bool = False) -> SlamResult:
     """Feed ``(timestamp, points)`` scans through the pipeline with a live progress bar.
 
     With ground truth (one pose per scan) the bar shows the current ATE and every loop is checked.
+    A ``SlamError`` is raised, or with ``partial`` the result of the scans before it is returned with
+    ``stopped`` set (so the caller can write it).
     """
     from tqdm import tqdm
 
     from findernet.eval.trajectory import ate_rmse
 
     times = []
+    stopped = None
     bar = tqdm(scans, total=total, desc="slam", unit="scan", disable=not progress)
     for timestamp, points in bar:
         keyframes_before = len(pipeline.keyframes)
-        pipeline.step(points, timestamp)
+        try:
+            pipeline.step(points, timestamp)
+        except SlamError as exc:
+            if not partial or not pipeline.keyframes:
+                raise
+            stopped = str(exc)
+            break
         times.append(timestamp)
         if progress and len(pipeline.keyframes) != keyframes_before:
             postfix = {"keyframes": len(pipeline.keyframes), "loops": len(pipeline.accepted_loops())}
@@ -538,12 +667,14 @@ def run_slam(scans: Iterable[tuple[float, np.ndarray]], pipeline: SlamPipeline,
                 postfix["ATE"] = f"{ate_rmse(pipeline.trajectory(), ground_truth[: len(times)]):.2f}m"
             bar.set_postfix(postfix)
     bar.close()
-    if ground_truth is not None and len(ground_truth) != len(times):
+    if ground_truth is not None and stopped is None and len(ground_truth) != len(times):
         raise ConfigError(f"run_slam: {len(ground_truth)} ground-truth poses for {len(times)} scans")
+    if ground_truth is not None:
+        ground_truth = ground_truth[: len(times)]
     keyframe_frames = np.array([k.frame for k in pipeline.keyframes], dtype=np.int64)
     result = SlamResult(np.stack(pipeline.odometry_poses), pipeline.trajectory(), np.asarray(times, np.float64),
                         keyframe_frames, list(pipeline.loops), np.asarray(pipeline.backend_ms),
-                        np.asarray(pipeline.loop_ms), pipeline, ground_truth)
+                        np.asarray(pipeline.loop_ms), pipeline, ground_truth, stopped=stopped)
     if ground_truth is not None:
         result.loop_correct = [loop_is_correct(r, keyframe_frames, ground_truth) for r in result.loops]
     return result
@@ -574,7 +705,9 @@ def slam_report(result: SlamResult, sequence: str, config: dict) -> dict:
         "loops_correct": correct,
         "loops_false": None if correct is None else len(accepted) - correct,
         "loops_rejected": {status: sum(r.status == status for r in result.loops)
-                           for status in ("rejected_closure", "rejected_gate", "rejected_residual")},
+                           for status in ("rejected_closure", "rejected_gate", "rejected_residual", "rejected_solver")},
+        "odometry_health": result.pipeline.health.report(),
+        "stopped": result.stopped,
         "backend_ms": {"mean": float(backend.mean()), "p95": float(np.percentile(backend, 95)),
                        "max": float(backend.max()), "per_keyframe": [round(float(v), 3) for v in backend]},
         "loop_ms": {"mean": float(result.loop_ms.mean()), "max": float(result.loop_ms.max())},
@@ -641,6 +774,9 @@ def plot_top_view(result: SlamResult, path, title: str = "") -> None:
         axes.plot(*result.ground_truth[:, :2, 3].T, color="0.55", lw=2.5, label="ground truth")
     axes.plot(*odometry[:, :2, 3].T, color="tab:red", lw=1.2, label="odometry")
     axes.plot(*optimized[:, :2, 3].T, color="tab:blue", lw=1.2, label="optimized")
+    for number, segment in enumerate(result.pipeline.health.segments()):
+        axes.plot(*optimized[segment["first_frame"] - 1: segment["last_frame"] + 1, :2, 3].T, color="tab:orange",
+                  lw=4, alpha=0.7, label=("odometry suspect" if number == 0 else None))
     frames = result.keyframe_frames
     for number, (index, record) in enumerate((i, r) for i, r in enumerate(result.loops) if r.status == "accepted"):
         a, b = optimized[frames[record.a], :2, 3], optimized[frames[record.b], :2, 3]
@@ -730,18 +866,26 @@ def make_loops(kind: str, source: SlamSource, model: str = "cpu", device: str = 
 def slam(source: SlamSource, out_dir=None, odometry: str = "kiss", drift: float = 0.01, loops: str = "findernet",
          config: SlamConfig = SlamConfig(), model: str = "cpu", device: str = "cpu", seed: int = 0,
          closure_dem: str = "raw", dyt_yaw: bool = True, kiss_config=None,
-         progress: bool = True) -> tuple[SlamResult, dict]:
-    """Run the whole pipeline on a source; with ``out_dir`` write every output. Returns (result, report)."""
+         health: OdometryHealthConfig = OdometryHealthConfig(), progress: bool = True) -> tuple[SlamResult, dict]:
+    """Run the whole pipeline on a source; with ``out_dir`` write every output. Returns (result, report).
+
+    A run the pipeline cannot finish (SlamError) still writes the outputs of the scans before, then raises.
+    """
     pipeline = SlamPipeline(make_odometry(odometry, source, drift, seed, kiss_config),
-                            *make_loops(loops, source, model, device, seed, closure_dem, dyt_yaw), config=config)
-    result = run_slam(source.scans(), pipeline, source.ground_truth, source.total, progress)
+                            *make_loops(loops, source, model, device, seed, closure_dem, dyt_yaw), config=config,
+                            health=health)
+    result = run_slam(source.scans(), pipeline, source.ground_truth, source.total, progress, partial=True)
     run_config = {"slam": config.to_dict(), "odometry": odometry, "drift": drift if odometry == "poses" else None,
                   "loops": loops, "model": model if loops == "findernet" else None,
                   "closure_dem": closure_dem if loops == "findernet" else None,
                   "dyt_yaw": dyt_yaw if loops == "findernet" else None, "seed": seed,
                   "kiss": (kiss_config.to_dict() if kiss_config else None) if odometry == "kiss" else None}
+    run_config["odometry_health"] = health.to_dict()
     if out_dir is not None:
         report = write_slam_outputs(result, out_dir, source.name, run_config)
     else:
         report = slam_report(result, source.name, run_config)
+    if result.stopped is not None:
+        where = f"; outputs of the first {len(result.odometry)} scans written to {out_dir}" if out_dir else ""
+        raise SlamError(f"{source.name}: SLAM stopped: {result.stopped}{where}")
     return result, report
