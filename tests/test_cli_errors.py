@@ -96,7 +96,7 @@ def test_output_that_is_a_file_is_refused_before_work(words, parser, tmp_path, c
 @pytest.mark.parametrize("words,parser", COMMANDS, ids=IDS)
 def test_missing_input_is_one_line(words, parser, tmp_path, capsys):
     argv = _required_arguments(parser, tmp_path / "missing", tmp_path / "out")
-    if str(tmp_path / "missing") not in argv:
+    if str(tmp_path / "missing") not in argv or words == ["keys"]:  # keys: --key is the file it creates
         pytest.skip("no required input path")
     if words == ["agent"]:
         argv += ["--publish"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -12,6 +13,15 @@ import numpy as np
 from findernet.errors import SequenceError
 
 SCAN_DIRS = ("velodyne",)
+FRAME_NUMBER = re.compile(r"[0-9]{1,18}")  # a scan's file stem: its frame number (fits an int64)
+ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| of a rotation: KITTI's 6-digit poses are within 3e-7, 4 decimals pass
+LISTED = 6  # offending file names quoted in an error
+
+
+def _some(names: list[str]) -> str:
+    """The first LISTED names, comma-separated, with how many more there are."""
+    more = f" and {len(names) - LISTED} more" if len(names) > LISTED else ""
+    return ", ".join(names[:LISTED]) + more
 
 
 def _read_numbers(path: Path, ndmin: int, what: str) -> np.ndarray:
@@ -27,16 +37,94 @@ def _read_numbers(path: Path, ndmin: int, what: str) -> np.ndarray:
     return rows
 
 
+def _rotation_fault(rotations: np.ndarray) -> tuple[int, str] | None:
+    """Index and problem of the first of K x 3 x 3 finite rotations that is not orthonormal (det +1)."""
+    errors = np.abs(np.einsum("kji,kjl->kil", rotations, rotations) - np.eye(3)).max(axis=(1, 2))
+    determinants = np.linalg.det(rotations)
+    bad = np.flatnonzero((errors > ROTATION_TOLERANCE) | (determinants < 0))
+    if not bad.size:
+        return None
+    k = int(bad[0])
+    if errors[k] > ROTATION_TOLERANCE:
+        return k, f"rotation is not orthonormal (max |R^T R - I| = {errors[k]:.3g}, tolerance {ROTATION_TOLERANCE:g})"
+    return k, f"rotation is a reflection (determinant {determinants[k]:.3f})"
+
+
 def _read_matrices(path: Path) -> np.ndarray:
-    """Read lines of 12 floats (3 x 4 row-major) into K x 4 x 4 homogeneous matrices."""
+    """Read lines of 12 floats (3 x 4 row-major [R|t]) into K x 4 x 4 matrices, each a rigid motion."""
     rows = _read_numbers(path, ndmin=2, what="a pose file of 12 numbers per line")
     if rows.shape[1] != 12:
         raise SequenceError(f"{path}: expected 12 numbers per line, got {rows.shape[1]}")
-    if not np.all(np.isfinite(rows)):
-        raise SequenceError(f"{path}: contains NaN or Inf")
+    finite = np.isfinite(rows).all(axis=1)
+    if not finite.all():
+        raise SequenceError(f"{path} line {np.argmin(finite) + 1}: contains NaN or Inf")
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :4] = rows.reshape(-1, 3, 4)
+    fault = _rotation_fault(poses[:, :3, :3])
+    if fault is not None:
+        raise SequenceError(f"{path} line {fault[0] + 1}: {fault[1]}")
     return poses
+
+
+def _read_times(path: Path) -> np.ndarray:
+    """One finite time per line, strictly increasing (scan order is time order)."""
+    times = _read_numbers(path, ndmin=1, what="one time in seconds per line")
+    if times.ndim != 1:
+        raise SequenceError(f"{path}: expected one number per line, got {times.shape[1]}")
+    finite = np.isfinite(times)
+    if not finite.all():
+        raise SequenceError(f"{path} line {np.argmin(finite) + 1}: not a finite time ({times[np.argmin(finite)]})")
+    steps = np.diff(times)
+    if np.any(steps <= 0):
+        line = int(np.argmax(steps <= 0)) + 2
+        raise SequenceError(f"{path} line {line}: {float(times[line - 1])!r} s is not later than line {line - 1} "
+                            f"({float(times[line - 2])!r} s); times must increase strictly")
+    return times
+
+
+def _lines_for(path: Path, rows: np.ndarray, scan_paths: list[Path], frame_ids: np.ndarray) -> np.ndarray:
+    """The rows of a poses or times file for the scans: line k + 1 holds frame number k (SPEC section 2)."""
+    last = int(frame_ids[-1])
+    if last >= len(rows):
+        hint = (f"; {len(rows)} is the number of scans, but lines go by frame number, not by file"
+                if len(rows) == len(scan_paths) else "")
+        lines = f"{len(rows)} line{'' if len(rows) == 1 else 's'}"
+        raise SequenceError(f"{path}: {lines} but scan {scan_paths[-1].name} is frame {last}, "
+                            f"which needs line {last + 1}{hint}")
+    return rows[frame_ids]
+
+
+def scan_files(scan_dir: Path) -> tuple[np.ndarray, list[Path]]:
+    """The scans of ``scan_dir`` sorted by frame number, with the numbers; ambiguous names are a SequenceError.
+
+    Every file in a supported format (hidden files aside) must be named by its frame number, all
+    zero-padded to one width w (w = 1: unpadded); a number longer than w is written in full.
+    Non-numeric names, two files of one number (``7.bin`` and ``007.pcd``) and mixed widths
+    (``9.bin``, ``10.bin``, ``011.bin``) are errors naming the files: name order and number order
+    would otherwise disagree silently.
+    """
+    from findernet.io import supported_extensions
+
+    exts = set(supported_extensions())
+    candidates = [p for p in scan_dir.iterdir() if p.suffix.lower() in exts and not p.name.startswith(".")]
+    if not candidates:
+        raise SequenceError(f"{scan_dir}: no scans ({', '.join(sorted(exts))} files named 000000.bin ...)")
+    unnamed = sorted(p.name for p in candidates if not FRAME_NUMBER.fullmatch(p.stem))
+    if unnamed:
+        raise SequenceError(f"{scan_dir}: scan names must be frame numbers (000123.bin); not numbers: {_some(unnamed)}")
+    scans = sorted(candidates, key=lambda p: (int(p.stem), p.name))
+    frame_ids = np.array([int(p.stem) for p in scans], dtype=np.int64)
+    repeated = np.flatnonzero(np.diff(frame_ids) == 0)
+    if repeated.size:
+        shared = sorted({scans[k].name for k in repeated} | {scans[k + 1].name for k in repeated})
+        raise SequenceError(f"{scan_dir}: several scans share a frame number: {_some(shared)}")
+    width = max([len(p.stem) for p in scans if p.stem.startswith("0")] or [1])
+    misfits = [p.name for p in scans if p.stem != f"{int(p.stem):0{width}d}"]
+    if misfits:
+        padded = next(p.name for p in scans if len(p.stem) == width and p.stem.startswith("0"))
+        raise SequenceError(f"{scan_dir}: scan names mix zero-padding widths: {_some(misfits)} not padded to "
+                            f"{width} digits like {padded}; name every scan by its frame number at one width")
+    return frame_ids, scans
 
 
 def read_calib_tr(path: Path) -> np.ndarray:
@@ -50,8 +138,13 @@ def read_calib_tr(path: Path) -> np.ndarray:
                 raise SequenceError(f"{path}: Tr line is not numeric") from exc
             if numbers.size != 12:
                 raise SequenceError(f"{path}: Tr line has {numbers.size} numbers, expected 12")
+            if not np.all(np.isfinite(numbers)):
+                raise SequenceError(f"{path}: Tr line contains NaN or Inf")
             tr = np.eye(4)
             tr[:3, :4] = numbers.reshape(3, 4)
+            fault = _rotation_fault(tr[None, :3, :3])
+            if fault is not None:
+                raise SequenceError(f"{path}: Tr line: {fault[1]}")
             return tr
     raise SequenceError(f"{path}: no 'Tr:' line")
 
@@ -63,7 +156,16 @@ def write_poses(path, poses: np.ndarray) -> None:
 
 @dataclass
 class Sequence:
-    """Scans are read on access; ``poses[k]`` is the sensor pose of ``scan(k)`` (P_i . Tr)."""
+    """A KITTI-layout folder; scans are read on access, ``poses[k]`` is the sensor pose of ``scan(k)`` (P_i . Tr).
+
+    Scans are in frame-number order: each is named by its frame number, zero-padded to one width
+    (``000123.bin``; unpadded ``0.bin … 119.bin`` too), gaps allowed (see ``scan_files``). Line k + 1
+    of poses.txt and times.txt holds frame number k, so those files need a line for the highest
+    frame number; more lines are fine (a part of a longer drive). Poses must be rigid motions: finite,
+    rotation orthonormal within ROTATION_TOLERANCE (max |R^T R - I|) with determinant +1, as must
+    calib.txt's Tr; times finite and strictly increasing. Every violation is a SequenceError naming
+    the file and its line.
+    """
 
     root: Path
     frame_ids: np.ndarray  # file number of each scan = its line in poses.txt / times.txt
@@ -80,33 +182,15 @@ class Sequence:
         scan_dir = root / "velodyne"
         if not scan_dir.is_dir():
             raise SequenceError(f"{root}: no velodyne/ folder of scans (KITTI layout, SPEC section 2)")
-        from findernet.io import supported_extensions
-
-        exts = set(supported_extensions())
-        scan_paths = sorted(p for p in scan_dir.iterdir() if p.suffix.lower() in exts and p.stem.isdigit())
-        if not scan_paths:
-            raise SequenceError(f"{scan_dir}: no scans with numeric names (000000.bin ...)")
-        frame_ids = np.array([int(p.stem) for p in scan_paths])
-        if len(np.unique(frame_ids)) != len(frame_ids):
-            names = [p.name for p in scan_paths if np.count_nonzero(frame_ids == int(p.stem)) > 1]
-            raise SequenceError(f"{scan_dir}: several scans share a frame number: {', '.join(names[:6])}")
+        frame_ids, scan_paths = scan_files(scan_dir)
         tr = read_calib_tr(root / "calib.txt") if (root / "calib.txt").is_file() else np.eye(4)
         pose_path = Path(poses_file) if poses_file else cls._find_poses(root)
         poses = None
         if pose_path is not None:
-            all_poses = _read_matrices(pose_path)
-            if frame_ids.max() >= len(all_poses):
-                raise SequenceError(f"{pose_path}: {len(all_poses)} poses but scan {frame_ids.max():06d} "
-                                    f"needs line {frame_ids.max()}")
-            poses = all_poses[frame_ids] @ tr
+            poses = _lines_for(pose_path, _read_matrices(pose_path), scan_paths, frame_ids) @ tr
         times = None
         if (root / "times.txt").is_file():
-            all_times = _read_numbers(root / "times.txt", ndmin=1, what="one time in seconds per line")
-            if all_times.ndim != 1 or not np.all(np.isfinite(all_times)):
-                raise SequenceError(f"{root / 'times.txt'}: expected one finite number per line")
-            if frame_ids.max() >= len(all_times):
-                raise SequenceError(f"{root / 'times.txt'}: too few lines for scan {frame_ids.max():06d}")
-            times = all_times[frame_ids]
+            times = _lines_for(root / "times.txt", _read_times(root / "times.txt"), scan_paths, frame_ids)
         return cls(root, frame_ids, scan_paths, poses, times, tr)
 
     @staticmethod
