@@ -238,6 +238,9 @@ def test_bad_message_in_a_bag_names_the_bag_topic_and_index(tmp_path, kind):
     np.testing.assert_array_equal(next(scans)[1], TINY[0])
     with pytest.raises(ScanReadError, match=rf"^{bag}: /points message 1: PointCloud2 field 'intensity' at offset 12"):
         next(scans)
+    read = list(read_bag_scans(bag, "/points", yield_errors=True))  # what slam skips, reading on to the end
+    assert len(read) == len(TINY) and isinstance(read[1][1], ScanReadError)
+    np.testing.assert_array_equal(read[0][1], TINY[0])
     length = len(raw) - len(message.data) - 5  # the data array's length prefix, before the data and is_dense
     storage.write_bytes(storage.read_bytes().replace(patched, raw[:length] + b"\xff" * 4 + raw[length + 4:]))
     with pytest.raises(ScanReadError, match=rf"^{bag}: /points message 1: corrupt \("):

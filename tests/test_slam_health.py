@@ -139,3 +139,38 @@ def test_an_invalid_odometry_pose_stops_slam_with_partial_outputs(tmp_path, monk
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["frames"] == 30 and "frame 30" in report["stopped"]
     assert np.loadtxt(tmp_path / "out" / "optimized_kitti.txt").shape == (30, 12)
+
+
+def test_unreadable_and_empty_scans_are_posed_by_odometry_alone(sparse_town):
+    from findernet.errors import ScanReadError
+
+    scans = list(sparse_town.scans())[:60]
+    scans[30] = (scans[30][0], ScanReadError("000030.bin", "truncated"))
+    scans[31] = (scans[31][0], np.zeros((0, 4), np.float32))
+    result = run_slam(iter(scans), SlamPipeline(KissOdometry()), sparse_town.ground_truth[:60], progress=False,
+                      skip_invalid=True)
+    assert [(s["frame"], s["error"]) for s in result.skipped] == [(30, "ScanReadError"), (31, "InvalidScanError")]
+    assert len(result.odometry) == 60 and 30 not in result.keyframe_frames and 31 not in result.keyframe_frames
+    assert result.ate()[0] < 0.3  # the constant-velocity prediction bridges the gap
+    with pytest.raises(ScanReadError, match="truncated"):
+        run_slam(iter(scans), SlamPipeline(KissOdometry()), sparse_town.ground_truth[:60], progress=False)
+
+
+def test_slam_command_skips_a_corrupt_scan_or_stops_with_outputs(sparse_town, tmp_path, capsys):
+    import shutil
+    from pathlib import Path
+
+    from findernet.cli import main
+
+    sequence = tmp_path / "seq"
+    shutil.copytree(Path(sparse_town.name), sequence)
+    (sequence / "velodyne" / "000020.bin").write_bytes(b"\x00" * 17)
+    common = ["slam", "--sequence", str(sequence), "--loops", "none", "--max-frames", "40", "--quiet"]
+    assert main([*common, "--out", str(tmp_path / "skip")]) == 0
+    report = json.loads((tmp_path / "skip" / "report.json").read_text())
+    assert report["skipped"]["count"] == 1 and report["skipped"]["scans"][0]["frame"] == 20
+    assert report["frames"] == 40 and "scan 20 skipped" in capsys.readouterr().err
+    assert main([*common, "--no-skip-invalid", "--out", str(tmp_path / "stop")]) == 2
+    report = json.loads((tmp_path / "stop" / "report.json").read_text())
+    assert report["frames"] == 20 and "000020.bin" in report["stopped"]
+    assert "SLAM stopped" in capsys.readouterr().err

@@ -152,7 +152,7 @@ def _add_detect(commands, experiment, evaluate):
                    help="skip scans that cannot be read or levelled, listed in report.json (default); "
                    "--no-skip-invalid stops at the first one")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--threads", type=COUNT, default=None,
                    help="torch CPU threads (default: torch's choice; 1 is faster on a busy machine)")
     p.set_defaults(func=_run_detect)
 
@@ -319,6 +319,9 @@ def _add_slam(commands, experiment, evaluate):
                    "(default 1.5)")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N scans")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected drift and oracle noise")
+    p.add_argument("--skip-invalid", action=argparse.BooleanOptionalAction, default=True,
+                   help="a scan that cannot be read is posed by the odometry's prediction alone and listed in "
+                   "report.json (default); --no-skip-invalid stops there, writing the outputs so far")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_slam)
 
@@ -334,14 +337,17 @@ def _run_slam(args):
     health = OdometryHealthConfig(max_speed_mps=args.max_speed, max_residual_m=args.max_residual)
     _, report = slam(source, args.out, odometry=args.odometry, drift=args.drift, loops=args.loops, config=config,
                      model=args.model, device=args.device, seed=args.seed, closure_dem=args.closure_dem,
-                     dyt_yaw=not args.yaw_search, kiss_config=kiss, health=health, progress=not args.quiet)
+                     dyt_yaw=not args.yaw_search, kiss_config=kiss, health=health, progress=not args.quiet,
+                     skip_invalid=args.skip_invalid)
+    for scan in report["skipped"]["scans"]:
+        print(f"findernet: warning: scan {scan['frame']} skipped: {scan['reason']}", file=sys.stderr)
     odometry_health = report["odometry_health"]
     for segment in odometry_health["suspect_segments"]:
         print(f"findernet: warning: odometry suspect at frames {segment['first_frame']}-{segment['last_frame']} "
               f"({', '.join(segment['reasons'])}; largest step {segment['max_step_m']:.2f} m): the trajectory there "
               "may have diverged", file=sys.stderr)
     print(f"{source.name}: {report['frames']} scans, {report['keyframes']} keyframes, "
-          f"{report['loops_accepted']} loops accepted ({report['loops_rejected']} rejected)")
+          f"{report['loops_accepted']} loops accepted ({sum(report['loops_rejected'].values())} rejected)")
     print(f"odometry health {odometry_health['status']}: {len(odometry_health['suspect_segments'])} suspect "
           f"segments, {odometry_health['n_suspect_steps']} suspect steps")
     if report["ate_odometry_m"] is not None:

@@ -99,10 +99,16 @@ class KissOdometry:
         self._previous = None  # cKDTree of the previous scan's points (downsampled at half a voxel)
         self.residual_m: float | None = None
 
-    def step(self, points: np.ndarray, timestamp: float) -> np.ndarray:
-        """Register one scan; returns its sensor pose (first scan = identity)."""
+    def step(self, points: np.ndarray | None, timestamp: float) -> np.ndarray:
+        """Register one scan; returns its sensor pose (first scan = identity). ``points`` None (a scan that
+        could not be read): the pose KISS-ICP's constant-velocity model predicts; its map is left as is and the
+        next scan is registered from there."""
         from scipy.spatial import cKDTree
 
+        if points is None:
+            self._icp.last_pose = self._icp.last_pose @ self._icp.last_delta
+            self.residual_m = self._previous = None
+            return np.array(self._icp.last_pose, dtype=np.float64)
         xyz = np.asarray(points, dtype=np.float64)[:, :3]
         if len(xyz) < 10:
             raise InvalidScanError(f"KISS-ICP needs a scan with points, got {len(xyz)} at t={timestamp}")
@@ -139,8 +145,8 @@ class DriftedOdometry:
         self._index = 0
         self._pose = self.poses[0].copy()
 
-    def step(self, points: np.ndarray, timestamp: float) -> np.ndarray:
-        """The next drifted pose; the scan itself is not used."""
+    def step(self, points: np.ndarray | None, timestamp: float) -> np.ndarray:
+        """The next drifted pose; the scan itself is not used (None, a scan that could not be read, is fine)."""
         if self._index >= len(self.poses):
             raise InvalidScanError(f"DriftedOdometry: only {len(self.poses)} ground-truth poses, "
                                    f"scan {self._index} at t={timestamp} has none")

@@ -26,7 +26,7 @@ from typing import Protocol
 import numpy as np
 
 from findernet.config import _Config
-from findernet.errors import ConfigError, SlamError
+from findernet.errors import ConfigError, FinderNetError, InvalidScanError, ScanReadError, SlamError
 from findernet.geometry import pose_error, relative_pose, rpy_matrix, se3, se3_inverse
 from findernet.odometry import KissOdometryConfig, OdometryHealthConfig, check_pose
 
@@ -207,10 +207,13 @@ class SlamPipeline:
         self._estimate = np.zeros((0, 4, 4))  # optimised keyframe poses
 
     # ------------------------------------------------------------------ the algorithm, one scan
-    def step(self, points: np.ndarray, timestamp: float) -> np.ndarray:
-        """Process one scan; returns its current best pose estimate in the map frame."""
+    def step(self, points: np.ndarray | None, timestamp: float) -> np.ndarray:
+        """Process one scan; returns its current best pose estimate in the map frame. ``points`` None: a scan
+        that could not be read, posed by the odometry's prediction alone and never a keyframe."""
         # 1. Odometry: the scan's pose in the odometry frame, its step checked for divergence.
         frame = len(self.odometry_poses)
+        if points is None and not self.keyframes:
+            raise SlamError(f"scan {frame} (t={timestamp}) cannot be read, and the map starts at a readable scan")
         pose = check_pose(self.odometry.step(points, timestamp), f"odometry at frame {frame} (t={timestamp})")
         path_before = self._path_length
         if self.odometry_poses:
@@ -221,7 +224,7 @@ class SlamPipeline:
         self._last_timestamp = float(timestamp)
 
         # 2. Keyframe decision: enough motion since the last keyframe (or the very first scan).
-        if not self._is_keyframe(pose):
+        if points is None or not self._is_keyframe(pose):
             self._frame_keyframe.append(self.keyframes[-1].id)
             return self._map_pose(len(self.odometry_poses) - 1)
         keyframe = Keyframe(len(self.keyframes), len(self.odometry_poses) - 1, float(timestamp),
@@ -616,7 +619,8 @@ class SlamResult:
     pipeline: SlamPipeline
     ground_truth: np.ndarray | None = None
     loop_correct: list[bool] = field(default_factory=list)  # per loop, vs ground truth (empty without)
-    stopped: str | None = None  # why the run stopped before the last scan (a SlamError), None if it did not
+    stopped: str | None = None  # why the run stopped before the last scan (a findernet error), None if it did not
+    skipped: list[dict] = field(default_factory=list)  # scans posed by odometry alone: {frame, error, reason}
 
     def ate(self) -> tuple[float, float]:
         """(ATE odometry, ATE optimised) in metres after SE(3) alignment; NaN without ground truth."""
@@ -635,30 +639,40 @@ def loop_is_correct(record: LoopRecord, keyframe_frames: np.ndarray, ground_trut
     return bool(metres < max_m and degrees < max_deg)
 
 
-def run_slam(scans: Iterable[tuple[float, np.ndarray]], pipeline: SlamPipeline,
+def run_slam(scans: Iterable[tuple[float, np.ndarray | FinderNetError]], pipeline: SlamPipeline,
              ground_truth: np.ndarray | None = None, total: int | None = None,
-             progress: bool = True, partial: bool = False) -> SlamResult:
+             progress: bool = True, partial: bool = False, skip_invalid: bool = False) -> SlamResult:
     """Feed ``(timestamp, points)`` scans through the pipeline with a live progress bar.
 
     With ground truth (one pose per scan) the bar shows the current ATE and every loop is checked.
-    A ``SlamError`` is raised, or with ``partial`` the result of the scans before it is returned with
-    ``stopped`` set (so the caller can write it).
+    A scan given as the ScanReadError of reading it, or with too few points, stops the run, or with
+    ``skip_invalid`` is posed by the odometry's prediction alone (so trajectories keep one pose per scan)
+    and listed in ``skipped``. A findernet error is raised, or with ``partial`` the result of the scans
+    before it is returned with ``stopped`` set (so the caller can write it).
     """
     from tqdm import tqdm
 
     from findernet.eval.trajectory import ate_rmse
 
-    times = []
+    times, skipped = [], []
     stopped = None
     bar = tqdm(scans, total=total, desc="slam", unit="scan", disable=not progress)
     for timestamp, points in bar:
         keyframes_before = len(pipeline.keyframes)
         try:
-            pipeline.step(points, timestamp)
-        except SlamError as exc:
+            try:
+                if isinstance(points, FinderNetError):
+                    raise points
+                pipeline.step(points, timestamp)
+            except (ScanReadError, InvalidScanError) as exc:
+                if not skip_invalid:
+                    raise
+                skipped.append({"frame": len(times), "error": type(exc).__name__, "reason": str(exc)})
+                pipeline.step(None, timestamp)
+        except FinderNetError as exc:
             if not partial or not pipeline.keyframes:
                 raise
-            stopped = str(exc)
+            stopped = f"{type(exc).__name__}: {exc}"
             break
         times.append(timestamp)
         if progress and len(pipeline.keyframes) != keyframes_before:
@@ -674,7 +688,7 @@ def run_slam(scans: Iterable[tuple[float, np.ndarray]], pipeline: SlamPipeline,
     keyframe_frames = np.array([k.frame for k in pipeline.keyframes], dtype=np.int64)
     result = SlamResult(np.stack(pipeline.odometry_poses), pipeline.trajectory(), np.asarray(times, np.float64),
                         keyframe_frames, list(pipeline.loops), np.asarray(pipeline.backend_ms),
-                        np.asarray(pipeline.loop_ms), pipeline, ground_truth, stopped=stopped)
+                        np.asarray(pipeline.loop_ms), pipeline, ground_truth, stopped=stopped, skipped=skipped)
     if ground_truth is not None:
         result.loop_correct = [loop_is_correct(r, keyframe_frames, ground_truth) for r in result.loops]
     return result
@@ -708,6 +722,7 @@ def slam_report(result: SlamResult, sequence: str, config: dict) -> dict:
                            for status in ("rejected_closure", "rejected_gate", "rejected_residual", "rejected_solver")},
         "odometry_health": result.pipeline.health.report(),
         "stopped": result.stopped,
+        "skipped": {"count": len(result.skipped), "scans": result.skipped},
         "backend_ms": {"mean": float(backend.mean()), "p95": float(np.percentile(backend, 95)),
                        "max": float(backend.max()), "per_keyframe": [round(float(v), 3) for v in backend]},
         "loop_ms": {"mean": float(result.loop_ms.mean()), "max": float(result.loop_ms.max())},
@@ -803,7 +818,7 @@ class SlamSource:
     """Scans to run SLAM on: a KITTI-layout folder or a ROS bag topic, with ground truth when known."""
 
     name: str
-    scans: object  # callable returning an iterator of (timestamp s, N x 4 points)
+    scans: object  # callable returning an iterator of (timestamp s, N x 4 points, or the ScanReadError reading it)
     total: int
     ground_truth: np.ndarray | None = None
 
@@ -822,14 +837,24 @@ def open_source(sequence=None, bag=None, topic: str = "/points", max_frames: int
 
         total = count_bag_scans(bag, topic)
         total = total if max_frames is None else min(total, max_frames)
-        return SlamSource(f"{Path(bag).name}:{topic}", lambda: islice(read_bag_scans(bag, topic), total), total)
+        return SlamSource(f"{Path(bag).name}:{topic}",
+                          lambda: islice(read_bag_scans(bag, topic, yield_errors=True), total), total)
     from findernet.io import Sequence
 
     seq = Sequence.open(sequence)
     total = len(seq) if max_frames is None else min(len(seq), max_frames)
     times = seq.times if seq.times is not None else np.arange(len(seq), dtype=np.float64) * 0.1
     truth = None if seq.poses is None else seq.poses[:total]
-    return SlamSource(str(sequence), lambda: ((float(times[k]), seq.scan(k)) for k in range(total)), total, truth)
+    return SlamSource(str(sequence), lambda: ((float(times[k]), _read_or_error(seq, k)) for k in range(total)),
+                      total, truth)
+
+
+def _read_or_error(sequence, k: int):
+    """Scan ``k`` of a sequence, or the ScanReadError of reading it (run_slam decides whether to skip it)."""
+    try:
+        return sequence.scan(k)
+    except ScanReadError as exc:
+        return exc
 
 
 def make_odometry(kind: str, source: SlamSource, drift: float = 0.01, seed: int = 0,
@@ -866,15 +891,19 @@ def make_loops(kind: str, source: SlamSource, model: str = "cpu", device: str = 
 def slam(source: SlamSource, out_dir=None, odometry: str = "kiss", drift: float = 0.01, loops: str = "findernet",
          config: SlamConfig = SlamConfig(), model: str = "cpu", device: str = "cpu", seed: int = 0,
          closure_dem: str = "raw", dyt_yaw: bool = True, kiss_config=None,
-         health: OdometryHealthConfig = OdometryHealthConfig(), progress: bool = True) -> tuple[SlamResult, dict]:
+         health: OdometryHealthConfig = OdometryHealthConfig(), progress: bool = True,
+         skip_invalid: bool = True) -> tuple[SlamResult, dict]:
     """Run the whole pipeline on a source; with ``out_dir`` write every output. Returns (result, report).
+    ``skip_invalid``: a scan that cannot be read is posed by the odometry alone (``run_slam``) instead of
+    stopping the run.
 
     A run the pipeline cannot finish (SlamError) still writes the outputs of the scans before, then raises.
     """
     pipeline = SlamPipeline(make_odometry(odometry, source, drift, seed, kiss_config),
                             *make_loops(loops, source, model, device, seed, closure_dem, dyt_yaw), config=config,
                             health=health)
-    result = run_slam(source.scans(), pipeline, source.ground_truth, source.total, progress, partial=True)
+    result = run_slam(source.scans(), pipeline, source.ground_truth, source.total, progress, partial=True,
+                      skip_invalid=skip_invalid)
     run_config = {"slam": config.to_dict(), "odometry": odometry, "drift": drift if odometry == "poses" else None,
                   "loops": loops, "model": model if loops == "findernet" else None,
                   "closure_dem": closure_dem if loops == "findernet" else None,

@@ -77,8 +77,12 @@ def count_bag_scans(path, topic: str) -> int:
         return sum(c.msgcount for c in _pointcloud_connections(reader, path, topic))
 
 
-def read_bag_scans(path, topic: str) -> Iterator[tuple[float, np.ndarray]]:
-    """Yield ``(timestamp seconds, N x 4 float32)`` for every PointCloud2 message on ``topic``."""
+def read_bag_scans(path, topic: str, yield_errors: bool = False) -> Iterator[tuple[float, np.ndarray]]:
+    """Yield ``(timestamp seconds, N x 4 float32)`` for every PointCloud2 message on ``topic``.
+
+    ``yield_errors``: a message that cannot be decoded is yielded as ``(bag time, its ScanReadError)`` and
+    reading goes on; a bag whose storage fails still raises.
+    """
     path = Path(path)
     with _open_bag(path) as reader:
         messages = reader.messages(connections=_pointcloud_connections(reader, path, topic))
@@ -86,12 +90,19 @@ def read_bag_scans(path, topic: str) -> Iterator[tuple[float, np.ndarray]]:
             where = f"{topic} message {index}"
             with _bag_errors(path, f"{where}: corrupt"):
                 item = next(messages, None)
-                if item is None:
-                    return
-                connection, bag_time_ns, raw = item
-                message = reader.deserialize(raw, connection.msgtype)
-                stamp_ns = int(message.header.stamp.sec) * 1_000_000_000 + int(message.header.stamp.nanosec)
-                points = pointcloud2_to_array(message, f"{path}: {where}")
+            if item is None:
+                return
+            connection, bag_time_ns, raw = item
+            try:
+                with _bag_errors(path, f"{where}: corrupt"):
+                    message = reader.deserialize(raw, connection.msgtype)
+                    stamp_ns = int(message.header.stamp.sec) * 1_000_000_000 + int(message.header.stamp.nanosec)
+                    points = pointcloud2_to_array(message, f"{path}: {where}")
+            except ScanReadError as exc:
+                if not yield_errors:
+                    raise
+                yield bag_time_ns * 1e-9, exc
+                continue
             yield (stamp_ns or bag_time_ns) * 1e-9, points
 
 
