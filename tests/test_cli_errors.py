@@ -104,11 +104,15 @@ def test_missing_input_is_one_line(words, parser, tmp_path, capsys):
     assert "missing" in _one_error_line(capsys)
 
 
-@pytest.mark.parametrize("option,value", [("--size", "100000"), ("--size", "-4"), ("--resolution", "nan"),
-                                          ("--resolution", "0"), ("--resolution", "inf")])
-def test_dem_numbers_are_checked(option, value, capsys):
+@pytest.mark.parametrize("words,option,value", [
+    (["dem", "scan.bin"], "--size", "100000"), (["dem", "scan.bin"], "--size", "-4"),
+    (["dem", "scan.bin"], "--resolution", "nan"), (["dem", "scan.bin"], "--resolution", "0"),
+    (["dem", "scan.bin"], "--resolution", "inf"), (["detect", "--sequence", "S", "--out", "O"], "--exclusion", "-5"),
+    (["agent", "--robot", "A", "--detect"], "--bits", "0"), (["slam", "--sequence", "S"], "--loop-radius", "nan"),
+    (["eval", "detection", "--sequence", "S", "--out", "O"], "--stride", "0")])
+def test_numbers_are_checked(words, option, value, capsys):
     with pytest.raises(SystemExit) as exit_:
-        main(["dem", "scan.bin", option, value])
+        main([*words, option, value])
     assert exit_.value.code == 2
     assert option in _one_error_line(capsys)
 

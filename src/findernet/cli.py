@@ -135,11 +135,11 @@ def _add_detect(commands, experiment, evaluate):
     p.add_argument("--threshold", type=number(), default=None,
                    help="learned distance at or below which the best match is a loop (default: "
                    "DetectionConfig's, 3.5 for the shipped cpu weights)")
-    p.add_argument("--top-k", type=int, default=10, help="FAISS candidates re-ranked per query (default 10)")
-    p.add_argument("--verify", type=int, default=3, help="best re-ranked candidates verified by registering "
+    p.add_argument("--top-k", type=COUNT, default=10, help="FAISS candidates re-ranked per query (default 10)")
+    p.add_argument("--verify", type=NON_NEGATIVE, default=3, help="best re-ranked candidates verified by registering "
                    "their decoded DEMs; a loop must pass (default 3; 0 = the network's distance alone)")
     p.add_argument("--radius", type=METRES, default=15.0, help="pose-prior search radius in m (default 15)")
-    p.add_argument("--exclusion", type=int, default=50,
+    p.add_argument("--exclusion", type=NON_NEGATIVE, default=50,
                    help="the most recent scans a query may not match (default 50 frames)")
     p.add_argument("--use-poses", action="store_true",
                    help="use the sequence's poses as pose priors (radius search) instead of FAISS")
@@ -567,11 +567,11 @@ def _add_agent(commands, experiment, evaluate):
     p.add_argument("--trust", type=Path, default=None, metavar="FILE",
                    help="trust file (robot id -> public key): accept only messages signed by the robots it lists")
     _add_model_options(p)
-    p.add_argument("--bits", type=int, default=8, help="latent quantisation bits on the wire, 1-8 (default 8)")
-    p.add_argument("--max-bytes", type=int, default=2048,
+    p.add_argument("--bits", type=BITS, default=8, help="latent quantisation bits on the wire, 1-8 (default 8)")
+    p.add_argument("--max-bytes", type=NON_NEGATIVE, default=2048,
                    help="per-keyframe budget: quantise more coarsely (down to 1 bit) when a message would exceed "
                    "it (default 2048; 0 = no budget)")
-    p.add_argument("--every", type=int, default=1, help="one keyframe every N scans (default 1)")
+    p.add_argument("--every", type=COUNT, default=1, help="one keyframe every N scans (default 1)")
     p.add_argument("--period", type=SECONDS, default=0.0,
                    help="seconds between own keyframes (default 0: as fast as the front-end runs)")
     p.add_argument("--threshold", type=number(), default=None,
@@ -580,12 +580,12 @@ def _add_agent(commands, experiment, evaluate):
     p.add_argument("--verified-threshold", type=number(), default=None,
                    help="verification score (1 - DEM fitness + 0.05 per metre of offset) at or below which a "
                    "verified candidate is closed (default 0.75, the inter-robot detector's)")
-    p.add_argument("--top-k", type=int, default=None,
+    p.add_argument("--top-k", type=COUNT, default=None,
                    help="descriptor candidates re-ranked per keyframe (default 300, the inter-robot detector's)")
-    p.add_argument("--verify", type=int, default=None,
+    p.add_argument("--verify", type=NON_NEGATIVE, default=None,
                    help="best re-ranked candidates verified on their decoded DEMs (default 60, the inter-robot "
                    "detector's)")
-    p.add_argument("--max-closures", type=int, default=3,
+    p.add_argument("--max-closures", type=COUNT, default=3,
                    help="closures tried per keyframe, best distances first (default 3)")
     _add_submap_options(p)
     p.add_argument("--no-dyt-prior", action="store_true",
@@ -596,7 +596,7 @@ def _add_agent(commands, experiment, evaluate):
     p.add_argument("--state", type=Path, default=None,
                    help="folder keeping every robot's keyframes across restarts (default: a temporary one)")
     p.add_argument("--events", type=Path, default=None, help="append machine-readable events (JSON lines) here")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--threads", type=COUNT, default=1, help="torch CPU threads (default 1)")
     p.add_argument("-v", "--verbose", action="store_true", help="also log every keyframe received and catch-up")
     p.set_defaults(func=_run_agent)
 
@@ -622,8 +622,6 @@ def _run_agent(args):
 
     if not (args.publish or args.detect):
         raise ConfigError("agent: give --publish, --detect or both")
-    if not 1 <= args.bits <= 8:
-        raise ConfigError(f"agent: --bits must lie in 1..8, got {args.bits}")
     if args.publish and args.sequence is None:
         raise ConfigError("agent: --publish needs --sequence (the keyframes to publish)")
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,

@@ -179,7 +179,6 @@ def test_two_agents_with_the_same_robot_id_give_a_clear_error(agents, robot_sequ
     (["--robot", "A/b", "--detect"], "robot id 'A/b'"),
     (["--robot", "A", "--detect", "--connect", "http://127.0.0.1:7447"], "bad Zenoh endpoint"),
     (["--robot", "A", "--detect", "--mode", "client"], "client mode needs"),
-    (["--robot", "A", "--detect", "--bits", "0"], "--bits must lie in 1..8"),
 ])
 def test_agent_command_rejects_bad_options_clearly(flags, message, model_weights, capsys):
     from findernet.cli import main
