@@ -14,7 +14,7 @@ import pytest
 from findernet.errors import ConfigError, FinderNetError, ScanReadError, UnsupportedFormatError
 from findernet.io import read_scan, supported_extensions
 from findernet.io.kitti import write_kitti_bin
-from findernet.io.pcd import lzf_compress, lzf_decompress, write_pcd
+from findernet.io.pcd import lzf_pack, write_pcd
 from findernet.io.ply import write_ply
 
 
@@ -48,7 +48,7 @@ def pcd_bytes(columns: list[tuple[str, str, np.ndarray]], data: str, header_extr
             rec[f"c{k}"] = v
         return header + rec.tobytes()
     plain = b"".join(np.ascontiguousarray(v, v.dtype.newbyteorder("<")).tobytes() for v in values)
-    packed = lzf_compress(plain)
+    packed = lzf_pack(plain)
     return header + struct.pack("<II", len(packed), len(plain)) + packed
 
 
@@ -96,13 +96,20 @@ def test_pcd_organised_cloud_with_crlf_header(tmp_path):
     np.testing.assert_array_equal(read_scan(tmp_path / "o.pcd")[:, 2], [3, 6, 9, 12])
 
 
-def test_lzf_matches_reference_stream():
-    # Hand-assembled liblzf stream: literal "abc", back reference (len 9, distance 3), literal "d".
-    stream = bytes([2]) + b"abc" + bytes([(7 << 5) | 0, 9 - 2 - 7, 2]) + bytes([0]) + b"d"
-    assert lzf_decompress(stream, 13) == b"abcabcabcabcd"
-    payload = bytes(range(50)) * 40 + b"x" * 500
-    assert lzf_decompress(lzf_compress(payload), len(payload)) == payload
-    assert len(lzf_compress(payload)) < len(payload) / 5
+def test_pcd_hand_assembled_lzf_stream(tmp_path):
+    # liblzf stream for the x, y, z columns of 4 uint8 points: literal 1 2 3 4, back reference (length 8,
+    # distance 4, overlapping: repeats the last 4 bytes twice).
+    stream = bytes([3, 1, 2, 3, 4, (6 << 5) | 0, 3])
+    header = b"FIELDS x y z\nSIZE 1 1 1\nTYPE U U U\nWIDTH 4\nPOINTS 4\nDATA binary_compressed\n"
+    (tmp_path / "l.pcd").write_bytes(header + struct.pack("<II", len(stream), 12) + stream)
+    np.testing.assert_array_equal(read_scan(tmp_path / "l.pcd"), [[k, k, k, 0] for k in (1, 2, 3, 4)])
+
+
+def test_pcd_incompressible_binary_compressed_round_trip(tmp_path):
+    noise = np.random.default_rng(3).integers(0, 2**32, size=(300, 4), dtype=np.uint32).view(np.float32)
+    noise[~np.isfinite(noise)] = 0  # LZF output longer than its input must still be written
+    write_pcd(tmp_path / "r.pcd", noise, "binary_compressed")
+    np.testing.assert_array_equal(read_scan(tmp_path / "r.pcd"), noise)
 
 
 @pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian", "binary_big_endian"])
@@ -138,6 +145,17 @@ def test_ply_mixed_types_any_order_and_faces_first(tmp_path, cloud, fmt):
     got = read_scan(tmp_path / "m.ply")
     np.testing.assert_array_equal(got[:, :3], cloud[:, :3])
     np.testing.assert_array_equal(got[:, 3], intensity)
+
+
+def test_ply_cr_line_ends_and_vertex_list_property(tmp_path):
+    header = ("ply\rformat ascii 1.0\relement vertex 2\rproperty float x\rproperty float y\rproperty float z\r"
+              "property list uchar float normal\rproperty uchar intensity\rend_header\r")
+    (tmp_path / "l.ply").write_bytes((header + "1 2 3 3 0 0 1 9\r4 5 6 1 0 7\r").encode())
+    np.testing.assert_array_equal(read_scan(tmp_path / "l.ply"), [[1, 2, 3, 9], [4, 5, 6, 7]])
+    listed_x = header.replace("property float x", "property list uchar float x")
+    (tmp_path / "x.ply").write_bytes((listed_x + "1 1 2 3 3 0 0 1 9\r1 4 5 6 1 0 7\r").encode())
+    with pytest.raises(ScanReadError, match="x.ply: PLY vertex property x is a list"):
+        read_scan(tmp_path / "x.ply")
 
 
 @pytest.mark.parametrize("columns", [3, 4])
@@ -343,13 +361,15 @@ def test_pcd_non_numeric_ascii_value(tmp_path):
 
 
 @pytest.mark.parametrize(("old", "new", "message"), [
-    ("ply\n", "plx\n", "does not start with 'ply'"),
-    ("format binary_little_endian 1.0\n", "format binary_middle_endian 1.0\n", "bad format line"),
-    ("element vertex 257\n", "element vertex many\n", "not a non-negative integer"),
-    ("element vertex 257\n", "element vertex 300\n", "truncated PLY binary data"),
-    ("property float x\n", "property quad x\n", "unknown property type 'quad'"),
+    ("ply\n", "plx\n", "malformed PLY: line 1: expected 'ply'"),
+    ("format binary_little_endian 1.0\n", "format binary_middle_endian 1.0\n", "don't understand format"),
+    ("element vertex 257\n", "element vertex many\n", "expected integer count"),
+    ("element vertex 257\n", "element vertex 300\n", "element 'vertex': row 257: early end-of-file"),
+    ("element vertex 257\n", "element vertex 10000000000\n", "declares 10000000000 rows, the file has"),
+    ("element vertex 257\n", "element vertex -1\n", "declares -1 rows"),
+    ("property float x\n", "property quad x\n", "field type 'quad'"),
     ("property float z\n", "property float w\n", "no property z"),
-    ("end_header\n", "", "before 'end_header'"),
+    ("end_header\n", "", "no 'end_header' line"),
     ("element vertex 257\n", "element face 257\n", "no vertex element"),
 ])
 def test_malformed_ply(tmp_path, cloud, old, new, message):
@@ -366,7 +386,7 @@ def test_ply_ascii_wrong_counts(tmp_path, cloud):
     lines = (tmp_path / "c.ply").read_text().splitlines(keepends=True)
     lines[-1] = "1 2 3\n"
     (tmp_path / "w.ply").write_text("".join(lines))
-    with pytest.raises(ScanReadError, match="wrong counts"):
+    with pytest.raises(ScanReadError, match="row 256: property 'intensity': early end-of-line"):
         read_scan(tmp_path / "w.ply")
 
 

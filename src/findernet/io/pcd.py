@@ -3,6 +3,11 @@
 Fields ``x y z`` are required; the intensity is the first field named ``intensity``, ``i`` or
 ``reflectance`` (0 when there is none), passed through as stored.  SIZE / TYPE / COUNT are honoured:
 fields of COUNT > 1 contribute their first element, padding fields (``_``) are skipped.
+
+The header parser and the numpy decoding are ours, LZF is liblzf's C code (python-lzf): pypcd4 was
+measured and rejected because it refuses headers PCL accepts (no COUNT line, VERSION other than .7,
+COLUMNS, more than ten lines), reads short or over-long data without complaint and allocates the
+uncompressed size a file declares before checking it against the header.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
+import lzf
 import numpy as np
 
 from findernet.errors import ConfigError, ScanReadError
@@ -21,7 +27,8 @@ _MAX_HEADER_BYTES = 1 << 16
 _MAX_RECORD_BYTES = 1 << 20  # far above any real point layout; keeps numpy dtypes within C int sizes
 _DTYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 1): "<i1", ("I", 2): "<i2", ("I", 4): "<i4", ("I", 8): "<i8",
            ("U", 1): "<u1", ("U", 2): "<u2", ("U", 4): "<u4", ("U", 8): "<u8"}
-# One 3-byte LZF back-reference expands to at most 264 bytes: no valid stream inflates by more.
+# One 3-byte LZF back-reference expands to at most 264 bytes: no valid stream inflates by more, so a
+# larger declared size is refused before liblzf allocates it.
 _LZF_MAX_RATIO = 88
 
 
@@ -119,91 +126,6 @@ def parse_pcd_header(path, raw: bytes) -> PcdHeader:
     return header
 
 
-def lzf_decompress(data: bytes, expected_size: int) -> bytes:
-    """Decompress one LZF block (the liblzf format PCL uses); ValueError on a corrupt stream."""
-    out = bytearray()
-    src = memoryview(data)
-    ip, end = 0, len(data)
-    while ip < end:
-        ctrl = src[ip]
-        ip += 1
-        if ctrl < 32:  # literal run of ctrl + 1 bytes
-            length = ctrl + 1
-            if ip + length > end:
-                raise ValueError(f"LZF literal run of {length} bytes overruns the input at byte {ip}")
-            out += src[ip:ip + length]
-            ip += length
-        else:  # back reference: length (ctrl >> 5) + 2, offset ((ctrl & 31) << 8) + next byte + 1
-            length = ctrl >> 5
-            if length == 7:
-                if ip >= end:
-                    raise ValueError("LZF stream ends inside a back reference")
-                length += src[ip]
-                ip += 1
-            if ip >= end:
-                raise ValueError("LZF stream ends inside a back reference")
-            distance = ((ctrl & 31) << 8) + src[ip] + 1
-            ip += 1
-            length += 2
-            start = len(out) - distance
-            if start < 0:
-                raise ValueError(f"LZF back reference points {distance} bytes back, before the start of the output")
-            if distance >= length:
-                out += out[start:start + length]
-            else:  # overlapping copy repeats the last `distance` bytes
-                pattern = bytes(out[start:])
-                out += (pattern * (length // distance + 1))[:length]
-        if len(out) > expected_size:
-            raise ValueError(f"LZF stream inflates past the declared {expected_size} bytes")
-    if len(out) != expected_size:
-        raise ValueError(f"LZF stream inflates to {len(out)} bytes, header declares {expected_size}")
-    return bytes(out)
-
-
-def lzf_compress(data: bytes) -> bytes:
-    """Greedy LZF compression (liblzf-compatible stream); pure Python, for writing modest clouds."""
-    data = bytes(data)
-    n = len(data)
-    out = bytearray()
-    literal = bytearray()
-    table: dict[bytes, int] = {}
-
-    def flush():
-        for k in range(0, len(literal), 32):
-            chunk = literal[k:k + 32]
-            out.append(len(chunk) - 1)
-            out.extend(chunk)
-        literal.clear()
-
-    ip = 0
-    while ip < n:
-        key = data[ip:ip + 3]
-        ref = table.get(key) if len(key) == 3 else None
-        table[key] = ip
-        distance = ip - ref - 1 if ref is not None else -1
-        if 0 <= distance < 8192:
-            length = 3
-            limit = min(264, n - ip)
-            while length < limit and data[ref + length] == data[ip + length]:
-                length += 1
-            flush()
-            code = length - 2
-            if code < 7:
-                out.append((code << 5) | (distance >> 8))
-            else:
-                out.append((7 << 5) | (distance >> 8))
-                out.append(code - 7)
-            out.append(distance & 255)
-            for k in range(ip + 1, min(ip + length, n - 2)):
-                table[data[k:k + 3]] = k
-            ip += length
-        else:
-            literal.append(data[ip])
-            ip += 1
-    flush()
-    return bytes(out)
-
-
 def _decode_ascii(path, header: PcdHeader, body: bytes) -> list[np.ndarray]:
     """Columns (first element of each field) of the ascii body, parsed in one vectorised pass."""
     per_point = sum(header.counts)
@@ -232,6 +154,23 @@ def _decode_columns(header: PcdHeader, buf: bytes) -> list[np.ndarray]:
         columns.append(block.reshape(header.points, c)[:, 0])
         offset += header.points * s * c
     return columns
+
+
+def _inflate(path, packed: bytes, size: int) -> bytes:
+    """LZF-decompress the binary_compressed block, which the header says holds exactly ``size`` bytes."""
+    if size == 0:
+        return b""
+    try:
+        inflated = lzf.decompress(packed, size)
+    except ValueError as exc:
+        raise ScanReadError(path, f"corrupt PCD binary_compressed data: {exc}") from None
+    if inflated is None:
+        raise ScanReadError(path, f"corrupt PCD binary_compressed data: LZF stream inflates past the declared "
+                                  f"{size} bytes")
+    if len(inflated) != size:
+        raise ScanReadError(path, f"corrupt PCD binary_compressed data: LZF stream inflates to {len(inflated)} "
+                                  f"bytes, header declares {size}")
+    return inflated
 
 
 @register_reader(".pcd")
@@ -264,16 +203,18 @@ def read_pcd(path: Path) -> np.ndarray:
         if uncompressed_size > _LZF_MAX_RATIO * compressed_size + 264:
             raise ScanReadError(path, f"corrupt PCD binary_compressed data: {compressed_size} bytes cannot "
                                       f"inflate to {uncompressed_size}")
-        try:
-            inflated = lzf_decompress(body[8:8 + compressed_size], uncompressed_size)
-        except ValueError as exc:
-            raise ScanReadError(path, f"corrupt PCD binary_compressed data: {exc}") from None
+        inflated = _inflate(path, body[8:8 + compressed_size], uncompressed_size)
         columns = _decode_columns(header, inflated)
     intensity = header.column(INTENSITY_NAMES)
     picked = [columns[header.column([axis])] for axis in "xyz"]
     picked.append(columns[intensity] if intensity is not None else np.zeros(header.points))
     with np.errstate(over="ignore", invalid="ignore"):
         return np.stack([c.astype(np.float32) for c in picked], axis=1)
+
+
+def lzf_pack(plain: bytes) -> bytes:
+    """LZF-compress one block; incompressible data may grow by a byte per 32, which liblzf must be allowed."""
+    return lzf.compress(plain, len(plain) + len(plain) // 32 + 16) if plain else b""
 
 
 def write_pcd(path, points: np.ndarray, data: str = "binary") -> None:
@@ -293,6 +234,6 @@ def write_pcd(path, points: np.ndarray, data: str = "binary") -> None:
         body = pts.astype("<f4").tobytes()
     else:
         plain = np.ascontiguousarray(pts.T, dtype="<f4").tobytes()
-        packed = lzf_compress(plain)
+        packed = lzf_pack(plain)
         body = struct.pack("<II", len(packed), len(plain)) + packed
     Path(path).write_bytes(header + body)
