@@ -26,3 +26,12 @@ def limit_threads(threads: int | None = None) -> int:
 
     torch.set_num_threads(threads)
     return threads
+
+
+def __getattr__(name: str):
+    """``findernet.LoopCloser`` (and its ``Loop``), imported on first use so ``import findernet`` stays light."""
+    if name in ("LoopCloser", "Loop"):
+        from findernet import loop_closer
+
+        return getattr(loop_closer, name)
+    raise AttributeError(f"module 'findernet' has no attribute {name!r}")

@@ -283,7 +283,8 @@ def _parse_drift(text: str) -> float:
 def _add_slam(commands, experiment, evaluate):
     p = commands.add_parser(
         "slam", help="LiDAR SLAM: KISS-ICP odometry + FinderNet loop closures on a GTSAM iSAM2 pose graph",
-        description="Odometry, keyframes, FinderNet loop candidates within 15 m of the current estimate, "
+        description="Odometry (KISS-ICP, or your own trajectory file with --odometry FILE), keyframes, FinderNet "
+        "loop candidates within 15 m of the current estimate, "
         "closure, robust loop factors and iSAM2. Writes optimized/odometry trajectories (KITTI and TUM), "
         "pose_graph.g2o, loops.csv, report.json and trajectory.png to --out.")
     source = p.add_mutually_exclusive_group(required=True)
@@ -291,8 +292,21 @@ def _add_slam(commands, experiment, evaluate):
     source.add_argument("--bag", type=Path, help="ROS1 .bag, or ROS2 bag folder / .mcap / .db3, of PointCloud2")
     p.add_argument("--topic", default="/points", help="PointCloud2 topic of --bag (default /points)")
     p.add_argument("--out", type=Path, default=Path("slam-out"), help="output folder (default slam-out)")
-    p.add_argument("--odometry", choices=["kiss", "poses"], default="kiss",
-                   help="kiss: KISS-ICP on the scans; poses: ground truth with --drift injected (controlled tests)")
+    def odometry(text: str):
+        """kiss | poses | an existing trajectory file (a missing file is an error here, before any work)."""
+        from findernet.slam import ODOMETRY_KINDS
+
+        if text in ODOMETRY_KINDS:
+            return text
+        if not Path(text).is_file():
+            raise argparse.ArgumentTypeError(f"expected kiss, poses or an existing KITTI / TUM trajectory file, "
+                                             f"got {text!r}")
+        return Path(text)
+
+    p.add_argument("--odometry", type=odometry, default="kiss", metavar="{kiss,poses,FILE}",
+                   help="kiss: KISS-ICP on the scans; poses: ground truth with --drift injected (controlled tests); "
+                   "FILE: your own odometry as a KITTI (12 numbers per line) or TUM (t x y z qx qy qz qw) "
+                   "trajectory, one pose per scan or, TUM, interpolated at times.txt (docs/odometry.md)")
     p.add_argument("--drift", type=_parse_drift, default=0.01,
                    help="drift injected by --odometry poses, a fraction or a percentage (default 0.01 = 1%%)")
     p.add_argument("--loops", choices=["findernet", "ground-truth", "none"], default="findernet",
@@ -346,6 +360,10 @@ def _run_slam(args):
         print(f"findernet: warning: odometry suspect at frames {segment['first_frame']}-{segment['last_frame']} "
               f"({', '.join(segment['reasons'])}; largest step {segment['max_step_m']:.2f} m): the trajectory there "
               "may have diverged", file=sys.stderr)
+    odometry_file = report["config"]["odometry_file"]
+    if odometry_file is not None:
+        print(f"odometry {odometry_file['path']} ({odometry_file['format'].upper()}, {odometry_file['matching']}); "
+              f"corrected trajectory in its format: {args.out}/{odometry_file['optimized']}")
     print(f"{source.name}: {report['frames']} scans, {report['keyframes']} keyframes, "
           f"{report['loops_accepted']} loops accepted ({sum(report['loops_rejected'].values())} rejected)")
     print(f"odometry health {odometry_health['status']}: {len(odometry_health['suspect_segments'])} suspect "

@@ -1,9 +1,11 @@
-"""LiDAR odometry front-ends for the SLAM pipeline: KISS-ICP, and ground truth with injected drift.
+"""Odometry front-ends for the SLAM pipeline: KISS-ICP, the user's own trajectory, and ground truth with
+injected drift.
 
-Both expose ``step(points, timestamp) -> 4 x 4 sensor pose`` in the odometry frame, so the pipeline
+All expose ``step(points, timestamp) -> 4 x 4 sensor pose`` in the odometry frame, so the pipeline
 does not care which one runs, and ``residual_m``: the last step's registration residual (None when
-the front-end registers nothing). The drifted ground truth gives controlled experiments a known,
-reproducible drift. ``OdometryHealthConfig`` bounds what a healthy step may look like.
+the front-end registers nothing). A user's trajectory (FAST-LIO2, LIO-SAM, a wheel/IMU filter) is
+replayed pose by pose; the drifted ground truth gives controlled experiments a known, reproducible
+drift. ``OdometryHealthConfig`` bounds what a healthy step may look like.
 """
 
 from __future__ import annotations
@@ -121,6 +123,28 @@ class KissOdometry:
             self.residual_m = float(np.median(distances))
         self._previous = cKDTree(self._icp.voxelize(frame)[1])
         return pose
+
+
+class TrajectoryOdometry:
+    """A trajectory the user's own odometry produced, replayed one pose per scan (the scans are not used).
+
+    The poses may be in any frame: the pose graph uses only their relative motion and the first scan's pose.
+    """
+
+    residual_m = None  # registers nothing
+
+    def __init__(self, poses: np.ndarray, name: str = "odometry trajectory", file: dict | None = None):
+        self.poses = np.stack([check_pose(p, f"{name}: pose {k}") for k, p in enumerate(poses)])
+        self.name = name
+        self.file = file  # where the poses came from (report.json's odometry_file), None when given in memory
+        self._index = 0
+
+    def step(self, points: np.ndarray | None, timestamp: float) -> np.ndarray:
+        """The next pose; SlamError once the trajectory has none left."""
+        if self._index >= len(self.poses):
+            raise SlamError(f"{self.name}: only {len(self.poses)} poses, scan {self._index} at t={timestamp} has none")
+        self._index += 1
+        return self.poses[self._index - 1].copy()
 
 
 class DriftedOdometry:

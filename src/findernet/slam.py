@@ -3,8 +3,10 @@
 ``SlamPipeline.step(points, timestamp)`` runs one scan through: odometry -> keyframe decision ->
 loop candidates near the current estimate -> learned place distance -> closure -> verification ->
 robust loop factor -> iSAM2. Loop detection and closure are injected (``LoopProposer`` and
-``LoopCloser``) so the back-end can be tested with ground-truth loops and planted false ones, and the
-FinderNet ones plugged in by ``findernet_loops``.
+``PairCloser``) so the back-end can be tested with ground-truth loops and planted false ones, and the
+FinderNet ones plugged in by ``FinderNetLoops``. The odometry is KISS-ICP, the user's own trajectory
+(``--odometry FILE``, KITTI or TUM) or drifted ground truth (``make_odometry``); the per-frame API over
+this pipeline is ``findernet.loop_closer.LoopCloser``.
 
 Frames: every pose is a sensor pose in the odometry / map frame; a loop measurement ``T_ab`` maps
 points of keyframe b into keyframe a (``geometry.relative_pose`` convention), the
@@ -169,7 +171,7 @@ class LoopProposer(Protocol):
         """Place distance of the query to each candidate (small = same place)."""
 
 
-class LoopCloser(Protocol):
+class PairCloser(Protocol):
     """Relative pose between two keyframes of the same place, or None when closure fails."""
 
     def __call__(self, a: Keyframe, b: Keyframe, guess: np.ndarray) -> Closure | None: ...
@@ -178,7 +180,7 @@ class LoopCloser(Protocol):
 class SlamPipeline:
     """KISS-ICP-style top-level object: feed scans to ``step``; read ``trajectory()`` and ``loops``."""
 
-    def __init__(self, odometry, proposer: LoopProposer | None = None, closer: LoopCloser | None = None,
+    def __init__(self, odometry, proposer: LoopProposer | None = None, closer: PairCloser | None = None,
                  config: SlamConfig = SlamConfig(), health: OdometryHealthConfig = OdometryHealthConfig()):
         import gtsam
 
@@ -821,6 +823,8 @@ class SlamSource:
     scans: object  # callable returning an iterator of (timestamp s, N x 4 points, or the ScanReadError reading it)
     total: int
     ground_truth: np.ndarray | None = None
+    times: np.ndarray | None = None  # the scans' recorded times (s), when the source has them (times.txt)
+    scans_in_source: int | None = None  # scans before max_frames: an odometry file has one pose for each
 
 
 def open_source(sequence=None, bag=None, topic: str = "/points", max_frames: int | None = None) -> SlamSource:
@@ -836,9 +840,10 @@ def open_source(sequence=None, bag=None, topic: str = "/points", max_frames: int
         from findernet.io.rosbag import count_bag_scans, read_bag_scans
 
         total = count_bag_scans(bag, topic)
-        total = total if max_frames is None else min(total, max_frames)
+        scans_in_source, total = total, total if max_frames is None else min(total, max_frames)
         return SlamSource(f"{Path(bag).name}:{topic}",
-                          lambda: islice(read_bag_scans(bag, topic, yield_errors=True), total), total)
+                          lambda: islice(read_bag_scans(bag, topic, yield_errors=True), total), total,
+                          scans_in_source=scans_in_source)
     from findernet.io import Sequence
 
     seq = Sequence.open(sequence)
@@ -846,7 +851,7 @@ def open_source(sequence=None, bag=None, topic: str = "/points", max_frames: int
     times = seq.times if seq.times is not None else np.arange(len(seq), dtype=np.float64) * 0.1
     truth = None if seq.poses is None else seq.poses[:total]
     return SlamSource(str(sequence), lambda: ((float(times[k]), _read_or_error(seq, k)) for k in range(total)),
-                      total, truth)
+                      total, truth, seq.times, len(seq))
 
 
 def _read_or_error(sequence, k: int):
@@ -857,9 +862,15 @@ def _read_or_error(sequence, k: int):
         return exc
 
 
-def make_odometry(kind: str, source: SlamSource, drift: float = 0.01, seed: int = 0,
+ODOMETRY_KINDS = ("kiss", "poses")  # besides these, --odometry takes a trajectory file
+
+
+def make_odometry(kind, source: SlamSource, drift: float = 0.01, seed: int = 0,
                   kiss_config: KissOdometryConfig | None = None):
-    """``kiss``: KISS-ICP on the scans; ``poses``: the ground truth with ``drift`` injected."""
+    """``kiss``: KISS-ICP on the scans; ``poses``: the ground truth with ``drift`` injected; any other value:
+    a KITTI or TUM trajectory file of the user's odometry (``odometry_from_file``)."""
+    from pathlib import Path
+
     from findernet.odometry import DriftedOdometry, KissOdometry
 
     if kind == "kiss":
@@ -868,7 +879,36 @@ def make_odometry(kind: str, source: SlamSource, drift: float = 0.01, seed: int 
         if source.ground_truth is None:
             raise ConfigError(f"{source.name}: --odometry poses needs ground-truth poses (poses.txt)")
         return DriftedOdometry(source.ground_truth, drift, seed=seed)
-    raise ConfigError(f"odometry must be 'kiss' or 'poses', got {kind!r}")
+    if isinstance(kind, Path) or (isinstance(kind, str) and Path(kind).is_file()):
+        return odometry_from_file(kind, source)
+    raise ConfigError(f"odometry must be 'kiss', 'poses' or an existing trajectory file, got {kind!r}")
+
+
+def odometry_from_file(path, source: SlamSource):
+    """The user's odometry from a KITTI or TUM file, one pose per scan of the source (``matching`` per-scan),
+    or, for a TUM file with another count, interpolated at the scans' times.txt stamps (``by-timestamp``).
+
+    Scans outside a TUM file's time span, a KITTI file with another count, or a TUM one for scans without
+    recorded times are a SequenceError saying so. ``max_frames`` keeps the first poses of a per-scan file.
+    """
+    from findernet.errors import SequenceError
+    from findernet.eval.trajectory import interpolate_poses, read_trajectory
+    from findernet.odometry import TrajectoryOdometry
+
+    trajectory = read_trajectory(path)
+    count = source.scans_in_source or source.total
+    if len(trajectory.poses) == count:
+        poses, matching = trajectory.poses[: source.total], "per-scan"
+    elif trajectory.times is not None and source.times is not None:
+        poses, matching = interpolate_poses(trajectory, source.times[: source.total]), "by-timestamp"
+    else:
+        need = ("times.txt beside the scans to match a TUM file's stamps" if trajectory.times is not None
+                else "a TUM file (with timestamps) to interpolate at the scans' times")
+        raise SequenceError(f"{trajectory.path}: {len(trajectory.poses)} poses for {count} scans of {source.name}; "
+                            f"give one pose per scan, or {need}")
+    return TrajectoryOdometry(poses, name=str(trajectory.path), file={
+        "path": str(trajectory.path), "format": trajectory.format, "matching": matching,
+        "poses_in_file": len(trajectory.poses), "optimized": f"optimized_{trajectory.format}.txt"})
 
 
 def make_loops(kind: str, source: SlamSource, model: str = "cpu", device: str = "cpu", seed: int = 0,
@@ -899,12 +939,13 @@ def slam(source: SlamSource, out_dir=None, odometry: str = "kiss", drift: float 
 
     A run the pipeline cannot finish (SlamError) still writes the outputs of the scans before, then raises.
     """
-    pipeline = SlamPipeline(make_odometry(odometry, source, drift, seed, kiss_config),
-                            *make_loops(loops, source, model, device, seed, closure_dem, dyt_yaw), config=config,
-                            health=health)
+    front_end = make_odometry(odometry, source, drift, seed, kiss_config)
+    pipeline = SlamPipeline(front_end, *make_loops(loops, source, model, device, seed, closure_dem, dyt_yaw),
+                            config=config, health=health)
     result = run_slam(source.scans(), pipeline, source.ground_truth, source.total, progress, partial=True,
                       skip_invalid=skip_invalid)
-    run_config = {"slam": config.to_dict(), "odometry": odometry, "drift": drift if odometry == "poses" else None,
+    run_config = {"slam": config.to_dict(), "odometry": str(odometry),
+                  "odometry_file": getattr(front_end, "file", None), "drift": drift if odometry == "poses" else None,
                   "loops": loops, "model": model if loops == "findernet" else None,
                   "closure_dem": closure_dem if loops == "findernet" else None,
                   "dyt_yaw": dyt_yaw if loops == "findernet" else None, "seed": seed,
