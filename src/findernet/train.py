@@ -7,6 +7,7 @@ it is not just the next scan), negative > 20 m away; after ``hard_after`` epochs
 hardest (smallest current distance) of ``hard_candidates`` random ones. DEMs are rasterised once per
 sequence and cached as .npy in DIR/cache. Each epoch ends with protocol-1 AP (SPEC section 3) on the
 validation sequence, a resumable checkpoint (safetensors + state.json), metrics.csv and curves.png.
+Under ``torchrun`` the same command trains data-parallel (findernet.distributed).
 
 The shipped weights come from ``python -m findernet.train recipe --out DIR`` (see docs/models.md).
 """
@@ -32,6 +33,7 @@ if TYPE_CHECKING:
     import torch
 
 STATE_FORMAT = "findernet-train-1"
+WEIGHTS_FILE, OPTIMIZER_FILE, STATE_FILE = "checkpoint.safetensors", "optimizer.safetensors", "state.json"
 
 
 @dataclass(frozen=True)
@@ -289,29 +291,44 @@ def _batch(sequences, items, dems_of) -> torch.Tensor:
 
 def train(sequences, val, out_dir, model_config="cpu", config: TrainConfig = TrainConfig(), device="cpu",
           resume: bool = False, progress: bool = True, init_weights=None) -> dict:
-    """Train (or resume) and return the summary also written to DIR/report.json."""
+    """Train (or resume) and return the summary also written to DIR/report.json.
+
+    Under torchrun (WORLD_SIZE > 1, see findernet.distributed) every process runs this with the same arguments:
+    each takes its share of every global batch of ``config.batch_size``, and rank 0 alone writes the cache,
+    checkpoints, metrics and report and validates (its returned report is the complete one).
+    """
+    from findernet.distributed import process_group
+
+    with process_group(device) as (ranks, device):
+        return _train(sequences, val, Path(out_dir), model_config, config, device, resume, progress, init_weights,
+                      ranks)
+
+
+def _train(sequences, val, out_dir: Path, model_config, config: TrainConfig, device, resume: bool, progress: bool,
+           init_weights, ranks) -> dict:
     import torch
-    from torch.nn import functional as F
     from tqdm import tqdm
 
     from findernet import __version__
-    from findernet.models import FinderNet, ModelConfig, load_weights, save_weights
+    from findernet.distributed import TrainingObjective, barrier, main_first, mean_over_ranks, parallel
+    from findernet.models import FinderNet, ModelConfig, load_weights
     from findernet.models.dyt import rotate
 
-    out_dir = Path(out_dir)
+    share = ranks.share(config.batch_size)
+    progress = progress and ranks.main
     out_dir.mkdir(parents=True, exist_ok=True)
     mconfig = model_config if isinstance(model_config, ModelConfig) else ModelConfig.named(model_config)
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
     cache = out_dir / "cache"
-    train_data = [load_sequence(s, mconfig.dem, cache, progress) for s in sequences]
-    val_data = load_sequence(val, mconfig.dem, cache, progress) if val is not None else None
+    with main_first(ranks):
+        train_data = [load_sequence(s, mconfig.dem, cache, progress) for s in sequences]
+        val_data = load_sequence(val, mconfig.dem, cache, progress) if val is not None and ranks.main else None
     miner = TripletMiner(train_data, config)
 
     model = FinderNet(mconfig).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    state_path, weights_file, optimizer_file = out_dir / "state.json", out_dir / "checkpoint.safetensors", \
-        out_dir / "optimizer.safetensors"
+    state_path, weights_file, optimizer_file = out_dir / STATE_FILE, out_dir / WEIGHTS_FILE, out_dir / OPTIMIZER_FILE
     rows, start_epoch, wall_before = [], 0, 0.0
     if resume and state_path.is_file():
         state = json.loads(state_path.read_text())
@@ -327,6 +344,7 @@ def train(sequences, val, out_dir, model_config="cpu", config: TrainConfig = Tra
         rows, start_epoch, wall_before = state["metrics"], state["epoch"], state["wall_s"]
     elif init_weights is not None:
         load_weights(model, init_weights)
+    objective = parallel(TrainingObjective(model, config.margin, config.recon_weight), ranks, device)
 
     def dem_of(seq, k):
         return seq.dems[k]
@@ -341,7 +359,7 @@ def train(sequences, val, out_dir, model_config="cpu", config: TrainConfig = Tra
         totals = np.zeros(3)
         bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch", disable=not progress)
         for step in bar:
-            chunk = triplets[step * config.batch_size:(step + 1) * config.batch_size]
+            chunk = triplets[step * config.batch_size:(step + 1) * config.batch_size][share]
             anchors = _batch(train_data, [(s, a) for s, a, _, _ in chunk], dem_of).to(device)
             positives = _batch(train_data, [(s, p) for s, _, p, _ in chunk], dem_of).to(device)
             if hard:
@@ -357,24 +375,18 @@ def train(sequences, val, out_dir, model_config="cpu", config: TrainConfig = Tra
             else:
                 negatives_idx = [(s, int(ns[0])) for s, _, _, ns in chunk]
             negatives = _batch(train_data, negatives_idx, dem_of).to(device)
-            if config.augment_rotation:
-                yaw = torch.rand(len(chunk), device=device) * (2 * math.pi) - math.pi
+            if config.augment_rotation:  # drawn for the global batch, so every process count turns alike
+                yaw = torch.rand(config.batch_size, device=device)[share] * (2 * math.pi) - math.pi
                 anchors = rotate(anchors, yaw)
             model.train()
-            dems = torch.cat([anchors, positives, negatives])
-            latents = model.encode(dems)
-            recon = F.mse_loss(model.decode(latents), dems) / mconfig.height_scale ** 2
-            la, lp, ln = latents.split(len(chunk))
-            distances = model.distance(torch.cat([la, la]), torch.cat([lp, ln]))
-            d_ap, d_an = distances.split(len(chunk))
-            triplet = F.relu(d_ap - d_an + config.margin).mean()
-            loss = triplet + config.recon_weight * recon
+            loss, triplet, recon = objective(anchors, positives, negatives)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             totals += [loss.item(), triplet.item(), recon.item()]
             bar.set_postfix(loss=f"{totals[0] / (step + 1):.4f}", triplet=f"{totals[1] / (step + 1):.3f}")
         bar.close()
+        totals = mean_over_ranks(totals, ranks)
         validate = val_data is not None and ((epoch + 1) % config.val_every == 0 or epoch + 1 == config.epochs)
         val_metrics = validation_ap(model, val_data, config, device) if validate else {}
         row = {"epoch": epoch + 1, "loss": totals[0] / steps, "triplet_loss": totals[1] / steps,
@@ -383,29 +395,42 @@ def train(sequences, val, out_dir, model_config="cpu", config: TrainConfig = Tra
                "val_recall_at_1": val_metrics.get("recall_at_1", float("nan")),
                "hard_negatives": hard, "wall_s": wall_before + time.perf_counter() - started}
         rows.append(row)
-        if progress:
-            print(f"epoch {epoch + 1}: loss {row['loss']:.4f} (triplet {row['triplet_loss']:.4f}, recon "
-                  f"{row['recon_loss']:.5f}), val AP(P1) {row['val_ap_p1']:.3f}, R@1 {row['val_recall_at_1']:.3f}")
-        save_weights(model, weights_file, extra={"epoch": epoch + 1})
-        _save_optimizer(optimizer, optimizer_file)
-        state_path.write_text(json.dumps({"format": STATE_FORMAT, "epoch": epoch + 1, "wall_s": row["wall_s"],
-                                          "train_config": asdict(config), "model_config": mconfig.to_dict(),
-                                          "metrics": rows}, indent=1))
-        with open(out_dir / "metrics.csv", "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-        plot_curves(rows, out_dir / "curves.png")
+        if ranks.main:
+            _write_epoch(out_dir, model, optimizer, config, mconfig, rows, progress)
+        barrier(ranks)  # every checkpoint is complete before any process goes on
     final = rows[-1] if rows else {}
     report = {"sequence": [str(s) for s in sequences], "validation_sequence": str(val) if val else None,
               "config": mconfig.name, "findernet_version": __version__, "model_config": mconfig.to_dict(),
-              "train_config": asdict(config), "epochs": len(rows), "wall_s": final.get("wall_s", 0.0),
+              "train_config": asdict(config), "processes": ranks.world_size, "epochs": len(rows),
+              "wall_s": final.get("wall_s", 0.0),
               "triplet_anchors": len(miner.anchors), "revisit_anchors": len(miner.revisit_anchors),
               "train_frames": {d.name: len(d.dems) for d in train_data},
               "val_ap_p1": final.get("val_ap_p1"), "val_recall_at_1": final.get("val_recall_at_1"),
               "final_loss": final.get("loss"), "weights": str(weights_file), "metrics": rows}
-    (out_dir / "report.json").write_text(json.dumps(report, indent=1))
+    if ranks.main:
+        (out_dir / "report.json").write_text(json.dumps(report, indent=1))
     return report
+
+
+def _write_epoch(out_dir: Path, model, optimizer, config: TrainConfig, mconfig, rows: list[dict],
+                 progress: bool) -> None:
+    """The resumable checkpoint (weights, optimizer, state.json), metrics.csv and curves.png after an epoch."""
+    from findernet.models import save_weights
+
+    row = rows[-1]
+    if progress:
+        print(f"epoch {row['epoch']}: loss {row['loss']:.4f} (triplet {row['triplet_loss']:.4f}, recon "
+              f"{row['recon_loss']:.5f}), val AP(P1) {row['val_ap_p1']:.3f}, R@1 {row['val_recall_at_1']:.3f}")
+    save_weights(model, out_dir / WEIGHTS_FILE, extra={"epoch": row["epoch"]})
+    _save_optimizer(optimizer, out_dir / OPTIMIZER_FILE)
+    (out_dir / STATE_FILE).write_text(json.dumps({"format": STATE_FORMAT, "epoch": row["epoch"],
+                                                    "wall_s": row["wall_s"], "train_config": asdict(config),
+                                                    "model_config": mconfig.to_dict(), "metrics": rows}, indent=1))
+    with open(out_dir / "metrics.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    plot_curves(rows, out_dir / "curves.png")
 
 
 def train_config_from_args(args) -> TrainConfig:
@@ -435,11 +460,14 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_train(args) -> dict:
+    from findernet.distributed import ranks_from_env
+
     config = train_config_from_args(args)
     report = train(args.sequences, args.val, args.out, args.config, config, device=args.device, resume=args.resume,
                    init_weights=args.init)
-    print(f"wrote {args.out}/checkpoint.safetensors, metrics.csv, curves.png, report.json "
-          f"(val AP(P1) {report['val_ap_p1']})")
+    if ranks_from_env().main:
+        print(f"wrote {args.out}/{WEIGHTS_FILE}, metrics.csv, curves.png, report.json "
+              f"(val AP(P1) {report['val_ap_p1']})")
     return report
 
 
