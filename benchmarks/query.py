@@ -1,28 +1,37 @@
-"""Query latency of the two-stage loop detector versus database size, and two-stage vs exhaustive.
+"""Query latency and index-stage recall of the loop detector versus database size, against the exact index.
 
-    python benchmarks/query.py [--config cpu|paper] [--weights W] [--sizes 100,1000,4500] [--queries 20]
-                               [--scans SEQ] [--sequence SEQ --stride 3] [--threads 1] [--out result.json]
+    python benchmarks/query.py [--config cpu|paper] [--weights W] [--sizes 100,10000,100000] [--queries 20]
+                               [--recall-queries 500] [--scans SEQ] [--sequence SEQ --stride 3] [--threads 1]
+                               [--out result.json]
 
 What it measures, all in one run so that the ratios are meaningful on a noisy machine:
-- per-query latency breakdown (canonicalise, DEM, encode, candidate search, re-rank, total) for real
-  scans (perturbed: 90 % of the points, 2 cm noise, random yaw) against databases of each size;
+- per-query latency breakdown (canonicalise, DEM, encode, candidate search, re-rank, verify, total) for real
+  scans (perturbed: 90 % of the points, 2 cm noise, random yaw) against databases of each size, with the
+  index ``IndexConfig`` picks for that size (flat, then HNSW) and with the exact flat index (the baseline);
+  the front-end runs once per query, its time is added to every size's total;
 - the databases hold the real keyframes of ``--scans`` plus perturbed copies of their latents (random
-  yaw rotation, noise, gain; descriptors recomputed from the perturbed latents) to reach each size --
-  the output says how many of each;
+  yaw rotation, noise, gain; descriptors recomputed from the perturbed latents) to reach each size, built
+  with ``PlaceDatabase.add_many`` -- the output says how many of each;
+- index-stage recall: the chosen index's top-k among the exact flat search's top-k, for the queries and
+  ``--recall-queries`` more perturbed latents;
+- memory: resident-set growth from opening each store and building its index (the detector's RAM), FAISS
+  index bytes, the store's bytes per keyframe (latent, descriptor, the rest) in records and on disk; open time;
 - exhaustive re-ranking (every keyframe through the network) at the sizes up to ``--exhaustive-max``,
   and its per-candidate cost extrapolated to the larger sizes;
-- with ``--sequence``: P1 AP of two-stage vs exhaustive detection on that sequence (same latents);
-- bytes per keyframe in the store.
+- with ``--sequence``: P1 AP of two-stage vs exhaustive detection on that sequence (same latents).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
+import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import faiss
@@ -31,7 +40,15 @@ import torch
 
 from findernet import __version__, limit_threads
 from findernet.database import Keyframe, PlaceDatabase
-from findernet.detect import STAGES, DetectionConfig, LoopDetector, detect_sequence, p1_summary
+from findernet.detect import (
+    FRONT_END,
+    STAGES,
+    DetectionConfig,
+    IndexConfig,
+    LoopDetector,
+    detect_sequence,
+    p1_summary,
+)
 from findernet.errors import CheckpointError, FinderNetError
 from findernet.geometry import rpy_matrix, se3, transform_points
 from findernet.io import Sequence
@@ -92,58 +109,141 @@ def print_table(title: str, rows: dict) -> None:
     print(f"\n{title}")
     print(f"{'keyframes':>10} " + " ".join(f"{s:>13}" for s in STAGES) + "   (median ms)")
     for size, stages in rows.items():
-        same = (f"   same place: top-1 {stages['top1_same_place']:.0%}, in candidates "
-                f"{stages['candidates_same_place']:.0%}" if "top1_same_place" in stages else "")
+        same = f"   same place top-1 {stages['top1_same_place']:.0%}" if "top1_same_place" in stages else ""
         print(f"{size:>10} " + " ".join(f"{stages[s]['median_ms']:>13.1f}" for s in STAGES) + same)
 
 
+def memory_bytes(field: str = "VmRSS") -> int:
+    """This process's resident set size (VmRSS) or its peak (VmHWM)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(f"{field}:"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError(f"no {field} in /proc/self/status")
+
+
+def serve_memory(args, model) -> dict:
+    """Resident memory of this (fresh) process once it has opened the ``--serve`` store, built its index and
+    answered one query -- what a robot serving that map holds."""
+    with_model = memory_bytes()
+    with PlaceDatabase(args.serve, create=False) as database:
+        detector = LoopDetector(model, database, DetectionConfig(top_k=args.top_k))
+        detector.query(perturbed_scan(Sequence.open(args.scans).scan(0), np.random.default_rng(args.seed)))
+        return {"rss_bytes": memory_bytes(), "peak_bytes": memory_bytes("VmHWM"), "model_rss_bytes": with_model}
+
+
+def measure_serving(args, path: Path) -> dict:
+    """``serve_memory`` of a store, in a fresh process (so the benchmark's own allocations do not count)."""
+    command = [sys.executable, __file__, "--serve", str(path), "--config", args.config, "--scans", str(args.scans),
+               "--top-k", str(args.top_k), "--seed", str(args.seed)] + (["--weights", str(args.weights)]
+                                                                         if args.weights else [])
+    done = subprocess.run(command, capture_output=True, text=True, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def index_bytes(index) -> int:
+    """Bytes a FAISS index holds: the float32 vectors, plus an HNSW graph's links, levels and offsets."""
+    held = index.ntotal * index.d * 4
+    if isinstance(index, faiss.IndexHNSW):
+        graph = index.hnsw
+        held += graph.neighbors.size() * 4 + graph.levels.size() * 4 + graph.offsets.size() * 8
+    return held
+
+
+def build_stores(model, real: list[Keyframe], sizes: list[int], workdir: Path, rng) -> tuple[list[Path], np.ndarray]:
+    """Nested stores (the same keyframes, cut at each size), written in bulk transactions; returns their paths
+    and, per keyframe id, the real keyframe it shows."""
+    paths = [workdir / f"bench_{size}.db" for size in sizes]
+    origin = np.empty(max(sizes), dtype=np.int64)
+    stream = itertools.chain(((k, j) for j, k in enumerate(real)),
+                             filler_keyframes(model, real, max(sizes) - len(real), len(real), rng))
+    databases = [PlaceDatabase(path) for path in paths]
+    while chunk := list(itertools.islice(stream, 4096)):
+        origin[[k.id for k, _ in chunk]] = [source for _, source in chunk]
+        for size, database in zip(sizes, databases, strict=True):
+            database.add_many([k for k, _ in chunk[: max(0, size - len(database))]])
+    for database in databases:
+        database.close()
+    return paths, origin
+
+
 def latency_vs_size(args, model, workdir: Path) -> dict:
-    """One database per size (nested: the same keyframes, cut at each size); every query runs against
-    every size in turn, so machine-load swings hit all sizes alike."""
+    """Per size, the chosen index and the exact one over the same store; every query runs against every size
+    in turn, so machine-load swings hit all sizes alike."""
     scans = Sequence.open(args.scans)
     rng = np.random.default_rng(args.seed)
     config = DetectionConfig(top_k=args.top_k)
+    exact_config = replace(config, index=IndexConfig(flat_max=2 * max(args.sizes)))
     sizes = sorted(args.sizes)
-    databases = [PlaceDatabase(workdir / f"bench_{size}.db") for size in sizes]
-    detectors = [LoopDetector(model, database, config) for database in databases]
-    real = [detectors[0].make_keyframe(path, k, source=str(path)) for k, path in enumerate(scans.scan_paths)]
-    fill = filler_keyframes(model, real, max(sizes) - len(real), len(real), rng)
-    stream = [(keyframe, k) for k, keyframe in enumerate(real)] + list(fill)
-    origin = [int(source) for _, source in stream]  # keyframe id -> the real keyframe it shows
-    add_seconds = []
-    for keyframe, _ in stream:
-        for size, detector in zip(sizes, detectors, strict=True):
-            if len(detector.database) < size:
-                started = time.perf_counter()
-                detector.add(keyframe)
-                add_seconds.append(time.perf_counter() - started)
-    queries = [perturbed_scan(scans.scan(k % len(scans)), rng) for k in range(args.queries)]
-    detectors[0].query(queries[0])  # warm-up (allocations, thread pools)
-    timings = {size: [] for size in sizes}
-    top1_same = dict.fromkeys(sizes, 0)
-    candidates_same = dict.fromkeys(sizes, 0)
-    exhaustive = {size: [] for size in sizes if size <= args.exhaustive_max}
-    for k, points in enumerate(queries):
-        place = k % len(real)
-        for size, detector in zip(sizes, detectors, strict=True):
-            matches = detector.query(points)
-            timings[size].append(dict(detector.timings.seconds))
-            top1_same[size] += bool(matches) and origin[matches[0].candidate_id] == place
-            candidates_same[size] += any(origin[m.candidate_id] == place for m in matches)
-            if size in exhaustive and k < args.exhaustive_queries:
-                detector.query(points, exhaustive=True)
-                exhaustive[size].append(dict(detector.timings.seconds))
-    results = {}
-    for size in sizes:
-        results[size] = summarise(timings[size])
-        results[size]["top1_same_place"] = top1_same[size] / len(queries)
-        results[size]["candidates_same_place"] = candidates_same[size] / len(queries)
-    stats = databases[-1].stats()
-    for database in databases:
+    with PlaceDatabase(workdir / "front.db") as scratch:
+        front = LoopDetector(model, scratch, config)
+        real = [front.make_keyframe(path, k, source=str(path)) for k, path in enumerate(scans.scan_paths)]
+        started = time.perf_counter()
+        paths, origin = build_stores(model, real, sizes, workdir, rng)
+        build_seconds = time.perf_counter() - started
+        runs = {}
+        for size, path in zip(sizes, paths, strict=True):
+            serving = measure_serving(args, path)
+            started = time.perf_counter()
+            database = PlaceDatabase(path, create=False)
+            opened = time.perf_counter()
+            detector = LoopDetector(model, database, config)
+            runs[size] = {"database": database, "open_s": opened - started,
+                          "index_build_s": time.perf_counter() - opened, "serving": serving,
+                          "modes": {"chosen": detector, "exact": LoopDetector(model, database, exact_config)},
+                          "timings": {"chosen": [], "exact": []}, "top1": {"chosen": 0, "exact": 0}, "exhaustive": []}
+        queries = [perturbed_scan(scans.scan(k % len(scans)), rng) for k in range(args.queries)]
+        front.make_keyframe(queries[0], -1)  # warm-up (allocations, thread pools)
+        for k, points in enumerate(queries):
+            keyframe = front.make_keyframe(points, -1)
+            front_seconds = {stage: front.timings.seconds[stage] for stage in FRONT_END}
+            for run in runs.values():
+                for mode, detector in run["modes"].items():
+                    matches = detector.query(keyframe)
+                    seconds = {**detector.timings.seconds, **front_seconds}
+                    seconds["total"] += sum(front_seconds.values())
+                    run["timings"][mode].append(seconds)
+                    run["top1"][mode] += bool(matches) and origin[matches[0].candidate_id] == k % len(real)
+                if len(run["database"]) <= args.exhaustive_max and k < args.exhaustive_queries:
+                    run["modes"]["chosen"].query(keyframe, exhaustive=True)
+                    run["exhaustive"].append(dict(run["modes"]["chosen"].timings.seconds))
+        probes = [keyframe.descriptor for keyframe, _ in filler_keyframes(model, real, args.recall_queries, 0, rng)]
+        probes += [front.make_keyframe(points, -1).descriptor for points in queries]
+    results, exhaustive = {}, {}
+    for size, run in runs.items():
+        (detector, exact), database = run["modes"].values(), run["database"]
+        recall, index_seconds, exact_seconds = [], [], []
+        for descriptor in probes:
+            started = time.perf_counter()
+            found, _ = detector.nearest_descriptors(descriptor, size)
+            middle = time.perf_counter()
+            truth, _ = exact.nearest_descriptors(descriptor, size)
+            index_seconds.append(middle - started)
+            exact_seconds.append(time.perf_counter() - middle)
+            recall.append(len(set(found) & set(truth)) / len(truth))
+        index_type, held = type(detector.index).__name__, index_bytes(detector.index)  # what the queries used
+        adds = []
+        for keyframe, _ in filler_keyframes(model, real, 10, max(sizes) + size, rng):
+            started = time.perf_counter()
+            detector.add(keyframe)
+            adds.append(time.perf_counter() - started)
+        storage = database.stats()
+        results[size] = {
+            "index": index_type, "index_config": asdict(config.index),
+            **summarise(run["timings"]["chosen"]),
+            "exact": {"index": type(exact.index).__name__, **summarise(run["timings"]["exact"]),
+                      "top1_same_place": run["top1"]["exact"] / len(queries),
+                      "index_stage_ms_median": float(np.median(exact_seconds) * 1e3)},
+            "top1_same_place": run["top1"]["chosen"] / len(queries),
+            "index_stage_ms_median": float(np.median(index_seconds) * 1e3),
+            "index_recall": float(np.mean(recall)), "recall_queries": len(probes),
+            "open_s": run["open_s"], "index_build_s": run["index_build_s"],
+            "serving": run["serving"], "index_bytes": held,
+            "storage": storage, "durable_add_ms_median": float(np.median(adds) * 1e3),
+        }
+        if run["exhaustive"]:
+            exhaustive[size] = summarise(run["exhaustive"])
         database.close()
-    return {"real_keyframes": len(real), "sizes": results, "storage": stats,
-            "exhaustive": {size: summarise(t) for size, t in exhaustive.items() if t},
-            "add_ms_median": float(np.median(add_seconds) * 1e3)}
+    return {"real_keyframes": len(real), "sizes": results, "exhaustive": exhaustive, "build_s": build_seconds}
 
 
 def sequence_ap(args, model, workdir: Path) -> dict:
@@ -180,9 +280,11 @@ def main(argv=None) -> int:
     parser.add_argument("--config", choices=["cpu", "paper"], default="cpu")
     parser.add_argument("--weights", type=Path, default=None)
     parser.add_argument("--scans", type=Path, default=DEFAULT_SCANS, help="KITTI-layout folder of real scans")
-    parser.add_argument("--sizes", type=lambda s: [int(v) for v in s.split(",")], default=[100, 1000, 4500])
+    parser.add_argument("--sizes", type=lambda s: [int(v) for v in s.split(",")], default=[100, 10000, 100000])
     parser.add_argument("--queries", type=int, default=20)
     parser.add_argument("--top-k", type=int, default=10)
+    parser.add_argument("--recall-queries", type=int, default=500,
+                        help="perturbed latents whose index-stage top-k is compared with the exact search's")
     parser.add_argument("--exhaustive-max", type=int, default=100, help="largest size re-ranked exhaustively")
     parser.add_argument("--exhaustive-queries", type=int, default=3)
     parser.add_argument("--sequence", type=Path, default=None, help="sequence with poses for the AP comparison")
@@ -192,6 +294,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: torch's choice); 1 avoids oversubscription on a busy machine")
+    parser.add_argument("--serve", type=Path, default=None,
+                        help="internal: print the resident memory of a process serving this store (JSON), then exit")
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     args = parser.parse_args(argv)
     torch.manual_seed(args.seed)
@@ -200,6 +304,9 @@ def main(argv=None) -> int:
         faiss.omp_set_num_threads(args.threads)
     try:
         model, weights = build_model(args)
+        if args.serve:
+            print(json.dumps(serve_memory(args, model)))
+            return 0
         print(f"findernet {__version__}, config {args.config}, weights {weights}, torch threads "
               f"{torch.get_num_threads()}, top-k {args.top_k}")
         with tempfile.TemporaryDirectory() as workdir:
@@ -213,14 +320,33 @@ def main(argv=None) -> int:
     print(f"\ndatabases: {n_real} real keyframes from {args.scans} + perturbed copies of their latents "
           f"(random yaw, noise, gain) up to {max(sizes)} keyframes; queries: {args.queries} perturbed real scans; "
           "'same place' = the query's own source scan or a copy of it")
-    print_table("two-stage (FAISS top-k + re-rank)", sizes)
+    print_table("two-stage, index chosen by size (IndexConfig)", sizes)
+    print_table("two-stage, exact flat index (baseline)", {size: row["exact"] for size, row in sizes.items()})
     if result["exhaustive"]:
         print_table("exhaustive re-ranking", result["exhaustive"])
-    small, large = min(sizes), max(sizes)
+    print(f"\nindex policy {sizes[max(sizes)]['index_config']}; stores built in {result['build_s']:.0f} s "
+          "(bulk add_many)")
+    print(f"{'keyframes':>10} {'index':>14} {'query ms':>9} {'exact ms':>9} {'index ms':>9} {'exact':>7} "
+          f"{'recall':>7} {'open s':>7} {'RSS MiB':>8} {'RAM B/kf':>9} {'index B/kf':>10} {'record B/kf':>11} "
+          f"{'latent':>7} {'disk B/kf':>9} {'add ms':>7}")
+    for size, row in sizes.items():
+        storage = row["storage"]
+        print(f"{size:>10} {row['index']:>14} {row['total']['median_ms']:>9.1f} "
+              f"{row['exact']['total']['median_ms']:>9.1f} {row['index_stage_ms_median']:>9.2f} "
+              f"{row['exact']['index_stage_ms_median']:>7.2f} {row['index_recall']:>7.4f} "
+              f"{row['open_s'] + row['index_build_s']:>7.1f} "
+              f"{row['serving']['rss_bytes'] / 2**20:>8.0f} "
+              f"{(row['serving']['rss_bytes'] - row['serving']['model_rss_bytes']) / size:>9.0f} "
+              f"{row['index_bytes'] / size:>10.0f} "
+              f"{storage['bytes_per_keyframe']:>11.0f} {storage['latent_bytes_per_keyframe']:>7.0f} "
+              f"{storage['file_bytes_per_keyframe']:>9.0f} {row['durable_add_ms_median']:>7.2f}")
+    print("query/exact ms: median end to end (front-end once per query); index/exact: median index-stage ms; "
+          f"recall: top-{args.top_k} of the chosen index among the exact search's, over "
+          f"{sizes[max(sizes)]['recall_queries']} queries; open s: store open + index build; RSS: a fresh process "
+          "that loaded the model, opened the store, built its index and answered a query; RAM B/kf: its growth "
+          "from the model-only RSS, per keyframe; "
+          "record B/kf: stored latent + descriptor + metadata; add ms: durable single add incl. index")
     total = {s: sizes[s]["total"]["median_ms"] for s in sizes}
-    print(f"\nflatness: median total at {large} / at {small} keyframes = {total[large] / total[small]:.2f}x; "
-          f"candidate search {sizes[large]['candidates']['median_ms']:.2f} ms vs "
-          f"{sizes[small]['candidates']['median_ms']:.2f} ms")
     for size, stages in result["exhaustive"].items():
         print(f"exhaustive / two-stage at {size}: {stages['total']['median_ms'] / total[size]:.1f}x "
               f"({stages['rerank']['median_ms']:.0f} vs {sizes[size]['rerank']['median_ms']:.0f} ms re-rank)")
@@ -230,12 +356,12 @@ def main(argv=None) -> int:
         for big in (s for s in sizes if s > size):
             print(f"exhaustive at {big} (extrapolated from {per_candidate:.1f} ms per candidate): "
                   f"~{per_candidate * big / 1e3:.1f} s per query, ~{per_candidate * big / total[big]:.0f}x two-stage")
-    target = "met" if total[large] <= 100 else "NOT met"
-    print(f"target <= 100 ms median end to end at {large} keyframes ({args.config}): {total[large]:.1f} ms, {target}")
-    storage = result["storage"]
-    print(f"storage: {storage['bytes_per_keyframe']:.0f} bytes per keyframe in records "
-          f"({storage['latent_bytes_per_keyframe']:.0f} latent), {storage['file_bytes_per_keyframe']:.0f} "
-          f"bytes per keyframe on disk; durable add {result['add_ms_median']:.2f} ms median")
+    for size, limit in ((100_000, 100.0), (1_000_000, 150.0)):
+        if size in sizes:
+            row = sizes[size]
+            print(f"targets at {size}: median {total[size]:.1f} ms (<= {limit:.0f}: "
+                  f"{'met' if total[size] <= limit else 'NOT met'}), index recall {row['index_recall']:.4f} "
+                  f"(>= 0.99: {'met' if row['index_recall'] >= 0.99 else 'NOT met'})")
     if ap is not None:
         print(f"\nAP on {args.sequence} ({ap['n_scans']} scans, stride {args.stride}, exclusion "
               f"{ap['exclusion_scans']} scans): two-stage "

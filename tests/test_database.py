@@ -252,3 +252,26 @@ def test_random_damage_is_either_refused_or_fully_accounted_for(tmp_path):
         with db:
             assert len(db) + len(db.corrupt_ids) + len(db.missing_seqs) >= 12
             assert len(db.get_many(db.ids)) == len(db)
+
+
+def test_bulk_add_is_one_transaction_and_descriptors_are_read_on_demand(tmp_path):
+    rng = np.random.default_rng(5)
+    keyframes = [make_keyframe(k, rng, with_pose=k % 2 == 0) for k in range(9)]
+    path = tmp_path / "bulk.db"
+    with PlaceDatabase(path) as db:
+        db.add_many(keyframes[:7], [{"k": k} if k % 3 == 0 else None for k in range(7)])
+        with pytest.raises(DatabaseError, match="already stored"):
+            db.add_many([keyframes[7], keyframes[2]])  # one id taken: neither is stored
+        with pytest.raises(DatabaseError, match="already stored"):
+            db.add_many([keyframes[7], keyframes[7]])
+        assert len(db) == 7 and 107 not in db and 102 in db
+        db.add_many(keyframes[7:])
+        assert not db.ids.flags.writeable and not db.positions.flags.writeable
+    with PlaceDatabase(path, create=False) as db:
+        np.testing.assert_array_equal(db.ids, [k.id for k in keyframes])
+        assert db.notes() == {100: {"k": 0}, 103: {"k": 3}, 106: {"k": 6}}
+        assert np.isnan(db.positions[1]).all() and db.positions[4].tolist() == [8.0, -4.0, 0.5]
+        batches = list(db.descriptor_batches(batch=4))
+        assert [len(b) for b in batches] == [4, 4, 1]
+        np.testing.assert_array_equal(np.concatenate(batches), np.stack([k.descriptor for k in keyframes]))
+        np.testing.assert_array_equal(db.descriptors, np.concatenate(batches))

@@ -10,6 +10,11 @@ is reported by id (``CorruptRecordError``, ``verify()``) while every other recor
 Latents are stored quantised to uint8 with one scale/offset per channel (error <= scale / 2) and then
 zstd-compressed; the L2-normalised global descriptor is stored as float32 for the FAISS index.
 
+Scale: opening streams the records once (each checksummed, none kept) and mirrors only ids, timestamps and
+prior positions in RAM (40 bytes a keyframe, compact arrays); latents and descriptors are read on demand
+(``get_many``, ``descriptor_batches``), so a store of 10^6 keyframes (~9 GB) opens in bounded memory.
+``add_many`` writes many keyframes in one transaction (one fsync), the way to build a large store.
+
 Notes are small checksummed JSON records by id, written in the keyframe's own transaction or alone: what
 ``detect`` found for each scan (or why it skipped one), so that an interrupted run resumes where its last
 commit left it.  Their table is created by the first note, so stores made before notes existed still open.
@@ -97,6 +102,33 @@ def _position(pose: bytes | None) -> np.ndarray:
     return np.full(3, np.nan) if pose is None else np.frombuffer(pose, dtype=np.float64)[[3, 7, 11]].copy()
 
 
+class _Column:
+    """A growable numpy column (amortised O(1) appends): 10^6 keyframes cost bytes, not Python objects."""
+
+    def __init__(self, dtype, width: tuple = ()):
+        self._data = np.empty((16, *width), dtype=dtype)
+        self._n = 0
+
+    def extend(self, rows) -> None:
+        rows = np.asarray(rows, dtype=self._data.dtype).reshape(-1, *self._data.shape[1:])
+        if self._n + len(rows) > len(self._data):
+            grown = np.empty((max(2 * len(self._data), self._n + len(rows)), *self._data.shape[1:]), self._data.dtype)
+            grown[: self._n] = self._data[: self._n]
+            self._data = grown
+        self._data[self._n:self._n + len(rows)] = rows
+        self._n += len(rows)
+
+    @property
+    def values(self) -> np.ndarray:
+        """The rows so far, as a read-only view."""
+        view = self._data[: self._n]
+        view.flags.writeable = False
+        return view
+
+    def __len__(self) -> int:
+        return self._n
+
+
 def _listing(values: list, limit: int = 20) -> str:
     return ", ".join(map(str, values[:limit])) + (" ..." if len(values) > limit else "")
 
@@ -133,8 +165,8 @@ class VerifyReport:
 
 
 class PlaceDatabase:
-    """Keyframes persisted in one SQLite file; descriptors, ids and positions are mirrored in memory
-    (one writing process per file: another process's later additions are seen on reopening).
+    """Keyframes persisted in one SQLite file; ids, timestamps and positions are mirrored in memory, the rest
+    is read on demand (one writing process per file: another process's later additions are seen on reopening).
 
     ``on_corrupt``: ``"raise"`` (default) refuses to open a store with damaged records and names them;
     ``"skip"`` opens it with every intact record, warns, and lists the damaged ones in ``corrupt_ids``.
@@ -162,11 +194,9 @@ class PlaceDatabase:
         except DatabaseError:
             self.close()
             raise
-        self._ids: list[int] = []
-        self._descriptors: list[np.ndarray] = []
-        self._positions: list[np.ndarray] = []
-        self._timestamps: list[float] = []
-        self._id_lookup: dict | None = None
+        self._ids = _Column(np.int64)
+        self._positions = _Column(np.float64, (3,))
+        self._timestamps = _Column(np.float64)
         self.corrupt_ids: list = []
         self.missing_seqs: list[int] = []
         self._load(on_corrupt)
@@ -214,24 +244,14 @@ class PlaceDatabase:
         return meta
 
     def _load(self, on_corrupt: str) -> None:
-        """Mirror every intact record in memory; damaged or unreadable ones are reported, not dropped."""
-        bad, seqs = [], []
-        for row in self._scan_rows():
-            seqs.append(row[0])
-            if _record_crc(row[1:10]) != row[10]:
-                bad.append(row[1])
-                continue
-            keyframe_id, pose, descriptor = row[1], row[5], row[6]
-            self._ids.append(keyframe_id)
-            self._timestamps.append(math.nan if row[2] is None else row[2])
-            self._descriptors.append(np.frombuffer(descriptor, dtype=np.float32))
-            self._positions.append(_position(pose))
-        self.missing_seqs = sorted(set(range(1, self._last_seq() + 1)) - set(seqs))
-        self.corrupt_ids = bad
-        if bad or self.missing_seqs:
-            message = self._damage_message(bad, self.missing_seqs, len(self._ids))
+        """Checksum every record and mirror the intact ones' ids, timestamps and positions; damaged or
+        unreadable ones are reported, not dropped."""
+        report = self._check_rows(self._mirror)
+        self.corrupt_ids, self.missing_seqs = report.bad_ids, report.missing_seqs
+        if not report.ok:
+            message = self._damage_message(report.bad_ids, report.missing_seqs, report.n_good)
             if on_corrupt == "raise":
-                raise CorruptRecordError(self.path, bad, self.missing_seqs, message)
+                raise CorruptRecordError(self.path, report.bad_ids, report.missing_seqs, message)
             warnings.warn(message, stacklevel=3)
 
     def _damage_message(self, bad: list, missing: list, n_good: int) -> str:
@@ -245,22 +265,51 @@ class PlaceDatabase:
             "intact: open with PlaceDatabase(path, on_corrupt='skip') to use them"
         )
 
-    def _scan_rows(self) -> list:
-        """All rows in insertion order; if the table cannot be scanned whole, read row by row and skip
-        the unreadable ones (their insertion slots then show up as missing)."""
+    def _mirror(self, rows: list) -> None:
+        """Append intact rows (seq, id, timestamp, source, canonical, pose, ...) to the in-memory columns."""
+        self._ids.extend([row[1] for row in rows])
+        self._timestamps.extend([math.nan if row[2] is None else row[2] for row in rows])
+        self._positions.extend([_position(row[5]) for row in rows])
+
+    def _check_rows(self, keep=None, batch: int = 4096) -> VerifyReport:
+        """Checksum every record, streamed in insertion order (one batch in memory at a time); ``keep`` gets
+        each batch of intact rows."""
+        bad, seqs, good = [], set(), []
+        n_good = 0
+        for row in self._scan_rows():
+            seqs.add(row[0])
+            if _record_crc(row[1:10]) != row[10]:
+                bad.append(row[1])
+                continue
+            n_good += 1
+            if keep is not None:
+                good.append(row)
+                if len(good) == batch:
+                    keep(good)
+                    good = []
+        if good:
+            keep(good)
+        missing = sorted(set(range(1, self._last_seq() + 1)) - seqs)
+        return VerifyReport(n_good=n_good, bad_ids=bad, missing_seqs=missing)
+
+    def _scan_rows(self):
+        """All rows in insertion order, one at a time; if the table cannot be scanned through, the rest is
+        read row by row, skipping the unreadable ones (their insertion slots then show up as missing)."""
+        last = 0
         try:
-            return self._conn.execute(f"SELECT {_COLUMNS} FROM keyframes ORDER BY seq").fetchall()
+            for row in self._conn.execute(f"SELECT {_COLUMNS} FROM keyframes ORDER BY seq"):
+                last = row[0]
+                yield row
+            return
         except sqlite3.DatabaseError:
             pass
-        rows = []
-        for seq in range(1, self._last_seq() + 1):
+        for seq in range(last + 1, self._last_seq() + 1):
             try:
                 row = self._conn.execute(f"SELECT {_COLUMNS} FROM keyframes WHERE seq = ?", (seq,)).fetchone()
             except sqlite3.DatabaseError:
                 continue
             if row is not None:
-                rows.append(row)
-        return rows
+                yield row
 
     def _last_seq(self) -> int:
         try:
@@ -287,15 +336,47 @@ class PlaceDatabase:
     def add(self, keyframe: Keyframe, note: dict | None = None) -> None:
         """Store one keyframe durably: when this returns the keyframe survives a crash of the process.
         ``note`` (JSON-able) is stored under the keyframe's id in the same transaction: both or neither."""
+        self.add_many([keyframe], [note])
+
+    def add_many(self, keyframes: list[Keyframe], notes: list | None = None) -> None:
+        """Store keyframes (and per keyframe an optional note) in one transaction: all or none, one fsync;
+        the bulk path for building a large store."""
+        notes = [None] * len(keyframes) if notes is None else list(notes)
+        if len(notes) != len(keyframes):
+            raise DatabaseError(f"{self.path}: {len(keyframes)} keyframes but {len(notes)} notes")
+        if not keyframes:
+            return
+        ids = np.array([int(k.id) for k in keyframes], dtype=np.int64)
+        unique, counts = np.unique(ids, return_counts=True)
+        taken = unique[(counts > 1) | np.isin(unique, self._ids.values)]
+        if len(taken):
+            raise DatabaseError(f"{self.path}: keyframe id {_listing(taken.tolist())} is already stored")
+        new_meta, records = {}, []
+        for keyframe in keyframes:
+            fields, more_meta = self._record(keyframe, {**self.meta, **new_meta})
+            new_meta.update(more_meta)
+            records.append((*fields, _record_crc(fields)))
+        note_rows = [self._note_row(k.id, n) for k, n in zip(keyframes, notes, strict=True) if n is not None]
+        what = f"store keyframe {ids[0]}" if len(ids) == 1 else f"store keyframes {ids[0]}..{ids[-1]}"
+        with self._transaction(what) as conn:
+            conn.executemany("INSERT INTO meta VALUES (?, ?)", new_meta.items())
+            conn.executemany(
+                f"INSERT INTO keyframes ({_COLUMNS.removeprefix('seq, ')}) VALUES ({', '.join('?' * 10)})", records)
+            if note_rows:
+                conn.execute(_NOTES_SCHEMA)
+                conn.executemany("INSERT INTO notes VALUES (?, ?, ?)", note_rows)
+        self.meta.update(new_meta)
+        self._mirror([(None, *record) for record in records])
+
+    def _record(self, keyframe: Keyframe, meta: dict) -> tuple[tuple, dict]:
+        """A keyframe's stored fields (column order, without seq and crc) and the meta entries it adds."""
         latent = np.asarray(keyframe.latent, dtype=np.float32)
         descriptor = np.ascontiguousarray(keyframe.descriptor, dtype=np.float32).ravel()
         if latent.ndim != 3:
             raise DatabaseError(f"keyframe {keyframe.id}: latent must be C x h x w, got shape {latent.shape}")
         if not (np.all(np.isfinite(latent)) and np.all(np.isfinite(descriptor))):
             raise DatabaseError(f"keyframe {keyframe.id}: latent or descriptor contains NaN or Inf")
-        new_meta = self._check_shapes(keyframe.id, latent.shape, descriptor.size)
-        if int(keyframe.id) in self._id_set():
-            raise DatabaseError(f"{self.path}: keyframe id {keyframe.id} is already stored")
+        new_meta = self._check_shapes(keyframe.id, latent.shape, descriptor.size, meta)
         codes, scale, offset = quantize_latent(latent)
         plane = np.zeros(4) if keyframe.plane is None else np.asarray(keyframe.plane, np.float64).ravel()
         canonical = np.array([keyframe.roll_deg, keyframe.pitch_deg, *plane, keyframe.sensor_height])
@@ -316,22 +397,7 @@ class PlaceDatabase:
             offset.tobytes(),
             self._cctx.compress(codes.tobytes()),
         )
-        note_row = None if note is None else self._note_row(keyframe.id, note)
-        with self._transaction(f"store keyframe {keyframe.id}") as conn:
-            conn.executemany("INSERT INTO meta VALUES (?, ?)", new_meta.items())
-            conn.execute(
-                f"INSERT INTO keyframes ({_COLUMNS.removeprefix('seq, ')}) VALUES ({', '.join('?' * 10)})",
-                (*fields, _record_crc(fields)),
-            )
-            if note_row is not None:
-                conn.execute(_NOTES_SCHEMA)
-                conn.execute("INSERT INTO notes VALUES (?, ?, ?)", note_row)
-        self.meta.update(new_meta)
-        self._id_set()[int(keyframe.id)] = len(self._ids)
-        self._ids.append(int(keyframe.id))
-        self._timestamps.append(math.nan if keyframe.timestamp is None else float(keyframe.timestamp))
-        self._descriptors.append(descriptor)
-        self._positions.append(_position(pose))
+        return fields, new_meta
 
     def add_note(self, note_id: int, note: dict) -> None:
         """Store a JSON-able note under an id, durably (e.g. why a scan became no keyframe); one per id."""
@@ -358,52 +424,64 @@ class PlaceDatabase:
             conn.executemany("INSERT OR REPLACE INTO meta VALUES (?, ?)", values.items())
         self.meta.update(values)
 
-    def _check_shapes(self, keyframe_id, latent_shape, descriptor_dim) -> dict:
+    def _check_shapes(self, keyframe_id, latent_shape, descriptor_dim, meta: dict) -> dict:
         """The first keyframe fixes the latent shape and descriptor size (returned as new meta entries);
-        later ones must match."""
+        later ones must match those in ``meta``."""
         shape = "x".join(map(str, latent_shape))
-        if "latent_shape" not in self.meta:
+        if "latent_shape" not in meta:
             return {"latent_shape": shape, "descriptor_dim": str(descriptor_dim)}
-        if self.meta["latent_shape"] != shape or self.meta["descriptor_dim"] != str(descriptor_dim):
-            held = f"latent {self.meta['latent_shape']} / descriptor {self.meta['descriptor_dim']}"
+        if meta["latent_shape"] != shape or meta["descriptor_dim"] != str(descriptor_dim):
+            held = f"latent {meta['latent_shape']} / descriptor {meta['descriptor_dim']}"
             raise DatabaseError(
                 f"{self.path}: keyframe {keyframe_id} has latent {shape} / descriptor {descriptor_dim}, the "
                 f"database holds {held} (another model configuration?)"
             )
         return {}
 
-    def _id_set(self) -> dict:
-        if self._id_lookup is None:
-            self._id_lookup = {keyframe_id: k for k, keyframe_id in enumerate(self._ids)}
-        return self._id_lookup
-
     # --- reading -----------------------------------------------------------------------------------
     def __len__(self) -> int:
         return len(self._ids)
 
     def __contains__(self, keyframe_id) -> bool:
-        return int(keyframe_id) in self._id_set()
+        return bool(np.any(self._ids.values == int(keyframe_id)))
 
     @property
     def ids(self) -> np.ndarray:
-        """Keyframe ids of the intact records, in insertion order."""
-        return np.asarray(self._ids, dtype=np.int64)
+        """Keyframe ids of the intact records, in insertion order (read-only)."""
+        return self._ids.values
 
     @property
     def descriptors(self) -> np.ndarray:
-        """N x D float32 global descriptors, in insertion order."""
-        if not self._descriptors:
-            return np.zeros((0, int(self.meta.get("descriptor_dim", 0))), dtype=np.float32)
-        return np.stack(self._descriptors)
+        """N x D float32 global descriptors, in insertion order (read from the store: N x D x 4 bytes)."""
+        batches = list(self.descriptor_batches())
+        return np.concatenate(batches) if batches else np.zeros((0, int(self.meta.get("descriptor_dim", 0))),
+                                                                  dtype=np.float32)
+
+    def descriptor_batches(self, batch: int = 65536):
+        """The intact records' descriptors in insertion order, ``batch`` x D float32 at a time (for building an
+        index without holding them twice)."""
+        skip = set(self.corrupt_ids)
+        rows = []
+        try:
+            for keyframe_id, descriptor in self._conn.execute("SELECT id, descriptor FROM keyframes ORDER BY seq"):
+                if keyframe_id not in skip:
+                    rows.append(descriptor)
+                if len(rows) == batch:
+                    yield np.frombuffer(b"".join(rows), dtype=np.float32).reshape(batch, -1)
+                    rows = []
+        except sqlite3.DatabaseError as exc:
+            raise DatabaseError(f"{self.path}: could not read the descriptors ({exc})") from exc
+        if rows:
+            yield np.frombuffer(b"".join(rows), dtype=np.float32).reshape(len(rows), -1)
 
     @property
     def positions(self) -> np.ndarray:
-        """N x 3 pose-prior positions (NaN rows for keyframes without a prior)."""
-        return np.stack(self._positions) if self._positions else np.zeros((0, 3))
+        """N x 3 pose-prior positions (NaN rows for keyframes without a prior; read-only)."""
+        return self._positions.values
 
     @property
     def timestamps(self) -> np.ndarray:
-        return np.asarray(self._timestamps, dtype=np.float64)
+        return self._timestamps.values
 
     @property
     def latent_shape(self) -> tuple[int, ...] | None:
@@ -473,16 +551,7 @@ class PlaceDatabase:
     # --- checks and statistics ---------------------------------------------------------------------
     def verify(self) -> VerifyReport:
         """Re-read the whole store: checksum every record and find insertion slots that cannot be read."""
-        rows = self._scan_rows()
-        bad, good = [], 0
-        for row in rows:
-            if _record_crc(row[1:10]) != row[10]:
-                bad.append(row[1])
-            else:
-                good += 1
-        seqs = {row[0] for row in rows}
-        missing = sorted(set(range(1, self._last_seq() + 1)) - seqs)
-        return VerifyReport(n_good=good, bad_ids=bad, missing_seqs=missing)
+        return self._check_rows()
 
     def stats(self) -> dict:
         """Keyframe count and bytes per keyframe: record payload and whole file (SQLite overhead included)."""

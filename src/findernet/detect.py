@@ -3,8 +3,9 @@
 Stage (a) picks candidates: the keyframes whose pose prior lies within ``radius`` of the query's prior
 (the seed's 15 m factor-graph search, 7.3), or, without a prior, the ``top_k`` nearest global
 descriptors in a FAISS inner-product index (descriptors are L2-normalised and yaw-invariant, so this
-is cosine similarity). Stage (b) re-ranks the candidates, in batches, by DYT alignment followed by the
-Difference-CNN distance; a match at or below ``threshold`` is a loop.  Stage (c) verifies the ``verify``
+is cosine similarity; exact up to ``IndexConfig.flat_max`` keyframes, HNSW above). Stage (b) re-ranks the
+candidates, in batches, by DYT alignment followed by the Difference-CNN distance; a match at or below
+``threshold`` is a loop.  Stage (c) verifies the ``verify``
 best of them geometrically: their DEMs, decoded from the stored latents, are registered to the query's
 (the closure's DEM stage, DYT's yaw as prior); the structure agreement (fitness), less a penalty per
 metre of registered offset (of two candidates that register alike, the nearer place is the better loop),
@@ -66,6 +67,54 @@ def _unit_rows(descriptors) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class IndexConfig(_Config):
+    """The FAISS index over the (D = 512) descriptors, chosen by size.
+
+    Up to ``flat_max`` keyframes an exact flat index (search cost linear in size: ~1 ms at 10^4); above, an
+    HNSW graph (``IndexHNSWFlat``: ``hnsw_m`` links a node, built with ``ef_construction``, searched with
+    ``ef_search``): search ~0.5 ms at 10^5 keyframes (exact flat: ~11 ms), top-10 recall of the exact search 0.969
+    there with ef_search 128 (benchmarks/query.py; a larger ef_search trades time for recall), D x 4 + ~2 x hnsw_m
+    x 4 bytes a keyframe (~2.3 kB). The flat index migrates to
+    HNSW when an add passes ``flat_max`` (HNSW grows by incremental adds, no training). A search whose
+    exclusion window leaves at most ``flat_max`` keyframes eligible is exact whatever the index.
+    """
+
+    flat_max: int = 10_000
+    hnsw_m: int = 32
+    ef_construction: int = 80
+    ef_search: int = 128
+
+    def __post_init__(self):
+        if self.flat_max < 1 or self.hnsw_m < 2 or self.ef_construction < 1 or self.ef_search < 1:
+            raise ConfigError(f"IndexConfig: flat_max >= 1, hnsw_m >= 2, ef_construction >= 1 and ef_search >= 1 "
+                              f"required, got {self.flat_max}, {self.hnsw_m}, {self.ef_construction} and "
+                              f"{self.ef_search}")
+
+    def grown(self, index, rows: np.ndarray):
+        """The index to add ``rows`` to: a new flat one, the same one, or an HNSW graph holding the flat
+        index's vectors once the total passes ``flat_max``."""
+        if index is None:
+            index = faiss.IndexFlatIP(rows.shape[1])
+        if isinstance(index, faiss.IndexFlat) and index.ntotal + len(rows) > self.flat_max:
+            graph = faiss.IndexHNSWFlat(index.d, self.hnsw_m, faiss.METRIC_INNER_PRODUCT)
+            graph.hnsw.efConstruction = self.ef_construction
+            if index.ntotal:
+                graph.add(index.reconstruct_n(0, index.ntotal))
+            index = graph
+        return index
+
+    def search(self, index, rows: np.ndarray, k: int, eligible: int) -> tuple[np.ndarray, np.ndarray]:
+        """Top-k (scores, positions) among the first ``eligible`` vectors of the index; exact when at most
+        ``flat_max`` are eligible, else HNSW with efSearch scaled up by the share the window excludes."""
+        selector = faiss.IDSelectorRange(0, eligible) if eligible < index.ntotal else None
+        if isinstance(index, faiss.IndexHNSW) and eligible > self.flat_max:
+            ef = min(index.ntotal, max(k, math.ceil(self.ef_search * index.ntotal / eligible)))
+            return index.search(rows, k, params=faiss.SearchParametersHNSW(sel=selector, efSearch=ef))
+        exact = faiss.downcast_index(index.storage) if isinstance(index, faiss.IndexHNSW) else index
+        return exact.search(rows, k, params=faiss.SearchParameters(sel=selector))
+
+
+@dataclass(frozen=True)
 class DetectionConfig(_Config):
     """Candidate search and re-ranking settings of ``LoopDetector``."""
 
@@ -82,8 +131,11 @@ class DetectionConfig(_Config):
     # with verification, a loop is a match the closure's check accepts and whose Verification.score is at or
     # below this, whatever its learned distance; None: the learned distance's threshold decides as well
     verified_threshold: float | None = None
+    index: IndexConfig = IndexConfig()  # FAISS index policy (flat, then HNSW); a dict becomes an IndexConfig
 
     def __post_init__(self):
+        if isinstance(self.index, dict):
+            object.__setattr__(self, "index", IndexConfig.from_dict(self.index))
         if self.radius <= 0 or self.top_k < 1 or self.max_radius_candidates < 1 or self.batch_size < 1:
             raise ConfigError("DetectionConfig: radius > 0, top_k >= 1, max_radius_candidates >= 1 and "
                               "batch_size >= 1 required")
@@ -186,8 +238,8 @@ class QueryTimings:
 class LoopDetector:
     """Front-end (canonicalise -> DEM -> encode) plus two-stage search over a PlaceDatabase.
 
-    The FAISS index mirrors the database (rebuilt from the store when the detector is created);
-    keyframes added through the detector go into both.
+    The FAISS index mirrors the database (rebuilt from the store's descriptors, streamed, when the detector is
+    created; its type by ``config.index``); keyframes added through the detector go into both.
     """
 
     def __init__(self, model, database: PlaceDatabase, config: DetectionConfig | None = None,
@@ -204,10 +256,9 @@ class LoopDetector:
                 f"{database.path}: holds latents of shape {database.latent_shape}, the {model_config.name!r} "
                 f"model makes {expected}; use the configuration the database was built with"
             )
-        descriptors = database.descriptors
-        self.index = faiss.IndexFlatIP(descriptors.shape[1]) if len(descriptors) else None
-        if self.index is not None:
-            self.index.add(_unit_rows(descriptors))
+        self.index = None
+        for descriptors in database.descriptor_batches():
+            self._index_rows(descriptors)
         self.timings = QueryTimings()
 
     # --- front-end ---------------------------------------------------------------------------------
@@ -244,9 +295,13 @@ class LoopDetector:
         """Store a ready keyframe durably (with an optional note, in the same transaction) and index its
         descriptor."""
         self.database.add(keyframe, note)
-        if self.index is None:
-            self.index = faiss.IndexFlatIP(np.size(keyframe.descriptor))
-        self.index.add(_unit_rows(keyframe.descriptor))
+        self._index_rows(keyframe.descriptor)
+
+    def _index_rows(self, descriptors) -> None:
+        """Add descriptors to the index (made, or migrated to HNSW, by the index policy)."""
+        rows = _unit_rows(descriptors)
+        self.index = self.config.index.grown(self.index, rows)
+        self.index.add(rows)
 
     def add_scan(self, points, pose_prior=None, timestamp=None, keyframe_id: int | None = None,
                  source: str = "") -> Keyframe:
@@ -288,7 +343,7 @@ class LoopDetector:
         elif prior is not None:
             positions, prior_distance = self._near_prior(np.asarray(prior, dtype=np.float64), eligible)
         else:
-            positions, similarity = self._nearest_descriptors(keyframe.descriptor, eligible)
+            positions, similarity = self.nearest_descriptors(keyframe.descriptor, eligible)
         started = timings.add("candidates", started)
         query_id = None if keyframe.id < 0 else keyframe.id
         matches = self._rerank(keyframe, positions, similarity, prior_distance, query_id)
@@ -313,11 +368,11 @@ class LoopDetector:
         inside = inside[np.argsort(gaps[inside], kind="stable")][: self.config.max_radius_candidates]
         return inside, gaps[inside]
 
-    def _nearest_descriptors(self, descriptor: np.ndarray, eligible: int) -> tuple[np.ndarray, np.ndarray]:
-        """FAISS top-k by cosine similarity among the first ``eligible`` keyframes (insertion order)."""
+    def nearest_descriptors(self, descriptor: np.ndarray, eligible: int) -> tuple[np.ndarray, np.ndarray]:
+        """Stage (a) without a prior: the top-k keyframe positions (insertion order) by cosine similarity among
+        the first ``eligible``, and their similarities."""
         k = min(self.config.top_k, eligible)
-        params = faiss.SearchParameters(sel=faiss.IDSelectorRange(0, eligible))
-        scores, found = self.index.search(_unit_rows(descriptor), k, params=params)
+        scores, found = self.config.index.search(self.index, _unit_rows(descriptor), k, eligible)
         keep = found[0] >= 0
         return found[0][keep], scores[0][keep]
 
@@ -663,5 +718,6 @@ def _write_report(run: SequenceRun, sequence, out: Path, config_name: str, detec
     return report
 
 
-__all__ = ["DetectionConfig", "LoopDetector", "Match", "QueryTimings", "SequenceRun", "SkippedScan", "Verification",
-           "detect_sequence", "detection_settings", "p1_summary", "pick_verified", "run_detect", "verify_candidates"]
+__all__ = ["DetectionConfig", "IndexConfig", "LoopDetector", "Match", "QueryTimings", "SequenceRun", "SkippedScan",
+           "Verification", "detect_sequence", "detection_settings", "p1_summary", "pick_verified", "run_detect",
+           "verify_candidates"]
