@@ -162,8 +162,65 @@ def test_config_rejects_bad_values():
         SlamConfig(kernel="huber2")
     with pytest.raises(ConfigError, match="unknown keys"):
         SlamConfig.from_dict({"keyframe_distanse": 2.0})
+    with pytest.raises(ConfigError, match="loop_radius_max"):
+        SlamConfig(loop_radius_max=10.0)
+    with pytest.raises(ConfigError, match="descriptor_candidates"):
+        SlamConfig(descriptor_candidates=-1)
     with pytest.raises(ConfigError, match="both"):
         SlamPipeline(DriftedOdometry(rectangle_drive(0.1)), proposer=GroundTruthProposer(np.eye(4)[None]))
+
+
+
+# ---------------------------------------------------------------------- loops beyond the drift
+BEYOND = dict(width=200.0, height=120.0, laps=1.15)  # 640 m around, then 96 m of revisit
+NO_GROWTH = SlamConfig(loop_radius_growth=0.0, loop_rotation_growth_deg=0.0, descriptor_candidates=0)
+
+
+@pytest.fixture(scope="module")
+def long_drive():
+    return rectangle_drive(**BEYOND)
+
+
+def test_loop_beyond_the_drift_is_closed_by_the_grown_region(long_drive):
+    """5 % drift puts the revisit tens of metres off: the seed's fixed 15 m region closes nothing, the grown
+    one closes it, correctly, and records the radius it searched."""
+    fixed = run_slam(empty_scans(len(long_drive)), oracle_pipeline(long_drive, 0.05, NO_GROWTH), long_drive,
+                     progress=False)
+    assert not fixed.pipeline.accepted_loops()
+    grown = run_slam(empty_scans(len(long_drive)), oracle_pipeline(long_drive, 0.05), long_drive, progress=False)
+    accepted = [i for i, r in enumerate(grown.loops) if r.status == "accepted"]
+    ate_odometry, ate_optimized = grown.ate()
+    assert ate_odometry > 10.0 and ate_optimized < 0.3 * ate_odometry
+    assert len(accepted) > 10 and all(grown.loop_correct[i] for i in accepted)
+    first = grown.loops[accepted[0]]
+    assert first.search_radius > 50.0 and first.source in ("radius", "descriptor", "fallback")
+    assert max(r.search_radius for r in grown.loops) <= SlamConfig().loop_radius_max
+    later = [grown.loops[i].search_radius for i in accepted[1:]]
+    assert min(later) < 20.0  # each accepted loop resets the drift since the last one
+
+
+def test_empty_region_falls_back_to_the_descriptor_search(long_drive):
+    config = SlamConfig(loop_radius=1.0, loop_radius_growth=0.001, loop_radius_max=2.0, distance_threshold=-1.0)
+    pipeline = oracle_pipeline(long_drive, 0.05, config)
+    run_slam(empty_scans(len(long_drive)), pipeline, long_drive, progress=False)
+    query = pipeline.keyframes[-1]
+    search = pipeline.candidates(query)
+    assert search.radius == pytest.approx(1.0 + 0.001 * query.path_length) and search.radius < 2.0
+    assert search.sources == ["fallback"] * config.descriptor_candidates
+    truth = long_drive[[k.frame for k in search.keyframes], :3, 3] - long_drive[query.frame, :3, 3]
+    assert np.linalg.norm(truth, axis=1)[0] < 2.0  # the oracle's descriptor: the true place first
+
+
+def test_grown_gate_still_rejects_a_loop_beyond_the_drift(long_drive):
+    """The drift allowance is bounded: a loop claiming the opposite heading at the revisit is rejected."""
+    pipeline = oracle_pipeline(long_drive, 0.05, SlamConfig(distance_threshold=-1.0))
+    run_slam(empty_scans(len(long_drive)), pipeline, long_drive, progress=False)
+    query = pipeline.keyframes[-1]
+    place = min(pipeline.keyframes[:-30], key=lambda k: np.linalg.norm(long_drive[k.frame, :3, 3]
+                                                                         - long_drive[query.frame, :3, 3]))
+    truth = relative_pose(long_drive[place.frame], long_drive[query.frame])
+    assert pipeline.add_loop(place.id, query.id, truth @ se3(rpy_matrix(0, 0, np.pi))).status == "rejected_gate"
+    assert pipeline.add_loop(place.id, query.id, truth).status == "accepted"
 
 
 # ---------------------------------------------------------------------- odometry front-ends

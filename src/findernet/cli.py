@@ -284,7 +284,8 @@ def _add_slam(commands, experiment, evaluate):
     p = commands.add_parser(
         "slam", help="LiDAR SLAM: KISS-ICP odometry + FinderNet loop closures on a GTSAM iSAM2 pose graph",
         description="Odometry (KISS-ICP, or your own trajectory file with --odometry FILE), keyframes, FinderNet "
-        "loop candidates within 15 m of the current estimate, "
+        "loop candidates within 15 m of the current estimate (growing with the distance since the last loop, "
+        "plus the best by global descriptor), "
         "closure, robust loop factors and iSAM2. Writes optimized/odometry trajectories (KITTI and TUM), "
         "pose_graph.g2o, loops.csv, report.json and trajectory.png to --out.")
     source = p.add_mutually_exclusive_group(required=True)
@@ -323,7 +324,12 @@ def _add_slam(commands, experiment, evaluate):
     p.add_argument("--kernel", choices=["cauchy", "dcs", "none"], default="cauchy",
                    help="robust kernel of loop factors (default cauchy)")
     p.add_argument("--keyframe-distance", type=METRES, default=2.0, help="metres between keyframes (default 2)")
-    p.add_argument("--loop-radius", type=METRES, default=15.0, help="candidate search radius in metres (default 15)")
+    p.add_argument("--loop-radius", type=METRES, default=15.0,
+                   help="candidate search radius in metres right after a loop (default 15)")
+    p.add_argument("--loop-radius-growth", type=number(low=0.0), default=0.1,
+                   help="metres of search radius per metre travelled since the last accepted loop (default 0.1)")
+    p.add_argument("--loop-radius-max", type=METRES, default=100.0,
+                   help="largest search radius in metres (default 100)")
     p.add_argument("--max-range", type=METRES, default=100.0, help="KISS-ICP max range in metres (default 100)")
     p.add_argument("--voxel-size", type=METRES, default=None, help="KISS-ICP voxel size (default max-range / 100)")
     p.add_argument("--max-speed", type=number(positive=True), default=40.0,
@@ -345,8 +351,9 @@ def _run_slam(args):
     from findernet.slam import SlamConfig, open_source, slam
 
     source = open_source(sequence=args.sequence, bag=args.bag, topic=args.topic, max_frames=args.max_frames)
-    config = SlamConfig(keyframe_distance=args.keyframe_distance, loop_radius=args.loop_radius, kernel=args.kernel,
-                        distance_threshold=args.threshold)
+    config = SlamConfig(keyframe_distance=args.keyframe_distance, loop_radius=args.loop_radius,
+                        loop_radius_growth=args.loop_radius_growth, loop_radius_max=args.loop_radius_max,
+                        kernel=args.kernel, distance_threshold=args.threshold)
     kiss = KissOdometryConfig(max_range=args.max_range, voxel_size=args.voxel_size)
     health = OdometryHealthConfig(max_speed_mps=args.max_speed, max_residual_m=args.max_residual)
     _, report = slam(source, args.out, odometry=args.odometry, drift=args.drift, loops=args.loops, config=config,
@@ -372,6 +379,9 @@ def _run_slam(args):
         print(f"ATE odometry {report['ate_odometry_m']:.3f} m -> optimized {report['ate_optimized_m']:.3f} m "
               f"({report['ate_reduction']:.1%} lower); loops correct {report['loops_correct']}"
               f"/{report['loops_accepted']}")
+    search = report["loop_search"]
+    print(f"loop search radius up to {search['max_radius_m'] or args.loop_radius:.0f} m; accepted loops by candidate "
+          f"source: {search['accepted_by_source']}")
     print(f"back-end {report['backend_ms']['mean']:.1f} ms per keyframe (p95 {report['backend_ms']['p95']:.1f}); "
           f"wrote {args.out}/")
 

@@ -34,6 +34,7 @@ from findernet.odometry import KissOdometryConfig, OdometryHealthConfig, check_p
 
 KERNELS = ("cauchy", "dcs", "none")
 CHI2_6DOF_999 = 22.458  # 99.9% quantile of chi-square with 6 degrees of freedom
+DRIFT_BOUND_SIGMAS = 3.0  # the drift-grown search region is a 3-sigma bound of the unmodelled drift
 
 
 @dataclass(frozen=True)
@@ -42,7 +43,20 @@ class SlamConfig(_Config):
 
     keyframe_distance: float = 2.0  # m travelled since the last keyframe
     keyframe_yaw_deg: float = 20.0  # or this much rotation
-    loop_radius: float = 15.0  # m around the current estimate (seed 7.3)
+    loop_radius: float = 15.0  # m around the current estimate (seed 7.3), right after a loop
+    # The region grows with the drift since the last accepted loop, d m travelled: loop_radius + growth * d, at
+    # most loop_radius_max. 0.1 covers a 5 % drift: on KITTI 07's path (694 m) the revisit is found at 83 m.
+    loop_radius_growth: float = 0.1  # m of radius per m travelled since the last accepted loop
+    loop_radius_max: float = 100.0  # m: beyond this the estimate says little; the descriptor search decides
+    # The chi-square gate adds the same unmodelled drift to the innovation covariance, each axis, as a
+    # DRIFT_BOUND_SIGMAS bound: (loop_radius_growth * d) m and (loop_rotation_growth_deg * d) deg, so a correct
+    # loop far from the drifted estimate passes and one beyond the bound does not; 0.1 deg/m bounds the
+    # 0.06 deg/m heading bias of a 5 % drift (the graph's own odometry noise holds a random walk, no bias).
+    loop_rotation_growth_deg: float = 0.1
+    # In a grown region the nearest candidates by estimate need not hold the place: the best this many by
+    # global descriptor (FinderNet's yaw-invariant one) are added, from the region or, when it holds no
+    # keyframe, from every old keyframe (the fallback). 0: none.
+    descriptor_candidates: int = 10
     loop_exclusion_m: float = 40.0  # keyframes less than this much path behind are "recent"
     max_candidates: int = 10  # the nearest this many (by current estimate) are scored by the network
     distance_threshold: float | None = None  # place distance at or below which a candidate is closed;
@@ -65,13 +79,19 @@ class SlamConfig(_Config):
     def __post_init__(self):
         if self.kernel not in KERNELS:
             raise ConfigError(f"SlamConfig: kernel must be one of {KERNELS}, got {self.kernel!r}")
-        positive = ("keyframe_distance", "loop_radius", "loop_sigma_m", "loop_sigma_deg", "kernel_scale",
-                    "gate_chi2", "inlier_chi2", "odometry_sigma_floor_m", "odometry_sigma_floor_deg")
+        positive = ("keyframe_distance", "loop_radius", "loop_radius_max", "loop_sigma_m", "loop_sigma_deg",
+                    "kernel_scale", "gate_chi2", "inlier_chi2", "odometry_sigma_floor_m", "odometry_sigma_floor_deg")
         bad = [name for name in positive if not getattr(self, name) > 0]
         if bad:
             raise ConfigError(f"SlamConfig: {bad} must be positive")
         if self.max_closures < 1 or self.max_candidates < 1 or self.loop_iterations < 0:
             raise ConfigError("SlamConfig: max_closures >= 1, max_candidates >= 1 and loop_iterations >= 0 required")
+        negative = [name for name in ("loop_radius_growth", "loop_rotation_growth_deg", "descriptor_candidates")
+                    if not getattr(self, name) >= 0]
+        if negative or self.loop_radius_max < self.loop_radius:
+            raise ConfigError(f"SlamConfig: {negative or 'loop_radius_max'} must be >= 0 (loop_radius_max >= "
+                              f"loop_radius), got {self.loop_radius_growth}, {self.loop_rotation_growth_deg}, "
+                              f"{self.descriptor_candidates}, {self.loop_radius_max}")
 
 
 @dataclass
@@ -109,6 +129,18 @@ class LoopRecord:
     status: str  # accepted | rejected_closure | rejected_gate | rejected_residual | rejected_solver
     gate_chi2: float = float("nan")
     factor_index: int = -1
+    search_radius: float = float("nan")  # m, the candidate region of the query (NaN: added directly)
+    source: str = ""  # how a was found: radius | descriptor | fallback ("" when added directly)
+    robust: bool = True  # its factor has the robust kernel (False: gated far from the estimate, see add_loop)
+
+
+@dataclass
+class CandidateSearch:
+    """Loop candidates of a query: each keyframe with how it was found (``LoopRecord.source``)."""
+
+    radius: float
+    keyframes: list[Keyframe]
+    sources: list[str]
 
 
 class OdometryHealth:
@@ -170,6 +202,9 @@ class LoopProposer(Protocol):
     def distances(self, query: Keyframe, candidates: list[Keyframe]) -> np.ndarray:
         """Place distance of the query to each candidate (small = same place)."""
 
+    def similarities(self, query: Keyframe, candidates: list[Keyframe]) -> np.ndarray:
+        """Cheap global-descriptor similarity of the query to each candidate (large = same place; -inf: none)."""
+
 
 class PairCloser(Protocol):
     """Relative pose between two keyframes of the same place, or None when closure fails."""
@@ -201,6 +236,7 @@ class SlamPipeline:
         self._last_timestamp = float("nan")
         self._frame_keyframe: list[int] = []  # keyframe each scan hangs from
         self._path_length = 0.0
+        self._last_loop_path = 0.0  # path length of the last query keyframe with an accepted loop
         self._gtsam = gtsam
         self._params = gtsam.ISAM2Params()
         self._params.setRelinearizeThreshold(0.01)
@@ -247,30 +283,37 @@ class SlamPipeline:
             self.proposer.add(keyframe)
             if not self.config.keep_points:
                 keyframe.points = keyframe.points[:0]
-            # 3. Loop candidates: old keyframes within loop_radius of the current estimate, recent ones excluded.
-            candidates = self.candidates(keyframe)
+            # 3. Loop candidates: old keyframes within the (drift-grown) radius of the current estimate, plus the
+            # best by global descriptor when the region is grown, recent ones excluded.
+            search = self.candidates(keyframe)
+            candidates = search.keyframes
             # 4. Learned place distance at or below the threshold, best first (inf: not describable).
             proposals = []
             if candidates:
                 distances = np.asarray(self.proposer.distances(keyframe, candidates), dtype=np.float64)
                 order = np.argsort(distances, kind="stable")
-                proposals = [(candidates[i], float(distances[i])) for i in order
+                proposals = [(candidates[i], float(distances[i]), search.sources[i]) for i in order
                              if np.isfinite(distances[i]) and distances[i] <= self.threshold]
             # 5. Closure: relative pose from the two scans, seeded with the current estimate.
             closures = []
-            for candidate, place_distance in proposals[: self.config.max_closures]:
+            for candidate, place_distance, source in proposals[: self.config.max_closures]:
                 guess = relative_pose(self._estimate[candidate.id], self._estimate[keyframe.id])
                 closure = self.closer(candidate, keyframe, guess)
                 if closure is not None:
-                    closures.append((candidate, place_distance, closure))
+                    closures.append((candidate, place_distance, source, closure))
             loop_work = time.perf_counter() - started
             # 6. Verified, robust loop BetweenFactorPose3 factors, then 7. iSAM2 update.
             started = time.perf_counter()
-            records = [self.add_loop(candidate.id, keyframe.id, closure.transform, closure.fitness, place_distance,
-                                     verified=closure.accepted, optimise=False)
-                       for candidate, place_distance, closure in closures]
+            records = []
+            for candidate, place_distance, source, closure in closures:
+                record = self.add_loop(candidate.id, keyframe.id, closure.transform, closure.fitness, place_distance,
+                                       verified=closure.accepted, optimise=False)
+                record.search_radius, record.source = search.radius, source
+                records.append(record)
             if any(r.status == "accepted" for r in records):
                 self._optimise_loops(records)
+                if any(r.status == "accepted" for r in records):  # the optimum kept one: the drift is reset
+                    self._last_loop_path = keyframe.path_length
             backend += time.perf_counter() - started
         self.backend_ms.append(backend * 1e3)
         self.loop_ms.append(loop_work * 1e3)
@@ -319,8 +362,9 @@ class SlamPipeline:
 
     def _loop_factor(self, record: LoopRecord):
         gtsam = self._gtsam
+        noise = self._loop_noise() if record.robust else gtsam.noiseModel.Diagonal.Sigmas(self._loop_sigmas())
         return gtsam.BetweenFactorPose3(gtsam.symbol("x", record.a), gtsam.symbol("x", record.b),
-                                        gtsam.Pose3(record.transform), self._loop_noise())
+                                        gtsam.Pose3(record.transform), noise)
 
     def _rebuild(self, initial: np.ndarray) -> None:
         """A fresh iSAM2 holding every keyframe's factor and the accepted loops, started at ``initial``
@@ -353,17 +397,39 @@ class SlamPipeline:
         translation = max(c.odometry_sigma_m * root, c.odometry_sigma_floor_m)
         return self._gtsam.noiseModel.Diagonal.Sigmas(np.array([rotation] * 3 + [translation] * 3))
 
-    def candidates(self, query: Keyframe) -> list[Keyframe]:
-        """Keyframes within loop_radius of the query's current estimate, excluding the recent ones;
-        the max_candidates nearest, nearest first."""
-        old = [k for k in self.keyframes[: query.id]
-               if query.path_length - k.path_length >= self.config.loop_exclusion_m]
+    def drift_since_loop(self, keyframe: Keyframe) -> float:
+        """Metres the odometry travelled to ``keyframe`` since the last accepted loop (from the start before one)."""
+        return max(keyframe.path_length - self._last_loop_path, 0.0)
+
+    def search_radius(self, query: Keyframe) -> float:
+        """The candidate region's radius: loop_radius grown by loop_radius_growth per metre of drift_since_loop."""
+        c = self.config
+        return min(c.loop_radius + c.loop_radius_growth * self.drift_since_loop(query), c.loop_radius_max)
+
+    def candidates(self, query: Keyframe) -> CandidateSearch:
+        """Loop candidates of the query, recent keyframes excluded: the max_candidates nearest within
+        ``search_radius`` of its current estimate, nearest first ("radius"); when the region is grown, then
+        the descriptor_candidates best by global descriptor in it ("descriptor"), or among every old keyframe
+        when the region holds none ("fallback")."""
+        c = self.config
+        radius = self.search_radius(query)
+        old = [k for k in self.keyframes[: query.id] if query.path_length - k.path_length >= c.loop_exclusion_m]
         if not old:
-            return []
+            return CandidateSearch(radius, [], [])
         positions = self._estimate[[k.id for k in old], :3, 3]
         gaps = np.linalg.norm(positions - self._estimate[query.id, :3, 3], axis=1)
-        order = np.argsort(gaps, kind="stable")[: self.config.max_candidates]
-        return [old[i] for i in order if gaps[i] < self.config.loop_radius]
+        inside = np.flatnonzero(gaps < radius)
+        picked = [int(i) for i in inside[np.argsort(gaps[inside], kind="stable")][: c.max_candidates]]
+        sources = ["radius"] * len(picked)
+        if radius > c.loop_radius and c.descriptor_candidates:
+            pool, source = (inside, "descriptor") if len(inside) else (np.arange(len(old)), "fallback")
+            similarity = np.asarray(self.proposer.similarities(query, [old[i] for i in pool]), dtype=np.float64)
+            best = [int(pool[i]) for i in np.argsort(-similarity, kind="stable")[: c.descriptor_candidates]
+                    if np.isfinite(similarity[i])]
+            new = [i for i in best if i not in picked]
+            picked += new
+            sources += [source] * len(new)
+        return CandidateSearch(radius, [old[i] for i in picked], sources)
 
     def add_loop(self, a: int, b: int, transform: np.ndarray, fitness: float = 1.0,
                  place_distance: float = float("nan"), verified: bool = True, optimise: bool = True) -> LoopRecord:
@@ -371,8 +437,11 @@ class SlamPipeline:
 
         Verification: the closer's own check (``verified``) and fitness, then a chi-square gate of the
         innovation (the measurement against the current estimate) under the graph's marginal covariance
-        of a and b plus the loop noise. Accepted loops enter as BetweenFactorPose3 with a Cauchy or DCS
-        kernel; after the update, loops whose residual stays above ``inlier_chi2`` are removed again.
+        of a and b plus the loop noise plus the unmodelled drift since the last loop (``_drift_sigmas``).
+        Accepted loops enter as BetweenFactorPose3 with a Cauchy or DCS kernel; after the update, loops whose
+        residual stays above ``inlier_chi2`` are removed again. A gated loop whose residual is already above
+        ``inlier_chi2`` (far from the drifted estimate) is Gaussian (``LoopRecord.robust`` False): the kernel
+        would all but ignore it, and hold it short of the optimum against the odometry's unmodelled bias.
         """
         gtsam = self._gtsam
         record = LoopRecord(a, b, np.asarray(transform, dtype=np.float64), float(fitness), place_distance,
@@ -389,6 +458,7 @@ class SlamPipeline:
         if not record.gate_chi2 < self.config.gate_chi2:
             record.status = "rejected_gate"
             return record
+        record.robust = self._residual_chi2(record) <= self.config.inlier_chi2
         graph = gtsam.NonlinearFactorGraph()
         graph.add(self._loop_factor(record))
         try:
@@ -415,6 +485,15 @@ class SlamPipeline:
         c = self.config
         return np.array([np.radians(c.loop_sigma_deg)] * 3 + [c.loop_sigma_m] * 3)
 
+    def _drift_sigmas(self, b: int) -> np.ndarray:
+        """Sigmas of the odometry drift the graph's noise model does not hold (a heading bias), up to query b:
+        the radius's growth in metres and loop_rotation_growth_deg per metre of drift_since_loop, each axis
+        a DRIFT_BOUND_SIGMAS bound."""
+        c = self.config
+        drift = self.drift_since_loop(self.keyframes[b])
+        metres = min(c.loop_radius_growth * drift, c.loop_radius_max - c.loop_radius)
+        return np.array([np.radians(c.loop_rotation_growth_deg * drift)] * 3 + [metres] * 3) / DRIFT_BOUND_SIGMAS
+
     def _innovation_chi2(self, a: int, b: int, transform: np.ndarray) -> float:
         """Squared Mahalanobis distance of the loop's innovation (tangent space, rotation first)."""
         gtsam = self._gtsam
@@ -428,7 +507,7 @@ class SlamPipeline:
                       + jacobian_a @ joint.at(key_a, key_b) @ jacobian_b.T
                       + jacobian_b @ joint.at(key_b, key_a) @ jacobian_a.T
                       + joint.at(key_b, key_b)
-                      + np.diag(self._loop_sigmas() ** 2))
+                      + np.diag(self._loop_sigmas() ** 2 + self._drift_sigmas(b) ** 2))
         return float(innovation @ np.linalg.solve(covariance, innovation))
 
     def _optimise_loops(self, new: list[LoopRecord]) -> None:
@@ -509,6 +588,10 @@ class GroundTruthProposer:
         frames = [k.frame for k in candidates]
         return np.linalg.norm(self.poses[frames, :3, 3] - self.poses[query.frame, :3, 3], axis=1)
 
+    def similarities(self, query: Keyframe, candidates: list[Keyframe]) -> np.ndarray:
+        """The oracle's descriptor: nearer in the ground truth is more similar."""
+        return -self.distances(query, candidates)
+
 
 class GroundTruthCloser:
     """T_ab from the ground truth, with seeded Gaussian noise (m and deg per axis) like a real closer."""
@@ -533,7 +616,8 @@ class FinderNetLoops:
     closure (``closure.close_inputs``) registers the two DEMs around DYT's yaw (``dyt_yaw``; else a
     Fourier-Mellin search over all yaws), refines with GICP and verifies. ``closure_dem="decoded"``
     registers the autoencoder's reconstructions as the seed does (7.5.3), ``"raw"`` the rasterised
-    DEMs. A scan without a ground plane is never a candidate.
+    DEMs. The similarity is the cosine of the model's global descriptors (``FinderNet.global_descriptor``,
+    unit norm, the detector's FAISS key); a scan without a ground plane is never a candidate.
     """
 
     def __init__(self, model, threshold: float | None = None, closure_config=None, canonical_config=None,
@@ -552,6 +636,7 @@ class FinderNetLoops:
         self.dyt_yaw = dyt_yaw
         self.batch_size = batch_size
         self._places: dict = {}  # keyframe id -> closure.ClosureInput (with its latent)
+        self._descriptors: dict[int, np.ndarray] = {}  # keyframe id -> global descriptor (D, unit norm)
 
     def add(self, keyframe: Keyframe) -> None:
         import dataclasses
@@ -572,6 +657,8 @@ class FinderNetLoops:
             with torch.inference_mode():
                 heights = torch.from_numpy(np.ascontiguousarray(place.heights, dtype=np.float32))[None, None]
                 latent = self.model.encode(heights.to(self.model.device))
+        with torch.inference_mode():
+            self._descriptors[keyframe.id] = self.model.global_descriptor(latent)[0].float().cpu().numpy()
         # Closure needs the canonicalisation's transform and the prepared cloud, not the raw points.
         canonical = dataclasses.replace(place.canonical, points=place.canonical.points[:0])
         self._places[keyframe.id] = dataclasses.replace(place, canonical=canonical, latent=latent)
@@ -591,6 +678,14 @@ class FinderNetLoops:
                 _, rotated = self.model.align(query_latent, batch)
                 distances[chunk] = self.model.distance_aligned(rotated, batch).float().cpu().numpy()
         return distances
+
+    def similarities(self, query: Keyframe, candidates: list[Keyframe]) -> np.ndarray:
+        similarity = np.full(len(candidates), -np.inf)
+        known = [i for i, k in enumerate(candidates) if k.id in self._descriptors]
+        if query.id in self._descriptors and known:
+            rows = np.stack([self._descriptors[candidates[i].id] for i in known])
+            similarity[known] = rows @ self._descriptors[query.id]
+        return similarity
 
     def __call__(self, a: Keyframe, b: Keyframe, guess: np.ndarray) -> Closure | None:
         """Close candidate a with query b; ``guess`` is not needed (the DEM registration is global)."""
@@ -722,6 +817,11 @@ def slam_report(result: SlamResult, sequence: str, config: dict) -> dict:
         "loops_false": None if correct is None else len(accepted) - correct,
         "loops_rejected": {status: sum(r.status == status for r in result.loops)
                            for status in ("rejected_closure", "rejected_gate", "rejected_residual", "rejected_solver")},
+        "loop_search": {"radius_m_per_accepted_loop": [round(result.loops[i].search_radius, 2) for i in accepted],
+                        "max_radius_m": max((r.search_radius for r in result.loops), default=None),
+                        "accepted_by_source": {source: sum(result.loops[i].source == source for i in accepted)
+                                               for source in ("radius", "descriptor", "fallback")},
+                        "accepted_without_kernel": sum(not result.loops[i].robust for i in accepted)},
         "odometry_health": result.pipeline.health.report(),
         "stopped": result.stopped,
         "skipped": {"count": len(result.skipped), "scans": result.skipped},
@@ -761,13 +861,15 @@ def _write_loops_csv(path, result: SlamResult) -> None:
     with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["keyframe_a", "keyframe_b", "frame_a", "frame_b", "place_distance", "fitness",
-                         "gate_chi2", "status", "correct", "tx", "ty", "tz", "yaw_deg"])
+                         "gate_chi2", "status", "correct", "tx", "ty", "tz", "yaw_deg", "search_radius", "source",
+                         "robust"])
         for index, record in enumerate(result.loops):
             correct = result.loop_correct[index] if result.loop_correct else ""
             writer.writerow([record.a, record.b, result.keyframe_frames[record.a], result.keyframe_frames[record.b],
                              f"{record.place_distance:.6g}", f"{record.fitness:.4f}", f"{record.gate_chi2:.4g}",
                              record.status, correct, *(f"{v:.4f}" for v in record.transform[:3, 3]),
-                             f"{np.degrees(matrix_rpy(record.transform[:3, :3])[2]):.3f}"])
+                             f"{np.degrees(matrix_rpy(record.transform[:3, :3])[2]):.3f}",
+                             f"{record.search_radius:.2f}", record.source, record.robust])
 
 
 def plot_top_view(result: SlamResult, path, title: str = "") -> None:
