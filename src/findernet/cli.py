@@ -13,7 +13,12 @@ from findernet.config import MAX_DEM_SIZE
 from findernet.errors import FinderNetError
 
 # Output options every command checks before it starts: destination -> what it must be.
-OUTPUT_OPTIONS = {"out": "folder", "db": "file", "state": "folder", "events": "file"}
+OUTPUT_OPTIONS = {"out": "folder", "db": "file", "state": "folder", "events": "file", "rerun": "file"}
+
+
+def _add_rerun(p):
+    p.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
+                   help="also write a 3D recording for the Rerun viewer (needs findernet[viewer]; docs/viewer.md)")
 
 
 def _add_model_options(p):
@@ -88,13 +93,14 @@ def _add_demo(commands, experiment, evaluate):
     p.add_argument("--frames", type=COUNT, default=600, help="scans in the simulated town drive (default 600)")
     p.add_argument("--seed", type=int, default=3, help="seed of the simulated world and drive (default 3)")
     p.add_argument("--frontend-only", action="store_true", help="only canonicalise and rasterise the KITTI frames")
+    _add_rerun(p)
     p.set_defaults(func=_run_demo)
 
 
 def _run_demo(args):
     from findernet.demo import run_demo
 
-    run_demo(args.out, frames=args.frames, seed=args.seed, full=not args.frontend_only)
+    run_demo(args.out, frames=args.frames, seed=args.seed, full=not args.frontend_only, rerun=args.rerun)
 
 
 def _add_canonicalizer(commands, experiment, evaluate):
@@ -154,6 +160,7 @@ def _add_detect(commands, experiment, evaluate):
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--threads", type=COUNT, default=None,
                    help="torch CPU threads (default: torch's choice; 1 is faster on a busy machine)")
+    _add_rerun(p)
     p.set_defaults(func=_run_detect)
 
 
@@ -186,6 +193,13 @@ def _run_detect(args):
     if timing is not None:
         print(f"median query {timing:.1f} ms; {report['bytes_per_keyframe']:.0f} bytes per keyframe")
     print(f"wrote {args.out}/loops.csv, best_matches.csv and report.json")
+    if args.rerun:
+        from findernet.detect import read_loop_pairs
+        from findernet.io import Sequence
+        from findernet.viewer import log_detection
+
+        recording = log_detection(Sequence.open(args.sequence), read_loop_pairs(args.out), args.rerun, model.config.dem)
+        print(f"wrote {recording}")
 
 
 def _add_detection_arguments(p):
@@ -343,6 +357,7 @@ def _add_slam(commands, experiment, evaluate):
                    help="a scan that cannot be read is posed by the odometry's prediction alone and listed in "
                    "report.json (default); --no-skip-invalid stops there, writing the outputs so far")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_rerun(p)
     p.set_defaults(func=_run_slam)
 
 
@@ -356,7 +371,7 @@ def _run_slam(args):
                         kernel=args.kernel, distance_threshold=args.threshold)
     kiss = KissOdometryConfig(max_range=args.max_range, voxel_size=args.voxel_size)
     health = OdometryHealthConfig(max_speed_mps=args.max_speed, max_residual_m=args.max_residual)
-    _, report = slam(source, args.out, odometry=args.odometry, drift=args.drift, loops=args.loops, config=config,
+    result, report = slam(source, args.out, odometry=args.odometry, drift=args.drift, loops=args.loops, config=config,
                      model=args.model, device=args.device, seed=args.seed, closure_dem=args.closure_dem,
                      dyt_yaw=not args.yaw_search, kiss_config=kiss, health=health, progress=not args.quiet,
                      skip_invalid=args.skip_invalid)
@@ -384,6 +399,10 @@ def _run_slam(args):
           f"source: {search['accepted_by_source']}")
     print(f"back-end {report['backend_ms']['mean']:.1f} ms per keyframe (p95 {report['backend_ms']['p95']:.1f}); "
           f"wrote {args.out}/")
+    if args.rerun:
+        from findernet.viewer import log_slam
+
+        print(f"wrote {log_slam(result, args.rerun, source.scans())}")
 
 
 def _add_simulate(commands, experiment, evaluate):
@@ -477,6 +496,7 @@ def _add_close(commands, experiment, evaluate):
     p.add_argument("--icp", action=argparse.BooleanOptionalAction, default=True,
                    help="refine the DEM pose with GICP on the raw clouds (default on; --no-icp: DEM only)")
     _add_closure_model_arguments(p)
+    _add_rerun(p)
     p.set_defaults(func=_run_close)
 
 
@@ -513,6 +533,10 @@ def _run_close(args):
               "findernet_version": __version__, **closure.to_dict()}
     (args.out / "report.json").write_text(json.dumps(report, indent=2))
     print(f"wrote {figure} and {args.out / 'report.json'}")
+    if args.rerun:
+        from findernet.viewer import log_closure
+
+        print(f"wrote {log_closure(points_a, points_b, closure, args.rerun, a.heights, b.heights)}")
 
 
 def _add_eval_closure(commands, experiment, evaluate):
@@ -967,12 +991,16 @@ def main(argv=None) -> int:
 
 
 def _check_outputs(args) -> None:
-    """Every output path given is writable as what it must be, before any work starts."""
+    """Every output path given is writable as what it must be, and --rerun's SDK installed, before any work starts."""
     for dest, kind in OUTPUT_OPTIONS.items():
         path = getattr(args, dest, None)
         if isinstance(path, Path):
             kind = getattr(args, "out_kind", kind) if dest == "out" else kind
             check_output(path, kind, "--" + dest)
+    if getattr(args, "rerun", None) is not None:
+        from findernet.viewer import require_rerun
+
+        require_rerun()
 
 
 if __name__ == "__main__":

@@ -4,7 +4,8 @@
 2. a small simulated town drive with revisits (same and opposite direction, other lane);
 3. loop detection on it with the shipped cpu weights, beside levelled Scan Context in the same run;
 4. loop closure (decoded-DEM registration, then GICP) on its ground-truth loop pairs;
-5. pose-graph SLAM with drifting odometry, before and after FinderNet loop closures.
+5. pose-graph SLAM with drifting odometry, before and after FinderNet loop closures;
+   with ``rerun`` a 3D recording of it for the Rerun viewer (docs/viewer.md).
 """
 
 from __future__ import annotations
@@ -53,8 +54,9 @@ def _stage(name: str):
     return time.perf_counter()
 
 
-def run_demo(out_dir: Path, frames: int = 600, seed: int = 3, full: bool = True) -> dict:
-    """Run every stage into ``out_dir``; ``full=False`` stops after the front-end (a quick check)."""
+def run_demo(out_dir: Path, frames: int = 600, seed: int = 3, full: bool = True, rerun: Path | None = None) -> dict:
+    """Run every stage into ``out_dir``; ``full=False`` stops after the front-end (a quick check); ``rerun``: a
+    ``.rrd`` file to write the SLAM stage's 3D recording to."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     report = {"sequence": str(sample_sequence_path()), "config": {"model": "cpu", "frames": frames, "seed": seed},
@@ -63,7 +65,7 @@ def run_demo(out_dir: Path, frames: int = 600, seed: int = 3, full: bool = True)
     report["frontend"] = run_frontend(out_dir)
     report["stages_s"]["frontend"] = round(time.perf_counter() - start, 1)
     if full:
-        _run_pipeline(out_dir, frames, seed, report)
+        _run_pipeline(out_dir, frames, seed, report, rerun)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2))
     _write_markdown(report, out_dir / "report.md")
     print()
@@ -72,7 +74,7 @@ def run_demo(out_dir: Path, frames: int = 600, seed: int = 3, full: bool = True)
     return report
 
 
-def _run_pipeline(out_dir: Path, frames: int, seed: int, report: dict) -> None:
+def _run_pipeline(out_dir: Path, frames: int, seed: int, report: dict, rerun: Path | None) -> None:
     from findernet.eval.closure import evaluate_closure
     from findernet.eval.detection import evaluate_detection
     from findernet.sim import simulate_sequence
@@ -98,11 +100,18 @@ def _run_pipeline(out_dir: Path, frames: int, seed: int, report: dict) -> None:
     report["stages_s"]["closure"] = round(time.perf_counter() - start, 1)
 
     start = _stage("SLAM: odometry with 2% drift + FinderNet loop factors in an iSAM2 pose graph")
-    _, slam_report = slam(open_source(sequence=sequence_dir), out_dir / "slam", odometry="poses", drift=0.02,
-                          loops="findernet")
+    source = open_source(sequence=sequence_dir)
+    result, slam_report = slam(source, out_dir / "slam", odometry="poses", drift=0.02, loops="findernet")
     report["slam"] = {key: slam_report[key] for key in
                       ("ate_odometry_m", "ate_optimized_m", "loops_accepted", "loops_correct", "keyframes")}
     report["stages_s"]["slam"] = round(time.perf_counter() - start, 1)
+    if rerun is not None:
+        from findernet.viewer import log_slam
+
+        start = _stage(f"3D recording of the SLAM run: {rerun}")
+        log_slam(result, rerun, source.scans())
+        report["rerun"] = {"file": str(rerun), "bytes": Path(rerun).stat().st_size}
+        report["stages_s"]["rerun"] = round(time.perf_counter() - start, 1)
 
 
 def _write_markdown(report: dict, path: Path) -> None:

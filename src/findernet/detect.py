@@ -633,6 +633,15 @@ class _ResultFiles:
         self.run, self.written = run, len(run.best)
 
 
+def read_loop_pairs(out) -> list[tuple[int, int]]:
+    """The (query, match) frame ids of a run's loops.csv (none when the run wrote no loops)."""
+    path = Path(out) / "loops.csv"
+    if not path.is_file():
+        return []
+    with open(path, newline="") as handle:
+        return [(int(row["query"]), int(row["match"])) for row in csv.DictReader(handle)]
+
+
 def run_detect(sequence_path, out, model, config_name: str, detection: DetectionConfig, exclusion: int = 50,
                db_path=None, use_poses: bool = False, progress: bool = True, skip_invalid: bool = True,
                resume: bool = False) -> dict:
