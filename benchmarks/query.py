@@ -211,15 +211,17 @@ def latency_vs_size(args, model, workdir: Path) -> dict:
     results, exhaustive = {}, {}
     for size, run in runs.items():
         (detector, exact), database = run["modes"].values(), run["database"]
-        recall, index_seconds, exact_seconds = [], [], []
+        recall, tie_recall, index_seconds, exact_seconds = [], [], [], []
         for descriptor in probes:
             started = time.perf_counter()
-            found, _ = detector.nearest_descriptors(descriptor, size)
+            found, scores = detector.nearest_descriptors(descriptor, size)
             middle = time.perf_counter()
-            truth, _ = exact.nearest_descriptors(descriptor, size)
+            truth, exact_scores = exact.nearest_descriptors(descriptor, size)
             index_seconds.append(middle - started)
             exact_seconds.append(time.perf_counter() - middle)
             recall.append(len(set(found) & set(truth)) / len(truth))
+            tie_recall.append(np.count_nonzero(scores >= exact_scores[-1] - TIE) / len(truth))
+        sweep = ef_search_sweep(detector.index, exact, probes, size, args.ef_sweep, args.top_k)
         index_type, held = type(detector.index).__name__, index_bytes(detector.index)  # what the queries used
         adds = []
         for keyframe, _ in filler_keyframes(model, real, 10, max(sizes) + size, rng):
@@ -235,7 +237,8 @@ def latency_vs_size(args, model, workdir: Path) -> dict:
                       "index_stage_ms_median": float(np.median(exact_seconds) * 1e3)},
             "top1_same_place": run["top1"]["chosen"] / len(queries),
             "index_stage_ms_median": float(np.median(index_seconds) * 1e3),
-            "index_recall": float(np.mean(recall)), "recall_queries": len(probes),
+            "index_recall": float(np.mean(recall)), "index_recall_ties": float(np.mean(tie_recall)),
+            "recall_queries": len(probes), "ef_search_sweep": sweep,
             "open_s": run["open_s"], "index_build_s": run["index_build_s"],
             "serving": run["serving"], "index_bytes": held,
             "storage": storage, "durable_add_ms_median": float(np.median(adds) * 1e3),
@@ -244,6 +247,31 @@ def latency_vs_size(args, model, workdir: Path) -> dict:
             exhaustive[size] = summarise(run["exhaustive"])
         database.close()
     return {"real_keyframes": len(real), "sizes": results, "exhaustive": exhaustive, "build_s": build_seconds}
+
+
+TIE = 1e-5  # cosine similarities this close to the exact k-th one are a tie: either keyframe is a correct answer
+
+
+def ef_search_sweep(index, exact: LoopDetector, probes, size: int, values, k: int) -> dict:
+    """Top-k recall against the exact search and median search ms of an HNSW index at other efSearch values
+    (the whole store eligible); empty for a flat index."""
+    if not isinstance(index, faiss.IndexHNSW) or not values:
+        return {}
+    rows = np.stack([np.asarray(d, np.float32).ravel() for d in probes])
+    rows /= np.linalg.norm(rows, axis=1, keepdims=True)
+    truth = [exact.nearest_descriptors(d, size) for d in probes]
+    sweep = {}
+    for ef in values:
+        params, seconds, hits, tie_hits = faiss.SearchParametersHNSW(efSearch=ef), [], 0, 0
+        for row, (expected, expected_scores) in zip(rows, truth, strict=True):
+            started = time.perf_counter()
+            scores, found = index.search(row[None], k, params=params)
+            seconds.append(time.perf_counter() - started)
+            hits += len(set(found[0].tolist()) & set(expected.tolist()))
+            tie_hits += np.count_nonzero(scores[0] >= expected_scores[-1] - TIE)
+        sweep[ef] = {"recall": hits / (k * len(rows)), "recall_ties": tie_hits / (k * len(rows)),
+                     "search_ms_median": float(np.median(seconds) * 1e3)}
+    return sweep
 
 
 def sequence_ap(args, model, workdir: Path) -> dict:
@@ -285,6 +313,8 @@ def main(argv=None) -> int:
     parser.add_argument("--top-k", type=int, default=10)
     parser.add_argument("--recall-queries", type=int, default=500,
                         help="perturbed latents whose index-stage top-k is compared with the exact search's")
+    parser.add_argument("--ef-sweep", type=lambda s: [int(v) for v in s.split(",")], default=[64, 128, 256, 512],
+                        help="efSearch values whose recall and search time are also measured on HNSW sizes")
     parser.add_argument("--exhaustive-max", type=int, default=100, help="largest size re-ranked exhaustively")
     parser.add_argument("--exhaustive-queries", type=int, default=3)
     parser.add_argument("--sequence", type=Path, default=None, help="sequence with poses for the AP comparison")
@@ -346,6 +376,10 @@ def main(argv=None) -> int:
           "that loaded the model, opened the store, built its index and answered a query; RAM B/kf: its growth "
           "from the model-only RSS, per keyframe; "
           "record B/kf: stored latent + descriptor + metadata; add ms: durable single add incl. index")
+    for size, row in sizes.items():
+        for ef, point in row["ef_search_sweep"].items():
+            print(f"HNSW at {size}, efSearch {ef}: recall {point['recall']:.4f} (ties counted "
+                  f"{point['recall_ties']:.4f}), search {point['search_ms_median']:.2f} ms")
     total = {s: sizes[s]["total"]["median_ms"] for s in sizes}
     for size, stages in result["exhaustive"].items():
         print(f"exhaustive / two-stage at {size}: {stages['total']['median_ms'] / total[size]:.1f}x "
@@ -361,7 +395,8 @@ def main(argv=None) -> int:
             row = sizes[size]
             print(f"targets at {size}: median {total[size]:.1f} ms (<= {limit:.0f}: "
                   f"{'met' if total[size] <= limit else 'NOT met'}), index recall {row['index_recall']:.4f} "
-                  f"(>= 0.99: {'met' if row['index_recall'] >= 0.99 else 'NOT met'})")
+                  f"(>= 0.99: {'met' if row['index_recall'] >= 0.99 else 'NOT met'}; counting a found keyframe as "
+                  f"good as the exact k-th as a hit: {row['index_recall_ties']:.4f})")
     if ap is not None:
         print(f"\nAP on {args.sequence} ({ap['n_scans']} scans, stride {args.stride}, exclusion "
               f"{ap['exclusion_scans']} scans): two-stage "
