@@ -440,7 +440,6 @@ class SequenceRun:
     frame_ids: list = field(default_factory=list)
     best: list = field(default_factory=list)
     timings: list = field(default_factory=list)
-    keyframes_added: int = 0
     skipped: list = field(default_factory=list)
     resumed: int = 0
 
@@ -586,7 +585,6 @@ def detect_sequence(detector: LoopDetector, sequence, exclusion: int = 50, use_p
             seconds["total"] += sum(front.values())
         detector.add(keyframe, _note(match, seconds))
         stored.append(k)
-        run.keyframes_added += 1
         run.record(frame_id, match, seconds)
         if on_scan is not None:
             on_scan(run)

@@ -490,9 +490,10 @@ class SlamPipeline:
         the radius's growth in metres and loop_rotation_growth_deg per metre of drift_since_loop, each axis
         a DRIFT_BOUND_SIGMAS bound."""
         c = self.config
-        drift = self.drift_since_loop(self.keyframes[b])
-        metres = min(c.loop_radius_growth * drift, c.loop_radius_max - c.loop_radius)
-        return np.array([np.radians(c.loop_rotation_growth_deg * drift)] * 3 + [metres] * 3) / DRIFT_BOUND_SIGMAS
+        query = self.keyframes[b]
+        metres = self.search_radius(query) - c.loop_radius
+        degrees = c.loop_rotation_growth_deg * self.drift_since_loop(query)
+        return np.array([np.radians(degrees)] * 3 + [metres] * 3) / DRIFT_BOUND_SIGMAS
 
     def _innovation_chi2(self, a: int, b: int, transform: np.ndarray) -> float:
         """Squared Mahalanobis distance of the loop's innovation (tangent space, rotation first)."""

@@ -538,8 +538,8 @@ class Agent:
         try:
             manifest = json.loads(payload)
             ids = manifest["ids"]
-            if manifest["robot"] != robot or not isinstance(ids, list) or len(ids) > MAX_MANIFEST_IDS or \
-                    not all(type(i) is int and 0 <= i < 2**32 for i in ids):
+            if (manifest["robot"] != robot or not isinstance(ids, list) or len(ids) > MAX_MANIFEST_IDS
+                    or not all(type(i) is int and 0 <= i < 2**32 for i in ids)):
                 raise ValueError(f"not robot {robot!r}'s list of at most {MAX_MANIFEST_IDS} 32-bit ids")
         except (ValueError, KeyError, TypeError) as exc:
             reason = reason or f"malformed manifest: {exc}"
