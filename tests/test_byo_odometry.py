@@ -15,10 +15,8 @@ from findernet.eval.trajectory import (
     write_tum_trajectory,
 )
 from findernet.geometry import pose_error, relative_pose, rpy_matrix, se3
-from findernet.io.kitti import write_kitti_bin
-from findernet.io.sequence import write_poses
 from findernet.slam import make_odometry, open_source
-from test_slam import rectangle_drive
+from test_slam import rectangle_drive, sequence_folder
 
 NCLT = Path(__file__).resolve().parents[2] / "shared" / "data" / "nclt_keyframes"
 
@@ -31,17 +29,6 @@ def lio_drift(truth: np.ndarray, scale: float = 0.01, yaw_deg_per_m: float = 0.0
         yaw = np.radians(yaw_deg_per_m * np.linalg.norm(step[:3, 3]))
         poses.append(poses[-1] @ se3(step[:3, :3] @ rpy_matrix(0.0, 0.0, yaw), (1.0 + scale) * step[:3, 3]))
     return np.stack(poses)
-
-
-def sequence_folder(root: Path, truth: np.ndarray, times: bool = True) -> Path:
-    """A KITTI-layout folder of empty scans with ground truth (and times.txt, 0.1 s apart)."""
-    (root / "velodyne").mkdir(parents=True)
-    for k in range(len(truth)):
-        write_kitti_bin(root / "velodyne" / f"{k:06d}.bin", np.zeros((8, 4), np.float32))
-    write_poses(root / "poses.txt", truth)
-    if times:
-        np.savetxt(root / "times.txt", 100.0 + 0.1 * np.arange(len(truth)))
-    return root
 
 
 # ---------------------------------------------------------------------- reading and matching trajectory files
@@ -85,7 +72,7 @@ def test_tum_poses_are_interpolated_at_scan_times_and_never_extrapolated(tmp_pat
 
 def test_odometry_file_one_pose_per_scan_or_by_timestamp(tmp_path):
     truth = rectangle_drive(0.3)
-    source = open_source(sequence=sequence_folder(tmp_path / "seq", truth))
+    source = open_source(sequence=sequence_folder(tmp_path / "seq", truth, times=True))
     odometry = lio_drift(truth)
     write_kitti_trajectory(tmp_path / "k.txt", odometry)
     per_scan = make_odometry(tmp_path / "k.txt", source)
@@ -119,7 +106,7 @@ def test_cli_slam_closes_loops_on_a_drifted_trajectory_file(tmp_path, capsys):
     from findernet.cli import main
 
     truth = rectangle_drive(1.3, step=2.0)
-    seq = sequence_folder(tmp_path / "seq", truth)
+    seq = sequence_folder(tmp_path / "seq", truth, times=True)
     write_tum_trajectory(tmp_path / "lio.txt", lio_drift(truth), 100.0 + 0.1 * np.arange(len(truth)))
     out = tmp_path / "out"
     assert main(["slam", "--sequence", str(seq), "--out", str(out), "--odometry", str(tmp_path / "lio.txt"),
@@ -146,7 +133,7 @@ def test_cli_slam_closes_loops_on_a_drifted_trajectory_file(tmp_path, capsys):
 def test_cli_odometry_must_be_a_kind_or_an_existing_file(tmp_path, capsys):
     from findernet.cli import main
 
-    seq = sequence_folder(tmp_path / "seq", rectangle_drive(0.1))
+    seq = sequence_folder(tmp_path / "seq", rectangle_drive(0.1), times=True)
     with pytest.raises(SystemExit):
         main(["slam", "--sequence", str(seq), "--odometry", str(tmp_path / "missing.txt")])
     assert "expected kiss, poses or an existing KITTI / TUM trajectory file" in capsys.readouterr().err

@@ -330,15 +330,22 @@ def test_g2o_writer_round_trips_through_gtsam(tmp_path):
     np.testing.assert_allclose(initial.atPose3(3).matrix(), poses[3], atol=1e-6)
 
 
+def sequence_folder(root, truth: np.ndarray, times: bool = False):
+    """A KITTI-layout folder of empty scans with ground truth (and, with ``times``, times.txt 0.1 s apart)."""
+    (root / "velodyne").mkdir(parents=True)
+    for k in range(len(truth)):
+        write_kitti_bin(root / "velodyne" / f"{k:06d}.bin", np.zeros((8, 4), np.float32))
+    write_poses(root / "poses.txt", truth)
+    if times:
+        np.savetxt(root / "times.txt", 100.0 + 0.1 * np.arange(len(truth)))
+    return root
+
+
 def test_cli_slam_on_a_sequence_folder(tmp_path, capsys):
     from findernet.cli import main
 
     truth = rectangle_drive(1.3, step=2.0)
-    seq = tmp_path / "seq"
-    (seq / "velodyne").mkdir(parents=True)
-    for k in range(len(truth)):
-        write_kitti_bin(seq / "velodyne" / f"{k:06d}.bin", np.zeros((8, 4), np.float32))
-    write_poses(seq / "poses.txt", truth)
+    seq = sequence_folder(tmp_path / "seq", truth)
     out = tmp_path / "out"
     code = main(["slam", "--sequence", str(seq), "--out", str(out), "--odometry", "poses", "--drift", "1%",
                  "--loops", "ground-truth", "--quiet"])

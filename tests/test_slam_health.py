@@ -9,7 +9,7 @@ import pytest
 from findernet.errors import ConfigError, SlamError
 from findernet.odometry import DriftedOdometry, KissOdometry, OdometryHealthConfig
 from findernet.slam import GroundTruthCloser, GroundTruthProposer, OdometryHealth, SlamPipeline, open_source, run_slam
-from test_slam import empty_scans, oracle_pipeline, rectangle_drive
+from test_slam import empty_scans, oracle_pipeline, rectangle_drive, sequence_folder
 
 
 def test_health_config_validates():
@@ -118,8 +118,6 @@ class _BrokenOdometry(DriftedOdometry):
 
 def test_an_invalid_odometry_pose_stops_slam_with_partial_outputs(tmp_path, monkeypatch):
     import findernet.slam as slam_module
-    from findernet.io.kitti import write_kitti_bin
-    from findernet.io.sequence import write_poses
 
     drive = rectangle_drive(0.5)
     with pytest.raises(SlamError, match="orthonormal"):
@@ -128,11 +126,7 @@ def test_an_invalid_odometry_pose_stops_slam_with_partial_outputs(tmp_path, monk
     with pytest.raises(SlamError, match="frame 30"):
         run_slam(empty_scans(len(drive)), pipeline, drive, progress=False)
 
-    seq = tmp_path / "seq"
-    (seq / "velodyne").mkdir(parents=True)
-    for k in range(len(drive)):
-        write_kitti_bin(seq / "velodyne" / f"{k:06d}.bin", np.zeros((8, 4), np.float32))
-    write_poses(seq / "poses.txt", drive)
+    seq = sequence_folder(tmp_path / "seq", drive)
     monkeypatch.setattr(slam_module, "make_odometry", lambda *args: _BrokenOdometry(drive))
     with pytest.raises(SlamError, match="outputs of the first 30 scans"):
         slam_module.slam(open_source(sequence=seq), tmp_path / "out", odometry="poses", loops="none", progress=False)

@@ -12,7 +12,7 @@ from findernet.io.kitti import write_kitti_bin
 from findernet.io.sequence import write_poses
 from findernet.viewer import MAX_SCAN_POINTS, log_closure, log_detection, log_slam
 from test_closure import POSE_A, observe, sensor_pose, synthetic_world
-from test_slam import oracle_pipeline, rectangle_drive
+from test_slam import oracle_pipeline, rectangle_drive, sequence_folder
 
 pytest.importorskip("rerun")
 
@@ -75,12 +75,7 @@ def test_closure_recording_has_both_clouds_and_dems(tmp_path, world):
 def test_cli_slam_writes_a_recording_and_without_the_sdk_says_how_to_install_it(tmp_path, capsys, monkeypatch):
     from findernet.cli import main
 
-    truth = rectangle_drive(1.0, step=4.0)
-    seq = tmp_path / "seq"
-    (seq / "velodyne").mkdir(parents=True)
-    for k in range(len(truth)):
-        write_kitti_bin(seq / "velodyne" / f"{k:06d}.bin", np.zeros((8, 4), np.float32))
-    write_poses(seq / "poses.txt", truth)
+    seq = sequence_folder(tmp_path / "seq", rectangle_drive(1.0, step=4.0))
     args = ["slam", "--sequence", str(seq), "--out", str(tmp_path / "out"), "--odometry", "poses",
             "--loops", "ground-truth", "--quiet", "--rerun", str(tmp_path / "slam.rrd")]
     assert main(args) == 0
