@@ -67,7 +67,8 @@ class ShapeMismatchError(ConfigError):
 
 
 class BagTopicError(ScanReadError):
-    """A ROS bag lacks the requested topic, or the topic does not carry sensor_msgs/PointCloud2."""
+    """A ROS bag lacks the requested topic, or the topic does not carry the message type asked for
+    (sensor_msgs/PointCloud2 for scans; nav_msgs/Odometry or geometry_msgs/PoseStamped for odometry)."""
 
 
 class AgentError(FinderNetError):

@@ -4,8 +4,8 @@ injected drift.
 All expose ``step(points, timestamp) -> 4 x 4 sensor pose`` in the odometry frame, so the pipeline
 does not care which one runs, and ``residual_m``: the last step's registration residual (None when
 the front-end registers nothing). A user's trajectory (FAST-LIO2, LIO-SAM, a wheel/IMU filter) is
-replayed pose by pose; the drifted ground truth gives controlled experiments a known, reproducible
-drift. ``OdometryHealthConfig`` bounds what a healthy step may look like.
+replayed pose by pose or interpolated at each scan's stamp; the drifted ground truth gives controlled
+experiments a known, reproducible drift. ``OdometryHealthConfig`` bounds what a healthy step may look like.
 """
 
 from __future__ import annotations
@@ -145,6 +145,38 @@ class TrajectoryOdometry:
             raise SlamError(f"{self.name}: only {len(self.poses)} poses, scan {self._index} at t={timestamp} has none")
         self._index += 1
         return self.poses[self._index - 1].copy()
+
+
+class StampedOdometry:
+    """A timestamped trajectory of the user's odometry (a TUM file, a bag's odometry topic) interpolated at each
+    scan's own stamp, as ``step`` receives it: SLERP of rotation, linear translation between the two poses
+    around it (``eval.trajectory.interpolate_poses``). Scans whose stamps are known only while they are read (a
+    bag) are matched without reading the source twice. A scan outside the trajectory's span is a SlamError
+    naming ``name`` and the stamp: extrapolating would invent motion.
+    """
+
+    residual_m = None  # registers nothing
+
+    def __init__(self, trajectory, name: str, file: dict | None = None):
+        self.trajectory = trajectory  # eval.trajectory.Trajectory with times
+        self.name = name
+        self.file = file  # where the poses came from (report.json's odometry_file)
+        self._index = 0
+
+    def step(self, points: np.ndarray | None, timestamp: float) -> np.ndarray:
+        """The pose at ``timestamp``; the scan itself is not used."""
+        from dataclasses import replace
+
+        from findernet.eval.trajectory import interpolate_poses
+
+        times = self.trajectory.times
+        if not times[0] <= timestamp <= times[-1]:
+            raise SlamError(f"{self.name}: covers t = {float(times[0])!r} .. {float(times[-1])!r} s, but scan "
+                            f"{self._index} at t = {float(timestamp)!r} s lies outside it")
+        start = max(int(np.searchsorted(times, timestamp)) - 1, 0)  # the two poses around it: O(log n) a scan
+        window = replace(self.trajectory, poses=self.trajectory.poses[start: start + 2], times=times[start: start + 2])
+        self._index += 1
+        return interpolate_poses(window, np.array([timestamp], dtype=np.float64))[0]
 
 
 class DriftedOdometry:

@@ -928,6 +928,7 @@ class SlamSource:
     ground_truth: np.ndarray | None = None
     times: np.ndarray | None = None  # the scans' recorded times (s), when the source has them (times.txt)
     scans_in_source: int | None = None  # scans before max_frames: an odometry file has one pose for each
+    bag: str | None = None  # the ROS bag the scans come from: their stamps are known only as they are read
 
 
 def open_source(sequence=None, bag=None, topic: str = "/points", max_frames: int | None = None) -> SlamSource:
@@ -946,7 +947,7 @@ def open_source(sequence=None, bag=None, topic: str = "/points", max_frames: int
         scans_in_source, total = total, total if max_frames is None else min(total, max_frames)
         return SlamSource(f"{Path(bag).name}:{topic}",
                           lambda: islice(read_bag_scans(bag, topic, yield_errors=True), total), total,
-                          scans_in_source=scans_in_source)
+                          scans_in_source=scans_in_source, bag=str(bag))
     from findernet.io import Sequence
 
     seq = Sequence.open(sequence)
@@ -969,13 +970,27 @@ ODOMETRY_KINDS = ("kiss", "poses")  # besides these, --odometry takes a trajecto
 
 
 def make_odometry(kind, source: SlamSource, drift: float = 0.01, seed: int = 0,
-                  kiss_config: KissOdometryConfig | None = None):
+                  kiss_config: KissOdometryConfig | None = None, odometry_topic: str | None = None):
     """``kiss``: KISS-ICP on the scans; ``poses``: the ground truth with ``drift`` injected; any other value:
-    a KITTI or TUM trajectory file of the user's odometry (``odometry_from_file``)."""
+    a KITTI or TUM trajectory file of the user's odometry (``odometry_from_file``). ``odometry_topic``: the
+    user's odometry from that Odometry / PoseStamped topic of the source's bag instead (``kind`` left at kiss),
+    interpolated at each scan's stamp."""
     from pathlib import Path
 
-    from findernet.odometry import DriftedOdometry, KissOdometry
+    from findernet.odometry import DriftedOdometry, KissOdometry, StampedOdometry
 
+    if odometry_topic is not None:
+        if source.bag is None:
+            raise ConfigError(f"{source.name}: an odometry topic is read from the scans' bag; give a bag")
+        if kind != "kiss":
+            raise ConfigError(f"odometry {str(kind)!r} and odometry topic {odometry_topic!r}: give one odometry")
+        from findernet.eval.trajectory import Trajectory
+        from findernet.io.rosbag import read_bag_poses
+
+        msgtype, times, poses = read_bag_poses(source.bag, odometry_topic)
+        return StampedOdometry(Trajectory(Path(source.bag), "tum", poses, times), f"{source.bag}: {odometry_topic}", {
+            "path": source.bag, "topic": odometry_topic, "message_type": msgtype, "format": "bag",
+            "matching": "by-timestamp", "poses_in_file": len(poses), "optimized": "optimized_tum.txt"})
     if kind == "kiss":
         return KissOdometry(kiss_config or KissOdometryConfig())
     if kind == "poses":
@@ -989,29 +1004,33 @@ def make_odometry(kind, source: SlamSource, drift: float = 0.01, seed: int = 0,
 
 def odometry_from_file(path, source: SlamSource):
     """The user's odometry from a KITTI or TUM file, one pose per scan of the source (``matching`` per-scan),
-    or, for a TUM file with another count, interpolated at the scans' times.txt stamps (``by-timestamp``).
+    or, for a TUM file with another count, interpolated at the scans' stamps (``by-timestamp``): times.txt,
+    or a bag's PointCloud2 stamps as each scan is read.
 
-    Scans outside a TUM file's time span, a KITTI file with another count, or a TUM one for scans without
-    recorded times are a SequenceError saying so. ``max_frames`` keeps the first poses of a per-scan file.
+    Scans outside a TUM file's time span (a SequenceError before any work; from a bag a SlamError at that
+    scan), a KITTI file with another count, or a TUM one for scans without recorded times are errors saying
+    so. ``max_frames`` keeps the first poses of a per-scan file.
     """
     from findernet.errors import SequenceError
     from findernet.eval.trajectory import interpolate_poses, read_trajectory
-    from findernet.odometry import TrajectoryOdometry
+    from findernet.odometry import StampedOdometry, TrajectoryOdometry
 
     trajectory = read_trajectory(path)
     count = source.scans_in_source or source.total
+    file = {"path": str(trajectory.path), "format": trajectory.format, "matching": "by-timestamp",
+            "poses_in_file": len(trajectory.poses), "optimized": f"optimized_{trajectory.format}.txt"}
     if len(trajectory.poses) == count:
-        poses, matching = trajectory.poses[: source.total], "per-scan"
+        poses, file["matching"] = trajectory.poses[: source.total], "per-scan"
+    elif trajectory.times is not None and source.bag is not None:
+        return StampedOdometry(trajectory, str(trajectory.path), file)
     elif trajectory.times is not None and source.times is not None:
-        poses, matching = interpolate_poses(trajectory, source.times[: source.total]), "by-timestamp"
+        poses = interpolate_poses(trajectory, source.times[: source.total])
     else:
         need = ("times.txt beside the scans to match a TUM file's stamps" if trajectory.times is not None
                 else "a TUM file (with timestamps) to interpolate at the scans' times")
         raise SequenceError(f"{trajectory.path}: {len(trajectory.poses)} poses for {count} scans of {source.name}; "
                             f"give one pose per scan, or {need}")
-    return TrajectoryOdometry(poses, name=str(trajectory.path), file={
-        "path": str(trajectory.path), "format": trajectory.format, "matching": matching,
-        "poses_in_file": len(trajectory.poses), "optimized": f"optimized_{trajectory.format}.txt"})
+    return TrajectoryOdometry(poses, name=str(trajectory.path), file=file)
 
 
 def make_loops(kind: str, source: SlamSource, model: str = "cpu", device: str = "cpu", seed: int = 0,
@@ -1035,24 +1054,26 @@ def slam(source: SlamSource, out_dir=None, odometry: str = "kiss", drift: float 
          config: SlamConfig = SlamConfig(), model: str = "cpu", device: str = "cpu", seed: int = 0,
          closure_dem: str = "raw", dyt_yaw: bool = True, kiss_config=None,
          health: OdometryHealthConfig = OdometryHealthConfig(), progress: bool = True,
-         skip_invalid: bool = True) -> tuple[SlamResult, dict]:
+         skip_invalid: bool = True, odometry_topic: str | None = None) -> tuple[SlamResult, dict]:
     """Run the whole pipeline on a source; with ``out_dir`` write every output. Returns (result, report).
     ``skip_invalid``: a scan that cannot be read is posed by the odometry alone (``run_slam``) instead of
-    stopping the run.
+    stopping the run. ``odometry_topic``: the odometry from that topic of the source's bag (``make_odometry``).
 
     A run the pipeline cannot finish (SlamError) still writes the outputs of the scans before, then raises.
     """
-    front_end = make_odometry(odometry, source, drift, seed, kiss_config)
+    front_end = make_odometry(odometry, source, drift, seed, kiss_config, odometry_topic)
     pipeline = SlamPipeline(front_end, *make_loops(loops, source, model, device, seed, closure_dem, dyt_yaw),
                             config=config, health=health)
     result = run_slam(source.scans(), pipeline, source.ground_truth, source.total, progress, partial=True,
                       skip_invalid=skip_invalid)
-    run_config = {"slam": config.to_dict(), "odometry": str(odometry),
+    kiss = odometry == "kiss" and odometry_topic is None
+    run_config = {"slam": config.to_dict(), "odometry": "topic" if odometry_topic else str(odometry),
+                  "odometry_topic": odometry_topic,
                   "odometry_file": getattr(front_end, "file", None), "drift": drift if odometry == "poses" else None,
                   "loops": loops, "model": model if loops == "findernet" else None,
                   "closure_dem": closure_dem if loops == "findernet" else None,
                   "dyt_yaw": dyt_yaw if loops == "findernet" else None, "seed": seed,
-                  "kiss": (kiss_config.to_dict() if kiss_config else None) if odometry == "kiss" else None}
+                  "kiss": (kiss_config.to_dict() if kiss_config else None) if kiss else None}
     run_config["odometry_health"] = health.to_dict()
     if out_dir is not None:
         report = write_slam_outputs(result, out_dir, source.name, run_config)

@@ -6,6 +6,9 @@ Fields x, y, z are required; intensity is read when present, else 0; each must b
 (count 1) inside the point. Points with a NaN or Inf value (organised clouds mark missing returns
 that way) are dropped. A bag that cannot be read, a message that does not deserialise and a cloud
 whose layout does not fit its data are ScanReadErrors naming the bag, the topic and the message index.
+
+``read_bag_poses(path, topic)`` reads a robot's own odometry from the same bag (nav_msgs/Odometry or
+geometry_msgs/PoseStamped), sorted by stamp, so loops can be closed on it with the scans matched by time.
 """
 
 from __future__ import annotations
@@ -20,6 +23,10 @@ import numpy as np
 from findernet.errors import BagTopicError, FinderNetError, ScanReadError
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+ODOMETRY = "nav_msgs/msg/Odometry"  # the pose is message.pose.pose
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"  # the pose is message.pose
+POSE_TYPES = (ODOMETRY, POSE_STAMPED)
+MIN_QUATERNION_NORM = 1e-6  # below this an orientation is unset (all zeros), not a rotation to normalise
 # sensor_msgs/PointField datatype codes -> numpy scalar types
 _FIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 _COLUMNS = ("x", "y", "z", "intensity")
@@ -67,7 +74,11 @@ def bag_topics(path) -> dict[str, str]:
     """Every topic of a bag with its message type (ROS2 spelling, e.g. sensor_msgs/msg/PointCloud2)."""
     path = Path(path)
     with _open_bag(path) as reader, _bag_errors(path, "reading the topics"):
-        return {name: info.msgtype or "?" for name, info in reader.topics.items()}
+        return _topic_types(reader)
+
+
+def _topic_types(reader) -> dict[str, str]:
+    return {name: info.msgtype or "?" for name, info in reader.topics.items()}
 
 
 def count_bag_scans(path, topic: str) -> int:
@@ -101,23 +112,96 @@ def read_bag_scans(path, topic: str, yield_errors: bool = False) -> Iterator[tup
             except ScanReadError as exc:
                 if not yield_errors:
                     raise
-                yield bag_time_ns * 1e-9, exc
+                yield _seconds(bag_time_ns), exc
                 continue
-            yield (stamp_ns or bag_time_ns) * 1e-9, points
+            yield _seconds(stamp_ns or bag_time_ns), points
+
+
+def _seconds(nanoseconds: int) -> float:
+    """A stamp in seconds, the double nearest to it: whole seconds and the rest apart, as 1.7e18 ns is not exact
+    as a double (``ns * 1e-9`` reads t0 + 0.75 s as t0 + 0.7500002 s)."""
+    seconds, rest = divmod(int(nanoseconds), 1_000_000_000)
+    return seconds + rest / 1e9
 
 
 def _pointcloud_connections(reader, path: Path, topic: str):
+    def clouds(topics: dict[str, str]) -> str:
+        return f"PointCloud2 topics in this bag: {sorted(n for n, t in topics.items() if t == POINTCLOUD2) or 'none'}"
+
+    return _topic_connections(reader, path, topic, (POINTCLOUD2,), clouds)
+
+
+def _every_topic(topics: dict[str, str]) -> str:
+    return "topics in this bag: " + (", ".join(f"{name} ({msgtype})" for name, msgtype in sorted(topics.items()))
+                                     or "none")
+
+
+def _topic_connections(reader, path: Path, topic: str, msgtypes: tuple[str, ...], listing):
+    """The connections of ``topic``, or a BagTopicError when it is missing or carries none of ``msgtypes``;
+    ``listing(topics)`` says what the bag does hold."""
     with _bag_errors(path, "reading the topics"):
-        topics = reader.topics
+        topics = _topic_types(reader)
         connections = [c for c in reader.connections if c.topic == topic]
-    clouds = sorted(name for name, info in topics.items() if info.msgtype == POINTCLOUD2)
     if topic not in topics:
-        raise BagTopicError(path, f"no topic {topic!r}; PointCloud2 topics in this bag: {clouds or 'none'}")
-    msgtype = topics[topic].msgtype
-    if msgtype != POINTCLOUD2:
-        raise BagTopicError(path, f"topic {topic!r} carries {msgtype}, not {POINTCLOUD2}; "
-                                  f"PointCloud2 topics in this bag: {clouds or 'none'}")
+        raise BagTopicError(path, f"no topic {topic!r}; {listing(topics)}")
+    if topics[topic] not in msgtypes:
+        raise BagTopicError(path, f"topic {topic!r} carries {topics[topic]}, not {' or '.join(msgtypes)}; "
+                                  f"{listing(topics)}")
     return connections
+
+
+def read_bag_poses(path, topic: str) -> tuple[str, np.ndarray, np.ndarray]:
+    """``(message type, stamps in seconds, K x 4 x 4 poses)`` of an Odometry (``pose.pose``) or PoseStamped
+    (``pose``) topic, sorted by stamp: a robot's own odometry, to be matched to the scans by time.
+
+    Stamps are taken as read_bag_scans takes them (header, else bag time). Each pose must be finite with a
+    non-zero quaternion, which is normalised (messages carry rounding); recording order need not be stamp
+    order, so messages are sorted; a stamp repeated with the same pose is dropped, with another pose it is
+    an error (which one is right cannot be told). Errors are ScanReadErrors naming the bag, topic and
+    message index; a topic of another type is a BagTopicError listing the bag's topics with their types.
+    """
+    from scipy.spatial.transform import Rotation
+
+    path = Path(path)
+    stamps, rows = [], []
+    with _open_bag(path) as reader:
+        messages = reader.messages(connections=_topic_connections(reader, path, topic, POSE_TYPES, _every_topic))
+        for index in count():
+            where = f"{topic} message {index}"
+            with _bag_errors(path, f"{where}: corrupt"):
+                item = next(messages, None)
+                if item is None:
+                    break
+                connection, bag_time_ns, raw = item
+                msgtype = connection.msgtype
+                message = reader.deserialize(raw, msgtype)
+                stamp_ns = int(message.header.stamp.sec) * 1_000_000_000 + int(message.header.stamp.nanosec)
+                pose = message.pose.pose if msgtype == ODOMETRY else message.pose
+                position, orientation = pose.position, pose.orientation
+                row = np.array([position.x, position.y, position.z,
+                                orientation.x, orientation.y, orientation.z, orientation.w], dtype=np.float64)
+            if not np.isfinite(row).all():
+                raise ScanReadError(path, f"{where}: pose contains NaN or Inf")
+            norm = float(np.linalg.norm(row[3:]))  # any other norm is normalised (Rotation.from_quat below)
+            if norm < MIN_QUATERNION_NORM:
+                raise ScanReadError(path, f"{where}: orientation quaternion has norm {norm:.3g}, not a rotation")
+            stamps.append(_seconds(stamp_ns or bag_time_ns))
+            rows.append(row)
+    if not rows:
+        raise ScanReadError(path, f"{topic}: no messages")
+    order = np.argsort(stamps, kind="stable")
+    stamps, rows = np.asarray(stamps)[order], np.stack(rows)[order]
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, 3] = rows[:, :3]
+    poses[:, :3, :3] = Rotation.from_quat(rows[:, 3:]).as_matrix()
+    repeated = np.flatnonzero(np.diff(stamps) == 0)
+    conflicting = repeated[np.abs(poses[repeated + 1] - poses[repeated]).max(axis=(1, 2)) > 1e-9]
+    if conflicting.size:
+        first, second = sorted(order[conflicting[0]: conflicting[0] + 2])
+        raise ScanReadError(path, f"{topic} messages {first} and {second}: the same stamp t = "
+                                  f"{float(stamps[conflicting[0]])!r} s with different poses")
+    keep = np.setdiff1d(np.arange(len(stamps)), repeated + 1)
+    return msgtype, stamps[keep], poses[keep]
 
 
 def _point_fields(message, source: str) -> list[tuple[str, str, int]]:
