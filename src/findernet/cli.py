@@ -297,7 +297,8 @@ def _parse_drift(text: str) -> float:
 def _add_slam(commands, experiment, evaluate):
     p = commands.add_parser(
         "slam", help="LiDAR SLAM: KISS-ICP odometry + FinderNet loop closures on a GTSAM iSAM2 pose graph",
-        description="Odometry (KISS-ICP, or your own trajectory file with --odometry FILE), keyframes, FinderNet "
+        description="Odometry (KISS-ICP, or your own: a trajectory file with --odometry FILE, a bag's topic with "
+        "--odometry-topic), keyframes, FinderNet "
         "loop candidates within 15 m of the current estimate (growing with the distance since the last loop, "
         "plus the best by global descriptor), "
         "closure, robust loop factors and iSAM2. Writes optimized/odometry trajectories (KITTI and TUM), "
@@ -306,6 +307,10 @@ def _add_slam(commands, experiment, evaluate):
     source.add_argument("--sequence", type=Path, help="KITTI-layout sequence folder (SPEC section 2)")
     source.add_argument("--bag", type=Path, help="ROS1 .bag, or ROS2 bag folder / .mcap / .db3, of PointCloud2")
     p.add_argument("--topic", default="/points", help="PointCloud2 topic of --bag (default /points)")
+    p.add_argument("--odometry-topic", default=None, metavar="TOPIC",
+                   help="needs --bag: your odometry from this nav_msgs/Odometry (pose.pose) or "
+                   "geometry_msgs/PoseStamped (pose) topic of the same bag, interpolated at each scan's stamp; loops "
+                   "are closed on it as with --odometry FILE (docs/odometry.md)")
     p.add_argument("--out", type=Path, default=Path("slam-out"), help="output folder (default slam-out)")
     def odometry(text: str):
         """kiss | poses | an existing trajectory file (a missing file is an error here, before any work)."""
@@ -318,10 +323,11 @@ def _add_slam(commands, experiment, evaluate):
                                              f"got {text!r}")
         return Path(text)
 
-    p.add_argument("--odometry", type=odometry, default="kiss", metavar="{kiss,poses,FILE}",
-                   help="kiss: KISS-ICP on the scans; poses: ground truth with --drift injected (controlled tests); "
-                   "FILE: your own odometry as a KITTI (12 numbers per line) or TUM (t x y z qx qy qz qw) "
-                   "trajectory, one pose per scan or, TUM, interpolated at times.txt (docs/odometry.md)")
+    p.add_argument("--odometry", type=odometry, default=None, metavar="{kiss,poses,FILE}",
+                   help="kiss: KISS-ICP on the scans (default); poses: ground truth with --drift injected "
+                   "(controlled tests); FILE: your own odometry as a KITTI (12 numbers per line) or TUM "
+                   "(t x y z qx qy qz qw) trajectory, one pose per scan or, TUM, interpolated at times.txt or a bag's "
+                   "stamps (docs/odometry.md)")
     p.add_argument("--drift", type=_parse_drift, default=0.01,
                    help="drift injected by --odometry poses, a fraction or a percentage (default 0.01 = 1%%)")
     p.add_argument("--loops", choices=["findernet", "ground-truth", "none"], default="findernet",
@@ -362,19 +368,24 @@ def _add_slam(commands, experiment, evaluate):
 
 
 def _run_slam(args):
+    from findernet.errors import ConfigError
     from findernet.odometry import KissOdometryConfig, OdometryHealthConfig
     from findernet.slam import SlamConfig, open_source, slam
 
+    if args.odometry_topic is not None and args.bag is None:
+        raise ConfigError("--odometry-topic needs --bag: the odometry is read from the scans' bag")
+    if args.odometry_topic is not None and args.odometry is not None:
+        raise ConfigError("--odometry-topic and --odometry both give the odometry: choose one")
     source = open_source(sequence=args.sequence, bag=args.bag, topic=args.topic, max_frames=args.max_frames)
     config = SlamConfig(keyframe_distance=args.keyframe_distance, loop_radius=args.loop_radius,
                         loop_radius_growth=args.loop_radius_growth, loop_radius_max=args.loop_radius_max,
                         kernel=args.kernel, distance_threshold=args.threshold)
     kiss = KissOdometryConfig(max_range=args.max_range, voxel_size=args.voxel_size)
     health = OdometryHealthConfig(max_speed_mps=args.max_speed, max_residual_m=args.max_residual)
-    result, report = slam(source, args.out, odometry=args.odometry, drift=args.drift, loops=args.loops, config=config,
-                     model=args.model, device=args.device, seed=args.seed, closure_dem=args.closure_dem,
+    result, report = slam(source, args.out, odometry=args.odometry or "kiss", drift=args.drift, loops=args.loops,
+                     config=config, model=args.model, device=args.device, seed=args.seed, closure_dem=args.closure_dem,
                      dyt_yaw=not args.yaw_search, kiss_config=kiss, health=health, progress=not args.quiet,
-                     skip_invalid=args.skip_invalid)
+                     skip_invalid=args.skip_invalid, odometry_topic=args.odometry_topic)
     for scan in report["skipped"]["scans"]:
         print(f"findernet: warning: scan {scan['frame']} skipped: {scan['reason']}", file=sys.stderr)
     odometry_health = report["odometry_health"]
@@ -383,7 +394,11 @@ def _run_slam(args):
               f"({', '.join(segment['reasons'])}; largest step {segment['max_step_m']:.2f} m): the trajectory there "
               "may have diverged", file=sys.stderr)
     odometry_file = report["config"]["odometry_file"]
-    if odometry_file is not None:
+    if odometry_file is not None and args.odometry_topic is not None:
+        print(f"odometry {odometry_file['topic']} of {odometry_file['path']} ({odometry_file['message_type']}, "
+              f"{odometry_file['poses_in_file']} poses, by-timestamp); corrected trajectory: "
+              f"{args.out}/{odometry_file['optimized']}")
+    elif odometry_file is not None:
         print(f"odometry {odometry_file['path']} ({odometry_file['format'].upper()}, {odometry_file['matching']}); "
               f"corrected trajectory in its format: {args.out}/{odometry_file['optimized']}")
     print(f"{source.name}: {report['frames']} scans, {report['keyframes']} keyframes, "
@@ -602,7 +617,8 @@ def _add_agent(commands, experiment, evaluate):
         "'findernet keys') and TLS with mutual authentication and access control (--zenoh-config).")
     p.add_argument("--robot", required=True, help="this robot's id (1-32 of A-Z a-z 0-9 _ -), unique on the network")
     p.add_argument("--sequence", type=Path, default=None, help="this robot's KITTI-layout sequence folder")
-    p.add_argument("--publish", action="store_true", help="publish this robot's keyframes")
+    p.add_argument("--publish", action="store_true",
+                   help="publish this robot's keyframes (those of --sequence, and serve those held in --state)")
     p.add_argument("--detect", action="store_true", help="receive the others' keyframes and detect loops")
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on, repeatable (default tcp/127.0.0.1:0, loopback only, or the "
@@ -644,6 +660,9 @@ def _add_agent(commands, experiment, evaluate):
                    help="search the closure yaw over the full circle instead of around the DYT yaw")
     p.add_argument("--sync-period", type=number(positive=True), default=2.0,
                    help="seconds between catch-up checks of the other robots' manifests (default 2)")
+    p.add_argument("--catch-up-rate", type=number(positive=True), default=500.0, metavar="N",
+                   help="keyframes per second requested from one robot at most while catching up, in requests "
+                   "of at most 256 ids, one in flight per robot (default 500)")
     p.add_argument("--duration", type=SECONDS, default=None, help="stop after this many seconds (default: never)")
     p.add_argument("--state", type=Path, default=None,
                    help="folder keeping every robot's keyframes across restarts (default: a temporary one)")
@@ -674,8 +693,9 @@ def _run_agent(args):
 
     if not (args.publish or args.detect):
         raise ConfigError("agent: give --publish, --detect or both")
-    if args.publish and args.sequence is None:
-        raise ConfigError("agent: --publish needs --sequence (the keyframes to publish)")
+    if args.publish and args.sequence is None and args.state is None:
+        raise ConfigError("agent: --publish needs --sequence (the keyframes to publish) or --state (a folder "
+                          "holding this robot's keyframes, to serve)")
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     logging.getLogger("findernet.agent").setLevel(logging.DEBUG if args.verbose else logging.INFO)
@@ -689,13 +709,15 @@ def _run_agent(args):
         connect=None if args.connect is None else tuple(args.connect), zenoh_config=args.zenoh_config,
         key=args.key, trust=args.trust, bits=args.bits,
         max_bytes=args.max_bytes or None, period=args.period, every=args.every,
-        sync_period=args.sync_period, duration=args.duration, state=args.state, events=args.events,
+        sync_period=args.sync_period, catch_up_rate=args.catch_up_rate, duration=args.duration, state=args.state,
+        events=args.events,
         detection=_inter_robot_detection(args), dyt_prior=not args.no_dyt_prior,
         max_closures=args.max_closures, submap=_submap_config(args))
     agent = run_agent(options, get_model(args.config, args.weights))
     received = ", ".join(f"{r}: {len(agent.detector.known(r))}" for r in agent.detector.robots() if r != args.robot)
     print(f"agent {args.robot}: {len(agent.own_ids)} own keyframes; received {received or 'none'}; "
-          f"{len(agent.loops)} loops; {agent.rejected} messages rejected; {agent.conflicts} conflicting copies")
+          f"{len(agent.loops)} loops; {agent.rejected} messages rejected; {agent.conflicts} conflicting copies; "
+          f"{agent.detector.backlog} received keyframes still to match")
 
 
 def _add_keys(commands, experiment, evaluate):

@@ -9,11 +9,15 @@ Key expressions (``<robot>`` = the robot id, ``<id>`` = keyframe id)::
                                        only with a trust list: a token proves nothing)
 
 Catch-up: every agent watches the liveliness tokens; whenever another robot appears, and then every
-``sync_period`` seconds, it asks that robot's manifest and fetches the keyframes it lacks (at most
-``MAX_CATCH_UP_IDS`` per robot and period, from a manifest of at most ``MAX_MANIFEST_IDS`` ids), so a
-late or restarted agent misses none; keyframes are keyed by (robot, id) so none is processed twice, and
-a second copy that differs from the first is logged as a conflict (the first stays). With ``state`` every
-robot's keyframes persist in PlaceDatabases, and a restarted agent resumes from them.
+``sync_period`` seconds, it asks that robot's manifest (at most ``MAX_MANIFEST_IDS`` ids) and fetches the
+keyframes it lacks from the robot's queryable in bounded batches: one request in flight per robot, of at
+most ``MAX_CATCH_UP_IDS`` ids and at most ``catch_up_rate`` keyframes per second per robot, so a late or
+restarted agent misses none; keyframes are keyed by (robot, id) so none is processed twice, and a second
+copy that differs from the first is logged as a conflict (the first stays). Received keyframes are stored
+and indexed in batches as they arrive; matching them against this robot's own runs behind, from a backlog
+(``InterRobotDetector.detect_backlog``), so matching never holds up a catch-up.
+With ``state`` every robot's keyframes (and the backlog) persist in PlaceDatabases, and a restarted agent
+resumes from them, requesting only what it lacks.
 
 Security (docs/multirobot-security.md): with ``key`` the agent signs every keyframe, manifest and loop it
 publishes or serves (findernet.multirobot.signing); with ``trust`` it accepts only messages that carry a
@@ -48,7 +52,7 @@ from findernet.detect import DetectionConfig
 from findernet.errors import AgentError, FinderNetError, KeyFileError, SignatureError, WireFormatError
 from findernet.io import Sequence
 from findernet.multirobot import wire
-from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, InterRobotDetector, model_fingerprint, to_wire
+from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, InterRobotDetector, to_wire
 from findernet.multirobot.signing import load_signer, load_trust
 from findernet.submap import submap_scan
 
@@ -60,7 +64,9 @@ ALIVE_KEY = re.compile(rf"{PREFIX}/([A-Za-z0-9_-]{{1,32}})/alive/([0-9]+)_([0-9a
 DEFAULT_LISTEN = ("tcp/127.0.0.1:0",)
 MAX_MANIFEST_IDS = 50_000  # a larger manifest is refused whole (a fake one must not flood the catch-up)
 MAX_MANIFEST_BYTES = 12 * MAX_MANIFEST_IDS + 256
-MAX_CATCH_UP_IDS = 256  # keyframes requested per robot and sync period, and ids accepted in one query
+MAX_CATCH_UP_IDS = 256  # ids in one catch-up request (one in flight per robot), and accepted in one query
+CATCH_UP_TIMEOUT_S = 10.0
+BACKLOG_BUDGET_S = 0.2  # s of backlog matching between two looks at the inbox (at least one keyframe)
 IDS_SELECTOR = re.compile(rf"[0-9]{{1,10}}(?:,[0-9]{{1,10}}){{0,{MAX_CATCH_UP_IDS - 1}}}")
 
 
@@ -139,6 +145,7 @@ class AgentOptions:
     period: float = 0.0  # s between own keyframes (0: as fast as the front-end goes)
     every: int = 1  # one keyframe every N scans
     sync_period: float = 2.0
+    catch_up_rate: float = 500.0  # keyframes per second requested from one robot at most
     duration: float | None = None  # s; None: until stopped
     state: Path | None = None  # folder of PlaceDatabases that survives restarts; None: a temporary one
     events: Path | None = None
@@ -155,7 +162,6 @@ class Agent:
         self.options = options
         self.robot = wire.check_robot_id(options.robot)
         self.model = model
-        self.model_tag = model_fingerprint(model)
         config = model.config
         self._latent_shape = (config.latent_channels, config.latent_size, config.latent_size)
         self.signer = None if options.key is None else load_signer(options.key, self.robot)
@@ -168,12 +174,14 @@ class Agent:
         state = Path(options.state or self._temporary)
         self.detector = InterRobotDetector(model, self.robot, state, options.detection, dyt_prior=options.dyt_prior,
                                            max_closures=options.max_closures)
+        self.model_tag = self.detector.model_tag
         self._inbox: queue.Queue = queue.Queue()
         self._own: dict[int, tuple[bytes, bytes | None]] = {}  # id -> (message, signature)
         self._loops: list[dict] = []
         self._live: dict[str, str] = {}  # robot -> liveliness token
-        self._requested: dict[tuple[str, int], float] = {}
-        self._asked: dict[str, int] = {}  # robot -> keyframes requested this sync period
+        self._wanted: dict[str, list[int]] = {}  # robot -> ids of its last manifest not yet requested
+        self._in_flight: dict[str, list[int]] = {}  # robot -> ids of its catch-up request in flight
+        self._next_request: dict[str, float] = {}  # robot -> earliest time of its next request (rate limit)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.session = None
@@ -300,11 +308,12 @@ class Agent:
                              f"{MAX_CATCH_UP_IDS} comma-separated decimal keyframe ids"))
             return
         with self._lock:
-            own = list(self._own.items())
-        ids = None if wanted is None else {int(i) for i in wanted.split(",")}
-        for keyframe_id, (message, signature) in own:
+            ids = self._own.keys() if wanted is None else {int(i) for i in wanted.split(",")} & self._own.keys()
+            ids = sorted(ids)
+            own = [(keyframe_id, *self._own[keyframe_id]) for keyframe_id in ids]
+        for keyframe_id, message, signature in own:
             key = keyframe_key(self.robot, keyframe_id)
-            if (ids is None or keyframe_id in ids) and query.key_expr.intersects(zenoh.KeyExpr(key)):
+            if query.key_expr.intersects(zenoh.KeyExpr(key)):
                 query.reply(key, message, attachment=signature)
 
     def _serve_manifest(self, query) -> None:
@@ -350,24 +359,39 @@ class Agent:
             if now >= next_sync:
                 self._sync()
                 next_sync = now + self.options.sync_period
-            self._drain(0.0 if pending and next_scan <= time.monotonic() else 0.05)
+            self._request_due(now)
+            busy = (pending and next_scan <= time.monotonic()) or self.detector.backlog
+            self._drain(0.0 if busy else 0.05)
+            if self.detector.backlog and self._inbox.empty():
+                self._detected(self.detector.detect_backlog(BACKLOG_BUDGET_S))
+                if not self.detector.backlog:
+                    self.events("backlog", robot=self.robot, pending=0)
 
     def _drain(self, wait: float) -> None:
+        """Handle what the Zenoh callbacks queued, until the queue is empty or MAX_CATCH_UP_IDS keyframes
+        are checked; those are then stored together."""
         try:
             item = self._inbox.get(timeout=wait) if wait > 0 else self._inbox.get_nowait()
         except queue.Empty:
             return
+        batch: dict[tuple[str, int], tuple[wire.Keyframe, str, int]] = {}
         while True:
-            self._handle(item)
+            if item[0] == "keyframe":
+                self._check(*item[1:], batch)
+            else:
+                self._handle(item)
+            if len(batch) >= MAX_CATCH_UP_IDS:
+                break
             try:
                 item = self._inbox.get_nowait()
             except queue.Empty:
-                return
+                break
+        self._store(batch)
 
     def _handle(self, item) -> None:
         kind = item[0]
-        if kind == "keyframe":
-            self._receive(*item[1:])
+        if kind == "fetched":
+            self._in_flight.pop(item[1], None)
         elif kind == "reject":
             self._reject(*item[1:])
         elif kind == "alive":
@@ -402,14 +426,14 @@ class Agent:
             self.events("published", robot=self.robot, keyframe=frame_id, bytes=len(message))
         self._detected(self.detector.add(decoded))
 
-    def _receive(self, via: str, key: str, message: bytes, signature: bytes | None) -> None:
-        """Check a keyframe (key, signature, format, model), then store it and detect loops with it."""
+    def _check(self, via: str, key: str, message: bytes, signature: bytes | None, batch: dict) -> None:
+        """Check a received keyframe (key, signature before anything is decoded, format, model) and add it
+        to ``batch``, keyed by (robot, id); a copy of one held or already in the batch is not added again."""
         match = KEYFRAME_KEY.fullmatch(key)
         if match is None:
             self._reject(key, len(message), "key expression is not findernet/<robot>/keyframes/<id>")
             return
         robot, keyframe_id = match.group(1), int(match.group(2))
-        self._requested.pop((robot, keyframe_id), None)
         if robot == self.robot:
             self._reject(key, len(message), f"another agent publishes keyframes as robot {robot!r} (this one)")
             return
@@ -426,7 +450,7 @@ class Agent:
             self._reject(key, len(message), f"message is keyframe {keyframe.robot}/{keyframe.keyframe_id}, "
                                             f"published under {key}")
             return
-        held = self.detector.get(robot, keyframe_id)
+        held = batch[robot, keyframe_id][0] if (robot, keyframe_id) in batch else self.detector.get(robot, keyframe_id)
         if held is not None:
             self._conflict(key, via, wire.differences(held, keyframe))
             return
@@ -438,14 +462,30 @@ class Agent:
             self._reject(key, len(message), f"latent shape {keyframe.latent.shape}, this robot's model uses "
                                             f"{self._latent_shape}")
             return
-        try:
-            loops = self.detector.add(keyframe)
-        except FinderNetError as exc:  # a keyframe the pipeline cannot use must not stop the agent
-            self._reject(key, len(message), f"keyframe could not be processed: {exc}")
+        batch[robot, keyframe_id] = (keyframe, via, len(message))
+
+    def _store(self, batch: dict) -> None:
+        """Store checked keyframes together; if that fails, one by one, refusing those that cannot be stored."""
+        if not batch:
             return
-        self.events("keyframe", robot=robot, keyframe=keyframe_id, via=via, bytes=len(message))
-        log.debug("keyframe %s/%d via %s (%d bytes)", robot, keyframe_id, via, len(message))
-        self._detected(loops)
+        entries = list(batch.values())
+        try:
+            self.detector.store([keyframe for keyframe, _, _ in entries])
+            stored = entries
+        except FinderNetError:
+            stored = []
+            for entry in entries:
+                keyframe, _, size = entry
+                try:
+                    if not self.detector.holds(keyframe.robot, keyframe.keyframe_id):  # a chunk may have gone in
+                        self.detector.store([keyframe])
+                    stored.append(entry)
+                except FinderNetError as exc:  # a keyframe the pipeline cannot use must not stop the agent
+                    self._reject(keyframe_key(keyframe.robot, keyframe.keyframe_id), size,
+                                 f"keyframe could not be processed: {exc}")
+        for keyframe, via, size in stored:
+            self.events("keyframe", robot=keyframe.robot, keyframe=keyframe.keyframe_id, via=via, bytes=size)
+        log.debug("stored %d keyframes; %d to match", len(stored), self.detector.backlog)
 
     def _conflict(self, key: str, via: str, fields: list[str]) -> None:
         """A second copy of a held keyframe: the same one again is dropped; a different one is logged (the
@@ -484,6 +524,7 @@ class Agent:
         if kind == zenoh.SampleKind.DELETE:
             if self._live.get(robot) == token:
                 del self._live[robot]
+                self._wanted.pop(robot, None)
             return
         if robot == self.robot:
             if token != self.token:
@@ -512,12 +553,11 @@ class Agent:
         log.error("another agent (zenoh id %s) started later with robot id %r; it will stop", theirs[1], self.robot)
 
     def _sync(self) -> None:
-        now, horizon = time.monotonic(), 2 * self.options.sync_period
-        self._requested = {k: t for k, t in self._requested.items() if now - t <= horizon}
-        self._asked.clear()
         if self.options.detect:
             for robot in list(self._live):
                 self._ask_manifest(robot)
+        if self.detector.backlog:
+            self.events("backlog", robot=self.robot, pending=self.detector.backlog)
 
     def _ask_manifest(self, robot: str) -> None:
         def on_reply(reply):
@@ -532,7 +572,7 @@ class Agent:
         self.session.get(f"{PREFIX}/{robot}/manifest", self._guard("manifest reply", on_reply), timeout=5.0)
 
     def _manifest(self, robot: str, key: str, payload: bytes, signature: bytes | None) -> None:
-        """Request the keyframes of ``robot``'s manifest this agent lacks, at most MAX_CATCH_UP_IDS per period."""
+        """Note the keyframes of ``robot``'s (verified, bounded) manifest this agent lacks, for ``_request``."""
         reason = None if key == f"{PREFIX}/{robot}/manifest" else f"manifest reply for robot {robot!r} on {key}"
         reason = reason or self._unverified(robot, key, payload, signature)
         try:
@@ -546,18 +586,33 @@ class Agent:
         if reason:
             self._reject(key, len(payload), reason)
             return
-        now, budget = time.monotonic(), MAX_CATCH_UP_IDS - self._asked.get(robot, 0)
-        missing = sorted(i for i in set(ids) if self.detector.get(robot, i) is None
-                         and now - self._requested.get((robot, i), -1e9) > 2 * self.options.sync_period)[:budget]
-        if not missing:
+        self._wanted[robot] = sorted(set(ids) - self.detector.known(robot) - set(self._in_flight.get(robot, ())))
+
+    def _request_due(self, now: float) -> None:
+        for robot in list(self._wanted):
+            if robot not in self._in_flight and now >= self._next_request.get(robot, 0.0):
+                self._request(robot, now)
+
+    def _request(self, robot: str, now: float) -> None:
+        """Ask ``robot``'s queryable for the next keyframes it lacks (at most MAX_CATCH_UP_IDS and a second's
+        worth at ``catch_up_rate``; the next request no sooner than that many at that rate later). Its replies
+        are queued, then ("fetched", robot) once the query is over; an id that did not come is asked again
+        only once a newer manifest lists it."""
+        wanted = [i for i in self._wanted.pop(robot) if not self.detector.holds(robot, i)]
+        size = max(1, min(MAX_CATCH_UP_IDS, int(self.options.catch_up_rate)))  # at most a second's worth
+        ids, rest = wanted[:size], wanted[size:]
+        if rest:
+            self._wanted[robot] = rest
+        if not ids:
             return
-        for keyframe_id in missing:
-            self._requested[robot, keyframe_id] = now
-        self._asked[robot] = self._asked.get(robot, 0) + len(missing)
-        self.events("catch_up", robot=robot, missing=missing)
-        log.debug("catching up on %d keyframes of robot %s", len(missing), robot)
-        self.session.get(f"{PREFIX}/{robot}/keyframes/*?ids={','.join(map(str, missing))}",
-                         self._guard("keyframe reply", self._reply), timeout=10.0)
+        self._in_flight[robot] = ids
+        self._next_request[robot] = now + len(ids) / self.options.catch_up_rate
+        self.events("catch_up", robot=robot, missing=ids)
+        log.debug("catching up on %d keyframes of robot %s", len(ids), robot)
+        self.session.get(f"{PREFIX}/{robot}/keyframes/*?ids={','.join(map(str, ids))}",
+                         zenoh.handlers.Callback(self._guard("keyframe reply", self._reply),
+                                                 lambda: self._inbox.put(("fetched", robot))),
+                         timeout=CATCH_UP_TIMEOUT_S)
 
 
 def _attachment(sample) -> bytes | None:

@@ -11,8 +11,10 @@ verification accepts it.
 from __future__ import annotations
 
 import logging
+import time
 import zlib
-from collections import OrderedDict
+from collections import OrderedDict, deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,7 +26,7 @@ from findernet.config import SubmapConfig
 from findernet.database import Keyframe, PlaceDatabase
 from findernet.dem import dem_from_points
 from findernet.detect import DetectionConfig, LoopDetector, Match
-from findernet.errors import ClosureError, InvalidScanError, NoGroundPlaneError
+from findernet.errors import AgentError, ClosureError, FinderNetError, InvalidScanError, NoGroundPlaneError
 from findernet.models import FinderNet, ModelConfig, decode_latents, encode_dems, load_model, weights_path
 from findernet.multirobot import wire
 from findernet.submap import submap_scan
@@ -45,6 +47,8 @@ INTER_ROBOT_DETECTION = DetectionConfig(top_k=300, verify=60, verified_threshold
 
 
 DECODED_CACHE = 256  # decoded DEMs kept for closure (cpu: 160 kB each, 41 MB in all)
+STORE_CHUNK = 64  # received keyframes per store transaction (one fsync each)
+DETECTED_META = "inter_robot_matched"  # meta of another robot's store: how many of its keyframes were matched
 
 
 def get_model(name: str = "cpu", weights=None, device: str = "cpu", seed: int = 0) -> FinderNet:
@@ -129,11 +133,20 @@ class InterRobotLoop:
 
 
 class InterRobotDetector:
-    """This robot's keyframes against every other robot's, each robot in its own PlaceDatabase."""
+    """This robot's keyframes against every other robot's, each robot in its own PlaceDatabase.
+
+    Held keyframes are read back from their store on demand (only their ids stay in memory), so a fleet's
+    worth of them costs disk, not memory. Another robot's keyframes are stored in batches (``store``) and
+    matched against this robot's afterwards (``detect_backlog``), each against the own keyframes held when
+    it was stored: an own keyframe added later is matched against it when it is added, so every pair is
+    tried once. The backlog survives restarts: each stored keyframe's note records the own keyframes held
+    then, and each robot's store records how many of its keyframes were matched (``DETECTED_META``).
+    """
 
     def __init__(self, model: FinderNet, robot: str, state_dir, detection: DetectionConfig | None = None,
                  closure: ClosureConfig | None = None, dyt_prior: bool = True, max_closures: int = 3):
         self.model = model
+        self.model_tag = model_fingerprint(model)
         self.robot = wire.check_robot_id(robot)
         self.state_dir = Path(state_dir)
         self.state_dir.mkdir(parents=True, exist_ok=True)
@@ -142,20 +155,35 @@ class InterRobotDetector:
         self.dyt_prior = dyt_prior
         self.max_closures = max_closures
         self._detectors: dict[str, LoopDetector] = {}
-        self._keyframes: dict[tuple[str, int], wire.Keyframe] = {}
+        self._held: dict[str, set[int]] = {}
+        self._backlog: deque[tuple[str, int, int]] = deque()  # (robot, id, own keyframes held when stored)
+        self._matched: dict[str, int] = {}  # robot -> its keyframes matched so far, in insertion order
         self._dems: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()  # the DECODED_CACHE last used
+        self._descriptors = ThreadPoolExecutor(1, thread_name_prefix="descriptors")
         for path in sorted(self.state_dir.glob("*.sqlite")):
             self._detector(path.stem)
 
     def _detector(self, robot: str) -> LoopDetector:
-        """The robot's detector; opening its store restores what an earlier run had received."""
+        """The robot's detector; opening its store restores its ids and its keyframes still to be matched."""
         if robot not in self._detectors:
             database = PlaceDatabase(self.state_dir / f"{wire.check_robot_id(robot)}.sqlite")
             self._detectors[robot] = LoopDetector(self.model, database, self.detection, closure=self.closure_config)
-            tag = model_fingerprint(self.model)
-            for stored in database.get_many(database.ids):
-                self._keyframes[robot, stored.id] = to_wire(stored, robot, tag)
+            self._held[robot] = set(database.ids.tolist())
+            if robot != self.robot:
+                self._restore_backlog(robot, database)
         return self._detectors[robot]
+
+    def _restore_backlog(self, robot: str, database: PlaceDatabase) -> None:
+        if DETECTED_META not in database.meta:
+            if len(database) == 0:
+                database.set_meta({DETECTED_META: 0})
+            else:  # a store written before the backlog existed: every keyframe was matched on arrival
+                database.set_meta({DETECTED_META: len(database)})
+        matched = self._matched[robot] = int(database.meta[DETECTED_META])
+        pending = database.ids[matched:].tolist()
+        if pending:
+            notes = database.notes()
+            self._backlog.extend((robot, i, int(notes.get(i, {}).get("own", 0))) for i in pending)
 
     def make_keyframe(self, points, keyframe_id: int, pose=None, timestamp=None) -> Keyframe:
         """This robot's front-end: canonicalise, rasterise and encode one of its own scans."""
@@ -163,36 +191,87 @@ class InterRobotDetector:
 
     def known(self, robot: str) -> set[int]:
         """Keyframe ids of ``robot`` already held (received, or restored from the state folder)."""
-        return {keyframe_id for r, keyframe_id in self._keyframes if r == robot}
+        return set(self._held.get(robot, ()))
+
+    def holds(self, robot: str, keyframe_id: int) -> bool:
+        return keyframe_id in self._held.get(robot, ())
 
     def robots(self) -> list[str]:
         return sorted(self._detectors)
 
     def get(self, robot: str, keyframe_id: int) -> wire.Keyframe | None:
-        """The keyframe held for (robot, id), or None."""
-        return self._keyframes.get((robot, keyframe_id))
+        """The keyframe held for (robot, id), read from its store, or None."""
+        if not self.holds(robot, keyframe_id):
+            return None
+        return to_wire(self._detectors[robot].database.get(keyframe_id), robot, self.model_tag)
 
     def keyframes(self, robot: str) -> list[wire.Keyframe]:
-        return [kf for (r, _), kf in sorted(self._keyframes.items()) if r == robot]
+        """Every keyframe held of ``robot``, by id, read from its store."""
+        if robot not in self._detectors:
+            return []
+        database = self._detectors[robot].database
+        return [to_wire(k, robot, self.model_tag) for k in database.get_many(sorted(self._held[robot]))]
+
+    @property
+    def backlog(self) -> int:
+        """Other robots' stored keyframes not yet matched against this robot's."""
+        return len(self._backlog)
 
     def add(self, keyframe: wire.Keyframe) -> list[InterRobotLoop]:
-        """Store a keyframe (this robot's or another's) and return the loops it closes with the other side:
-        own keyframes are matched against every other robot, others' against this robot's."""
-        key = (keyframe.robot, keyframe.keyframe_id)
-        if key in self._keyframes:
+        """Store one of this robot's keyframes and return the loops it closes with every other robot's."""
+        if keyframe.robot != self.robot:
+            raise AgentError(f"add takes robot {self.robot!r}'s keyframes, got robot {keyframe.robot!r}'s (store "
+                             "takes the others')")
+        if self.holds(self.robot, keyframe.keyframe_id):
             return []
         database_keyframe = to_database(self.model, keyframe)
-        if keyframe.robot == self.robot:
-            others = [self._detectors[r] for r in self.robots() if r != self.robot]
-        else:
-            others = [self._detector(self.robot)]
         loops = []
-        for detector in others:
-            if len(detector.database):
-                matches = detector.query(database_keyframe)
-                loops += self._verify(keyframe, detector.database.path.stem, matches)
-        self._detector(keyframe.robot).add(database_keyframe)
-        self._keyframes[key] = keyframe
+        for robot in self.robots():
+            detector = self._detectors[robot]
+            if robot != self.robot and len(detector.database):
+                loops += self._verify(keyframe, robot, detector.query(database_keyframe))
+        self._detector(self.robot).add(database_keyframe)
+        self._held[self.robot].add(keyframe.keyframe_id)
+        return loops
+
+    def store(self, keyframes: list[wire.Keyframe]) -> None:
+        """Store and index other robots' new keyframes (one transaction per robot and chunk; the next chunk's
+        descriptors are computed while this one is written) and queue them for ``detect_backlog``."""
+        if any(k.robot == self.robot for k in keyframes):
+            raise AgentError(f"store takes the other robots' keyframes, not robot {self.robot!r}'s (add takes those)")
+        own = len(self._detector(self.robot).database)
+        chunks = [keyframes[i:i + STORE_CHUNK] for i in range(0, len(keyframes), STORE_CHUNK)]
+        futures = [self._descriptors.submit(lambda c=chunk: [to_database(self.model, k) for k in c])
+                   for chunk in chunks]
+        for chunk, future in zip(chunks, futures, strict=True):
+            rows = future.result()
+            for robot in dict.fromkeys(k.robot for k in chunk):
+                mine = [row for row, k in zip(rows, chunk, strict=True) if k.robot == robot]
+                detector = self._detector(robot)
+                detector.database.add_many(mine, [{"own": own}] * len(mine))
+                detector._index_rows(np.stack([row.descriptor for row in mine]))  # LoopDetector has no add_many
+                self._held[robot].update(int(row.id) for row in mine)
+                self._backlog.extend((robot, int(row.id), own) for row in mine)
+
+    def detect_backlog(self, budget_s: float) -> list[InterRobotLoop]:
+        """Match queued keyframes of other robots against this robot's, oldest first, for about ``budget_s``
+        seconds (at least one keyframe), and record how far each robot's are matched; returns the verified
+        loops. A keyframe stored while this robot held none needs no search."""
+        started, loops, touched = time.monotonic(), [], set()
+        own_detector = self._detector(self.robot)
+        while self._backlog and (time.monotonic() - started < budget_s or not touched):
+            robot, keyframe_id, own = self._backlog.popleft()
+            if own:  # the own keyframes added since it was stored were matched against it then
+                try:
+                    stored = self._detectors[robot].database.get(keyframe_id)
+                    matches = own_detector.query(stored, exclude_recent=len(own_detector.database) - own)
+                    loops += self._verify(to_wire(stored, robot, self.model_tag), self.robot, matches)
+                except FinderNetError as exc:  # one keyframe the pipeline cannot use must not stop the others
+                    log.warning("%s/%d not matched: %s", robot, keyframe_id, exc)
+            self._matched[robot] += 1
+            touched.add(robot)
+        for robot in touched:
+            self._detectors[robot].database.set_meta({DETECTED_META: self._matched[robot]})
         return loops
 
     def decoded_dem(self, keyframe: wire.Keyframe) -> np.ndarray:
@@ -216,7 +295,7 @@ class InterRobotDetector:
     def _verify(self, query: wire.Keyframe, robot: str, matches: list[Match]) -> list[InterRobotLoop]:
         loops = []
         for match in [m for m in matches if m.is_loop][: self.max_closures]:
-            candidate = self._keyframes[robot, match.candidate_id]
+            candidate = self.get(robot, match.candidate_id)
             try:
                 closure = self.close(query, candidate, match.yaw)
             except ClosureError as exc:
@@ -228,6 +307,7 @@ class InterRobotDetector:
         return loops
 
     def close_stores(self) -> None:
+        self._descriptors.shutdown()
         for detector in self._detectors.values():
             detector.database.close()
 
