@@ -1,6 +1,7 @@
 """Runtime of every FinderNet stage (seed 7.4) for the cpu and paper configurations, batch 1 and batched.
 
-    python benchmarks/model.py [--threads 2] [--repeat 5] [--batch 16] [--configs cpu paper] [--out model.json]
+    python benchmarks/model.py [--threads 2] [--repeat 5] [--batch 16] [--configs cpu paper] [--reduced-precision]
+                               [--out model.json]
 
 Milliseconds per call and per item, median of --repeat runs after one warm-up, random latents/DEMs
 (timing does not depend on the weights). Machine noise is large on shared cores, so every figure is
@@ -11,6 +12,7 @@ The seed's GPU figures for reference: encoder 1 ms, decoder 0.7 ms, complete LDC
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import statistics
 import time
@@ -39,8 +41,8 @@ def baseline_ms(repeat: int) -> float:
     return timed(lambda: a @ b, max(repeat, 20))
 
 
-def stage_functions(model: FinderNet, batch: int) -> dict:
-    """{stage: callable} on random inputs of one batch size."""
+def stage_functions(model: FinderNet, batch: int, reduced: bool = False) -> dict:
+    """{stage: callable} on random inputs of one batch size; ``reduced`` adds the distance CNN in 16-bit floats."""
     config = model.config
     size, latent = config.dem.size, config.latent_size
     dems = torch.rand(batch, 1, size, size) * 3
@@ -50,7 +52,7 @@ def stage_functions(model: FinderNet, batch: int) -> dict:
     volume = model.difference(fa, fb)
     dyts = {v: YawTransformer(latent, v, config.yaw_bins, config.polar_radii, config.dyt_window)
             for v in ("polar", "spectral")}
-    return {
+    stages = {
         "encoder": lambda: model.encode(dems),
         "decoder": lambda: model.decode(la),
         "dyt_polar": lambda: dyts["polar"](la, lb),
@@ -58,9 +60,16 @@ def stage_functions(model: FinderNet, batch: int) -> dict:
         "features": lambda: model.features(la),
         "difference_volume": lambda: model.difference(fa, fb),
         "distance_cnn": lambda: model.distance_cnn(volume),
+        "volume_and_cnn": lambda: model.distance_cnn(model.difference(fa, fb)),  # the literal Table 5 graph
+        "banded_volume_cnn": lambda: model.distance_cnn.from_features(fa, fb),  # the same numbers, inference path
         "global_descriptor": lambda: model.global_descriptor(la),
-        "full_pair": lambda: model.distance(la, lb),  # DYT + features of both + difference + CNN
+        "full_pair": lambda: model.distance(la, lb),  # DYT + features of both + banded volume + CNN
     }
+    if reduced:  # the literal graph in bfloat16 / float16: slower on CPUs without native 16-bit dot products
+        for dtype in (torch.bfloat16, torch.float16):
+            cnn, low = copy.deepcopy(model.distance_cnn).to(dtype), volume.to(dtype)
+            stages[f"distance_cnn_{str(dtype).removeprefix('torch.')}"] = lambda cnn=cnn, low=low: cnn(low)
+    return stages
 
 
 def main(argv=None) -> int:
@@ -69,6 +78,9 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--batch", type=int, default=16, help="batched size for cpu (paper uses batch // 8)")
+    parser.add_argument("--reduced-precision", action="store_true",
+                        help="also time the distance CNN in bfloat16 and float16: without avx512_bf16 / "
+                             "avx512_fp16 (lscpu) 20-40x slower than float32, minutes for paper")
     parser.add_argument("--out", type=Path, help="write the figures as JSON here")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -81,7 +93,7 @@ def main(argv=None) -> int:
         batched = args.batch if name == "cpu" else max(2, args.batch // 8)
         results["configs"][name] = {}
         for batch in (1, batched):
-            stages = stage_functions(model, batch)
+            stages = stage_functions(model, batch, args.reduced_precision)
             row = {}
             for stage, fn in stages.items():
                 ms = timed(fn, args.repeat)
@@ -89,7 +101,7 @@ def main(argv=None) -> int:
             results["configs"][name][f"batch_{batch}"] = row
             print(f"\n{name} config, batch {batch}:  ms/call  ms/item  x baseline")
             for stage, r in row.items():
-                print(f"  {stage:18s} {r['ms_per_call']:9.2f} {r['ms_per_item']:8.2f} {r['x_baseline']:9.1f}")
+                print(f"  {stage:22s} {r['ms_per_call']:9.2f} {r['ms_per_item']:8.2f} {r['x_baseline']:9.1f}")
     if "cpu" in results["configs"] and "paper" in results["configs"]:
         cpu, paper = results["configs"]["cpu"]["batch_1"], results["configs"]["paper"]["batch_1"]
         print("\npaper / cpu time at batch 1: " + ", ".join(

@@ -174,10 +174,15 @@ class FinderNet(nn.Module):
         """Distance (B) between yaw-aligned latents: FeatureNet -> Difference Layer -> Table 5 CNN.
 
         ``features_b`` = self.features(latent_b) when already computed (a database's features are reusable).
+        Without autograd the volume is never materialised (``DistanceCNN.from_features``: same float32
+        numbers, several times faster); training keeps the literal volume -> CNN graph.
         """
         if features_b is None:
             features_b = self.features(latent_b)
-        return self.distance_cnn(self.difference(self.features(rotated_a), features_b))
+        features_a = self.features(rotated_a)
+        if torch.is_grad_enabled():
+            return self.distance_cnn(self.difference(features_a, features_b))
+        return self.distance_cnn.from_features(features_a, features_b)
 
     def distance(self, latent_a: torch.Tensor, latent_b: torch.Tensor) -> torch.Tensor:
         """Learned distance (B), small = same place; aligns A onto B with the DYT first."""

@@ -61,6 +61,15 @@ class DifferenceLayer(nn.Module):
         return (a.unsqueeze(-1) - b.unsqueeze(-2)).abs()
 
 
+# First-conv output per band of DistanceCNN.from_features: on the paper shapes 4-16 second-conv rows per band
+# (2-8 MB) ran alike on a 2-core AMD EPYC (1 MB L2 per core, 32 MB L3), 32 rows 15 % slower.
+BLOCK_BYTES = 4 << 20
+
+
+def _kernel_stride(conv: nn.Conv2d) -> tuple[int, int]:
+    return conv.kernel_size[0], conv.stride[0]
+
+
 def conv_out(n: int, kernel: int, stride: int) -> int:
     """Output length of an unpadded convolution."""
     return (n - kernel) // stride + 1
@@ -91,3 +100,40 @@ class DistanceCNN(nn.Module):
 
     def forward(self, difference: torch.Tensor) -> torch.Tensor:
         return F.softplus(self.mlp(self.convs(difference).flatten(1))).squeeze(-1)
+
+    def from_features(self, features_a: torch.Tensor, features_b: torch.Tensor) -> torch.Tensor:
+        """forward(DifferenceLayer()(features_a, features_b)) without materialising the whole volume.
+
+        For inference: the same numbers (float32 throughout; only the summation order inside the convolutions
+        may differ) at a fraction of the time, because
+        - the last conv is 1 x 1 with stride 2, so only every other output of the second conv is ever read:
+          the second conv runs with the product stride (4) and the last with stride 1 (4x fewer MACs there);
+        - the volume is built channels-last (B x N x N x C), oneDNN's fast layout for these convs (about 2x
+          faster than the contiguous NCHW volume on an AVX2 CPU);
+        - the volume and the first conv's output are made in bands of rows (``BLOCK_BYTES`` of first-conv
+          output per band) that stay in cache instead of 40 MB + 66 MB per pair for the paper shapes.
+        """
+        conv1, conv2, conv3 = self.convs[0], self.convs[2], self.convs[4]
+        (k1, s1), (k2, s2), s3 = _kernel_stride(conv1), _kernel_stride(conv2), conv3.stride[0]
+        stride = s2 * s3
+        a = features_a.flatten(2).transpose(1, 2).contiguous()  # B x N x C: a[:, i] is A's features at cell i
+        b = features_b.flatten(2).transpose(1, 2).contiguous()
+        n = a.shape[1]
+        side1 = conv_out(n, k1, s1)
+        side2 = conv_out(side1, k2, stride)
+        row_bytes = stride * side1 * conv1.out_channels * a.element_size()  # first-conv output per second-conv row
+        group = max(1, BLOCK_BYTES // (row_bytes * side2))
+        outputs = []
+        for start in range(0, a.shape[0], group):
+            a_group, b_group = a[start:start + group], b[start:start + group, None]
+            rows = max(1, BLOCK_BYTES // (row_bytes * a_group.shape[0]))
+            bands = []
+            for m0 in range(0, side2, rows):
+                m1 = min(side2, m0 + rows)
+                p0, p1 = stride * m0, stride * (m1 - 1) + k2  # first-conv rows this band of second-conv rows reads
+                i0, i1 = s1 * p0, s1 * (p1 - 1) + k1  # volume rows those read
+                volume = (a_group[:, i0:i1, None] - b_group).abs_().permute(0, 3, 1, 2)  # channels-last view
+                first = F.relu(conv1(volume))
+                bands.append(F.relu(F.conv2d(first, conv2.weight, conv2.bias, stride=stride)))
+            outputs.append(F.relu(F.conv2d(torch.cat(bands, dim=2), conv3.weight, conv3.bias)))
+        return F.softplus(self.mlp(torch.cat(outputs).flatten(1))).squeeze(-1)
