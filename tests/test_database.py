@@ -13,7 +13,7 @@ import warnings
 import numpy as np
 import pytest
 
-from findernet.database import Keyframe, PlaceDatabase, dequantize_latent, quantize_latent
+from findernet.database import Keyframe, PlaceDatabase, dequantize_latent, derived_path, quantize_latent
 from findernet.errors import CorruptRecordError, DatabaseError
 
 
@@ -194,6 +194,28 @@ def test_lost_record_is_reported_not_silently_dropped(filled):
         db = PlaceDatabase(path, on_corrupt="skip")
     with db:
         assert db.missing_seqs == [2] and len(db) == 5
+        kept = [k.descriptor for k in keyframes if k.id != keyframes[1].id]
+        # counted in intact records, not insertion slots: the 3rd on is keyframes[3] (the 2nd is lost)
+        np.testing.assert_array_equal(np.concatenate(list(db.descriptor_batches(start=2))), np.stack(kept[2:]))
+        db.save_derived("index", lambda target: target.write_bytes(b"derived bytes"), 4, {})
+        assert db.derived("index", {}) is None  # its records may not be those the file was made from
+
+
+def test_a_derived_file_is_handed_back_only_while_it_verifies(filled, caplog):
+    path, _ = filled
+    with PlaceDatabase(path) as db:
+        db.save_derived("index", lambda target: target.write_bytes(b"derived bytes"), 4, {"cells": 2})
+        assert db.derived("index", {"cells": 2}) == (derived_path(path, "index"), 4)
+        assert db.derived("index", {"cells": 3}) is None  # other settings
+    with PlaceDatabase(path) as db:  # the record is durable
+        assert db.derived("index", {"cells": 2}) == (derived_path(path, "index"), 4)
+        derived_path(path, "index").write_bytes(b"derived bytez")  # same size, other contents
+        with caplog.at_level("WARNING", logger="findernet"):
+            assert db.derived("index", {"cells": 2}) is None
+        assert "contents differ" in caplog.text
+        with pytest.raises(DatabaseError, match="could not write the derived file"):
+            db.save_derived("index", lambda target: target.parent.joinpath("no", "such").write_bytes(b""), 4, {})
+        assert not derived_path(path, "index.tmp").exists()
 
 
 def test_other_version_and_foreign_files_are_refused(filled, tmp_path):
@@ -273,5 +295,7 @@ def test_bulk_add_is_one_transaction_and_descriptors_are_read_on_demand(tmp_path
         assert np.isnan(db.positions[1]).all() and db.positions[4].tolist() == [8.0, -4.0, 0.5]
         batches = list(db.descriptor_batches(batch=4))
         assert [len(b) for b in batches] == [4, 4, 1]
+        np.testing.assert_array_equal(np.concatenate(list(db.descriptor_batches(start=6))),
+                                      np.stack([k.descriptor for k in keyframes[6:]]))
         np.testing.assert_array_equal(np.concatenate(batches), np.stack([k.descriptor for k in keyframes]))
         np.testing.assert_array_equal(db.descriptors, np.concatenate(batches))

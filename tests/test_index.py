@@ -1,4 +1,5 @@
-"""LoopDetector's FAISS index policy: flat then HNSW by size, migration on add, exclusion window, recall."""
+"""LoopDetector's FAISS index policy: flat then an inverted file by size, migration on add, exclusion window,
+recall."""
 
 from __future__ import annotations
 
@@ -41,37 +42,38 @@ def detector_over(model, path, descriptors, index: IndexConfig) -> LoopDetector:
 
 
 def test_index_config_is_checked_and_nested_in_the_detection_config():
-    with pytest.raises(ConfigError, match="IndexConfig"):
-        IndexConfig(hnsw_m=1)
-    config = DetectionConfig.from_dict({"top_k": 5, "index": {"flat_max": 7}})
-    assert config.index == IndexConfig(flat_max=7)
+    for bad in ({"nlist": 0}, {"nprobe": 0}, {"nlist": 8, "nprobe": 9}, {"flat_max": 600, "nlist": 16}):
+        with pytest.raises(ConfigError, match="IndexConfig"):
+            IndexConfig(**bad)
+    config = DetectionConfig.from_dict({"top_k": 5, "index": {"flat_max": 20_000}})
+    assert config.index == IndexConfig(flat_max=20_000)
     assert DetectionConfig.from_dict(config.to_dict()) == config
 
 
-def test_flat_below_the_threshold_then_hnsw_on_add_and_on_reopen(model, tmp_path):
+def test_flat_below_the_threshold_then_an_inverted_file_on_add_and_on_reopen(model, tmp_path):
     rng = np.random.default_rng(0)
-    descriptors = clustered(40, rng)
-    policy = IndexConfig(flat_max=30, hnsw_m=8)
-    detector = detector_over(model, tmp_path / "p.db", descriptors[:30], policy)
-    assert isinstance(detector.index, faiss.IndexFlatIP) and detector.index.ntotal == 30
-    for keyframe in keyframes(model, descriptors[30:], first_id=30):
+    descriptors = clustered(170, rng)
+    policy = IndexConfig(flat_max=160, nlist=4, nprobe=2)
+    detector = detector_over(model, tmp_path / "p.db", descriptors[:160], policy)
+    assert isinstance(detector.index, faiss.IndexFlatIP) and detector.index.ntotal == 160
+    for keyframe in keyframes(model, descriptors[160:], first_id=160):
         detector.add(keyframe)
-    assert isinstance(detector.index, faiss.IndexHNSWFlat) and detector.index.ntotal == 40
-    assert detector.index.hnsw.efConstruction == policy.ef_construction
-    migrated, _ = detector.nearest_descriptors(descriptors[35], 40)
-    assert migrated[0] == 35  # the migrated graph holds the flat index's vectors in insertion order
+    assert isinstance(detector.index, faiss.IndexIVFFlat) and detector.index.ntotal == 170
+    assert detector.index.nlist == 4
+    migrated, _ = detector.nearest_descriptors(descriptors[35], 170)
+    assert migrated[0] == 35  # the migrated index holds the flat index's vectors in insertion order
     reopened = LoopDetector(model, detector.database, detector.config)
-    assert isinstance(reopened.index, faiss.IndexHNSWFlat) and reopened.index.ntotal == 40
-    roomy = LoopDetector(model, detector.database, DetectionConfig(index=IndexConfig(flat_max=40)))
+    assert isinstance(reopened.index, faiss.IndexIVFFlat) and reopened.index.ntotal == 170
+    roomy = LoopDetector(model, detector.database, DetectionConfig(index=IndexConfig(flat_max=170, nlist=4, nprobe=2)))
     assert isinstance(roomy.index, faiss.IndexFlatIP)
     detector.database.close()
 
 
-def test_hnsw_honours_the_exclusion_window_and_is_exact_when_few_remain(model, tmp_path):
+def test_the_inverted_file_honours_the_exclusion_window_and_is_exact_when_few_remain(model, tmp_path):
     rng = np.random.default_rng(1)
     descriptors = clustered(600, rng)
-    detector = detector_over(model, tmp_path / "p.db", descriptors, IndexConfig(flat_max=100, hnsw_m=8))
-    assert isinstance(detector.index, faiss.IndexHNSWFlat)
+    detector = detector_over(model, tmp_path / "p.db", descriptors, IndexConfig(flat_max=100, nlist=2, nprobe=1))
+    assert isinstance(detector.index, faiss.IndexIVFFlat)
     for eligible in (600, 599, 450, 101, 100, 37, 3):
         for query in descriptors[-5:]:
             found, scores = detector.nearest_descriptors(query, eligible)
@@ -86,13 +88,14 @@ def test_hnsw_honours_the_exclusion_window_and_is_exact_when_few_remain(model, t
     detector.database.close()
 
 
-def test_hnsw_recall_of_the_exact_search(model, tmp_path):
+def test_recall_of_the_exact_search(model, tmp_path):
     rng = np.random.default_rng(2)
     descriptors = clustered(5000, rng)
-    detector = detector_over(model, tmp_path / "p.db", descriptors, IndexConfig(flat_max=500))
+    detector = detector_over(model, tmp_path / "p.db", descriptors, IndexConfig(flat_max=1300, nlist=32, nprobe=8))
     exact = faiss.IndexFlatIP(DIM)
     exact.add(descriptors)
-    queries = clustered(200, rng)
+    queries = descriptors[rng.integers(0, 5000, 200)] + 0.05 * rng.normal(size=(200, DIM)).astype(np.float32)
+    queries /= np.linalg.norm(queries, axis=1, keepdims=True)  # revisits of stored places
     _, truth = exact.search(queries, 10)
     recall = np.mean([len(set(detector.nearest_descriptors(q, 5000)[0]) & set(t)) / 10
                       for q, t in zip(queries, truth, strict=True)])

@@ -15,6 +15,11 @@ prior positions in RAM (40 bytes a keyframe, compact arrays); latents and descri
 (``get_many``, ``descriptor_batches``), so a store of 10^6 keyframes (~9 GB) opens in bounded memory.
 ``add_many`` writes many keyframes in one transaction (one fsync), the way to build a large store.
 
+Derived files: an index built from the store (e.g. the detector's inverted file) can be kept beside it
+(``save_derived``: ``<db>.<name>``) with its SHA-256, the number of leading records it covers and the settings
+it was built with recorded in the store's metadata; ``derived`` hands it back only when all of these still
+hold, so a stale, damaged or foreign file is never parsed and the caller rebuilds it instead.
+
 Notes are small checksummed JSON records by id, written in the keyframe's own transaction or alone: what
 ``detect`` found for each scan (or why it skipped one), so that an interrupted run resumes where its last
 commit left it.  Their table is created by the first note, so stores made before notes existed still open.
@@ -22,8 +27,11 @@ commit left it.  Their table is created by the first note, so stores made before
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import math
+import os
 import sqlite3
 import struct
 import warnings
@@ -43,7 +51,7 @@ FORMAT_NAME = "findernet-place-database"
 FORMAT_VERSION = 1
 APPLICATION_ID = 0x464E4442  # "FNDB" in the SQLite header, identifies our files before any query
 SQLITE_MAGIC = b"SQLite format 3\x00"
-ZSTD_LEVEL = 9
+ZSTD_LEVEL = 3  # on uint8 latent codes as small as level 9 (+0.3 %) at a quarter of the time
 
 _SCHEMA = """
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -65,6 +73,9 @@ _COLUMNS = "seq, id, timestamp, source, canonical, pose, descriptor, scale, offs
 # created by the first note; crc: CRC-32 of (id, note)
 _NOTES_SCHEMA = "CREATE TABLE IF NOT EXISTS notes (id INTEGER PRIMARY KEY, note TEXT NOT NULL, crc INTEGER NOT NULL)"
 _RESERVED_META = ("format", "version", "latent_shape", "descriptor_dim")  # kept by the store itself
+_DERIVED_META = "derived."  # meta key prefix of a derived file's record (JSON: sha256, bytes, rows, settings)
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -127,6 +138,20 @@ class _Column:
 
     def __len__(self) -> int:
         return self._n
+
+
+def derived_path(db_path, name: str) -> Path:
+    """Where a store's derived file ``name`` lives: beside it, ``<db>.<name>``."""
+    return Path(db_path).with_name(f"{Path(db_path).name}.{name}")
+
+
+def _file_sha256(path: Path, chunk: int = 1 << 22) -> str:
+    """Hex SHA-256 of a file, read in chunks (a 10^6-keyframe index is gigabytes)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def _listing(values: list, limit: int = 20) -> str:
@@ -457,15 +482,22 @@ class PlaceDatabase:
         return np.concatenate(batches) if batches else np.zeros((0, int(self.meta.get("descriptor_dim", 0))),
                                                                   dtype=np.float32)
 
-    def descriptor_batches(self, batch: int = 65536):
-        """The intact records' descriptors in insertion order, ``batch`` x D float32 at a time (for building an
-        index without holding them twice)."""
+    def descriptor_batches(self, batch: int = 65536, start: int = 0):
+        """The intact records' descriptors in insertion order from the ``start``-th on, ``batch`` x D float32 at a
+        time (for building an index without holding them twice; ``start`` extends one that holds the first)."""
         skip = set(self.corrupt_ids)
+        clean = not skip and not self.missing_seqs  # then the k-th record has seq k: skip the first by seq
+        drop = 0 if clean else start
         rows = []
         try:
-            for keyframe_id, descriptor in self._conn.execute("SELECT id, descriptor FROM keyframes ORDER BY seq"):
-                if keyframe_id not in skip:
-                    rows.append(descriptor)
+            for keyframe_id, descriptor in self._conn.execute(
+                    "SELECT id, descriptor FROM keyframes WHERE seq > ? ORDER BY seq", (start if clean else 0,)):
+                if keyframe_id in skip:
+                    continue
+                if drop:
+                    drop -= 1
+                    continue
+                rows.append(descriptor)
                 if len(rows) == batch:
                     yield np.frombuffer(b"".join(rows), dtype=np.float32).reshape(batch, -1)
                     rows = []
@@ -547,6 +579,54 @@ class PlaceDatabase:
             pose_prior=None if pose is None else np.frombuffer(pose, dtype=np.float64).reshape(4, 4).copy(),
             source=source,
         )
+
+    # --- derived files -----------------------------------------------------------------------------
+    def save_derived(self, name: str, write, rows: int, settings: dict) -> None:
+        """Keep a file derived from the first ``rows`` records: ``write(path)`` fills a temporary file, which
+        replaces ``<db>.<name>`` once flushed to disk; its SHA-256, size, ``rows`` and ``settings`` (JSON) then
+        go into the metadata.  A crash in between leaves a file whose hash the store does not know: rebuilt."""
+        target = derived_path(self.path, name)
+        scratch = target.with_name(f"{target.name}.tmp")
+        try:
+            write(scratch)
+            with open(scratch, "rb+") as handle:
+                os.fsync(handle.fileno())
+            record = {"sha256": _file_sha256(scratch), "bytes": scratch.stat().st_size, "rows": int(rows),
+                      "settings": settings}
+            os.replace(scratch, target)
+        except OSError as exc:
+            scratch.unlink(missing_ok=True)
+            raise DatabaseError(f"{target}: could not write the derived file ({exc})") from exc
+        with self._transaction(f"record {target.name}") as conn:
+            conn.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)",
+                         (_DERIVED_META + name, json.dumps(record, sort_keys=True)))
+        self.meta[_DERIVED_META + name] = json.dumps(record, sort_keys=True)
+
+    def derived(self, name: str, settings: dict) -> tuple[Path, int] | None:
+        """The derived file ``name`` and how many leading records it covers, if it is the one this store recorded
+        (same size and SHA-256), was made with ``settings`` and covers no more records than the store holds
+        intact; else None, with the reason logged (a warning for a missing, damaged or foreign file)."""
+        text = self.meta.get(_DERIVED_META + name)
+        path = derived_path(self.path, name)
+        if text is None:
+            return None
+        record = json.loads(text)
+        if record["settings"] != settings:
+            log.info("%s: made with other settings (%s, now %s); rebuilding it", path, record["settings"], settings)
+            return None
+        problem = None
+        if self.corrupt_ids or self.missing_seqs:
+            problem = "the store has damaged records"
+        elif record["rows"] > len(self):
+            problem = f"it covers {record['rows']} keyframes, the store holds {len(self)} (another store's?)"
+        elif not path.is_file():
+            problem = "the file is missing"
+        elif path.stat().st_size != record["bytes"] or _file_sha256(path) != record["sha256"]:
+            problem = "its contents differ from those recorded (damaged or replaced)"
+        if problem:
+            log.warning("%s: not used, %s; rebuilding it", path, problem)
+            return None
+        return path, int(record["rows"])
 
     # --- checks and statistics ---------------------------------------------------------------------
     def verify(self) -> VerifyReport:

@@ -3,7 +3,7 @@
 Stage (a) picks candidates: the keyframes whose pose prior lies within ``radius`` of the query's prior
 (the seed's 15 m factor-graph search, 7.3), or, without a prior, the ``top_k`` nearest global
 descriptors in a FAISS inner-product index (descriptors are L2-normalised and yaw-invariant, so this
-is cosine similarity; exact up to ``IndexConfig.flat_max`` keyframes, HNSW above). Stage (b) re-ranks the
+is cosine similarity; exact up to ``IndexConfig.flat_max`` keyframes, an inverted file above). Stage (b) re-ranks the
 candidates, in batches, by DYT alignment followed by the Difference-CNN distance; a match at or below
 ``threshold`` is a loop.  Stage (c) verifies the ``verify``
 best of them geometrically: their DEMs, decoded from the stored latents, are registered to the query's
@@ -55,6 +55,7 @@ STAGES = (*FRONT_END, "candidates", "rerank", "verify", "total")
 SKIPPABLE = (ScanReadError, InvalidScanError, NoGroundPlaneError)  # a scan that cannot be read or levelled
 SETTINGS_KEY = "detect_settings"  # database metadata: what a run's results depend on besides the scans
 CSV_HEADER = ["query", "match", "distance", "yaw_deg", "fitness", "offset_m"]
+INDEX_FILE = "ivf"  # the inverted file saved beside a store: <db>.ivf
 
 log = logging.getLogger(__name__)
 
@@ -66,52 +67,67 @@ def _unit_rows(descriptors) -> np.ndarray:
     return rows
 
 
+def _write_index(index, path: Path) -> None:
+    """``faiss.write_index`` with its I/O failures as OSError."""
+    try:
+        faiss.write_index(index, str(path))
+    except RuntimeError as exc:
+        raise OSError(str(exc).splitlines()[0]) from exc
+
+
 @dataclass(frozen=True)
 class IndexConfig(_Config):
     """The FAISS index over the (D = 512) descriptors, chosen by size.
 
     Up to ``flat_max`` keyframes an exact flat index (search cost linear in size: ~1 ms at 10^4); above, an
-    HNSW graph (``IndexHNSWFlat``: ``hnsw_m`` links a node, built with ``ef_construction``, searched with
-    ``ef_search``): search ~0.5 ms at 10^5 keyframes (exact flat: ~11 ms), top-10 recall of the exact search 0.969
-    there with ef_search 128 (benchmarks/query.py; a larger ef_search trades time for recall), D x 4 + ~2 x hnsw_m
-    x 4 bytes a keyframe (~2.3 kB). The flat index migrates to
-    HNSW when an add passes ``flat_max`` (HNSW grows by incremental adds, no training). A search whose
-    exclusion window leaves at most ``flat_max`` keyframes eligible is exact whatever the index.
+    inverted file (``IndexIVFFlat``): ``nlist`` k-means cells, trained on the descriptors at hand when the flat
+    index is outgrown (at least 39 and at most 64 a cell), a search scanning the ``nprobe`` cells nearest the
+    query with exact inner products; D x 4 + 8 bytes a keyframe.  Chosen over HNSW for queries from real scans,
+    which sit apart from the dense clusters of stored copies, where HNSW's greedy walk stops early: on the
+    development store (benchmarks/query.py's generator, seed 1, 10^5 keyframes) HNSW M 32 / efConstruction 80 /
+    efSearch 128 found 0.72 of the exact top-10 of 120 such queries (0.99 only at efConstruction 200 / efSearch
+    1024, with a 3.5-minute build), this index 0.998 (and 0.995 of perturbed-latent queries, whose misses are all
+    exact ties).  Measured then on the seed-0 store: recall 0.9996 at 10^5 (real-scan queries 0.990), 2.0 ms a
+    search (exact flat 12.2 ms), built in 2.4 s; 0.9994 at 10^6, 16 ms a search (exact 106 ms), built in 17 s,
+    2.1 GB.  A search whose exclusion window leaves at most ``flat_max`` keyframes eligible is exact whatever the
+    index.
     """
 
     flat_max: int = 10_000
-    hnsw_m: int = 32
-    ef_construction: int = 80
-    ef_search: int = 128
+    nlist: int = 256
+    nprobe: int = 32
 
     def __post_init__(self):
-        if self.flat_max < 1 or self.hnsw_m < 2 or self.ef_construction < 1 or self.ef_search < 1:
-            raise ConfigError(f"IndexConfig: flat_max >= 1, hnsw_m >= 2, ef_construction >= 1 and ef_search >= 1 "
-                              f"required, got {self.flat_max}, {self.hnsw_m}, {self.ef_construction} and "
-                              f"{self.ef_search}")
+        if self.nlist < 1 or not 1 <= self.nprobe <= self.nlist or self.flat_max < 39 * self.nlist:
+            raise ConfigError(f"IndexConfig: nlist >= 1, 1 <= nprobe <= nlist and flat_max >= 39 x nlist (k-means "
+                              f"training points) required, got flat_max {self.flat_max}, nlist {self.nlist}, nprobe "
+                              f"{self.nprobe}")
 
     def grown(self, index, rows: np.ndarray):
-        """The index to add ``rows`` to: a new flat one, the same one, or an HNSW graph holding the flat
-        index's vectors once the total passes ``flat_max``."""
+        """The index to add ``rows`` to: a new flat one, the same one, or an inverted file trained on the flat
+        index's vectors and ``rows`` and holding the former, once the total passes ``flat_max``."""
         if index is None:
             index = faiss.IndexFlatIP(rows.shape[1])
         if isinstance(index, faiss.IndexFlat) and index.ntotal + len(rows) > self.flat_max:
-            graph = faiss.IndexHNSWFlat(index.d, self.hnsw_m, faiss.METRIC_INNER_PRODUCT)
-            graph.hnsw.efConstruction = self.ef_construction
-            if index.ntotal:
-                graph.add(index.reconstruct_n(0, index.ntotal))
-            index = graph
+            held = index.reconstruct_n(0, index.ntotal)
+            cells = faiss.IndexIVFFlat(faiss.IndexFlatIP(index.d), index.d, self.nlist, faiss.METRIC_INNER_PRODUCT)
+            cells.cp.max_points_per_centroid = 64  # k-means on a sample: seconds, whatever the store's size
+            cells.train(np.concatenate([held, rows]))
+            cells.add(held)
+            index = cells
         return index
 
     def search(self, index, rows: np.ndarray, k: int, eligible: int) -> tuple[np.ndarray, np.ndarray]:
         """Top-k (scores, positions) among the first ``eligible`` vectors of the index; exact when at most
-        ``flat_max`` are eligible, else HNSW with efSearch scaled up by the share the window excludes."""
+        ``flat_max`` are eligible (an inverted file then scans every cell), else ``nprobe`` cells, scaled up by the
+        share the window excludes (the excluded recent keyframes crowd the cells nearest the query)."""
         selector = faiss.IDSelectorRange(0, eligible) if eligible < index.ntotal else None
-        if isinstance(index, faiss.IndexHNSW) and eligible > self.flat_max:
-            ef = min(index.ntotal, max(k, math.ceil(self.ef_search * index.ntotal / eligible)))
-            return index.search(rows, k, params=faiss.SearchParametersHNSW(sel=selector, efSearch=ef))
-        exact = faiss.downcast_index(index.storage) if isinstance(index, faiss.IndexHNSW) else index
-        return exact.search(rows, k, params=faiss.SearchParameters(sel=selector))
+        if isinstance(index, faiss.IndexIVF):
+            probes = index.nlist
+            if eligible > self.flat_max:
+                probes = min(probes, math.ceil(self.nprobe * index.ntotal / eligible))
+            return index.search(rows, k, params=faiss.SearchParametersIVF(sel=selector, nprobe=probes))
+        return index.search(rows, k, params=faiss.SearchParameters(sel=selector))
 
 
 @dataclass(frozen=True)
@@ -131,7 +147,7 @@ class DetectionConfig(_Config):
     # with verification, a loop is a match the closure's check accepts and whose Verification.score is at or
     # below this, whatever its learned distance; None: the learned distance's threshold decides as well
     verified_threshold: float | None = None
-    index: IndexConfig = IndexConfig()  # FAISS index policy (flat, then HNSW); a dict becomes an IndexConfig
+    index: IndexConfig = IndexConfig()  # FAISS index policy (flat, then inverted file); a dict becomes one
 
     def __post_init__(self):
         if isinstance(self.index, dict):
@@ -238,12 +254,16 @@ class QueryTimings:
 class LoopDetector:
     """Front-end (canonicalise -> DEM -> encode) plus two-stage search over a PlaceDatabase.
 
-    The FAISS index mirrors the database (rebuilt from the store's descriptors, streamed, when the detector is
-    created; its type by ``config.index``); keyframes added through the detector go into both.
+    The FAISS index mirrors the database (its type by ``config.index``); keyframes added through the detector go
+    into both.  An inverted file is saved beside the store (``<db>.ivf``, verified by the SHA-256 the store
+    records) whenever opening or adding leaves ``save_every`` keyframes (or a tenth of the saved ones) unsaved, and
+    by ``save_index``; creating a detector loads it and adds only the keyframes stored since (a flat index, or a
+    saved one that does not verify, is rebuilt from the store's descriptors, streamed).
     """
 
     def __init__(self, model, database: PlaceDatabase, config: DetectionConfig | None = None,
-                 canonical_config: CanonicalConfig | None = None, closure: ClosureConfig | None = None):
+                 canonical_config: CanonicalConfig | None = None, closure: ClosureConfig | None = None,
+                 save_every: int = 10_000):
         self.model = model.eval()
         self.database = database
         self.config = config or DetectionConfig()
@@ -256,10 +276,61 @@ class LoopDetector:
                 f"{database.path}: holds latents of shape {database.latent_shape}, the {model_config.name!r} "
                 f"model makes {expected}; use the configuration the database was built with"
             )
-        self.index = None
-        for descriptors in database.descriptor_batches():
+        self.save_every = save_every
+        self.index = self._saved_index()
+        self.index_loaded = 0 if self.index is None else self.index.ntotal  # keyframes the saved index held
+        self._saved_rows = self.index_loaded
+        for descriptors in database.descriptor_batches(start=self.index_loaded):
             self._index_rows(descriptors)
+        self._save_when_due()
         self.timings = QueryTimings()
+
+    # --- the saved index ---------------------------------------------------------------------------
+    def _index_settings(self) -> dict:
+        """What a saved index must have been built with to be used: its cell count and the descriptor size."""
+        return {"nlist": self.config.index.nlist, "descriptor_dim": self.database.meta.get("descriptor_dim")}
+
+    def _saved_index(self):
+        """The inverted file saved beside the store, if the store has outgrown the flat index and the file
+        verifies (hash, size, row count, settings: checked before FAISS parses it); else None."""
+        if len(self.database) <= self.config.index.flat_max:
+            return None
+        found = self.database.derived(INDEX_FILE, self._index_settings())
+        if found is None:
+            return None
+        path, rows = found
+        try:
+            index = faiss.read_index(str(path))
+        except RuntimeError as exc:
+            log.warning("%s: not readable by this FAISS (%s); rebuilding it", path, str(exc).splitlines()[0])
+            return None
+        expected = (isinstance(index, faiss.IndexIVFFlat) and index.ntotal == rows
+                    and index.nlist == self.config.index.nlist and index.metric_type == faiss.METRIC_INNER_PRODUCT)
+        if not expected:
+            log.warning("%s: not the index recorded (%s of %d vectors); rebuilding it", path, type(index).__name__,
+                        index.ntotal)
+            return None
+        return index
+
+    def save_index(self) -> None:
+        """Save the inverted file beside the store so that the next detector loads it instead of training and
+        filling a new one (a flat index is not saved: rebuilding it costs what reading it would); DatabaseError
+        if it cannot be written."""
+        if isinstance(self.index, faiss.IndexIVF):
+            self.database.save_derived(INDEX_FILE, partial(_write_index, self.index), self.index.ntotal,
+                                       self._index_settings())
+            self._saved_rows = self.index.ntotal
+
+    def _save_when_due(self) -> None:
+        """Save the index once ``save_every`` keyframes, or a tenth of those saved if more, are not in the saved
+        one (rewriting 2 GB at 10^6 then costs < 0.1 ms an add); a failure is only a warning (the next open adds
+        what is missing)."""
+        unsaved = 0 if self.index is None else self.index.ntotal - self._saved_rows
+        if isinstance(self.index, faiss.IndexIVF) and unsaved >= max(self.save_every, self._saved_rows // 10):
+            try:
+                self.save_index()
+            except DatabaseError as exc:
+                log.warning("%s; the next open rebuilds it", exc)
 
     # --- front-end ---------------------------------------------------------------------------------
     def make_keyframe(self, points, keyframe_id: int, pose_prior=None, timestamp=None, source: str = "") -> Keyframe:
@@ -296,9 +367,18 @@ class LoopDetector:
         descriptor."""
         self.database.add(keyframe, note)
         self._index_rows(keyframe.descriptor)
+        self._save_when_due()
+
+    def add_many(self, keyframes: list[Keyframe], notes: list | None = None) -> None:
+        """Store keyframes in one transaction (``PlaceDatabase.add_many``) and index their descriptors."""
+        if not keyframes:
+            return
+        self.database.add_many(keyframes, notes)
+        self._index_rows(np.stack([keyframe.descriptor for keyframe in keyframes]))
+        self._save_when_due()
 
     def _index_rows(self, descriptors) -> None:
-        """Add descriptors to the index (made, or migrated to HNSW, by the index policy)."""
+        """Add descriptors to the index (made, or migrated to an inverted file, by the index policy)."""
         rows = _unit_rows(descriptors)
         self.index = self.config.index.grown(self.index, rows)
         self.index.add(rows)

@@ -247,9 +247,7 @@ class InterRobotDetector:
             rows = future.result()
             for robot in dict.fromkeys(k.robot for k in chunk):
                 mine = [row for row, k in zip(rows, chunk, strict=True) if k.robot == robot]
-                detector = self._detector(robot)
-                detector.database.add_many(mine, [{"own": own}] * len(mine))
-                detector._index_rows(np.stack([row.descriptor for row in mine]))  # LoopDetector has no add_many
+                self._detector(robot).add_many(mine, [{"own": own}] * len(mine))
                 self._held[robot].update(int(row.id) for row in mine)
                 self._backlog.extend((robot, int(row.id), own) for row in mine)
 
