@@ -96,25 +96,38 @@ def read_bag_scans(path, topic: str, yield_errors: bool = False) -> Iterator[tup
     """
     path = Path(path)
     with _open_bag(path) as reader:
-        messages = reader.messages(connections=_pointcloud_connections(reader, path, topic))
-        for index in count():
-            where = f"{topic} message {index}"
-            with _bag_errors(path, f"{where}: corrupt"):
-                item = next(messages, None)
-            if item is None:
-                return
-            connection, bag_time_ns, raw = item
+        connections = _pointcloud_connections(reader, path, topic)
+        for where, connection, bag_time_ns, raw in _numbered_messages(reader, path, topic, connections):
             try:
                 with _bag_errors(path, f"{where}: corrupt"):
                     message = reader.deserialize(raw, connection.msgtype)
-                    stamp_ns = int(message.header.stamp.sec) * 1_000_000_000 + int(message.header.stamp.nanosec)
+                    stamp = _stamp_seconds(message, bag_time_ns)
                     points = pointcloud2_to_array(message, f"{path}: {where}")
             except ScanReadError as exc:
                 if not yield_errors:
                     raise
                 yield _seconds(bag_time_ns), exc
                 continue
-            yield _seconds(stamp_ns or bag_time_ns), points
+            yield stamp, points
+
+
+def _numbered_messages(reader, path: Path, topic: str, connections):
+    """``(where, connection, bag time ns, raw bytes)`` of each message on ``connections``; a storage failure
+    is a ScanReadError naming the message (``where``: "<topic> message <index>")."""
+    messages = reader.messages(connections=connections)
+    for index in count():
+        where = f"{topic} message {index}"
+        with _bag_errors(path, f"{where}: corrupt"):
+            item = next(messages, None)
+        if item is None:
+            return
+        yield (where, *item)
+
+
+def _stamp_seconds(message, bag_time_ns: int) -> float:
+    """The header stamp in seconds, or the bag's record time when the header's is zero (unset)."""
+    stamp_ns = int(message.header.stamp.sec) * 1_000_000_000 + int(message.header.stamp.nanosec)
+    return _seconds(stamp_ns or bag_time_ns)
 
 
 def _seconds(nanoseconds: int) -> float:
@@ -165,17 +178,12 @@ def read_bag_poses(path, topic: str) -> tuple[str, np.ndarray, np.ndarray]:
     path = Path(path)
     stamps, rows = [], []
     with _open_bag(path) as reader:
-        messages = reader.messages(connections=_topic_connections(reader, path, topic, POSE_TYPES, _every_topic))
-        for index in count():
-            where = f"{topic} message {index}"
+        connections = _topic_connections(reader, path, topic, POSE_TYPES, _every_topic)
+        for where, connection, bag_time_ns, raw in _numbered_messages(reader, path, topic, connections):
             with _bag_errors(path, f"{where}: corrupt"):
-                item = next(messages, None)
-                if item is None:
-                    break
-                connection, bag_time_ns, raw = item
                 msgtype = connection.msgtype
                 message = reader.deserialize(raw, msgtype)
-                stamp_ns = int(message.header.stamp.sec) * 1_000_000_000 + int(message.header.stamp.nanosec)
+                stamp = _stamp_seconds(message, bag_time_ns)
                 pose = message.pose.pose if msgtype == ODOMETRY else message.pose
                 position, orientation = pose.position, pose.orientation
                 row = np.array([position.x, position.y, position.z,
@@ -185,7 +193,7 @@ def read_bag_poses(path, topic: str) -> tuple[str, np.ndarray, np.ndarray]:
             norm = float(np.linalg.norm(row[3:]))  # any other norm is normalised (Rotation.from_quat below)
             if norm < MIN_QUATERNION_NORM:
                 raise ScanReadError(path, f"{where}: orientation quaternion has norm {norm:.3g}, not a rotation")
-            stamps.append(_seconds(stamp_ns or bag_time_ns))
+            stamps.append(stamp)
             rows.append(row)
     if not rows:
         raise ScanReadError(path, f"{topic}: no messages")
