@@ -597,10 +597,7 @@ class PlaceDatabase:
         except OSError as exc:
             scratch.unlink(missing_ok=True)
             raise DatabaseError(f"{target}: could not write the derived file ({exc})") from exc
-        with self._transaction(f"record {target.name}") as conn:
-            conn.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)",
-                         (_DERIVED_META + name, json.dumps(record, sort_keys=True)))
-        self.meta[_DERIVED_META + name] = json.dumps(record, sort_keys=True)
+        self.set_meta({_DERIVED_META + name: json.dumps(record, sort_keys=True)})
 
     def derived(self, name: str, settings: dict) -> tuple[Path, int] | None:
         """The derived file ``name`` and how many leading records it covers, if it is the one this store recorded
