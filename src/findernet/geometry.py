@@ -28,6 +28,15 @@ def se3(rotation: np.ndarray | None = None, translation=None) -> np.ndarray:
     return t
 
 
+def poses_from_quaternions(rows: np.ndarray) -> np.ndarray:
+    """K x 4 x 4 poses from K rows ``x y z qx qy qz qw`` (TUM's and ROS's order; quaternions normalised)."""
+    rows = np.asarray(rows, dtype=np.float64)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, 3] = rows[:, :3]
+    poses[:, :3, :3] = Rotation.from_quat(rows[:, 3:7]).as_matrix()
+    return poses
+
+
 def se3_inverse(t: np.ndarray) -> np.ndarray:
     inv = np.eye(4)
     inv[:3, :3] = t[:3, :3].T

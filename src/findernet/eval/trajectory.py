@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from findernet.errors import ConfigError, SequenceError
+from findernet.geometry import poses_from_quaternions
 
 TRAJECTORY_FORMATS = {12: "kitti", 8: "tum"}  # numbers per line -> format
 QUATERNION_TOLERANCE = 1e-3  # max | |q| - 1 | of a TUM quaternion, the rotation tolerance of io.sequence
@@ -64,9 +65,7 @@ def read_trajectory(path) -> Trajectory:
         if late.size:
             raise SequenceError(f"{path} line {late[0] + 2}: t = {float(times[late[0] + 1])!r} s is not later "
                                 f"than line {late[0] + 1}; times must increase strictly")
-        poses = np.tile(np.eye(4), (len(rows), 1, 1))
-        poses[:, :3, 3] = rows[:, 1:4]
-        poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:]).as_matrix()
+        poses = poses_from_quaternions(rows[:, 1:])
     poses[:, :3, :3] = Rotation.from_matrix(poses[:, :3, :3]).as_matrix()
     return Trajectory(path, kind, poses, times)
 

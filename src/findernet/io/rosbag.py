@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from findernet.errors import BagTopicError, FinderNetError, ScanReadError
+from findernet.geometry import poses_from_quaternions
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 ODOMETRY = "nav_msgs/msg/Odometry"  # the pose is message.pose.pose
@@ -173,8 +174,6 @@ def read_bag_poses(path, topic: str) -> tuple[str, np.ndarray, np.ndarray]:
     an error (which one is right cannot be told). Errors are ScanReadErrors naming the bag, topic and
     message index; a topic of another type is a BagTopicError listing the bag's topics with their types.
     """
-    from scipy.spatial.transform import Rotation
-
     path = Path(path)
     stamps, rows = [], []
     with _open_bag(path) as reader:
@@ -190,7 +189,7 @@ def read_bag_poses(path, topic: str) -> tuple[str, np.ndarray, np.ndarray]:
                                 orientation.x, orientation.y, orientation.z, orientation.w], dtype=np.float64)
             if not np.isfinite(row).all():
                 raise ScanReadError(path, f"{where}: pose contains NaN or Inf")
-            norm = float(np.linalg.norm(row[3:]))  # any other norm is normalised (Rotation.from_quat below)
+            norm = float(np.linalg.norm(row[3:]))  # any other norm is normalised (poses_from_quaternions)
             if norm < MIN_QUATERNION_NORM:
                 raise ScanReadError(path, f"{where}: orientation quaternion has norm {norm:.3g}, not a rotation")
             stamps.append(stamp)
@@ -199,9 +198,7 @@ def read_bag_poses(path, topic: str) -> tuple[str, np.ndarray, np.ndarray]:
         raise ScanReadError(path, f"{topic}: no messages")
     order = np.argsort(stamps, kind="stable")
     stamps, rows = np.asarray(stamps)[order], np.stack(rows)[order]
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, 3] = rows[:, :3]
-    poses[:, :3, :3] = Rotation.from_quat(rows[:, 3:]).as_matrix()
+    poses = poses_from_quaternions(rows)
     repeated = np.flatnonzero(np.diff(stamps) == 0)
     conflicting = repeated[np.abs(poses[repeated + 1] - poses[repeated]).max(axis=(1, 2)) > 1e-9]
     if conflicting.size:
