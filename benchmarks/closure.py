@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from findernet import limit_threads
+from findernet.runtime import limit_threads
 from findernet.closure import ClosureConfig, close_inputs, prepare_scan, refine_closure, refine_icp, structure_fitness
 from findernet.errors import FinderNetError
 from findernet.eval.closure import heading_class, loop_pairs, subsample_pairs

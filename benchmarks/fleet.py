@@ -29,7 +29,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from findernet import __version__
+from findernet.runtime import __version__
 from findernet.cli import main as findernet_cli
 from findernet.database import PlaceDatabase
 from findernet.multirobot.keyframes import get_model

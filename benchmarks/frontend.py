@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from findernet import limit_threads
+from findernet.runtime import limit_threads
 from findernet.canonical import canonicalize
 from findernet.config import DEMConfig
 from findernet.dem import rasterize

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from scipy.spatial.distance import cdist
 
-from findernet import __version__, limit_threads
+from findernet.runtime import __version__, limit_threads
 from findernet.config import SubmapConfig
 from findernet.database import PlaceDatabase
 from findernet.detect import DetectionConfig, LoopDetector

@@ -42,7 +42,7 @@ import faiss
 import numpy as np
 import torch
 
-from findernet import __version__, limit_threads
+from findernet.runtime import __version__, limit_threads
 from findernet.database import Keyframe, PlaceDatabase, derived_path
 from findernet.detect import (
     FRONT_END,

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from findernet import limit_threads
+from findernet.runtime import limit_threads
 from findernet.io import Sequence
 from findernet.sim import simulate_sequence
 from findernet.sim.realism import RANGE_BINS, scan_statistics, summarise

@@ -1,37 +1,19 @@
-"""findernet: LiDAR loop detection and closure (FinderNet) on a CPU."""
+"""findernet: LiDAR loop detection and closure (FinderNet) on a CPU.
 
-import os
+The package front: ``__version__``, ``limit_threads`` and ``findernet.LoopCloser`` (imported on first use so
+``import findernet`` stays light). Modules inside the package import from ``findernet.runtime``, never from here.
+"""
 
-# Small matrices dominate this pipeline; on a 2-core machine a threaded BLAS/OpenMP pool costs far more
-# than it gains (measured: 231 -> 26 ms per FinderNet descriptor). These defaults take effect when
-# findernet is imported before numpy/torch; limit_threads() applies the same limit at any time.
-for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_variable, "1")
-
-from importlib.metadata import PackageNotFoundError, version  # noqa: E402
-
-try:
-    __version__ = version("findernet")
-except PackageNotFoundError:  # running from a source tree without installation
-    __version__ = "0.1.0"
-
-
-def limit_threads(threads: int | None = None) -> int:
-    """Cap BLAS/OpenMP and torch intra-op threads (default: $FINDERNET_THREADS or 1); returns the cap."""
-    from threadpoolctl import threadpool_limits
-
-    threads = int(threads or os.environ.get("FINDERNET_THREADS", "1"))
-    threadpool_limits(limits=threads)
-    import torch
-
-    torch.set_num_threads(threads)
-    return threads
+from findernet.runtime import __version__, limit_threads
 
 
 def __getattr__(name: str):
-    """``findernet.LoopCloser`` (and its ``Loop``), imported on first use so ``import findernet`` stays light."""
+    """``findernet.LoopCloser`` (and its ``Loop``), imported on first use."""
     if name in ("LoopCloser", "Loop"):
         from findernet import loop_closer
 
         return getattr(loop_closer, name)
     raise AttributeError(f"module 'findernet' has no attribute {name!r}")
+
+
+__all__ = ["__version__", "limit_threads"]

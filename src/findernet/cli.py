@@ -7,10 +7,10 @@ import os
 import sys
 from pathlib import Path
 
-from findernet import __version__, limit_threads
 from findernet.arguments import BITS, COUNT, METRES, NON_NEGATIVE, SECONDS, check_output, integer, number
 from findernet.config import MAX_DEM_SIZE
 from findernet.errors import FinderNetError
+from findernet.runtime import __version__, limit_threads
 
 # Output options every command checks before it starts: destination -> what it must be.
 OUTPUT_OPTIONS = {"out": "folder", "db": "file", "state": "folder", "events": "file", "rerun": "file"}
@@ -541,7 +541,7 @@ def _run_close(args):
     figure = plot_registration(points_a, points_b, closure.T, args.out / "registration.png",
                                f"{args.scan_a.name} (orange) + {args.scan_b.name} (blue), {closure.stage}, "
                                f"fitness {closure.fitness:.2f}")
-    from findernet import __version__
+    from findernet.runtime import __version__
 
     report = {"sequence": None, "scans": [str(args.scan_a), str(args.scan_b)],
               "config": {"closure": config.to_dict(), "dem": grid.to_dict(), "model": args.model},

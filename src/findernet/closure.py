@@ -22,13 +22,13 @@ import numpy as np
 from scipy import fft, ndimage
 from scipy.spatial import cKDTree
 
-from findernet.config import _Config
+from findernet.config import Config
 from findernet.errors import ClosureError, ConfigError, InvalidScanError
 from findernet.geometry import matrix_rpy, rpy_matrix, se3, se3_inverse, transform_points, wrap_angle
 
 
 @dataclass(frozen=True)
-class ClosureConfig(_Config):
+class ClosureConfig(Config):
     """Parameters of DEM registration, GICP refinement and loop verification."""
 
     angle_bins: int = 360  # polar bins of the magnitude spectrum over 180 deg (sub-bin by a parabola)

@@ -3,29 +3,50 @@
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import asdict, dataclass, fields
 
 from findernet.errors import ConfigError
 
 
-class _Config:
-    """Shared helpers: build from a (partial) dict with unknown keys rejected, and dump to a dict."""
+class Config:
+    """The base of every configuration: built from a (partial) dict with unknown keys rejected, dumped to one.
+
+    Nested configurations and tuples round-trip: ``from_dict`` builds a field typed as a ``Config`` from its dict
+    and a tuple field from a list; ``to_dict`` writes them back as a dict and a list (YAML- and JSON-ready).
+    """
 
     @classmethod
     def from_dict(cls, values: dict | None = None):
         values = dict(values or {})
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(values) - set(known))
         if unknown:
             raise ConfigError(f"{cls.__name__}: unknown keys {unknown}; known: {sorted(known)}")
+        hints = typing.get_type_hints(cls)
+        for name, value in values.items():
+            kind = typing.get_origin(hints[name]) or hints[name]
+            if isinstance(kind, type) and issubclass(kind, Config) and isinstance(value, dict):
+                values[name] = kind.from_dict(value)
+            elif kind is tuple and isinstance(value, list):
+                values[name] = tuple(value)
         return cls(**values)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return _plain(asdict(self))
+
+
+def _plain(value):
+    """Tuples as lists, all the way down: what JSON and YAML write."""
+    if isinstance(value, dict):
+        return {key: _plain(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(item) for item in value]
+    return value
 
 
 @dataclass(frozen=True)
-class CanonicalConfig(_Config):
+class CanonicalConfig(Config):
     """Ground-plane canonicalisation (seed 7.5.1): RANSAC, then a least-squares refit near the sensor."""
 
     ransac_hypotheses: int = 256
@@ -61,7 +82,7 @@ class CanonicalConfig(_Config):
 
 
 @dataclass(frozen=True)
-class SubmapConfig(_Config):
+class SubmapConfig(Config):
     """Keyframes from several scans (``findernet.submap``): the newest scan and ``scans - 1`` earlier ones,
     ``step`` scans apart, merged in the newest scan's frame by the robot's own poses."""
 
@@ -78,7 +99,7 @@ MAX_DEM_SIZE = 4096
 
 
 @dataclass(frozen=True)
-class DEMConfig(_Config):
+class DEMConfig(Config):
     """Digital Elevation Map (SPEC 1.2): max height above ground per cell of a square grid."""
 
     size: int = 500  # cells per side

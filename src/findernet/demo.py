@@ -15,10 +15,10 @@ import time
 from importlib.resources import files
 from pathlib import Path
 
-from findernet import __version__
 from findernet.config import DEMConfig
 from findernet.dem import dem_from_points, save_dem_png
 from findernet.io import Sequence
+from findernet.runtime import __version__
 
 
 def sample_sequence_path() -> Path:

@@ -37,7 +37,7 @@ import torch
 
 from findernet.canonical import canonicalize
 from findernet.closure import ClosureConfig, decoded_config, register_dems, registration_verified
-from findernet.config import CanonicalConfig, _Config
+from findernet.config import CanonicalConfig, Config
 from findernet.database import Keyframe, PlaceDatabase
 from findernet.dem import rasterize
 from findernet.errors import (
@@ -76,7 +76,7 @@ def _write_index(index, path: Path) -> None:
 
 
 @dataclass(frozen=True)
-class IndexConfig(_Config):
+class IndexConfig(Config):
     """The FAISS index over the (D = 512) descriptors, chosen by size.
 
     Up to ``flat_max`` keyframes an exact flat index (search cost linear in size: ~1 ms at 10^4); above, an
@@ -131,7 +131,7 @@ class IndexConfig(_Config):
 
 
 @dataclass(frozen=True)
-class DetectionConfig(_Config):
+class DetectionConfig(Config):
     """Candidate search and re-ranking settings of ``LoopDetector``."""
 
     radius: float = 15.0  # m, pose-prior search radius (seed 7.3)
@@ -767,7 +767,7 @@ def _write_report(run: SequenceRun, sequence, out: Path, config_name: str, detec
                   exclusion: int, use_poses: bool, database: PlaceDatabase, error: str | None,
                   completed: bool) -> dict:
     """report.json of a (possibly partial) run; returns it."""
-    from findernet import __version__
+    from findernet.runtime import __version__
 
     storage = database.stats()
     timing_ms = {stage: float(np.median([t[stage] for t in run.timings]) * 1e3) if run.timings else None

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from findernet.config import _Config
+from findernet.config import Config
 from findernet.errors import ConfigError, InvalidScanError, SlamError
 from findernet.geometry import relative_pose, rpy_matrix, se3
 
@@ -22,7 +22,7 @@ ROTATION_TOLERANCE = 1e-4  # max |R^T R - I| and |det R - 1| of a pose accepted 
 
 
 @dataclass(frozen=True)
-class OdometryHealthConfig(_Config):
+class OdometryHealthConfig(Config):
     """Bounds of a healthy odometry step; a step beyond one is suspect (divergence, not ordinary drift).
 
     Motion bounds are physics: no road vehicle or walking robot exceeds ``max_speed_mps`` or
@@ -61,7 +61,7 @@ def check_pose(pose: np.ndarray, what: str) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class KissOdometryConfig(_Config):
+class KissOdometryConfig(Config):
     """The KISS-ICP parameters this project exposes (the rest keep KISS-ICP's defaults)."""
 
     max_range: float = 100.0  # m

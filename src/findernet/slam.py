@@ -27,7 +27,7 @@ from typing import Protocol
 
 import numpy as np
 
-from findernet.config import _Config
+from findernet.config import Config
 from findernet.errors import ConfigError, FinderNetError, InvalidScanError, ScanReadError, SlamError
 from findernet.geometry import pose_error, relative_pose, rpy_matrix, se3, se3_inverse
 from findernet.odometry import KissOdometryConfig, OdometryHealthConfig, check_pose
@@ -38,7 +38,7 @@ DRIFT_BOUND_SIGMAS = 3.0  # the drift-grown search region is a 3-sigma bound of 
 
 
 @dataclass(frozen=True)
-class SlamConfig(_Config):
+class SlamConfig(Config):
     """Keyframing, loop search, noise models and robust verification of the pose graph."""
 
     keyframe_distance: float = 2.0  # m travelled since the last keyframe
@@ -795,8 +795,8 @@ def run_slam(scans: Iterable[tuple[float, np.ndarray | FinderNetError]], pipelin
 # ---------------------------------------------------------------------- outputs
 def slam_report(result: SlamResult, sequence: str, config: dict) -> dict:
     """The report.json content (SPEC section 4 keys for ``slam``)."""
-    from findernet import __version__
     from findernet.eval.detection import json_safe
+    from findernet.runtime import __version__
 
     ate_odometry, ate_optimized = result.ate()
     accepted = [i for i, r in enumerate(result.loops) if r.status == "accepted"]

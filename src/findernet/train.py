@@ -309,10 +309,10 @@ def _train(sequences, val, out_dir: Path, model_config, config: TrainConfig, dev
     import torch
     from tqdm import tqdm
 
-    from findernet import __version__
     from findernet.distributed import TrainingObjective, barrier, main_first, mean_over_ranks, parallel
     from findernet.models import FinderNet, ModelConfig, load_weights
     from findernet.models.dyt import rotate
+    from findernet.runtime import __version__
 
     share = ranks.share(config.batch_size)
     progress = progress and ranks.main

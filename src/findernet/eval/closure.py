@@ -206,9 +206,9 @@ def evaluate_closure(sequence_path, out_dir, model_name: str = "none", config: C
 
     from tqdm import tqdm
 
-    from findernet import __version__
     from findernet.eval.detection import json_safe
     from findernet.io import Sequence
+    from findernet.runtime import __version__
 
     sequence = Sequence.open(sequence_path)
     poses = sequence.require_poses()

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from findernet import __version__
 from findernet.errors import ConfigError, FinderNetError
 from findernet.eval.methods import DetectionMethod, MethodOptions, build_methods
 from findernet.eval.metrics import (
@@ -31,6 +30,7 @@ from findernet.eval.metrics import (
     ground_truth_distances,
 )
 from findernet.io import Sequence
+from findernet.runtime import __version__
 
 
 @dataclass

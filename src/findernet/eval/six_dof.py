@@ -13,12 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from findernet import __version__
 from findernet.errors import ConfigError
 from findernet.eval.detection import describe_frames, json_safe, prepare_run, protocol_summary, score_method
 from findernet.eval.methods import MethodOptions
 from findernet.eval.metrics import Exclusion, evaluate_top1
 from findernet.geometry import rpy_matrix
+from findernet.runtime import __version__
 
 METRICS = ("ap_p1", "max_f1_p1", "recall_at_1", "ap_p2", "max_f1_logg3d")
 

@@ -22,8 +22,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from findernet import __version__
 from findernet.errors import ConfigError, FinderNetError
+from findernet.runtime import __version__
 
 DETECTION_METHODS = ("findernet", "findernet-network", "scancontext", "scancontext-levelled", "m2dp")
 TASKS = ("detection", "canonicalizer", "dyt", "closure")

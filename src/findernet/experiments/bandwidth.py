@@ -129,7 +129,7 @@ def run_bandwidth(sequence_dir, model: FinderNet, scans: int = 100, bits: int = 
                   exclusion: Exclusion = Exclusion(), top_k: int = 5, weights: str = "", budget: int = 2048) -> dict:
     """Bytes per keyframe of every representation on ``scans`` scans of ``sequence_dir``, and P1 AP of
     the wire latent vs the float latent on ``ap_sequence`` (default: ``sequence_dir`` if it has revisits)."""
-    from findernet import __version__
+    from findernet.runtime import __version__
 
     sequence = Sequence.open(sequence_dir)
     indices = list(range(min(int(scans), len(sequence))))

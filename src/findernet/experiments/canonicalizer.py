@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from findernet import __version__
 from findernet.canonical import canonicalize
 from findernet.config import CanonicalConfig
 from findernet.errors import ConfigError, NoGroundPlaneError, SequenceError
 from findernet.geometry import matrix_rpy, relative_pose, rpy_matrix, se3, transform_points
 from findernet.io import Sequence
+from findernet.runtime import __version__
 
 
 def sample_pairs(sequence: Sequence, n: int, rng: np.random.Generator, max_distance: float = 4.0) -> np.ndarray:

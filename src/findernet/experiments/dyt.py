@@ -20,10 +20,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from findernet import __version__
 from findernet.errors import ConfigError, NoGroundPlaneError, SequenceError
 from findernet.geometry import relative_pose, revisit_pairs, rpy_matrix, se3, se3_inverse, transform_points
 from findernet.io import Sequence
+from findernet.runtime import __version__
 
 SYNTHETIC_YAWS_DEG = (0.0, 45.0, 90.0, 135.0, 180.0, 270.0)
 

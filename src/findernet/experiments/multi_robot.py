@@ -74,7 +74,7 @@ def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wir
                     closure: ClosureConfig | None = None, dyt_prior: bool = True, weights: str = "",
                     verify: int = INTER_ROBOT_DETECTION.verify, submap: SubmapConfig = SubmapConfig()) -> dict:
     """Inter-robot P1 AP of B's queries against A's database, and closure errors; the report dict."""
-    from findernet import __version__
+    from findernet.runtime import __version__
 
     closure = closure or ClosureConfig(icp=False)
     robots = {}

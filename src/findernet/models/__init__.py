@@ -225,7 +225,7 @@ def save_weights(model: FinderNet, path, half: bool = False, extra: dict | None 
     """Write the model's weights + its config (in the safetensors metadata). half=True stores fp16."""
     from safetensors.torch import save_file
 
-    from findernet import __version__
+    from findernet.runtime import __version__
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

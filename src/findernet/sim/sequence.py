@@ -19,10 +19,10 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from findernet import __version__
 from findernet.errors import ConfigError
 from findernet.io.kitti import write_kitti_bin
 from findernet.io.sequence import write_poses
+from findernet.runtime import __version__
 from findernet.sim.postprocess import voxel_downsample
 from findernet.sim.raycast import Raycaster
 from findernet.sim.sensors import PLATFORM_BOXES, Sensor, get_sensor, on_platform
