@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from findernet.arguments import number
+from findernet.cli.options import number
 from findernet.errors import ConfigError, FinderNetError, SequenceError
 
 if TYPE_CHECKING:
@@ -442,7 +442,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``findernet train`` flags (shared by the CLI and ``python -m findernet.train``)."""
     parser.add_argument("--sequences", nargs="+", type=Path, required=True, help="training sequence folders")
     parser.add_argument("--val", type=Path, help="held-out sequence for the per-epoch protocol-1 AP")
-    parser.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration")
+    parser.add_argument("--model", choices=["cpu", "paper"], default="cpu", help="model configuration")
     parser.add_argument("--out", type=Path, required=True, help="output folder (checkpoints, metrics, cache)")
     parser.add_argument("--resume", action="store_true", help="continue from DIR/state.json")
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
@@ -463,7 +463,7 @@ def run_train(args) -> dict:
     from findernet.distributed import ranks_from_env
 
     config = train_config_from_args(args)
-    report = train(args.sequences, args.val, args.out, args.config, config, device=args.device, resume=args.resume,
+    report = train(args.sequences, args.val, args.out, args.model, config, device=args.device, resume=args.resume,
                    init_weights=args.init)
     if ranks_from_env().main:
         print(f"wrote {args.out}/{WEIGHTS_FILE}, metrics.csv, curves.png, report.json "

@@ -1,4 +1,5 @@
-"""Checked command-line values: numbers finite and in range, output paths writable, before any work starts."""
+"""Options every command shares, defined once, and checked values: numbers finite and in range, output paths
+writable, before any work starts."""
 
 from __future__ import annotations
 
@@ -82,3 +83,65 @@ def check_output(path: Path, kind: str, option: str) -> None:
         raise ConfigError(f"{option} {path}: cannot be created, {parent} is a file")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise ConfigError(f"{option} {path}: cannot be created, {parent} is not writable")
+
+
+# Output options every command checks before it starts: destination -> what it must be.
+OUTPUT_OPTIONS = {"out": "folder", "db": "file", "state": "folder", "events": "file", "rerun": "file"}
+MODELS = ("cpu", "paper")
+
+
+def add_sequence(parser, required: bool = True, help: str = "KITTI-layout sequence folder (docs/sequence-format.md)"):
+    parser.add_argument("--sequence", type=Path, required=required, default=None, help=help)
+
+
+def add_out(parser, default: Path | None = None, help: str = "output folder"):
+    """``--out``: required unless a default is given (then named in the help)."""
+    if default is None:
+        parser.add_argument("--out", type=Path, required=True, help=help)
+    else:
+        parser.add_argument("--out", type=Path, default=default, help=f"{help} (default {default})")
+
+
+def add_model(parser):
+    """``--model cpu|paper`` and ``--weights``: the FinderNet configuration and its weights."""
+    parser.add_argument("--model", choices=MODELS, default="cpu", help="model configuration (default cpu)")
+    parser.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
+
+
+def add_device(parser):
+    parser.add_argument("--device", default="cpu", help="torch device of the model (default cpu)")
+
+
+def add_seed(parser, help: str = "random seed (default 0)"):
+    parser.add_argument("--seed", type=int, default=0, help=help)
+
+
+def add_rerun(parser):
+    parser.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
+                        help="also write a 3D recording for the Rerun viewer (needs findernet[viewer]; "
+                        "docs/viewer.md)")
+
+
+def add_submap(parser):
+    """--submap-scans and --submap-step: keyframes merged from several of the robot's scans."""
+    parser.add_argument("--submap-scans", type=COUNT, default=1,
+                        help="scans merged into each keyframe, the newest included, moved into its frame by the "
+                        "sequence's poses (default 1: each scan alone; drones at altitude: 20 with --submap-step 2)")
+    parser.add_argument("--submap-step", type=COUNT, default=1, help="scans between two merged scans (default 1)")
+
+
+def submap_config(args):
+    from findernet.config import SubmapConfig
+
+    return SubmapConfig(scans=args.submap_scans, step=args.submap_step)
+
+
+def float_list(text: str, flag: str, count: int) -> list[float]:
+    """``count`` comma-separated numbers of a command-line flag, or a ConfigError naming it."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != count:
+        raise ConfigError(f"{flag} takes {count} comma-separated numbers, got {text!r}")
+    return values

@@ -1,57 +1,33 @@
-"""The ``findernet`` command line: one sub-command per task, each a thin wrapper over the library."""
+"""Commands not yet moved into their own module of findernet.cli (each is moved whole)."""
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
-from findernet.arguments import BITS, COUNT, METRES, NON_NEGATIVE, SECONDS, check_output, integer, number
+from findernet.cli.options import (
+    BITS,
+    COUNT,
+    METRES,
+    NON_NEGATIVE,
+    SECONDS,
+    add_model,
+    add_rerun,
+    add_submap,
+    float_list,
+    integer,
+    number,
+    submap_config,
+)
 from findernet.config import MAX_DEM_SIZE
 from findernet.errors import FinderNetError
-from findernet.runtime import __version__, limit_threads
 
-# Output options every command checks before it starts: destination -> what it must be.
-OUTPUT_OPTIONS = {"out": "folder", "db": "file", "state": "folder", "events": "file", "rerun": "file"}
-
-
-def _add_rerun(p):
-    p.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
-                   help="also write a 3D recording for the Rerun viewer (needs findernet[viewer]; docs/viewer.md)")
-
-
-def _add_model_options(p):
-    """--config and --weights, shared by every command that runs the FinderNet model."""
-    p.add_argument("--config", choices=["cpu", "paper"], default="cpu", help="model configuration (default cpu)")
-    p.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
-
-
-def _add_submap_options(p):
-    """--submap-scans and --submap-step: keyframes merged from several of the robot's scans."""
-    p.add_argument("--submap-scans", type=COUNT, default=1,
-                   help="scans merged into each keyframe, the newest included, moved into its frame by the "
-                   "sequence's poses (default 1: each scan alone; drones at altitude: 20 with --submap-step 2)")
-    p.add_argument("--submap-step", type=COUNT, default=1, help="scans between two merged scans (default 1)")
-
-
-def _submap_config(args):
-    from findernet.config import SubmapConfig
-
-    return SubmapConfig(scans=args.submap_scans, step=args.submap_step)
-
-
-def _float_list(text: str, flag: str, count: int) -> list[float]:
-    """``count`` comma-separated numbers of a command-line flag, or a ConfigError naming it."""
-    from findernet.errors import ConfigError
-
-    try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        values = []
-    if len(values) != count:
-        raise ConfigError(f"{flag} takes {count} comma-separated numbers, got {text!r}")
-    return values
+_add_rerun = add_rerun
+_add_model_options = add_model
+_add_submap_options = add_submap
+_submap_config = submap_config
+_float_list = float_list
 
 
 def _add_dem(commands, experiment, evaluate):
@@ -158,26 +134,19 @@ def _add_detect(commands, experiment, evaluate):
                    help="skip scans that cannot be read or levelled, listed in report.json (default); "
                    "--no-skip-invalid stops at the first one")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--threads", type=COUNT, default=None,
-                   help="torch CPU threads (default: torch's choice; 1 is faster on a busy machine)")
     _add_rerun(p)
     p.set_defaults(func=_run_detect)
 
 
 def _run_detect(args):
-    import faiss
-    import torch
 
     from findernet.detect import DetectionConfig, run_detect
     from findernet.models import load_model
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-        faiss.omp_set_num_threads(args.threads)
-    model = load_model(args.config, device=args.device, weights=args.weights)
+    model = load_model(args.model, device=args.device, weights=args.weights)
     threshold = DetectionConfig().threshold if args.threshold is None else args.threshold
     detection = DetectionConfig(radius=args.radius, top_k=args.top_k, threshold=threshold, verify=args.verify)
-    report = run_detect(args.sequence, args.out, model, args.config, detection, args.exclusion, args.db,
+    report = run_detect(args.sequence, args.out, model, args.model, detection, args.exclusion, args.db,
                         args.use_poses, skip_invalid=args.skip_invalid, resume=args.resume)
     if report["resumed_scans"]:
         print(f"resumed: {report['resumed_scans']} scans were already processed in {report['database']}")
@@ -232,7 +201,7 @@ def _detection_setup(args):
     from findernet.eval.metrics import Exclusion
 
     exclusion = Exclusion(frames=args.exclusion, seconds=args.exclusion_seconds, past_only=args.past_only)
-    options = MethodOptions(config=args.config, weights=args.weights, device=args.device,
+    options = MethodOptions(config=args.model, weights=args.weights, device=args.device,
                             candidates=args.candidates, max_p2_pairs=args.p2_max_pairs,
                             max_p2_model_pairs=args.p2_max_model_pairs)
     return exclusion, options
@@ -333,7 +302,8 @@ def _add_slam(commands, experiment, evaluate):
     p.add_argument("--loops", choices=["findernet", "ground-truth", "none"], default="findernet",
                    help="loop source: FinderNet with the shipped weights (default), an oracle from the ground "
                    "truth, or none (odometry only)")
-    p.add_argument("--model", default="cpu", help="model configuration with shipped weights: cpu | paper")
+    p.add_argument("--model", choices=["cpu", "paper"], default="cpu",
+                   help="model configuration with shipped weights (default cpu)")
     p.add_argument("--device", default="cpu", help="torch device for the model (default cpu)")
     p.add_argument("--threshold", type=number(), default=None,
                    help="place-distance threshold of a loop (default: the detector's calibrated one)")
@@ -667,7 +637,6 @@ def _add_agent(commands, experiment, evaluate):
     p.add_argument("--state", type=Path, default=None,
                    help="folder keeping every robot's keyframes across restarts (default: a temporary one)")
     p.add_argument("--events", type=Path, default=None, help="append machine-readable events (JSON lines) here")
-    p.add_argument("--threads", type=COUNT, default=1, help="torch CPU threads (default 1)")
     p.add_argument("-v", "--verbose", action="store_true", help="also log every keyframe received and catch-up")
     p.set_defaults(func=_run_agent)
 
@@ -685,8 +654,6 @@ def _inter_robot_detection(args):
 def _run_agent(args):
     import logging
 
-    import torch
-
     from findernet.errors import ConfigError
     from findernet.multirobot.agent import AgentOptions, run_agent
     from findernet.multirobot.keyframes import get_model
@@ -699,7 +666,6 @@ def _run_agent(args):
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     logging.getLogger("findernet.agent").setLevel(logging.DEBUG if args.verbose else logging.INFO)
-    torch.set_num_threads(args.threads)
     if args.trust is None:
         print("findernet: warning: no --trust file: the multi-robot exchange is unauthenticated (any peer can "
               "publish as any robot)", file=sys.stderr)
@@ -713,7 +679,7 @@ def _run_agent(args):
         events=args.events,
         detection=_inter_robot_detection(args), dyt_prior=not args.no_dyt_prior,
         max_closures=args.max_closures, submap=_submap_config(args))
-    agent = run_agent(options, get_model(args.config, args.weights))
+    agent = run_agent(options, get_model(args.model, args.weights))
     received = ", ".join(f"{r}: {len(agent.detector.known(r))}" for r in agent.detector.robots() if r != args.robot)
     print(f"agent {args.robot}: {len(agent.own_ids)} own keyframes; received {received or 'none'}; "
           f"{len(agent.loops)} loops; {agent.rejected} messages rejected; {agent.conflicts} conflicting copies; "
@@ -768,32 +734,27 @@ def _add_bandwidth(commands, experiment, evaluate):
     p.add_argument("--ap-max-frames", type=COUNT, default=None, help="at most N scans of the AP sequence")
     p.add_argument("--exclusion", type=NON_NEGATIVE, default=50, help="P1 exclusion window in frames (default 50)")
     p.add_argument("--top-k", type=COUNT, default=5, help="descriptor candidates re-ranked per query (default 5)")
-    p.add_argument("--threads", type=COUNT, default=None, help="torch CPU threads")
     p.set_defaults(func=_run_bandwidth)
 
 
 def _run_bandwidth(args):
     import json
 
-    import torch
-
     from findernet.errors import ConfigError
     from findernet.eval.metrics import Exclusion
     from findernet.experiments.bandwidth import markdown_table, run_bandwidth
     from findernet.multirobot.keyframes import get_model
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
     try:
         sweep = [int(b) for b in args.bits_sweep.split(",") if b.strip()]
     except ValueError as exc:
         raise ConfigError(f"--bits-sweep must be comma-separated integers, got {args.bits_sweep!r}") from exc
     if not all(1 <= b <= 8 for b in sweep):
         raise ConfigError("quantisation widths must lie in 1..8 bits")
-    model = get_model(args.config, args.weights)
+    model = get_model(args.model, args.weights)
     report = run_bandwidth(args.sequence, model, args.scans, args.bits, sweep, args.ap_sequence, args.ap_stride,
                            args.ap_max_frames, Exclusion(frames=args.exclusion), args.top_k,
-                           str(args.weights or f"shipped {args.config}"), args.budget)
+                           str(args.weights or f"shipped {args.model}"), args.budget)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.json").write_text(json.dumps(report, indent=2))
     table = markdown_table(report)
@@ -824,25 +785,20 @@ def _add_multi_robot(commands, experiment, evaluate):
     p.add_argument("--max-frames", type=COUNT, default=None, help="at most N scans per robot (after --stride)")
     p.add_argument("--no-dyt-prior", action="store_true", help="closure yaw searched over the full circle")
     _add_submap_options(p)
-    p.add_argument("--threads", type=COUNT, default=None, help="torch CPU threads")
     p.set_defaults(func=_run_multi_robot)
 
 
 def _run_multi_robot(args):
     import json
 
-    import torch
-
     from findernet.experiments.multi_robot import markdown_summary, run_multi_robot
     from findernet.multirobot.keyframes import get_model
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    model = get_model(args.config, args.weights)
+    model = get_model(args.model, args.weights)
     detection = _inter_robot_detection(args)
     report = run_multi_robot(args.database, args.queries, model, args.bits, detection.top_k, args.stride,
                              args.max_frames, dyt_prior=not args.no_dyt_prior,
-                             weights=str(args.weights or f"shipped {args.config}"), verify=detection.verify,
+                             weights=str(args.weights or f"shipped {args.model}"), verify=detection.verify,
                              submap=_submap_config(args))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.json").write_text(json.dumps(report, indent=2))
@@ -859,17 +815,13 @@ def _add_train(commands, experiment, evaluate):
                             description="Triplets from ground-truth poses (positive < 3 m, negative > 20 m), "
                             "AdamW, per-epoch protocol-1 AP on --val, resumable checkpoints in --out.")
     add_train_arguments(p)
-    p.add_argument("--threads", type=COUNT, help="torch CPU threads (1 is fastest on a busy machine)")
     p.set_defaults(func=_run_train)
 
 
 def _run_train(args):
-    import torch
 
     from findernet.train import run_train
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
     run_train(args)
 
 
@@ -892,7 +844,7 @@ def _add_dyt(commands, experiment, evaluate):
 def _run_dyt(args):
     from findernet.experiments.dyt import run_dyt_experiment
 
-    r = run_dyt_experiment(args.sequence, args.pairs, args.out, args.config, args.weights, args.seed,
+    r = run_dyt_experiment(args.sequence, args.pairs, args.out, args.model, args.weights, args.seed,
                            args.max_distance, args.exclusion, args.synthetic, args.device)
     print(f"{r['n']} pairs ({r['pairs']}), {r['n_synthetic']} known yaws; mean / p95 |yaw error| in deg:")
     for variant, sets in r["variants"].items():
@@ -936,7 +888,7 @@ def _run_eval_suite(args):
         if unknown:
             raise FinderNetError(f"--sets: unknown {unknown}; known: {', '.join(sorted(known))}")
         sets = tuple(known[name] for name in wanted)
-    report = run_suite(args.out, sets, data_root=args.data, config=args.config, weights=args.weights,
+    report = run_suite(args.out, sets, data_root=args.data, config=args.model, weights=args.weights,
                        pairs=args.pairs, progress=not args.quiet)
     print(markdown_table(report["rows"]), end="")
     for name, reason in report["failures"].items():
@@ -967,63 +919,6 @@ COMMANDS = [
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="findernet",
-        description="LiDAR loop detection and closure (FinderNet) on a CPU. "
-        "Run 'findernet demo' for an end-to-end example, or 'findernet COMMAND --help'.",
-    )
-    parser.add_argument("--version", action="version", version=f"findernet {__version__}")
-    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
-    experiment = commands.add_parser("experiment", help="rerun one of the paper's experiments")
-    experiment_commands = experiment.add_subparsers(dest="experiment", metavar="EXPERIMENT", required=True)
-    evaluate = commands.add_parser("eval", help="evaluate detection or closure on a sequence, or the whole suite")
-    eval_commands = evaluate.add_subparsers(dest="evaluation", metavar="WHAT", required=True)
+def register(commands, experiment, evaluate):
     for add in COMMANDS:
-        add(commands, experiment_commands, eval_commands)
-    return parser
-
-
-def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not hasattr(args, "func"):
-        parser.print_help()
-        return 1
-    try:
-        _check_outputs(args)
-        limit_threads()
-        result = args.func(args)
-    except FinderNetError as exc:
-        print(f"findernet: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"findernet: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("findernet: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # a library's own failure: one line, the traceback only on request
-        if os.environ.get("FINDERNET_TRACEBACK"):
-            raise
-        print(f"findernet: error: unexpected {type(exc).__name__}: {exc} (a bug: please report it; "
-              "FINDERNET_TRACEBACK=1 shows the traceback)", file=sys.stderr)
-        return 3
-    return int(result or 0)
-
-
-def _check_outputs(args) -> None:
-    """Every output path given is writable as what it must be, and --rerun's SDK installed, before any work starts."""
-    for dest, kind in OUTPUT_OPTIONS.items():
-        path = getattr(args, dest, None)
-        if isinstance(path, Path):
-            kind = getattr(args, "out_kind", kind) if dest == "out" else kind
-            check_output(path, kind, "--" + dest)
-    if getattr(args, "rerun", None) is not None:
-        from findernet.viewer import require_rerun
-
-        require_rerun()
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+        add(commands, experiment, evaluate)
