@@ -81,8 +81,10 @@ def main(argv=None) -> int:
             return 1
         _check_outputs(args)
         limit_threads(args.threads)
-        write_effective_config(args, effective_options(args))
-        result = args.func(args)
+        try:
+            result = args.func(args)
+        finally:  # the options of any run that wrote something, finished or not
+            write_effective_config(args, effective_options(args))
     except FinderNetError as exc:
         print(f"findernet: error: {exc}", file=sys.stderr)
         return 2

@@ -119,12 +119,12 @@ def effective_options(args) -> dict:
 
 
 def write_effective_config(args, options: dict) -> Path | None:
-    """config.yaml into the output folder of a command whose --out is a folder, before the work starts."""
+    """config.yaml into the output folder of a command whose --out is a folder, once the run has made it."""
     from findernet.apps.output import write_config
     from findernet.runtime import __version__
 
     out = getattr(args, "out", None)
-    if not isinstance(out, Path) or getattr(args, "out_kind", "folder") != "folder":
+    if not isinstance(out, Path) or getattr(args, "out_kind", "folder") != "folder" or not out.is_dir():
         return None
     words = " ".join(args.command_words)
     return write_config(out, {"command": words, "findernet_version": __version__, "options": options})
