@@ -42,7 +42,6 @@ import faiss
 import numpy as np
 import torch
 
-from findernet.runtime import __version__, limit_threads
 from findernet.database import Keyframe, PlaceDatabase, derived_path
 from findernet.detect import (
     FRONT_END,
@@ -51,13 +50,14 @@ from findernet.detect import (
     DetectionConfig,
     LoopDetector,
     detect_sequence,
-    p1_summary,
 )
 from findernet.errors import CheckpointError, FinderNetError
+from findernet.eval.metrics import p1_summary
 from findernet.geometry import rpy_matrix, se3, transform_points
 from findernet.io import Sequence
 from findernet.models import FinderNet, ModelConfig, load_model
 from findernet.models.dyt import rotate
+from findernet.runtime import __version__, limit_threads
 
 DEFAULT_SCANS = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti00_head"
 

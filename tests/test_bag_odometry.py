@@ -8,8 +8,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from findernet.errors import BagTopicError, ConfigError, ScanReadError, SlamError
-from findernet.eval.trajectory import Trajectory, ate_rmse, interpolate_poses, read_trajectory, write_tum_trajectory
-from findernet.geometry import pose_error, rpy_matrix, se3
+from findernet.eval.trajectory import ate_rmse, read_trajectory, write_tum_trajectory
+from findernet.geometry import Trajectory, interpolate_poses, pose_error, rpy_matrix, se3
 from findernet.io.rosbag import ODOMETRY, POSE_STAMPED, read_bag_poses, read_bag_scans
 from findernet.slam import make_odometry, open_source
 from test_byo_odometry import lio_drift

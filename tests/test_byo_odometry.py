@@ -8,13 +8,8 @@ import numpy as np
 import pytest
 
 from findernet.errors import SequenceError, SlamError
-from findernet.eval.trajectory import (
-    interpolate_poses,
-    read_trajectory,
-    write_kitti_trajectory,
-    write_tum_trajectory,
-)
-from findernet.geometry import pose_error, relative_pose, rpy_matrix, se3
+from findernet.eval.trajectory import read_trajectory, write_kitti_trajectory, write_tum_trajectory
+from findernet.geometry import interpolate_poses, pose_error, relative_pose, rpy_matrix, se3
 from findernet.slam import make_odometry, open_source
 from test_slam import rectangle_drive, sequence_folder
 

@@ -21,7 +21,6 @@ commit and ends with the results of an uninterrupted run.
 from __future__ import annotations
 
 import bisect
-import csv
 import hashlib
 import json
 import logging
@@ -54,7 +53,6 @@ FRONT_END = ("canonicalise", "dem", "encode")
 STAGES = (*FRONT_END, "candidates", "rerank", "verify", "total")
 SKIPPABLE = (ScanReadError, InvalidScanError, NoGroundPlaneError)  # a scan that cannot be read or levelled
 SETTINGS_KEY = "detect_settings"  # database metadata: what a run's results depend on besides the scans
-CSV_HEADER = ["query", "match", "distance", "yaw_deg", "fitness", "offset_m"]
 INDEX_FILE = "ivf"  # the inverted file saved beside a store: <db>.ivf
 
 log = logging.getLogger(__name__)
@@ -671,140 +669,5 @@ def detect_sequence(detector: LoopDetector, sequence, exclusion: int = 50, use_p
     return run
 
 
-def p1_summary(run: SequenceRun, sequence, exclusion: int) -> dict:
-    """P1 AP / max F1 / Recall@1 of a run's best matches against the sequence's ground truth, over the scans
-    it processed: a skipped scan is no candidate, and as a query it found nothing."""
-    from findernet.eval.metrics import evaluate_top1
-
-    position = {int(f): k for k, f in enumerate(sequence.frame_ids)}
-    row = {f: r for r, f in enumerate(run.frame_ids)}
-    best_index = np.array([-1 if m is None else row[m.candidate_id] for m in run.best], dtype=np.int64)
-    best_distance = np.array([math.inf if m is None else m.score for m in run.best])
-    order = np.array([position[f] for f in run.frame_ids], dtype=np.int64)
-    allowed = order[None, :] < order[:, None] - exclusion  # what detect_sequence searched: older, outside window
-    allowed[:, [row[s.frame] for s in run.skipped]] = False
-    result = evaluate_top1(best_index, best_distance, sequence.positions[order], allowed)
-    return {**result.summary(), "n_revisits": result.n_revisits}
-
-
-class _ResultFiles:
-    """loops.csv and best_matches.csv of a run, kept up to date as its scans are committed (an ``on_scan``
-    callback): the first call writes every row so far (a resumed run's included), later calls append."""
-
-    def __init__(self, out: Path):
-        self.out = out
-        self.run: SequenceRun | None = None  # the run as of the last call
-        self.written = 0  # entries of run.best already in the files
-
-    def __call__(self, run: SequenceRun) -> None:
-        mode = "a" if self.run is not None else "w"
-        new = [m for m in run.best[self.written:] if m is not None]
-        for name, matches, flag in (("loops.csv", [m for m in new if m.is_loop], False),
-                                    ("best_matches.csv", new, True)):
-            with open(self.out / name, mode, newline="") as handle:
-                writer = csv.writer(handle)
-                if mode == "w":
-                    writer.writerow(CSV_HEADER + (["is_loop"] if flag else []))
-                writer.writerows([m.query_id, m.candidate_id, f"{m.distance:.6g}", f"{m.yaw_deg:.3f}",
-                                  f"{m.fitness:.4f}", f"{m.offset:.3f}", *([int(m.is_loop)] if flag else [])]
-                                 for m in matches)
-        self.run, self.written = run, len(run.best)
-
-
-def read_loop_pairs(out) -> list[tuple[int, int]]:
-    """The (query, match) frame ids of a run's loops.csv (none when the run wrote no loops)."""
-    path = Path(out) / "loops.csv"
-    if not path.is_file():
-        return []
-    with open(path, newline="") as handle:
-        return [(int(row["query"]), int(row["match"])) for row in csv.DictReader(handle)]
-
-
-def run_detect(sequence_path, out, model, config_name: str, detection: DetectionConfig, exclusion: int = 50,
-               db_path=None, use_poses: bool = False, progress: bool = True, skip_invalid: bool = True,
-               resume: bool = False) -> dict:
-    """``findernet detect``: process a sequence in order; loops.csv and best_matches.csv grow as it goes and
-    report.json (written at the start, and at the end whatever ended the run) says whether it completed.
-    ``resume`` continues the database an interrupted run left (a fresh one when there is none)."""
-    from findernet.io import Sequence
-
-    sequence = Sequence.open(sequence_path)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    db_path = Path(db_path) if db_path is not None else out / "places.db"
-    if not resume and db_path.is_file() and db_path.stat().st_size > 0:
-        raise DatabaseError(f"{db_path}: already exists; continue that run with --resume, or delete it or pass "
-                            "another --db to start a new one")
-    files = _ResultFiles(out)
-    with PlaceDatabase(db_path) as database:
-        detector = LoopDetector(model, database, detection)
-        write_report = partial(_write_report, sequence=sequence, out=out, config_name=config_name,
-                               detection=detection, exclusion=exclusion, use_poses=use_poses, database=database)
-
-        def on_scan(run: SequenceRun) -> None:
-            first = files.run is None
-            files(run)
-            if first:  # from now on report.json describes this run, complete or not
-                write_report(run, error=None, completed=False)
-
-        error = None
-        try:
-            detect_sequence(detector, sequence, exclusion, use_poses=use_poses, progress=progress,
-                            skip_invalid=skip_invalid, resume=resume, on_scan=on_scan)
-        except BaseException as exc:
-            error = f"{type(exc).__name__}: {exc}"
-            raise
-        finally:
-            if files.run is not None:
-                report = write_report(files.run, error=error, completed=error is None)
-                if error is not None:
-                    log.warning("%s: stopped after %d of %d scans (%s); results so far written, continue with "
-                                "--resume", out, len(files.run.frame_ids), len(sequence), error)
-    return report
-
-
-def _write_report(run: SequenceRun, sequence, out: Path, config_name: str, detection: DetectionConfig,
-                  exclusion: int, use_poses: bool, database: PlaceDatabase, error: str | None,
-                  completed: bool) -> dict:
-    """report.json of a (possibly partial) run; returns it."""
-    from findernet.runtime import __version__
-
-    storage = database.stats()
-    timing_ms = {stage: float(np.median([t[stage] for t in run.timings]) * 1e3) if run.timings else None
-                 for stage in STAGES}
-    report = {
-        "sequence": str(sequence.root),
-        "config": {"model": config_name, "detection": detection.to_dict(), "exclusion_frames": exclusion,
-                   "candidates": "pose-prior radius" if use_poses else "faiss top-k global descriptor"},
-        "findernet_version": __version__,
-        "completed": completed,
-        "error": error,
-        "n_scans": len(sequence),
-        "n_processed": len(run.frame_ids),
-        "resumed_scans": run.resumed,
-        "n_keyframes": len(database),
-        "skipped": {"count": len(run.skipped), "scans": [asdict(s) for s in run.skipped]},
-        "n_queries": len(run.timings),
-        "loops": len(run.loops),
-        "threshold": detection.threshold,
-        "median_ms": timing_ms,
-        "bytes_per_keyframe": storage["bytes_per_keyframe"],
-        "file_bytes_per_keyframe": storage["file_bytes_per_keyframe"],
-        "database": str(database.path),
-    }
-    if sequence.poses is not None:
-        positions = sequence.positions
-        index = {int(f): i for i, f in enumerate(sequence.frame_ids)}
-        correct = [np.linalg.norm(positions[index[m.query_id]] - positions[index[m.candidate_id]]) < 4.0
-                   for m in run.loops]
-        report["loops_correct"] = int(np.sum(correct))
-        p1 = p1_summary(run, sequence, exclusion)
-        report["n_revisits"] = p1.pop("n_revisits")
-        report["p1"] = {key: value if math.isfinite(value) else None for key, value in p1.items()}
-    (out / "report.json").write_text(json.dumps(report, indent=2))
-    return report
-
-
 __all__ = ["DetectionConfig", "IndexConfig", "LoopDetector", "Match", "QueryTimings", "SequenceRun", "SkippedScan",
-           "Verification", "detect_sequence", "detection_settings", "p1_summary", "pick_verified", "run_detect",
-           "verify_candidates"]
+           "Verification", "detect_sequence", "detection_settings", "pick_verified", "verify_candidates"]

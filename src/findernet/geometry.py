@@ -1,10 +1,16 @@
-"""Rigid-body helpers shared by every stage: rotations, SE(3) algebra, pose errors, revisit pairs."""
+"""Rigid-body helpers shared by every stage: rotations, SE(3) algebra, pose errors, revisit pairs, and
+timestamped trajectories interpolated at other times."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
+
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
+
+from findernet.errors import SequenceError
 
 
 def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -81,3 +87,35 @@ def revisit_pairs(positions: np.ndarray, max_distance: float = 4.0, exclusion: i
         return np.zeros((0, 2), dtype=np.int64)
     pairs = np.sort(pairs, axis=1)[:, ::-1]
     return pairs[pairs[:, 0] - pairs[:, 1] > exclusion].astype(np.int64)
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Poses read from a trajectory file: K x 4 x 4 rigid motions, with TUM's timestamps (None for KITTI)."""
+
+    path: Path
+    format: str  # kitti | tum
+    poses: np.ndarray
+    times: np.ndarray | None
+
+
+def interpolate_poses(trajectory: Trajectory, times: np.ndarray) -> np.ndarray:
+    """The trajectory's poses at ``times``: SLERP of rotation, linear translation between the two stamps
+    around each; a time outside the trajectory's span is a SequenceError (extrapolation would invent motion)."""
+    if trajectory.times is None:
+        raise SequenceError(f"{trajectory.path}: a {trajectory.format.upper()} trajectory has no timestamps "
+                            "to interpolate at")
+    stamps, times = trajectory.times, np.asarray(times, dtype=np.float64)
+    outside = np.flatnonzero((times < stamps[0]) | (times > stamps[-1]))
+    if outside.size:
+        raise SequenceError(f"{trajectory.path}: covers t = {float(stamps[0])!r} .. {float(stamps[-1])!r} s, but "
+                            f"{outside.size} scan(s) lie outside it (first: scan {outside[0]} at "
+                            f"t = {float(times[outside[0]])!r} s)")
+    poses = np.tile(np.eye(4), (len(times), 1, 1))
+    if len(stamps) == 1:
+        poses[:] = trajectory.poses[0]
+        return poses
+    poses[:, :3, :3] = Slerp(stamps, Rotation.from_matrix(trajectory.poses[:, :3, :3]))(times).as_matrix()
+    for axis in range(3):
+        poses[:, axis, 3] = np.interp(times, stamps, trajectory.poses[:, axis, 3])
+    return poses

@@ -16,7 +16,7 @@ import numpy as np
 
 from findernet.config import Config
 from findernet.errors import ConfigError, InvalidScanError, SlamError
-from findernet.geometry import relative_pose, rpy_matrix, se3
+from findernet.geometry import interpolate_poses, relative_pose, rpy_matrix, se3
 
 ROTATION_TOLERANCE = 1e-4  # max |R^T R - I| and |det R - 1| of a pose accepted as a rotation
 
@@ -150,7 +150,7 @@ class TrajectoryOdometry:
 class StampedOdometry:
     """A timestamped trajectory of the user's odometry (a TUM file, a bag's odometry topic) interpolated at each
     scan's own stamp, as ``step`` receives it: SLERP of rotation, linear translation between the two poses
-    around it (``eval.trajectory.interpolate_poses``). Scans whose stamps are known only while they are read (a
+    around it (``geometry.interpolate_poses``). Scans whose stamps are known only while they are read (a
     bag) are matched without reading the source twice. A scan outside the trajectory's span is a SlamError
     naming ``name`` and the stamp: extrapolating would invent motion.
     """
@@ -158,7 +158,7 @@ class StampedOdometry:
     residual_m = None  # registers nothing
 
     def __init__(self, trajectory, name: str, file: dict | None = None):
-        self.trajectory = trajectory  # eval.trajectory.Trajectory with times
+        self.trajectory = trajectory  # geometry.Trajectory with times
         self.name = name
         self.file = file  # where the poses came from (report.json's odometry_file)
         self._index = 0
@@ -166,8 +166,6 @@ class StampedOdometry:
     def step(self, points: np.ndarray | None, timestamp: float) -> np.ndarray:
         """The pose at ``timestamp``; the scan itself is not used."""
         from dataclasses import replace
-
-        from findernet.eval.trajectory import interpolate_poses
 
         times = self.trajectory.times
         if not times[0] <= timestamp <= times[-1]:

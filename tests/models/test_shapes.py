@@ -137,7 +137,7 @@ class _ShiftingAutoencoder(torch.nn.Module):
 
 
 def test_measure_decoder_offset_finds_a_known_displacement():
-    from findernet.models import measure_decoder_offset
+    from findernet.train import measure_decoder_offset
 
     rng = np.random.default_rng(2)
     dems = []

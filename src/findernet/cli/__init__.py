@@ -11,14 +11,14 @@ import os
 import sys
 from pathlib import Path
 
-from findernet.cli import legacy
+from findernet.cli import detect, legacy
 from findernet.cli.options import COUNT, OUTPUT_OPTIONS, check_output
-from findernet.cli.settings import apply_config_file, effective_options, write_effective_config
+from findernet.cli.settings import apply_config_file, effective_options, runnable_commands, write_effective_config
 from findernet.errors import FinderNetError
 from findernet.runtime import __version__, limit_threads
 
 # Modules with ``register(commands, experiment_commands, eval_commands)``, in the order of ``--help``.
-COMMAND_MODULES = [legacy]
+COMMAND_MODULES = [legacy, detect]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,23 +51,6 @@ def _add_common(parser, default) -> None:
     parser.add_argument("--config", dest="config_file", type=Path, default=default, metavar="FILE",
                         help="options from a YAML or TOML file, e.g. the config.yaml of an earlier run (flags given "
                         "here win); the model is chosen with --model")
-
-
-def runnable_commands(parser) -> list[tuple[list[str], argparse.ArgumentParser]]:
-    """(words, parser) of every runnable sub-command, e.g. (["eval", "closure"], its parser)."""
-    found = []
-
-    def walk(node, words):
-        subparsers = [a for a in node._actions if isinstance(a, argparse._SubParsersAction)]
-        if not subparsers:
-            found.append((words, node))
-            return
-        for name, child in subparsers[0].choices.items():
-            walk(child, [*words, name])
-
-    for name, child in next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices.items():
-        walk(child, [name])
-    return found
 
 
 def main(argv=None) -> int:

@@ -101,76 +101,6 @@ def _run_canonicalizer(args):
     print(f"wrote {args.out}/report.json")
 
 
-def _add_detect(commands, experiment, evaluate):
-    p = commands.add_parser(
-        "detect", help="find loops in a sequence: query each scan against the older ones, then store it",
-        description="Process a KITTI-layout sequence in order. Each scan is canonicalised, rasterised and "
-        "encoded, queried against the stored keyframes outside the exclusion window (FAISS top-k on the "
-        "global descriptor, or the pose-prior radius with --use-poses; then DYT + Difference-CNN re-ranking, "
-        "then DEM-registration verification of the best --verify), and added to the place database together with "
-        "what it found. loops.csv (query, match, distance, yaw_deg, fitness) and best_matches.csv grow as scans "
-        "are processed; report.json says whether the run completed and which scans were skipped. An interrupted "
-        "run continues with --resume and ends as an uninterrupted one would.")
-    p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
-    _add_model_options(p)
-    p.add_argument("--threshold", type=number(), default=None,
-                   help="learned distance at or below which the best match is a loop (default: "
-                   "DetectionConfig's, 3.5 for the shipped cpu weights)")
-    p.add_argument("--top-k", type=COUNT, default=10, help="FAISS candidates re-ranked per query (default 10)")
-    p.add_argument("--verify", type=NON_NEGATIVE, default=3, help="best re-ranked candidates verified by registering "
-                   "their decoded DEMs; a loop must pass (default 3; 0 = the network's distance alone)")
-    p.add_argument("--radius", type=METRES, default=15.0, help="pose-prior search radius in m (default 15)")
-    p.add_argument("--exclusion", type=NON_NEGATIVE, default=50,
-                   help="the most recent scans a query may not match (default 50 frames)")
-    p.add_argument("--use-poses", action="store_true",
-                   help="use the sequence's poses as pose priors (radius search) instead of FAISS")
-    p.add_argument("--db", type=Path, default=None,
-                   help="place database to create, or to continue with --resume (default OUT/places.db)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the run that left the place database (same model and detection options "
-                   "required); the scans it stored are not processed again")
-    p.add_argument("--skip-invalid", action=argparse.BooleanOptionalAction, default=True,
-                   help="skip scans that cannot be read or levelled, listed in report.json (default); "
-                   "--no-skip-invalid stops at the first one")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    _add_rerun(p)
-    p.set_defaults(func=_run_detect)
-
-
-def _run_detect(args):
-
-    from findernet.detect import DetectionConfig, run_detect
-    from findernet.models import load_model
-
-    model = load_model(args.model, device=args.device, weights=args.weights)
-    threshold = DetectionConfig().threshold if args.threshold is None else args.threshold
-    detection = DetectionConfig(radius=args.radius, top_k=args.top_k, threshold=threshold, verify=args.verify)
-    report = run_detect(args.sequence, args.out, model, args.model, detection, args.exclusion, args.db,
-                        args.use_poses, skip_invalid=args.skip_invalid, resume=args.resume)
-    if report["resumed_scans"]:
-        print(f"resumed: {report['resumed_scans']} scans were already processed in {report['database']}")
-    skipped = report["skipped"]
-    if skipped["count"]:
-        from collections import Counter
-
-        kinds = ", ".join(f"{n} {kind}" for kind, n in Counter(s["error"] for s in skipped["scans"]).most_common())
-        print(f"skipped {skipped['count']} of {report['n_scans']} scans ({kinds}); reasons in report.json")
-    timing = report["median_ms"]["total"]
-    print(f"{report['n_scans']} scans, {report['n_queries']} queries, {report['loops']} loops at distance <= "
-          f"{threshold:g}" + (f", {report['loops_correct']} within 4 m" if "loops_correct" in report else ""))
-    if timing is not None:
-        print(f"median query {timing:.1f} ms; {report['bytes_per_keyframe']:.0f} bytes per keyframe")
-    print(f"wrote {args.out}/loops.csv, best_matches.csv and report.json")
-    if args.rerun:
-        from findernet.detect import read_loop_pairs
-        from findernet.io import Sequence
-        from findernet.viewer import log_detection
-
-        recording = log_detection(Sequence.open(args.sequence), read_loop_pairs(args.out), args.rerun, model.config.dem)
-        print(f"wrote {recording}")
-
-
 def _add_detection_arguments(p):
     """Flags shared by 'eval detection' and 'experiment six-dof'."""
     p.add_argument("--sequence", type=Path, required=True, help="KITTI-layout sequence folder with poses")
@@ -490,7 +420,8 @@ def _run_close(args):
 
     import numpy as np
 
-    from findernet.closure import ClosureConfig, close_inputs, plot_registration, prepare_scan
+    from findernet.apps.close import plot_registration
+    from findernet.closure import ClosureConfig, close_inputs, prepare_scan
     from findernet.io import read_scan
 
     model, grid = _closure_model_and_grid(args)
@@ -902,7 +833,6 @@ COMMANDS = [
     _add_demo,
     _add_dem,
     _add_canonicalizer,
-    _add_detect,
     _add_eval_detection,
     _add_six_dof,
     _add_slam,

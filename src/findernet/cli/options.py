@@ -145,3 +145,22 @@ def float_list(text: str, flag: str, count: int) -> list[float]:
     if len(values) != count:
         raise ConfigError(f"{flag} takes {count} comma-separated numbers, got {text!r}")
     return values
+
+
+def add_config_options(parser, config_class, helps: dict[str, str], types: dict | None = None) -> None:
+    """One flag per named field of a Config dataclass: ``--top-k`` for ``top_k``, its default the field's, its type
+    the given one or a checked one for the default's kind; the Config checks the value's range when built."""
+    defaults = config_class()
+    for name, help in helps.items():
+        default = getattr(defaults, name)
+        kind = (types or {}).get(name) or {bool: None, int: integer(), float: number()}.get(type(default), str)
+        flag = "--" + name.replace("_", "-")
+        if isinstance(default, bool):
+            parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=default, help=help)
+        else:
+            parser.add_argument(flag, dest=name, type=kind, default=default, help=help)
+
+
+def config_from_options(config_class, args, names, **values):
+    """The Config built from the flags ``add_config_options`` made (and ``values`` for the rest)."""
+    return config_class(**{name: getattr(args, name) for name in names}, **values)

@@ -13,6 +13,23 @@ from findernet.errors import ConfigError
 INTERNAL = {"func", "command", "experiment", "evaluation", "command_words", "out_kind", "config_file"}
 
 
+def runnable_commands(parser) -> list[tuple[list[str], argparse.ArgumentParser]]:
+    """(words, parser) of every runnable sub-command, e.g. (["eval", "closure"], its parser)."""
+    found = []
+
+    def walk(node, words):
+        subparsers = [a for a in node._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subparsers:
+            found.append((words, node))
+            return
+        for name, child in subparsers[0].choices.items():
+            walk(child, [*words, name])
+
+    for name, child in next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices.items():
+        walk(child, [name])
+    return found
+
+
 def load_config_file(path: Path) -> dict:
     """The mapping in a YAML (.yaml / .yml) or TOML (.toml) file; ConfigError for anything else."""
     import yaml
@@ -41,8 +58,6 @@ def _config_path(argv: list[str]) -> Path | None:
 
 def _command(parser, argv: list[str]) -> tuple[list[str], argparse.ArgumentParser]:
     """The sub-command named by the leading words of ``argv`` (after any top-level options)."""
-    from findernet.cli import runnable_commands
-
     words = [w for w in argv if not w.startswith("-")]
     for names, command in sorted(runnable_commands(parser), key=lambda item: -len(item[0])):
         if any(words[k:k + len(names)] == names for k in range(min(len(words), 3))):

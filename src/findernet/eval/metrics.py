@@ -8,6 +8,7 @@ when missed. Items with an infinite distance (a method failed on the scan) are n
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -180,3 +181,17 @@ def evaluate_pairs(distance_matrix, positions, allowed) -> PRCurve:
     label = ground_truth_distances(positions)[rows, cols] < POSITIVE_M
     none = np.zeros(len(rows), bool)
     return sweep(distance_matrix[rows, cols], label, ~label, none, label)
+
+
+def p1_summary(run, sequence, exclusion: int) -> dict:
+    """P1 AP / max F1 / Recall@1 of a ``detect.SequenceRun``'s best matches against the sequence's ground truth,
+    over the scans it processed: a skipped scan is no candidate, and as a query it found nothing."""
+    position = {int(f): k for k, f in enumerate(sequence.frame_ids)}
+    row = {f: r for r, f in enumerate(run.frame_ids)}
+    best_index = np.array([-1 if m is None else row[m.candidate_id] for m in run.best], dtype=np.int64)
+    best_distance = np.array([math.inf if m is None else m.score for m in run.best])
+    order = np.array([position[f] for f in run.frame_ids], dtype=np.int64)
+    allowed = order[None, :] < order[:, None] - exclusion  # what detect_sequence searched: older, outside window
+    allowed[:, [row[s.frame] for s in run.skipped]] = False
+    result = evaluate_top1(best_index, best_distance, sequence.positions[order], allowed)
+    return {**result.summary(), "n_revisits": result.n_revisits}

@@ -9,27 +9,16 @@ project does not depend on GPL code. Trajectories are read and written as KITTI 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from findernet.errors import ConfigError, SequenceError
-from findernet.geometry import poses_from_quaternions
+from findernet.geometry import Trajectory, poses_from_quaternions
 
 TRAJECTORY_FORMATS = {12: "kitti", 8: "tum"}  # numbers per line -> format
 QUATERNION_TOLERANCE = 1e-3  # max | |q| - 1 | of a TUM quaternion, the rotation tolerance of io.sequence
-
-
-@dataclass(frozen=True)
-class Trajectory:
-    """Poses read from a trajectory file: K x 4 x 4 rigid motions, with TUM's timestamps (None for KITTI)."""
-
-    path: Path
-    format: str  # kitti | tum
-    poses: np.ndarray
-    times: np.ndarray | None
 
 
 def read_trajectory(path) -> Trajectory:
@@ -68,30 +57,6 @@ def read_trajectory(path) -> Trajectory:
         poses = poses_from_quaternions(rows[:, 1:])
     poses[:, :3, :3] = Rotation.from_matrix(poses[:, :3, :3]).as_matrix()
     return Trajectory(path, kind, poses, times)
-
-
-def interpolate_poses(trajectory: Trajectory, times: np.ndarray) -> np.ndarray:
-    """The trajectory's poses at ``times``: SLERP of rotation, linear translation between the two stamps
-    around each; a time outside the trajectory's span is a SequenceError (extrapolation would invent motion)."""
-    from scipy.spatial.transform import Slerp
-
-    if trajectory.times is None:
-        raise SequenceError(f"{trajectory.path}: a {trajectory.format.upper()} trajectory has no timestamps "
-                            "to interpolate at")
-    stamps, times = trajectory.times, np.asarray(times, dtype=np.float64)
-    outside = np.flatnonzero((times < stamps[0]) | (times > stamps[-1]))
-    if outside.size:
-        raise SequenceError(f"{trajectory.path}: covers t = {float(stamps[0])!r} .. {float(stamps[-1])!r} s, but "
-                            f"{outside.size} scan(s) lie outside it (first: scan {outside[0]} at "
-                            f"t = {float(times[outside[0]])!r} s)")
-    poses = np.tile(np.eye(4), (len(times), 1, 1))
-    if len(stamps) == 1:
-        poses[:] = trajectory.poses[0]
-        return poses
-    poses[:, :3, :3] = Slerp(stamps, Rotation.from_matrix(trajectory.poses[:, :3, :3]))(times).as_matrix()
-    for axis in range(3):
-        poses[:, axis, 3] = np.interp(times, stamps, trajectory.poses[:, axis, 3])
-    return poses
 
 
 def umeyama_alignment(source: np.ndarray, target: np.ndarray, with_scale: bool = False):

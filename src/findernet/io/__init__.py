@@ -1,91 +1,15 @@
-"""Point-cloud readers behind one registry: every reader returns float32 N x 4 (x, y, z, intensity)."""
+"""Point-cloud readers behind one registry: every reader returns float32 N x 4 (x, y, z, intensity).
 
-from __future__ import annotations
+The package front: the registry (``registry``), the readers it imports so that they register themselves, and
+``Sequence`` (a folder of scans with poses).
+"""
 
-import logging
-from collections.abc import Callable
-from pathlib import Path
-from typing import NamedTuple
-
-import numpy as np
-
-from findernet.errors import ScanReadError, UnsupportedFormatError
-
-logger = logging.getLogger(__name__)
-Reader = Callable[[Path], np.ndarray]
-_READERS: dict[str, Reader] = {}
-
-
-def register_reader(*extensions: str):
-    """Decorator: register ``fn(path) -> N x 4 float32`` for the given lower-case extensions."""
-
-    def wrap(fn: Reader) -> Reader:
-        for ext in extensions:
-            _READERS[ext.lower()] = fn
-        return fn
-
-    return wrap
-
-
-def supported_extensions() -> list[str]:
-    return sorted(_READERS)
-
-
-class ScanReadResult(NamedTuple):
-    """A scan with the number of NaN/Inf rows that were dropped from it."""
-
-    points: np.ndarray
-    dropped: int
-
-
-def read_scan(path, *, return_dropped: bool = False):
-    """Read one scan by extension as float32 N x 4, dropping (and logging) rows with NaN or Inf.
-
-    With ``return_dropped=True`` returns ``ScanReadResult(points, dropped)``.  Any problem with the
-    file raises ScanReadError naming the file and the problem.
-    """
-    path = Path(path)
-    reader = _READERS.get(path.suffix.lower())
-    if reader is None:
-        raise UnsupportedFormatError(
-            path, f"unknown extension {path.suffix!r}; supported: {', '.join(supported_extensions())}"
-        )
-    if not path.is_file():
-        raise ScanReadError(path, "no such file" if not path.exists() else "not a regular file")
-    if path.stat().st_size == 0:
-        raise ScanReadError(path, "empty file (0 bytes)")
-    try:
-        points = reader(path)
-    except ScanReadError:
-        raise
-    except (ValueError, OSError, EOFError, KeyError, IndexError, TypeError, OverflowError, MemoryError) as exc:
-        raise ScanReadError(path, f"malformed file ({type(exc).__name__}: {exc})") from exc
-    points = as_xyzi(points, path)
-    dropped = 0
-    if not np.isfinite(points).all():  # one flat pass; the per-row mask only when something is wrong
-        finite = np.isfinite(points).all(axis=1)
-        dropped = int(len(points) - np.count_nonzero(finite))
-        points = points[finite]
-        logger.warning("%s: dropped %d of %d points with NaN or Inf values", path, dropped, len(finite))
-    return ScanReadResult(points, dropped) if return_dropped else points
-
-
-def as_xyzi(points, source="array") -> np.ndarray:
-    """Validate and convert an array to contiguous float32 N x 4, adding zero intensity to N x 3."""
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] not in (3, 4):
-        raise ScanReadError(source, f"expected an N x 3 or N x 4 array, got shape {points.shape}")
-    if points.shape[1] == 3:
-        points = np.concatenate([points, np.zeros((len(points), 1), points.dtype)], axis=1)
-    with np.errstate(over="ignore", invalid="ignore"):  # out-of-range values become Inf, then dropped
-        return np.ascontiguousarray(points, dtype=np.float32)
-
-
-from findernet.io import kitti as _kitti  # noqa: E402,F401  (registers its reader)
-from findernet.io import las as _las  # noqa: E402,F401
-from findernet.io import numpy_io as _numpy_io  # noqa: E402,F401
-from findernet.io import pcd as _pcd  # noqa: E402,F401
-from findernet.io import ply as _ply  # noqa: E402,F401
-from findernet.io.sequence import Sequence  # noqa: E402
+from findernet.io import kitti as _kitti  # noqa: F401  (registers its reader)
+from findernet.io import las as _las  # noqa: F401
+from findernet.io import numpy_io as _numpy_io  # noqa: F401
+from findernet.io import pcd as _pcd  # noqa: F401
+from findernet.io import ply as _ply  # noqa: F401
+from findernet.io.registry import ScanReadResult, as_xyzi, read_scan, register_reader, supported_extensions
+from findernet.io.sequence import Sequence
 
 __all__ = ["ScanReadResult", "Sequence", "as_xyzi", "read_scan", "register_reader", "supported_extensions"]

@@ -16,7 +16,7 @@ import laspy
 import numpy as np
 
 from findernet.errors import ScanReadError
-from findernet.io import register_reader
+from findernet.io.registry import register_reader
 
 logger = logging.getLogger(__name__)
 _CHUNK_POINTS = 1_000_000

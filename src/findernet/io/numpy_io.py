@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from findernet.errors import ScanReadError
-from findernet.io import register_reader
+from findernet.io.registry import register_reader
 
 INTENSITY_NAMES = ("intensity", "i", "reflectance")
 

@@ -20,7 +20,7 @@ import lzf
 import numpy as np
 
 from findernet.errors import ConfigError, ScanReadError
-from findernet.io import register_reader
+from findernet.io.registry import as_xyzi, register_reader
 
 INTENSITY_NAMES = ("intensity", "i", "reflectance")
 _MAX_HEADER_BYTES = 1 << 16
@@ -219,8 +219,6 @@ def lzf_pack(plain: bytes) -> bytes:
 
 def write_pcd(path, points: np.ndarray, data: str = "binary") -> None:
     """Write N x 3 / N x 4 points as a PCD v0.7 file (fields x y z intensity, float32) readable by PCL."""
-    from findernet.io import as_xyzi
-
     pts = as_xyzi(points)
     if data not in ("ascii", "binary", "binary_compressed"):
         raise ConfigError(f"data must be ascii, binary or binary_compressed, got {data!r}")

@@ -14,7 +14,7 @@ import numpy as np
 from plyfile import PlyData, PlyElement, PlyListProperty, PlyParseError, PlyProperty
 
 from findernet.errors import ConfigError, ScanReadError
-from findernet.io import register_reader
+from findernet.io.registry import as_xyzi, register_reader
 
 INTENSITY_NAMES = ("intensity", "i", "reflectance", "scalar_intensity", "remission")
 _FORMATS = {"ascii": "=", "binary_little_endian": "<", "binary_big_endian": ">"}
@@ -68,8 +68,6 @@ def read_ply(path: Path) -> np.ndarray:
 
 def write_ply(path, points: np.ndarray, fmt: str = "binary_little_endian") -> None:
     """Write N x 3 / N x 4 points as a PLY vertex element (float x y z intensity)."""
-    from findernet.io import as_xyzi
-
     if fmt not in _FORMATS:
         raise ConfigError(f"fmt must be one of {', '.join(_FORMATS)}, got {fmt!r}")
     pts = as_xyzi(points)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from findernet.errors import SequenceError
+from findernet.io.registry import read_scan, supported_extensions
 
 SCAN_DIRS = ("velodyne",)
 FRAME_NUMBER = re.compile(r"[0-9]{1,18}")  # a scan's file stem: its frame number (fits an int64)
@@ -103,8 +104,6 @@ def scan_files(scan_dir: Path) -> tuple[np.ndarray, list[Path]]:
     (``9.bin``, ``10.bin``, ``011.bin``) are errors naming the files: name order and number order
     would otherwise disagree silently.
     """
-    from findernet.io import supported_extensions
-
     exts = set(supported_extensions())
     candidates = [p for p in scan_dir.iterdir() if p.suffix.lower() in exts and not p.name.startswith(".")]
     if not candidates:
@@ -212,8 +211,6 @@ class Sequence:
         return len(self.scan_paths)
 
     def scan(self, k: int) -> np.ndarray:
-        from findernet.io import read_scan
-
         return read_scan(self.scan_paths[k])
 
     def __iter__(self):

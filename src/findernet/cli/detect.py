@@ -1,0 +1,74 @@
+"""``findernet detect``: loops of a sequence against its own place database."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from findernet.cli.options import (
+    COUNT,
+    METRES,
+    NON_NEGATIVE,
+    add_config_options,
+    add_device,
+    add_model,
+    add_out,
+    add_rerun,
+    add_sequence,
+    config_from_options,
+    number,
+)
+from findernet.detect import DetectionConfig
+
+DETECTION_OPTIONS = {
+    "threshold": "learned distance at or below which the best match is a loop (default 3.5, calibrated for the "
+    "shipped cpu weights)",
+    "top_k": "FAISS candidates re-ranked per query (default 10)",
+    "verify": "best re-ranked candidates verified by registering their decoded DEMs; a loop must pass (default 3; "
+    "0 = the network's distance alone)",
+    "radius": "pose-prior search radius in m (default 15)",
+}
+
+
+def register(commands, experiment, evaluate):
+    p = commands.add_parser(
+        "detect", help="find loops in a sequence: query each scan against the older ones, then store it",
+        description="Process a KITTI-layout sequence in order. Each scan is canonicalised, rasterised and "
+        "encoded, queried against the stored keyframes outside the exclusion window (FAISS top-k on the "
+        "global descriptor, or the pose-prior radius with --use-poses; then DYT + Difference-CNN re-ranking, "
+        "then DEM-registration verification of the best --verify), and added to the place database together with "
+        "what it found. loops.csv (query, match, distance, yaw_deg, fitness) and best_matches.csv grow as scans "
+        "are processed; report.json says whether the run completed and which scans were skipped. An interrupted "
+        "run continues with --resume and ends as an uninterrupted one would.")
+    add_sequence(p)
+    add_out(p)
+    add_model(p)
+    add_config_options(p, DetectionConfig, DETECTION_OPTIONS,
+                       types={"threshold": number(), "top_k": COUNT, "verify": NON_NEGATIVE, "radius": METRES})
+    p.add_argument("--exclusion", type=NON_NEGATIVE, default=50,
+                   help="the most recent scans a query may not match (default 50 frames)")
+    p.add_argument("--use-poses", action="store_true",
+                   help="use the sequence's poses as pose priors (radius search) instead of FAISS")
+    p.add_argument("--db", type=Path, default=None,
+                   help="place database to create, or to continue with --resume (default OUT/places.db)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run that left the place database (same model and detection options "
+                   "required); the scans it stored are not processed again")
+    p.add_argument("--skip-invalid", action=argparse.BooleanOptionalAction, default=True,
+                   help="skip scans that cannot be read or levelled, listed in report.json (default); "
+                   "--no-skip-invalid stops at the first one")
+    add_device(p)
+    add_rerun(p)
+    p.set_defaults(func=run_detect)
+
+
+def run_detect(args):
+    from findernet.apps import detect
+    from findernet.models import load_model
+
+    model = load_model(args.model, device=args.device, weights=args.weights)
+    result = detect.run(sequence=args.sequence, out=args.out, model=model, model_name=args.model,
+                        detection=config_from_options(DetectionConfig, args, DETECTION_OPTIONS),
+                        exclusion=args.exclusion, db=args.db, use_poses=args.use_poses,
+                        skip_invalid=args.skip_invalid, resume=args.resume, rerun=args.rerun)
+    print(result.summary())

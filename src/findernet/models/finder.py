@@ -1,0 +1,121 @@
+"""The FinderNet module: DEM autoencoder, Differentiable Yaw Transformer, FeatureNet + Difference Layer CNN."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from findernet.errors import ShapeMismatchError
+from findernet.models.autoencoder import Autoencoder
+from findernet.models.config import ModelConfig
+from findernet.models.difference import DifferenceLayer, DistanceCNN, FeatureNet
+from findernet.models.dyt import YawTransformer, magnitude_spectrum, to_polar
+
+
+class FinderNet(nn.Module):
+    """The whole model; every method takes torch tensors and works batched (B pairs at once)."""
+
+    def __init__(self, config: ModelConfig | None = None):
+        super().__init__()
+        self.config = config = config or ModelConfig.cpu()
+        self.autoencoder = Autoencoder(config.hidden_channels, config.latent_channels)
+        self.yaw_transformer = YawTransformer(config.latent_size, config.dyt, config.yaw_bins, config.polar_radii,
+                                              config.dyt_window)
+        self.features = FeatureNet(config.latent_channels, config.feature_width, config.feature_stages,
+                                   config.feature_channels, config.feature_grid)
+        self.difference = DifferenceLayer()
+        self.distance_cnn = DistanceCNN(config.feature_channels, config.feature_grid ** 2, config.cnn_channels,
+                                        config.hidden)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def _check_dems(self, dems: torch.Tensor) -> torch.Tensor:
+        size = self.config.dem.size
+        if dems.ndim == 3:
+            dems = dems.unsqueeze(1)
+        if dems.ndim != 4 or dems.shape[1] != 1 or dems.shape[-2:] != (size, size):
+            raise ShapeMismatchError(
+                f"DEM batch of shape {tuple(dems.shape)} does not fit the {self.config.name!r} model, which "
+                f"expects B x 1 x {size} x {size} (DEMConfig(size={size}, resolution={self.config.dem.resolution})); "
+                "rasterise with model.config.dem"
+            )
+        return dems
+
+    def _check_latents(self, latents: torch.Tensor, what: str = "latent") -> None:
+        shape = (self.config.latent_channels, self.config.latent_size, self.config.latent_size)
+        if latents.ndim != 4 or tuple(latents.shape[1:]) != shape:
+            raise ShapeMismatchError(
+                f"{what} batch of shape {tuple(latents.shape)} does not fit the {self.config.name!r} model, "
+                f"which expects B x {shape[0]} x {shape[1]} x {shape[2]}"
+            )
+
+    def encode(self, dems: torch.Tensor) -> torch.Tensor:
+        """DEMs in metres (B x 1 x H x W, or B x H x W) -> latents B x C x H/4 x W/4."""
+        dems = self._check_dems(dems)
+        return self.autoencoder.encode(dems / self.config.height_scale)
+
+    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        """Latents -> reconstructed DEMs in metres, B x 1 x H x W."""
+        self._check_latents(latents)
+        return self.autoencoder.decode(latents) * self.config.height_scale
+
+    def align(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
+        """(yaw of T_ab = relative_pose(pose_a, pose_b) in radians (B), A resampled into B's orientation).
+
+        Pairs latent_a[i] with latent_b[i]; a single latent_a (1 x ...) is aligned onto every latent_b, its
+        spectrum computed once (a query against its candidates).
+        """
+        self._check_latents(latent_a, "latent_a")
+        self._check_latents(latent_b, "latent_b")
+        if latent_a.shape[0] not in (1, latent_b.shape[0]):
+            raise ShapeMismatchError(f"align compares pairs: latent_a holds {latent_a.shape[0]} latents, "
+                                     f"latent_b {latent_b.shape[0]}; pass one latent_a or as many as latent_b")
+        yaw, rotated, _ = self.yaw_transformer(latent_a, latent_b)
+        return yaw, rotated
+
+    def distance_aligned(self, rotated_a: torch.Tensor, latent_b: torch.Tensor,
+                         features_b: torch.Tensor | None = None) -> torch.Tensor:
+        """Distance (B) between yaw-aligned latents: FeatureNet -> Difference Layer -> Table 5 CNN.
+
+        ``features_b`` = self.features(latent_b) when already computed (a database's features are reusable).
+        Without autograd the volume is never materialised (``DistanceCNN.from_features``: same float32
+        numbers, several times faster); training keeps the literal volume -> CNN graph.
+        """
+        if features_b is None:
+            features_b = self.features(latent_b)
+        features_a = self.features(rotated_a)
+        if torch.is_grad_enabled():
+            return self.distance_cnn(self.difference(features_a, features_b))
+        return self.distance_cnn.from_features(features_a, features_b)
+
+    def distance(self, latent_a: torch.Tensor, latent_b: torch.Tensor) -> torch.Tensor:
+        """Learned distance (B), small = same place; aligns A onto B with the DYT first."""
+        _, rotated = self.align(latent_a, latent_b)
+        return self.distance_aligned(rotated, latent_b)
+
+    def global_descriptor(self, latents: torch.Tensor) -> torch.Tensor:
+        """Yaw- and translation-invariant descriptor (B x D, unit L2 norm) for FAISS candidate search.
+
+        Polar-resampled log magnitude spectrum of the latent (translation invariant), averaged into
+        rings, then the magnitude of its low angular harmonics (rotation invariant).
+        """
+        self._check_latents(latents)
+        dyt = self.yaw_transformer
+        polar = to_polar(magnitude_spectrum(latents, dyt.window_2d, log=True), dyt.spectral_grid)
+        batch, channels, angles, radii = polar.shape
+        rings = self.config.descriptor_rings
+        if radii % rings == 0:
+            polar = polar.reshape(batch, channels, angles, rings, radii // rings).mean(-1)
+        else:
+            polar = nn.functional.adaptive_avg_pool2d(polar, (angles, rings))
+        harmonics = torch.fft.rfft(polar, dim=2).abs()[:, :, : self.config.descriptor_harmonics]
+        harmonics[:, :, 0] = harmonics[:, :, 0] / angles
+        harmonics[:, :, 1:] = harmonics[:, :, 1:] * (2.0 / angles)
+        flat = harmonics.flatten(1)
+        return flat / flat.norm(dim=1, keepdim=True).clamp_min(1e-12)
+
+    def forward(self, dems_a: torch.Tensor, dems_b: torch.Tensor) -> torch.Tensor:
+        """Distance between two DEM batches (encode both, align, compare)."""
+        return self.distance(self.encode(dems_a), self.encode(dems_b))
