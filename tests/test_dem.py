@@ -1,9 +1,10 @@
 import numpy as np
 import pytest
 
+from findernet.apps.dem import save_dem_png
 from findernet.canonical import canonicalize
 from findernet.config import DEMConfig
-from findernet.dem import DEM, cell_indices, check_dem, dem_from_points, rasterize, save_dem_png
+from findernet.dem import DEM, cell_indices, check_dem, dem_from_points, rasterize
 from findernet.errors import ConfigError, InvalidScanError
 from scenes import synthetic_scene
 

@@ -8,7 +8,6 @@ the centre of cell (row, col) is x = (row + 0.5) * res - R, y = (col + 0.5) * re
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
@@ -97,30 +96,6 @@ def dem_from_points(
     """Canonicalise a raw scan and rasterise it: the whole front-end in one call."""
     canonical = canonicalize(points, canonical_config)
     return canonical, rasterize(canonical, config)
-
-
-def save_dem_png(dem: DEM, path) -> Path:
-    """Write the DEM as a viridis image (x up, y left, as seen from above) and the raw heights as .npy."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    if path.parent and not path.parent.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-    np.save(path.with_suffix(".npy"), dem.heights)
-    fig, ax = plt.subplots(figsize=(6, 5.2), dpi=110)
-    r = dem.radius
-    image = ax.imshow(dem.heights[::-1, ::-1], cmap="viridis", extent=[r, -r, -r, r], interpolation="nearest")
-    ax.set_xlabel("y (m, left is +)")
-    ax.set_ylabel("x (m, forward)")
-    ax.set_title(f"DEM {dem.size}x{dem.size} @ {dem.resolution} m, {dem.occupancy:.1%} occupied")
-    fig.colorbar(image, ax=ax, label="height above ground (m)")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
 
 
 def check_dem(heights: np.ndarray, size: int, source: str = "DEM") -> np.ndarray:

@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from findernet.config import SubmapConfig
+from findernet.config import Config, SubmapConfig
 from findernet.detect import DetectionConfig
 from findernet.errors import AgentError, FinderNetError, KeyFileError, SignatureError, WireFormatError
 from findernet.io import Sequence
@@ -126,8 +126,8 @@ class EventLog:
                 self._file = None
 
 
-@dataclass
-class AgentOptions:
+@dataclass(frozen=True)
+class AgentOptions(Config):
     """How an agent runs (the model is passed beside it); the CLI fills it from ``findernet agent`` flags."""
 
     robot: str
@@ -195,7 +195,7 @@ class Agent:
             self._own[keyframe.keyframe_id] = (message, self._sign(keyframe_key(self.robot, keyframe.keyframe_id),
                                                                    message))
 
-    def _encode(self, keyframe: wire.Keyframe) -> bytes:
+    def _encode(self, keyframe: wire.KeyframeMessage) -> bytes:
         """The wire message of an own keyframe: ``bits`` wide, or narrower to fit ``max_bytes``."""
         if self.options.max_bytes is None:
             return wire.encode(keyframe, self.options.bits)
@@ -374,7 +374,7 @@ class Agent:
             item = self._inbox.get(timeout=wait) if wait > 0 else self._inbox.get_nowait()
         except queue.Empty:
             return
-        batch: dict[tuple[str, int], tuple[wire.Keyframe, str, int]] = {}
+        batch: dict[tuple[str, int], tuple[wire.KeyframeMessage, str, int]] = {}
         while True:
             if item[0] == "keyframe":
                 self._check(*item[1:], batch)
