@@ -35,12 +35,14 @@ def load_config_file(path: Path) -> dict:
     import yaml
 
     if not path.is_file():
-        raise ConfigError(f"--config {path}: no such file")
+        hint = f"; the model is chosen with --model {path}" if str(path) in ("cpu", "paper") else ""
+        raise ConfigError(f"--config {path}: no such file (--config takes a YAML or TOML file{hint})")
     text = path.read_text(encoding="utf-8")
     try:
         values = tomllib.loads(text) if path.suffix.lower() == ".toml" else yaml.safe_load(text)
     except (yaml.YAMLError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"--config {path}: not valid {'TOML' if path.suffix == '.toml' else 'YAML'}: {exc}") from exc
+        kind = "TOML" if path.suffix.lower() == ".toml" else "YAML"
+        raise ConfigError(f"--config {path}: not valid {kind}: {' '.join(str(exc).split())}") from exc
     if not isinstance(values, dict):
         raise ConfigError(f"--config {path}: expected a mapping of option names to values")
     return values
