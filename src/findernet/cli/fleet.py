@@ -96,7 +96,7 @@ def run_agent(args):
                           "holding this robot's keyframes, to serve)")
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
-    logging.getLogger("findernet.agent").setLevel(logging.DEBUG if args.verbose else logging.INFO)
+    logging.getLogger("findernet.multirobot.agent").setLevel(logging.DEBUG if args.verbose else logging.INFO)
     if args.trust is None:
         print("findernet: warning: no --trust file: the multi-robot exchange is unauthenticated (any peer can "
               "publish as any robot)", file=sys.stderr)

@@ -56,7 +56,7 @@ from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, InterRobotDete
 from findernet.multirobot.signing import load_signer, load_trust
 from findernet.submap import submap_scan
 
-log = logging.getLogger("findernet.agent")
+log = logging.getLogger(__name__)
 
 PREFIX = "findernet"
 KEYFRAME_KEY = re.compile(rf"{PREFIX}/([A-Za-z0-9_-]{{1,32}})/keyframes/([0-9]{{1,10}})")

@@ -23,7 +23,7 @@ import torch
 
 from findernet.closure import ClosureConfig, LoopClosure, close
 from findernet.config import SubmapConfig
-from findernet.database import Keyframe, PlaceDatabase
+from findernet.database import PlaceDatabase, PlaceRecord
 from findernet.dem import dem_from_points
 from findernet.detect import DetectionConfig, LoopDetector, Match
 from findernet.errors import AgentError, ClosureError, FinderNetError, InvalidScanError, NoGroundPlaneError
@@ -31,7 +31,7 @@ from findernet.models import FinderNet, ModelConfig, decode_latents, encode_dems
 from findernet.multirobot import wire
 from findernet.submap import submap_scan
 
-log = logging.getLogger("findernet.multirobot")
+log = logging.getLogger(__name__)
 
 # Between robots there is no shared pose prior and the viewpoints differ more than along one robot's
 # drive (another platform, another altitude), so the learned stages rank the true place lower: more
@@ -70,9 +70,9 @@ def model_fingerprint(model: FinderNet) -> int:
     return crc
 
 
-def to_wire(keyframe: Keyframe, robot: str, model_tag: int, covariance=None) -> wire.Keyframe:
+def to_wire(keyframe: PlaceRecord, robot: str, model_tag: int, covariance=None) -> wire.KeyframeMessage:
     """A database keyframe (from ``LoopDetector.make_keyframe``) as the message another robot receives."""
-    return wire.Keyframe(
+    return wire.KeyframeMessage(
         robot=robot, keyframe_id=int(keyframe.id), timestamp=float(keyframe.timestamp or 0.0),
         latent=np.asarray(keyframe.latent, np.float32), roll_deg=keyframe.roll_deg, pitch_deg=keyframe.pitch_deg,
         plane=np.zeros(4, np.float32) if keyframe.plane is None else np.asarray(keyframe.plane, np.float32),
@@ -80,20 +80,20 @@ def to_wire(keyframe: Keyframe, robot: str, model_tag: int, covariance=None) -> 
         covariance=None if keyframe.pose_prior is None else covariance, model_tag=model_tag)
 
 
-def to_database(model: FinderNet, keyframe: wire.Keyframe) -> Keyframe:
+def to_database(model: FinderNet, keyframe: wire.KeyframeMessage) -> PlaceRecord:
     """A received keyframe as a database keyframe; the descriptor is recomputed (it is not sent)."""
     with torch.inference_mode():
         latent = torch.from_numpy(keyframe.latent)[None].to(model.device)
         descriptor = model.global_descriptor(latent)[0].cpu().numpy()
-    return Keyframe(id=keyframe.keyframe_id, latent=keyframe.latent, descriptor=descriptor,
-                    roll_deg=keyframe.roll_deg, pitch_deg=keyframe.pitch_deg, plane=keyframe.plane,
-                    sensor_height=keyframe.sensor_height, timestamp=keyframe.timestamp, pose_prior=keyframe.pose,
-                    source=keyframe.robot)
+    return PlaceRecord(id=keyframe.keyframe_id, latent=keyframe.latent, descriptor=descriptor,
+                       roll_deg=keyframe.roll_deg, pitch_deg=keyframe.pitch_deg, plane=keyframe.plane,
+                       sensor_height=keyframe.sensor_height, timestamp=keyframe.timestamp, pose_prior=keyframe.pose,
+                       source=keyframe.robot)
 
 
 def make_wire_keyframes(model: FinderNet, sequence, indices, robot: str, bits: int = wire.DEFAULT_BITS,
                         progress: bool = True, submap: SubmapConfig = SubmapConfig()
-                        ) -> tuple[list[wire.Keyframe], list[int]]:
+                        ) -> tuple[list[wire.KeyframeMessage], list[int]]:
     """A robot's scans (or submaps, ``findernet.submap``) as the other robots decode them (front-end, then
     the wire round trip). Scans without a usable ground plane are skipped; returns (keyframes, indices kept)."""
     from tqdm import tqdm
@@ -108,9 +108,11 @@ def make_wire_keyframes(model: FinderNet, sequence, indices, robot: str, bits: i
             log.warning("robot %s, scan %d skipped: %s", robot, k, exc)
             continue
         latent = encode_dems(model, [dem])[0]
-        keyframe = wire.Keyframe(robot, int(sequence.frame_ids[k]), float(times[k]) if times is not None else 0.0,
-                                 latent, canonical.roll_deg, canonical.pitch_deg,
-                                 np.asarray(canonical.plane, np.float32), canonical.sensor_height, model_tag=tag)
+        keyframe = wire.KeyframeMessage(robot, int(sequence.frame_ids[k]),
+                                        float(times[k]) if times is not None else 0.0,
+                                        latent, canonical.roll_deg, canonical.pitch_deg,
+                                        np.asarray(canonical.plane, np.float32), canonical.sensor_height,
+                                        model_tag=tag)
         keyframes.append(wire.decode(wire.encode(keyframe, bits)))  # what the other robots see
         kept.append(k)
     return keyframes, kept
@@ -120,8 +122,8 @@ def make_wire_keyframes(model: FinderNet, sequence, indices, robot: str, bits: i
 class InterRobotLoop:
     """A verified loop: ``T`` maps points of the match's scan into the query's sensor frame."""
 
-    query: wire.Keyframe
-    match: wire.Keyframe
+    query: wire.KeyframeMessage
+    match: wire.KeyframeMessage
     distance: float
     closure: LoopClosure
 
@@ -185,7 +187,7 @@ class InterRobotDetector:
             notes = database.notes()
             self._backlog.extend((robot, i, int(notes.get(i, {}).get("own", 0))) for i in pending)
 
-    def make_keyframe(self, points, keyframe_id: int, pose=None, timestamp=None) -> Keyframe:
+    def make_keyframe(self, points, keyframe_id: int, pose=None, timestamp=None) -> PlaceRecord:
         """This robot's front-end: canonicalise, rasterise and encode one of its own scans."""
         return self._detector(self.robot).make_keyframe(points, keyframe_id, pose, timestamp)
 
@@ -199,13 +201,13 @@ class InterRobotDetector:
     def robots(self) -> list[str]:
         return sorted(self._detectors)
 
-    def get(self, robot: str, keyframe_id: int) -> wire.Keyframe | None:
+    def get(self, robot: str, keyframe_id: int) -> wire.KeyframeMessage | None:
         """The keyframe held for (robot, id), read from its store, or None."""
         if not self.holds(robot, keyframe_id):
             return None
         return to_wire(self._detectors[robot].database.get(keyframe_id), robot, self.model_tag)
 
-    def keyframes(self, robot: str) -> list[wire.Keyframe]:
+    def keyframes(self, robot: str) -> list[wire.KeyframeMessage]:
         """Every keyframe held of ``robot``, by id, read from its store."""
         if robot not in self._detectors:
             return []
@@ -217,7 +219,7 @@ class InterRobotDetector:
         """Other robots' stored keyframes not yet matched against this robot's."""
         return len(self._backlog)
 
-    def add(self, keyframe: wire.Keyframe) -> list[InterRobotLoop]:
+    def add(self, keyframe: wire.KeyframeMessage) -> list[InterRobotLoop]:
         """Store one of this robot's keyframes and return the loops it closes with every other robot's."""
         if keyframe.robot != self.robot:
             raise AgentError(f"add takes robot {self.robot!r}'s keyframes, got robot {keyframe.robot!r}'s (store "
@@ -234,7 +236,7 @@ class InterRobotDetector:
         self._held[self.robot].add(keyframe.keyframe_id)
         return loops
 
-    def store(self, keyframes: list[wire.Keyframe]) -> None:
+    def store(self, keyframes: list[wire.KeyframeMessage]) -> None:
         """Store and index other robots' new keyframes (one transaction per robot and chunk; the next chunk's
         descriptors are computed while this one is written) and queue them for ``detect_backlog``."""
         if any(k.robot == self.robot for k in keyframes):
@@ -272,7 +274,7 @@ class InterRobotDetector:
             self._detectors[robot].database.set_meta({DETECTED_META: self._matched[robot]})
         return loops
 
-    def decoded_dem(self, keyframe: wire.Keyframe) -> np.ndarray:
+    def decoded_dem(self, keyframe: wire.KeyframeMessage) -> np.ndarray:
         """The DEM reconstructed from the latent (heights >= 0, like a rasterised DEM)."""
         key = (keyframe.robot, keyframe.keyframe_id)
         if key in self._dems:
@@ -283,14 +285,15 @@ class InterRobotDetector:
                 self._dems.popitem(last=False)
         return self._dems[key]
 
-    def close(self, query: wire.Keyframe, match: wire.Keyframe, yaw: float | None) -> LoopClosure:
+    def close(self, query: wire.KeyframeMessage, match: wire.KeyframeMessage, yaw: float | None) -> LoopClosure:
         """T mapping the match's points into the query's frame, from the decoded DEMs (seed 7.5.3)."""
         return close(query, match, self.decoded_dem(query), self.decoded_dem(match),
                      yaw_prior=yaw if self.dyt_prior else None, config=self.closure_config,
                      resolution=self.model.config.dem.resolution, decoded=True,
                      decoder_offset=self.model.config.decoder_offset)
 
-    def _verify(self, query: wire.Keyframe, robot: str, matches: list[Match]) -> list[InterRobotLoop]:
+    def _verify(self, query: wire.KeyframeMessage, robot: str, matches: list[Match]
+                ) -> list[InterRobotLoop]:
         loops = []
         for match in [m for m in matches if m.is_loop][: self.max_closures]:
             candidate = self.get(robot, match.candidate_id)
