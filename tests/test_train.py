@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from findernet.apps.train import run_train
 from findernet.errors import ConfigError
 from findernet.geometry import rpy_matrix, se3
 from findernet.io.kitti import write_kitti_bin
@@ -80,7 +81,8 @@ def test_miner_respects_distances(sequence):
 
 
 def test_tiny_training_lowers_loss_and_resumes(sequence, tmp_path):
-    report = train([sequence], sequence, tmp_path, "cpu", TINY, progress=False)
+    report = run_train(sequences=[sequence], val=sequence, out=tmp_path, model="cpu", config=TINY,
+                       progress=False).report
     rows = report["metrics"]
     assert len(rows) == 3
     assert rows[-1]["loss"] < rows[0]["loss"]
@@ -91,7 +93,8 @@ def test_tiny_training_lowers_loss_and_resumes(sequence, tmp_path):
     assert list(csv.DictReader(open(tmp_path / "metrics.csv")))[-1]["epoch"] == "3"
     assert any(p.suffix == ".npy" for p in (tmp_path / "cache").iterdir())
     longer = TrainConfig(**{**TINY.__dict__, "epochs": 4})
-    resumed = train([sequence], sequence, tmp_path, "cpu", longer, resume=True, progress=False)
+    resumed = run_train(sequences=[sequence], val=sequence, out=tmp_path, model="cpu", config=longer, resume=True,
+                        progress=False).report
     assert [r["epoch"] for r in resumed["metrics"]] == [1, 2, 3, 4]
     assert resumed["metrics"][:3] == rows
     with pytest.raises(ConfigError, match="other settings"):
