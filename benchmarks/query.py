@@ -42,7 +42,7 @@ import faiss
 import numpy as np
 import torch
 
-from findernet.database import Keyframe, PlaceDatabase, derived_path
+from findernet.database import PlaceDatabase, PlaceRecord, derived_path
 from findernet.detect import (
     FRONT_END,
     INDEX_FILE,
@@ -81,7 +81,7 @@ def perturbed_scan(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return transform_points(se3(rpy_matrix(0.0, 0.0, rng.uniform(-np.pi, np.pi))), keep)
 
 
-def filler_keyframes(model, real: list[Keyframe], count: int, first_id: int, rng, batch: int = 64):
+def filler_keyframes(model, real: list[PlaceRecord], count: int, first_id: int, rng, batch: int = 64):
     """``count`` perturbed copies of the real keyframes' latents (descriptors recomputed from them),
     yielded as (keyframe, index of the real keyframe copied); made in whole batches, so that a longer stream
     starts with a shorter one's keyframes."""
@@ -98,9 +98,9 @@ def filler_keyframes(model, real: list[Keyframe], count: int, first_id: int, rng
             descriptors = model.global_descriptor(copies).numpy()
             for j in range(min(batch, count - made)):
                 original = real[source[j]]
-                yield Keyframe(id=first_id + made + j, latent=copies[j].numpy(), descriptor=descriptors[j],
-                               roll_deg=original.roll_deg, pitch_deg=original.pitch_deg, plane=original.plane,
-                               sensor_height=original.sensor_height, source=f"copy of {original.source}"), source[j]
+                yield PlaceRecord(id=first_id + made + j, latent=copies[j].numpy(), descriptor=descriptors[j],
+                                  roll_deg=original.roll_deg, pitch_deg=original.pitch_deg, plane=original.plane,
+                                  sensor_height=original.sensor_height, source=f"copy of {original.source}"), source[j]
             made += batch
 
 
@@ -158,7 +158,7 @@ def index_bytes(index) -> int:
     return held
 
 
-def build_stores(model, real: list[Keyframe], sizes: list[int], store_dir: Path, rng,
+def build_stores(model, real: list[PlaceRecord], sizes: list[int], store_dir: Path, rng,
                  key: dict) -> tuple[list[Path], np.ndarray]:
     """Nested stores (one keyframe stream, cut at each size), written in bulk transactions; returns their paths
     and, per keyframe id, the real keyframe it shows.  Each store is closed and marked complete (a JSON beside
@@ -194,7 +194,7 @@ def build_stores(model, real: list[Keyframe], sizes: list[int], store_dir: Path,
     return paths, origin
 
 
-def prepared_stores(args, model, real: list[Keyframe], store_dir: Path) -> tuple[list[Path], np.ndarray]:
+def prepared_stores(args, model, real: list[PlaceRecord], store_dir: Path) -> tuple[list[Path], np.ndarray]:
     """``build_stores`` for this run's seed, sizes, scans and model (their own random stream, so that reused
     stores meet the same queries)."""
     key = {"seed": args.seed, "scans": str(args.scans), "config": args.config, "weights": str(args.weights)}

@@ -13,16 +13,16 @@ import warnings
 import numpy as np
 import pytest
 
-from findernet.database import Keyframe, PlaceDatabase, dequantize_latent, derived_path, quantize_latent
+from findernet.database import PlaceDatabase, PlaceRecord, dequantize_latent, derived_path, quantize_latent
 from findernet.errors import CorruptRecordError, DatabaseError
 
 
-def make_keyframe(k: int, rng: np.random.Generator, with_pose: bool = True) -> Keyframe:
+def make_keyframe(k: int, rng: np.random.Generator, with_pose: bool = True) -> PlaceRecord:
     latent = np.maximum(rng.normal(size=(4, 12, 12)), 0).astype(np.float32) * (k + 1)
     descriptor = rng.normal(size=32).astype(np.float32)
     pose = np.eye(4)
     pose[:3, 3] = [k * 2.0, -k, 0.5]
-    return Keyframe(id=100 + k, latent=latent, descriptor=descriptor / np.linalg.norm(descriptor),
+    return PlaceRecord(id=100 + k, latent=latent, descriptor=descriptor / np.linalg.norm(descriptor),
                     roll_deg=0.5 * k, pitch_deg=-0.25 * k, plane=np.array([0.01, 0.02, 0.999, 1.73]),
                     sensor_height=1.73, timestamp=10.0 + k, pose_prior=pose if with_pose else None,
                     source=f"velodyne/{k:06d}.bin")
@@ -120,12 +120,12 @@ CRASH_SCRIPT = textwrap.dedent(
     """
     import sys
     import numpy as np
-    from findernet.database import Keyframe, PlaceDatabase
+    from findernet.database import PlaceDatabase, PlaceRecord
     rng = np.random.default_rng(0)
     db = PlaceDatabase(sys.argv[1])
     for k in range(100000):
         latent = rng.random((4, 50, 50), dtype=np.float32)
-        db.add(Keyframe(id=k, latent=latent, descriptor=rng.random(64, dtype=np.float32)), note={"k": k})
+        db.add(PlaceRecord(id=k, latent=latent, descriptor=rng.random(64, dtype=np.float32)), note={"k": k})
         print(k, flush=True)
     """
 )

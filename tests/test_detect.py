@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from findernet.cli import main
-from findernet.database import Keyframe, PlaceDatabase
+from findernet.database import PlaceDatabase, PlaceRecord
 from findernet.detect import DetectionConfig, LoopDetector, Verification, detect_sequence
 from findernet.errors import CheckpointError, ConfigError, DatabaseError, NoGroundPlaneError
 from findernet.geometry import rpy_matrix, se3, transform_points
@@ -163,7 +163,8 @@ def test_empty_database_and_ground_less_scan_are_clear_errors(model, tmp_path):
 
 def test_database_of_another_configuration_is_refused(model, tmp_path):
     with PlaceDatabase(tmp_path / "other.db") as database:
-        database.add(Keyframe(id=0, latent=np.zeros((4, 125, 125), np.float32), descriptor=np.ones(8, np.float32)))
+        database.add(PlaceRecord(id=0, latent=np.zeros((4, 125, 125), np.float32),
+                                 descriptor=np.ones(8, np.float32)))
         with pytest.raises(DatabaseError, match="125"):
             LoopDetector(model, database)
 

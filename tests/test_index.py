@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from findernet.database import Keyframe, PlaceDatabase
+from findernet.database import PlaceDatabase, PlaceRecord
 from findernet.detect import DetectionConfig, IndexConfig, LoopDetector
 from findernet.errors import ConfigError
 from findernet.models import FinderNet, ModelConfig
@@ -29,10 +29,10 @@ def clustered(n: int, rng: np.random.Generator, places: int = 200) -> np.ndarray
     return (rows / np.linalg.norm(rows, axis=1, keepdims=True)).astype(np.float32)
 
 
-def keyframes(model, descriptors: np.ndarray, first_id: int = 0) -> list[Keyframe]:
+def keyframes(model, descriptors: np.ndarray, first_id: int = 0) -> list[PlaceRecord]:
     size = model.config.latent_size
     latent = np.zeros((model.config.latent_channels, size, size), dtype=np.float32)
-    return [Keyframe(id=first_id + k, latent=latent, descriptor=d) for k, d in enumerate(descriptors)]
+    return [PlaceRecord(id=first_id + k, latent=latent, descriptor=d) for k, d in enumerate(descriptors)]
 
 
 def detector_over(model, path, descriptors, index: IndexConfig) -> LoopDetector:

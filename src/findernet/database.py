@@ -79,7 +79,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class Keyframe:
+class PlaceRecord:
     """One place: its latent (C x h x w), global descriptor (D), canonicalisation and optional pose prior.
 
     ``roll_deg``/``pitch_deg``/``plane``/``sensor_height`` are those of ``CanonicalScan``; the plane is
@@ -358,12 +358,12 @@ class PlaceDatabase:
                 raise DatabaseError(f"{self.path}: could not {what} ({exc})") from exc
             raise
 
-    def add(self, keyframe: Keyframe, note: dict | None = None) -> None:
+    def add(self, keyframe: PlaceRecord, note: dict | None = None) -> None:
         """Store one keyframe durably: when this returns the keyframe survives a crash of the process.
         ``note`` (JSON-able) is stored under the keyframe's id in the same transaction: both or neither."""
         self.add_many([keyframe], [note])
 
-    def add_many(self, keyframes: list[Keyframe], notes: list | None = None) -> None:
+    def add_many(self, keyframes: list[PlaceRecord], notes: list | None = None) -> None:
         """Store keyframes (and per keyframe an optional note) in one transaction: all or none, one fsync;
         the bulk path for building a large store."""
         notes = [None] * len(keyframes) if notes is None else list(notes)
@@ -393,7 +393,7 @@ class PlaceDatabase:
         self.meta.update(new_meta)
         self._mirror([(None, *record) for record in records])
 
-    def _record(self, keyframe: Keyframe, meta: dict) -> tuple[tuple, dict]:
+    def _record(self, keyframe: PlaceRecord, meta: dict) -> tuple[tuple, dict]:
         """A keyframe's stored fields (column order, without seq and crc) and the meta entries it adds."""
         latent = np.asarray(keyframe.latent, dtype=np.float32)
         descriptor = np.ascontiguousarray(keyframe.descriptor, dtype=np.float32).ravel()
@@ -520,10 +520,10 @@ class PlaceDatabase:
         shape = self.meta.get("latent_shape")
         return None if shape is None else tuple(int(v) for v in shape.split("x"))
 
-    def get(self, keyframe_id) -> Keyframe:
+    def get(self, keyframe_id) -> PlaceRecord:
         return self.get_many([keyframe_id])[0]
 
-    def get_many(self, keyframe_ids) -> list[Keyframe]:
+    def get_many(self, keyframe_ids) -> list[PlaceRecord]:
         """Keyframes by id, in the order asked; a damaged record raises CorruptRecordError naming it."""
         keyframe_ids = [int(k) for k in keyframe_ids]
         if not keyframe_ids:
@@ -557,7 +557,7 @@ class PlaceDatabase:
                                      "(checksum mismatch)")
         return {note_id: json.loads(text) for note_id, text, _ in rows}
 
-    def _decode(self, row) -> Keyframe:
+    def _decode(self, row) -> PlaceRecord:
         if _record_crc(row[1:10]) != row[10]:
             raise CorruptRecordError(self.path, [row[1]], [], f"{self.path}: keyframe {row[1]} is damaged "
                                      "(checksum mismatch); the other records are unaffected")
@@ -567,7 +567,7 @@ class PlaceDatabase:
         offset = np.frombuffer(offset, dtype=np.float32)
         codes = np.frombuffer(self._dctx.decompress(latent), dtype=np.uint8).reshape(shape)
         canonical = np.frombuffer(canonical, dtype=np.float64)
-        return Keyframe(
+        return PlaceRecord(
             id=keyframe_id,
             latent=dequantize_latent(codes, scale, offset),
             descriptor=np.frombuffer(descriptor, dtype=np.float32).copy(),

@@ -37,7 +37,7 @@ import torch
 from findernet.canonical import canonicalize
 from findernet.closure import ClosureConfig, decoded_config, register_dems, registration_verified
 from findernet.config import CanonicalConfig, Config
-from findernet.database import Keyframe, PlaceDatabase
+from findernet.database import PlaceDatabase, PlaceRecord
 from findernet.dem import rasterize
 from findernet.errors import (
     ClosureError,
@@ -331,7 +331,7 @@ class LoopDetector:
                 log.warning("%s; the next open rebuilds it", exc)
 
     # --- front-end ---------------------------------------------------------------------------------
-    def make_keyframe(self, points, keyframe_id: int, pose_prior=None, timestamp=None, source: str = "") -> Keyframe:
+    def make_keyframe(self, points, keyframe_id: int, pose_prior=None, timestamp=None, source: str = "") -> PlaceRecord:
         """Canonicalise, rasterise and encode one scan (an N x 3/4 array or a point-cloud file)."""
         timings = self.timings = QueryTimings()
         started = time.perf_counter()
@@ -351,7 +351,7 @@ class LoopDetector:
             heights = torch.from_numpy(dem.heights)[None, None].to(self.model.device)
             latent = self.model.encode(heights)
             descriptor = self.model.global_descriptor(latent)
-        keyframe = Keyframe(
+        keyframe = PlaceRecord(
             id=int(keyframe_id), latent=latent[0].cpu().numpy(), descriptor=descriptor[0].cpu().numpy(),
             roll_deg=canonical.roll_deg, pitch_deg=canonical.pitch_deg, plane=np.asarray(canonical.plane),
             sensor_height=canonical.sensor_height, timestamp=timestamp,
@@ -360,14 +360,14 @@ class LoopDetector:
         timings.add("encode", started)
         return keyframe
 
-    def add(self, keyframe: Keyframe, note: dict | None = None) -> None:
+    def add(self, keyframe: PlaceRecord, note: dict | None = None) -> None:
         """Store a ready keyframe durably (with an optional note, in the same transaction) and index its
         descriptor."""
         self.database.add(keyframe, note)
         self._index_rows(keyframe.descriptor)
         self._save_when_due()
 
-    def add_many(self, keyframes: list[Keyframe], notes: list | None = None) -> None:
+    def add_many(self, keyframes: list[PlaceRecord], notes: list | None = None) -> None:
         """Store keyframes in one transaction (``PlaceDatabase.add_many``) and index their descriptors."""
         if not keyframes:
             return
@@ -382,7 +382,7 @@ class LoopDetector:
         self.index.add(rows)
 
     def add_scan(self, points, pose_prior=None, timestamp=None, keyframe_id: int | None = None,
-                 source: str = "") -> Keyframe:
+                 source: str = "") -> PlaceRecord:
         """canonicalise -> DEM -> encode -> store; the id defaults to the next free integer."""
         if keyframe_id is None:
             keyframe_id = int(self.database.ids.max()) + 1 if len(self.database) else 0
@@ -392,11 +392,11 @@ class LoopDetector:
 
     # --- search ------------------------------------------------------------------------------------
     def query(self, query, pose_prior=None, exclude_recent: int = 0, exhaustive: bool = False) -> list[Match]:
-        """Matches of a scan (array or file) or a Keyframe, best first.
+        """Matches of a scan (array or file) or a PlaceRecord, best first.
 
         ``exclude_recent``: the most recently added keyframes to leave out (a temporal exclusion window).
         ``pose_prior`` (4 x 4, in the database's frame) switches stage (a) to the radius search; a query
-        Keyframe's own stored prior is not used implicitly (it may live in another robot's frame).
+        PlaceRecord's own stored prior is not used implicitly (it may live in another robot's frame).
         ``exhaustive`` re-ranks every eligible keyframe instead (the reference the two stages approximate).
         """
         total_started = time.perf_counter()
@@ -404,7 +404,7 @@ class LoopDetector:
             raise DatabaseError(f"{self.database.path}: the place database is empty; add keyframes before querying")
         if exclude_recent < 0:
             raise ConfigError(f"exclude_recent must be >= 0, got {exclude_recent}")
-        if isinstance(query, Keyframe):
+        if isinstance(query, PlaceRecord):
             keyframe = query
             self.timings = QueryTimings()
         else:
@@ -454,7 +454,7 @@ class LoopDetector:
         keep = found[0] >= 0
         return found[0][keep], scores[0][keep]
 
-    def _rerank(self, keyframe: Keyframe, positions, similarity, prior_distance, query_id) -> list[Match]:
+    def _rerank(self, keyframe: PlaceRecord, positions, similarity, prior_distance, query_id) -> list[Match]:
         """DYT + Difference-CNN distance of the query against each candidate, in batches; best first."""
         if len(positions) == 0:
             return []
@@ -480,7 +480,7 @@ class LoopDetector:
             for k in order
         ]
 
-    def _verify(self, keyframe: Keyframe, matches: list[Match]) -> list[Match]:
+    def _verify(self, keyframe: PlaceRecord, matches: list[Match]) -> list[Match]:
         """Stage (c): register the decoded DEMs of the query and of its ``verify`` best candidates, with
         DYT's yaw as prior; those re-ordered by Verification.score first, then the unverified rest (never a
         loop)."""

@@ -134,7 +134,7 @@ def test_malformed_and_oversized_messages_are_rejected_and_the_agent_keeps_servi
     _, events = agents.start("B", "B", "--detect", "--listen", ENDPOINT.format(port))
     tag = model_fingerprint(pooling_model())
     latent = np.maximum(np.random.default_rng(1).normal(size=(4, 50, 50)), 0).astype(np.float32)
-    valid = wire.encode(wire.Keyframe("X", 7, 1.0, latent, model_tag=tag))
+    valid = wire.encode(wire.KeyframeMessage("X", 7, 1.0, latent, model_tag=tag))
     batch = _malformed_batch(valid, 1000)
     assert not any(wire_ok(m) for m in batch)
     with zenoh.open(zenoh_config(listen=(), connect=(ENDPOINT.format(port),))) as session:
@@ -147,7 +147,7 @@ def test_malformed_and_oversized_messages_are_rejected_and_the_agent_keeps_servi
         session.put("findernet/X/keyframes/5000", b"\0" * (wire.MAX_MESSAGE_BYTES + 1), **block)
         session.put("findernet/X/keyframes/not-a-number", valid, **block)
         session.put("findernet/X/keyframes/8", valid, **block)  # valid bytes under another keyframe's key
-        reshaped = wire.encode(wire.Keyframe("X", 9, 1.0, latent.reshape(4, 25, 100), model_tag=tag))
+        reshaped = wire.encode(wire.KeyframeMessage("X", 9, 1.0, latent.reshape(4, 25, 100), model_tag=tag))
         session.put("findernet/X/keyframes/9", reshaped, **block)  # well-formed, but not this model's shape
         session.put("findernet/X/keyframes/7", valid, **block)
         agents.wait(events, lambda ev: [e for e in ev if e["event"] == "keyframe" and e["keyframe"] == 7],

@@ -104,9 +104,9 @@ def test_signed_exchange_refuses_forgeries_and_serves_the_genuine_peer(agents, r
         assert sorted(database.ids) == list(range(6)), "forged keyframes never reach the state folder"
 
 
-def _keyframe(tag: int, seed: int, timestamp: float = 1.0) -> wire.Keyframe:
+def _keyframe(tag: int, seed: int, timestamp: float = 1.0) -> wire.KeyframeMessage:
     latent = np.maximum(np.random.default_rng(seed).normal(size=(4, 50, 50)), 0).astype(np.float32)
-    return wire.Keyframe("X", 7, timestamp, latent, model_tag=tag)
+    return wire.KeyframeMessage("X", 7, timestamp, latent, model_tag=tag)
 
 
 def test_a_differing_second_copy_is_logged_as_a_conflict_and_the_first_kept(agents):

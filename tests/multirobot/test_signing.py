@@ -28,7 +28,7 @@ def fleet(tmp_path):
         add_to_trust(tmp_path / "trust.json", robot, public_key_text(key.public_key()))
         signers[robot] = load_signer(tmp_path / f"{robot}.key", robot)
     latent = np.maximum(np.random.default_rng(3).normal(size=(4, 50, 50)), 0).astype(np.float32)
-    message = wire.encode(wire.Keyframe("A", 7, 1.5, latent, model_tag=0x1234))
+    message = wire.encode(wire.KeyframeMessage("A", 7, 1.5, latent, model_tag=0x1234))
     return signers, load_trust(tmp_path / "trust.json"), message
 
 

@@ -24,8 +24,8 @@ def _sparse_latent(seed: int = 0, shape=(4, 50, 50)) -> np.ndarray:
     return latent
 
 
-def _keyframe(pose: bool = True, seed: int = 0) -> wire.Keyframe:
-    return wire.Keyframe(
+def _keyframe(pose: bool = True, seed: int = 0) -> wire.KeyframeMessage:
+    return wire.KeyframeMessage(
         robot="drone_A", keyframe_id=42, timestamp=12.5, latent=_sparse_latent(seed), roll_deg=3.0,
         pitch_deg=-4.5, plane=np.array([0.05, -0.07, 0.99, 1.73], np.float32), sensor_height=1.73,
         pose=np.array([[0, -1, 0, 10.0], [1, 0, 0, -3.0], [0, 0, 1, 0.5], [0, 0, 0, 1]]) if pose else None,
@@ -72,11 +72,11 @@ def test_rate_control_picks_the_finest_width_within_the_budget():
 def test_encoder_rejects_bad_robot_ids_and_latents():
     for robot in ["", "a/b", "x" * 33, "é", "a*"]:
         with pytest.raises(WireFormatError, match="robot id"):
-            wire.encode(wire.Keyframe(robot, 0, 0.0, _sparse_latent()))
+            wire.encode(wire.KeyframeMessage(robot, 0, 0.0, _sparse_latent()))
     with pytest.raises(WireFormatError, match="finite"):
-        wire.encode(wire.Keyframe("A", 0, 0.0, np.full((4, 8, 8), np.nan, np.float32)))
+        wire.encode(wire.KeyframeMessage("A", 0, 0.0, np.full((4, 8, 8), np.nan, np.float32)))
     with pytest.raises(WireFormatError, match="32 bits"):
-        wire.encode(wire.Keyframe("A", 2**32, 0.0, _sparse_latent()))
+        wire.encode(wire.KeyframeMessage("A", 2**32, 0.0, _sparse_latent()))
 
 
 def _recrc(body: bytes) -> bytes:

@@ -20,19 +20,17 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
 import zstandard
 from tqdm import tqdm
 
 from findernet.canonical import canonicalize
-from findernet.closure import ClosureConfig, decoded_config
 from findernet.config import DEMConfig
 from findernet.dem import dem_from_points, rasterize
-from findernet.detect import DetectionConfig, pick_verified
 from findernet.eval.metrics import POSITIVE_M, Exclusion, evaluate_top1, ground_truth_distances
 from findernet.io import Sequence
 from findernet.models import FinderNet, encode_dems
 from findernet.multirobot import wire
+from findernet.retrieval import best_matches
 
 HDL64_FOV_DEG = (2.0, -24.8)  # up, down
 ZSTD_LEVEL = 19
@@ -65,48 +63,11 @@ def dem_bytes(heights: np.ndarray, step: float = 0.1) -> int:
     return _zstd(np.clip(np.rint(np.asarray(heights) / step), 0, 255).astype(np.uint8).tobytes())
 
 
-def _descriptors(model: FinderNet, latents: np.ndarray, batch: int = 64) -> np.ndarray:
-    out = []
-    with torch.inference_mode():
-        for start in range(0, len(latents), batch):
-            out.append(model.global_descriptor(torch.from_numpy(latents[start:start + batch])).numpy())
-    return np.concatenate(out)
-
-
-def best_matches(model: FinderNet, latents: np.ndarray, allowed: np.ndarray, top_k: int = 5,
-                 progress: bool = False, desc: str = "P1", verify: int = 0,
-                 offset_weight: float = DetectionConfig.offset_weight) -> tuple[np.ndarray, np.ndarray]:
-    """Each query's top-1 among its allowed scans: top-k by descriptor, re-ranked by the learned distance
-    and, with ``verify``, the best ``verify`` of those re-ordered by their decoded DEMs' registration
-    (``detect.pick_verified``, as ``LoopDetector``).
-    Returns (index, score), -1 / inf where a query has no allowed scan."""
-    descriptors = _descriptors(model, latents)
-    registration = decoded_config(ClosureConfig(icp=False))
-    similarity = np.where(allowed, descriptors @ descriptors.T, -np.inf)
-    n = len(latents)
-    best_index, best_distance = np.full(n, -1), np.full(n, np.inf)
-    with torch.inference_mode():
-        for i in tqdm(range(n), desc=desc, unit="query", disable=not progress):
-            candidates = np.argsort(-similarity[i], kind="stable")[:top_k]
-            candidates = candidates[np.isfinite(similarity[i, candidates])]
-            if not len(candidates):
-                continue
-            yaw, rotated = model.align(torch.from_numpy(latents[i:i + 1]), torch.from_numpy(latents[candidates]))
-            distance = model.distance_aligned(rotated, torch.from_numpy(latents[candidates])).numpy().reshape(-1)
-            if verify:
-                best, score = pick_verified(model, latents[i], latents[candidates], yaw.numpy(), distance, verify,
-                                            registration, offset_weight)
-            else:
-                best, score = int(np.argmin(distance)), distance[int(np.argmin(distance))]
-            best_index[i], best_distance[i] = candidates[best], score
-    return best_index, best_distance
-
-
 def wire_latents(latents: np.ndarray, bits: int, robot: str = "bandwidth") -> tuple[np.ndarray, np.ndarray]:
     """(message sizes, decoded latents) of every latent sent through the wire format at ``bits``."""
     sizes, decoded = [], []
     for k, latent in enumerate(latents):
-        message = wire.encode(wire.Keyframe(robot, k, 0.0, latent), bits)
+        message = wire.encode(wire.KeyframeMessage(robot, k, 0.0, latent), bits)
         sizes.append(len(message))
         decoded.append(wire.decode(message).latent)
     return np.array(sizes), np.stack(decoded)
@@ -129,8 +90,6 @@ def run_bandwidth(sequence_dir, model: FinderNet, scans: int = 100, bits: int = 
                   exclusion: Exclusion = Exclusion(), top_k: int = 5, weights: str = "", budget: int = 2048) -> dict:
     """Bytes per keyframe of every representation on ``scans`` scans of ``sequence_dir``, and P1 AP of
     the wire latent vs the float latent on ``ap_sequence`` (default: ``sequence_dir`` if it has revisits)."""
-    from findernet.runtime import __version__
-
     sequence = Sequence.open(sequence_dir)
     indices = list(range(min(int(scans), len(sequence))))
     sweep = sorted({int(b) for b in (*bits_sweep, bits)}, reverse=True)
@@ -149,7 +108,7 @@ def run_bandwidth(sequence_dir, model: FinderNet, scans: int = 100, bits: int = 
     fitted = []
     for k, latent in enumerate(latents):
         try:
-            message, fitted_bits = wire.encode_within(wire.Keyframe("bandwidth", k, 0.0, latent), budget)
+            message, fitted_bits = wire.encode_within(wire.KeyframeMessage("bandwidth", k, 0.0, latent), budget)
             fitted.append((len(message), fitted_bits))
         except wire.WireFormatError:
             fitted.append((None, None))
@@ -167,7 +126,6 @@ def run_bandwidth(sequence_dir, model: FinderNet, scans: int = 100, bits: int = 
                    "dem": model.config.dem.to_dict(), "latent_shape": list(latents.shape[1:]),
                    "range_image": {"rows": 64, "cols": 1024, "fov_deg": list(HDL64_FOV_DEG), "units": "cm uint16"},
                    "zstd_level": ZSTD_LEVEL, "top_k": top_k, "exclusion": exclusion.describe()},
-        "findernet_version": __version__,
         "n_scans": len(indices),
         "bytes": per_keyframe,
         "bytes_median": {"raw": float(np.median(raw)), "range_image": float(np.median(ranges)),
@@ -246,4 +204,4 @@ def markdown_table(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["run_bandwidth", "markdown_table", "range_image", "dem_bytes", "best_matches", "wire_latents"]
+__all__ = ["run_bandwidth", "markdown_table", "range_image", "dem_bytes", "wire_latents"]

@@ -24,18 +24,18 @@ from findernet.closure import ClosureConfig, close
 from findernet.config import SubmapConfig
 from findernet.errors import ClosureError, SequenceError
 from findernet.eval.metrics import POSITIVE_M, evaluate_top1
-from findernet.experiments.bandwidth import best_matches
 from findernet.geometry import pose_error, relative_pose
 from findernet.io import Sequence
 from findernet.models import FinderNet, decode_latents
 from findernet.multirobot import wire
 from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, make_wire_keyframes
+from findernet.retrieval import best_matches
 
 SUCCESS_M, SUCCESS_DEG = 2.0, 5.0  # SPEC section 3 closure success
 
 
-def _close_pair(model, query: wire.Keyframe, match: wire.Keyframe, truth: np.ndarray, config: ClosureConfig,
-                dyt_prior: bool) -> dict:
+def _close_pair(model, query: wire.KeyframeMessage, match: wire.KeyframeMessage, truth: np.ndarray,
+                config: ClosureConfig, dyt_prior: bool) -> dict:
     """Closure of one pair on the decoded DEMs and its error against the ground truth."""
     yaw = None
     if dyt_prior:
@@ -74,8 +74,6 @@ def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wir
                     closure: ClosureConfig | None = None, dyt_prior: bool = True, weights: str = "",
                     verify: int = INTER_ROBOT_DETECTION.verify, submap: SubmapConfig = SubmapConfig()) -> dict:
     """Inter-robot P1 AP of B's queries against A's database, and closure errors; the report dict."""
-    from findernet.runtime import __version__
-
     closure = closure or ClosureConfig(icp=False)
     robots = {}
     for robot, folder in (("A", database_dir), ("B", queries_dir)):
@@ -116,7 +114,6 @@ def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wir
                    "offset_weight": INTER_ROBOT_DETECTION.offset_weight, "submap": submap.to_dict(), "stride": stride,
                    "max_frames": max_frames, "dyt_prior": dyt_prior, "closure": closure.to_dict(),
                    "protocol": "P1: each query of B against every keyframe of A, no exclusion; TP < 4 m"},
-        "findernet_version": __version__,
         "ap_p1": float(result.p1.average_precision),
         "max_f1_p1": float(result.p1.max_f1),
         "recall_at_1": float(result.recall_at_1),

@@ -44,6 +44,6 @@ def fill_state(model: FinderNet, state_dir, robot: str, count: int, seed: int = 
     path = Path(state_dir) / f"{wire.check_robot_id(robot)}.sqlite"
     path.parent.mkdir(parents=True, exist_ok=True)
     with PlaceDatabase(path) as database:
-        database.add_many([to_database(model, wire.Keyframe(robot, k, float(k), latent, model_tag=tag))
+        database.add_many([to_database(model, wire.KeyframeMessage(robot, k, float(k), latent, model_tag=tag))
                            for k, latent in enumerate(latents)])
     return path

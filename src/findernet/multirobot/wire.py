@@ -71,7 +71,7 @@ def check_robot_id(robot: str) -> str:
 
 
 @dataclass
-class Keyframe:
+class KeyframeMessage:
     """What one robot tells the others about one keyframe: enough to detect and close a loop."""
 
     robot: str
@@ -103,7 +103,7 @@ def quantize(latent: np.ndarray, bits: int = DEFAULT_BITS) -> tuple[np.ndarray, 
     return quantize_latent(values, bits)
 
 
-def encode(keyframe: Keyframe, bits: int = DEFAULT_BITS, level: int = ZSTD_LEVEL) -> bytes:
+def encode(keyframe: KeyframeMessage, bits: int = DEFAULT_BITS, level: int = ZSTD_LEVEL) -> bytes:
     """Serialise a keyframe into one wire message (see the module docstring for the layout)."""
     robot = check_robot_id(keyframe.robot).encode("ascii")
     if not 0 <= int(keyframe.keyframe_id) < 2**32:
@@ -136,7 +136,7 @@ def encode(keyframe: Keyframe, bits: int = DEFAULT_BITS, level: int = ZSTD_LEVEL
     return message
 
 
-def encode_within(keyframe: Keyframe, max_bytes: int, max_bits: int = 8, min_bits: int = 1,
+def encode_within(keyframe: KeyframeMessage, max_bytes: int, max_bits: int = 8, min_bits: int = 1,
                   level: int = ZSTD_LEVEL) -> tuple[bytes, int]:
     """(message, bits): the finest quantisation from ``max_bits`` down whose message fits ``max_bytes``
     (rate control for a radio budget); WireFormatError when even ``min_bits`` does not fit."""
@@ -186,7 +186,7 @@ def _check_pose_prior(values) -> None:
                               f"|covariance| {covariance.max():.3g} (limit {MAX_COVARIANCE_ABS:g})")
 
 
-def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> Keyframe:
+def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> KeyframeMessage:
     """Parse and validate one wire message; anything malformed raises :class:`WireFormatError`."""
     if not isinstance(message, bytes | bytearray | memoryview):
         raise WireFormatError(f"message must be bytes, got {type(message).__name__}")
@@ -258,12 +258,12 @@ def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> Keyframe:
         raise WireFormatError(f"code {int(codes.max())} does not fit in {bits} bits")
     latent = dequantize_latent(codes, scale, offset)
     _finite(latent, "latent")
-    return Keyframe(robot=robot, keyframe_id=keyframe_id, timestamp=timestamp, latent=latent,
+    return KeyframeMessage(robot=robot, keyframe_id=keyframe_id, timestamp=timestamp, latent=latent,
                     roll_deg=roll, pitch_deg=pitch, plane=np.array([a, b, c, d], np.float32),
                     sensor_height=height, pose=pose, covariance=covariance, model_tag=model_tag)
 
 
-def differences(a: Keyframe, b: Keyframe) -> list[str]:
+def differences(a: KeyframeMessage, b: KeyframeMessage) -> list[str]:
     """Fields in which two copies of one keyframe differ beyond re-quantisation (empty: the same keyframe).
 
     A genuine copy re-encoded at any 1..8 bits (e.g. after its robot restarted) differs from the first

@@ -96,8 +96,14 @@ class MeshBuilder:
 
     def build(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(vertices V x 3 float64, faces F x 3 int64, materials F int8)."""
-        if not self._faces:
-            return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int8)
-        offsets = np.cumsum([0] + [len(v) for v in self._vertices[:-1]])
-        faces = np.concatenate([f + o for f, o in zip(self._faces, offsets, strict=True)])
-        return np.concatenate(self._vertices), faces, np.concatenate(self._materials)
+        return concat_meshes(list(zip(self._vertices, self._faces, self._materials, strict=True)))
+
+
+def concat_meshes(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One (vertices, faces, materials) mesh from several."""
+    if not parts:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int8)
+    offsets = np.cumsum([0] + [len(v) for v, _, _ in parts[:-1]])
+    return (np.concatenate([v for v, _, _ in parts]),
+            np.concatenate([f + o for (_, f, _), o in zip(parts, offsets, strict=True)]),
+            np.concatenate([m for _, _, m in parts]))

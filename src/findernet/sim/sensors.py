@@ -12,12 +12,13 @@ sparse far ones, few returns from dark surfaces and from the ground at grazing a
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
 
+from findernet.config import Config
 from findernet.errors import ConfigError
 
 PATTERNS = ("spin", "rosette")
@@ -61,7 +62,7 @@ def box_blocked(directions: np.ndarray, box) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class Sensor:
+class Sensor(Config):
     """A LiDAR: its scan pattern, ranges and return model; every field is saved in world.json.
 
     ``spin``: ``elevations_deg`` are the beams, fired every ``azimuth_step_deg`` round the full circle.
@@ -200,7 +201,8 @@ class Sensor:
         return replace(self, **values)
 
     def to_dict(self) -> dict:
-        out = asdict(self)
+        """The fields (angles as plain floats) plus the derived beam and column counts."""
+        out = super().to_dict()
         out["elevations_deg"] = [float(e) for e in self.elevations_deg]
         out["prism_hz"] = [float(f) for f in self.prism_hz]
         out["beams"] = self.beams

@@ -1,0 +1,249 @@
+"""DEM registration: the planar motion (yaw, x, y) of two canonical frames from their DEMs.
+
+Fourier-Mellin gives the yaw modulo 180 deg on the translation-invariant magnitude spectra; the higher
+phase-correlation peak picks theta or theta + 180 deg, and an upsampled DFT around it gives the sub-cell
+shift. ``dem_fitness`` scores the aligned non-ground structure; decoded DEMs get their decoder offset undone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from functools import lru_cache
+
+import numpy as np
+from scipy import fft, ndimage
+
+from findernet.closure.config import ClosureConfig, DemRegistration
+from findernet.errors import ClosureError
+from findernet.geometry import rpy_matrix, wrap_angle
+
+
+@lru_cache(maxsize=8)
+def _hann(size: int) -> np.ndarray:
+    w = np.hanning(size)
+    return np.outer(w, w)
+
+
+@lru_cache(maxsize=8)
+def _polar_grid(size: int, angle_bins: int, band: tuple[float, float]) -> tuple[np.ndarray, int]:
+    """Sampling coordinates (2 x A x R) on angles [0, pi) and the band's radii of a half (rfft2) spectrum
+    whose rows are fftshift-ed: angles in [0, pi) need only the non-negative column frequencies."""
+    nyquist = size / 2.0
+    radial_bins = max(8, int(round((band[1] - band[0]) * nyquist)))
+    radii = np.linspace(band[0] * nyquist, band[1] * nyquist, radial_bins)
+    angles = np.arange(angle_bins) * np.pi / angle_bins
+    rows = size // 2 + np.cos(angles)[:, None] * radii[None, :]
+    cols = np.sin(angles)[:, None] * radii[None, :]
+    return np.stack([rows, cols]), radial_bins
+
+
+def _rotation_coords(size: int, yaw: float, shift=(0.0, 0.0)) -> np.ndarray:
+    """Source indices q = c + Rz(-yaw) (p - c - shift) for every output cell p (row ~ x, col ~ y)."""
+    c = size / 2.0 - 0.5  # the sensor sits at the grid centre
+    idx = np.arange(size, dtype=np.float64) - c
+    pr = idx[:, None] - shift[0]
+    pc = idx[None, :] - shift[1]
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    return np.stack([c + cos * pr + sin * pc, c - sin * pr + cos * pc])
+
+
+def rotate_dem(heights: np.ndarray, yaw: float, shift=(0.0, 0.0), fill: float = 0.0, order: int = 1) -> np.ndarray:
+    """B'(p) = B(Rz(-yaw)(p - shift)) about the grid centre: b's DEM seen in a's canonical frame."""
+    coords = _rotation_coords(heights.shape[0], yaw, shift)
+    return ndimage.map_coordinates(heights, coords, order=order, mode="constant", cval=fill)
+
+
+def _log_polar_spectrum(spectrum: np.ndarray, config: ClosureConfig) -> np.ndarray:
+    """log(1 + |F|) of a (windowed) DEM spectrum on the polar grid, each ring made zero-mean."""
+    magnitude = np.log1p(np.abs(fft.fftshift(spectrum, axes=0)))
+    low, high = config.spectrum_band
+    if config.frequency_limit is not None:
+        high = min(high, config.frequency_limit)
+    coords, _ = _polar_grid(spectrum.shape[0], config.angle_bins, (low, high))
+    polar = ndimage.map_coordinates(magnitude, coords, order=1)
+    polar -= polar.mean(axis=0, keepdims=True)
+    return polar
+
+
+def _parabola_offset(left: float, centre: float, right: float) -> float:
+    """Sub-bin position of a peak from three samples, in [-0.5, 0.5]."""
+    denom = left - 2.0 * centre + right
+    if denom >= 0:
+        return 0.0
+    return float(np.clip(0.5 * (left - right) / denom, -0.5, 0.5))
+
+
+def fourier_mellin_yaw(spectrum_a: np.ndarray, spectrum_b: np.ndarray, config: ClosureConfig,
+                       prior: float | None = None) -> float:
+    """Yaw modulo pi (radians) with A(x) ~ B(Rz(-yaw) x - t), from the rfft2 spectra of the windowed DEMs.
+
+    |F_A|(k) = |F_B|(Rz(-yaw) k) whatever t is, so the yaw is the cyclic lag that best correlates
+    the two polar spectra along the angle axis. A prior restricts the lag to yaw_window_deg around it.
+    """
+    polar_a = _log_polar_spectrum(spectrum_a, config)
+    polar_b = _log_polar_spectrum(spectrum_b, config)
+    cross = fft.fft(polar_a, axis=0) * np.conj(fft.fft(polar_b, axis=0))
+    score = fft.ifft(cross.sum(axis=1)).real
+    bins = config.angle_bins
+    if prior is not None:
+        lag = np.arange(bins) * np.pi / bins
+        distance = np.abs(wrap_angle(2.0 * (lag - prior))) / 2.0  # distance modulo pi
+        score = np.where(distance <= np.radians(config.yaw_window_deg), score, -np.inf)
+    best = int(np.argmax(score))
+    left, right = score[(best - 1) % bins], score[(best + 1) % bins]
+    offset = _parabola_offset(left, score[best], right) if np.isfinite(left) and np.isfinite(right) else 0.0
+    return float((best + offset) * np.pi / bins)
+
+
+def _spectrum(heights: np.ndarray) -> np.ndarray:
+    """Half (rfft2) spectrum of the Hann-windowed DEM (the window tames the wrap-around of the FFT)."""
+    return fft.rfft2(heights * _hann(heights.shape[0]))
+
+
+@lru_cache(maxsize=8)
+def _low_pass(size: int, limit: float) -> np.ndarray:
+    """Mask of the half-spectrum frequencies below limit x Nyquist."""
+    rows, cols = np.fft.fftfreq(size) * 2.0, np.fft.rfftfreq(size) * 2.0
+    return (np.hypot(rows[:, None], cols[None, :]) < limit).astype(np.float64)
+
+
+def _normalised_cross_power(spectrum_a: np.ndarray, spectrum_b: np.ndarray, limit: float | None = None):
+    """Whitened cross-power spectrum (phase correlation), optionally band-limited."""
+    cross = spectrum_a * np.conj(spectrum_b)
+    magnitude = np.abs(cross)
+    cross = cross / (magnitude + 1e-9 * magnitude.max() + 1e-30)
+    return cross if limit is None else cross * _low_pass(cross.shape[0], limit)
+
+
+def _upsampled_peak(cross: np.ndarray, coarse: np.ndarray, upsample: int) -> tuple[np.ndarray, float]:
+    """Refine an integer correlation peak: the inverse DFT on a 1/upsample grid around it, then a parabola.
+
+    The products use numpy's own loops (einsum, optimize=False), not BLAS: a multi-threaded BLAS on a
+    busy 2-core machine made this 1 ms step take ~100 ms.
+    """
+    n = m = cross.shape[0]  # a half spectrum of a square grid
+    span = int(np.ceil(1.5 * upsample)) | 1  # odd, so that the coarse peak is a sample
+    offsets = (np.arange(span) - span // 2) / upsample
+    rows, cols = coarse[0] + offsets, coarse[1] + offsets
+    weights = np.full(cross.shape[1], 2.0)  # Hermitian symmetry: each kept column stands for two ...
+    weights[0] = 1.0
+    if m % 2 == 0:
+        weights[-1] = 1.0  # ... except the zero and Nyquist columns
+    kernel_r = np.exp(2j * np.pi * np.outer(rows, np.fft.fftfreq(n)))
+    kernel_c = weights[:, None] * np.exp(2j * np.pi * np.outer(np.fft.rfftfreq(m), cols))
+    partial = np.einsum("ij,jk->ik", kernel_r, cross, optimize=False)
+    local = np.einsum("ij,jk->ik", partial, kernel_c, optimize=False).real / (n * m)
+    r, c = np.unravel_index(int(np.argmax(local)), local.shape)
+    dr = _parabola_offset(local[r - 1, c], local[r, c], local[r + 1, c]) if 0 < r < span - 1 else 0.0
+    dc = _parabola_offset(local[r, c - 1], local[r, c], local[r, c + 1]) if 0 < c < span - 1 else 0.0
+    return np.array([rows[r] + dr / upsample, cols[c] + dc / upsample]), float(local[r, c])
+
+
+def _correlation_peak(cross: np.ndarray, sidelobe: int = 5) -> tuple[np.ndarray, float, float]:
+    """Integer peak (signed shift) of the phase-correlation surface, its height and its peak-to-sidelobe
+    ratio (height above the mean of the surface outside +-sidelobe cells, in standard deviations)."""
+    surface = fft.irfft2(cross, s=(cross.shape[0], cross.shape[0]))
+    flat = int(np.argmax(surface))
+    r, c = np.unravel_index(flat, surface.shape)
+    height = float(surface[r, c])
+    rolled = np.roll(surface, (sidelobe - r, sidelobe - c), axis=(0, 1))  # peak window at the corner
+    rest = rolled[2 * sidelobe + 1:].ravel()
+    rest = np.concatenate([rest, rolled[: 2 * sidelobe + 1, 2 * sidelobe + 1:].ravel()])
+    psr = (height - float(rest.mean())) / (float(rest.std()) + 1e-12)
+    peak = np.array([r, c], dtype=np.float64)
+    size = np.array(surface.shape)
+    return np.where(peak > size / 2, peak - size, peak), height, psr
+
+
+def phase_correlate(a: np.ndarray, b: np.ndarray, upsample: int = 20, limit: float | None = None
+                    ) -> tuple[np.ndarray, float]:
+    """Shift d (cells, signed, sub-cell) with A(p) ~ B(p - d), and the correlation peak height;
+    ``limit`` keeps only frequencies below it (cycles per cell)."""
+    cross = _normalised_cross_power(_spectrum(a), _spectrum(b), limit)
+    peak, height, _ = _correlation_peak(cross)
+    if upsample <= 1:
+        return peak, height
+    return _upsampled_peak(cross, peak, upsample)
+
+
+def dem_fitness(a: np.ndarray, b: np.ndarray, registration_yaw: float, shift: np.ndarray,
+                config: ClosureConfig) -> float:
+    """Agreement of the non-ground structure after alignment: matched structure cells / all structure cells.
+
+    Only the cells both DEMs cover count. A structure cell matches when the other DEM has structure
+    of a similar height in the same cell or a neighbour (tolerates sub-cell misalignment).
+    """
+    aligned = rotate_dem(b, registration_yaw, shift, fill=-1.0, order=0)  # interpolation would shrink thin walls
+    covered = aligned >= 0
+    struct_a = (a > config.structure_height) & covered
+    struct_b = aligned > config.structure_height
+    near_b = ndimage.maximum_filter(np.where(struct_b, aligned, -np.inf), size=3)
+    near_a = ndimage.maximum_filter(np.where(struct_a, a, -np.inf), size=3)
+    match_a = struct_a & (np.abs(near_b - a) < config.height_tolerance)
+    match_b = struct_b & (np.abs(near_a - aligned) < config.height_tolerance)
+    total = int(struct_a.sum() + struct_b.sum())
+    if total == 0:
+        return 0.0
+    return float((match_a.sum() + match_b.sum()) / total)
+
+
+def _heights(dem, name: str) -> tuple[np.ndarray, float | None]:
+    heights = getattr(dem, "heights", dem)
+    if hasattr(heights, "detach"):  # a torch tensor, e.g. a decoded DEM
+        heights = heights.detach().cpu().numpy()
+    heights = np.asarray(heights, dtype=np.float64)
+    heights = np.squeeze(heights)
+    if heights.ndim != 2 or heights.shape[0] != heights.shape[1]:
+        raise ClosureError(f"{name}: expected a square H x W DEM, got shape {np.shape(heights)}")
+    if not np.all(np.isfinite(heights)):
+        raise ClosureError(f"{name}: DEM contains NaN or Inf")
+    if not np.any(heights > 0):
+        raise ClosureError(f"{name}: DEM is empty (no cell above the ground)")
+    return heights, getattr(dem, "resolution", None)
+
+
+def register_dems(dem_a, dem_b, resolution: float | None = None, yaw_prior: float | None = None,
+                  config: ClosureConfig = ClosureConfig(), decoder_offset=(0.0, 0.0)) -> DemRegistration:
+    """Planar motion (yaw, tx, ty) of canonical frame b into canonical frame a from two DEMs.
+
+    DEMs are ``findernet.dem.DEM`` objects or H x W arrays (raw or decoded; then ``resolution`` is needed).
+    ``decoder_offset`` (cells) is the displacement a decoder left in both decoded DEMs, undone here.
+    """
+    a, res_a = _heights(dem_a, "dem_a")
+    b, res_b = _heights(dem_b, "dem_b")
+    if a.shape != b.shape:
+        raise ClosureError(f"DEM grids differ: dem_a is {a.shape}, dem_b is {b.shape}")
+    resolution = resolution if resolution is not None else res_a if res_a is not None else res_b
+    if resolution is None or resolution <= 0:
+        raise ClosureError("DEM resolution unknown: pass DEM objects or resolution= (metres per cell)")
+    if res_a is not None and res_b is not None and not np.isclose(res_a, res_b):
+        raise ClosureError(f"DEM resolutions differ: {res_a} m vs {res_b} m per cell")
+
+    spectrum_a = _spectrum(a)
+    yaw = fourier_mellin_yaw(spectrum_a, _spectrum(b), config, yaw_prior)
+    rotated = rotate_dem(b, yaw)
+    best = None
+    for theta, candidate in ((yaw, rotated), (yaw + np.pi, rotated[::-1, ::-1])):  # flip = 180 deg about the centre
+        cross = _normalised_cross_power(spectrum_a, _spectrum(candidate), config.frequency_limit)
+        peak, height, psr = _correlation_peak(cross)
+        if best is None or height > best[0]:
+            best = (height, theta, cross, peak, psr)
+    _, yaw, cross, peak, psr = best
+    shift, height = _upsampled_peak(cross, peak, config.upsample)
+    fitness = dem_fitness(a, b, yaw, shift, config)
+    registration = DemRegistration(float(wrap_angle(yaw)), shift * resolution, height, fitness, psr)
+    return undo_decoder_offset(registration, decoder_offset, resolution) if any(decoder_offset) else registration
+
+
+def registration_verified(registration: DemRegistration, config: ClosureConfig) -> bool:
+    """The DEM stage's own check: enough structure agrees and the correlation peak is distinct."""
+    return registration.fitness >= config.min_dem_fitness and registration.psr >= config.min_psr
+
+
+def undo_decoder_offset(registration: DemRegistration, offset_cells, resolution: float) -> DemRegistration:
+    """The registration of the DEMs two decoded ones were reconstructed from: a decoder that displaces
+    content by o (``offset_cells``, row and col, in each DEM's own frame) turns p_a = R p_b + t into a
+    registration t' = t - (R - I) o, which a 180-degree revisit doubles."""
+    offset = np.asarray(offset_cells, dtype=np.float64) * resolution
+    rotation = rpy_matrix(0.0, 0.0, registration.yaw)[:2, :2]
+    return replace(registration, translation=registration.translation + rotation @ offset - offset)
