@@ -24,7 +24,7 @@ LAYERS = (
     ("simulation", ("findernet.sim",)),
     ("model", ("findernet.models",)),
     ("matching", ("findernet.closure", "findernet.database")),
-    ("detection", ("findernet.detect", "findernet.odometry", "findernet.multirobot.wire",
+    ("detection", ("findernet.detect", "findernet.odometry", "findernet.retrieval", "findernet.multirobot.wire",
                    "findernet.multirobot.signing")),
     ("systems", ("findernet.slam", "findernet.loop_closer", "findernet.multirobot")),
     ("evaluation", ("findernet.eval", "findernet.experiments", "findernet.train", "findernet.distributed",

@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 
+from findernet.apps.experiments import run_canonicalizer
 from findernet.errors import ConfigError
 from findernet.experiments.canonicalizer import run_canonicalizer_experiment, tilt_errors_deg
 from findernet.geometry import rpy_matrix
@@ -21,7 +22,8 @@ def test_tilt_error_is_zero_for_exact_levelling_and_sees_a_wrong_one():
 
 
 def test_experiment_on_real_kitti(kitti_head, tmp_path):
-    report = run_canonicalizer_experiment(kitti_head, pairs=6, max_deg=60, out_dir=tmp_path)
+    result = run_canonicalizer(kitti_head, out=tmp_path, pairs=6, max_deg=60)
+    report = result.report
     assert report["n"] == 6
     assert report["fine_roll_deg"] < 0.5 and report["fine_pitch_deg"] < 0.5
     saved = json.loads((tmp_path / "report.json").read_text())
@@ -29,6 +31,8 @@ def test_experiment_on_real_kitti(kitti_head, tmp_path):
                 "sequence", "config", "findernet_version"):
         assert key in saved
     assert (tmp_path / "canonicalizer_errors.png").stat().st_size > 0
+    assert result.lines[0] == "6 pairs, rotations up to +-60 deg: mean |error| roll / pitch"
+    assert result.lines[-1] == f"wrote {tmp_path}/report.json"
 
 
 def test_bad_parameters(kitti_head):

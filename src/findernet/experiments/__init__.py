@@ -1,1 +1,2 @@
-"""Reruns of the paper's experiments: each writes report.json and its figure."""
+"""Reruns of the paper's experiments: each computes its report (and what its figure needs); the runners of
+``findernet.apps.experiments`` write them."""

@@ -7,8 +7,7 @@ and the ground-truth relative pose, is a pure yaw. Its remaining roll and pitch 
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
 from tqdm import tqdm
@@ -18,7 +17,6 @@ from findernet.config import CanonicalConfig
 from findernet.errors import ConfigError, NoGroundPlaneError, SequenceError
 from findernet.geometry import matrix_rpy, relative_pose, rpy_matrix, se3, transform_points
 from findernet.io import Sequence
-from findernet.runtime import __version__
 
 
 def sample_pairs(sequence: Sequence, n: int, rng: np.random.Generator, max_distance: float = 4.0) -> np.ndarray:
@@ -41,9 +39,19 @@ def tilt_errors_deg(rotation_a, known_a, relative, known_b, rotation_b) -> tuple
     return abs(np.degrees(roll)), abs(np.degrees(pitch))
 
 
-def run_canonicalizer_experiment(sequence_path, pairs: int = 100, max_deg: float = 60.0, out_dir=None,
-                                 seed: int = 0, config: CanonicalConfig = CanonicalConfig(),
-                                 progress: bool = True) -> dict:
+@dataclass(frozen=True)
+class CanonicalizerResult:
+    """The experiment's report and what its histogram needs: |roll|, |pitch| (deg) per scored pair and stage."""
+
+    report: dict
+    coarse: np.ndarray  # pairs x 2
+    fine: np.ndarray  # pairs x 2
+
+
+def run_canonicalizer_experiment(sequence_path, pairs: int = 100, max_deg: float = 60.0, seed: int = 0,
+                                 config: CanonicalConfig = CanonicalConfig(),
+                                 progress: bool = True) -> CanonicalizerResult:
+    """Level ``pairs`` randomly tilted pairs of nearby scans with both stages and measure the tilt left."""
     if pairs < 1 or not 0 <= max_deg <= 89:
         raise ConfigError("experiment canonicalizer: --pairs >= 1 and 0 <= --max-deg <= 89 required")
     sequence = Sequence.open(sequence_path)
@@ -74,7 +82,7 @@ def run_canonicalizer_experiment(sequence_path, pairs: int = 100, max_deg: float
         raise NoGroundPlaneError(f"{sequence.root}: no pair could be levelled")
     coarse, fine = np.array(errors["coarse"]), np.array(errors["fine"])
     report = {
-        "sequence": str(sequence.root), "config": config.to_dict(), "findernet_version": __version__,
+        "sequence": str(sequence.root), "config": config.to_dict(),
         "n": int(len(fine)), "max_deg": max_deg, "seed": seed,
         "coarse_roll_deg": float(coarse[:, 0].mean()), "coarse_pitch_deg": float(coarse[:, 1].mean()),
         "fine_roll_deg": float(fine[:, 0].mean()), "fine_pitch_deg": float(fine[:, 1].mean()),
@@ -84,30 +92,4 @@ def run_canonicalizer_experiment(sequence_path, pairs: int = 100, max_deg: float
         "seed_paper": {"coarse_roll_deg": 3.249, "coarse_pitch_deg": 4.158, "fine_roll_deg": 1.260,
                        "fine_pitch_deg": 1.352},
     }
-    if out_dir is not None:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "report.json").write_text(json.dumps(report, indent=2))
-        _plot_histogram(coarse, fine, out_dir / "canonicalizer_errors.png")
-    return report
-
-
-def _plot_histogram(coarse: np.ndarray, fine: np.ndarray, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5), dpi=110, sharey=True)
-    top = max(float(np.percentile(coarse, 99)), 0.5)
-    bins = np.linspace(0, top, 30)
-    for ax, column, name in zip(axes, (0, 1), ("roll", "pitch"), strict=True):
-        ax.hist(coarse[:, column], bins=bins, alpha=0.6, label=f"coarse (mean {coarse[:, column].mean():.2f} deg)")
-        ax.hist(fine[:, column], bins=bins, alpha=0.6, label=f"fine (mean {fine[:, column].mean():.2f} deg)")
-        ax.set_xlabel(f"absolute {name} error (deg)")
-        ax.legend()
-    axes[0].set_ylabel("pairs")
-    fig.suptitle(f"Canonicaliser ablation, {len(coarse)} pairs")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    return CanonicalizerResult(report, coarse, fine)

@@ -12,9 +12,7 @@ absolute error for the model's configured variant.
 
 from __future__ import annotations
 
-import json
-from dataclasses import replace
-from pathlib import Path
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -23,7 +21,7 @@ from tqdm import tqdm
 from findernet.errors import ConfigError, NoGroundPlaneError, SequenceError
 from findernet.geometry import relative_pose, revisit_pairs, rpy_matrix, se3, se3_inverse, transform_points
 from findernet.io import Sequence
-from findernet.runtime import __version__
+from findernet.models import FinderNet, ModelConfig, load_model, weights_path
 
 SYNTHETIC_YAWS_DEG = (0.0, 45.0, 90.0, 135.0, 180.0, 270.0)
 
@@ -94,56 +92,38 @@ def _align_variants(model, latent_a, latent_b) -> dict:
     return out
 
 
-def plot_fig9(examples: list[dict], path: Path) -> Path:
-    """Seed Fig 9: per example, latent A, latent B, A after the DYT (channel means, rows = +x), and each
-    variant's response over yaw (the spectral one has twin peaks psi, psi + 180: phase correlation picks)."""
-    import matplotlib
+@dataclass(frozen=True)
+class DytResult:
+    """The experiment's report and its seed Fig 9 examples (``examples``: per example the label, latents A, B
+    and A after the DYT as channel means, each variant's response over yaw, the estimate and the truth)."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(len(examples), 4, figsize=(14, 3.2 * len(examples)), squeeze=False)
-    for row, example in zip(axes, examples, strict=True):
-        for ax, key, title in zip(row[:3], ("a", "b", "rotated"), ("latent A", "latent B", "A after DYT"), strict=True):
-            ax.imshow(example[key], cmap="magma", interpolation="nearest")
-            ax.set_title(f"{title} ({example['label']})" if key == "a" else title, fontsize=9)
-            ax.axis("off")
-        for variant, response in example["responses"].items():
-            angles = np.arange(len(response)) * 360.0 / len(response)
-            row[3].plot(angles, response, lw=1, label=variant)
-        row[3].axvline(np.degrees(example["truth"]) % 360, color="g", ls="--", label="truth")
-        row[3].axvline(np.degrees(example["yaw"]) % 360, color="r", ls=":", label="DYT estimate")
-        row[3].set_xlabel("yaw (deg)")
-        row[3].set_title("DYT response (softmax over yaw bins)", fontsize=9)
-        row[3].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    report: dict
+    examples: list[dict]
 
 
-def run_dyt_experiment(sequence_path, pairs: int = 100, out_dir="dyt", config: str = "cpu", weights=None,
-                       seed: int = 0, max_distance: float = 4.0, exclusion: int = 50, synthetic: int = 20,
-                       device: str = "cpu", progress: bool = True) -> dict:
-    """Measure both DYT variants; writes out_dir/report.json and out_dir/fig9_dyt.png."""
-    from findernet.models import FinderNet, ModelConfig, load_model, weights_path
+def _load(model: str, weights, device: str, seed: int) -> tuple[FinderNet, str]:
+    """(network, what the report calls its weights): ``weights``, else the shipped ones, else a seeded random
+    initialisation (a configuration without shipped weights still gets its DYT measured)."""
+    if weights is not None or weights_path(model).is_file():
+        return load_model(model, device, weights=weights), str(weights or weights_path(model))
+    torch.manual_seed(seed)
+    network = FinderNet(ModelConfig.named(model)).to(device).eval()
+    return network, f"random initialisation (torch seed {seed}): no shipped weights"
 
+
+def run_dyt_experiment(sequence_path, pairs: int = 100, model: str = "cpu", weights=None, seed: int = 0,
+                       max_distance: float = 4.0, exclusion: int = 50, synthetic: int = 20, device: str = "cpu",
+                       progress: bool = True) -> DytResult:
+    """Measure both DYT variants of the ``model`` configuration (its ``weights``, else the shipped ones, else a
+    seeded random initialisation) on revisit pairs and known yaws."""
     if pairs < 1 or synthetic < 0:
         raise ConfigError(f"pairs must be >= 1 and synthetic >= 0, got {pairs}, {synthetic}")
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     sequence = Sequence.open(sequence_path)
     poses = sequence.require_poses()
-    if weights is not None or weights_path(config).is_file():
-        model = load_model(config, device, weights=weights)
-        weights_used = str(weights or weights_path(config))
-    else:
-        torch.manual_seed(seed)
-        model = FinderNet(ModelConfig.named(config)).to(device).eval()
-        weights_used = f"random initialisation (torch seed {seed}): no shipped weights"
+    network, weights_used = _load(model, weights, device, seed)
     rng = np.random.default_rng(seed)
     chosen, kind = choose_pairs(sequence, pairs, rng, max_distance, exclusion)
-    front = _Front(sequence, model, device)
+    front = _Front(sequence, network, device)
     results = {"revisit": [], "synthetic": []}  # (truth, {variant: yaw}) per pair
     examples = []
     skipped = 0
@@ -155,10 +135,10 @@ def run_dyt_experiment(sequence_path, pairs: int = 100, out_dir="dyt", config: s
             skipped += 1
             continue
         truth = yaw_of(c_a @ relative_pose(poses[i], poses[j]) @ se3_inverse(c_b))
-        aligned = _align_variants(model, latent_a, latent_b)
+        aligned = _align_variants(network, latent_a, latent_b)
         results["revisit"].append((truth, {v: float(r[0]) for v, r in aligned.items()}))
         if len(examples) < 1:
-            examples.append(_example(f"revisit {i}-{j}", latent_a, latent_b, aligned, model.config.dyt, truth))
+            examples.append(_example(f"revisit {i}-{j}", latent_a, latent_b, aligned, network.config.dyt, truth))
     scans = rng.choice(len(sequence), min(len(sequence), max(1, synthetic)), replace=False) if synthetic else []
     for n, k in enumerate(tqdm(scans, desc="DYT synthetic yaws", disable=not progress)):
         yaw_deg = SYNTHETIC_YAWS_DEG[n] if n < len(SYNTHETIC_YAWS_DEG) else float(rng.uniform(0, 360))
@@ -171,10 +151,10 @@ def run_dyt_experiment(sequence_path, pairs: int = 100, out_dir="dyt", config: s
             skipped += 1
             continue
         truth = yaw_of(c_a @ turn @ se3_inverse(c_b))  # points of b turned into a: T_ab = turn
-        aligned = _align_variants(model, latent_a, latent_b)
+        aligned = _align_variants(network, latent_a, latent_b)
         results["synthetic"].append((truth, {v: float(r[0]) for v, r in aligned.items()}))
         if yaw_deg in (90.0, 180.0):
-            examples.append(_example(f"synthetic {yaw_deg:g} deg", latent_a, latent_b, aligned, model.config.dyt,
+            examples.append(_example(f"synthetic {yaw_deg:g} deg", latent_a, latent_b, aligned, network.config.dyt,
                                      truth))
     variants = {}
     for variant in ("polar", "spectral"):
@@ -182,22 +162,19 @@ def run_dyt_experiment(sequence_path, pairs: int = 100, out_dir="dyt", config: s
         for name, rows in results.items():
             errors = _errors_deg([r[1][variant] for r in rows], [r[0] for r in rows])
             variants[variant][name] = _summary(errors)
-    headline = variants[model.config.dyt]["revisit"]
+    headline = variants[network.config.dyt]["revisit"]
     if headline["n"] == 0:
         raise SequenceError(f"{sequence_path}: no pair could be canonicalised (no ground plane)")
     report = {
-        "sequence": str(sequence_path), "config": config, "findernet_version": __version__,
+        "sequence": str(sequence_path), "config": model,
         "n": headline["n"], "yaw_error_deg": headline["mean_deg"], "yaw_error_deg_p95": headline["p95_deg"],
-        "yaw_error_deg_median": headline["median_deg"], "default_variant": model.config.dyt,
+        "yaw_error_deg_median": headline["median_deg"], "default_variant": network.config.dyt,
         "variants": variants, "pairs": kind, "n_synthetic": len(results["synthetic"]), "skipped_scans": skipped,
-        "weights": weights_used, "seed": seed, "yaw_bins": model.config.yaw_bins,
+        "weights": weights_used, "seed": seed, "yaw_bins": network.config.yaw_bins,
         "ground_truth": "yaw of C_a . relative_pose(pose_a, pose_b) . inv(C_b) (canonical frames)",
         "seed_paper_yaw_error_deg": 3.12,
     }
-    (out_dir / "report.json").write_text(json.dumps(report, indent=1))
-    if examples:
-        plot_fig9(examples, out_dir / "fig9_dyt.png")
-    return report
+    return DytResult(report, examples)
 
 
 def _example(label, latent_a, latent_b, aligned, variant, truth) -> dict:

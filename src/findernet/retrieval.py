@@ -1,0 +1,57 @@
+"""In-memory retrieval: every query's best match among the scans an ``allowed`` mask permits it.
+
+An exhaustive search, no index: the global descriptors of all latents are compared pairwise (cosine
+similarity), each query keeps its ``top_k`` allowed candidates, and those are re-ranked by the network's
+learned distance after the DYT alignment; with ``verify``, the best ``verify`` of them are re-ordered by the
+registration of their decoded DEMs, as ``LoopDetector`` does. The mask sets the protocol (a temporal exclusion
+window on one sequence, or one robot's queries against another's database), so every experiment that scores
+a protocol on latents held in memory shares this one search.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from findernet.closure import ClosureConfig, decoded_config
+from findernet.detect import DetectionConfig, pick_verified
+from findernet.models import FinderNet
+
+
+def descriptors(model: FinderNet, latents: np.ndarray, batch: int = 64) -> np.ndarray:
+    """The model's global descriptor of every latent (N x D, unit norm), in batches of ``batch``."""
+    out = []
+    with torch.inference_mode():
+        for start in range(0, len(latents), batch):
+            out.append(model.global_descriptor(torch.from_numpy(latents[start:start + batch])).numpy())
+    return np.concatenate(out)
+
+
+def best_matches(model: FinderNet, latents: np.ndarray, allowed: np.ndarray, top_k: int = 5,
+                 progress: bool = False, desc: str = "P1", verify: int = 0,
+                 offset_weight: float = DetectionConfig.offset_weight) -> tuple[np.ndarray, np.ndarray]:
+    """Each query's top-1 among its allowed scans (``allowed[i, j]``: query i may match scan j): top-k by
+    descriptor, re-ranked by the learned distance and, with ``verify``, the best ``verify`` of those re-ordered
+    by their decoded DEMs' registration (``detect.pick_verified``).
+    Returns (index, score), -1 / inf where a query has no allowed scan."""
+    unit = descriptors(model, latents)
+    registration = decoded_config(ClosureConfig(icp=False))
+    similarity = np.where(allowed, unit @ unit.T, -np.inf)
+    n = len(latents)
+    best_index, best_distance = np.full(n, -1), np.full(n, np.inf)
+    with torch.inference_mode():
+        for i in tqdm(range(n), desc=desc, unit="query", disable=not progress):
+            candidates = np.argsort(-similarity[i], kind="stable")[:top_k]
+            candidates = candidates[np.isfinite(similarity[i, candidates])]
+            if not len(candidates):
+                continue
+            yaw, rotated = model.align(torch.from_numpy(latents[i:i + 1]), torch.from_numpy(latents[candidates]))
+            distance = model.distance_aligned(rotated, torch.from_numpy(latents[candidates])).numpy().reshape(-1)
+            if verify:
+                best, score = pick_verified(model, latents[i], latents[candidates], yaw.numpy(), distance, verify,
+                                            registration, offset_weight)
+            else:
+                best, score = int(np.argmin(distance)), distance[int(np.argmin(distance))]
+            best_index[i], best_distance[i] = candidates[best], score
+    return best_index, best_distance
