@@ -129,12 +129,12 @@ def test_dem_out_folder_and_suffix(tmp_path, capsys):
 
 
 def test_unexpected_exception_is_one_line(monkeypatch, capsys):
-    import findernet.dem
+    import findernet.apps.dem
 
     def broken(*args, **kwargs):
         raise IndexError("index 7 is out of bounds")
 
-    monkeypatch.setattr(findernet.dem, "dem_from_points", broken)
+    monkeypatch.setattr(findernet.apps.dem, "dem_from_points", broken)
     from findernet.demo import sample_sequence_path
 
     scan = sample_sequence_path() / "velodyne" / "000000.bin"
