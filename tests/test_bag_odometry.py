@@ -8,9 +8,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from findernet.errors import BagTopicError, ConfigError, ScanReadError, SlamError
-from findernet.eval.trajectory import ate_rmse, read_trajectory, write_tum_trajectory
+from findernet.eval.trajectory import ate_rmse, write_tum_trajectory
 from findernet.geometry import Trajectory, interpolate_poses, pose_error, rpy_matrix, se3
 from findernet.io.rosbag import ODOMETRY, POSE_STAMPED, read_bag_poses, read_bag_scans
+from findernet.io.trajectory import read_trajectory
 from findernet.slam import make_odometry, open_source
 from test_byo_odometry import lio_drift
 from test_rosbag import _cloud_message

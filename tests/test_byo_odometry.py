@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from findernet.errors import SequenceError, SlamError
-from findernet.eval.trajectory import read_trajectory, write_kitti_trajectory, write_tum_trajectory
+from findernet.eval.trajectory import write_kitti_trajectory, write_tum_trajectory
 from findernet.geometry import interpolate_poses, pose_error, relative_pose, rpy_matrix, se3
+from findernet.io.trajectory import read_trajectory
 from findernet.slam import make_odometry, open_source
 from test_slam import rectangle_drive, sequence_folder
 

@@ -111,7 +111,8 @@ def test_bag_scans_and_stamps_round_trip(tmp_path, scans, kind):
 
 @pytest.mark.parametrize("kind", ["ros1", "ros2-mcap"])
 def test_slam_on_a_bag_matches_slam_on_the_folder(tmp_path, scans, kind):
-    from findernet.slam import open_source, slam
+    from findernet.apps.slam import run
+    from findernet.slam import open_source
 
     seq = tmp_path / "seq"
     (seq / "velodyne").mkdir(parents=True)
@@ -119,10 +120,10 @@ def test_slam_on_a_bag_matches_slam_on_the_folder(tmp_path, scans, kind):
         write_kitti_bin(seq / "velodyne" / f"{k:06d}.bin", points)
     bag = write_bag(_bag_path(tmp_path, kind), kind, scans)
     runs = []
-    for source in (open_source(sequence=seq), open_source(bag=bag, topic="/points")):
-        result, report = slam(source, odometry="kiss", loops="none", progress=False)
-        runs.append(result)
-        assert report["frames"] == len(scans)
+    for number, source in enumerate((open_source(sequence=seq), open_source(bag=bag, topic="/points"))):
+        outcome = run(source=source, out=tmp_path / f"out{number}", odometry="kiss", loops="none", progress=False)
+        runs.append(outcome.slam)
+        assert outcome.report["frames"] == len(scans)
     np.testing.assert_allclose(runs[0].optimized, runs[1].optimized, atol=1e-9)
     motion = np.linalg.norm(runs[1].optimized[-1, :3, 3])
     assert 8.0 < motion < 14.0  # 9 steps of ~1.2 m: the odometry did track

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from findernet.apps.slam import run_slam, write_slam_outputs
 from findernet.errors import ConfigError
 from findernet.eval.trajectory import align_trajectory, ate_rmse, umeyama_alignment, write_g2o
 from findernet.geometry import pose_error, relative_pose, rpy_matrix, se3, se3_inverse, transform_points
@@ -17,15 +18,13 @@ from findernet.odometry import DriftedOdometry, KissOdometry, KissOdometryConfig
 from findernet.slam import (
     Closure,
     FinderNetLoops,
+    GraphKeyframe,
     GroundTruthCloser,
     GroundTruthProposer,
-    Keyframe,
     SlamConfig,
     SlamPipeline,
     make_odometry,
     open_source,
-    run_slam,
-    write_slam_outputs,
 )
 from scenes import synthetic_scene
 
@@ -376,7 +375,7 @@ def test_findernet_loops_close_a_known_motion_and_skip_scans_without_ground():
     truth = se3(rpy_matrix(0.0, 0.0, np.radians(10.0)), [1.5, -0.8, 0.0])
     scene = synthetic_scene(0)
     no_ground = np.random.default_rng(0).normal(0, 10, (5000, 4)).astype(np.float32)
-    keyframes = [Keyframe(i, i, 0.0, points, np.eye(4), 0.0)
+    keyframes = [GraphKeyframe(i, i, 0.0, points, np.eye(4), 0.0)
                  for i, points in enumerate([scene, transform_points(se3_inverse(truth), scene), no_ground])]
     for keyframe in keyframes:
         loops.add(keyframe)

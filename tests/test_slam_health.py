@@ -6,9 +6,10 @@ import json
 import numpy as np
 import pytest
 
+from findernet.apps.slam import run_slam
 from findernet.errors import ConfigError, SlamError
 from findernet.odometry import DriftedOdometry, KissOdometry, OdometryHealthConfig
-from findernet.slam import GroundTruthCloser, GroundTruthProposer, OdometryHealth, SlamPipeline, open_source, run_slam
+from findernet.slam import GroundTruthCloser, GroundTruthProposer, OdometryHealth, SlamPipeline, open_source
 from test_slam import empty_scans, oracle_pipeline, rectangle_drive, sequence_folder
 
 
@@ -59,7 +60,7 @@ def test_kiss_on_a_normal_drive_is_healthy(sparse_town):
 
 def test_kiss_divergence_on_keyframe_spaced_scans_is_flagged(sparse_town, tmp_path):
     """Every 4th scan (3.6 m, 0.4 s apart): KISS-ICP's constant-velocity guess fails and it slides."""
-    from findernet.slam import write_slam_outputs
+    from findernet.apps.slam import write_slam_outputs
 
     result = _kiss_run(sparse_town, list(range(0, 100, 4)))
     assert result.ate()[0] > 2.0  # it really diverged
@@ -117,7 +118,7 @@ class _BrokenOdometry(DriftedOdometry):
 
 
 def test_an_invalid_odometry_pose_stops_slam_with_partial_outputs(tmp_path, monkeypatch):
-    import findernet.slam as slam_module
+    import findernet.apps.slam as slam_app
 
     drive = rectangle_drive(0.5)
     with pytest.raises(SlamError, match="orthonormal"):
@@ -127,9 +128,10 @@ def test_an_invalid_odometry_pose_stops_slam_with_partial_outputs(tmp_path, monk
         run_slam(empty_scans(len(drive)), pipeline, drive, progress=False)
 
     seq = sequence_folder(tmp_path / "seq", drive)
-    monkeypatch.setattr(slam_module, "make_odometry", lambda *args: _BrokenOdometry(drive))
+    monkeypatch.setattr(slam_app, "make_odometry", lambda *args: _BrokenOdometry(drive))
     with pytest.raises(SlamError, match="outputs of the first 30 scans"):
-        slam_module.slam(open_source(sequence=seq), tmp_path / "out", odometry="poses", loops="none", progress=False)
+        slam_app.run(source=open_source(sequence=seq), out=tmp_path / "out", odometry="poses", loops="none",
+                     progress=False)
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["frames"] == 30 and "frame 30" in report["stopped"]
     assert np.loadtxt(tmp_path / "out" / "optimized_kitti.txt").shape == (30, 12)

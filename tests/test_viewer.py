@@ -30,7 +30,7 @@ def read_back(path) -> dict[str, int]:
 
 
 def test_slam_recording_has_trajectories_loops_and_bounded_scans(tmp_path):
-    from findernet.slam import run_slam
+    from findernet.apps.slam import run_slam
 
     truth = rectangle_drive(1.3, step=2.0)
     scans = [(0.1 * k, np.random.default_rng(k).normal(size=(MAX_SCAN_POINTS + 500, 4)).astype(np.float32))
