@@ -8,7 +8,7 @@ draw of ``--max-pairs``); without it, real KITTI frames (shared/data/kitti00_hea
 re-subsampled copies of themselves moved by a known SE(3) -- yaw 0, 90, 180 deg and random, a few
 metres, +-10 deg tilt -- so every revisit direction is present with an exact ground truth.
 
-Methods on the same prepared scans (canonicalised, rasterised, GICP-preprocessed once; that cost is
+Methods on the same prepared scans (canonicalized, rasterized, GICP-preprocessed once; that cost is
 reported separately): DEM registration only; DEM + GICP; GICP from the identity (what an ICP-only
 closer does without a prior: it fails on opposite-direction revisits); GICP multi-start from 8 yaw
 hypotheses, best structure fitness (a prior-free ICP that can handle any yaw, at 8 GICP runs).
@@ -25,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 
-from findernet.runtime import limit_threads
 from findernet.closure import ClosureConfig, close_inputs, prepare_scan, refine_closure, refine_icp, structure_fitness
 from findernet.errors import FinderNetError
 from findernet.eval.closure import heading_class, loop_pairs, subsample_pairs
@@ -33,6 +32,7 @@ from findernet.eval.metrics import Exclusion
 from findernet.geometry import matrix_rpy, pose_error, relative_pose, rpy_matrix, se3, se3_inverse, transform_points
 from findernet.io import Sequence, read_scan
 from findernet.models import ModelConfig
+from findernet.runtime import limit_threads
 
 KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti00_head"
 
@@ -132,7 +132,7 @@ def main(argv=None) -> int:
     source = str(args.sequence) if args.sequence else f"{KITTI} (self-pairs with known SE(3))"
     print(f"closure benchmark on {source}: {len(headings)} pairs, grid {args.grid} ({grid.size} x {grid.size} at "
           f"{grid.resolution} m), GICP threads {args.threads}; prepare {np.median(prepare_ms):.0f} ms per scan "
-          "(canonicalise + DEM + GICP preprocessing, not in the times below)")
+          "(canonicalize + DEM + GICP preprocessing, not in the times below)")
     if skipped:
         print(f"skipped {len(skipped)} pairs whose scans the front-end rejected, e.g. {skipped[0]}")
     classes = [c for c in ("same", "orthogonal", "opposite") if (headings == c).any()]

@@ -29,11 +29,11 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from findernet.runtime import __version__
 from findernet.cli import main as findernet_cli
 from findernet.database import PlaceDatabase
 from findernet.multirobot.keyframes import get_model
 from findernet.multirobot.synthetic import fill_state
+from findernet.runtime import __version__
 
 ENDPOINT = "tcp/127.0.0.1:{}"
 

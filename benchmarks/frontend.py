@@ -1,4 +1,4 @@
-"""Front-end benchmark: median ms per scan to read, canonicalise and rasterise real KITTI frames.
+"""Front-end benchmark: median ms per scan to read, canonicalize and rasterize real KITTI frames.
 
 Beside it, in the same run, a naive per-point Python loop DEM (the baseline the vectorised DEM is
 compared with). Usage: python benchmarks/frontend.py [SEQUENCE] [--repeats N]
@@ -12,12 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from findernet.runtime import limit_threads
 from findernet.canonical import canonicalize
 from findernet.config import DEMConfig
 from findernet.dem import rasterize
 from findernet.demo import sample_sequence_path
 from findernet.io import Sequence, read_scan
+from findernet.runtime import limit_threads
 
 DEFAULT = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti00_head"
 

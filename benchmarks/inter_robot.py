@@ -26,7 +26,6 @@ import numpy as np
 import torch
 from scipy.spatial.distance import cdist
 
-from findernet.runtime import __version__, limit_threads
 from findernet.config import SubmapConfig
 from findernet.database import PlaceDatabase
 from findernet.detect import DetectionConfig, LoopDetector
@@ -34,6 +33,7 @@ from findernet.errors import FinderNetError
 from findernet.eval.metrics import POSITIVE_M
 from findernet.io import Sequence
 from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, get_model, make_wire_keyframes, to_database
+from findernet.runtime import __version__, limit_threads
 
 SETTINGS = {
     "single-robot": DetectionConfig(),

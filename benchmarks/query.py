@@ -5,7 +5,7 @@
                                [--seed 0] [--store-dir DIR] [--out result.json]
 
 What it measures, all in one run so that the ratios are meaningful on a noisy machine:
-- per-query latency breakdown (canonicalise, DEM, encode, candidate search, re-rank, verify, total) for real
+- per-query latency breakdown (canonicalize, DEM, encode, candidate search, re-rank, verify, total) for real
   scans (perturbed: 90 % of the points, 2 cm noise, random yaw) against databases of each size, with the
   index ``IndexConfig`` picks for that size (flat, then an inverted file) and with the exact flat index (the
   baseline);
@@ -70,7 +70,7 @@ def build_model(args) -> tuple[FinderNet, str]:
         if args.weights is not None:
             raise
         torch.manual_seed(0)
-        print(f"note: no shipped weights ({exc}); timing a randomly initialised model (seed 0)")
+        print(f"note: no shipped weights ({exc}); timing a randomly initialized model (seed 0)")
         return FinderNet(ModelConfig.named(args.config)).eval(), "random-init"
 
 
@@ -104,7 +104,7 @@ def filler_keyframes(model, real: list[PlaceRecord], count: int, first_id: int, 
             made += batch
 
 
-def summarise(timings: list[dict]) -> dict:
+def summarize(timings: list[dict]) -> dict:
     return {stage: {"median_ms": float(np.median([t[stage] for t in timings]) * 1e3),
                     "p90_ms": float(np.percentile([t[stage] for t in timings], 90) * 1e3)} for stage in STAGES}
 
@@ -273,8 +273,8 @@ def latency_vs_size(args, model, workdir: Path, store_dir: Path) -> dict:
         storage = database.stats()
         results[size] = {
             "index": index_type, "index_config": asdict(config.index),
-            **summarise(run["timings"]["chosen"]),
-            "exact": {"index": type(exact.index).__name__, **summarise(run["timings"]["exact"]),
+            **summarize(run["timings"]["chosen"]),
+            "exact": {"index": type(exact.index).__name__, **summarize(run["timings"]["exact"]),
                       "top1_same_place": run["top1"]["exact"] / len(queries),
                       "index_stage_ms_median": float(np.median(exact_seconds) * 1e3)},
             "top1_same_place": run["top1"]["chosen"] / len(queries),
@@ -288,7 +288,7 @@ def latency_vs_size(args, model, workdir: Path, store_dir: Path) -> dict:
             "storage": storage, "durable_add_ms_median": float(np.median(adds) * 1e3),
         }
         if run["exhaustive"]:
-            exhaustive[size] = summarise(run["exhaustive"])
+            exhaustive[size] = summarize(run["exhaustive"])
         database.close()
     return {"real_keyframes": len(real), "sizes": results, "exhaustive": exhaustive, "build_s": build_seconds}
 

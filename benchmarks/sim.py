@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from findernet.runtime import limit_threads
 from findernet.io import Sequence
+from findernet.runtime import limit_threads
 from findernet.sim import simulate_sequence
-from findernet.sim.realism import RANGE_BINS, scan_statistics, summarise
+from findernet.sim.realism import RANGE_BINS, scan_statistics, summarize
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti00_head"
 REAL_MEDIAN_DEM_BYTES = 11400
@@ -97,7 +97,7 @@ def realism(real_dir: Path, figures: Path | None, seeds: tuple[int, ...], frames
         for seed in seeds:
             seq = Sequence.open(simulate_sequence(Path(tmp) / f"s{seed}", frames=frames, seed=seed, workers=2))
             sim_stats += _stats(seq, np.linspace(0, len(seq) - 1, 8).astype(int))
-    result = {"real": summarise(real_stats), "sim": summarise(sim_stats), "seeds": list(seeds),
+    result = {"real": summarize(real_stats), "sim": summarize(sim_stats), "seeds": list(seeds),
               "real_reference_dem_bytes": REAL_MEDIAN_DEM_BYTES}
     result["dem_bytes_ratio_to_reference"] = result["sim"]["dem_zstd_bytes"] / REAL_MEDIAN_DEM_BYTES
     result["dem_bytes_ratio_to_measured_real"] = result["sim"]["dem_zstd_bytes"] / result["real"]["dem_zstd_bytes"]

@@ -23,7 +23,7 @@ TINY_CLOUD = np.random.default_rng(1).normal(scale=5.0, size=(16, 4)).astype(np.
 
 def _pose_message(types, msgtype: str, pose: np.ndarray, stamp_ns: int, ros1: bool, quaternion=None):
     """An Odometry (pose in pose.pose) or PoseStamped message of a 4 x 4 pose; ``quaternion`` overrides its
-    orientation (x, y, z, w) as written, unnormalised or broken."""
+    orientation (x, y, z, w) as written, unnormalized or broken."""
     stamp = types["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
     header = types["std_msgs/msg/Header"](**({"seq": 0} if ros1 else {}), stamp=stamp, frame_id="odom")
     q = Rotation.from_matrix(pose[:3, :3]).as_quat() if quaternion is None else quaternion
@@ -171,11 +171,11 @@ def test_tum_file_is_interpolated_at_the_bags_scan_stamps(tmp_path, capsys):
 
 # ---------------------------------------------------------------------- what read_bag_poses checks
 @pytest.mark.parametrize("kind", ["ros1", "ros2-sqlite3"])
-def test_poses_are_sorted_normalised_and_repeats_dropped(tmp_path, kind):
+def test_poses_are_sorted_normalized_and_repeats_dropped(tmp_path, kind):
     stamps = START_NS + np.array([0, 40, 80, 80, 120, 160]) * 10**6
     poses = steady_motion(stamps / 1e9)
     quaternions = [None] * 6
-    quaternions[1] = 3.0 * Rotation.from_matrix(poses[1][:3, :3]).as_quat()  # unnormalised, same rotation
+    quaternions[1] = 3.0 * Rotation.from_matrix(poses[1][:3, :3]).as_quat()  # unnormalized, same rotation
     quaternions[3] = -Rotation.from_matrix(poses[3][:3, :3]).as_quat()  # the repeat, as the other quaternion sign
     bag = write_odometry_bag(_bag(tmp_path, kind), kind, [TINY_CLOUD], poses, stamps, POSE_STAMPED, quaternions,
                              pose_order=[4, 0, 2, 3, 1, 5])

@@ -1,4 +1,4 @@
-"""PlaceDatabase: round trip, notes and metadata, quantisation error, crash safety (SIGKILL), corruption,
+"""PlaceDatabase: round trip, notes and metadata, quantization error, crash safety (SIGKILL), corruption,
 version checks."""
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def test_round_trip_after_reopen(filled):
         assert stats["keyframes"] == 6 and 0 < stats["latent_bytes_per_keyframe"] < 4 * 12 * 12
 
 
-def test_quantisation_error_is_half_a_step_per_channel():
+def test_quantization_error_is_half_a_step_per_channel():
     rng = np.random.default_rng(0)
     latent = (rng.normal(size=(4, 50, 50)) * np.array([1, 10, 0.1, 0])[:, None, None]).astype(np.float32)
     codes, scale, offset = quantize_latent(latent)

@@ -33,7 +33,7 @@ def open_detector(model, path, index: IndexConfig = POLICY, save_every: int = 10
 @pytest.fixture
 def saved(model, tmp_path):
     """A 400-keyframe store whose index was saved when a detector opened it: its path, descriptors, and that
-    detector's index (serialised) and search results."""
+    detector's index (serialized) and search results."""
     descriptors = clustered(400, np.random.default_rng(0))
     path = tmp_path / "p.db"
     with PlaceDatabase(path) as database:

@@ -232,7 +232,7 @@ def test_bad_message_in_a_bag_names_the_bag_topic_and_index(tmp_path, kind):
     stamp = 1_700_000_000 * 10**9 + 100_000_000
     message = _cloud_message(store.types, TINY[1], stamp, ros1)
     raw = bytes(serialize(message, "sensor_msgs/msg/PointCloud2"))
-    message.point_step = 15  # same length when serialised: patch the second cloud in place
+    message.point_step = 15  # same length when serialized: patch the second cloud in place
     patched = bytes(serialize(message, "sensor_msgs/msg/PointCloud2"))
     storage.write_bytes(storage.read_bytes().replace(raw, patched))
     scans = read_bag_scans(bag, "/points")

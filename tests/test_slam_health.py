@@ -99,7 +99,7 @@ def test_a_failed_isam2_update_is_recovered_by_rebuilding_the_graph():
     assert len(pipeline.keyframe_poses()) == len(pipeline.keyframes)
     loops = pipeline.accepted_loops()
     assert len(loops) > 10
-    a, b = loops[0], pipeline.add_loop(loops[0].a, loops[0].b, loops[0].transform, optimise=False)
+    a, b = loops[0], pipeline.add_loop(loops[0].a, loops[0].b, loops[0].transform, optimize=False)
     assert b.status == "accepted" and b.factor_index > a.factor_index
     pipeline._isam = _FailingISAM(pipeline._isam)  # a loop's update fails: that loop is dropped, nothing else
     record = pipeline.add_loop(a.a, a.b, a.transform)

@@ -1,4 +1,4 @@
-"""Ground-plane canonicalisation (seed 7.5.1): remove roll and pitch, put the ground at z = 0.
+"""Ground-plane canonicalization (seed 7.5.1): remove roll and pitch, put the ground at z = 0.
 
 Coarse stage: seeded, vectorised RANSAC over plane hypotheses that lie below the sensor.
 Fine stage: least-squares refit on the inliers near the sensor's foot, so that on sloped or

@@ -47,7 +47,7 @@ def _plain(value):
 
 @dataclass(frozen=True)
 class CanonicalConfig(Config):
-    """Ground-plane canonicalisation (seed 7.5.1): RANSAC, then a least-squares refit near the sensor."""
+    """Ground-plane canonicalization (seed 7.5.1): RANSAC, then a least-squares refit near the sensor."""
 
     ransac_hypotheses: int = 256
     ransac_sample: int = 2048  # points scored per hypothesis

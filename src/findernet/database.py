@@ -1,4 +1,4 @@
-"""The place database: one crash-safe on-disk store of keyframes (latent, descriptor, canonicalisation).
+"""The place database: one crash-safe on-disk store of keyframes (latent, descriptor, canonicalization).
 
 Storage choice: SQLite (stdlib) in WAL mode with ``synchronous=FULL`` and one transaction per ``add``.
 A commit is atomic and is in the write-ahead log (fsynced) before ``add`` returns, so a process killed
@@ -7,8 +7,8 @@ record; SQLite also gives random access by id without an index file of our own. 
 checksum row contents, so every record carries a CRC-32 over all its fields: a record damaged on disk
 is reported by id (``CorruptRecordError``, ``verify()``) while every other record stays readable.
 
-Latents are stored quantised to uint8 with one scale/offset per channel (error <= scale / 2) and then
-zstd-compressed; the L2-normalised global descriptor is stored as float32 for the FAISS index.
+Latents are stored quantized to uint8 with one scale/offset per channel (error <= scale / 2) and then
+zstd-compressed; the L2-normalized global descriptor is stored as float32 for the FAISS index.
 
 Scale: opening streams the records once (each checksummed, none kept) and mirrors only ids, timestamps and
 prior positions in RAM (40 bytes a keyframe, compact arrays); latents and descriptors are read on demand
@@ -63,7 +63,7 @@ CREATE TABLE keyframes (
     canonical BLOB NOT NULL,    -- float64 roll_deg, pitch_deg, plane a b c d, sensor_height
     pose BLOB,                  -- float64 4 x 4 pose prior, or NULL
     descriptor BLOB NOT NULL,   -- float32 D
-    scale BLOB NOT NULL,        -- float32 C, per-channel quantisation step
+    scale BLOB NOT NULL,        -- float32 C, per-channel quantization step
     offset BLOB NOT NULL,       -- float32 C, per-channel minimum
     latent BLOB NOT NULL,       -- zstd(uint8 C x h x w)
     crc INTEGER NOT NULL        -- CRC-32 of all fields above but seq
@@ -80,7 +80,7 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class PlaceRecord:
-    """One place: its latent (C x h x w), global descriptor (D), canonicalisation and optional pose prior.
+    """One place: its latent (C x h x w), global descriptor (D), canonicalization and optional pose prior.
 
     ``roll_deg``/``pitch_deg``/``plane``/``sensor_height`` are those of ``CanonicalScan``; the plane is
     (a, b, c, d) in the sensor frame.  ``pose_prior`` is a 4 x 4 sensor pose (e.g. from odometry).
@@ -436,7 +436,7 @@ class PlaceDatabase:
         try:
             text = json.dumps(note, sort_keys=True)
         except (TypeError, ValueError) as exc:
-            raise DatabaseError(f"note {note_id}: not JSON-serialisable ({exc})") from exc
+            raise DatabaseError(f"note {note_id}: not JSON-serializable ({exc})") from exc
         return int(note_id), text, _record_crc((int(note_id), text))
 
     def set_meta(self, values: dict) -> None:
@@ -540,7 +540,7 @@ class PlaceDatabase:
         return [self._decode(by_id[k]) for k in keyframe_ids]
 
     def latents(self, keyframe_ids) -> np.ndarray:
-        """B x C x h x w float32 dequantised latents of the given ids."""
+        """B x C x h x w float32 dequantized latents of the given ids."""
         return np.stack([k.latent for k in self.get_many(keyframe_ids)])
 
     def notes(self) -> dict[int, dict]:

@@ -93,7 +93,7 @@ def rasterize(canonical: CanonicalScan, config: DEMConfig = DEMConfig()) -> DEM:
 def dem_from_points(
     points: np.ndarray, config: DEMConfig = DEMConfig(), canonical_config: CanonicalConfig = CanonicalConfig()
 ) -> tuple[CanonicalScan, DEM]:
-    """Canonicalise a raw scan and rasterise it: the whole front-end in one call."""
+    """Canonicalize a raw scan and rasterize it: the whole front-end in one call."""
     canonical = canonicalize(points, canonical_config)
     return canonical, rasterize(canonical, config)
 

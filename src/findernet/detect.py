@@ -2,7 +2,7 @@
 
 Stage (a) picks candidates: the keyframes whose pose prior lies within ``radius`` of the query's prior
 (the seed's 15 m factor-graph search, 7.3), or, without a prior, the ``top_k`` nearest global
-descriptors in a FAISS inner-product index (descriptors are L2-normalised and yaw-invariant, so this
+descriptors in a FAISS inner-product index (descriptors are L2-normalized and yaw-invariant, so this
 is cosine similarity; exact up to ``IndexConfig.flat_max`` keyframes, an inverted file above). Stage (b) re-ranks the
 candidates, in batches, by DYT alignment followed by the Difference-CNN distance; a match at or below
 ``threshold`` is a loop.  Stage (c) verifies the ``verify``
@@ -250,7 +250,7 @@ class QueryTimings:
 
 
 class LoopDetector:
-    """Front-end (canonicalise -> DEM -> encode) plus two-stage search over a PlaceDatabase.
+    """Front-end (canonicalize -> DEM -> encode) plus two-stage search over a PlaceDatabase.
 
     The FAISS index mirrors the database (its type by ``config.index``); keyframes added through the detector go
     into both.  An inverted file is saved beside the store (``<db>.ivf``, verified by the SHA-256 the store
@@ -332,7 +332,7 @@ class LoopDetector:
 
     # --- front-end ---------------------------------------------------------------------------------
     def make_keyframe(self, points, keyframe_id: int, pose_prior=None, timestamp=None, source: str = "") -> PlaceRecord:
-        """Canonicalise, rasterise and encode one scan (an N x 3/4 array or a point-cloud file)."""
+        """Canonicalize, rasterize and encode one scan (an N x 3/4 array or a point-cloud file)."""
         timings = self.timings = QueryTimings()
         started = time.perf_counter()
         if isinstance(points, (str, Path)):
@@ -383,7 +383,7 @@ class LoopDetector:
 
     def add_scan(self, points, pose_prior=None, timestamp=None, keyframe_id: int | None = None,
                  source: str = "") -> PlaceRecord:
-        """canonicalise -> DEM -> encode -> store; the id defaults to the next free integer."""
+        """canonicalize -> DEM -> encode -> store; the id defaults to the next free integer."""
         if keyframe_id is None:
             keyframe_id = int(self.database.ids.max()) + 1 if len(self.database) else 0
         keyframe = self.make_keyframe(points, keyframe_id, pose_prior, timestamp, source)

@@ -69,7 +69,7 @@ def ranks_from_env(environ: Mapping[str, str] = os.environ) -> Ranks:
 def process_group(device: str) -> Iterator[tuple[Ranks, torch.device]]:
     """(ranks, this process's device); joins the launcher's process group for the block when there is one.
 
-    A group the caller already initialised is used as it is (and left open).
+    A group the caller already initialized is used as it is (and left open).
     """
     device = torch.device(device)
     external = dist.is_available() and dist.is_initialized()

@@ -29,7 +29,7 @@ class InvalidScanError(FinderNetError):
 
 
 class NoGroundPlaneError(FinderNetError):
-    """Canonicalisation found no plausible ground plane below the sensor."""
+    """Canonicalization found no plausible ground plane below the sensor."""
 
 
 class CheckpointError(FinderNetError):

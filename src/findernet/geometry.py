@@ -35,7 +35,7 @@ def se3(rotation: np.ndarray | None = None, translation=None) -> np.ndarray:
 
 
 def poses_from_quaternions(rows: np.ndarray) -> np.ndarray:
-    """K x 4 x 4 poses from K rows ``x y z qx qy qz qw`` (TUM's and ROS's order; quaternions normalised)."""
+    """K x 4 x 4 poses from K rows ``x y z qx qy qz qw`` (TUM's and ROS's order; quaternions normalized)."""
     rows = np.asarray(rows, dtype=np.float64)
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, 3] = rows[:, :3]

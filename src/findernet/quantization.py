@@ -1,4 +1,4 @@
-"""Per-channel affine quantisation of latents, shared by the place database (8 bit) and the wire format."""
+"""Per-channel affine quantization of latents, shared by the place database (8 bit) and the wire format."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from findernet.errors import ConfigError
 def quantize_latent(latent: np.ndarray, bits: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``bits``-bit uint8 codes with one (scale, offset) per channel: latent ~= codes * scale + offset."""
     if not 1 <= bits <= 8:
-        raise ConfigError(f"quantisation bits must be 1..8, got {bits}")
+        raise ConfigError(f"quantization bits must be 1..8, got {bits}")
     latent = np.asarray(latent, dtype=np.float32)
     flat = latent.reshape(latent.shape[0], -1)
     offset = flat.min(axis=1) if flat.shape[1] else np.zeros(len(flat), np.float32)

@@ -89,7 +89,7 @@ def test_pcd_without_intensity_and_short_i_name(tmp_path, cloud):
     assert np.all(read_scan(tmp_path / "b.pcd")[:, 3] == 9)
 
 
-def test_pcd_organised_cloud_with_crlf_header(tmp_path):
+def test_pcd_organized_cloud_with_crlf_header(tmp_path):
     text = ("VERSION .7\r\nFIELDS x y z\r\nSIZE 4 4 4\r\nTYPE F F F\r\nWIDTH 2\r\nHEIGHT 2\r\n"
             "POINTS 4\r\nDATA ascii\r\n1 2 3\r\n4 5 6\r\n7 8 9\r\n10 11 12\r\n")
     (tmp_path / "o.pcd").write_text(text, newline="")

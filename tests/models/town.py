@@ -22,7 +22,7 @@ def box_town(seed: int = 0, boxes: int = 60, extent: float = 40.0, spacing: floa
     return np.concatenate(parts)
 
 
-def rasterise(points_sensor: np.ndarray, size: int, resolution: float) -> np.ndarray:
+def rasterize(points_sensor: np.ndarray, size: int, resolution: float) -> np.ndarray:
     """Max height per cell, findernet.dem's convention: row = floor((x + R) / res), col = floor((y + R) / res)."""
     half = size * resolution / 2
     rc = np.floor((points_sensor[:, :2] + half) / resolution).astype(np.int64)
@@ -45,7 +45,7 @@ def dem_at(world: np.ndarray, pose: np.ndarray, size: int, resolution: float) ->
     """DEM seen by a sensor at ``pose`` (heights stay world heights: ground z = 0)."""
     local = (world - pose[:3, 3]) @ pose[:3, :3]
     local[:, 2] = world[:, 2]
-    return rasterise(local, size, resolution)
+    return rasterize(local, size, resolution)
 
 
 def yaw_of(pose_a: np.ndarray, pose_b: np.ndarray) -> float:

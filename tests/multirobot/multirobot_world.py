@@ -2,7 +2,7 @@
 
 No trained weights are needed: the test model's autoencoder is set by hand to an exact max-pool /
 nearest-upsample pair (latent = 4 x 4 max-pooled DEM, decoded DEM = that, upsampled), so closure on
-the decoded DEMs is meaningful, while the rest of the network keeps its seeded initialisation.
+the decoded DEMs is meaningful, while the rest of the network keeps its seeded initialization.
 """
 
 from __future__ import annotations

@@ -37,7 +37,7 @@ VALID = wire.encode(_keyframe(), bits=4)
 
 @pytest.mark.parametrize("bits", [8, 6, 4, 2])
 @pytest.mark.parametrize("pose", [True, False])
-def test_round_trip_keeps_every_field_and_bounds_the_quantisation_error(bits, pose):
+def test_round_trip_keeps_every_field_and_bounds_the_quantization_error(bits, pose):
     original = _keyframe(pose)
     decoded = wire.decode(wire.encode(original, bits=bits))
     assert (decoded.robot, decoded.keyframe_id, decoded.timestamp, decoded.model_tag) == ("drone_A", 42, 12.5,
@@ -216,7 +216,7 @@ def test_pose_priors_within_bounds_are_kept():
     assert decoded.pose[0, 3] == -wire.MAX_POSE_ABS
 
 
-def test_differences_ignore_requantisation_and_name_what_changed():
+def test_differences_ignore_requantization_and_name_what_changed():
     original = wire.decode(wire.encode(_keyframe(), bits=8))
     assert wire.differences(original, wire.decode(wire.encode(original, bits=1))) == []
     other = wire.decode(wire.encode(_keyframe(seed=5), bits=8))

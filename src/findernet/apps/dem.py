@@ -30,7 +30,7 @@ def save_dem_png(dem: DEM, path) -> Path:
 
 
 def run(*, scan: Path, out: Path, config: DEMConfig = DEMConfig()) -> RunResult:
-    """Canonicalise ``scan`` and write its DEM to ``out`` (a .png path, or a folder for SCAN-NAME.png)."""
+    """Canonicalize ``scan`` and write its DEM to ``out`` (a .png path, or a folder for SCAN-NAME.png)."""
     png = out / f"{scan.stem}.png" if out.is_dir() else out
     if png.suffix.lower() != ".png":
         raise ConfigError(f"--out {out}: give a .png path or an existing folder")

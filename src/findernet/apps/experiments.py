@@ -42,7 +42,7 @@ def plot_canonicalizer(coarse: np.ndarray, fine: np.ndarray, path: Path) -> Path
             ax.set_xlabel(f"absolute {name} error (deg)")
             ax.legend()
         axes[0].set_ylabel("pairs")
-        fig.suptitle(f"Canonicaliser ablation, {len(coarse)} pairs")
+        fig.suptitle(f"Canonicalizer ablation, {len(coarse)} pairs")
         fig.tight_layout()
     return path
 

@@ -48,7 +48,7 @@ class SlamResult:
     skipped: list[dict] = field(default_factory=list)  # scans posed by odometry alone: {frame, error, reason}
 
     def ate(self) -> tuple[float, float]:
-        """(ATE odometry, ATE optimised) in metres after SE(3) alignment; NaN without ground truth."""
+        """(ATE odometry, ATE optimized) in metres after SE(3) alignment; NaN without ground truth."""
         if self.ground_truth is None or len(self.odometry) < 3:
             return float("nan"), float("nan")
         return ate_rmse(self.odometry, self.ground_truth), ate_rmse(self.optimized, self.ground_truth)
@@ -195,7 +195,7 @@ def _write_loops_csv(path, result: SlamResult) -> None:
 
 
 def plot_top_view(result: SlamResult, path, title: str = "") -> None:
-    """Top view (x, y) of odometry, optimised and ground-truth trajectories with accepted loop edges.
+    """Top view (x, y) of odometry, optimized and ground-truth trajectories with accepted loop edges.
 
     Estimates are drawn SE(3)-aligned onto the ground truth when it is known, so drift is visible.
     """

@@ -13,7 +13,7 @@ from findernet.cli.options import add_rerun
 def register(commands, experiment, evaluate):
     p = commands.add_parser(
         "close", help="6-DOF relative pose of two scans of the same place (DEM registration + GICP)",
-        description="Canonicalise both scans, register their DEMs (yaw, x, y) and compose the SE(3) pose "
+        description="Canonicalize both scans, register their DEMs (yaw, x, y) and compose the SE(3) pose "
         "T_ab that maps points of SCAN_B into SCAN_A's sensor frame; optionally refine it with GICP. Prints "
         "the pose and its verification score; writes registration.png (seed Fig. 8: query orange, retrieved "
         "blue) and report.json to --out.")

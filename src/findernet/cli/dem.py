@@ -1,4 +1,4 @@
-"""``findernet dem``: one scan canonicalised and rasterised into its Digital Elevation Map."""
+"""``findernet dem``: one scan canonicalized and rasterized into its Digital Elevation Map."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from findernet.config import MAX_DEM_SIZE
 
 
 def register(commands, experiment, evaluate):
-    p = commands.add_parser("dem", help="canonicalise one scan and write its Digital Elevation Map")
+    p = commands.add_parser("dem", help="canonicalize one scan and write its Digital Elevation Map")
     p.add_argument("scan", type=Path, help="point-cloud file (.bin .pcd .ply .npy .npz .las .laz)")
     p.add_argument("--out", type=Path, default=Path("dem.png"),
                    help="PNG path, or an existing folder to write SCAN-NAME.png into; the raw heights go beside "

@@ -33,7 +33,7 @@ DETECTION_OPTIONS = {
 def register(commands, experiment, evaluate):
     p = commands.add_parser(
         "detect", help="find loops in a sequence: query each scan against the older ones, then store it",
-        description="Process a KITTI-layout sequence in order. Each scan is canonicalised, rasterised and "
+        description="Process a KITTI-layout sequence in order. Each scan is canonicalized, rasterized and "
         "encoded, queried against the stored keyframes outside the exclusion window (FAISS top-k on the "
         "global descriptor, or the pose-prior radius with --use-poses; then DYT + Difference-CNN re-ranking, "
         "then DEM-registration verification of the best --verify), and added to the place database together with "

@@ -53,13 +53,13 @@ def _add_bandwidth(experiment):
         description="Seed 7.5.2 / Table 6 on your frames: mean bytes per keyframe of the raw cloud, a 64 x 1024 "
         "range image (uint16 cm + zstd-19), the DEM (uint8 0.1 m + zstd-19), the float32 latent and the wire "
         "message, with ratios to raw; plus P1 AP of the wire latent against the float latent for each "
-        "quantisation width, on --ap-sequence (default: --sequence, if it has revisits). Writes report.json "
+        "quantization width, on --ap-sequence (default: --sequence, if it has revisits). Writes report.json "
         "and table.md.")
     add_sequence(p, help="KITTI-layout folder whose scans are measured")
     p.add_argument("--scans", type=COUNT, default=100, help="scans measured from the start (default 100)")
     add_out(p)
     add_model(p)
-    p.add_argument("--bits", type=BITS, default=8, help="wire quantisation bits reported as latent_wire (default 8)")
+    p.add_argument("--bits", type=BITS, default=8, help="wire quantization bits reported as latent_wire (default 8)")
     p.add_argument("--bits-sweep", default="8,6,4,3,2", help="other widths measured (default 8,6,4,3,2)")
     p.add_argument("--budget", type=NON_NEGATIVE, default=2048,
                    help="also report the widths rate control picks to fit this many bytes (default 2048)")
@@ -81,7 +81,7 @@ def _run_bandwidth(args):
     except ValueError as exc:
         raise ConfigError(f"--bits-sweep must be comma-separated integers, got {args.bits_sweep!r}") from exc
     if not all(1 <= b <= 8 for b in sweep):
-        raise ConfigError("quantisation widths must lie in 1..8 bits")
+        raise ConfigError("quantization widths must lie in 1..8 bits")
     model = get_model(args.model, args.weights)
     result = run_bandwidth(args.sequence, model, out=args.out, weights=str(args.weights or f"shipped {args.model}"),
                            scans=args.scans, bits=args.bits, bits_sweep=sweep, budget=args.budget,
@@ -102,7 +102,7 @@ def _add_multi_robot(experiment):
     p.add_argument("--queries", type=Path, required=True, help="robot B's sequence folder (the queries)")
     add_out(p)
     add_model(p)
-    p.add_argument("--bits", type=BITS, default=8, help="wire quantisation bits, 1-8 (default 8)")
+    p.add_argument("--bits", type=BITS, default=8, help="wire quantization bits, 1-8 (default 8)")
     p.add_argument("--top-k", type=COUNT, default=None, help="descriptor candidates re-ranked per query (default "
                    "300, as the agents' detector)")
     p.add_argument("--verify", type=NON_NEGATIVE, default=None,

@@ -18,7 +18,7 @@ def _register_agent(commands):
     p = commands.add_parser(
         "agent", help="multi-robot agent over Zenoh: share keyframes, find and close inter-robot loops",
         description="Run one robot's agent (seed 7.5.3). It turns its own sequence into keyframes "
-        "(canonicalisation + quantised latent, about 1-2 kB each), publishes them on "
+        "(canonicalization + quantized latent, about 1-2 kB each), publishes them on "
         "findernet/<robot>/keyframes/<id> (--publish), receives the other robots' keyframes, catches up on "
         "missed ones through their queryables, matches them against its own (--detect), closes loops on "
         "the decoded DEMs and publishes them on findernet/<robot>/loops. Peer mode on loopback by default "
@@ -46,9 +46,9 @@ def _register_agent(commands):
     p.add_argument("--trust", type=Path, default=None, metavar="FILE",
                    help="trust file (robot id -> public key): accept only messages signed by the robots it lists")
     add_model(p)
-    p.add_argument("--bits", type=BITS, default=8, help="latent quantisation bits on the wire, 1-8 (default 8)")
+    p.add_argument("--bits", type=BITS, default=8, help="latent quantization bits on the wire, 1-8 (default 8)")
     p.add_argument("--max-bytes", type=NON_NEGATIVE, default=2048,
-                   help="per-keyframe budget: quantise more coarsely (down to 1 bit) when a message would exceed "
+                   help="per-keyframe budget: quantize more coarsely (down to 1 bit) when a message would exceed "
                    "it (default 2048; 0 = no budget)")
     p.add_argument("--every", type=COUNT, default=1, help="one keyframe every N scans (default 1)")
     p.add_argument("--period", type=SECONDS, default=0.0,

@@ -84,7 +84,7 @@ def register(commands, experiment, evaluate):
     p.add_argument("--threshold", type=number(), default=None,
                    help="place-distance threshold of a loop (default: the detector's calibrated one)")
     p.add_argument("--closure-dem", choices=["raw", "decoded"], default="raw",
-                   help="close loops on the rasterised DEMs or on the autoencoder's decoded ones (seed 7.5.3)")
+                   help="close loops on the rasterized DEMs or on the autoencoder's decoded ones (seed 7.5.3)")
     p.add_argument("--yaw-search", action="store_true",
                    help="closure searches every yaw (Fourier-Mellin) instead of a window around DYT's estimate")
     p.add_argument("--kernel", choices=["cauchy", "dcs", "none"], default="cauchy",

@@ -6,7 +6,7 @@
   the search is confined to a window around it: DYT gives the coarse yaw, the DEM refines it.
 * x, y: windowed phase correlation of the yaw-aligned DEMs, sub-cell by an upsampled DFT around the peak
   (band-limited on decoded DEMs, whose up-sampling leaves a grid-locked pattern).
-* z, roll, pitch: from the two canonicalisations (both ground planes are z = 0 of their canonical frame).
+* z, roll, pitch: from the two canonicalizations (both ground planes are z = 0 of their canonical frame).
 
 The result maps points of scan b into the sensor frame of scan a, i.e. ``relative_pose(pose_a, pose_b)``.
 Optionally GICP (``small_gicp``) refines it on the raw clouds; a fitness on the non-ground structure

@@ -24,7 +24,7 @@ class IcpCloud:
 
 
 def prepare_cloud(canonical, config: ClosureConfig = ClosureConfig(), name: str = "cloud") -> IcpCloud:
-    """Downsample a canonicalised scan in its sensor frame, estimate covariances, index its structure."""
+    """Downsample a canonicalized scan in its sensor frame, estimate covariances, index its structure."""
     import small_gicp
 
     points = np.asarray(canonical.points)

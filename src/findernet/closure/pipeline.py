@@ -1,5 +1,5 @@
 """The whole closure: register the DEMs, compose the sensor-frame pose, optionally refine it by GICP;
-and from raw scans (canonicalise, rasterise, optionally encode and decode with a model)."""
+and from raw scans (canonicalize, rasterize, optionally encode and decode with a model)."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ def close(canonical_a, canonical_b, dem_a, dem_b, yaw_prior: float | None = None
           config: ClosureConfig = ClosureConfig(), resolution: float | None = None,
           clouds: tuple[IcpCloud, IcpCloud] | None = None, decoded: bool = False,
           decoder_offset=(0.0, 0.0)) -> LoopClosure:
-    """Relative pose T_ab (maps points of scan b into sensor frame a) of two canonicalised scans.
+    """Relative pose T_ab (maps points of scan b into sensor frame a) of two canonicalized scans.
 
     ``dem_a``/``dem_b`` are their DEMs (raw or decoded; DEM objects, or arrays plus ``resolution``).
     ``yaw_prior`` (radians, the yaw of T_ab), e.g. from DYT, restricts the yaw search to
@@ -66,7 +66,7 @@ def refine_closure(closure: LoopClosure, cloud_a: IcpCloud, cloud_b: IcpCloud,
 
 @dataclass(frozen=True)
 class ClosureInput:
-    """One scan ready for closure: canonicalisation, the DEM to register (raw or decoded), latent, cloud."""
+    """One scan ready for closure: canonicalization, the DEM to register (raw or decoded), latent, cloud."""
 
     canonical: object  # findernet.canonical.CanonicalScan
     heights: np.ndarray  # the DEM closure registers: raw, or decoded from the latent
@@ -83,7 +83,7 @@ def default_dem_config(model=None):
 
 def prepare_scan(points: np.ndarray, model=None, config: ClosureConfig = ClosureConfig(), dem_config=None,
                  canonical_config=None, name: str = "scan") -> ClosureInput:
-    """Canonicalise and rasterise a raw scan; with a model, encode it and keep the decoded DEM."""
+    """Canonicalize and rasterize a raw scan; with a model, encode it and keep the decoded DEM."""
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3 or len(points) == 0:
         raise InvalidScanError(f"{name}: expected a non-empty N x 3 or N x 4 cloud, got shape {points.shape}")

@@ -107,7 +107,7 @@ def _low_pass(size: int, limit: float) -> np.ndarray:
     return (np.hypot(rows[:, None], cols[None, :]) < limit).astype(np.float64)
 
 
-def _normalised_cross_power(spectrum_a: np.ndarray, spectrum_b: np.ndarray, limit: float | None = None):
+def _normalized_cross_power(spectrum_a: np.ndarray, spectrum_b: np.ndarray, limit: float | None = None):
     """Whitened cross-power spectrum (phase correlation), optionally band-limited."""
     cross = spectrum_a * np.conj(spectrum_b)
     magnitude = np.abs(cross)
@@ -159,7 +159,7 @@ def phase_correlate(a: np.ndarray, b: np.ndarray, upsample: int = 20, limit: flo
                     ) -> tuple[np.ndarray, float]:
     """Shift d (cells, signed, sub-cell) with A(p) ~ B(p - d), and the correlation peak height;
     ``limit`` keeps only frequencies below it (cycles per cell)."""
-    cross = _normalised_cross_power(_spectrum(a), _spectrum(b), limit)
+    cross = _normalized_cross_power(_spectrum(a), _spectrum(b), limit)
     peak, height, _ = _correlation_peak(cross)
     if upsample <= 1:
         return peak, height
@@ -224,7 +224,7 @@ def register_dems(dem_a, dem_b, resolution: float | None = None, yaw_prior: floa
     rotated = rotate_dem(b, yaw)
     best = None
     for theta, candidate in ((yaw, rotated), (yaw + np.pi, rotated[::-1, ::-1])):  # flip = 180 deg about the centre
-        cross = _normalised_cross_power(spectrum_a, _spectrum(candidate), config.frequency_limit)
+        cross = _normalized_cross_power(spectrum_a, _spectrum(candidate), config.frequency_limit)
         peak, height, psr = _correlation_peak(cross)
         if best is None or height > best[0]:
             best = (height, theta, cross, peak, psr)

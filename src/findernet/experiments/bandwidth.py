@@ -7,8 +7,8 @@ Representations, per scan, on the same frames:
 - ``dem``: the model's DEM as uint8 heights in 0.1 m steps, zstd level 19 (``dem_paper_grid``: the same
   on the seed's 500 x 500 x 0.1 m grid, the figure the issue quotes);
 - ``latent_fp32``: the encoder's latent as float32 (what an uncompressed embedding costs);
-- ``latent_wire``: the whole wire message (``findernet.multirobot.wire``: header, canonicalisation,
-  quantised latent, zstd, CRC) at ``bits`` bits per value.
+- ``latent_wire``: the whole wire message (``findernet.multirobot.wire``: header, canonicalization,
+  quantized latent, zstd, CRC) at ``bits`` bits per value.
 
 Detection quality with the wire latent vs the float latent: P1 AP (SPEC section 3, in memory, top-k
 descriptor candidates re-ranked by the learned distance, identical for every variant) on a sequence

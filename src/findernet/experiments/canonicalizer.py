@@ -1,4 +1,4 @@
-"""Canonicaliser ablation (seed 7.5.1): roll/pitch error of coarse (RANSAC) vs fine (least-squares) alignment.
+"""Canonicalizer ablation (seed 7.5.1): roll/pitch error of coarse (RANSAC) vs fine (least-squares) alignment.
 
 Pairs of scans < 4 m apart each get their own known random roll, pitch and yaw. Both are levelled;
 if levelling is right, the rotation between the two levelled frames, built from the known rotations
@@ -72,7 +72,7 @@ def run_canonicalizer_experiment(sequence_path, pairs: int = 100, max_deg: float
                 levelled.append(canonicalize(transform_points(se3(rotation), cache[k]), config))
             except NoGroundPlaneError:
                 break
-        if len(levelled) < 2:  # a scan the canonicaliser declines to level: counted, not scored
+        if len(levelled) < 2:  # a scan the canonicalizer declines to level: counted, not scored
             failed += 1
             continue
         for stage in errors:

@@ -60,7 +60,7 @@ def _summary(errors: np.ndarray) -> dict:
 
 
 class _Front:
-    """Canonicalise + rasterise scans once each, encoding them with the model."""
+    """Canonicalize + rasterize scans once each, encoding them with the model."""
 
     def __init__(self, sequence: Sequence, model, device):
         from findernet.dem import dem_from_points
@@ -103,19 +103,19 @@ class DytResult:
 
 def _load(model: str, weights, device: str, seed: int) -> tuple[FinderNet, str]:
     """(network, what the report calls its weights): ``weights``, else the shipped ones, else a seeded random
-    initialisation (a configuration without shipped weights still gets its DYT measured)."""
+    initialization (a configuration without shipped weights still gets its DYT measured)."""
     if weights is not None or weights_path(model).is_file():
         return load_model(model, device, weights=weights), str(weights or weights_path(model))
     torch.manual_seed(seed)
     network = FinderNet(ModelConfig.named(model)).to(device).eval()
-    return network, f"random initialisation (torch seed {seed}): no shipped weights"
+    return network, f"random initialization (torch seed {seed}): no shipped weights"
 
 
 def run_dyt_experiment(sequence_path, pairs: int = 100, model: str = "cpu", weights=None, seed: int = 0,
                        max_distance: float = 4.0, exclusion: int = 50, synthetic: int = 20, device: str = "cpu",
                        progress: bool = True) -> DytResult:
     """Measure both DYT variants of the ``model`` configuration (its ``weights``, else the shipped ones, else a
-    seeded random initialisation) on revisit pairs and known yaws."""
+    seeded random initialization) on revisit pairs and known yaws."""
     if pairs < 1 or synthetic < 0:
         raise ConfigError(f"pairs must be >= 1 and synthetic >= 0, got {pairs}, {synthetic}")
     sequence = Sequence.open(sequence_path)
@@ -164,7 +164,7 @@ def run_dyt_experiment(sequence_path, pairs: int = 100, model: str = "cpu", weig
             variants[variant][name] = _summary(errors)
     headline = variants[network.config.dyt]["revisit"]
     if headline["n"] == 0:
-        raise SequenceError(f"{sequence_path}: no pair could be canonicalised (no ground plane)")
+        raise SequenceError(f"{sequence_path}: no pair could be canonicalized (no ground plane)")
     report = {
         "sequence": str(sequence_path), "config": model,
         "n": headline["n"], "yaw_error_deg": headline["mean_deg"], "yaw_error_deg_p95": headline["p95_deg"],

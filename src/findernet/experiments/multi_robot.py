@@ -1,7 +1,7 @@
 """Multi-robot experiment (seed 7.5.3): robot A holds the database, robot B queries it, through the wire.
 
 Both robots' scans (or submaps of several scans, ``findernet.submap``) go through the robot's own
-front-end and then the wire format (quantised latent + canonicalisation), so detection and closure only
+front-end and then the wire format (quantized latent + canonicalization), so detection and closure only
 ever see what a receiving robot would decode.
 Detection: every query of B against all of A's keyframes (no temporal exclusion: different robots),
 top-k by the global descriptor, re-ranked by the learned distance, the best ``verify`` re-ordered by
@@ -82,7 +82,7 @@ def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wir
         indices = list(range(0, len(sequence), max(1, stride)))[:max_frames]
         keyframes, kept = make_wire_keyframes(model, sequence, indices, robot, bits, submap=submap)
         if not keyframes:
-            raise SequenceError(f"{folder}: no usable scan (every one failed canonicalisation)")
+            raise SequenceError(f"{folder}: no usable scan (every one failed canonicalization)")
         robots[robot] = (keyframes, poses[kept], sum(len(wire.encode(k, bits)) for k in keyframes) / len(keyframes))
     (db, db_poses, db_bytes), (queries, query_poses, query_bytes) = robots["A"], robots["B"]
     n_db, n_query = len(db), len(queries)

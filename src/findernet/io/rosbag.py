@@ -3,8 +3,8 @@
 ``read_bag_scans(path, topic)`` yields ``(timestamp_s, points N x 4 float32)`` in recording order, the
 timestamp taken from the message header (the bag's receive time when the header stamp is zero).
 Fields x, y, z are required; intensity is read when present, else 0; each must be a single value
-(count 1) inside the point. Points with a NaN or Inf value (organised clouds mark missing returns
-that way) are dropped. A bag that cannot be read, a message that does not deserialise and a cloud
+(count 1) inside the point. Points with a NaN or Inf value (organized clouds mark missing returns
+that way) are dropped. A bag that cannot be read, a message that does not deserialize and a cloud
 whose layout does not fit its data are ScanReadErrors naming the bag, the topic and the message index.
 
 ``read_bag_poses(path, topic)`` reads a robot's own odometry from the same bag (nav_msgs/Odometry or
@@ -27,7 +27,7 @@ POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 ODOMETRY = "nav_msgs/msg/Odometry"  # the pose is message.pose.pose
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"  # the pose is message.pose
 POSE_TYPES = (ODOMETRY, POSE_STAMPED)
-MIN_QUATERNION_NORM = 1e-6  # below this an orientation is unset (all zeros), not a rotation to normalise
+MIN_QUATERNION_NORM = 1e-6  # below this an orientation is unset (all zeros), not a rotation to normalize
 # sensor_msgs/PointField datatype codes -> numpy scalar types
 _FIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 _COLUMNS = ("x", "y", "z", "intensity")
@@ -169,7 +169,7 @@ def read_bag_poses(path, topic: str) -> tuple[str, np.ndarray, np.ndarray]:
     (``pose``) topic, sorted by stamp: a robot's own odometry, to be matched to the scans by time.
 
     Stamps are taken as read_bag_scans takes them (header, else bag time). Each pose must be finite with a
-    non-zero quaternion, which is normalised (messages carry rounding); recording order need not be stamp
+    non-zero quaternion, which is normalized (messages carry rounding); recording order need not be stamp
     order, so messages are sorted; a stamp repeated with the same pose is dropped, with another pose it is
     an error (which one is right cannot be told). Errors are ScanReadErrors naming the bag, topic and
     message index; a topic of another type is a BagTopicError listing the bag's topics with their types.
@@ -189,7 +189,7 @@ def read_bag_poses(path, topic: str) -> tuple[str, np.ndarray, np.ndarray]:
                                 orientation.x, orientation.y, orientation.z, orientation.w], dtype=np.float64)
             if not np.isfinite(row).all():
                 raise ScanReadError(path, f"{where}: pose contains NaN or Inf")
-            norm = float(np.linalg.norm(row[3:]))  # any other norm is normalised (poses_from_quaternions)
+            norm = float(np.linalg.norm(row[3:]))  # any other norm is normalized (poses_from_quaternions)
             if norm < MIN_QUATERNION_NORM:
                 raise ScanReadError(path, f"{where}: orientation quaternion has norm {norm:.3g}, not a rotation")
             stamps.append(stamp)
@@ -236,7 +236,7 @@ def _point_fields(message, source: str) -> list[tuple[str, str, int]]:
 
 
 def pointcloud2_to_array(message, source: str = "PointCloud2") -> np.ndarray:
-    """Decode a deserialised PointCloud2 into N x 4 float32 (x, y, z, intensity).
+    """Decode a deserialized PointCloud2 into N x 4 float32 (x, y, z, intensity).
 
     The layout is checked before any byte is read: every used field inside ``point_step``, a row of
     ``width`` points inside ``row_step``, ``height`` rows inside ``data``; a violation is a ScanReadError.

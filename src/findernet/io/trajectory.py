@@ -21,7 +21,7 @@ def read_trajectory(path) -> Trajectory:
 
     Poses are checked as a sequence's are (finite, rotation orthonormal within io.sequence's tolerance,
     determinant +1; TUM: unit quaternions, strictly increasing times) and their rotations are then
-    re-orthonormalised, so 6-digit files give exact rotations. A bad line is a SequenceError naming it.
+    re-orthonormalized, so 6-digit files give exact rotations. A bad line is a SequenceError naming it.
     """
     path = Path(path)
     if not path.is_file():

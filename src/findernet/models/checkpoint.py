@@ -118,7 +118,7 @@ def load_model(name: str = "cpu", device: str = "cpu", weights=None) -> FinderNe
     """The ``name`` configuration (cpu | paper) with its shipped weights (or ``weights``), in eval mode.
 
     The file must hold weights of that architecture (CheckpointError otherwise); the model's config is
-    the file's, so ``model.config.dem`` rasterises DEMs exactly as during training.
+    the file's, so ``model.config.dem`` rasterizes DEMs exactly as during training.
     """
     expected = ModelConfig.named(name)
     path = weights if weights is not None else weights_path(name)

@@ -29,7 +29,7 @@ VARIANTS = ("polar", "spectral")
 def polar_grid(n_angles: int, n_radii: int, r_min: float, r_max: float, centre=(0.0, 0.0)) -> torch.Tensor:
     """grid_sample coordinates (1 x n_angles x n_radii x 2) of angle bins k * 360/n_angles deg and radii.
 
-    Radii are fractions of the half-extent; ``centre`` = (u, v) offset of the pole in normalised units.
+    Radii are fractions of the half-extent; ``centre`` = (u, v) offset of the pole in normalized units.
     """
     theta = torch.arange(n_angles, dtype=torch.float64) * (2 * math.pi / n_angles)
     radius = r_min + (torch.arange(n_radii, dtype=torch.float64) + 0.5) * ((r_max - r_min) / n_radii)
@@ -65,7 +65,7 @@ def cyclic_correlation(polar_a: torch.Tensor, polar_b: torch.Tensor) -> torch.Te
     return torch.fft.irfft(spectrum, n=n, dim=-1)
 
 
-def _ring_normalise(polar: torch.Tensor) -> torch.Tensor:
+def _ring_normalize(polar: torch.Tensor) -> torch.Tensor:
     """Zero-mean each (channel, radius) ring along the angle and scale the whole map to unit norm."""
     polar = polar - polar.mean(dim=2, keepdim=True)
     flat = polar.permute(0, 1, 3, 2).reshape(polar.shape[0], -1, polar.shape[2])
@@ -159,13 +159,13 @@ class YawTransformer(nn.Module):
         self.register_buffer("window_2d", hann_disc(latent_size), persistent=False)
 
     def correlation(self, latent_a: torch.Tensor, latent_b: torch.Tensor) -> torch.Tensor:
-        """Normalised cyclic correlation over yaw bins (B x n_angles); peak at the yaw of T_ab."""
+        """Normalized cyclic correlation over yaw bins (B x n_angles); peak at the yaw of T_ab."""
         if self.variant == "polar":
             polar_a, polar_b = to_polar(latent_a, self.spatial_grid), to_polar(latent_b, self.spatial_grid)
         else:
             polar_a = to_polar(magnitude_spectrum(latent_a, self.window_2d), self.spectral_grid)
             polar_b = to_polar(magnitude_spectrum(latent_b, self.window_2d), self.spectral_grid)
-        return cyclic_correlation(_ring_normalise(polar_a), _ring_normalise(polar_b))
+        return cyclic_correlation(_ring_normalize(polar_a), _ring_normalize(polar_b))
 
     def forward(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
         """(yaw B radians, A rotated into B's orientation, softmax over yaw bins B x n_angles).

@@ -39,7 +39,7 @@ class FinderNet(nn.Module):
             raise ShapeMismatchError(
                 f"DEM batch of shape {tuple(dems.shape)} does not fit the {self.config.name!r} model, which "
                 f"expects B x 1 x {size} x {size} (DEMConfig(size={size}, resolution={self.config.dem.resolution})); "
-                "rasterise with model.config.dem"
+                "rasterize with model.config.dem"
             )
         return dems
 

@@ -24,7 +24,7 @@ def encode_dems(model: FinderNet, dems, batch_size: int = 32) -> np.ndarray:
 
 def decode_latents(model: FinderNet, latents) -> np.ndarray:
     """The DEMs the autoencoder reconstructs from a B x C x h x w batch of latents (numpy or torch):
-    float32 heights B x H x W, clamped at 0 like a rasterised DEM."""
+    float32 heights B x H x W, clamped at 0 like a rasterized DEM."""
     batch = latents if torch.is_tensor(latents) else torch.from_numpy(np.asarray(latents, dtype=np.float32))
     with torch.inference_mode():
         dems = model.decode(batch.to(model.device))

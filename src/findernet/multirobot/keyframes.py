@@ -1,10 +1,10 @@
 """Inter-robot loop detection and closure on wire keyframes (seed 7.5.3).
 
-A robot only ever receives another robot's wire keyframe (canonicalisation + quantised latent). Every
+A robot only ever receives another robot's wire keyframe (canonicalization + quantized latent). Every
 robot's keyframes go into their own ``PlaceDatabase`` (one SQLite file per robot under a state folder,
 so a restarted agent keeps what it had received) searched by a ``LoopDetector``: candidates from the
 yaw-invariant global descriptor, re-ranked by DYT + Difference-CNN distance. A candidate within the
-threshold is closed on the *decoded* DEMs plus the two canonicalisations, and kept when the closure's
+threshold is closed on the *decoded* DEMs plus the two canonicalizations, and kept when the closure's
 verification accepts it.
 """
 
@@ -54,7 +54,7 @@ DETECTED_META = "inter_robot_matched"  # meta of another robot's store: how many
 def get_model(name: str = "cpu", weights=None, device: str = "cpu", seed: int = 0) -> FinderNet:
     """The shipped model ``name`` (or ``weights``); while no weights ship, a seeded random model, with a warning."""
     if weights is None and not weights_path(name).is_file():
-        log.warning("no shipped weights for the %r model (%s): using a randomly initialised model (seed %d)",
+        log.warning("no shipped weights for the %r model (%s): using a randomly initialized model (seed %d)",
                     name, weights_path(name), seed)
         torch.manual_seed(seed)
         return FinderNet(ModelConfig.named(name)).to(device).eval()
@@ -188,7 +188,7 @@ class InterRobotDetector:
             self._backlog.extend((robot, i, int(notes.get(i, {}).get("own", 0))) for i in pending)
 
     def make_keyframe(self, points, keyframe_id: int, pose=None, timestamp=None) -> PlaceRecord:
-        """This robot's front-end: canonicalise, rasterise and encode one of its own scans."""
+        """This robot's front-end: canonicalize, rasterize and encode one of its own scans."""
         return self._detector(self.robot).make_keyframe(points, keyframe_id, pose, timestamp)
 
     def known(self, robot: str) -> set[int]:
@@ -275,7 +275,7 @@ class InterRobotDetector:
         return loops
 
     def decoded_dem(self, keyframe: wire.KeyframeMessage) -> np.ndarray:
-        """The DEM reconstructed from the latent (heights >= 0, like a rasterised DEM)."""
+        """The DEM reconstructed from the latent (heights >= 0, like a rasterized DEM)."""
         key = (keyframe.robot, keyframe.keyframe_id)
         if key in self._dems:
             self._dems.move_to_end(key)

@@ -1,4 +1,4 @@
-"""The keyframe message robots exchange (seed 7.5.2-7.5.3): canonicalisation + a compact latent.
+"""The keyframe message robots exchange (seed 7.5.2-7.5.3): canonicalization + a compact latent.
 
 One message per keyframe, little-endian::
 
@@ -12,7 +12,7 @@ One message per keyframe, little-endian::
     payload length u32 | payload: one zstd frame holding C*H*W uint8 codes (values < 2**bits)
     CRC32 u32 of every byte before it
 
-The latent is quantised per channel: code = round((x - offset) / scale), x' = offset + scale * code,
+The latent is quantized per channel: code = round((x - offset) / scale), x' = offset + scale * code,
 with offset = the channel minimum (0 for ReLU latents, so empty cells stay exactly 0). Codes stay one
 byte each: zstd's entropy coder then spends about ``bits`` bits or fewer per value, and many fewer on
 the long zero runs of empty DEM regions.
@@ -94,9 +94,9 @@ class KeyframeMessage:
 
 
 def quantize(latent: np.ndarray, bits: int = DEFAULT_BITS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Quantise a finite C x h x w latent for the wire (findernet.quantization, 1..8 bits)."""
+    """Quantize a finite C x h x w latent for the wire (findernet.quantization, 1..8 bits)."""
     if not 1 <= bits <= 8:
-        raise WireFormatError(f"quantisation bits must be 1..8, got {bits}")
+        raise WireFormatError(f"quantization bits must be 1..8, got {bits}")
     values = np.asarray(latent, dtype=np.float32)
     if values.ndim != 3 or not np.all(np.isfinite(values)):
         raise WireFormatError(f"latent must be a finite C x h x w array, got shape {values.shape}")
@@ -104,7 +104,7 @@ def quantize(latent: np.ndarray, bits: int = DEFAULT_BITS) -> tuple[np.ndarray, 
 
 
 def encode(keyframe: KeyframeMessage, bits: int = DEFAULT_BITS, level: int = ZSTD_LEVEL) -> bytes:
-    """Serialise a keyframe into one wire message (see the module docstring for the layout)."""
+    """Serialize a keyframe into one wire message (see the module docstring for the layout)."""
     robot = check_robot_id(keyframe.robot).encode("ascii")
     if not 0 <= int(keyframe.keyframe_id) < 2**32:
         raise WireFormatError(f"keyframe id {keyframe.keyframe_id} does not fit in 32 bits")
@@ -138,7 +138,7 @@ def encode(keyframe: KeyframeMessage, bits: int = DEFAULT_BITS, level: int = ZST
 
 def encode_within(keyframe: KeyframeMessage, max_bytes: int, max_bits: int = 8, min_bits: int = 1,
                   level: int = ZSTD_LEVEL) -> tuple[bytes, int]:
-    """(message, bits): the finest quantisation from ``max_bits`` down whose message fits ``max_bytes``
+    """(message, bits): the finest quantization from ``max_bits`` down whose message fits ``max_bytes``
     (rate control for a radio budget); WireFormatError when even ``min_bits`` does not fit."""
     for bits in range(max_bits, min_bits - 1, -1):
         message = encode(keyframe, bits, level)
@@ -205,7 +205,7 @@ def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> KeyframeMessag
     if flags & ~KNOWN_FLAGS or reserved:
         raise WireFormatError(f"unknown flags 0x{flags:02x} / reserved byte {reserved}")
     if not 1 <= bits <= 8:
-        raise WireFormatError(f"quantisation bits {bits} outside 1..8")
+        raise WireFormatError(f"quantization bits {bits} outside 1..8")
     if zlib.crc32(body) != crc:
         raise WireFormatError("CRC32 mismatch: message corrupted in transit")
     (robot_len,) = reader.take(1, "robot id length")
@@ -214,8 +214,8 @@ def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> KeyframeMessag
     except UnicodeDecodeError as exc:
         raise WireFormatError("robot id is not ASCII") from exc
     keyframe_id, timestamp, model_tag = reader.unpack(_IDENT, "keyframe id / timestamp")
-    roll, pitch, a, b, c, d, height = reader.unpack(_CANON, "canonicalisation")
-    _finite([timestamp, roll, pitch, a, b, c, d, height], "timestamp / canonicalisation")
+    roll, pitch, a, b, c, d, height = reader.unpack(_CANON, "canonicalization")
+    _finite([timestamp, roll, pitch, a, b, c, d, height], "timestamp / canonicalization")
     pose = covariance = None
     if flags & FLAG_POSE_PRIOR:
         values = reader.unpack(_POSE, "pose prior")
@@ -234,7 +234,7 @@ def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> KeyframeMessag
     _finite(offset, "offsets")
     _finite(scale, "scales")
     if np.any(scale <= 0):
-        raise WireFormatError("non-positive quantisation scale")
+        raise WireFormatError("non-positive quantization scale")
     (payload_len,) = reader.unpack(_U32, "payload length")
     if payload_len != len(body) - reader.pos:
         raise WireFormatError(f"payload length {payload_len} does not match the {len(body) - reader.pos} "
@@ -264,7 +264,7 @@ def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> KeyframeMessag
 
 
 def differences(a: KeyframeMessage, b: KeyframeMessage) -> list[str]:
-    """Fields in which two copies of one keyframe differ beyond re-quantisation (empty: the same keyframe).
+    """Fields in which two copies of one keyframe differ beyond re-quantization (empty: the same keyframe).
 
     A genuine copy re-encoded at any 1..8 bits (e.g. after its robot restarted) differs from the first
     by at most half its channel's span per latent value, so a latent counts as different beyond 0.6 span.
@@ -275,7 +275,7 @@ def differences(a: KeyframeMessage, b: KeyframeMessage) -> list[str]:
     canon = [a.roll_deg, a.pitch_deg, a.sensor_height, *np.asarray(a.plane).reshape(-1)]
     other = [b.roll_deg, b.pitch_deg, b.sensor_height, *np.asarray(b.plane).reshape(-1)]
     if not np.array_equal(np.float32(canon), np.float32(other)):
-        out.append("canonicalisation")
+        out.append("canonicalization")
     if (a.pose is None) != (b.pose is None) or (a.pose is not None and not np.allclose(a.pose, b.pose, 1e-9, 1e-9)):
         out.append("pose prior")
     if a.latent.shape != b.latent.shape:

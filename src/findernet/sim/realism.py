@@ -1,7 +1,7 @@
 """Realism statistics of a scan, to compare simulated sequences with real ones (docs/realism.md).
 
 Per scan: point count, range histogram, ground-point fraction (points within 0.25 m of the
-canonical ground plane), DEM occupancy and the DEM's compressed size (500 x 500, heights quantised
+canonical ground plane), DEM occupancy and the DEM's compressed size (500 x 500, heights quantized
 to 0.1 m as uint8, zstd level 19) - a measure of how much structure the DEM holds: a world of plain
 boxes compresses far better than a real street.
 """
@@ -18,9 +18,9 @@ RANGE_BINS = (0.0, 5.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 80.0, 120.0)
 
 
 def dem_compressed_bytes(heights: np.ndarray, step: float = 0.1, level: int = 19) -> int:
-    """Size of a DEM quantised to ``step`` metres as uint8 and compressed with zstd."""
-    quantised = np.clip(np.round(heights / step), 0, 255).astype(np.uint8)
-    return len(zstandard.ZstdCompressor(level=level).compress(quantised.tobytes()))
+    """Size of a DEM quantized to ``step`` metres as uint8 and compressed with zstd."""
+    quantized = np.clip(np.round(heights / step), 0, 255).astype(np.uint8)
+    return len(zstandard.ZstdCompressor(level=level).compress(quantized.tobytes()))
 
 
 def scan_statistics(points: np.ndarray, dem_config: DEMConfig = DEMConfig()) -> dict:
@@ -35,7 +35,7 @@ def scan_statistics(points: np.ndarray, dem_config: DEMConfig = DEMConfig()) -> 
             "intensity_median": float(np.median(points[:, 3])), "heights": dem.heights}
 
 
-def summarise(stats: list[dict]) -> dict:
+def summarize(stats: list[dict]) -> dict:
     """Medians over scans (histogram: mean per bin)."""
     keys = ("points", "range_median_m", "ground_fraction", "dem_occupancy", "dem_zstd_bytes", "intensity_median")
     out = {k: float(np.median([s[k] for s in stats])) for k in keys}

@@ -1,7 +1,7 @@
 """Non-flat ground: a smooth seeded height field (tilt + long-wave undulation) and its mesh.
 
 Slopes and undulation of a few metres over 100 m make the ground plane only locally dominant,
-which is what the canonicaliser has to cope with on real drives. ``TERRAINS`` names WorldConfig
+which is what the canonicalizer has to cope with on real drives. ``TERRAINS`` names WorldConfig
 settings: ``rolling`` (the default), ``flat`` and ``hilly`` (~9 m of relief over 250 m, grades ~10 %, up to ~15 %).
 """
 

@@ -51,7 +51,7 @@ class SlamConfig(Config):
     kernel: str = "cauchy"  # robust kernel of loop factors: cauchy | dcs | none
     kernel_scale: float = 1.0  # in whitened (sigma) units
     gate_chi2: float = CHI2_6DOF_999  # Mahalanobis gate of a loop's innovation vs graph + loop covariance
-    inlier_chi2: float = CHI2_6DOF_999  # after optimisation, loop residuals above (in loop sigmas) are removed
+    inlier_chi2: float = CHI2_6DOF_999  # after optimization, loop residuals above (in loop sigmas) are removed
     loop_iterations: int = 3  # extra iSAM2 relinearisation passes after adding loops
     keep_points: bool = False  # keyframes keep their scan after the proposer described it (memory!)
 

@@ -49,11 +49,11 @@ class GroundTruthCloser:
 class FinderNetLoops:
     """FinderNet as the pipeline's LoopProposer and LoopCloser (seed 7.3).
 
-    Each keyframe is canonicalised, rasterised and encoded once (``closure.prepare_scan``); the place
+    Each keyframe is canonicalized, rasterized and encoded once (``closure.prepare_scan``); the place
     distance of a query to its candidates is DYT alignment + Difference-CNN distance, batched; the
     closure (``closure.close_inputs``) registers the two DEMs around DYT's yaw (``dyt_yaw``; else a
     Fourier-Mellin search over all yaws), refines with GICP and verifies. ``closure_dem="decoded"``
-    registers the autoencoder's reconstructions as the seed does (7.5.3), ``"raw"`` the rasterised
+    registers the autoencoder's reconstructions as the seed does (7.5.3), ``"raw"`` the rasterized
     DEMs. The similarity is the cosine of the model's global descriptors (``FinderNet.global_descriptor``,
     unit norm, the detector's FAISS key); a scan without a ground plane is never a candidate.
     """
@@ -97,7 +97,7 @@ class FinderNetLoops:
                 latent = self.model.encode(heights.to(self.model.device))
         with torch.inference_mode():
             self._descriptors[keyframe.id] = self.model.global_descriptor(latent)[0].float().cpu().numpy()
-        # Closure needs the canonicalisation's transform and the prepared cloud, not the raw points.
+        # Closure needs the canonicalization's transform and the prepared cloud, not the raw points.
         canonical = dataclasses.replace(place.canonical, points=place.canonical.points[:0])
         self._places[keyframe.id] = dataclasses.replace(place, canonical=canonical, latent=latent)
 

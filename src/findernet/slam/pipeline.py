@@ -59,7 +59,7 @@ class SlamPipeline:
         self._params.setRelinearizeThreshold(0.01)
         self._params.relinearizeSkip = 1
         self._isam = gtsam.ISAM2(self._params)
-        self._estimate = np.zeros((0, 4, 4))  # optimised keyframe poses
+        self._estimate = np.zeros((0, 4, 4))  # optimized keyframe poses
 
     # ------------------------------------------------------------------ the algorithm, one scan
     def step(self, points: np.ndarray | None, timestamp: float) -> np.ndarray:
@@ -124,11 +124,11 @@ class SlamPipeline:
             records = []
             for candidate, place_distance, source, closure in closures:
                 record = self.add_loop(candidate.id, keyframe.id, closure.transform, closure.fitness, place_distance,
-                                       verified=closure.accepted, optimise=False)
+                                       verified=closure.accepted, optimize=False)
                 record.search_radius, record.source = search.radius, source
                 records.append(record)
             if any(r.status == "accepted" for r in records):
-                self._optimise_loops(records)
+                self._optimize_loops(records)
                 if any(r.status == "accepted" for r in records):  # the optimum kept one: the drift is reset
                     self._last_loop_path = keyframe.path_length
             backend += time.perf_counter() - started
@@ -249,7 +249,7 @@ class SlamPipeline:
         return CandidateSearch(radius, [old[i] for i in picked], sources)
 
     def add_loop(self, a: int, b: int, transform: np.ndarray, fitness: float = 1.0,
-                 place_distance: float = float("nan"), verified: bool = True, optimise: bool = True) -> LoopRecord:
+                 place_distance: float = float("nan"), verified: bool = True, optimize: bool = True) -> LoopRecord:
         """Verify a loop measurement T_ab between keyframes a and b and add it as a robust factor.
 
         Verification: the closer's own check (``verified``) and fitness, then a chi-square gate of the
@@ -284,8 +284,8 @@ class SlamPipeline:
             record.status = "rejected_solver"
             self._rebuild(self._estimate)
             return record
-        if optimise:
-            self._optimise_loops([record])
+        if optimize:
+            self._optimize_loops([record])
         return record
 
     def _loop_noise(self):
@@ -328,7 +328,7 @@ class SlamPipeline:
                       + np.diag(self._loop_sigmas() ** 2 + self._drift_sigmas(b) ** 2))
         return float(innovation @ np.linalg.solve(covariance, innovation))
 
-    def _optimise_loops(self, new: list[LoopRecord]) -> None:
+    def _optimize_loops(self, new: list[LoopRecord]) -> None:
         """Relinearise a few times, then drop loop factors the optimum does not agree with; if GTSAM fails,
         the ``new`` loops are dropped and the graph rebuilt from the estimate before them."""
         before = self._estimate
@@ -366,7 +366,7 @@ class SlamPipeline:
 
     # ------------------------------------------------------------------ results
     def trajectory(self) -> np.ndarray:
-        """Optimised sensor pose of every scan so far: each rides on its keyframe's optimised pose."""
+        """Optimized sensor pose of every scan so far: each rides on its keyframe's optimized pose."""
         return np.stack([self._map_pose(frame) for frame in range(len(self.odometry_poses))])
 
     def keyframe_poses(self) -> np.ndarray:

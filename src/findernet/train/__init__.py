@@ -4,7 +4,7 @@
 
 Triplets come from the poses: anchor, positive < 3 m away and at least ``positive_gap`` frames apart (so
 it is not just the next scan), negative > 20 m away; after ``hard_after`` epochs the negative is the
-hardest (smallest current distance) of ``hard_candidates`` random ones. DEMs are rasterised once per
+hardest (smallest current distance) of ``hard_candidates`` random ones. DEMs are rasterized once per
 sequence and cached as .npy in DIR/cache. Each epoch ends with protocol-1 AP (docs/evaluation.md) on the
 validation sequence, a resumable checkpoint (safetensors + state.json) and metrics.csv.
 Under ``torchrun`` the same command trains data-parallel (findernet.distributed).

@@ -1,4 +1,4 @@
-"""The training settings: optimisation, triplet mining and validation (every field is a ``findernet train`` flag)."""
+"""The training settings: optimization, triplet mining and validation (every field is a ``findernet train`` flag)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from findernet.errors import ConfigError
 
 @dataclass(frozen=True)
 class TrainConfig(Config):
-    """Optimisation and mining settings; every field is a CLI flag of ``findernet train``."""
+    """Optimization and mining settings; every field is a CLI flag of ``findernet train``."""
 
     epochs: int = 10
     batch_size: int = 8

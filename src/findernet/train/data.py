@@ -1,4 +1,4 @@
-"""Training data: every scan of a sequence rasterised once into a cached DEM stack, and triplets mined from the
+"""Training data: every scan of a sequence rasterized once into a cached DEM stack, and triplets mined from the
 ground-truth positions (anchor, positive < ``positive_m``, negatives > ``negative_m``)."""
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ class TrainingSequence:
 
 
 def _cache_key(root: Path, dem_config) -> str:
-    """Hash of what determines the cached DEMs: the folder, the DEM and the canonicalisation settings."""
+    """Hash of what determines the cached DEMs: the folder, the DEM and the canonicalization settings."""
     from findernet.config import CanonicalConfig
 
     text = json.dumps({"root": str(root.resolve()), "dem": dem_config.to_dict(),
@@ -35,7 +35,7 @@ def _cache_key(root: Path, dem_config) -> str:
 
 
 def load_sequence(root, dem_config, cache_dir: Path | None = None, progress: bool = True) -> TrainingSequence:
-    """Rasterise every scan of a sequence (or read the cache); scans without a ground plane are dropped."""
+    """Rasterize every scan of a sequence (or read the cache); scans without a ground plane are dropped."""
     from tqdm import tqdm
 
     from findernet.dem import dem_from_points
