@@ -77,8 +77,9 @@ def write_bag(path, kind: str, scans, topic: str = "/points", extra_string_topic
         writer, serialize = Writer(path, version=9, storage_plugin=plugin), store.serialize_cdr
     with writer:
         cloud = writer.add_connection(topic, cloud_type, typestore=store)
-        text = writer.add_connection(extra_string_topic, "std_msgs/msg/String", typestore=store) \
-            if extra_string_topic else None
+        text = None
+        if extra_string_topic:
+            text = writer.add_connection(extra_string_topic, "std_msgs/msg/String", typestore=store)
         for k, points in enumerate(scans):
             stamp = 1_700_000_000 * 10**9 + k * 100_000_000
             writer.write(cloud, stamp, serialize(_cloud_message(types, points, stamp, ros1), cloud_type))
