@@ -12,21 +12,14 @@ metre of registered offset (of two candidates that register alike, the nearer pl
 orders them, and a loop must also pass the closure's own check.  The per-query cost is therefore one
 encoder pass, one FAISS search, ``top_k`` network passes and ``verify`` DEM registrations, whatever the
 database size.
-
-``detect_sequence`` stores each scan's keyframe together with what its query found (a database note, one
-transaction), and a scan it skips as a note alone, so a run killed at any point resumes from its last
-commit and ends with the results of an uninterrupted run.
 """
 
 from __future__ import annotations
 
-import bisect
-import hashlib
-import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
@@ -39,93 +32,19 @@ from findernet.closure import ClosureConfig, decoded_config, register_dems, regi
 from findernet.config import CanonicalConfig, Config
 from findernet.database import PlaceDatabase, PlaceRecord
 from findernet.dem import rasterize
+from findernet.detect.index import INDEX_FILE, IndexConfig, unit_rows, write_index
 from findernet.errors import (
     ClosureError,
     ConfigError,
     DatabaseError,
-    InvalidScanError,
     NoGroundPlaneError,
-    ScanReadError,
 )
 from findernet.io import as_xyzi, read_scan
 
 FRONT_END = ("canonicalise", "dem", "encode")
 STAGES = (*FRONT_END, "candidates", "rerank", "verify", "total")
-SKIPPABLE = (ScanReadError, InvalidScanError, NoGroundPlaneError)  # a scan that cannot be read or levelled
-SETTINGS_KEY = "detect_settings"  # database metadata: what a run's results depend on besides the scans
-INDEX_FILE = "ivf"  # the inverted file saved beside a store: <db>.ivf
 
 log = logging.getLogger(__name__)
-
-
-def _unit_rows(descriptors) -> np.ndarray:
-    """Float32 rows scaled to unit L2 norm, so that FAISS inner products are cosine similarities."""
-    rows = np.array(descriptors, dtype=np.float32, copy=True).reshape(-1, np.shape(descriptors)[-1])
-    faiss.normalize_L2(rows)
-    return rows
-
-
-def _write_index(index, path: Path) -> None:
-    """``faiss.write_index`` with its I/O failures as OSError."""
-    try:
-        faiss.write_index(index, str(path))
-    except RuntimeError as exc:
-        raise OSError(str(exc).splitlines()[0]) from exc
-
-
-@dataclass(frozen=True)
-class IndexConfig(Config):
-    """The FAISS index over the (D = 512) descriptors, chosen by size.
-
-    Up to ``flat_max`` keyframes an exact flat index (search cost linear in size: ~1 ms at 10^4); above, an
-    inverted file (``IndexIVFFlat``): ``nlist`` k-means cells, trained on the descriptors at hand when the flat
-    index is outgrown (at least 39 and at most 64 a cell), a search scanning the ``nprobe`` cells nearest the
-    query with exact inner products; D x 4 + 8 bytes a keyframe.  Chosen over HNSW for queries from real scans,
-    which sit apart from the dense clusters of stored copies, where HNSW's greedy walk stops early: on the
-    development store (benchmarks/query.py's generator, seed 1, 10^5 keyframes) HNSW M 32 / efConstruction 80 /
-    efSearch 128 found 0.72 of the exact top-10 of 120 such queries (0.99 only at efConstruction 200 / efSearch
-    1024, with a 3.5-minute build), this index 0.998 (and 0.995 of perturbed-latent queries, whose misses are all
-    exact ties).  Measured then on the seed-0 store: recall 0.9996 at 10^5 (real-scan queries 0.990), 2.0 ms a
-    search (exact flat 12.2 ms), built in 2.4 s; 0.9994 at 10^6, 16 ms a search (exact 106 ms), built in 17 s,
-    2.1 GB.  A search whose exclusion window leaves at most ``flat_max`` keyframes eligible is exact whatever the
-    index.
-    """
-
-    flat_max: int = 10_000
-    nlist: int = 256
-    nprobe: int = 32
-
-    def __post_init__(self):
-        if self.nlist < 1 or not 1 <= self.nprobe <= self.nlist or self.flat_max < 39 * self.nlist:
-            raise ConfigError(f"IndexConfig: nlist >= 1, 1 <= nprobe <= nlist and flat_max >= 39 x nlist (k-means "
-                              f"training points) required, got flat_max {self.flat_max}, nlist {self.nlist}, nprobe "
-                              f"{self.nprobe}")
-
-    def grown(self, index, rows: np.ndarray):
-        """The index to add ``rows`` to: a new flat one, the same one, or an inverted file trained on the flat
-        index's vectors and ``rows`` and holding the former, once the total passes ``flat_max``."""
-        if index is None:
-            index = faiss.IndexFlatIP(rows.shape[1])
-        if isinstance(index, faiss.IndexFlat) and index.ntotal + len(rows) > self.flat_max:
-            held = index.reconstruct_n(0, index.ntotal)
-            cells = faiss.IndexIVFFlat(faiss.IndexFlatIP(index.d), index.d, self.nlist, faiss.METRIC_INNER_PRODUCT)
-            cells.cp.max_points_per_centroid = 64  # k-means on a sample: seconds, whatever the store's size
-            cells.train(np.concatenate([held, rows]))
-            cells.add(held)
-            index = cells
-        return index
-
-    def search(self, index, rows: np.ndarray, k: int, eligible: int) -> tuple[np.ndarray, np.ndarray]:
-        """Top-k (scores, positions) among the first ``eligible`` vectors of the index; exact when at most
-        ``flat_max`` are eligible (an inverted file then scans every cell), else ``nprobe`` cells, scaled up by the
-        share the window excludes (the excluded recent keyframes crowd the cells nearest the query)."""
-        selector = faiss.IDSelectorRange(0, eligible) if eligible < index.ntotal else None
-        if isinstance(index, faiss.IndexIVF):
-            probes = index.nlist
-            if eligible > self.flat_max:
-                probes = min(probes, math.ceil(self.nprobe * index.ntotal / eligible))
-            return index.search(rows, k, params=faiss.SearchParametersIVF(sel=selector, nprobe=probes))
-        return index.search(rows, k, params=faiss.SearchParameters(sel=selector))
 
 
 @dataclass(frozen=True)
@@ -145,11 +64,9 @@ class DetectionConfig(Config):
     # with verification, a loop is a match the closure's check accepts and whose Verification.score is at or
     # below this, whatever its learned distance; None: the learned distance's threshold decides as well
     verified_threshold: float | None = None
-    index: IndexConfig = IndexConfig()  # FAISS index policy (flat, then inverted file); a dict becomes one
+    index: IndexConfig = IndexConfig()  # FAISS index policy (flat, then inverted file)
 
     def __post_init__(self):
-        if isinstance(self.index, dict):
-            object.__setattr__(self, "index", IndexConfig.from_dict(self.index))
         if self.radius <= 0 or self.top_k < 1 or self.max_radius_candidates < 1 or self.batch_size < 1:
             raise ConfigError("DetectionConfig: radius > 0, top_k >= 1, max_radius_candidates >= 1 and "
                               "batch_size >= 1 required")
@@ -315,7 +232,7 @@ class LoopDetector:
         filling a new one (a flat index is not saved: rebuilding it costs what reading it would); DatabaseError
         if it cannot be written."""
         if isinstance(self.index, faiss.IndexIVF):
-            self.database.save_derived(INDEX_FILE, partial(_write_index, self.index), self.index.ntotal,
+            self.database.save_derived(INDEX_FILE, partial(write_index, self.index), self.index.ntotal,
                                        self._index_settings())
             self._saved_rows = self.index.ntotal
 
@@ -377,7 +294,7 @@ class LoopDetector:
 
     def _index_rows(self, descriptors) -> None:
         """Add descriptors to the index (made, or migrated to an inverted file, by the index policy)."""
-        rows = _unit_rows(descriptors)
+        rows = unit_rows(descriptors)
         self.index = self.config.index.grown(self.index, rows)
         self.index.add(rows)
 
@@ -450,7 +367,7 @@ class LoopDetector:
         """Stage (a) without a prior: the top-k keyframe positions (insertion order) by cosine similarity among
         the first ``eligible``, and their similarities."""
         k = min(self.config.top_k, eligible)
-        scores, found = self.config.index.search(self.index, _unit_rows(descriptor), k, eligible)
+        scores, found = self.config.index.search(self.index, unit_rows(descriptor), k, eligible)
         keep = found[0] >= 0
         return found[0][keep], scores[0][keep]
 
@@ -499,175 +416,3 @@ class LoopDetector:
         return verified + [replace(m, is_loop=False) for m in rest]
 
 
-@dataclass(frozen=True)
-class SkippedScan:
-    """A scan ``detect_sequence`` left out because it could not be read or levelled: no keyframe, no query."""
-
-    frame: int
-    file: str
-    error: str  # the exception's type name
-    reason: str
-
-
-@dataclass
-class SequenceRun:
-    """What ``detect_sequence`` found, per processed scan in sequence order: its frame id and best match
-    (None: no query, no candidate, or skipped), the per-query stage timings and the skipped scans; the first
-    ``resumed`` scans came from the database's notes."""
-
-    frame_ids: list = field(default_factory=list)
-    best: list = field(default_factory=list)
-    timings: list = field(default_factory=list)
-    skipped: list = field(default_factory=list)
-    resumed: int = 0
-
-    @property
-    def loops(self) -> list[Match]:
-        return [m for m in self.best if m is not None and m.is_loop]
-
-    def record(self, frame: int, match: Match | None = None, seconds: dict | None = None,
-               skipped: SkippedScan | None = None) -> None:
-        """Append one processed scan."""
-        self.frame_ids.append(int(frame))
-        self.best.append(match)
-        if seconds is not None:
-            self.timings.append(seconds)
-        if skipped is not None:
-            self.skipped.append(skipped)
-
-
-def _note(match: Match | None = None, seconds: dict | None = None, skipped: SkippedScan | None = None) -> dict:
-    """The database note of one processed scan, from which ``_from_note`` rebuilds its ``record`` call."""
-    if skipped is not None:
-        return {"skipped": {k: v for k, v in asdict(skipped).items() if k != "frame"}}
-    return {"match": None if match is None else asdict(match), "seconds": seconds}
-
-
-def _from_note(frame: int, note: dict) -> dict:
-    if "skipped" in note:
-        return {"skipped": SkippedScan(frame, **note["skipped"])}
-    return {"match": None if note["match"] is None else Match(**note["match"]), "seconds": note["seconds"]}
-
-
-def detection_settings(detector: LoopDetector, exclusion: int, use_poses: bool, exhaustive: bool) -> dict:
-    """Everything a run's matches depend on besides the scans (JSON types): a resumed run must agree."""
-    digest = hashlib.sha256()
-    for key, value in sorted(detector.model.state_dict().items()):
-        digest.update(key.encode())
-        digest.update(value.detach().cpu().contiguous().numpy().tobytes())
-    settings = {"model": asdict(detector.model.config), "weights_sha256": digest.hexdigest(),
-                "detection": detector.config.to_dict(), "canonical": detector.canonical_config.to_dict(),
-                "registration": detector.registration_config.to_dict(), "exclusion_frames": int(exclusion),
-                "use_poses": bool(use_poses), "exhaustive": bool(exhaustive)}
-    return json.loads(json.dumps(settings))
-
-
-def _differences(old, new, prefix: str = "") -> list[str]:
-    """'key: old -> new' for every leaf where two JSON trees differ."""
-    if isinstance(old, dict) and isinstance(new, dict):
-        return [line for key in sorted(set(old) | set(new), key=str)
-                for line in _differences(old.get(key), new.get(key), f"{prefix}{key}.")]
-    return [] if old == new else [f"{prefix.rstrip('.')}: {old} -> {new}"]
-
-
-def _check_settings(database: PlaceDatabase, settings: dict, resume: bool) -> None:
-    """Record the run's settings in the database, or on resuming check that they are those it was built with."""
-    stored = database.meta.get(SETTINGS_KEY)
-    if resume and stored is not None:
-        changed = _differences(json.loads(stored), settings)
-        if changed:
-            raise DatabaseError(f"{database.path}: built with other settings than this run's ({'; '.join(changed)}); "
-                                "resume with the model and detection options it was made with, or start a new "
-                                "database")
-        return
-    if resume and len(database):
-        raise DatabaseError(f"{database.path}: holds {len(database)} keyframes but no detect settings (not made by "
-                            "'findernet detect', or by a version that could not resume); it cannot be resumed")
-    database.set_meta({SETTINGS_KEY: json.dumps(settings, sort_keys=True)})
-
-
-def _resumed_run(database: PlaceDatabase, frame_ids: list[int]) -> SequenceRun:
-    """The processed first scans of a sequence as the database's notes hold them (what a resumed run continues)."""
-    notes = database.notes()
-    done = 0
-    while done < len(frame_ids) and frame_ids[done] in notes:
-        done += 1
-    stray = sorted(set(notes) - set(frame_ids[:done]))
-    if stray:
-        raise DatabaseError(f"{database.path}: holds results of frames {stray[:10]} that are not among this "
-                            f"sequence's first {done} scans: made from another sequence, or scans were renamed")
-    run = SequenceRun(resumed=done)
-    for frame in frame_ids[:done]:
-        run.record(frame, **_from_note(frame, notes[frame]))
-    skipped = {s.frame for s in run.skipped}
-    if database.ids.tolist() != [f for f in run.frame_ids if f not in skipped]:
-        raise DatabaseError(f"{database.path}: its keyframes and its per-scan results disagree; it cannot be "
-                            "resumed")
-    return run
-
-
-def detect_sequence(detector: LoopDetector, sequence, exclusion: int = 50, use_poses: bool = False,
-                    exhaustive: bool = False, progress: bool = True, keyframes=None, skip_invalid: bool = False,
-                    resume: bool = False, on_scan=None) -> SequenceRun:
-    """Process a sequence in order: query each scan against the stored keyframes of scans more than
-    ``exclusion`` frames (positions in the sequence) older, then store it with what it found.
-
-    ``keyframes`` (one per scan) skips the front-end, e.g. to replay the same latents with another search
-    mode.  ``skip_invalid``: a scan that cannot be read or levelled is recorded as skipped (no keyframe;
-    still a frame of the window, so skips do not shift which scans the others may match) instead of raising.
-    ``resume``: continue the run the database holds (its settings must match), so that the result is that of
-    an uninterrupted run.  ``on_scan(run)`` is called after each scan is committed, and once at the start.
-    """
-    from tqdm import tqdm
-
-    database = detector.database
-    poses = sequence.require_poses() if use_poses else None
-    times = sequence.times
-    frame_ids = [int(f) for f in sequence.frame_ids]
-    _check_settings(database, detection_settings(detector, exclusion, use_poses, exhaustive), resume)
-    run = _resumed_run(database, frame_ids) if resume else SequenceRun()
-    position = {frame: k for k, frame in enumerate(frame_ids)}
-    # sequence position of each stored keyframe, in insertion order (keyframes from elsewhere come first)
-    stored = [position[i] for i in database.ids.tolist()] if resume else [-math.inf] * len(database)
-    if on_scan is not None:
-        on_scan(run)
-    start = len(run.frame_ids)
-    for k in tqdm(range(start, len(sequence)), desc="detect", unit="scan", initial=start, total=len(sequence),
-                  disable=not progress):
-        frame_id = frame_ids[k]
-        if keyframes is None:
-            path = sequence.scan_paths[k]
-            try:
-                keyframe = detector.make_keyframe(path, frame_id, None if poses is None else poses[k],
-                                                  None if times is None else float(times[k]), str(path))
-            except SKIPPABLE as exc:
-                if not skip_invalid:
-                    raise
-                skipped = SkippedScan(frame_id, str(path), type(exc).__name__, str(exc))
-                log.warning("scan %d skipped: %s", frame_id, exc)
-                database.add_note(frame_id, _note(skipped=skipped))
-                run.record(frame_id, skipped=skipped)
-                if on_scan is not None:
-                    on_scan(run)
-                continue
-        else:
-            keyframe = keyframes[k]
-        front = {name: detector.timings.seconds[name] if keyframes is None else 0.0 for name in FRONT_END}
-        match = seconds = None
-        eligible = bisect.bisect_left(stored, k - exclusion)
-        if eligible:
-            matches = detector.query(keyframe, keyframe.pose_prior if use_poses else None,
-                                     exclude_recent=len(stored) - eligible, exhaustive=exhaustive)
-            match = matches[0] if matches else None
-            seconds = {**detector.timings.seconds, **front}
-            seconds["total"] += sum(front.values())
-        detector.add(keyframe, _note(match, seconds))
-        stored.append(k)
-        run.record(frame_id, match, seconds)
-        if on_scan is not None:
-            on_scan(run)
-    return run
-
-
-__all__ = ["DetectionConfig", "IndexConfig", "LoopDetector", "Match", "QueryTimings", "SequenceRun", "SkippedScan",
-           "Verification", "detect_sequence", "detection_settings", "pick_verified", "verify_candidates"]
