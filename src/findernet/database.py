@@ -23,6 +23,9 @@ hold, so a stale, damaged or foreign file is never parsed and the caller rebuild
 Notes are small checksummed JSON records by id, written in the keyframe's own transaction or alone: what
 ``detect`` found for each scan (or why it skipped one), so that an interrupted run resumes where its last
 commit left it.  Their table is created by the first note, so stores made before notes existed still open.
+
+One module over 400 lines: ``PlaceDatabase`` is one class over one schema, whose methods share its
+transaction, checksum and mirror rules; split, each part would have to know the others' invariants.
 """
 
 from __future__ import annotations

@@ -29,6 +29,9 @@ agent logs so. No exception escapes a Zenoh callback: each is logged as a ``call
 Network: peer mode on loopback by default, multicast scouting off (nothing leaves the machine unless an
 endpoint says so). Give one agent ``--listen tcp/127.0.0.1:7447`` and the others ``--connect
 tcp/127.0.0.1:7447``; gossip completes the mesh. For deployments, ``--connect`` a Zenoh router.
+
+One module over 400 lines: ``Agent`` is one state machine over one Zenoh session, whose callbacks, catch-up
+and matching threads share its locks and its per-robot state; split, that sharing would cross modules.
 """
 
 from __future__ import annotations
