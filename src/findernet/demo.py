@@ -15,8 +15,9 @@ import time
 from importlib.resources import files
 from pathlib import Path
 
+from findernet.apps.dem import save_dem_png
 from findernet.config import DEMConfig
-from findernet.dem import dem_from_points, save_dem_png
+from findernet.dem import dem_from_points
 from findernet.io import Sequence
 from findernet.runtime import __version__
 
@@ -27,7 +28,7 @@ def sample_sequence_path() -> Path:
 
 
 def run_frontend(out_dir: Path) -> list[dict]:
-    """Canonicalise and rasterise each bundled real KITTI frame, writing its DEM picture."""
+    """Canonicalize and rasterize each bundled real KITTI frame, writing its DEM picture."""
     sequence = Sequence.open(sample_sequence_path())
     rows = []
     for k in range(len(sequence)):
@@ -75,10 +76,12 @@ def run_demo(out_dir: Path, frames: int = 600, seed: int = 3, full: bool = True,
 
 
 def _run_pipeline(out_dir: Path, frames: int, seed: int, report: dict, rerun: Path | None) -> None:
-    from findernet.eval.closure import evaluate_closure
-    from findernet.eval.detection import evaluate_detection
+    from findernet.apps import slam
+    from findernet.apps.evaluation import run_closure, run_detection
+    from findernet.eval.closure import closure_model
+    from findernet.models import load_model
     from findernet.sim import simulate_sequence
-    from findernet.slam import open_source, slam
+    from findernet.slam import open_source
 
     sequence_dir = out_dir / "town_drive"
     start = _stage(f"simulating a {frames}-scan HDL-64 town drive with revisits (seed {seed})")
@@ -89,19 +92,23 @@ def _run_pipeline(out_dir: Path, frames: int, seed: int, report: dict, rerun: Pa
     report["stages_s"]["simulate"] = round(time.perf_counter() - start, 1)
 
     start = _stage("loop detection: FinderNet (shipped cpu weights) vs levelled Scan Context")
-    detection = evaluate_detection(sequence_dir, methods="findernet,scancontext-levelled", out=out_dir / "detection")
+    detection = run_detection(sequence=sequence_dir, out=out_dir / "detection",
+                              methods="findernet,scancontext-levelled").report
     report["detection"] = {"n_queries": detection["n_queries"], "n_revisits": detection["n_revisits"],
                            "methods": detection["methods"]}
     report["stages_s"]["detection"] = round(time.perf_counter() - start, 1)
 
     start = _stage("loop closure on the ground-truth loop pairs (decoded DEMs, then GICP)")
-    closure = evaluate_closure(sequence_dir, out_dir / "closure", model_name="cpu", max_pairs=40)
+    model, grid = closure_model("cpu")
+    closure = run_closure(sequence=sequence_dir, out=out_dir / "closure", model=model, grid=grid, model_name="cpu",
+                          max_pairs=40).report
     report["closure"] = {key: closure[key] for key in ("n_pairs", "dem", "icp")}
     report["stages_s"]["closure"] = round(time.perf_counter() - start, 1)
 
     start = _stage("SLAM: odometry with 2% drift + FinderNet loop factors in an iSAM2 pose graph")
     source = open_source(sequence=sequence_dir)
-    result, slam_report = slam(source, out_dir / "slam", odometry="poses", drift=0.02, loops="findernet")
+    slam_run = slam.run(source=source, out=out_dir / "slam", model=load_model("cpu"), odometry="poses", drift=0.02)
+    result, slam_report = slam_run.slam, slam_run.report
     report["slam"] = {key: slam_report[key] for key in
                       ("ate_odometry_m", "ate_optimized_m", "loops_accepted", "loops_correct", "keyframes")}
     report["stages_s"]["slam"] = round(time.perf_counter() - start, 1)

@@ -219,7 +219,7 @@ def test_m2dp_projection_axes_are_the_released_codes():
                                               indexing="ij"))
     normals = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
     np.testing.assert_allclose(x_axis, np.array([[1.0], [0.0], [0.0]]) - normals[0] * normals, atol=1e-12)
-    length = np.sqrt(1 - normals[0] ** 2)  # not unit-normalised, as in M2DP.m
+    length = np.sqrt(1 - normals[0] ** 2)  # not unit-normalized, as in M2DP.m
     np.testing.assert_allclose(np.linalg.norm(x_axis, axis=0), length, atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(y_axis, axis=0), length, atol=1e-12)
     for a, b in ((x_axis, normals), (y_axis, normals), (x_axis, y_axis)):
@@ -278,4 +278,4 @@ def test_m2dp_docstring_states_the_defaults():
     assert f"p = {c.azimuths} azimuths" in doc and f"q = {c.elevations} elevations" in doc
     assert f"l = {c.rings} rings" in doc and f"t = {c.sectors} sectors" in doc
     assert f"a {c.length}-value descriptor" in doc and c.length == 192
-    assert "not unit-normalised" in doc and f'``axis_signs="{c.axis_signs}"``' in doc
+    assert "not unit-normalized" in doc and f'``axis_signs="{c.axis_signs}"``' in doc

@@ -33,9 +33,9 @@ def test_stride_and_max_frames(circuit_sequence, tmp_path):
     from findernet.eval.metrics import Exclusion
 
     # every 2nd frame of 32: 16 frames; frame 2k revisits 2k + 16 -> indices 8 apart
-    report = evaluate_detection(circuit_sequence, "m2dp", Exclusion(frames=10), stride=2, progress=False)
+    report = evaluate_detection(circuit_sequence, "m2dp", Exclusion(frames=10), stride=2, progress=False).report
     assert report["n_frames"] == 16 and report["n_revisits"] == 16
-    report = evaluate_detection(circuit_sequence, "m2dp", Exclusion(frames=10), max_frames=16, progress=False)
+    report = evaluate_detection(circuit_sequence, "m2dp", Exclusion(frames=10), max_frames=16, progress=False).report
     assert report["n_revisits"] == 0 and report["methods"]["m2dp"]["ap_p1"] is None
 
 

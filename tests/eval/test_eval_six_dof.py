@@ -64,10 +64,10 @@ def test_every_method_sees_the_same_rotated_clouds(circuit_sequence, tmp_path, m
 
 def test_levelling_keeps_scan_context_working_under_roll_and_pitch(circuit_sequence):
     from findernet.eval.metrics import Exclusion
-    from findernet.eval.six_dof import run_six_dof
+    from findernet.eval.six_dof import evaluate_six_dof
 
-    report = run_six_dof(circuit_sequence, "0,30", "scancontext,scancontext-levelled", Exclusion(frames=10),
-                         stride=1, progress=False)
+    report = evaluate_six_dof(circuit_sequence, "0,30", "scancontext,scancontext-levelled", Exclusion(frames=10),
+                              stride=1, progress=False)
     raw, levelled = report["methods"]["scancontext"]["ap_p2"], report["methods"]["scancontext-levelled"]["ap_p2"]
     assert levelled[1] > raw[1]  # at +-30 deg the raw descriptor degrades, the levelled one much less
     assert levelled[1] > 0.8

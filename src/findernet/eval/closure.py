@@ -7,17 +7,19 @@ are also binned by the ground-truth yaw between the two visits (same direction, 
 
 from __future__ import annotations
 
-import json
 import time
-from pathlib import Path
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from findernet.closure import ClosureConfig, close_inputs, prepare_scan, refine_closure
+from findernet.config import DEMConfig
 from findernet.errors import FinderNetError, SequenceError
+from findernet.eval.detection import json_safe
 from findernet.eval.metrics import Exclusion
 from findernet.geometry import matrix_rpy, pose_error, relative_pose
+from findernet.io import Sequence
 
 SUCCESS_M = 2.0
 SUCCESS_DEG = 5.0
@@ -56,7 +58,7 @@ def heading_class(yaw_deg: float) -> str:
     return "same" if yaw < 45 else "orthogonal" if yaw <= 135 else "opposite"
 
 
-def summarise(errors: np.ndarray, accepted: np.ndarray | None = None) -> dict:
+def summarize(errors: np.ndarray, accepted: np.ndarray | None = None) -> dict:
     """SPEC section 4 closure block from N x 2 (m, deg) errors; NaN rows (failed closures) count as failures."""
     n = len(errors)
     finite = np.all(np.isfinite(errors), axis=1)
@@ -84,33 +86,26 @@ def summarise(errors: np.ndarray, accepted: np.ndarray | None = None) -> dict:
     return out
 
 
-def plot_histograms(errors: dict[str, np.ndarray], path: Path, title: str) -> Path:
-    """Translation and rotation error histograms (log bins) of each stage, success thresholds marked."""
-    import matplotlib
+def closure_model(name: str = "none", device: str = "cpu", weights=None, grid: str = "cpu"):
+    """(model, DEM grid) of a closure run: ``name`` "none" gives no model and the ``grid`` configuration's grid
+    (cpu | paper); "cpu" / "paper" load that model (shipped weights or ``weights``) and use its grid."""
+    from findernet.models import ModelConfig, load_model
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    if name == "none":
+        return None, ModelConfig.named(grid).dem
+    model = load_model(name, device=device, weights=weights)
+    return model, model.config.dem
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
-    for column, (ax, unit, threshold) in enumerate(zip(axes, ("m", "deg"), (SUCCESS_M, SUCCESS_DEG), strict=True)):
-        values = [errors[stage][:, column] for stage in STAGES]
-        finite = np.concatenate([v[np.isfinite(v)] for v in values])
-        low = max(1e-4, float(finite.min()) if len(finite) else 1e-3)
-        high = max(threshold * 10, float(finite.max()) if len(finite) else 1.0)
-        bins = np.logspace(np.log10(low), np.log10(high), 40)
-        for stage, v in zip(STAGES, values, strict=True):
-            ax.hist(np.clip(v[np.isfinite(v)], low, high), bins=bins, alpha=0.6,
-                    label=f"{'DEM only' if stage == 'dem' else 'DEM + GICP'} (n={np.isfinite(v).sum()})")
-        ax.axvline(threshold, color="k", ls="--", lw=1, label=f"success < {threshold:g} {unit}")
-        ax.set_xscale("log")
-        ax.set_xlabel(f"{'translation' if unit == 'm' else 'rotation'} error ({unit})")
-        ax.set_ylabel("pairs")
-        ax.legend(fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+
+@dataclass
+class ClosureEvaluation:
+    """``evaluate_closure``'s outcome: the report, one row per loop pair and per negative pair, and the
+    (m, deg) errors of each stage (N x 2, NaN for a failed closure)."""
+
+    report: dict
+    pairs: list[dict]
+    negatives: list[dict]
+    errors: dict[str, np.ndarray]
 
 
 class _InputCache:
@@ -148,8 +143,6 @@ def _false_accepts(sequence, cache, model, config: ClosureConfig, negatives: int
     Scans 20-40 m apart may still overlap and close correctly; accepting those is no error, so a false
     accept is an accepted pair whose pose misses the success thresholds against the ground truth.
     """
-    from dataclasses import replace
-
     from tqdm import tqdm
 
     if negatives <= 0:
@@ -191,31 +184,20 @@ def _false_accepts(sequence, cache, model, config: ClosureConfig, negatives: int
             **{f"{key}_max": float(np.max(v)) if v else None for key, v in scores.items()}}
 
 
-def evaluate_closure(sequence_path, out_dir, model_name: str = "none", config: ClosureConfig = ClosureConfig(),
-                     exclusion: Exclusion = Exclusion(), max_distance: float = 4.0, max_pairs: int | None = None,
-                     seed: int = 0, device: str = "cpu", weights=None, grid: str = "cpu", negatives: int = 0,
-                     progress: bool = True) -> dict:
-    """Run DEM-only and DEM+GICP closure on the sequence's loop pairs; write report.json and histograms.
+def evaluate_closure(sequence_path, model, grid: DEMConfig, model_name: str = "none", weights=None,
+                     config: ClosureConfig = ClosureConfig(), exclusion: Exclusion = Exclusion(),
+                     max_distance: float = 4.0, max_pairs: int | None = None, seed: int = 0, negatives: int = 0,
+                     progress: bool = True) -> ClosureEvaluation:
+    """Run DEM-only and DEM+GICP closure on the sequence's loop pairs.
 
-    ``model_name`` "none" registers raw DEMs on the ``grid`` configuration's grid (cpu | paper);
-    "cpu" / "paper" load that model (shipped weights or ``weights``) and close on decoded DEMs.
-    ``negatives`` > 0 also closes that many random pairs > NEGATIVE_M apart, to measure how often the
-    verification score accepts a wrong loop.
+    ``model`` None registers raw DEMs on ``grid``; a FinderNet model (``closure_model``) closes on its decoded
+    DEMs. ``model_name`` and ``weights`` name them in the report. ``negatives`` > 0 also closes that many random
+    pairs > NEGATIVE_M apart, to measure how often the verification score accepts a wrong loop.
     """
-    from dataclasses import replace
-
     from tqdm import tqdm
-
-    from findernet.eval.detection import json_safe
-    from findernet.io import Sequence
-    from findernet.runtime import __version__
 
     sequence = Sequence.open(sequence_path)
     poses = sequence.require_poses()
-    from findernet.models import ModelConfig, load_model
-
-    model = None if model_name == "none" else load_model(model_name, device=device, weights=weights)
-    dem_config = model.config.dem if model is not None else ModelConfig.named(grid).dem
     dem_only = replace(config, icp=False)
     all_pairs = loop_pairs(sequence.positions, sequence.frame_ids, sequence.times, exclusion, max_distance)
     if len(all_pairs) == 0:
@@ -224,7 +206,7 @@ def evaluate_closure(sequence_path, out_dir, model_name: str = "none", config: C
     pairs = subsample_pairs(all_pairs, max_pairs, seed)
 
     config = replace(config, icp=True)
-    cache = _InputCache(sequence, model, config, dem_config)
+    cache = _InputCache(sequence, model, config, grid)
     errors = {stage: np.full((len(pairs), 2), np.nan) for stage in STAGES}
     accepted = {stage: np.zeros(len(pairs), dtype=bool) for stage in STAGES}
     timing = {stage: [] for stage in STAGES}
@@ -256,23 +238,20 @@ def evaluate_closure(sequence_path, out_dir, model_name: str = "none", config: C
 
     verification = _false_accepts(sequence, cache, model, config, negatives, seed, progress)
     negative_rows = verification.pop("pairs") if verification else []
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     classes = np.array(classes)
     report = {
         "sequence": str(sequence.root),
-        "config": {"closure": config.to_dict(), "dem": dem_config.to_dict(), "model": model_name,
+        "config": {"closure": config.to_dict(), "dem": grid.to_dict(), "model": model_name,
                    "weights": None if weights is None else str(weights), "max_distance_m": max_distance,
                    "exclusion": exclusion.describe(), "max_pairs": max_pairs,
                    "seed": seed, "success": f"translation < {SUCCESS_M:g} m and rotation < {SUCCESS_DEG:g} deg"},
-        "findernet_version": __version__,
         "n_pairs": int(len(pairs)),
         "n_pairs_total": int(len(all_pairs)),
-        "dem": summarise(errors["dem"], accepted["dem"]),
-        "icp": summarise(errors["icp"], accepted["icp"]),
+        "dem": summarize(errors["dem"], accepted["dem"]),
+        "icp": summarize(errors["icp"], accepted["icp"]),
         "by_heading": {
             name: {"n_pairs": int((classes == name).sum()),
-                   **{stage: summarise(errors[stage][classes == name]) for stage in STAGES}}
+                   **{stage: summarize(errors[stage][classes == name]) for stage in STAGES}}
             for name in ("same", "orthogonal", "opposite") if (classes == name).any()
         },
         "verification": verification,
@@ -280,14 +259,7 @@ def evaluate_closure(sequence_path, out_dir, model_name: str = "none", config: C
                                 "median": 1e3 * float(np.median(timing[stage])) if timing[stage] else None}
                         for stage in STAGES},
         "ms_prepare_per_scan": 1e3 * cache.prepare_s / max(1, cache.prepared),
-        "timing_note": "ms_per_pair excludes per-scan preparation (canonicalise, rasterise, encode, GICP "
+        "timing_note": "ms_per_pair excludes per-scan preparation (canonicalize, rasterize, encode, GICP "
                        "preprocessing), which ms_prepare_per_scan reports; icp includes the DEM stage",
     }
-    report = json_safe(report)
-    (out_dir / "report.json").write_text(json.dumps(report, indent=2))
-    (out_dir / "pairs.json").write_text(json.dumps(json_safe(rows), indent=1))
-    if negative_rows:
-        (out_dir / "negatives.json").write_text(json.dumps(json_safe(negative_rows), indent=1))
-    plot_histograms(errors, out_dir / "closure_errors.png",
-                    f"{sequence.root.name}: closure errors over {len(pairs)} loop pairs < {max_distance:g} m")
-    return report
+    return ClosureEvaluation(json_safe(report), json_safe(rows), json_safe(negative_rows), errors)

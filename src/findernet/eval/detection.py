@@ -1,4 +1,4 @@
-"""``findernet eval detection``: every method on one sequence, scored with the SPEC section 3 protocols.
+"""Loop-detection evaluation: every method on one sequence, scored with the SPEC section 3 protocols.
 
 Each scan is read once and described by every method. P1 / Recall@1 / LoGG3D-Net come from each
 query's top-1 among the scans outside the exclusion window (after the method's candidate pre-selection);
@@ -8,11 +8,9 @@ A scan a method cannot describe (e.g. no ground plane) never matches and is neve
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -30,7 +28,6 @@ from findernet.eval.metrics import (
     ground_truth_distances,
 )
 from findernet.io import Sequence
-from findernet.runtime import __version__
 
 
 @dataclass
@@ -199,32 +196,6 @@ def json_safe(value):
     return value
 
 
-def plot_pr_curves(results: list[MethodResult], path: Path, title: str) -> Path:
-    """P1 and P2 precision-recall curves, one line per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
-    for ax, protocol in zip(axes, ("p1", "p2"), strict=True):
-        for result in results:
-            curve = getattr(result, protocol)
-            if curve is None or len(curve.recall) == 0 or not np.all(np.isfinite(curve.recall)):
-                continue
-            ap = curve.average_precision
-            ax.step(curve.recall, curve.precision, where="pre", label=f"{result.name} (AP {ap:.3f})")
-        ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1.02), ylim=(0, 1.02), title=protocol.upper())
-        ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(loc="lower left", fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
 def prepare_run(sequence_path, methods, exclusion: Exclusion, stride: int, max_frames: int | None,
                 options: MethodOptions):
     """(sequence, frame indices, methods, query x database mask, positions) shared by the detection runs."""
@@ -237,10 +208,18 @@ def prepare_run(sequence_path, methods, exclusion: Exclusion, stride: int, max_f
     return sequence, indices, detectors, allowed, sequence.positions[indices]
 
 
+@dataclass
+class DetectionEvaluation:
+    """``evaluate_detection``'s outcome: the report and each method's scores with its PR curves."""
+
+    report: dict
+    results: list[MethodResult]
+
+
 def evaluate_detection(sequence_path, methods="findernet,scancontext,scancontext-levelled,m2dp",
                        exclusion: Exclusion = Exclusion(), stride: int = 1, max_frames: int | None = None,
-                       options: MethodOptions = MethodOptions(), out=None, progress: bool = True) -> dict:
-    """Run ``eval detection``; returns the report (SPEC section 4 keys) and writes it under ``out``."""
+                       options: MethodOptions = MethodOptions(), progress: bool = True) -> DetectionEvaluation:
+    """Describe and score every method on the sequence; the report holds the SPEC section 4 keys."""
     sequence, indices, detectors, allowed, positions = prepare_run(sequence_path, methods, exclusion, stride,
                                                                    max_frames, options)
     described = describe_frames(sequence, indices, detectors, progress=progress)
@@ -248,8 +227,7 @@ def evaluate_detection(sequence_path, methods="findernet,scancontext,scancontext
     reference = evaluate_top1(np.full(len(indices), -1), np.full(len(indices), np.inf), positions, allowed)
     report = {
         "sequence": str(sequence_path),
-        "config": options.config,
-        "findernet_version": __version__,
+        "config": options.model,
         "n_frames": len(indices),
         "n_queries": reference.n_queries,
         "n_revisits": reference.n_revisits,
@@ -258,11 +236,4 @@ def evaluate_detection(sequence_path, methods="findernet,scancontext,scancontext
         "methods": {r.name: r.metrics for r in results},
         "method_details": {r.name: r.details for r in results},
     }
-    report = json_safe(report)
-    if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "report.json").write_text(json.dumps(report, indent=2))
-        plot_pr_curves(results, out / "pr_curves.png", f"{Path(sequence_path).name}: {len(indices)} scans, "
-                       f"{reference.n_revisits} revisit queries")
-    return report
+    return DetectionEvaluation(json_safe(report), results)

@@ -7,12 +7,12 @@ Faithful to it:
 - p = 4 azimuths in linspace(-90, 90) deg (numP) x q = 16 elevations in linspace(0, 90) deg (numQ) give
   64 plane normals (cos el cos az, cos el sin az, sin el), azimuth-major;
 - each plane's x axis is the projection of the first principal axis, [1, 0, 0] - n_x n, and its y axis is
-  n x (that); both keep the length sqrt(1 - n_x^2) as in the released code (not unit-normalised), so on
+  n x (that); both keep the length sqrt(1 - n_x^2) as in the released code (not unit-normalized), so on
   planes whose normal is near the first axis the projected cloud is shrunk against the fixed rings;
 - l = 8 rings (numR) with edges (k / l)^2 x max_rho, max_rho = the farthest point's 3-D distance from the
-  centroid, and t = 16 sectors (numT) over [-180, 180) deg of the in-plane angle; counts are normalised by
+  centroid, and t = 16 sectors (numT) over [-180, 180) deg of the in-plane angle; counts are normalized by
   the number of points, bins ring-major / sector-minor (CountVote2D's idxR * numT + idxT);
-- the 64 x 128 signature matrix is summarised by [first left singular vector; first right singular vector],
+- the 64 x 128 signature matrix is summarized by [first left singular vector; first right singular vector],
   a 192-value descriptor compared by Euclidean distance; no range filter or downsampling (the demo feeds the
   raw KITTI scan).
 
@@ -78,7 +78,7 @@ def principal_frame(xyz: np.ndarray, axis_signs: str = "skewness") -> np.ndarray
 def projection_planes(config: M2DPConfig) -> tuple[np.ndarray, np.ndarray]:
     """In-plane axes (3 x P each) of the p.q projection planes, azimuth-major, as the released code builds
     them: x = [1, 0, 0] - n_x n (the first principal axis projected on the plane), y = n x x. They are
-    orthogonal, of length sqrt(1 - n_x^2) each, not unit-normalised (zero for a normal along x)."""
+    orthogonal, of length sqrt(1 - n_x^2) each, not unit-normalized (zero for a normal along x)."""
     azimuth = np.linspace(-np.pi / 2, np.pi / 2, config.azimuths)
     elevation = np.linspace(0.0, np.pi / 2, config.elevations)
     az, el = (a.ravel() for a in np.meshgrid(azimuth, elevation, indexing="ij"))
@@ -89,7 +89,7 @@ def projection_planes(config: M2DPConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def signature_matrix(points: np.ndarray, config: M2DPConfig = M2DPConfig()) -> np.ndarray:
-    """The p.q x l.t matrix of normalised point counts per (plane, ring, sector)."""
+    """The p.q x l.t matrix of normalized point counts per (plane, ring, sector)."""
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3:
         raise InvalidScanError(f"M2DP: expected an N x 3 or N x 4 cloud, got shape {points.shape}")

@@ -24,7 +24,7 @@ from findernet.eval import scancontext as sc
 class MethodOptions:
     """Settings shared by the method factories (only FinderNet uses the model ones)."""
 
-    config: str = "cpu"  # findernet model configuration: cpu | paper
+    model: str = "cpu"  # findernet model configuration: cpu | paper
     weights: Path | None = None  # safetensors file; None = the weights shipped in the package
     device: str = "cpu"
     candidates: int = 10  # pre-selected candidates per query (ring key / global descriptor)
@@ -108,7 +108,7 @@ class ScanContextMethod(DetectionMethod):
 
 class PaperScanContextMethod(ScanContextMethod):
     """Scan Context as the paper (and the authors' MATLAB release) describes it: ring key = share of occupied
-    bins per ring, distance minimised over every column shift."""
+    bins per ring, distance minimized over every column shift."""
 
     name = "scancontext-paper"
 
@@ -118,7 +118,7 @@ class PaperScanContextMethod(ScanContextMethod):
 
 
 class LevelledScanContextMethod(ScanContextMethod):
-    """The released-code Scan Context on the cloud levelled by findernet's canonicaliser (heights above the
+    """The released-code Scan Context on the cloud levelled by findernet's canonicalizer (heights above the
     ground plane, so no LIDAR_HEIGHT offset)."""
 
     name = "scancontext-levelled"
@@ -165,7 +165,7 @@ class M2DPMethod(DetectionMethod):
 
 
 class FinderNetMethod(DetectionMethod):
-    """FinderNet: canonicalise -> DEM -> latent; candidates by the global descriptor (top-k, L2), then
+    """FinderNet: canonicalize -> DEM -> latent; candidates by the global descriptor (top-k, L2), then
     the learned distance (DYT alignment + Difference Layer CNN) on each candidate pair, then, as
     ``LoopDetector`` does, the ``verify`` nearest by that distance re-ordered by their decoded DEMs'
     registration (``Verification.score``). ``findernet-network`` is the network alone."""
@@ -180,11 +180,11 @@ class FinderNetMethod(DetectionMethod):
         from findernet.models import load_model
 
         try:
-            self.model = load_model(options.config, options.device, weights=options.weights)
+            self.model = load_model(options.model, options.device, weights=options.weights)
         except CheckpointError as exc:
             raise CheckpointError(f"{exc} (method 'findernet': pass --weights PATH, or leave findernet out of "
                                   "--methods)") from exc
-        self.weights = str(options.weights) if options.weights else f"shipped ({options.config})"
+        self.weights = str(options.weights) if options.weights else f"shipped ({options.model})"
         self.k = options.candidates
         self.max_p2_pairs = options.max_p2_model_pairs
         self.verify = DetectionConfig().verify if verify is None else verify

@@ -32,7 +32,7 @@ float64 where the C++ uses float32 (bin edges only).
 
 ``ring_key="occupancy"`` with ``search_ratio=None`` is the paper's variant (and that of the authors'
 earlier MATLAB release, ``ScanContext2RingKey.m`` / ``DistanceBtnScanContexts.m``): ring key = share of
-occupied bins per ring, distance minimised over every column shift. Both are computed for many pairs at
+occupied bins per ring, distance minimized over every column shift. Both are computed for many pairs at
 once as FFT cross-correlations over the sector axis (the windowed search keeps only its window's shifts).
 """
 
@@ -168,7 +168,7 @@ def shift_distances(queries: np.ndarray, database: np.ndarray) -> np.ndarray:
 
 
 def sector_key_shifts(query_keys: np.ndarray, database_keys: np.ndarray) -> np.ndarray:
-    """Q x D initial shifts: the n minimising the L2 distance between query key j and database key j + n
+    """Q x D initial shifts: the n minimizing the L2 distance between query key j and database key j + n
     (the released code's ``fastAlignUsingVkey``, in this module's shift convention)."""
     q = np.asarray(query_keys, dtype=np.float64)
     d = np.asarray(database_keys, dtype=np.float64)

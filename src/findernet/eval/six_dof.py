@@ -1,4 +1,4 @@
-"""``findernet experiment six-dof`` (seed 7.6, Fig 11): detection under synthetic 6-DOF viewpoint changes.
+"""The 6-DOF experiment (seed 7.6, Fig 11): detection under synthetic 6-DOF viewpoint changes.
 
 At level L every query and database cloud gets its own rotation about the sensor: roll and pitch uniform
 in (-L, L) degrees and a uniform random yaw (R = Rz(yaw) Ry(pitch) Rx(roll)). The rotations depend only
@@ -8,9 +8,6 @@ methods see exactly the same clouds. Positions are unchanged (the rotation is ab
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 
 from findernet.errors import ConfigError
@@ -18,7 +15,6 @@ from findernet.eval.detection import describe_frames, json_safe, prepare_run, pr
 from findernet.eval.methods import MethodOptions
 from findernet.eval.metrics import Exclusion, evaluate_top1
 from findernet.geometry import rpy_matrix
-from findernet.runtime import __version__
 
 METRICS = ("ap_p1", "max_f1_p1", "recall_at_1", "ap_p2", "max_f1_logg3d")
 
@@ -39,35 +35,15 @@ def level_rotations(n: int, level_deg: float, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng([seed, int(round(level_deg * 1000))])
     roll, pitch = np.radians(rng.uniform(-level_deg, level_deg, size=(2, n)))
     yaw = rng.uniform(-np.pi, np.pi, size=n)
-    return np.stack([rpy_matrix(r, p, y) for r, p, y in zip(roll, pitch, yaw, strict=True)]) if n else \
-        np.zeros((0, 3, 3))
+    if not n:
+        return np.zeros((0, 3, 3))
+    return np.stack([rpy_matrix(r, p, y) for r, p, y in zip(roll, pitch, yaw, strict=True)])
 
 
-def plot_levels(report: dict, path: Path) -> Path:
-    """Fig 11: P1 average precision against the rotation level, one line per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for name, metrics in report["methods"].items():
-        ap = [np.nan if v is None else v for v in metrics["ap_p1"]]
-        ax.plot(report["levels"], ap, marker="o", label=name)
-    ax.set(xlabel="roll / pitch level L (deg): uniform in (-L, L), random yaw", ylabel="average precision (P1)",
-           ylim=(0, 1.02), title="6-DOF experiment (seed 7.6, Fig 11)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
-def run_six_dof(sequence_path, levels=(0, 10, 20, 30, 40, 50, 60),
-                methods="findernet,scancontext,scancontext-levelled,m2dp", exclusion: Exclusion = Exclusion(),
-                stride: int = 1, max_frames: int | None = None, seed: int = 0,
-                options: MethodOptions = MethodOptions(), out=None, progress: bool = True) -> dict:
+def evaluate_six_dof(sequence_path, levels=(0, 10, 20, 30, 40, 50, 60),
+                     methods="findernet,scancontext,scancontext-levelled,m2dp", exclusion: Exclusion = Exclusion(),
+                     stride: int = 1, max_frames: int | None = None, seed: int = 0,
+                     options: MethodOptions = MethodOptions(), progress: bool = True) -> dict:
     """Every method at every level; report with ``levels`` and one list per metric (SPEC section 4)."""
     levels = parse_levels(levels)
     sequence, indices, detectors, allowed, positions = prepare_run(sequence_path, methods, exclusion, stride,
@@ -83,10 +59,9 @@ def run_six_dof(sequence_path, levels=(0, 10, 20, 30, 40, 50, 60),
                 per_method[d.method.name][key].append(result.metrics[key])
             failures[d.method.name].append(result.details["n_failed"])
     reference = evaluate_top1(np.full(len(indices), -1), np.full(len(indices), np.inf), positions, allowed)
-    report = json_safe({
+    return json_safe({
         "sequence": str(sequence_path),
-        "config": options.config,
-        "findernet_version": __version__,
+        "config": options.model,
         "levels": levels,
         "seed": seed,
         "n_frames": len(indices),
@@ -99,9 +74,3 @@ def run_six_dof(sequence_path, levels=(0, 10, 20, 30, 40, 50, 60),
         "n_failed": failures,
         "method_details": {m.name: m.summary() for m in detectors},
     })
-    if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "report.json").write_text(json.dumps(report, indent=2))
-        plot_levels(report, out / "six_dof.png")
-    return report

@@ -1,4 +1,4 @@
-"""``findernet eval suite``: the generalisation yardstick, one row per evaluation set, one run.
+"""``findernet eval suite``: the generalization yardstick, one row per evaluation set, one run.
 
 Every set is data the shipped weights were never trained on and no setting was chosen on:
 - ``nclt_keyframes`` (real, NCLT 2013-01-10: sparse voxel-filtered HDL-32E keyframes on a Segway, an
@@ -9,7 +9,7 @@ Every set is data the shipped weights were never trained on and no setting was c
 
 Per set it runs what the set supports: detection (P1 for FinderNet, the network alone, Scan Context as the
 authors' code does it, levelled Scan Context, M2DP, and P2 for the hand-made descriptors; the candidate
-stage's recall), the canonicaliser
+stage's recall), the canonicalizer
 experiment (+-60 deg), the DYT experiment and closure on ground-truth loop pairs. Each task writes its own
 report under ``OUT/<set>/<task>/``; a rerun keeps finished tasks (delete one to redo it), so an interrupted
 suite loses nothing. ``OUT/report.json`` and ``OUT/suite.md`` hold the table.
@@ -19,11 +19,19 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from findernet.apps.evaluation import run_closure, run_detection
+from findernet.apps.experiments import run_canonicalizer, run_dyt
+from findernet.apps.output import RunResult, write_report
 from findernet.errors import ConfigError, FinderNetError
-from findernet.runtime import __version__
+from findernet.eval.closure import closure_model
+from findernet.eval.detection import json_safe
+from findernet.eval.heldout import HELD_OUT_SETS, SMALL_SETS, materialise, median_points
+from findernet.eval.methods import MethodOptions
+from findernet.eval.metrics import Exclusion
 
 DETECTION_METHODS = ("findernet", "findernet-network", "scancontext", "scancontext-levelled", "m2dp")
 TASKS = ("detection", "canonicalizer", "dyt", "closure")
@@ -49,8 +57,6 @@ class SuiteSet:
         if self.kind == "real":
             folder = data_root / self.name
             return folder if (folder / "velodyne").is_dir() else None
-        from findernet.eval.heldout import materialise
-
         return materialise(self.name, sim_root, workers=1, progress=progress)
 
 
@@ -63,8 +69,7 @@ REAL_SETS = (
 
 
 def held_out_sets(small: bool) -> tuple[SuiteSet, ...]:
-    from findernet.eval.heldout import HELD_OUT_SETS, SMALL_SETS
-
+    """The held-out simulated sets of ``findernet.eval.heldout`` as suite sets: the tiny ones or the full ones."""
     sets = SMALL_SETS if small else HELD_OUT_SETS
     return tuple(SuiteSet(s.name, "held-out simulated", TASKS, f"{s.description} Holds out: {s.holds_out}.")
                  for s in sets)
@@ -75,28 +80,34 @@ def suite_sets(small: bool = False) -> tuple[SuiteSet, ...]:
     return REAL_SETS + held_out_sets(small)
 
 
-def _run_task(task: str, sequence: Path, out: Path, suite_set: SuiteSet, config: str, weights, pairs: int,
+def choose_sets(small: bool = False, names: str | None = None) -> tuple[SuiteSet, ...]:
+    """The chosen suite, or the sets ``names`` lists (comma-separated, any suite's); FinderNetError on an
+    unknown name."""
+    if not names:
+        return suite_sets(small)
+    wanted = [name.strip() for name in names.split(",") if name.strip()]
+    known = {s.name: s for s in REAL_SETS + held_out_sets(small=False) + held_out_sets(small=True)}
+    unknown = sorted(set(wanted) - set(known))
+    if unknown:
+        raise FinderNetError(f"--sets: unknown {unknown}; known: {', '.join(sorted(known))}")
+    return tuple(known[name] for name in wanted)
+
+
+def _run_task(task: str, sequence: Path, out: Path, suite_set: SuiteSet, model: str, weights, pairs: int,
               progress: bool) -> dict:
+    """One task of one set, its report written under ``out``; returns the report."""
     if task == "detection":
-        from findernet.eval.detection import evaluate_detection
-        from findernet.eval.methods import MethodOptions
-        from findernet.eval.metrics import Exclusion
-
-        options = MethodOptions(config=config, weights=weights, max_p2_model_pairs=0)
-        return evaluate_detection(sequence, ",".join(DETECTION_METHODS), Exclusion(past_only=suite_set.past_only),
-                                  options=options, out=out, progress=progress)
+        options = MethodOptions(model=model, weights=weights, max_p2_model_pairs=0)
+        return run_detection(sequence=sequence, out=out, methods=",".join(DETECTION_METHODS),
+                             exclusion=Exclusion(past_only=suite_set.past_only), options=options,
+                             progress=progress).report
     if task == "canonicalizer":
-        from findernet.experiments.canonicalizer import run_canonicalizer_experiment
-
-        return run_canonicalizer_experiment(sequence, pairs=pairs, max_deg=60.0, out_dir=out, progress=progress)
+        return run_canonicalizer(sequence, out=out, pairs=pairs, max_deg=60.0, progress=progress).report
     if task == "dyt":
-        from findernet.experiments.dyt import run_dyt_experiment
-
-        return run_dyt_experiment(sequence, pairs=pairs, out_dir=out, config=config, weights=weights,
-                                  progress=progress)
-    from findernet.eval.closure import evaluate_closure
-
-    return evaluate_closure(sequence, out, model_name=config, weights=weights, max_pairs=pairs, progress=progress)
+        return run_dyt(sequence, out=out, model=model, weights=weights, pairs=pairs, progress=progress).report
+    closure, grid = closure_model(model, weights=weights)
+    return run_closure(sequence=sequence, out=out, model=closure, grid=grid, model_name=model, weights=weights,
+                       max_pairs=pairs, progress=progress).report
 
 
 def _row(suite_set: SuiteSet, reports: dict) -> dict:
@@ -157,12 +168,16 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_suite(out_dir, sets: tuple[SuiteSet, ...] | None = None, data_root=None, sim_root=None,
-              config: str = "cpu", weights=None, pairs: int = 100, progress: bool = True, log=print) -> dict:
-    """Run every task of every set (keeping tasks a previous run finished); write report.json and suite.md."""
+def run(*, out, sets: tuple[SuiteSet, ...] | None = None, data_root=None, sim_root=None, model: str = "cpu",
+        weights=None, pairs: int = 100, progress: bool = True, log: Callable[[str], None] = print) -> RunResult:
+    """Run every task of every set (keeping tasks a previous run finished); write report.json and suite.md.
+
+    ``log`` gets a line as each task starts, fails or a set is skipped; the result's lines are the table, the
+    failures and the skipped sets.
+    """
     if pairs < 1:
         raise ConfigError(f"--pairs must be >= 1, got {pairs}")
-    out_dir = Path(out_dir)
+    out_dir = Path(out)
     if out_dir.exists() and not out_dir.is_dir():
         raise ConfigError(f"--out {out_dir} exists and is not a folder")
     data_root = Path(data_root) if data_root is not None else default_data_root()
@@ -185,29 +200,28 @@ def run_suite(out_dir, sets: tuple[SuiteSet, ...] | None = None, data_root=None,
             log(f"{suite_set.name}: {task}")
             start = time.perf_counter()
             try:
-                reports[task] = _run_task(task, sequence, task_dir, suite_set, config, weights, pairs, progress)
+                reports[task] = _run_task(task, sequence, task_dir, suite_set, model, weights, pairs, progress)
             except FinderNetError as exc:  # one task failing keeps the rest of the suite
                 failures[f"{suite_set.name}/{task}"] = f"{type(exc).__name__}: {exc}"
                 log(f"{suite_set.name}: {task} failed: {exc}")
             seconds[f"{suite_set.name}/{task}"] = time.perf_counter() - start
         row = _row(suite_set, reports)
         if suite_set.kind != "real":
-            from findernet.eval.heldout import median_points
-
             row["points_per_scan"] = median_points(sequence)
         rows.append({**row, "description": suite_set.description, "sequence": str(sequence)})
-    from findernet.eval.detection import json_safe
-
     report = json_safe({
-        "findernet_version": __version__, "config": config, "weights": None if weights is None else str(weights),
+        "config": model, "weights": None if weights is None else str(weights),
         "pairs": pairs, "data_root": str(data_root),
         "detection_methods": list(DETECTION_METHODS), "rows": rows, "skipped_sets": skipped,
         "failures": failures, "seconds": seconds,
-        "protocol": "P1/P2 as SPEC section 3 (4 m, 50-frame exclusion; NCLT past-only); canonicaliser: random "
+        "protocol": "P1/P2 as SPEC section 3 (4 m, 50-frame exclusion; NCLT past-only); canonicalizer: random "
                     "roll/pitch up to +-60 deg on pairs < 4 m; DYT: revisit pairs < 4 m, > 50 frames apart; "
                     "closure: DEM stage on decoded DEMs, success < 2 m and < 5 deg",
     })
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "report.json").write_text(json.dumps(report, indent=2))
-    (out_dir / "suite.md").write_text(markdown_table(rows))
-    return report
+    table = markdown_table(rows)
+    report_path, table_path = write_report(out_dir, report), out_dir / "suite.md"
+    table_path.write_text(table)
+    lines = table.rstrip("\n").split("\n") + [f"failed: {name}: {reason}" for name, reason in failures.items()]
+    if skipped:
+        lines.append(f"skipped (not found under {data_root}): {', '.join(skipped)}")
+    return RunResult(report, [*lines, f"wrote {out_dir}/report.json and suite.md"], [report_path, table_path])
