@@ -15,8 +15,7 @@ import numpy as np
 from findernet.canonical import canonicalize
 from findernet.config import DEMConfig
 from findernet.dem import rasterize
-from findernet.demo import sample_sequence_path
-from findernet.io import Sequence, read_scan
+from findernet.io import Sequence, read_scan, sample_sequence_path
 from findernet.runtime import limit_threads
 
 DEFAULT = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti00_head"

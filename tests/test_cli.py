@@ -12,7 +12,7 @@ def test_demo_writes_a_report(tmp_path, capsys):
 
 
 def test_dem_command(tmp_path, capsys):
-    from findernet.demo import sample_sequence_path
+    from findernet.io import sample_sequence_path
 
     scan = sample_sequence_path() / "velodyne" / "000000.bin"
     assert main(["dem", str(scan), "--out", str(tmp_path / "d.png"), "--size", "200", "--resolution", "0.25"]) == 0

@@ -6,7 +6,7 @@ import pytest
 import yaml
 
 from findernet.cli import main
-from findernet.demo import sample_sequence_path
+from findernet.io import sample_sequence_path
 
 SCANS = sorted(str(p) for p in (sample_sequence_path() / "velodyne").glob("*.bin"))
 

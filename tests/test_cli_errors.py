@@ -118,7 +118,7 @@ def test_numbers_are_checked(words, option, value, capsys):
 
 
 def test_dem_out_folder_and_suffix(tmp_path, capsys):
-    from findernet.demo import sample_sequence_path
+    from findernet.io import sample_sequence_path
 
     scan = sample_sequence_path() / "velodyne" / "000000.bin"
     assert main(["dem", str(scan), "--out", str(tmp_path), "--size", "200", "--resolution", "0.25"]) == 0
@@ -135,7 +135,7 @@ def test_unexpected_exception_is_one_line(monkeypatch, capsys):
         raise IndexError("index 7 is out of bounds")
 
     monkeypatch.setattr(findernet.apps.dem, "dem_from_points", broken)
-    from findernet.demo import sample_sequence_path
+    from findernet.io import sample_sequence_path
 
     scan = sample_sequence_path() / "velodyne" / "000000.bin"
     assert main(["dem", str(scan), "--out", "/tmp/unused.png"]) == 3

@@ -249,7 +249,7 @@ def test_nclt_keyframes_load_with_either_pose_file(poses_file):
 
 
 def test_bundled_kitti_sample_loads():
-    from findernet.demo import sample_sequence_path
+    from findernet.io import sample_sequence_path
 
     seq = Sequence.open(sample_sequence_path())
     assert len(seq) == 2 and seq.poses.shape == (2, 4, 4) and seq.times.shape == (2,)

@@ -5,8 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from findernet.cli.evaluate import _add_closure_model_arguments as add_closure_model
-from findernet.cli.evaluate import _closure_model_and_grid as closure_model_and_grid
+from findernet.cli.evaluate import add_closure_model, closure_model_and_grid
 from findernet.cli.options import add_rerun
 
 

@@ -78,7 +78,7 @@ def _run_six_dof(args):
     print(run_six_dof(levels=args.levels, seed=args.seed, **_detection_setup(args)).summary())
 
 
-def _add_closure_model_arguments(p):
+def add_closure_model(p):
     """--model none|cpu|paper, --weights, --grid and --device of the closure commands ('close', 'eval closure')."""
     p.add_argument("--model", choices=["none", "cpu", "paper"], default="none",
                    help="none (default): register the raw DEMs, yaw by Fourier-Mellin; cpu | paper: the shipped "
@@ -89,7 +89,7 @@ def _add_closure_model_arguments(p):
     p.add_argument("--device", default="cpu", help="torch device of the model (default cpu)")
 
 
-def _closure_model_and_grid(args):
+def closure_model_and_grid(args):
     """(model or None, DEM grid) of the closure commands' --model, --weights, --grid and --device."""
     from findernet.eval.closure import closure_model
 
@@ -115,7 +115,7 @@ def _add_eval_closure(evaluate):
                    "them (default 100; 0 = skip)")
     p.add_argument("--seed", type=int, default=0, help="seed of the --max-pairs and --negatives draws (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_closure_model_arguments(p)
+    add_closure_model(p)
     p.set_defaults(func=_run_eval_closure)
 
 
@@ -123,7 +123,7 @@ def _run_eval_closure(args):
     from findernet.apps.evaluation import run_closure
     from findernet.eval.metrics import Exclusion
 
-    model, grid = _closure_model_and_grid(args)
+    model, grid = closure_model_and_grid(args)
     result = run_closure(sequence=args.sequence, out=args.out, model=model, grid=grid, model_name=args.model,
                          weights=args.weights, exclusion=Exclusion(args.exclusion, args.exclusion_seconds),
                          max_distance=args.max_distance, max_pairs=args.max_pairs, seed=args.seed,

@@ -10,21 +10,14 @@
 
 from __future__ import annotations
 
-import json
 import time
-from importlib.resources import files
 from pathlib import Path
 
 from findernet.apps.dem import save_dem_png
+from findernet.apps.output import RunResult, write_report
 from findernet.config import DEMConfig
 from findernet.dem import dem_from_points
-from findernet.io import Sequence
-from findernet.runtime import __version__
-
-
-def sample_sequence_path() -> Path:
-    """The bundled KITTI sample (sequence 00, frames 0-1; CC BY-NC-SA 3.0, see its LICENSE.md)."""
-    return Path(str(files("findernet") / "data" / "kitti00_sample"))
+from findernet.io import Sequence, sample_sequence_path
 
 
 def run_frontend(out_dir: Path) -> list[dict]:
@@ -55,31 +48,29 @@ def _stage(name: str):
     return time.perf_counter()
 
 
-def run_demo(out_dir: Path, frames: int = 600, seed: int = 3, full: bool = True, rerun: Path | None = None) -> dict:
-    """Run every stage into ``out_dir``; ``full=False`` stops after the front-end (a quick check); ``rerun``: a
+def run(*, out: Path, frames: int = 600, seed: int = 3, full: bool = True, rerun: Path | None = None) -> RunResult:
+    """Run every stage into ``out``; ``full=False`` stops after the front-end (a quick check); ``rerun``: a
     ``.rrd`` file to write the SLAM stage's 3D recording to."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     report = {"sequence": str(sample_sequence_path()), "config": {"model": "cpu", "frames": frames, "seed": seed},
-              "findernet_version": __version__, "stages_s": {}}
+              "stages_s": {}}
     start = _stage("front-end on bundled real KITTI frames")
-    report["frontend"] = run_frontend(out_dir)
+    report["frontend"] = run_frontend(out)
     report["stages_s"]["frontend"] = round(time.perf_counter() - start, 1)
     if full:
-        _run_pipeline(out_dir, frames, seed, report, rerun)
-    (out_dir / "report.json").write_text(json.dumps(report, indent=2))
-    _write_markdown(report, out_dir / "report.md")
-    print()
-    print((out_dir / "report.md").read_text())
-    print(f"wrote {out_dir}/report.json, report.md and the pictures")
-    return report
+        _run_pipeline(out, frames, seed, report, rerun)
+    path = write_report(out, report)
+    markdown = _markdown(report)
+    (out / "report.md").write_text(markdown)
+    return RunResult(report, ["", markdown, f"wrote {out}/report.json, report.md and the pictures"],
+                     [path, out / "report.md"])
 
 
 def _run_pipeline(out_dir: Path, frames: int, seed: int, report: dict, rerun: Path | None) -> None:
     from findernet.apps import slam
     from findernet.apps.evaluation import run_closure, run_detection
     from findernet.eval.closure import closure_model
-    from findernet.models import load_model
     from findernet.sim import simulate_sequence
     from findernet.slam import open_source
 
@@ -107,7 +98,7 @@ def _run_pipeline(out_dir: Path, frames: int, seed: int, report: dict, rerun: Pa
 
     start = _stage("SLAM: odometry with 2% drift + FinderNet loop factors in an iSAM2 pose graph")
     source = open_source(sequence=sequence_dir)
-    slam_run = slam.run(source=source, out=out_dir / "slam", model=load_model("cpu"), odometry="poses", drift=0.02)
+    slam_run = slam.run(source=source, out=out_dir / "slam", model=model, odometry="poses", drift=0.02)
     result, slam_report = slam_run.slam, slam_run.report
     report["slam"] = {key: slam_report[key] for key in
                       ("ate_odometry_m", "ate_optimized_m", "loops_accepted", "loops_correct", "keyframes")}
@@ -121,7 +112,7 @@ def _run_pipeline(out_dir: Path, frames: int, seed: int, report: dict, rerun: Pa
         report["stages_s"]["rerun"] = round(time.perf_counter() - start, 1)
 
 
-def _write_markdown(report: dict, path: Path) -> None:
+def _markdown(report: dict) -> str:
     lines = ["# findernet demo", "", "## Front-end on real KITTI frames", "",
              "| frame | points | roll (deg) | pitch (deg) | sensor height (m) | DEM occupied | ms |",
              "|---|---|---|---|---|---|---|"]
@@ -149,4 +140,4 @@ def _write_markdown(report: dict, path: Path) -> None:
                   f"{s['ate_optimized_m']:.2f} | {reduction:.0%} |",
                   "", "Pictures: `detection/`, `closure/`, `slam/` (top view with loop edges)."]
     lines += ["", "Stage times (s): " + ", ".join(f"{k} {v}" for k, v in report["stages_s"].items())]
-    path.write_text("\n".join(lines) + "\n")
+    return "\n".join(lines) + "\n"
