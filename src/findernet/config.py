@@ -100,7 +100,7 @@ MAX_DEM_SIZE = 4096
 
 @dataclass(frozen=True)
 class DEMConfig(Config):
-    """Digital Elevation Map (SPEC 1.2): max height above ground per cell of a square grid."""
+    """Digital Elevation Map (docs/dem.md): max height above ground per cell of a square grid."""
 
     size: int = 500  # cells per side
     resolution: float = 0.1  # m per cell

@@ -1,4 +1,4 @@
-"""Digital Elevation Map (SPEC 1.2): the canonical scan seen from above, max height per cell.
+"""Digital Elevation Map (docs/dem.md): the canonical scan seen from above, max height per cell.
 
 Grid convention, fixed here once: row = floor((x + R) / res), col = floor((y + R) / res) with
 R = size * res / 2. The sensor sits at the grid centre; +x runs down the rows, +y along the columns;

@@ -21,7 +21,7 @@ class UnsupportedFormatError(ScanReadError):
 
 
 class SequenceError(FinderNetError):
-    """A sequence folder does not follow the KITTI layout (SPEC section 2)."""
+    """A sequence folder does not follow the KITTI layout (docs/sequence-format.md)."""
 
 
 class InvalidScanError(FinderNetError):

@@ -1,4 +1,4 @@
-"""SPEC section 3 protocols on hand-made cases whose answers are worked out in the comments."""
+"""The protocols of docs/evaluation.md on hand-made cases whose answers are worked out in the comments."""
 
 import numpy as np
 import pytest

@@ -214,7 +214,7 @@ def run(*, out, sets: tuple[SuiteSet, ...] | None = None, data_root=None, sim_ro
         "pairs": pairs, "data_root": str(data_root),
         "detection_methods": list(DETECTION_METHODS), "rows": rows, "skipped_sets": skipped,
         "failures": failures, "seconds": seconds,
-        "protocol": "P1/P2 as SPEC section 3 (4 m, 50-frame exclusion; NCLT past-only); canonicalizer: random "
+        "protocol": "P1/P2 as docs/evaluation.md (4 m, 50-frame exclusion; NCLT past-only); canonicalizer: random "
                     "roll/pitch up to +-60 deg on pairs < 4 m; DYT: revisit pairs < 4 m, > 50 frames apart; "
                     "closure: DEM stage on decoded DEMs, success < 2 m and < 5 deg",
     })

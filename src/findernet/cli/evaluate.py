@@ -53,7 +53,7 @@ def _detection_setup(args) -> dict:
 
 
 def _add_eval_detection(evaluate):
-    p = evaluate.add_parser("detection", help="loop detection: P1, P2, LoGG3D-Net variant, Recall@1 (SPEC 3)")
+    p = evaluate.add_parser("detection", help="loop detection: P1, P2, LoGG3D-Net, Recall@1 (docs/evaluation.md)")
     _add_detection_arguments(p)
     p.set_defaults(func=_run_eval_detection)
 

@@ -1,4 +1,4 @@
-"""Loop-detection evaluation: SPEC section 3 protocols, baselines (Scan Context, M2DP), 6-DOF experiment."""
+"""Loop-detection evaluation: the protocols of docs/evaluation.md, baselines (Scan Context, M2DP), 6-DOF experiment."""
 
 from findernet.eval.metrics import Exclusion, PRCurve, evaluate_pairs, evaluate_top1
 

@@ -1,4 +1,4 @@
-"""Closure evaluation (SPEC section 3): every ground-truth loop pair < 4 m outside the exclusion window.
+"""Closure evaluation (docs/evaluation.md): every ground-truth loop pair < 4 m outside the exclusion window.
 
 For each pair (query i, earlier scan j) the closure estimates T_ij = relative_pose(pose_i, pose_j) from
 the DEMs alone and after GICP; success = translation error < 2 m and rotation error < 5 deg. Pairs
@@ -59,7 +59,7 @@ def heading_class(yaw_deg: float) -> str:
 
 
 def summarize(errors: np.ndarray, accepted: np.ndarray | None = None) -> dict:
-    """SPEC section 4 closure block from N x 2 (m, deg) errors; NaN rows (failed closures) count as failures."""
+    """Closure block of docs/reports.md from N x 2 (m, deg) errors; NaN rows (failed closures) count as failures."""
     n = len(errors)
     finite = np.all(np.isfinite(errors), axis=1)
     success = finite & (errors[:, 0] < SUCCESS_M) & (errors[:, 1] < SUCCESS_DEG)

@@ -1,4 +1,4 @@
-"""Loop-detection evaluation: every method on one sequence, scored with the SPEC section 3 protocols.
+"""Loop-detection evaluation: every method on one sequence, scored with the protocols of docs/evaluation.md.
 
 Each scan is read once and described by every method. P1 / Recall@1 / LoGG3D-Net come from each
 query's top-1 among the scans outside the exclusion window (after the method's candidate pre-selection);
@@ -219,7 +219,7 @@ class DetectionEvaluation:
 def evaluate_detection(sequence_path, methods="findernet,scancontext,scancontext-levelled,m2dp",
                        exclusion: Exclusion = Exclusion(), stride: int = 1, max_frames: int | None = None,
                        options: MethodOptions = MethodOptions(), progress: bool = True) -> DetectionEvaluation:
-    """Describe and score every method on the sequence; the report holds the SPEC section 4 keys."""
+    """Describe and score every method on the sequence; the report holds the keys of docs/reports.md."""
     sequence, indices, detectors, allowed, positions = prepare_run(sequence_path, methods, exclusion, stride,
                                                                    max_frames, options)
     described = describe_frames(sequence, indices, detectors, progress=progress)

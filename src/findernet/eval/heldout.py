@@ -32,7 +32,7 @@ from findernet.errors import ConfigError
 _WORLD = {"blocks": 2, "block_size": (40.0, 55.0)}
 # Tiny worlds for the test suite: one 12 m block (a 60-frame drive closes its loop once).
 _TINY_WORLD = {"blocks": 1, "block_size": (12.0, 12.0), "margin": 20.0, "terrain_cell": 2.0}
-REVISIT_RADIUS = 4.0  # m: SPEC section 3 positives
+REVISIT_RADIUS = 4.0  # m: the revisit radius of docs/evaluation.md
 REVISIT_EXCLUSION = 50  # frames
 MIN_REVISIT_QUERIES = 20  # every full set drives at least this many
 

@@ -1,4 +1,4 @@
-"""Loop-detection protocols of SPEC section 3: P1 (top-1), P2 (all pairs), the LoGG3D-Net variant, Recall@1.
+"""Loop-detection protocols of docs/evaluation.md: P1 (top-1), P2 (all pairs), the LoGG3D-Net variant, Recall@1.
 
 Distances are "small = same place": a query (or pair) is *detected* at threshold t when its distance is
 <= t. Every protocol is one sweep of t over the finite distances, counting per item whether a detection
@@ -16,7 +16,7 @@ from scipy.spatial.distance import cdist
 
 from findernet.errors import ConfigError
 
-POSITIVE_M = 4.0  # SPEC section 3: a revisit is a ground-truth distance below 4 m
+POSITIVE_M = 4.0  # docs/evaluation.md: a revisit is a ground-truth distance below 4 m
 LOGG3D_POSITIVE_M = 3.0  # LoGG3D-Net: true positive at <= 3 m
 LOGG3D_NEGATIVE_M = 20.0  # LoGG3D-Net: false positive only beyond 20 m
 

@@ -44,7 +44,7 @@ def evaluate_six_dof(sequence_path, levels=(0, 10, 20, 30, 40, 50, 60),
                      methods="findernet,scancontext,scancontext-levelled,m2dp", exclusion: Exclusion = Exclusion(),
                      stride: int = 1, max_frames: int | None = None, seed: int = 0,
                      options: MethodOptions = MethodOptions(), progress: bool = True) -> dict:
-    """Every method at every level; report with ``levels`` and one list per metric (SPEC section 4)."""
+    """Every method at every level; report with ``levels`` and one list per metric (docs/reports.md)."""
     levels = parse_levels(levels)
     sequence, indices, detectors, allowed, positions = prepare_run(sequence_path, methods, exclusion, stride,
                                                                    max_frames, options)

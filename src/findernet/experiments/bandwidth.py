@@ -10,7 +10,7 @@ Representations, per scan, on the same frames:
 - ``latent_wire``: the whole wire message (``findernet.multirobot.wire``: header, canonicalization,
   quantized latent, zstd, CRC) at ``bits`` bits per value.
 
-Detection quality with the wire latent vs the float latent: P1 AP (SPEC section 3, in memory, top-k
+Detection quality with the wire latent vs the float latent: P1 AP (docs/evaluation.md, in memory, top-k
 descriptor candidates re-ranked by the learned distance, identical for every variant) on a sequence
 with revisits (``ap_sequence``, default the byte sequence itself when it has revisits).
 """

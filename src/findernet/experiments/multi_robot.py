@@ -6,7 +6,7 @@ ever see what a receiving robot would decode.
 Detection: every query of B against all of A's keyframes (no temporal exclusion: different robots),
 top-k by the global descriptor, re-ranked by the learned distance, the best ``verify`` re-ordered by
 the registration of their decoded DEMs (``INTER_ROBOT_DETECTION``, the agents' settings); P1 AP as in
-SPEC section 3.
+docs/evaluation.md.
 Closure: on the decoded DEMs with the DYT yaw prior and the decoder's offset undone (no raw clouds
 cross between robots, so no ICP), for every query with a ground-truth revisit (its nearest database
 scan, < 4 m) and for the detected true loops; errors against the shared-world ground truth, as the
@@ -31,7 +31,7 @@ from findernet.multirobot import wire
 from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, make_wire_keyframes
 from findernet.retrieval import best_matches
 
-SUCCESS_M, SUCCESS_DEG = 2.0, 5.0  # SPEC section 3 closure success
+SUCCESS_M, SUCCESS_DEG = 2.0, 5.0  # closure success of docs/evaluation.md
 
 
 def _close_pair(model, query: wire.KeyframeMessage, match: wire.KeyframeMessage, truth: np.ndarray,
@@ -53,7 +53,7 @@ def _close_pair(model, query: wire.KeyframeMessage, match: wire.KeyframeMessage,
 
 
 def _summary(errors: list[dict]) -> dict:
-    """SPEC section 3 closure figures over a list of pair errors."""
+    """Closure figures (docs/evaluation.md) over a list of pair errors."""
     if not errors:
         return {"n_pairs": 0, "success_rate": None, "rte_m": None, "rre_deg": None, "rte_all_m": None,
                 "rre_all_deg": None}

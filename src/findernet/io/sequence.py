@@ -1,4 +1,4 @@
-"""A KITTI-layout sequence folder (SPEC section 2) with lazy scans and ground-truth sensor poses."""
+"""A KITTI-layout sequence folder (docs/sequence-format.md) with lazy scans and ground-truth sensor poses."""
 
 from __future__ import annotations
 
@@ -84,7 +84,7 @@ def _read_times(path: Path) -> np.ndarray:
 
 
 def _lines_for(path: Path, rows: np.ndarray, scan_paths: list[Path], frame_ids: np.ndarray) -> np.ndarray:
-    """The rows of a poses or times file for the scans: line k + 1 holds frame number k (SPEC section 2)."""
+    """The rows of a poses or times file for the scans: line k + 1 holds frame number k (docs/sequence-format.md)."""
     last = int(frame_ids[-1])
     if last >= len(rows):
         hint = (f"; {len(rows)} is the number of scans, but lines go by frame number, not by file"
@@ -180,7 +180,7 @@ class Sequence:
             raise SequenceError(f"{root}: not a folder")
         scan_dir = root / "velodyne"
         if not scan_dir.is_dir():
-            raise SequenceError(f"{root}: no velodyne/ folder of scans (KITTI layout, SPEC section 2)")
+            raise SequenceError(f"{root}: no velodyne/ folder of scans (KITTI layout, docs/sequence-format.md)")
         frame_ids, scan_paths = scan_files(scan_dir)
         tr = read_calib_tr(root / "calib.txt") if (root / "calib.txt").is_file() else np.eye(4)
         pose_path = Path(poses_file) if poses_file else cls._find_poses(root)

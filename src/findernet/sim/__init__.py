@@ -1,5 +1,5 @@
 """LiDAR simulator: seeded procedural worlds, sensor models and trajectories, written as KITTI-layout
-sequences (SPEC section 2) so that every findernet command - and any KITTI tool - can read them.
+sequences (docs/sequence-format.md) so that every findernet command - and any KITTI tool - can read them.
 
     from findernet.sim import simulate_sequence
     simulate_sequence("seq_town", world="town", sensor="hdl64", trajectory="loop", frames=500, seed=1)

@@ -1,4 +1,4 @@
-"""Simulate a whole sequence into a KITTI-layout folder (SPEC section 2) plus ``world.json``.
+"""Simulate a whole sequence into a KITTI-layout folder (docs/sequence-format.md) plus ``world.json``.
 
 Scans are ray-cast in a process pool (one Embree scene per worker and world epoch) and every worker
 writes its scans straight to disk, so memory stays flat however long the sequence is. Each frame's
@@ -270,7 +270,7 @@ def simulate_sequence(out_dir, world: str = "town", sensor: str | None = None, t
                       trajectory_options: dict | None = None, kitti_poses=None, stride: int = 1,
                       robots: int = 3, platforms: tuple[str, ...] | None = None, progress: bool = False,
                       voxel: float = 0.0, terrain: str | None = None) -> Path:
-    """Simulate ``frames`` scans and write the SPEC section 2 folder(s) under ``out_dir``; returns out_dir.
+    """Simulate ``frames`` scans and write the KITTI-layout folder(s) under ``out_dir``; returns out_dir.
 
     world: town | suburb | park | forest; sensor: hdl64 | hdl32 | vlp16 | os0-128 | os1-64 | livox
     (default: the preset's; os0-128 when only drones fly);

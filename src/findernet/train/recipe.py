@@ -65,7 +65,7 @@ def model_card(name: str, report: dict, half: bool, command: str, config: dict) 
         "data": {"generator": "findernet.sim.simulate_sequence",
                  "train": [dict(name=n, **spec) for n, spec in RECIPE_SEQUENCES[:-1]],
                  "validation": dict(name=RECIPE_SEQUENCES[-1][0], **RECIPE_SEQUENCES[-1][1])},
-        "validation": {"protocol": "P1 top-1, positive < 4 m, exclusion 50 frames (SPEC section 3); "
+        "validation": {"protocol": "P1 top-1, positive < 4 m, exclusion 50 frames (docs/evaluation.md); "
                        f"{report['train_config']['val_max_frames']} evenly spaced frames, top-"
                        f"{report['train_config']['val_candidates'] or 'all'} descriptor candidates re-ranked",
                        "ap_p1": final["val_ap_p1"], "max_f1_p1": final["val_max_f1_p1"],
