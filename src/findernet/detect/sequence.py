@@ -85,7 +85,7 @@ def detection_settings(detector: LoopDetector, exclusion: int, use_poses: bool, 
     for key, value in sorted(detector.model.state_dict().items()):
         digest.update(key.encode())
         digest.update(value.detach().cpu().contiguous().numpy().tobytes())
-    settings = {"model": asdict(detector.model.config), "weights_sha256": digest.hexdigest(),
+    settings = {"model": detector.model.config.to_dict(), "weights_sha256": digest.hexdigest(),
                 "detection": detector.config.to_dict(), "canonical": detector.canonical_config.to_dict(),
                 "registration": detector.registration_config.to_dict(), "exclusion_frames": int(exclusion),
                 "use_poses": bool(use_poses), "exhaustive": bool(exhaustive)}

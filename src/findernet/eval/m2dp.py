@@ -33,13 +33,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from findernet.config import Config
 from findernet.errors import ConfigError, InvalidScanError
 
 AXIS_SIGNS = ("skewness", "matlab")
 
 
 @dataclass(frozen=True)
-class M2DPConfig:
+class M2DPConfig(Config):
     azimuths: int = 4  # p
     elevations: int = 16  # q
     rings: int = 8  # l

@@ -15,13 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
+from findernet.config import Config
 from findernet.errors import ConfigError
 from findernet.eval import m2dp as m2dp_lib
 from findernet.eval import scancontext as sc
 
 
 @dataclass(frozen=True)
-class MethodOptions:
+class MethodOptions(Config):
     """Settings shared by the method factories (only FinderNet uses the model ones)."""
 
     model: str = "cpu"  # findernet model configuration: cpu | paper

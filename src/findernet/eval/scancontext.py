@@ -43,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from findernet.config import Config
 from findernet.errors import ConfigError, InvalidScanError
 
 RING_KEYS = ("mean", "occupancy")  # authors' released C++ code | the paper / the authors' MATLAB release
@@ -50,7 +51,7 @@ NO_POINT = -1000.0  # the released code's initial bin value, replaced by 0 after
 
 
 @dataclass(frozen=True)
-class ScanContextConfig:
+class ScanContextConfig(Config):
     rings: int = 20  # PC_NUM_RING
     sectors: int = 60  # PC_NUM_SECTOR
     max_range: float = 80.0  # PC_MAX_RADIUS, m, in the x-y plane
