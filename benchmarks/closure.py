@@ -102,8 +102,11 @@ def main(argv=None) -> int:
     grid = ModelConfig.named(args.grid).dem
     config = ClosureConfig(num_threads=args.threads)
     dem_only = replace(config, icp=False)
-    pairs = (sequence_pairs(args.sequence, args.max_pairs, args.seed) if args.sequence
-             else kitti_self_pairs(args.max_pairs, args.seed))
+    pairs = (
+        sequence_pairs(args.sequence, args.max_pairs, args.seed)
+        if args.sequence
+        else kitti_self_pairs(args.max_pairs, args.seed)
+    )
     methods = ("dem", "dem+gicp", "gicp-identity", "gicp-8-starts")
     ms = {m: [] for m in methods}
     errors = {m: [] for m in methods}
@@ -122,24 +125,39 @@ def main(argv=None) -> int:
         refined, *ms_icp = timed(args.repeats, refine_closure, closure, a.cloud, b.cloud, config)
         identity, *ms_identity = timed(args.repeats, refine_icp, a.cloud, b.cloud, np.eye(4), config)
         multi, *ms_multi = timed(1, multi_start_icp, a, b, config)
-        for method, T, t in (("dem", closure.T, ms_dem), ("dem+gicp", refined.T, np.add(ms_dem, ms_icp)),
-                             ("gicp-identity", identity.T_target_source, ms_identity),
-                             ("gicp-8-starts", multi, ms_multi)):
+        for method, T, t in (
+            ("dem", closure.T, ms_dem),
+            ("dem+gicp", refined.T, np.add(ms_dem, ms_icp)),
+            ("gicp-identity", identity.T_target_source, ms_identity),
+            ("gicp-8-starts", multi, ms_multi),
+        ):
             ms[method].append(t)
             errors[method].append(pose_error(np.asarray(T), truth))
 
     headings = np.array(headings)
     source = str(args.sequence) if args.sequence else f"{KITTI} (self-pairs with known SE(3))"
-    print(f"closure benchmark on {source}: {len(headings)} pairs, grid {args.grid} ({grid.size} x {grid.size} at "
-          f"{grid.resolution} m), GICP threads {args.threads}; prepare {np.median(prepare_ms):.0f} ms per scan "
-          "(canonicalize + DEM + GICP preprocessing, not in the times below)")
+    print(
+        f"closure benchmark on {source}: {len(headings)} pairs, grid {args.grid} ({grid.size} x {grid.size} at "
+        f"{grid.resolution} m), GICP threads {args.threads}; prepare {np.median(prepare_ms):.0f} ms per scan "
+        "(canonicalize + DEM + GICP preprocessing, not in the times below)"
+    )
     if skipped:
         print(f"skipped {len(skipped)} pairs whose scans the front-end rejected, e.g. {skipped[0]}")
     classes = [c for c in ("same", "orthogonal", "opposite") if (headings == c).any()]
-    print(f"{'method':<15}{'wall ms':>9}{'cpu ms':>8}{'x DEM':>7}{'success':>9}" + "".join(f"{c:>12}" for c in classes)
-          + f"{'mean m':>9}{'mean deg':>9}")
-    results = {"source": source, "n_pairs": int(len(headings)), "grid": args.grid, "threads": args.threads,
-               "prepare_ms_per_scan": float(np.median(prepare_ms)), "skipped": skipped, "methods": {}}
+    print(
+        f"{'method':<15}{'wall ms':>9}{'cpu ms':>8}{'x DEM':>7}{'success':>9}"
+        + "".join(f"{c:>12}" for c in classes)
+        + f"{'mean m':>9}{'mean deg':>9}"
+    )
+    results = {
+        "source": source,
+        "n_pairs": int(len(headings)),
+        "grid": args.grid,
+        "threads": args.threads,
+        "prepare_ms_per_scan": float(np.median(prepare_ms)),
+        "skipped": skipped,
+        "methods": {},
+    }
     base = float(np.median(np.array(ms["dem"])[:, 0]))
     for method in methods:
         e = np.array(errors[method])
@@ -148,11 +166,19 @@ def main(argv=None) -> int:
         median, median_cpu = np.median(np.array(ms[method]), axis=0).tolist()
         mean_m = float(e[ok, 0].mean()) if ok.any() else float("nan")
         mean_deg = float(e[ok, 1].mean()) if ok.any() else float("nan")
-        print(f"{method:<15}{median:>9.1f}{median_cpu:>8.1f}{median / base:>7.1f}{ok.mean():>9.1%}"
-              + "".join(f"{per_class[c]:>12.0%}" for c in classes) + f"{mean_m:>9.3f}{mean_deg:>9.3f}")
-        results["methods"][method] = {"median_ms": median, "median_cpu_ms": median_cpu, "ratio_to_dem": median / base,
-                                      "success_rate": float(ok.mean()), "success_by_heading": per_class,
-                                      "mean_error_successful": [mean_m, mean_deg]}
+        print(
+            f"{method:<15}{median:>9.1f}{median_cpu:>8.1f}{median / base:>7.1f}{ok.mean():>9.1%}"
+            + "".join(f"{per_class[c]:>12.0%}" for c in classes)
+            + f"{mean_m:>9.3f}{mean_deg:>9.3f}"
+        )
+        results["methods"][method] = {
+            "median_ms": median,
+            "median_cpu_ms": median_cpu,
+            "ratio_to_dem": median / base,
+            "success_rate": float(ok.mean()),
+            "success_by_heading": per_class,
+            "mean_error_successful": [mean_m, mean_deg],
+        }
     print("(ratio on wall ms; per-heading columns: success rate; mean errors over successful pairs)")
     if args.out:
         args.out.write_text(json.dumps(results, indent=2))

@@ -61,7 +61,10 @@ class AgentProcess:
         with open(self.log_path, "w") as log:
             self.process = subprocess.Popen(
                 [sys.executable, "-m", "findernet.cli", "agent", "--events", str(self.events_path), *flags],
-                stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env={**os.environ, "OMP_NUM_THREADS": "1"},
+            )
 
     def poll(self) -> list[dict]:
         """Events written since the last call (complete lines only)."""
@@ -142,8 +145,20 @@ def stored_ids(state: Path) -> Counter:
 
 
 def late_agent(folder: Path, name: str, state: Path, ports: list[int], args, extra: list[str]) -> AgentProcess:
-    flags = ["--robot", "LATE", "--detect", "--state", str(state), "--listen", ENDPOINT.format(0),
-             "--sync-period", str(args.sync_period), "--catch-up-rate", str(args.catch_up_rate), *extra]
+    flags = [
+        "--robot",
+        "LATE",
+        "--detect",
+        "--state",
+        str(state),
+        "--listen",
+        ENDPOINT.format(0),
+        "--sync-period",
+        str(args.sync_period),
+        "--catch-up-rate",
+        str(args.catch_up_rate),
+        *extra,
+    ]
     for port in ports:
         flags += ["--connect", ENDPOINT.format(port)]
     return AgentProcess(folder, name, flags)
@@ -159,15 +174,21 @@ def catch_up_figures(agent: AgentProcess, expected: set, before: set = frozenset
     done = max(e["time"] for e in keyframes) if keyframes else started
     sizes = [e["bytes"] for e in keyframes]
     return {
-        "received": len(counts), "restored": len(before), "missing": len(expected - set(counts) - before),
+        "received": len(counts),
+        "restored": len(before),
+        "missing": len(expected - set(counts) - before),
         "received_twice": sum(n > 1 for n in counts.values()),
         "received_again_after_restore": len(set(counts) & before),
-        "requested": len(requested), "requested_twice": sum(n > 1 for n in Counter(requested).values()),
-        "requested_but_restored": len(set(requested) & before), "requests": len(requests),
+        "requested": len(requested),
+        "requested_twice": sum(n > 1 for n in Counter(requested).values()),
+        "requested_but_restored": len(set(requested) & before),
+        "requests": len(requests),
         "max_ids_per_request": max((len(e["missing"]) for e in requests), default=0),
-        "seconds_from_session": round(done - started, 2), "seconds_from_process_start": round(done - agent.spawned, 2),
+        "seconds_from_session": round(done - started, 2),
+        "seconds_from_process_start": round(done - agent.spawned, 2),
         "keyframes_per_s": round(len(counts) / max(done - started, 1e-9), 1),
-        "wire_bytes_mean": round(sum(sizes) / max(len(sizes), 1), 1), "wire_bytes_max": max(sizes, default=0),
+        "wire_bytes_mean": round(sum(sizes) / max(len(sizes), 1), 1),
+        "wire_bytes_max": max(sizes, default=0),
     }
 
 
@@ -175,23 +196,35 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--peers", type=int, default=10, help="serving agents (default 10)")
     parser.add_argument("--keyframes", type=int, default=1000, help="keyframes each peer serves (default 1000)")
-    parser.add_argument("--kill-at", type=float, default=0.5,
-                        help="fraction of the fleet's keyframes held when the resumed agent is killed (default 0.5)")
+    parser.add_argument(
+        "--kill-at",
+        type=float,
+        default=0.5,
+        help="fraction of the fleet's keyframes held when the resumed agent is killed (default 0.5)",
+    )
     parser.add_argument("--sync-period", type=float, default=2.0, help="agents' --sync-period (default 2)")
     parser.add_argument("--catch-up-rate", type=float, default=500.0, help="agents' --catch-up-rate (default 500)")
     parser.add_argument("--signed", action="store_true", help="sign and verify every message (--key, --trust)")
     parser.add_argument("--timeout", type=float, default=300.0, help="s allowed per phase (default 300)")
-    parser.add_argument("--work", type=Path, default=None,
-                        help="folder for state, logs and events (default: a temporary one)")
+    parser.add_argument(
+        "--work", type=Path, default=None, help="folder for state, logs and events (default: a temporary one)"
+    )
     parser.add_argument("--out", type=Path, default=None, help="also write the results as JSON")
     args = parser.parse_args(argv)
     folder = args.work or Path(tempfile.mkdtemp(prefix="findernet-fleet-"))
     folder.mkdir(parents=True, exist_ok=True)
     robots = [f"P{k:02d}" for k in range(args.peers)]
     expected = {(robot, i) for robot in robots for i in range(args.keyframes)}
-    results = {"peers": args.peers, "keyframes_per_peer": args.keyframes, "sync_period_s": args.sync_period,
-               "catch_up_rate_per_peer": args.catch_up_rate, "signed": args.signed, "cpus": os.cpu_count(),
-               "findernet_version": __version__, "load_average": {"start": os.getloadavg()}}
+    results = {
+        "peers": args.peers,
+        "keyframes_per_peer": args.keyframes,
+        "sync_period_s": args.sync_period,
+        "catch_up_rate_per_peer": args.catch_up_rate,
+        "signed": args.signed,
+        "cpus": os.cpu_count(),
+        "findernet_version": __version__,
+        "load_average": {"start": os.getloadavg()},
+    }
 
     started = time.perf_counter()
     model = get_model("cpu")
@@ -202,18 +235,37 @@ def main(argv=None) -> int:
     if args.signed:
         trust = folder / "trust.json"
         for robot in [*robots, "LATE"]:
-            if findernet_cli(["keys", "--robot", robot, "--key", str(folder / f"{robot}.key"),
-                              "--trust", str(trust)]) != 0:
+            if (
+                findernet_cli(["keys", "--robot", robot, "--key", str(folder / f"{robot}.key"), "--trust", str(trust)])
+                != 0
+            ):
                 return 2
             signing[robot] = ["--key", str(folder / f"{robot}.key"), "--trust", str(trust)]
-    print(f"fleet benchmark: {args.peers} peers x {args.keyframes} synthetic keyframes (generated in "
-          f"{results['generate_s']} s), {'signed' if args.signed else 'unsigned'}, work folder {folder}")
+    print(
+        f"fleet benchmark: {args.peers} peers x {args.keyframes} synthetic keyframes (generated in "
+        f"{results['generate_s']} s), {'signed' if args.signed else 'unsigned'}, work folder {folder}"
+    )
 
     ports = free_ports(args.peers)
-    peers = [AgentProcess(folder, robot, ["--robot", robot, "--publish", "--state", str(folder / "peers" / robot),
-                                          "--listen", ENDPOINT.format(port), "--sync-period", str(args.sync_period),
-                                          *signing.get(robot, [])])
-             for robot, port in zip(robots, ports, strict=True)]
+    peers = [
+        AgentProcess(
+            folder,
+            robot,
+            [
+                "--robot",
+                robot,
+                "--publish",
+                "--state",
+                str(folder / "peers" / robot),
+                "--listen",
+                ENDPOINT.format(port),
+                "--sync-period",
+                str(args.sync_period),
+                *signing.get(robot, []),
+            ],
+        )
+        for robot, port in zip(robots, ports, strict=True)
+    ]
     try:
         started = time.perf_counter()
         for peer in peers:
@@ -243,8 +295,13 @@ def main(argv=None) -> int:
 
         state = folder / "resumed"
         first = late_agent(folder, "resume-1", state, ports, args, signing.get("LATE", []))
-        wait_for(first, lambda a: len(received(a)) >= args.kill_at * len(expected), args.timeout,
-                 "the first half of the catch-up", peers)
+        wait_for(
+            first,
+            lambda a: len(received(a)) >= args.kill_at * len(expected),
+            args.timeout,
+            "the first half of the catch-up",
+            peers,
+        )
         first.stop(signal.SIGKILL)
         killed = {"received_before_kill": len(received(first)), "stored_at_kill": len(stored_ids(state))}
         second = late_agent(folder, "resume-2", state, ports, args, signing.get("LATE", []))
@@ -274,21 +331,34 @@ def report(results: dict) -> None:
     total = results["peers"] * results["keyframes_per_peer"]
     peak = max(m["peak_rss_mb"] for m in results["peer_memory_mb"])
     rows = [
-        ("keyframes held / expected", f"{fresh['stored']} / {total}",
-         f"{resumed['stored']} / {total}"),
-        ("missing, received twice", f"{fresh['missing']}, {fresh['received_twice']}",
-         f"{resumed['missing']}, {resumed['received_twice']}"),
+        ("keyframes held / expected", f"{fresh['stored']} / {total}", f"{resumed['stored']} / {total}"),
+        (
+            "missing, received twice",
+            f"{fresh['missing']}, {fresh['received_twice']}",
+            f"{resumed['missing']}, {resumed['received_twice']}",
+        ),
         ("restored at restart / stored at kill", "-", f"{resumed['restored']} / {resumed['stored_at_kill']}"),
-        ("requested (restored ones among them)", f"{fresh['requested']}",
-         f"{resumed['requested']} ({resumed['requested_but_restored']})"),
-        ("requests, max ids per request", f"{fresh['requests']}, {fresh['max_ids_per_request']}",
-         f"{resumed['requests']}, {resumed['max_ids_per_request']}"),
-        ("s from session up (from process start)",
-         f"{fresh['seconds_from_session']} ({fresh['seconds_from_process_start']})",
-         f"{resumed['seconds_from_session']} ({resumed['seconds_from_process_start']})"),
+        (
+            "requested (restored ones among them)",
+            f"{fresh['requested']}",
+            f"{resumed['requested']} ({resumed['requested_but_restored']})",
+        ),
+        (
+            "requests, max ids per request",
+            f"{fresh['requests']}, {fresh['max_ids_per_request']}",
+            f"{resumed['requests']}, {resumed['max_ids_per_request']}",
+        ),
+        (
+            "s from session up (from process start)",
+            f"{fresh['seconds_from_session']} ({fresh['seconds_from_process_start']})",
+            f"{resumed['seconds_from_session']} ({resumed['seconds_from_process_start']})",
+        ),
         ("keyframes per s", f"{fresh['keyframes_per_s']}", f"{resumed['keyframes_per_s']}"),
-        ("wire bytes per keyframe, mean / max", f"{fresh['wire_bytes_mean']} / {fresh['wire_bytes_max']}",
-         f"{resumed['wire_bytes_mean']} / {resumed['wire_bytes_max']}"),
+        (
+            "wire bytes per keyframe, mean / max",
+            f"{fresh['wire_bytes_mean']} / {fresh['wire_bytes_max']}",
+            f"{resumed['wire_bytes_mean']} / {resumed['wire_bytes_max']}",
+        ),
         ("TCP bytes received per keyframe", f"{fresh['tcp_bytes_per_keyframe']}", "-"),
         ("late agent peak RSS MiB", f"{fresh['peak_rss_mb']}", f"{resumed['peak_rss_mb']}"),
     ]

@@ -60,11 +60,22 @@ def main() -> None:
     median = np.nanmedian(table, axis=0)
     print(f"{args.sequence}: {len(rows)} scans, median {median[0]:.0f} points, {args.repeats} repeats each")
     print(f"{'stage':<32}{'median ms':>10}")
-    for name, value in zip(["read (.bin)", "canonicalise", "DEM, plane reference", "DEM, local ground reference",
-                            "DEM, naive per-point loop (3 scans)"], median[1:], strict=True):
+    for name, value in zip(
+        [
+            "read (.bin)",
+            "canonicalise",
+            "DEM, plane reference",
+            "DEM, local ground reference",
+            "DEM, naive per-point loop (3 scans)",
+        ],
+        median[1:],
+        strict=True,
+    ):
         print(f"{name:<32}{value:>10.2f}")
-    print(f"vectorised DEM speed-up over the naive loop: plane {median[5] / median[3]:.0f}x, "
-          f"local {median[5] / median[4]:.0f}x")
+    print(
+        f"vectorised DEM speed-up over the naive loop: plane {median[5] / median[3]:.0f}x, "
+        f"local {median[5] / median[4]:.0f}x"
+    )
 
 
 if __name__ == "__main__":

@@ -74,14 +74,25 @@ def main(argv=None) -> int:
         return 2
     gaps = cdist(query_positions, database_positions)
     revisit = gaps.min(axis=1) < POSITIVE_M
-    results = {"world": str(args.world), "submap": submap.to_dict(), "threads": args.threads,
-               "n_database": len(database_keyframes), "n_queries": len(queries), "n_revisits": int(revisit.sum()),
-               "findernet_version": __version__, "settings": {}}
-    print(f"inter-robot benchmark on {args.world}: database {len(database_keyframes)} keyframes of robot A, "
-          f"{len(queries)} queries of robot B ({int(revisit.sum())} with a revisit < {POSITIVE_M:g} m), "
-          f"submap {submap.scans} x {submap.step}, {args.threads} thread(s)")
-    print(f"{'setting':<44}{'top_k':>6}{'verified':>9}{'median ms':>10}{'rerank ms':>10}{'verify ms':>10}"
-          f"{'x single':>9}{'true first':>11}")
+    results = {
+        "world": str(args.world),
+        "submap": submap.to_dict(),
+        "threads": args.threads,
+        "n_database": len(database_keyframes),
+        "n_queries": len(queries),
+        "n_revisits": int(revisit.sum()),
+        "findernet_version": __version__,
+        "settings": {},
+    }
+    print(
+        f"inter-robot benchmark on {args.world}: database {len(database_keyframes)} keyframes of robot A, "
+        f"{len(queries)} queries of robot B ({int(revisit.sum())} with a revisit < {POSITIVE_M:g} m), "
+        f"submap {submap.scans} x {submap.step}, {args.threads} thread(s)"
+    )
+    print(
+        f"{'setting':<44}{'top_k':>6}{'verified':>9}{'median ms':>10}{'rerank ms':>10}{'verify ms':>10}"
+        f"{'x single':>9}{'true first':>11}"
+    )
     with tempfile.TemporaryDirectory() as folder:
         database = PlaceDatabase(Path(folder) / "a.sqlite")
         index_of = {}
@@ -103,12 +114,20 @@ def main(argv=None) -> int:
                     true_first += 1
             median = float(np.median(total)) * 1e3
             base = base or median
-            row = {"top_k": config.top_k, "verify": config.verify, "median_ms": median,
-                   "rerank_ms": float(np.median(rerank)) * 1e3, "verify_ms": float(np.median(verify)) * 1e3,
-                   "ratio_to_single_robot": median / base, "true_first": true_first}
+            row = {
+                "top_k": config.top_k,
+                "verify": config.verify,
+                "median_ms": median,
+                "rerank_ms": float(np.median(rerank)) * 1e3,
+                "verify_ms": float(np.median(verify)) * 1e3,
+                "ratio_to_single_robot": median / base,
+                "true_first": true_first,
+            }
             results["settings"][name] = row
-            print(f"{name:<44}{config.top_k:>6}{config.verify:>9}{median:>10.0f}{row['rerank_ms']:>10.0f}"
-                  f"{row['verify_ms']:>10.0f}{median / base:>8.1f}x{true_first:>7}/{int(revisit.sum())}")
+            print(
+                f"{name:<44}{config.top_k:>6}{config.verify:>9}{median:>10.0f}{row['rerank_ms']:>10.0f}"
+                f"{row['verify_ms']:>10.0f}{median / base:>8.1f}x{true_first:>7}/{int(revisit.sum())}"
+            )
         database.close()
     if args.out:
         args.out.write_text(json.dumps(results, indent=1))

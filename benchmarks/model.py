@@ -50,8 +50,10 @@ def stage_functions(model: FinderNet, batch: int, reduced: bool = False) -> dict
     fa = model.features(la)
     fb = model.features(lb)
     volume = model.difference(fa, fb)
-    dyts = {v: YawTransformer(latent, v, config.yaw_bins, config.polar_radii, config.dyt_window)
-            for v in ("polar", "spectral")}
+    dyts = {
+        v: YawTransformer(latent, v, config.yaw_bins, config.polar_radii, config.dyt_window)
+        for v in ("polar", "spectral")
+    }
     stages = {
         "encoder": lambda: model.encode(dems),
         "decoder": lambda: model.decode(la),
@@ -78,15 +80,23 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--batch", type=int, default=16, help="batched size for cpu (paper uses batch // 8)")
-    parser.add_argument("--reduced-precision", action="store_true",
-                        help="also time the distance CNN in bfloat16 and float16: without avx512_bf16 / "
-                             "avx512_fp16 (lscpu) 20-40x slower than float32, minutes for paper")
+    parser.add_argument(
+        "--reduced-precision",
+        action="store_true",
+        help="also time the distance CNN in bfloat16 and float16: without avx512_bf16 / "
+        "avx512_fp16 (lscpu) 20-40x slower than float32, minutes for paper",
+    )
     parser.add_argument("--out", type=Path, help="write the figures as JSON here")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    results = {"threads": args.threads, "repeat": args.repeat, "baseline": "512x512 fp32 matmul",
-               "baseline_ms": baseline_ms(args.repeat), "configs": {}}
+    results = {
+        "threads": args.threads,
+        "repeat": args.repeat,
+        "baseline": "512x512 fp32 matmul",
+        "baseline_ms": baseline_ms(args.repeat),
+        "configs": {},
+    }
     print(f"threads {args.threads}, baseline 512x512 matmul {results['baseline_ms']:.3f} ms")
     for name in args.configs:
         model = FinderNet(ModelConfig.named(name)).eval()
@@ -104,8 +114,10 @@ def main(argv=None) -> int:
                 print(f"  {stage:22s} {r['ms_per_call']:9.2f} {r['ms_per_item']:8.2f} {r['x_baseline']:9.1f}")
     if "cpu" in results["configs"] and "paper" in results["configs"]:
         cpu, paper = results["configs"]["cpu"]["batch_1"], results["configs"]["paper"]["batch_1"]
-        print("\npaper / cpu time at batch 1: " + ", ".join(
-            f"{s} {paper[s]['ms_per_call'] / cpu[s]['ms_per_call']:.1f}x" for s in ("encoder", "full_pair")))
+        print(
+            "\npaper / cpu time at batch 1: "
+            + ", ".join(f"{s} {paper[s]['ms_per_call'] / cpu[s]['ms_per_call']:.1f}x" for s in ("encoder", "full_pair"))
+        )
     if args.out:
         args.out.write_text(json.dumps(results, indent=1))
         print(f"wrote {args.out}")

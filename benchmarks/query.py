@@ -98,15 +98,30 @@ def filler_keyframes(model, real: list[PlaceRecord], count: int, first_id: int, 
             descriptors = model.global_descriptor(copies).numpy()
             for j in range(min(batch, count - made)):
                 original = real[source[j]]
-                yield PlaceRecord(id=first_id + made + j, latent=copies[j].numpy(), descriptor=descriptors[j],
-                                  roll_deg=original.roll_deg, pitch_deg=original.pitch_deg, plane=original.plane,
-                                  sensor_height=original.sensor_height, source=f"copy of {original.source}"), source[j]
+                yield (
+                    PlaceRecord(
+                        id=first_id + made + j,
+                        latent=copies[j].numpy(),
+                        descriptor=descriptors[j],
+                        roll_deg=original.roll_deg,
+                        pitch_deg=original.pitch_deg,
+                        plane=original.plane,
+                        sensor_height=original.sensor_height,
+                        source=f"copy of {original.source}",
+                    ),
+                    source[j],
+                )
             made += batch
 
 
 def summarize(timings: list[dict]) -> dict:
-    return {stage: {"median_ms": float(np.median([t[stage] for t in timings]) * 1e3),
-                    "p90_ms": float(np.percentile([t[stage] for t in timings], 90) * 1e3)} for stage in STAGES}
+    return {
+        stage: {
+            "median_ms": float(np.median([t[stage] for t in timings]) * 1e3),
+            "p90_ms": float(np.percentile([t[stage] for t in timings], 90) * 1e3),
+        }
+        for stage in STAGES
+    }
 
 
 def print_table(title: str, rows: dict) -> None:
@@ -135,17 +150,34 @@ def serve_memory(args, model) -> dict:
         detector = LoopDetector(model, database, DetectionConfig(top_k=args.top_k))
         indexed = time.perf_counter()
         detector.query(perturbed_scan(Sequence.open(args.scans).scan(0), np.random.default_rng(args.seed)))
-        return {"rss_bytes": memory_bytes(), "peak_bytes": memory_bytes("VmHWM"), "model_rss_bytes": with_model,
-                "open_s": opened - started, "index_s": indexed - opened, "index_loaded": detector.index_loaded}
+        return {
+            "rss_bytes": memory_bytes(),
+            "peak_bytes": memory_bytes("VmHWM"),
+            "model_rss_bytes": with_model,
+            "open_s": opened - started,
+            "index_s": indexed - opened,
+            "index_loaded": detector.index_loaded,
+        }
 
 
 def measure_serving(args, path: Path) -> dict:
     """``serve_memory`` of a store, in a fresh process (so the benchmark's own allocations do not count), after
     removing any index saved beside it (so that this open builds one)."""
     derived_path(path, INDEX_FILE).unlink(missing_ok=True)
-    command = [sys.executable, __file__, "--serve", str(path), "--config", args.config, "--scans", str(args.scans),
-               "--top-k", str(args.top_k), "--seed", str(args.seed)] + (["--weights", str(args.weights)]
-                                                                         if args.weights else [])
+    command = [
+        sys.executable,
+        __file__,
+        "--serve",
+        str(path),
+        "--config",
+        args.config,
+        "--scans",
+        str(args.scans),
+        "--top-k",
+        str(args.top_k),
+        "--seed",
+        str(args.seed),
+    ] + (["--weights", str(args.weights)] if args.weights else [])
     done = subprocess.run(command, capture_output=True, text=True, check=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
@@ -158,24 +190,31 @@ def index_bytes(index) -> int:
     return held
 
 
-def build_stores(model, real: list[PlaceRecord], sizes: list[int], store_dir: Path, rng,
-                 key: dict) -> tuple[list[Path], np.ndarray]:
+def build_stores(
+    model, real: list[PlaceRecord], sizes: list[int], store_dir: Path, rng, key: dict
+) -> tuple[list[Path], np.ndarray]:
     """Nested stores (one keyframe stream, cut at each size), written in bulk transactions; returns their paths
     and, per keyframe id, the real keyframe it shows.  Each store is closed and marked complete (a JSON beside
     it naming ``key`` and its size) as soon as it is full; a run whose stores are all marked reuses them."""
     paths = [store_dir / f"bench_seed{key['seed']}_{size}.db" for size in sizes]
     marks = [path.with_suffix(".json") for path in paths]
     origin_path = store_dir / f"bench_seed{key['seed']}_{max(sizes)}_origin.npy"
-    if all(mark.is_file() and json.loads(mark.read_text()) == {**key, "size": size}
-           for mark, size in zip(marks, sizes, strict=True)) and origin_path.is_file():
+    if (
+        all(
+            mark.is_file() and json.loads(mark.read_text()) == {**key, "size": size}
+            for mark, size in zip(marks, sizes, strict=True)
+        )
+        and origin_path.is_file()
+    ):
         print(f"reusing the stores in {store_dir} (seed {key['seed']})")
         return paths, np.load(origin_path)
     for path, mark in zip(paths, marks, strict=True):
         for stale in (mark, path, Path(f"{path}-wal"), Path(f"{path}-shm"), derived_path(path, INDEX_FILE)):
             stale.unlink(missing_ok=True)
     origin = np.empty(max(sizes), dtype=np.int64)
-    stream = itertools.chain(((k, j) for j, k in enumerate(real)),
-                             filler_keyframes(model, real, max(sizes) - len(real), len(real), rng))
+    stream = itertools.chain(
+        ((k, j) for j, k in enumerate(real)), filler_keyframes(model, real, max(sizes) - len(real), len(real), rng)
+    )
     open_stores = dict(zip(sizes, (PlaceDatabase(path) for path in paths), strict=True))
     started, done = time.perf_counter(), 0
     while chunk := list(itertools.islice(stream, 4096)):
@@ -189,8 +228,10 @@ def build_stores(model, real: list[PlaceRecord], sizes: list[int], store_dir: Pa
                 marks[sizes.index(size)].write_text(json.dumps({**key, "size": size}))
                 del open_stores[size]
         if done % (25 * 4096) < 4096:
-            print(f"  stores: {done} of {max(sizes)} keyframes, {done / (time.perf_counter() - started):.0f} a "
-                  "second", flush=True)
+            print(
+                f"  stores: {done} of {max(sizes)} keyframes, {done / (time.perf_counter() - started):.0f} a second",
+                flush=True,
+            )
     return paths, origin
 
 
@@ -207,8 +248,9 @@ def latency_vs_size(args, model, workdir: Path, store_dir: Path) -> dict:
     scans = Sequence.open(args.scans)
     rng = np.random.default_rng([args.seed, 1])  # queries, probes, timed adds: the same whether stores are reused
     config = DetectionConfig(top_k=args.top_k)
-    exact_config = replace(config, index=replace(config.index,
-                                                 flat_max=max(config.index.flat_max, 2 * max(args.sizes))))
+    exact_config = replace(
+        config, index=replace(config.index, flat_max=max(config.index.flat_max, 2 * max(args.sizes)))
+    )
     sizes = sorted(args.sizes)
     with PlaceDatabase(workdir / "front.db") as scratch:
         front = LoopDetector(model, scratch, config)
@@ -223,14 +265,23 @@ def latency_vs_size(args, model, workdir: Path, store_dir: Path) -> dict:
             database = PlaceDatabase(path, create=False)
             opened = time.perf_counter()
             detector = LoopDetector(model, database, config)
-            runs[size] = {"database": database, "open_s": opened - started,
-                          "index_s": time.perf_counter() - opened, "index_loaded": detector.index_loaded,
-                          "serving": serving,
-                          "modes": {"chosen": detector, "exact": LoopDetector(model, database, exact_config)},
-                          "timings": {"chosen": [], "exact": []}, "top1": {"chosen": 0, "exact": 0}, "exhaustive": []}
-            print(f"  {size} keyframes: first open {serving['open_s'] + serving['index_s']:.1f} s, "
-                  f"{serving['rss_bytes'] / 2**20:.0f} MiB resident ({serving['peak_bytes'] / 2**20:.0f} peak); "
-                  f"reopen {runs[size]['open_s'] + runs[size]['index_s']:.1f} s", flush=True)
+            runs[size] = {
+                "database": database,
+                "open_s": opened - started,
+                "index_s": time.perf_counter() - opened,
+                "index_loaded": detector.index_loaded,
+                "serving": serving,
+                "modes": {"chosen": detector, "exact": LoopDetector(model, database, exact_config)},
+                "timings": {"chosen": [], "exact": []},
+                "top1": {"chosen": 0, "exact": 0},
+                "exhaustive": [],
+            }
+            print(
+                f"  {size} keyframes: first open {serving['open_s'] + serving['index_s']:.1f} s, "
+                f"{serving['rss_bytes'] / 2**20:.0f} MiB resident ({serving['peak_bytes'] / 2**20:.0f} peak); "
+                f"reopen {runs[size]['open_s'] + runs[size]['index_s']:.1f} s",
+                flush=True,
+            )
         queries = [perturbed_scan(scans.scan(k % len(scans)), rng) for k in range(args.queries)]
         front.make_keyframe(queries[0], -1)  # warm-up (allocations, thread pools)
         for k, points in enumerate(queries):
@@ -272,20 +323,30 @@ def latency_vs_size(args, model, workdir: Path, store_dir: Path) -> dict:
             adds.append(time.perf_counter() - started)
         storage = database.stats()
         results[size] = {
-            "index": index_type, "index_config": asdict(config.index),
+            "index": index_type,
+            "index_config": asdict(config.index),
             **summarize(run["timings"]["chosen"]),
-            "exact": {"index": type(exact.index).__name__, **summarize(run["timings"]["exact"]),
-                      "top1_same_place": run["top1"]["exact"] / len(queries),
-                      "index_stage_ms_median": float(np.median(exact_seconds) * 1e3)},
+            "exact": {
+                "index": type(exact.index).__name__,
+                **summarize(run["timings"]["exact"]),
+                "top1_same_place": run["top1"]["exact"] / len(queries),
+                "index_stage_ms_median": float(np.median(exact_seconds) * 1e3),
+            },
             "top1_same_place": run["top1"]["chosen"] / len(queries),
             "index_stage_ms_median": float(np.median(index_seconds) * 1e3),
-            "index_recall": float(np.mean(recall)), "index_recall_ties": float(np.mean(tie_recall)),
+            "index_recall": float(np.mean(recall)),
+            "index_recall_ties": float(np.mean(tie_recall)),
             "index_recall_latents": float(np.mean(recall[:scans_from])),
             "index_recall_scans": float(np.mean(recall[scans_from:])),
-            "recall_queries": len(probes), "nprobe_sweep": sweep,
-            "open_s": run["open_s"], "index_s": run["index_s"], "index_loaded": run["index_loaded"],
-            "serving": run["serving"], "index_bytes": held,
-            "storage": storage, "durable_add_ms_median": float(np.median(adds) * 1e3),
+            "recall_queries": len(probes),
+            "nprobe_sweep": sweep,
+            "open_s": run["open_s"],
+            "index_s": run["index_s"],
+            "index_loaded": run["index_loaded"],
+            "serving": run["serving"],
+            "index_bytes": held,
+            "storage": storage,
+            "durable_add_ms_median": float(np.median(adds) * 1e3),
         }
         if run["exhaustive"]:
             exhaustive[size] = summarize(run["exhaustive"])
@@ -313,8 +374,11 @@ def nprobe_sweep(index, exact: LoopDetector, probes, size: int, values, k: int) 
             seconds.append(time.perf_counter() - started)
             hits += len(set(found[0].tolist()) & set(expected.tolist()))
             tie_hits += np.count_nonzero(scores[0] >= expected_scores[-1] - TIE)
-        sweep[nprobe] = {"recall": hits / (k * len(rows)), "recall_ties": tie_hits / (k * len(rows)),
-                         "search_ms_median": float(np.median(seconds) * 1e3)}
+        sweep[nprobe] = {
+            "recall": hits / (k * len(rows)),
+            "recall_ties": tie_hits / (k * len(rows)),
+            "search_ms_median": float(np.median(seconds) * 1e3),
+        }
     return sweep
 
 
@@ -326,20 +390,29 @@ def sequence_ap(args, model, workdir: Path) -> dict:
     full = Sequence.open(args.sequence)
     full.require_poses()
     keep = np.arange(0, min(len(full), args.max_scans or len(full)), args.stride)
-    sequence = Sequence(full.root, full.frame_ids[keep], [full.scan_paths[k] for k in keep], full.poses[keep],
-                        None if full.times is None else full.times[keep], full.tr)
+    sequence = Sequence(
+        full.root,
+        full.frame_ids[keep],
+        [full.scan_paths[k] for k in keep],
+        full.poses[keep],
+        None if full.times is None else full.times[keep],
+        full.tr,
+    )
     exclusion = math.ceil(args.exclusion / args.stride)
     with PlaceDatabase(workdir / "front.db") as scratch:
         front = LoopDetector(model, scratch)
-        keyframes = [front.make_keyframe(p, int(f), source=str(p))
-                     for f, p in zip(sequence.frame_ids, sequence.scan_paths, strict=True)]
+        keyframes = [
+            front.make_keyframe(p, int(f), source=str(p))
+            for f, p in zip(sequence.frame_ids, sequence.scan_paths, strict=True)
+        ]
     out = {}
     for mode in ("two_stage", "exhaustive"):
         with PlaceDatabase(workdir / f"{mode}.db") as database:
             detector = LoopDetector(model, database, DetectionConfig(top_k=args.top_k))
             started = time.perf_counter()
-            run = detect_sequence(detector, sequence, exclusion, exhaustive=mode == "exhaustive",
-                                  keyframes=keyframes, progress=True)
+            run = detect_sequence(
+                detector, sequence, exclusion, exhaustive=mode == "exhaustive", keyframes=keyframes, progress=True
+            )
             out[mode] = {**p1_summary(run, sequence, exclusion), "seconds": time.perf_counter() - started}
     out["ap_difference"] = out["two_stage"]["ap_p1"] - out["exhaustive"]["ap_p1"]
     out.update(n_scans=len(sequence), stride=args.stride, exclusion_scans=exclusion)
@@ -355,10 +428,18 @@ def main(argv=None) -> int:
     parser.add_argument("--sizes", type=lambda s: [int(v) for v in s.split(",")], default=[100, 10000, 100000])
     parser.add_argument("--queries", type=int, default=20)
     parser.add_argument("--top-k", type=int, default=10)
-    parser.add_argument("--recall-queries", type=int, default=500,
-                        help="perturbed latents whose index-stage top-k is compared with the exact search's")
-    parser.add_argument("--probe-sweep", type=lambda s: [int(v) for v in s.split(",") if v], default=[8, 16, 32, 64],
-                        help="nprobe values whose recall and search time are also measured on inverted-file sizes")
+    parser.add_argument(
+        "--recall-queries",
+        type=int,
+        default=500,
+        help="perturbed latents whose index-stage top-k is compared with the exact search's",
+    )
+    parser.add_argument(
+        "--probe-sweep",
+        type=lambda s: [int(v) for v in s.split(",") if v],
+        default=[8, 16, 32, 64],
+        help="nprobe values whose recall and search time are also measured on inverted-file sizes",
+    )
     parser.add_argument("--exhaustive-max", type=int, default=100, help="largest size re-ranked exhaustively")
     parser.add_argument("--exhaustive-queries", type=int, default=3)
     parser.add_argument("--sequence", type=Path, default=None, help="sequence with poses for the AP comparison")
@@ -366,15 +447,27 @@ def main(argv=None) -> int:
     parser.add_argument("--stride", type=int, default=1, help="use every STRIDE-th scan of --sequence")
     parser.add_argument("--exclusion", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch CPU threads (default: torch's choice); 1 avoids oversubscription on a busy machine")
-    parser.add_argument("--serve", type=Path, default=None,
-                        help="internal: print the resident memory of a process serving this store (JSON), then exit")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (default: torch's choice); 1 avoids oversubscription on a busy machine",
+    )
+    parser.add_argument(
+        "--serve",
+        type=Path,
+        default=None,
+        help="internal: print the resident memory of a process serving this store (JSON), then exit",
+    )
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
-    parser.add_argument("--store-dir", type=Path, default=None,
-                        help="keep the generated stores here and reuse them on a later run with the same seed, "
-                             "sizes, scans and model (each run's 10 timed adds stay in them; default: a temporary "
-                             "folder)")
+    parser.add_argument(
+        "--store-dir",
+        type=Path,
+        default=None,
+        help="keep the generated stores here and reuse them on a later run with the same seed, "
+        "sizes, scans and model (each run's 10 timed adds stay in them; default: a temporary "
+        "folder)",
+    )
     args = parser.parse_args(argv)
     torch.manual_seed(args.seed)
     if args.threads:
@@ -385,8 +478,10 @@ def main(argv=None) -> int:
         if args.serve:
             print(json.dumps(serve_memory(args, model)))
             return 0
-        print(f"findernet {__version__}, config {args.config}, weights {weights}, torch threads "
-              f"{torch.get_num_threads()}, top-k {args.top_k}")
+        print(
+            f"findernet {__version__}, config {args.config}, weights {weights}, torch threads "
+            f"{torch.get_num_threads()}, top-k {args.top_k}"
+        )
         with tempfile.TemporaryDirectory() as workdir:
             result = latency_vs_size(args, model, Path(workdir), args.store_dir or Path(workdir))
             ap = sequence_ap(args, model, Path(workdir)) if args.sequence else None
@@ -395,73 +490,101 @@ def main(argv=None) -> int:
         return 2
     sizes = result["sizes"]
     n_real = result["real_keyframes"]
-    print(f"\ndatabases: {n_real} real keyframes from {args.scans} + perturbed copies of their latents "
-          f"(random yaw, noise, gain) up to {max(sizes)} keyframes; queries: {args.queries} perturbed real scans; "
-          "'same place' = the query's own source scan or a copy of it")
+    print(
+        f"\ndatabases: {n_real} real keyframes from {args.scans} + perturbed copies of their latents "
+        f"(random yaw, noise, gain) up to {max(sizes)} keyframes; queries: {args.queries} perturbed real scans; "
+        "'same place' = the query's own source scan or a copy of it"
+    )
     print_table("two-stage, index chosen by size (IndexConfig)", sizes)
     print_table("two-stage, exact flat index (baseline)", {size: row["exact"] for size, row in sizes.items()})
     if result["exhaustive"]:
         print_table("exhaustive re-ranking", result["exhaustive"])
-    print(f"\nindex policy {sizes[max(sizes)]['index_config']}; stores built in {result['build_s']:.0f} s "
-          "(bulk add_many)")
-    print(f"{'keyframes':>10} {'index':>14} {'query ms':>9} {'exact ms':>9} {'index ms':>9} {'exact':>7} "
-          f"{'recall':>7} {'latents':>7} {'scans':>7} {'build s':>7} {'reopen s':>8} {'RSS MiB':>8} {'peak MiB':>8} "
-          f"{'RAM B/kf':>9} {'index B/kf':>10} {'record B/kf':>11} {'latent':>7} {'disk B/kf':>9} {'add ms':>7}")
+    print(
+        f"\nindex policy {sizes[max(sizes)]['index_config']}; stores built in {result['build_s']:.0f} s (bulk add_many)"
+    )
+    print(
+        f"{'keyframes':>10} {'index':>14} {'query ms':>9} {'exact ms':>9} {'index ms':>9} {'exact':>7} "
+        f"{'recall':>7} {'latents':>7} {'scans':>7} {'build s':>7} {'reopen s':>8} {'RSS MiB':>8} {'peak MiB':>8} "
+        f"{'RAM B/kf':>9} {'index B/kf':>10} {'record B/kf':>11} {'latent':>7} {'disk B/kf':>9} {'add ms':>7}"
+    )
     for size, row in sizes.items():
         storage, serving = row["storage"], row["serving"]
-        print(f"{size:>10} {row['index']:>14} {row['total']['median_ms']:>9.1f} "
-              f"{row['exact']['total']['median_ms']:>9.1f} {row['index_stage_ms_median']:>9.2f} "
-              f"{row['exact']['index_stage_ms_median']:>7.2f} {row['index_recall']:>7.4f} "
-              f"{row['index_recall_latents']:>7.4f} {row['index_recall_scans']:>7.4f} "
-              f"{serving['open_s'] + serving['index_s']:>7.1f} {row['open_s'] + row['index_s']:>8.1f} "
-              f"{serving['rss_bytes'] / 2**20:>8.0f} {serving['peak_bytes'] / 2**20:>8.0f} "
-              f"{(serving['rss_bytes'] - serving['model_rss_bytes']) / size:>9.0f} "
-              f"{row['index_bytes'] / size:>10.0f} "
-              f"{storage['bytes_per_keyframe']:>11.0f} {storage['latent_bytes_per_keyframe']:>7.0f} "
-              f"{storage['file_bytes_per_keyframe']:>9.0f} {row['durable_add_ms_median']:>7.2f}")
-    print("query/exact ms: median end to end (front-end once per query); index/exact: median index-stage ms; "
-          f"recall: top-{args.top_k} of the chosen index among the exact search's, over "
-          f"{sizes[max(sizes)]['recall_queries']} queries (latents: the perturbed latents, scans: the {args.queries} "
-          "real-scan queries); build s: first open in a fresh process (store checked, index built from its "
-          "descriptors and saved); reopen s: the next open, loading the saved index; RSS / peak: that fresh process "
-          "once it loaded the model, opened the store, built its index and answered a query; RAM B/kf: its growth "
-          "from the model-only RSS, per keyframe; "
-          "record B/kf: stored latent + descriptor + metadata; add ms: durable single add incl. index")
+        print(
+            f"{size:>10} {row['index']:>14} {row['total']['median_ms']:>9.1f} "
+            f"{row['exact']['total']['median_ms']:>9.1f} {row['index_stage_ms_median']:>9.2f} "
+            f"{row['exact']['index_stage_ms_median']:>7.2f} {row['index_recall']:>7.4f} "
+            f"{row['index_recall_latents']:>7.4f} {row['index_recall_scans']:>7.4f} "
+            f"{serving['open_s'] + serving['index_s']:>7.1f} {row['open_s'] + row['index_s']:>8.1f} "
+            f"{serving['rss_bytes'] / 2**20:>8.0f} {serving['peak_bytes'] / 2**20:>8.0f} "
+            f"{(serving['rss_bytes'] - serving['model_rss_bytes']) / size:>9.0f} "
+            f"{row['index_bytes'] / size:>10.0f} "
+            f"{storage['bytes_per_keyframe']:>11.0f} {storage['latent_bytes_per_keyframe']:>7.0f} "
+            f"{storage['file_bytes_per_keyframe']:>9.0f} {row['durable_add_ms_median']:>7.2f}"
+        )
+    print(
+        "query/exact ms: median end to end (front-end once per query); index/exact: median index-stage ms; "
+        f"recall: top-{args.top_k} of the chosen index among the exact search's, over "
+        f"{sizes[max(sizes)]['recall_queries']} queries (latents: the perturbed latents, scans: the {args.queries} "
+        "real-scan queries); build s: first open in a fresh process (store checked, index built from its "
+        "descriptors and saved); reopen s: the next open, loading the saved index; RSS / peak: that fresh process "
+        "once it loaded the model, opened the store, built its index and answered a query; RAM B/kf: its growth "
+        "from the model-only RSS, per keyframe; "
+        "record B/kf: stored latent + descriptor + metadata; add ms: durable single add incl. index"
+    )
     for size, row in sizes.items():
         serving = row["serving"]
-        print(f"open at {size}: store {serving['open_s']:.1f} s + index built {serving['index_s']:.1f} s; reopened"
-              f": store {row['open_s']:.1f} s + index {row['index_s']:.1f} s "
-              f"({row['index_loaded']} keyframes from the saved index)")
+        print(
+            f"open at {size}: store {serving['open_s']:.1f} s + index built {serving['index_s']:.1f} s; reopened"
+            f": store {row['open_s']:.1f} s + index {row['index_s']:.1f} s "
+            f"({row['index_loaded']} keyframes from the saved index)"
+        )
         for nprobe, point in row["nprobe_sweep"].items():
-            print(f"inverted file at {size}, nprobe {nprobe}: recall {point['recall']:.4f} (ties counted "
-                  f"{point['recall_ties']:.4f}), search {point['search_ms_median']:.2f} ms")
+            print(
+                f"inverted file at {size}, nprobe {nprobe}: recall {point['recall']:.4f} (ties counted "
+                f"{point['recall_ties']:.4f}), search {point['search_ms_median']:.2f} ms"
+            )
     total = {s: sizes[s]["total"]["median_ms"] for s in sizes}
     for size, stages in result["exhaustive"].items():
-        print(f"exhaustive / two-stage at {size}: {stages['total']['median_ms'] / total[size]:.1f}x "
-              f"({stages['rerank']['median_ms']:.0f} vs {sizes[size]['rerank']['median_ms']:.0f} ms re-rank)")
+        print(
+            f"exhaustive / two-stage at {size}: {stages['total']['median_ms'] / total[size]:.1f}x "
+            f"({stages['rerank']['median_ms']:.0f} vs {sizes[size]['rerank']['median_ms']:.0f} ms re-rank)"
+        )
     if result["exhaustive"]:
         size = max(result["exhaustive"])
         per_candidate = result["exhaustive"][size]["rerank"]["median_ms"] / size
         for big in (s for s in sizes if s > size):
-            print(f"exhaustive at {big} (extrapolated from {per_candidate:.1f} ms per candidate): "
-                  f"~{per_candidate * big / 1e3:.1f} s per query, ~{per_candidate * big / total[big]:.0f}x two-stage")
+            print(
+                f"exhaustive at {big} (extrapolated from {per_candidate:.1f} ms per candidate): "
+                f"~{per_candidate * big / 1e3:.1f} s per query, ~{per_candidate * big / total[big]:.0f}x two-stage"
+            )
     for size, limit in ((100_000, 100.0), (1_000_000, 150.0)):
         if size in sizes:
             row = sizes[size]
-            print(f"targets at {size}: median {total[size]:.1f} ms (<= {limit:.0f}: "
-                  f"{'met' if total[size] <= limit else 'NOT met'}), index recall {row['index_recall']:.4f} "
-                  f"(>= 0.99: {'met' if row['index_recall'] >= 0.99 else 'NOT met'}; counting a found keyframe as "
-                  f"good as the exact k-th as a hit: {row['index_recall_ties']:.4f})")
+            print(
+                f"targets at {size}: median {total[size]:.1f} ms (<= {limit:.0f}: "
+                f"{'met' if total[size] <= limit else 'NOT met'}), index recall {row['index_recall']:.4f} "
+                f"(>= 0.99: {'met' if row['index_recall'] >= 0.99 else 'NOT met'}; counting a found keyframe as "
+                f"good as the exact k-th as a hit: {row['index_recall_ties']:.4f})"
+            )
     if ap is not None:
-        print(f"\nAP on {args.sequence} ({ap['n_scans']} scans, stride {args.stride}, exclusion "
-              f"{ap['exclusion_scans']} scans): two-stage "
-              f"{ap['two_stage']['ap_p1']:.4f} vs exhaustive {ap['exhaustive']['ap_p1']:.4f} "
-              f"(difference {ap['ap_difference']:+.4f}); {ap['two_stage']['n_revisits']} revisit queries; "
-              f"time {ap['two_stage']['seconds']:.0f} s vs {ap['exhaustive']['seconds']:.0f} s")
+        print(
+            f"\nAP on {args.sequence} ({ap['n_scans']} scans, stride {args.stride}, exclusion "
+            f"{ap['exclusion_scans']} scans): two-stage "
+            f"{ap['two_stage']['ap_p1']:.4f} vs exhaustive {ap['exhaustive']['ap_p1']:.4f} "
+            f"(difference {ap['ap_difference']:+.4f}); {ap['two_stage']['n_revisits']} revisit queries; "
+            f"time {ap['two_stage']['seconds']:.0f} s vs {ap['exhaustive']['seconds']:.0f} s"
+        )
         result["sequence_ap"] = ap
     if args.out:
-        result.update({"config": args.config, "weights": weights, "findernet_version": __version__,
-                       "queries": args.queries, "top_k": args.top_k})
+        result.update(
+            {
+                "config": args.config,
+                "weights": weights,
+                "findernet_version": __version__,
+                "queries": args.queries,
+                "top_k": args.top_k,
+            }
+        )
         args.out.write_text(json.dumps(result, indent=2, default=str))
         print(f"wrote {args.out}")
     return 0

@@ -31,8 +31,9 @@ REAL_MEDIAN_DEM_BYTES = 11400
 
 def _timed_run(folder: Path, frames: int, workers: int, seed: int) -> float:
     start = time.perf_counter()
-    simulate_sequence(folder, world="town", sensor="hdl64", trajectory="loop", frames=frames, seed=seed,
-                      workers=workers)
+    simulate_sequence(
+        folder, world="town", sensor="hdl64", trajectory="loop", frames=frames, seed=seed, workers=workers
+    )
     return time.perf_counter() - start
 
 
@@ -43,9 +44,11 @@ def throughput(frames: int, warmup: int, seed: int) -> dict:
         for workers in (1, 2):
             short = _timed_run(Path(tmp) / f"w{workers}_short", warmup, workers, seed)
             full = _timed_run(Path(tmp) / f"w{workers}_full", frames, workers, seed)
-            out[f"workers_{workers}"] = {"scans_per_s": (frames - warmup) / (full - short),
-                                         "setup_s": short - warmup * (full - short) / (frames - warmup),
-                                         "total_s": full}
+            out[f"workers_{workers}"] = {
+                "scans_per_s": (frames - warmup) / (full - short),
+                "setup_s": short - warmup * (full - short) / (frames - warmup),
+                "total_s": full,
+            }
         bytes_on_disk = sum(p.stat().st_size for p in (Path(tmp) / "w2_full" / "velodyne").iterdir())
     out["peak_rss_mb_parent"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out["peak_rss_mb_worker"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
@@ -80,8 +83,12 @@ def cpu_per_scan(scans: int, seed: int) -> dict:
         rays = directions @ pose[:3, :3].T
         intersector.intersects_location(np.broadcast_to(pose[:3, 3], rays.shape), rays, multiple_hits=False)
     baseline = (time.process_time() - start) / max(1, scans // 4) * 1000
-    return {"cpu_ms_per_scan": ours, "rays_per_scan": int(len(directions)),
-            "trimesh_intersects_location_cpu_ms": baseline, "ideal_scans_per_s_on_2_cores": 2000.0 / ours}
+    return {
+        "cpu_ms_per_scan": ours,
+        "rays_per_scan": int(len(directions)),
+        "trimesh_intersects_location_cpu_ms": baseline,
+        "ideal_scans_per_s_on_2_cores": 2000.0 / ours,
+    }
 
 
 def _stats(sequence: Sequence, indices) -> list[dict]:
@@ -97,8 +104,12 @@ def realism(real_dir: Path, figures: Path | None, seeds: tuple[int, ...], frames
         for seed in seeds:
             seq = Sequence.open(simulate_sequence(Path(tmp) / f"s{seed}", frames=frames, seed=seed, workers=2))
             sim_stats += _stats(seq, np.linspace(0, len(seq) - 1, 8).astype(int))
-    result = {"real": summarize(real_stats), "sim": summarize(sim_stats), "seeds": list(seeds),
-              "real_reference_dem_bytes": REAL_MEDIAN_DEM_BYTES}
+    result = {
+        "real": summarize(real_stats),
+        "sim": summarize(sim_stats),
+        "seeds": list(seeds),
+        "real_reference_dem_bytes": REAL_MEDIAN_DEM_BYTES,
+    }
     result["dem_bytes_ratio_to_reference"] = result["sim"]["dem_zstd_bytes"] / REAL_MEDIAN_DEM_BYTES
     result["dem_bytes_ratio_to_measured_real"] = result["sim"]["dem_zstd_bytes"] / result["real"]["dem_zstd_bytes"]
     result["dem_bytes_within_30_percent"] = bool(abs(result["dem_bytes_ratio_to_reference"] - 1) <= 0.3)
@@ -115,12 +126,16 @@ def _figures(folder: Path, real_stats, sim_stats, result) -> None:
 
     folder.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(1, 3, figsize=(18, 6.4))
-    picks = [("real KITTI 00, frame 0", real_stats[0]), ("simulated town (HDL-64)", sim_stats[2]),
-             ("simulated town (HDL-64)", sim_stats[9])]
+    picks = [
+        ("real KITTI 00, frame 0", real_stats[0]),
+        ("simulated town (HDL-64)", sim_stats[2]),
+        ("simulated town (HDL-64)", sim_stats[9]),
+    ]
     for ax, (title, stats) in zip(axes, picks, strict=True):
         ax.imshow(np.clip(stats["heights"], 0, 4), cmap="viridis", vmin=0, vmax=4)
-        ax.set_title(f"{title}\n{stats['dem_zstd_bytes'] / 1000:.1f} kB zstd-19, "
-                     f"occupancy {stats['dem_occupancy']:.3f}")
+        ax.set_title(
+            f"{title}\n{stats['dem_zstd_bytes'] / 1000:.1f} kB zstd-19, occupancy {stats['dem_occupancy']:.3f}"
+        )
         ax.set_xticks([])
         ax.set_yticks([])
     fig.suptitle("DEMs, 500 x 500 cells at 0.1 m (heights 0-4 m); sensor at the centre, +x down the rows")
@@ -153,28 +168,42 @@ def main() -> None:
     args = parser.parse_args()
     report = {"cpu": cpu_per_scan(40, args.seed), "throughput": throughput(args.frames, args.warmup, args.seed)}
     c = report["cpu"]
-    print(f"HDL-64 town scan ({c['rays_per_scan']} rays, cast + return model + write): {c['cpu_ms_per_scan']:.1f} "
-          f"CPU ms;  baseline trimesh intersects_location alone: {c['trimesh_intersects_location_cpu_ms']:.1f} CPU ms "
-          f"({c['trimesh_intersects_location_cpu_ms'] / c['cpu_ms_per_scan']:.1f}x);  "
-          f"=> {c['ideal_scans_per_s_on_2_cores']:.0f} scans/s on 2 free cores")
+    print(
+        f"HDL-64 town scan ({c['rays_per_scan']} rays, cast + return model + write): {c['cpu_ms_per_scan']:.1f} "
+        f"CPU ms;  baseline trimesh intersects_location alone: {c['trimesh_intersects_location_cpu_ms']:.1f} CPU ms "
+        f"({c['trimesh_intersects_location_cpu_ms'] / c['cpu_ms_per_scan']:.1f}x);  "
+        f"=> {c['ideal_scans_per_s_on_2_cores']:.0f} scans/s on 2 free cores"
+    )
     t = report["throughput"]
     print(f"HDL-64 town loop, {args.frames} frames (marginal rate, setup excluded):")
     for workers in (1, 2):
         w = t[f"workers_{workers}"]
-        print(f"  {workers} worker(s): {w['scans_per_s']:.1f} scans/s  (setup {w['setup_s']:.1f} s, "
-              f"total {w['total_s']:.1f} s)")
-    print(f"  2 workers / 1 worker: {t['speedup_2_over_1']:.2f}x;  peak RSS parent {t['peak_rss_mb_parent']:.0f} MB, "
-          f"worker {t['peak_rss_mb_worker']:.0f} MB;  "
-          f"{t['mb_per_scan_on_disk']:.2f} MB per scan on disk")
+        print(
+            f"  {workers} worker(s): {w['scans_per_s']:.1f} scans/s  (setup {w['setup_s']:.1f} s, "
+            f"total {w['total_s']:.1f} s)"
+        )
+    print(
+        f"  2 workers / 1 worker: {t['speedup_2_over_1']:.2f}x;  peak RSS parent {t['peak_rss_mb_parent']:.0f} MB, "
+        f"worker {t['peak_rss_mb_worker']:.0f} MB;  "
+        f"{t['mb_per_scan_on_disk']:.2f} MB per scan on disk"
+    )
     if args.realism:
         r = realism(args.real, args.figures, (1, 2, 3), 240)
         report["realism"] = r
         print(f"realism ({r['real']['scans']} real vs {r['sim']['scans']} simulated scans, medians):")
-        for key in ("points", "range_median_m", "ground_fraction", "dem_occupancy", "dem_zstd_bytes",
-                    "intensity_median"):
+        for key in (
+            "points",
+            "range_median_m",
+            "ground_fraction",
+            "dem_occupancy",
+            "dem_zstd_bytes",
+            "intensity_median",
+        ):
             print(f"  {key:<18} real {r['real'][key]:>10.3f}   sim {r['sim'][key]:>10.3f}")
-        print(f"  DEM zstd-19 size / 11.4 kB reference: {r['dem_bytes_ratio_to_reference']:.2f} "
-              f"({'within' if r['dem_bytes_within_30_percent'] else 'OUTSIDE'} +-30 %)")
+        print(
+            f"  DEM zstd-19 size / 11.4 kB reference: {r['dem_bytes_ratio_to_reference']:.2f} "
+            f"({'within' if r['dem_bytes_within_30_percent'] else 'OUTSIDE'} +-30 %)"
+        )
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))
 

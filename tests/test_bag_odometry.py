@@ -28,19 +28,27 @@ def _pose_message(types, msgtype: str, pose: np.ndarray, stamp_ns: int, ros1: bo
     header = types["std_msgs/msg/Header"](**({"seq": 0} if ros1 else {}), stamp=stamp, frame_id="odom")
     q = Rotation.from_matrix(pose[:3, :3]).as_quat() if quaternion is None else quaternion
     geometry = {name: types[f"geometry_msgs/msg/{name}"] for name in ("Point", "Quaternion", "Pose", "Vector3")}
-    body = geometry["Pose"](position=geometry["Point"](x=pose[0, 3], y=pose[1, 3], z=pose[2, 3]),
-                            orientation=geometry["Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+    body = geometry["Pose"](
+        position=geometry["Point"](x=pose[0, 3], y=pose[1, 3], z=pose[2, 3]),
+        orientation=geometry["Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
+    )
     if msgtype == POSE_STAMPED:
         return types[POSE_STAMPED](header=header, pose=body)
     zero = geometry["Vector3"](x=0.0, y=0.0, z=0.0)
     twist = types["geometry_msgs/msg/TwistWithCovariance"](
-        twist=types["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=np.zeros(36))
-    return types[ODOMETRY](header=header, child_frame_id="velodyne", twist=twist,
-                           pose=types["geometry_msgs/msg/PoseWithCovariance"](pose=body, covariance=np.zeros(36)))
+        twist=types["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=np.zeros(36)
+    )
+    return types[ODOMETRY](
+        header=header,
+        child_frame_id="velodyne",
+        twist=twist,
+        pose=types["geometry_msgs/msg/PoseWithCovariance"](pose=body, covariance=np.zeros(36)),
+    )
 
 
-def write_odometry_bag(path, kind: str, scans, poses, pose_ns, msgtype: str = ODOMETRY, quaternions=None,
-                       pose_order=None):
+def write_odometry_bag(
+    path, kind: str, scans, poses, pose_ns, msgtype: str = ODOMETRY, quaternions=None, pose_order=None
+):
     """Scans on /points (10 Hz from START_NS) and ``poses`` with header stamps ``pose_ns`` on /odom, in a ROS1
     .bag (``ros1``) or a ROS2 bag (``ros2-sqlite3``, ``ros2-mcap``); returns its path. Bag times are the sorted
     stamps; the pose messages are recorded as given or in ``pose_order``, so recording order need not be stamp
@@ -60,8 +68,10 @@ def write_odometry_bag(path, kind: str, scans, poses, pose_ns, msgtype: str = OD
         writer, serialize = Writer(path, version=9, storage_plugin=plugin), store.serialize_cdr
     quaternions = [None] * len(poses) if quaternions is None else quaternions
     pose_order = iter(range(len(poses)) if pose_order is None else pose_order)
-    slots = sorted([(START_NS + k * SCAN_NS, 0, k) for k in range(len(scans))]
-                   + [(int(stamp), 1, None) for stamp in sorted(pose_ns)])
+    slots = sorted(
+        [(START_NS + k * SCAN_NS, 0, k) for k in range(len(scans))]
+        + [(int(stamp), 1, None) for stamp in sorted(pose_ns)]
+    )
     with writer:
         clouds = writer.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=store)
         odometry = writer.add_connection("/odom", msgtype, typestore=store)
@@ -92,32 +102,56 @@ def drive(tmp_path_factory):
     from findernet.io import Sequence
     from findernet.sim import simulate_sequence
 
-    sequence = Sequence.open(simulate_sequence(tmp_path_factory.mktemp("drive") / "town", world="town",
-                                               sensor="vlp16", trajectory="loop", frames=70, seed=3, voxel=0.5,
-                                               trajectory_options={"step": 4.0}))
+    sequence = Sequence.open(
+        simulate_sequence(
+            tmp_path_factory.mktemp("drive") / "town",
+            world="town",
+            sensor="vlp16",
+            trajectory="loop",
+            frames=70,
+            seed=3,
+            voxel=0.5,
+            trajectory_options={"step": 4.0},
+        )
+    )
     scans = [sequence.scan(k) for k in range(len(sequence))]
     elapsed = 0.1 * np.arange(len(scans))
     odometry_elapsed = np.linspace(0.0, elapsed[-1], round(15 * elapsed[-1]) + 1)
     drifted = Trajectory(None, "tum", lio_drift(sequence.poses), elapsed)
-    return {"scans": scans, "truth": sequence.poses, "odometry": interpolate_poses(drifted, odometry_elapsed),
-            "odometry_ns": START_NS + np.round(odometry_elapsed * 1e9).astype(np.int64)}
+    return {
+        "scans": scans,
+        "truth": sequence.poses,
+        "odometry": interpolate_poses(drifted, odometry_elapsed),
+        "odometry_ns": START_NS + np.round(odometry_elapsed * 1e9).astype(np.int64),
+    }
 
 
 @pytest.mark.parametrize("kind, msgtype", [("ros1", ODOMETRY), ("ros2-mcap", POSE_STAMPED)])
 def test_cli_closes_loops_on_the_bags_own_odometry(tmp_path, drive, kind, msgtype, capsys):
     from findernet.cli import main
 
-    bag = write_odometry_bag(_bag(tmp_path, kind), kind, drive["scans"], drive["odometry"], drive["odometry_ns"],
-                             msgtype)
+    bag = write_odometry_bag(
+        _bag(tmp_path, kind), kind, drive["scans"], drive["odometry"], drive["odometry_ns"], msgtype
+    )
     out = tmp_path / "out"
-    assert main(["slam", "--bag", str(bag), "--topic", "/points", "--odometry-topic", "/odom", "--out", str(out),
-                 "--quiet"]) == 0
+    assert (
+        main(
+            ["slam", "--bag", str(bag), "--topic", "/points", "--odometry-topic", "/odom", "--out", str(out), "--quiet"]
+        )
+        == 0
+    )
     assert "by-timestamp); corrected trajectory: " in capsys.readouterr().out
     report = json.loads((out / "report.json").read_text())
     assert report["config"]["odometry"] == "topic" and report["config"]["odometry_topic"] == "/odom"
     assert report["config"]["odometry_file"] == {
-        "path": str(bag), "topic": "/odom", "message_type": msgtype, "format": "bag", "matching": "by-timestamp",
-        "poses_in_file": len(drive["odometry"]), "optimized": "optimized_tum.txt"}
+        "path": str(bag),
+        "topic": "/odom",
+        "message_type": msgtype,
+        "format": "bag",
+        "matching": "by-timestamp",
+        "poses_in_file": len(drive["odometry"]),
+        "optimized": "optimized_tum.txt",
+    }
     # The odometry the pipeline used: the 15 Hz poses interpolated at each scan's PointCloud2 stamp.
     used, optimized = read_trajectory(out / "odometry_tum.txt"), read_trajectory(out / "optimized_tum.txt")
     stamps = scan_stamps(bag)
@@ -157,14 +191,44 @@ def test_tum_file_is_interpolated_at_the_bags_scan_stamps(tmp_path, capsys):
     assert odometry.file["matching"] == "by-timestamp" and odometry.file["poses_in_file"] == len(times)
     np.testing.assert_allclose(np.stack([odometry.step(None, t) for t in stamps]), steady_motion(stamps), atol=1e-6)
     out = tmp_path / "out"
-    assert main(["slam", "--bag", str(bag), "--odometry", str(tmp_path / "lio.txt"), "--loops", "none",
-                 "--out", str(out), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "slam",
+                "--bag",
+                str(bag),
+                "--odometry",
+                str(tmp_path / "lio.txt"),
+                "--loops",
+                "none",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert "(TUM, by-timestamp); corrected trajectory in its format" in capsys.readouterr().out
     np.testing.assert_allclose(read_trajectory(out / "odometry_tum.txt").poses, steady_motion(stamps), atol=1e-6)
     # A file that starts after the first scan: the error names the file, its span and the scan's stamp.
     write_tum_trajectory(tmp_path / "late.txt", steady_motion(times[2:]), times[2:])
-    assert main(["slam", "--bag", str(bag), "--odometry", str(tmp_path / "late.txt"), "--loops", "none",
-                 "--out", str(tmp_path / "late"), "--quiet"]) == 2
+    assert (
+        main(
+            [
+                "slam",
+                "--bag",
+                str(bag),
+                "--odometry",
+                str(tmp_path / "late.txt"),
+                "--loops",
+                "none",
+                "--out",
+                str(tmp_path / "late"),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert f"late.txt: covers t = {times[2]:.4f}" in err and "but scan 0 at t = 1700000000.0 s lies outside it" in err
 
@@ -177,8 +241,16 @@ def test_poses_are_sorted_normalized_and_repeats_dropped(tmp_path, kind):
     quaternions = [None] * 6
     quaternions[1] = 3.0 * Rotation.from_matrix(poses[1][:3, :3]).as_quat()  # unnormalized, same rotation
     quaternions[3] = -Rotation.from_matrix(poses[3][:3, :3]).as_quat()  # the repeat, as the other quaternion sign
-    bag = write_odometry_bag(_bag(tmp_path, kind), kind, [TINY_CLOUD], poses, stamps, POSE_STAMPED, quaternions,
-                             pose_order=[4, 0, 2, 3, 1, 5])
+    bag = write_odometry_bag(
+        _bag(tmp_path, kind),
+        kind,
+        [TINY_CLOUD],
+        poses,
+        stamps,
+        POSE_STAMPED,
+        quaternions,
+        pose_order=[4, 0, 2, 3, 1, 5],
+    )
     msgtype, times, read = read_bag_poses(bag, "/odom")
     assert msgtype == POSE_STAMPED
     np.testing.assert_allclose(times, stamps[[0, 1, 2, 4, 5]] / 1e9, rtol=0, atol=1e-6)
@@ -186,12 +258,15 @@ def test_poses_are_sorted_normalized_and_repeats_dropped(tmp_path, kind):
 
 
 @pytest.mark.parametrize("kind", ["ros1", "ros2-sqlite3"])
-@pytest.mark.parametrize("damage, problem", [
-    ({"position": (2, [np.nan, 0, 0])}, r"/odom message 2: pose contains NaN or Inf"),
-    ({"quaternion": (1, [0, 0, 0, 0])}, r"/odom message 1: orientation quaternion has norm 0, not a rotation"),
-    ({"quaternion": (3, [0, 0, np.inf, 1])}, r"/odom message 3: pose contains NaN or Inf"),
-    ({"stamp": (3, 1)}, r"/odom messages 1 and 3: the same stamp t = 1700000000.04 s with different poses"),
-])
+@pytest.mark.parametrize(
+    "damage, problem",
+    [
+        ({"position": (2, [np.nan, 0, 0])}, r"/odom message 2: pose contains NaN or Inf"),
+        ({"quaternion": (1, [0, 0, 0, 0])}, r"/odom message 1: orientation quaternion has norm 0, not a rotation"),
+        ({"quaternion": (3, [0, 0, np.inf, 1])}, r"/odom message 3: pose contains NaN or Inf"),
+        ({"stamp": (3, 1)}, r"/odom messages 1 and 3: the same stamp t = 1700000000.04 s with different poses"),
+    ],
+)
 def test_bad_odometry_messages_name_the_bag_topic_and_message(tmp_path, kind, damage, problem):
     stamps = START_NS + np.arange(5) * 40 * 10**6
     poses = steady_motion(stamps / 1e9)
@@ -210,9 +285,12 @@ def test_bad_odometry_messages_name_the_bag_topic_and_message(tmp_path, kind, da
 
 def test_odometry_topic_of_another_type_lists_the_bags_topics(tmp_path):
     bag = write_odometry_bag(tmp_path / "run.bag", "ros1", [TINY_CLOUD], [], [])
-    with pytest.raises(BagTopicError, match=r"topic '/points' carries sensor_msgs/msg/PointCloud2, not "
-                                            r"nav_msgs/msg/Odometry or geometry_msgs/msg/PoseStamped; topics in this "
-                                            r"bag: /odom \(nav_msgs/msg/Odometry\), /points \(sensor_msgs"):
+    with pytest.raises(
+        BagTopicError,
+        match=r"topic '/points' carries sensor_msgs/msg/PointCloud2, not "
+        r"nav_msgs/msg/Odometry or geometry_msgs/msg/PoseStamped; topics in this "
+        r"bag: /odom \(nav_msgs/msg/Odometry\), /points \(sensor_msgs",
+    ):
         read_bag_poses(bag, "/points")
     with pytest.raises(BagTopicError, match=r"no topic '/odometry'; topics in this bag: /odom"):
         read_bag_poses(bag, "/odometry")
@@ -243,12 +321,17 @@ def test_scans_beyond_the_odometry_topic_stop_with_the_outputs_so_far(tmp_path, 
     bag = write_odometry_bag(tmp_path / "run.bag", "ros1", [TINY_CLOUD] * 12, steady_motion(stamps / 1e9), stamps)
     source = open_source(bag=bag, topic="/points")
     odometry = make_odometry("kiss", source, odometry_topic="/odom")
-    with pytest.raises(SlamError, match=rf"^{bag}: /odom: covers t = 1700000000.0 .. 1700000000.75 s, but scan 0 "
-                                        r"at t = 1699999999.9 s lies outside it"):
+    with pytest.raises(
+        SlamError,
+        match=rf"^{bag}: /odom: covers t = 1700000000.0 .. 1700000000.75 s, but scan 0 "
+        r"at t = 1699999999.9 s lies outside it",
+    ):
         odometry.step(None, 1_699_999_999.9)
     out = tmp_path / "out"
-    assert main(["slam", "--bag", str(bag), "--odometry-topic", "/odom", "--loops", "none", "--out", str(out),
-                 "--quiet"]) == 2
+    assert (
+        main(["slam", "--bag", str(bag), "--odometry-topic", "/odom", "--loops", "none", "--out", str(out), "--quiet"])
+        == 2
+    )
     err = capsys.readouterr().err
     assert f"SLAM stopped: SlamError: {bag}: /odom: covers t = " in err
     assert "but scan 8 at t = 1700000000.8 s lies outside it; outputs of the first 8 scans written" in err
@@ -261,12 +344,27 @@ def test_cli_odometry_topic_needs_a_bag_and_no_other_odometry(tmp_path, capsys):
 
     seq = sequence_folder(tmp_path / "seq", rectangle_drive(0.1), times=True)
     assert main(["slam", "--sequence", str(seq), "--odometry-topic", "/odom", "--out", str(tmp_path / "a")]) == 2
-    assert capsys.readouterr().err == ("findernet: error: --odometry-topic needs --bag: the odometry is read from "
-                                       "the scans' bag\n")
+    assert capsys.readouterr().err == (
+        "findernet: error: --odometry-topic needs --bag: the odometry is read from the scans' bag\n"
+    )
     bag = write_odometry_bag(tmp_path / "run.bag", "ros1", [TINY_CLOUD], [], [])
     write_tum_trajectory(tmp_path / "lio.txt", np.stack([np.eye(4)] * 2), np.array([0.0, 1.0]))
-    assert main(["slam", "--bag", str(bag), "--odometry-topic", "/odom", "--odometry", str(tmp_path / "lio.txt"),
-                 "--out", str(tmp_path / "b")]) == 2
+    assert (
+        main(
+            [
+                "slam",
+                "--bag",
+                str(bag),
+                "--odometry-topic",
+                "/odom",
+                "--odometry",
+                str(tmp_path / "lio.txt"),
+                "--out",
+                str(tmp_path / "b"),
+            ]
+        )
+        == 2
+    )
     assert "--odometry-topic and --odometry both give the odometry: choose one" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="give a bag"):
         make_odometry("kiss", open_source(sequence=seq), odometry_topic="/odom")

@@ -41,13 +41,16 @@ def test_kitti_and_tum_files_are_told_apart_and_read_back(tmp_path):
         np.testing.assert_allclose(trajectory.poses, poses, atol=1e-6)
 
 
-@pytest.mark.parametrize("text, message", [
-    ("1 2 3 4 5 6\n", "6 numbers per line"),
-    ("0 0 0 0 0 0 0 2\n", "quaternion norm 2"),
-    ("0 0 0 0 0 0 0 1\n0 0 0 0 0 0 0 1\n", "line 2: t = 0.0 s is not later"),
-    ("1 0 0 0 0 1 0 0 0 0 2 0\n", "line 1: rotation is not orthonormal"),
-    ("0 0 0 0 nan 0 0 1\n", "line 1: contains NaN"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("1 2 3 4 5 6\n", "6 numbers per line"),
+        ("0 0 0 0 0 0 0 2\n", "quaternion norm 2"),
+        ("0 0 0 0 0 0 0 1\n0 0 0 0 0 0 0 1\n", "line 2: t = 0.0 s is not later"),
+        ("1 0 0 0 0 1 0 0 0 0 2 0\n", "line 1: rotation is not orthonormal"),
+        ("0 0 0 0 nan 0 0 1\n", "line 1: contains NaN"),
+    ],
+)
 def test_bad_trajectory_files_name_the_problem(tmp_path, text, message):
     (tmp_path / "bad.txt").write_text(text)
     with pytest.raises(SequenceError, match=message):
@@ -105,8 +108,23 @@ def test_cli_slam_closes_loops_on_a_drifted_trajectory_file(tmp_path, capsys):
     seq = sequence_folder(tmp_path / "seq", truth, times=True)
     write_tum_trajectory(tmp_path / "lio.txt", lio_drift(truth), 100.0 + 0.1 * np.arange(len(truth)))
     out = tmp_path / "out"
-    assert main(["slam", "--sequence", str(seq), "--out", str(out), "--odometry", str(tmp_path / "lio.txt"),
-                 "--loops", "ground-truth", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "slam",
+                "--sequence",
+                str(seq),
+                "--out",
+                str(out),
+                "--odometry",
+                str(tmp_path / "lio.txt"),
+                "--loops",
+                "ground-truth",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     report = json.loads((out / "report.json").read_text())
     assert report["config"]["odometry_file"]["format"] == "tum"
     assert report["config"]["odometry_file"]["optimized"] == "optimized_tum.txt"
@@ -134,8 +152,21 @@ def test_cli_odometry_must_be_a_kind_or_an_existing_file(tmp_path, capsys):
         main(["slam", "--sequence", str(seq), "--odometry", str(tmp_path / "missing.txt")])
     assert "expected kiss, poses or an existing KITTI / TUM trajectory file" in capsys.readouterr().err
     (tmp_path / "bad.txt").write_text("1 2 3\n")
-    assert main(["slam", "--sequence", str(seq), "--odometry", str(tmp_path / "bad.txt"), "--out",
-                 str(tmp_path / "o"), "--quiet"]) == 2
+    assert (
+        main(
+            [
+                "slam",
+                "--sequence",
+                str(seq),
+                "--odometry",
+                str(tmp_path / "bad.txt"),
+                "--out",
+                str(tmp_path / "o"),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     assert "3 numbers per line" in capsys.readouterr().err
 
 
@@ -148,8 +179,18 @@ def test_loop_closer_over_kiss_icp_fed_frame_by_frame(tmp_path):
     from findernet.odometry import KissOdometry, KissOdometryConfig
     from findernet.sim import simulate_sequence
 
-    sequence = Sequence.open(simulate_sequence(tmp_path / "town", world="town", sensor="hdl32", trajectory="loop",
-                                               frames=110, seed=3, voxel=0.5, trajectory_options={"step": 2.5}))
+    sequence = Sequence.open(
+        simulate_sequence(
+            tmp_path / "town",
+            world="town",
+            sensor="hdl32",
+            trajectory="loop",
+            frames=110,
+            seed=3,
+            voxel=0.5,
+            trajectory_options={"step": 2.5},
+        )
+    )
     odometry = KissOdometry(KissOdometryConfig(max_range=60.0, voxel_size=1.5, max_points_per_voxel=10))
     closer = findernet.LoopCloser(model="cpu")
     loops = []
@@ -161,8 +202,9 @@ def test_loop_closer_over_kiss_icp_fed_frame_by_frame(tmp_path):
     for loop in loops:
         metres, degrees = pose_error(loop.transform, relative_pose(truth[loop.matched_frame], truth[loop.frame]))
         assert metres < 2.0 and degrees < 5.0
-    assert {(loop.frame, loop.matched_frame) for loop in closer.loops()} <= {(lp.frame, lp.matched_frame)
-                                                                           for lp in loops}
+    assert {(loop.frame, loop.matched_frame) for loop in closer.loops()} <= {
+        (lp.frame, lp.matched_frame) for lp in loops
+    }
     optimized = closer.optimized_poses()
     assert optimized.shape == (len(sequence), 4, 4)
     assert ate_rmse(optimized, truth) < ate_rmse(np.stack(closer.pipeline.odometry_poses), truth)

@@ -25,7 +25,7 @@ def test_synthetic_tilt_is_recovered(roll, pitch, yaw):
     residual = canonical.rotation @ tilt.T
     assert abs(residual[2, 2] - 1.0) < 1e-4
     assert canonical.sensor_height == pytest.approx(1.7, abs=0.03)
-    ground = canonical.points[: 20000, 2]
+    ground = canonical.points[:20000, 2]
     assert np.median(np.abs(ground)) < 0.03
 
 

@@ -39,14 +39,17 @@ def test_yaml_and_toml_files_and_flags_win(tmp_path, suffix, text):
     assert json.loads((out / "report.json").read_text())["stage"] == "icp"  # the flag beat the file
 
 
-@pytest.mark.parametrize("text,expected", [
-    ("no_such_option: 1\n", "has no option 'no_such_option'"),
-    ("icp: maybe\n", "expected true or false"),
-    ("grid: huge\n", "is not one of cpu, paper"),
-    ("command: detect\noptions: {}\n", "written by 'findernet detect'"),
-    ("[1, 2]\n", "expected a mapping"),
-    ("icp: [\n", "not valid YAML"),
-])
+@pytest.mark.parametrize(
+    "text,expected",
+    [
+        ("no_such_option: 1\n", "has no option 'no_such_option'"),
+        ("icp: maybe\n", "expected true or false"),
+        ("grid: huge\n", "is not one of cpu, paper"),
+        ("command: detect\noptions: {}\n", "written by 'findernet detect'"),
+        ("[1, 2]\n", "expected a mapping"),
+        ("icp: [\n", "not valid YAML"),
+    ],
+)
 def test_bad_files_are_one_line_errors(tmp_path, capsys, text, expected):
     config = tmp_path / "bad.yaml"
     config.write_text(text)

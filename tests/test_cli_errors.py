@@ -79,8 +79,11 @@ def test_unknown_option_is_a_usage_error(words, parser, capsys):
 
 @pytest.mark.parametrize("words,parser", COMMANDS, ids=IDS)
 def test_output_that_is_a_file_is_refused_before_work(words, parser, tmp_path, capsys):
-    outputs = [a for a in parser._actions if a.dest in OUTPUT_OPTIONS and OUTPUT_OPTIONS[a.dest] == "folder"
-               and parser.get_default("out_kind") is None]
+    outputs = [
+        a
+        for a in parser._actions
+        if a.dest in OUTPUT_OPTIONS and OUTPUT_OPTIONS[a.dest] == "folder" and parser.get_default("out_kind") is None
+    ]
     if not outputs:
         pytest.skip("no folder output")
     blocker = tmp_path / "a-file"
@@ -104,12 +107,20 @@ def test_missing_input_is_one_line(words, parser, tmp_path, capsys):
     assert "missing" in _one_error_line(capsys)
 
 
-@pytest.mark.parametrize("words,option,value", [
-    (["dem", "scan.bin"], "--size", "100000"), (["dem", "scan.bin"], "--size", "-4"),
-    (["dem", "scan.bin"], "--resolution", "nan"), (["dem", "scan.bin"], "--resolution", "0"),
-    (["dem", "scan.bin"], "--resolution", "inf"), (["detect", "--sequence", "S", "--out", "O"], "--exclusion", "-5"),
-    (["agent", "--robot", "A", "--detect"], "--bits", "0"), (["slam", "--sequence", "S"], "--loop-radius", "nan"),
-    (["eval", "detection", "--sequence", "S", "--out", "O"], "--stride", "0")])
+@pytest.mark.parametrize(
+    "words,option,value",
+    [
+        (["dem", "scan.bin"], "--size", "100000"),
+        (["dem", "scan.bin"], "--size", "-4"),
+        (["dem", "scan.bin"], "--resolution", "nan"),
+        (["dem", "scan.bin"], "--resolution", "0"),
+        (["dem", "scan.bin"], "--resolution", "inf"),
+        (["detect", "--sequence", "S", "--out", "O"], "--exclusion", "-5"),
+        (["agent", "--robot", "A", "--detect"], "--bits", "0"),
+        (["slam", "--sequence", "S"], "--loop-radius", "nan"),
+        (["eval", "detection", "--sequence", "S", "--out", "O"], "--stride", "0"),
+    ],
+)
 def test_numbers_are_checked(words, option, value, capsys):
     with pytest.raises(SystemExit) as exit_:
         main([*words, option, value])

@@ -87,12 +87,15 @@ def sensor_pose(roll_deg, pitch_deg, yaw_deg, x, y):
     return se3(rpy_matrix(np.radians(roll_deg), np.radians(pitch_deg), 0.3 + np.radians(yaw_deg)), [x, y, 1.73])
 
 
-@pytest.mark.parametrize("roll, pitch, yaw, x, y", [
-    (30, -30, 180, 2.5, -1.5),  # opposite-direction revisit, strongly tilted sensor
-    (-30, 30, 90, -1.0, 3.0),
-    (10, 20, -143, 3.0, 2.0),
-    (0, 0, 12, -2.0, -0.5),
-])
+@pytest.mark.parametrize(
+    "roll, pitch, yaw, x, y",
+    [
+        (30, -30, 180, 2.5, -1.5),  # opposite-direction revisit, strongly tilted sensor
+        (-30, 30, 90, -1.0, 3.0),
+        (10, 20, -143, 3.0, 2.0),
+        (0, 0, 12, -2.0, -0.5),
+    ],
+)
 def test_known_se3_recovered_on_synthetic_scene(world, roll, pitch, yaw, x, y):
     pose_b = sensor_pose(roll, pitch, yaw, x, y)
     truth = relative_pose(POSE_A, pose_b)
@@ -128,7 +131,7 @@ def test_dem_registration_convention_rows_are_x():
     heights = np.zeros((120, 120))
     for _ in range(40):
         r, c = rng.integers(10, 110, 2)
-        heights[r:r + rng.integers(2, 8), c:c + rng.integers(2, 8)] = rng.uniform(0.5, 5)
+        heights[r : r + rng.integers(2, 8), c : c + rng.integers(2, 8)] = rng.uniform(0.5, 5)
     yaw, shift = np.radians(123.0), np.array([3.4, -5.7])  # cells: +3.4 rows = +x, -5.7 cols = -y
     # b(q) = a(Rz(yaw) q + shift): scan b taken from a frame rotated by yaw and displaced by shift
     moved = rotate_dem(heights, -yaw, -rotate_vector(-yaw, shift))
@@ -146,7 +149,7 @@ def test_decoder_offset_is_undone_on_an_opposite_direction_pair():
     heights = np.zeros((160, 160))
     for _ in range(60):
         r, c = rng.integers(20, 140, 2)
-        heights[r:r + rng.integers(2, 8), c:c + rng.integers(2, 8)] = rng.uniform(0.5, 5)
+        heights[r : r + rng.integers(2, 8), c : c + rng.integers(2, 8)] = rng.uniform(0.5, 5)
     yaw, shift = np.radians(178.0), np.array([2.5, -3.0])
     moved = rotate_dem(heights, -yaw, -rotate_vector(-yaw, shift))
     offset = (1.0, -2.0)  # cells (whole ones: a fractional bilinear shift also blurs)
@@ -337,8 +340,19 @@ def test_cli_close_and_eval_closure(tmp_path, world, capsys):
     poses = [sensor_pose(0, 0, 0, 4.0 * k, 0.0) for k in range(4)]
     poses += [sensor_pose(0, 0, 180, 4.0 * k + 0.5, 1.5) for k in (3, 2, 1)]
     sequence = _write_sequence(tmp_path / "seq", world, poses)
-    args = ["eval", "closure", "--sequence", str(sequence), "--out", str(tmp_path / "e"), "--exclusion", "2",
-            "--max-pairs", "3", "--quiet"]
+    args = [
+        "eval",
+        "closure",
+        "--sequence",
+        str(sequence),
+        "--out",
+        str(tmp_path / "e"),
+        "--exclusion",
+        "2",
+        "--max-pairs",
+        "3",
+        "--quiet",
+    ]
     assert main(args) == 0
     report = json.loads((tmp_path / "e" / "report.json").read_text())
     assert report["n_pairs"] == 3 and report["by_heading"]["opposite"]["n_pairs"] == 3
@@ -347,5 +361,19 @@ def test_cli_close_and_eval_closure(tmp_path, world, capsys):
         assert report[stage]["success_rate"] == 1.0
     assert report["icp"]["rte_all_m"] < ICP_TARGET[0] and report["dem"]["rte_all_m"] < DEM_TARGET[0]
     assert (tmp_path / "e" / "closure_errors.png").is_file() and "verification" in report
-    assert main(["eval", "closure", "--sequence", str(sequence), "--out", str(tmp_path / "f"),
-                 "--exclusion", "100", "--quiet"]) == 2  # no pair outside the window: a typed error
+    assert (
+        main(
+            [
+                "eval",
+                "closure",
+                "--sequence",
+                str(sequence),
+                "--out",
+                str(tmp_path / "f"),
+                "--exclusion",
+                "100",
+                "--quiet",
+            ]
+        )
+        == 2
+    )  # no pair outside the window: a typed error

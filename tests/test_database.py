@@ -22,10 +22,18 @@ def make_keyframe(k: int, rng: np.random.Generator, with_pose: bool = True) -> P
     descriptor = rng.normal(size=32).astype(np.float32)
     pose = np.eye(4)
     pose[:3, 3] = [k * 2.0, -k, 0.5]
-    return PlaceRecord(id=100 + k, latent=latent, descriptor=descriptor / np.linalg.norm(descriptor),
-                    roll_deg=0.5 * k, pitch_deg=-0.25 * k, plane=np.array([0.01, 0.02, 0.999, 1.73]),
-                    sensor_height=1.73, timestamp=10.0 + k, pose_prior=pose if with_pose else None,
-                    source=f"velodyne/{k:06d}.bin")
+    return PlaceRecord(
+        id=100 + k,
+        latent=latent,
+        descriptor=descriptor / np.linalg.norm(descriptor),
+        roll_deg=0.5 * k,
+        pitch_deg=-0.25 * k,
+        plane=np.array([0.01, 0.02, 0.999, 1.73]),
+        sensor_height=1.73,
+        timestamp=10.0 + k,
+        pose_prior=pose if with_pose else None,
+        source=f"velodyne/{k:06d}.bin",
+    )
 
 
 @pytest.fixture
@@ -49,7 +57,10 @@ def test_round_trip_after_reopen(filled):
             assert stored.id == original.id and stored.source == original.source
             assert stored.timestamp == original.timestamp
             assert (stored.roll_deg, stored.pitch_deg, stored.sensor_height) == (
-                original.roll_deg, original.pitch_deg, original.sensor_height)
+                original.roll_deg,
+                original.pitch_deg,
+                original.sensor_height,
+            )
             np.testing.assert_array_equal(stored.plane, original.plane)
             np.testing.assert_array_equal(stored.descriptor, original.descriptor)
             if original.pose_prior is None:
@@ -109,7 +120,7 @@ def test_notes_and_metadata(tmp_path):
         assert notes[7] == {"skipped": "unreadable"} and np.isnan(notes[101]["score"])
         assert db.meta["detect_settings"] == '{"a": 1}' and db.meta["latent_shape"] == "4x12x12"
     with sqlite3.connect(path) as conn:
-        conn.execute("UPDATE notes SET note = '{\"skipped\": \"readable\"}' WHERE id = 7")
+        conn.execute('UPDATE notes SET note = \'{"skipped": "readable"}\' WHERE id = 7')
     conn.close()
     with PlaceDatabase(path, create=False) as db, pytest.raises(CorruptRecordError, match="note.*7") as info:
         db.notes()
@@ -261,7 +272,7 @@ def test_random_damage_is_either_refused_or_fully_accounted_for(tmp_path):
             data = data[: int(rng.integers(100, len(data)))]
         else:
             at = int(rng.integers(100, len(data) - 64))
-            data[at:at + 64] = rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
+            data[at : at + 64] = rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
         damaged = tmp_path / f"damaged{trial}.db"
         damaged.write_bytes(bytes(data))
         try:
@@ -295,7 +306,8 @@ def test_bulk_add_is_one_transaction_and_descriptors_are_read_on_demand(tmp_path
         assert np.isnan(db.positions[1]).all() and db.positions[4].tolist() == [8.0, -4.0, 0.5]
         batches = list(db.descriptor_batches(batch=4))
         assert [len(b) for b in batches] == [4, 4, 1]
-        np.testing.assert_array_equal(np.concatenate(list(db.descriptor_batches(start=6))),
-                                      np.stack([k.descriptor for k in keyframes[6:]]))
+        np.testing.assert_array_equal(
+            np.concatenate(list(db.descriptor_batches(start=6))), np.stack([k.descriptor for k in keyframes[6:]])
+        )
         np.testing.assert_array_equal(np.concatenate(batches), np.stack([k.descriptor for k in keyframes]))
         np.testing.assert_array_equal(db.descriptors, np.concatenate(batches))

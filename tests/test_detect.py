@@ -107,8 +107,9 @@ def test_verification_ranks_the_nearer_view_of_a_place_first_and_decides_loops_b
     with PlaceDatabase(tmp_path / "places.db") as database:
         detector = LoopDetector(load_model("cpu"), database, config)
         detector.add_scan(synthetic_scan(2), keyframe_id=0)
-        detector.add_scan(transform_points(se3(translation=[-8.0, 0.0, 0.0]), synthetic_scan(2, seed=3)),
-                          keyframe_id=1)  # the same place seen from 8 m away
+        detector.add_scan(
+            transform_points(se3(translation=[-8.0, 0.0, 0.0]), synthetic_scan(2, seed=3)), keyframe_id=1
+        )  # the same place seen from 8 m away
         detector.add_scan(synthetic_scan(5), keyframe_id=2)
         revisit = detector.query(transform_points(se3(translation=[0.5, 0.0, 0.0]), synthetic_scan(2, seed=5)))
         elsewhere = detector.query(synthetic_scan(7, seed=5))
@@ -163,8 +164,7 @@ def test_empty_database_and_ground_less_scan_are_clear_errors(model, tmp_path):
 
 def test_database_of_another_configuration_is_refused(model, tmp_path):
     with PlaceDatabase(tmp_path / "other.db") as database:
-        database.add(PlaceRecord(id=0, latent=np.zeros((4, 125, 125), np.float32),
-                                 descriptor=np.ones(8, np.float32)))
+        database.add(PlaceRecord(id=0, latent=np.zeros((4, 125, 125), np.float32), descriptor=np.ones(8, np.float32)))
         with pytest.raises(DatabaseError, match="125"):
             LoopDetector(model, database)
 
@@ -198,8 +198,22 @@ def test_detect_sequence_finds_the_revisit(model, revisit_sequence, tmp_path):
 def test_detect_command_writes_loops_and_report(model, revisit_sequence, tmp_path):
     weights = save_weights(model, tmp_path / "random.safetensors")
     out = tmp_path / "out"
-    argv = ["detect", "--sequence", str(revisit_sequence), "--out", str(out), "--weights", str(weights),
-            "--exclusion", "2", "--threshold", "1e9", "--use-poses", "--verify", "0"]
+    argv = [
+        "detect",
+        "--sequence",
+        str(revisit_sequence),
+        "--out",
+        str(out),
+        "--weights",
+        str(weights),
+        "--exclusion",
+        "2",
+        "--threshold",
+        "1e9",
+        "--use-poses",
+        "--verify",
+        "0",
+    ]
     assert main(argv) == 0
     report = json.loads((out / "report.json").read_text())
     assert {"sequence", "config", "findernet_version", "n_queries", "loops", "median_ms"} <= set(report)

@@ -62,8 +62,19 @@ def small(weights, tmp_path_factory) -> tuple[list, Path]:
     window counts the skipped scan (the last two keyframes before scan 7 are 4 and 6)."""
     root = tmp_path_factory.mktemp("small")
     sequence = write_sequence(root / "seq", [0, 1, 2, 0, 4, "empty", 6, 4])
-    options = ["--sequence", str(sequence), "--weights", str(weights), "--exclusion", "2", "--threshold", "1e9",
-               "--use-poses", "--verify", "0"]
+    options = [
+        "--sequence",
+        str(sequence),
+        "--weights",
+        str(weights),
+        "--exclusion",
+        "2",
+        "--threshold",
+        "1e9",
+        "--use-poses",
+        "--verify",
+        "0",
+    ]
     assert main(["detect", "--out", str(root / "whole"), *options]) == 0
     return options, root / "whole"
 
@@ -146,8 +157,18 @@ def test_run_killed_midway_resumes_to_the_uninterrupted_loops(n_scans, tmp_path)
     places: list = [k % laps for k in range(n_scans)]
     places[n_scans // 4], places[3 * n_scans // 4] = "empty", "sky"
     sequence = write_sequence(tmp_path / "seq", places)
-    command = [sys.executable, "-m", "findernet.cli", "detect", "--sequence", str(sequence),
-               "--exclusion", str(laps // 2), "--threads", "1"]
+    command = [
+        sys.executable,
+        "-m",
+        "findernet.cli",
+        "detect",
+        "--sequence",
+        str(sequence),
+        "--exclusion",
+        str(laps // 2),
+        "--threads",
+        "1",
+    ]
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     started = time.perf_counter()
     reference = subprocess.Popen([*command, "--out", str(whole)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -162,13 +183,13 @@ def test_run_killed_midway_resumes_to_the_uninterrupted_loops(n_scans, tmp_path)
     interrupted = json.loads((killed / "report.json").read_text())
     assert not interrupted["completed"]  # written when the run started
     resumed_started = time.perf_counter()
-    resume = subprocess.run([*command, "--out", str(killed), "--resume"], capture_output=True, text=True,
-                            timeout=600)
+    resume = subprocess.run([*command, "--out", str(killed), "--resume"], capture_output=True, text=True, timeout=600)
     resumed_seconds = time.perf_counter() - resumed_started
     assert resume.returncode == 0, resume.stderr
     assert reference.wait(timeout=600) == 0, reference.stderr.read()
-    print(f"{n_scans} scans: killed and resumed in {time.perf_counter() - started:.1f} s "
-          f"(resume {resumed_seconds:.1f} s)")
+    print(
+        f"{n_scans} scans: killed and resumed in {time.perf_counter() - started:.1f} s (resume {resumed_seconds:.1f} s)"
+    )
 
     _same_results(killed, whole)
     report = json.loads((killed / "report.json").read_text())

@@ -97,7 +97,8 @@ def test_recall_of_the_exact_search(model, tmp_path):
     queries = descriptors[rng.integers(0, 5000, 200)] + 0.05 * rng.normal(size=(200, DIM)).astype(np.float32)
     queries /= np.linalg.norm(queries, axis=1, keepdims=True)  # revisits of stored places
     _, truth = exact.search(queries, 10)
-    recall = np.mean([len(set(detector.nearest_descriptors(q, 5000)[0]) & set(t)) / 10
-                      for q, t in zip(queries, truth, strict=True)])
+    recall = np.mean(
+        [len(set(detector.nearest_descriptors(q, 5000)[0]) & set(t)) / 10 for q, t in zip(queries, truth, strict=True)]
+    )
     assert recall >= 0.99
     detector.database.close()

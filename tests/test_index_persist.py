@@ -26,8 +26,9 @@ def model():
 
 
 def open_detector(model, path, index: IndexConfig = POLICY, save_every: int = 100) -> LoopDetector:
-    return LoopDetector(model, PlaceDatabase(path), DetectionConfig(top_k=10, verify=0, index=index),
-                        save_every=save_every)
+    return LoopDetector(
+        model, PlaceDatabase(path), DetectionConfig(top_k=10, verify=0, index=index), save_every=save_every
+    )
 
 
 @pytest.fixture

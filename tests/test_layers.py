@@ -24,11 +24,21 @@ LAYERS = (
     ("simulation", ("findernet.sim",)),
     ("model", ("findernet.models",)),
     ("matching", ("findernet.closure", "findernet.database")),
-    ("detection", ("findernet.detect", "findernet.odometry", "findernet.retrieval", "findernet.multirobot.wire",
-                   "findernet.multirobot.signing")),
+    (
+        "detection",
+        (
+            "findernet.detect",
+            "findernet.odometry",
+            "findernet.retrieval",
+            "findernet.multirobot.wire",
+            "findernet.multirobot.signing",
+        ),
+    ),
     ("systems", ("findernet.slam", "findernet.loop_closer", "findernet.multirobot")),
-    ("evaluation", ("findernet.eval", "findernet.experiments", "findernet.train", "findernet.distributed",
-                    "findernet.viewer")),
+    (
+        "evaluation",
+        ("findernet.eval", "findernet.experiments", "findernet.train", "findernet.distributed", "findernet.viewer"),
+    ),
     ("apps", ("findernet.apps",)),
     ("cli", ("findernet.cli",)),
     ("front", (ROOT,)),
@@ -64,8 +74,11 @@ def _imports(module: str, path: Path) -> list[tuple[str, int, bool]]:
     found = []
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
-            found += [(alias.name, node.lineno, alias.name == ROOT) for alias in node.names
-                      if alias.name.split(".")[0] == ROOT]
+            found += [
+                (alias.name, node.lineno, alias.name == ROOT)
+                for alias in node.names
+                if alias.name.split(".")[0] == ROOT
+            ]
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:
@@ -92,8 +105,10 @@ def test_every_module_has_a_layer():
 
 
 def test_no_import_cycle():
-    graph = {module: sorted({target for target, _, _ in edges if target in MODULES and target != module})
-             for module, edges in EDGES.items()}
+    graph = {
+        module: sorted({target for target, _, _ in edges if target in MODULES and target != module})
+        for module, edges in EDGES.items()
+    }
     cycles = [" -> ".join([*component, component[0]]) for component in _cycles(graph)]
     assert not cycles, "import cycles:\n" + "\n".join(cycles)
 
@@ -148,20 +163,34 @@ def test_no_import_from_a_higher_layer():
         for target, line, _ in edges:
             theirs = layer_of(target)
             if own is not None and theirs is not None and theirs[0] > own[0]:
-                upward.append(f"{_where(module, line)}: {module} (layer {own[0]} {own[1]}) imports {target} "
-                              f"(layer {theirs[0]} {theirs[1]})")
+                upward.append(
+                    f"{_where(module, line)}: {module} (layer {own[0]} {own[1]}) imports {target} "
+                    f"(layer {theirs[0]} {theirs[1]})"
+                )
     assert not upward, "upward imports:\n" + "\n".join(upward)
 
 
 def test_no_module_imports_the_root_package():
-    found = [f"{_where(module, line)}: {module} imports the root package {ROOT!r}"
-             for module, edges in EDGES.items() if module != ROOT for _, line, root in edges if root]
+    found = [
+        f"{_where(module, line)}: {module} imports the root package {ROOT!r}"
+        for module, edges in EDGES.items()
+        if module != ROOT
+        for _, line, root in edges
+        if root
+    ]
     assert not found, "use findernet.runtime (or the module itself), not the root package:\n" + "\n".join(found)
 
 
-@pytest.mark.parametrize(("module", "layer"), [
-    ("findernet", "front"), ("findernet.multirobot.wire", "detection"), ("findernet.multirobot.agent", "systems"),
-    ("findernet.io.registry", "data"), ("findernet.iox", None), ("findernet.cli.options", "cli"),
-])
+@pytest.mark.parametrize(
+    ("module", "layer"),
+    [
+        ("findernet", "front"),
+        ("findernet.multirobot.wire", "detection"),
+        ("findernet.multirobot.agent", "systems"),
+        ("findernet.io.registry", "data"),
+        ("findernet.iox", None),
+        ("findernet.cli.options", "cli"),
+    ],
+)
 def test_the_longest_prefix_places_a_module(module, layer):
     assert (layer_of(module) or (None, None))[1] == layer

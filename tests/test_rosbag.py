@@ -26,8 +26,11 @@ def _scene_scans(n: int = 10) -> list[np.ndarray]:
     for y in (-10.0, 12.0):
         t = rng.uniform(-30, 40, 5000)
         walls.append(np.column_stack([t, np.full_like(t, y), rng.uniform(0, 4, 5000)]))
-    pillars = [np.column_stack([cx + 0.4 * np.cos(a), cy + 0.4 * np.sin(a), rng.uniform(0, 3, 300)])
-               for cx, cy in rng.uniform([-20, -8], [35, 10], (15, 2)) for a in [rng.uniform(0, 6.3, 300)]]
+    pillars = [
+        np.column_stack([cx + 0.4 * np.cos(a), cy + 0.4 * np.sin(a), rng.uniform(0, 3, 300)])
+        for cx, cy in rng.uniform([-20, -8], [35, 10], (15, 2))
+        for a in [rng.uniform(0, 6.3, 300)]
+    ]
     world = np.concatenate([ground, *walls, *pillars])
     scans = []
     for k in range(n):
@@ -49,11 +52,20 @@ def _cloud_message(types, points: np.ndarray, stamp_ns: int, ros1: bool, pad: in
     fields = [field_type(name=name, offset=4 * i, datatype=FLOAT32, count=1) for i, name in enumerate(names)]
     stamp = types["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
     header_type = types["std_msgs/msg/Header"]
-    header = header_type(seq=0, stamp=stamp, frame_id="velodyne") if ros1 else header_type(stamp=stamp,
-                                                                                             frame_id="velodyne")
+    header = (
+        header_type(seq=0, stamp=stamp, frame_id="velodyne") if ros1 else header_type(stamp=stamp, frame_id="velodyne")
+    )
     return types["sensor_msgs/msg/PointCloud2"](
-        header=header, height=1, width=len(points), fields=fields, is_bigendian=False, point_step=step,
-        row_step=step * len(points), data=data.reshape(-1), is_dense=True)
+        header=header,
+        height=1,
+        width=len(points),
+        fields=fields,
+        is_bigendian=False,
+        point_step=step,
+        row_step=step * len(points),
+        data=data.reshape(-1),
+        is_dense=True,
+    )
 
 
 def write_bag(path, kind: str, scans, topic: str = "/points", extra_string_topic: str | None = None):
@@ -84,8 +96,9 @@ def write_bag(path, kind: str, scans, topic: str = "/points", extra_string_topic
             stamp = 1_700_000_000 * 10**9 + k * 100_000_000
             writer.write(cloud, stamp, serialize(_cloud_message(types, points, stamp, ros1), cloud_type))
             if text is not None:
-                writer.write(text, stamp, serialize(types["std_msgs/msg/String"](data=f"scan {k}"),
-                                                    "std_msgs/msg/String"))
+                writer.write(
+                    text, stamp, serialize(types["std_msgs/msg/String"](data=f"scan {k}"), "std_msgs/msg/String")
+                )
     return path
 
 
@@ -143,8 +156,12 @@ def test_cli_slam_bag_errors(tmp_path, scans, capsys):
     from findernet.cli import main
 
     bag = write_bag(tmp_path / "run.bag", "ros1", scans[:2])
-    assert main(["slam", "--bag", str(bag), "--topic", "/lidar", "--loops", "none", "--out", str(tmp_path / "o"),
-                 "--quiet"]) == 2
+    assert (
+        main(
+            ["slam", "--bag", str(bag), "--topic", "/lidar", "--loops", "none", "--out", str(tmp_path / "o"), "--quiet"]
+        )
+        == 2
+    )
     assert "no topic '/lidar'" in capsys.readouterr().err
 
 
@@ -182,19 +199,25 @@ def _set_field(message, name, **changes):
     _set(next(f for f in message.fields if f.name == name), **changes)
 
 
-@pytest.mark.parametrize(("damage", "problem"), [
-    (lambda m: _set_field(m, "intensity", offset=13), r"field 'intensity' at offset 13 \(4 bytes\) ends beyond "
-                                                      r"point_step 16"),
-    (lambda m: _set(m, point_step=14), r"field 'intensity' at offset 12 \(4 bytes\) ends beyond point_step 14"),
-    (lambda m: _set_field(m, "intensity", datatype=8), r"field 'intensity' at offset 12 \(8 bytes\) ends beyond"),
-    (lambda m: _set_field(m, "y", datatype=9), r"field 'y' has unknown datatype 9"),
-    (lambda m: _set_field(m, "z", count=3), r"field 'z' has count 3, expected 1"),
-    (lambda m: _set_field(m, "z", count=0), r"field 'z' has count 0, expected 1"),
-    (lambda m: _set(m, fields=[*m.fields, m.fields[0]]), r"has field 'x' twice"),
-    (lambda m: _set(m, row_step=47), r"of 3 x 1 points, point_step 16, row_step 47 does not fit its 48 data bytes"),
-    (lambda m: _set(m, data=m.data[:-1]), r"of 3 x 1 points, point_step 16, row_step 48 does not fit its 47 data"),
-    (lambda m: _set(m, height=2), r"of 3 x 2 points, point_step 16, row_step 48 does not fit its 48 data bytes"),
-])
+@pytest.mark.parametrize(
+    ("damage", "problem"),
+    [
+        (
+            lambda m: _set_field(m, "intensity", offset=13),
+            r"field 'intensity' at offset 13 \(4 bytes\) ends beyond "
+            r"point_step 16",
+        ),
+        (lambda m: _set(m, point_step=14), r"field 'intensity' at offset 12 \(4 bytes\) ends beyond point_step 14"),
+        (lambda m: _set_field(m, "intensity", datatype=8), r"field 'intensity' at offset 12 \(8 bytes\) ends beyond"),
+        (lambda m: _set_field(m, "y", datatype=9), r"field 'y' has unknown datatype 9"),
+        (lambda m: _set_field(m, "z", count=3), r"field 'z' has count 3, expected 1"),
+        (lambda m: _set_field(m, "z", count=0), r"field 'z' has count 0, expected 1"),
+        (lambda m: _set(m, fields=[*m.fields, m.fields[0]]), r"has field 'x' twice"),
+        (lambda m: _set(m, row_step=47), r"of 3 x 1 points, point_step 16, row_step 47 does not fit its 48 data bytes"),
+        (lambda m: _set(m, data=m.data[:-1]), r"of 3 x 1 points, point_step 16, row_step 48 does not fit its 47 data"),
+        (lambda m: _set(m, height=2), r"of 3 x 2 points, point_step 16, row_step 48 does not fit its 48 data bytes"),
+    ],
+)
 def test_pointcloud2_layout_errors(damage, problem):
     from rosbags.typesys import Stores, get_typestore
 
@@ -208,16 +231,31 @@ def test_pointcloud2_big_endian_mixed_types_and_non_finite_values():
     from rosbags.typesys import Stores, get_typestore
 
     types = get_typestore(Stores.ROS1_NOETIC).types
-    record = np.dtype({"names": ["z", "x", "y", "intensity"], "formats": [">f8", ">i2", ">u1", ">f4"],
-                       "offsets": [0, 8, 11, 12], "itemsize": 17})
+    record = np.dtype(
+        {
+            "names": ["z", "x", "y", "intensity"],
+            "formats": [">f8", ">i2", ">u1", ">f4"],
+            "offsets": [0, 8, 11, 12],
+            "itemsize": 17,
+        }
+    )
     values = np.zeros(3, record)
     values["x"], values["y"], values["z"], values["intensity"] = [-3, 7, 1], [200, 0, 5], [1e300, 2.5, -1], 0.5
     values["intensity"][2] = np.nan
     message = _cloud_message(types, np.zeros((1, 4), np.float32), 0, ros1=True)
-    fields = [types["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=d, count=1)
-              for n, o, d in (("z", 0, 8), ("x", 8, 3), ("y", 11, 2), ("intensity", 12, 7))]
-    _set(message, is_bigendian=True, width=3, point_step=17, row_step=51, fields=fields,
-         data=np.frombuffer(values.tobytes(), np.uint8))
+    fields = [
+        types["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=d, count=1)
+        for n, o, d in (("z", 0, 8), ("x", 8, 3), ("y", 11, 2), ("intensity", 12, 7))
+    ]
+    _set(
+        message,
+        is_bigendian=True,
+        width=3,
+        point_step=17,
+        row_step=51,
+        fields=fields,
+        data=np.frombuffer(values.tobytes(), np.uint8),
+    )
     np.testing.assert_array_equal(pointcloud2_to_array(message), [[7, 0, 2.5, 0.5]])  # 1e300 and NaN rows dropped
 
 
@@ -244,7 +282,7 @@ def test_bad_message_in_a_bag_names_the_bag_topic_and_index(tmp_path, kind):
     assert len(read) == len(TINY) and isinstance(read[1][1], ScanReadError)
     np.testing.assert_array_equal(read[0][1], TINY[0])
     length = len(raw) - len(message.data) - 5  # the data array's length prefix, before the data and is_dense
-    storage.write_bytes(storage.read_bytes().replace(patched, raw[:length] + b"\xff" * 4 + raw[length + 4:]))
+    storage.write_bytes(storage.read_bytes().replace(patched, raw[:length] + b"\xff" * 4 + raw[length + 4 :]))
     with pytest.raises(ScanReadError, match=rf"^{bag}: /points message 1: corrupt \("):
         list(read_bag_scans(bag, "/points"))
 
@@ -262,8 +300,12 @@ def test_ros2_storage_file_inside_the_bag_folder_is_accepted(tmp_path, scans):
 # ``--run-slow`` runs ten times as many (``-k long``, about 6 minutes).
 BAG_EXAMPLES = int(os.environ.get("FINDERNET_BAG_FUZZ_EXAMPLES", "250"))
 BAG_KINDS = ("ros1", "ros1-lz4", *ROS2)
-FUZZ = settings(deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 INTERESTING = [0, 1, 2, 3, 4, 7, 8, 12, 16, 255, 256, 65535, 65536, 2**31 - 1, 2**31, 2**32 - 1]
 TINY = [np.random.default_rng(5).normal(scale=5.0, size=(n, 4)).astype(np.float32) for n in (8, 5)]
 
@@ -272,8 +314,9 @@ def _seed_bag(folder, kind: str) -> dict:
     """A two-cloud bag (plus a String topic): its files' bytes, the storage file, the clouds' byte spans in it."""
     from rosbags.typesys import Stores, get_typestore
 
-    bag = write_bag(folder / (f"{kind}.bag" if kind.startswith("ros1") else kind), kind, TINY,
-                    extra_string_topic="/chatter")
+    bag = write_bag(
+        folder / (f"{kind}.bag" if kind.startswith("ros1") else kind), kind, TINY, extra_string_topic="/chatter"
+    )
     files = {bag.name: bag.read_bytes()} if bag.is_file() else {f.name: f.read_bytes() for f in bag.iterdir()}
     storage = bag.name if bag.is_file() else next(n for n in files if n != "metadata.yaml")
     ros1 = kind.startswith("ros1")
@@ -307,7 +350,7 @@ def damaged_bag(draw, seed: dict) -> dict[str, bytes]:
         kind = draw(st.sampled_from(["truncate", "bytes", "splice"]))
     start, end = draw(st.sampled_from(seed["spans"])) if kind in ("message", "word") else (0, len(data))
     if kind == "truncate":
-        data = data[:draw(st.integers(0, len(data)))]
+        data = data[: draw(st.integers(0, len(data)))]
     elif kind in ("bytes", "message"):
         for _ in range(draw(st.integers(1, 8))):
             data[draw(st.integers(start, end - 1))] = draw(st.integers(0, 255))
@@ -316,7 +359,7 @@ def damaged_bag(draw, seed: dict) -> dict[str, bytes]:
         struct.pack_into(draw(st.sampled_from(["<I", ">I"])), data, at, draw(st.sampled_from(INTERESTING)))
     elif kind == "splice":
         at = draw(st.integers(0, len(data)))
-        data = data[:at] + draw(st.binary(max_size=64)) + data[at + draw(st.integers(0, 64)):]
+        data = data[:at] + draw(st.binary(max_size=64)) + data[at + draw(st.integers(0, 64)) :]
     else:
         data = bytearray(draw(st.binary(max_size=2048)))
     files[name] = bytes(data)
@@ -399,8 +442,12 @@ def pointcloud2(draw):
         offset += draw(st.integers(0, 3))
         fields.append({"name": name, "offset": offset, "datatype": datatype, "count": 1})
         offset += struct.calcsize(CODES[datatype])
-    cloud = {"width": draw(st.integers(0, 6)), "height": draw(st.integers(0, 3)), "is_bigendian": draw(st.booleans()),
-             "point_step": offset + draw(st.integers(0, 4))}
+    cloud = {
+        "width": draw(st.integers(0, 6)),
+        "height": draw(st.integers(0, 3)),
+        "is_bigendian": draw(st.booleans()),
+        "point_step": offset + draw(st.integers(0, 4)),
+    }
     cloud["row_step"] = cloud["width"] * cloud["point_step"] + draw(st.integers(0, 5))
     size = cloud["height"] * cloud["row_step"]
     damage = draw(st.sampled_from(["none"] * 4 + ["field", "cloud", "data", "drop", "repeat"]))
@@ -430,8 +477,14 @@ def decoded_by_struct(message) -> np.ndarray:
     for r in range(message.height):
         for c in range(message.width):
             base = r * message.row_step + c * message.point_step
-            rows.append([struct.unpack_from(endian + CODES[fields[n].datatype], data, base + fields[n].offset)[0]
-                         if n in fields else 0 for n in ("x", "y", "z", "intensity")])
+            rows.append(
+                [
+                    struct.unpack_from(endian + CODES[fields[n].datatype], data, base + fields[n].offset)[0]
+                    if n in fields
+                    else 0
+                    for n in ("x", "y", "z", "intensity")
+                ]
+            )
     with np.errstate(over="ignore", invalid="ignore"):
         points = np.array(rows, np.float64).reshape(-1, 4).astype(np.float32)
     return points[np.isfinite(points).all(axis=1)]

@@ -90,8 +90,14 @@ def test_range_noise_and_dropout_follow_the_sensor_model():
 
 def test_far_dark_surfaces_return_sparsely():
     sensor = get_sensor("hdl64")
-    caster_near, caster_far = [Raycaster(*(lambda m: (m.vertices, m.faces, np.full(len(m.faces), 0, np.int8)))(
-        trimesh.creation.box(extents=(1.0, 200.0, 200.0)).apply_translation((d, 0.0, 0.0)))) for d in (15.0, 100.0)]
+    caster_near, caster_far = [
+        Raycaster(
+            *(lambda m: (m.vertices, m.faces, np.full(len(m.faces), 0, np.int8)))(
+                trimesh.creation.box(extents=(1.0, 200.0, 200.0)).apply_translation((d, 0.0, 0.0))
+            )
+        )
+        for d in (15.0, 100.0)
+    ]
     near = caster_near.scan(sensor, np.eye(4), np.random.default_rng(0))
     far = caster_far.scan(sensor, np.eye(4), np.random.default_rng(0))
     assert len(far) < 0.5 * len(near)
@@ -127,8 +133,7 @@ def test_car_stands_on_the_terrain_with_its_slope():
     traj = car_on_path(xy, np.zeros(20), terrain, sensor_height=1.73)
     pitch = np.degrees(np.arcsin(-traj.poses[:, 2, 0]))
     np.testing.assert_allclose(pitch, -np.degrees(np.arctan(0.05)), atol=1e-6)  # nose up = negative pitch
-    np.testing.assert_allclose(traj.positions[:, 2] - 0.05 * xy[:, 0], 1.73 / np.cos(np.arctan(0.05)) * 1.0,
-                               atol=0.01)
+    np.testing.assert_allclose(traj.positions[:, 2] - 0.05 * xy[:, 0], 1.73 / np.cos(np.arctan(0.05)) * 1.0, atol=0.01)
 
 
 def test_kitti_00_path_keeps_the_pose_files_revisits(kitti_head):
@@ -145,8 +150,16 @@ def test_kitti_00_path_keeps_the_pose_files_revisits(kitti_head):
 
 
 def test_world_along_a_kitti_path_keeps_the_road_clear(kitti_head, tmp_path):
-    out = simulate_sequence(tmp_path / "k", trajectory="kitti:00", frames=3, stride=10, seed=0, workers=1,
-                            kitti_poses=kitti_head / "poses", world_options={"margin": 25.0, "terrain_cell": 2.0})
+    out = simulate_sequence(
+        tmp_path / "k",
+        trajectory="kitti:00",
+        frames=3,
+        stride=10,
+        seed=0,
+        workers=1,
+        kitti_poses=kitti_head / "poses",
+        world_options={"margin": 25.0, "terrain_cell": 2.0},
+    )
     seq = Sequence.open(out)
     assert len(seq) == 3
     scan = seq.scan(1)
@@ -173,8 +186,9 @@ def test_scene_change_moves_parked_cars_between_epochs():
 
 
 def test_multi_robot_writes_one_folder_per_robot(tmp_path):
-    out = simulate_sequence(tmp_path / "m", trajectory="multi", frames=2, seed=1, workers=1, robots=2,
-                            world_options=TINY)
+    out = simulate_sequence(
+        tmp_path / "m", trajectory="multi", frames=2, seed=1, workers=1, robots=2, world_options=TINY
+    )
     info = json.loads((out / "world.json").read_text())
     assert [r["folder"] for r in info["robots"]] == ["robot_a", "robot_b"]
     a, b = Sequence.open(out / "robot_a"), Sequence.open(out / "robot_b")
@@ -189,24 +203,27 @@ def test_hard_preset_uses_sparse_lidar_and_changing_look_alike_world(tmp_path):
     assert info["scene_change_frame"] == 1  # the second half of the drive sees the changed parked cars
 
 
-@pytest.mark.parametrize(("kwargs", "message"), [
-    ({"world": "moon"}, "unknown world 'moon'"),
-    ({"sensor": "hdl16"}, "unknown sensor 'hdl16'"),
-    ({"terrain": "alpine"}, "unknown terrain 'alpine'"),
-    ({"voxel": -1.0}, "voxel must be >= 0"),
-    ({"trajectory_options": {"opening": "spiral"}}, "unknown route opening 'spiral'"),
-    ({"trajectory": "spiral"}, "unknown trajectory 'spiral'"),
-    ({"frames": 0}, "frames must be a positive integer"),
-    ({"preset": "extreme"}, "unknown preset 'extreme'"),
-    ({"world_options": {"blocks": 0}}, "blocks must be >= 1"),
-    ({"world_options": {"colour": 1}}, "unknown keys ['colour']"),
-    ({"trajectory": "kitti:/no/such/poses.txt"}, "does not exist"),
-    ({"trajectory_options": {"speed": 2}}, "unknown trajectory options ['speed']"),
-    ({"trajectory_options": {"step": 0}, "world_options": TINY}, "step must be positive"),
-    ({"trajectory": "multi", "robots": 4}, "multi needs 2 or 3 robots"),
-    ({"trajectory": "multi", "robots": 2, "platforms": ("drone", "boat")}, "one platform per robot"),
-    ({"trajectory": "multi", "robots": 2, "platforms": ("drone",)}, "one platform per robot"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"world": "moon"}, "unknown world 'moon'"),
+        ({"sensor": "hdl16"}, "unknown sensor 'hdl16'"),
+        ({"terrain": "alpine"}, "unknown terrain 'alpine'"),
+        ({"voxel": -1.0}, "voxel must be >= 0"),
+        ({"trajectory_options": {"opening": "spiral"}}, "unknown route opening 'spiral'"),
+        ({"trajectory": "spiral"}, "unknown trajectory 'spiral'"),
+        ({"frames": 0}, "frames must be a positive integer"),
+        ({"preset": "extreme"}, "unknown preset 'extreme'"),
+        ({"world_options": {"blocks": 0}}, "blocks must be >= 1"),
+        ({"world_options": {"colour": 1}}, "unknown keys ['colour']"),
+        ({"trajectory": "kitti:/no/such/poses.txt"}, "does not exist"),
+        ({"trajectory_options": {"speed": 2}}, "unknown trajectory options ['speed']"),
+        ({"trajectory_options": {"step": 0}, "world_options": TINY}, "step must be positive"),
+        ({"trajectory": "multi", "robots": 4}, "multi needs 2 or 3 robots"),
+        ({"trajectory": "multi", "robots": 2, "platforms": ("drone", "boat")}, "one platform per robot"),
+        ({"trajectory": "multi", "robots": 2, "platforms": ("drone",)}, "one platform per robot"),
+    ],
+)
 def test_bad_parameters_raise_clear_config_errors(tmp_path, kwargs, message):
     with pytest.raises(ConfigError) as info:
         simulate_sequence(tmp_path / "x", **{"frames": 2, "workers": 1, **kwargs})
@@ -231,8 +248,9 @@ def test_motion_distortion_shifts_early_columns_by_the_motion_during_the_sweep()
     box = trimesh.creation.box(extents=(2.0, 8.0, 8.0))
     box.apply_translation((10.0, 0.0, 0.0))  # front face at x = 9
     caster = Raycaster(box.vertices, box.faces, np.full(len(box.faces), 3, np.int8))
-    sensor = get_sensor("hdl64", range_noise=0.0, dropout=0.0, beam_bias=0.0, power_range=1e6, ego_box=None,
-                        motion_distortion=True)
+    sensor = get_sensor(
+        "hdl64", range_noise=0.0, dropout=0.0, beam_bias=0.0, power_range=1e6, ego_box=None, motion_distortion=True
+    )
     previous = np.eye(4)
     previous[0, 3] = -1.0  # 1 m behind: the sensor drove 1 m forward during the sweep
     points = caster.scan(sensor, np.eye(4), np.random.default_rng(0), previous)
@@ -248,8 +266,30 @@ def test_cli_simulate_writes_a_sequence(tmp_path, capsys):
     from findernet.cli import main
 
     out = tmp_path / "seq"
-    assert main(["simulate", "--world", "town", "--trajectory", "drone", "--sensor", "os0-128", "--frames", "2",
-                 "--seed", "4", "--workers", "1", "--blocks", "1", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "--world",
+                "town",
+                "--trajectory",
+                "drone",
+                "--sensor",
+                "os0-128",
+                "--frames",
+                "2",
+                "--seed",
+                "4",
+                "--workers",
+                "1",
+                "--blocks",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     info = json.loads((out / "world.json").read_text())
     assert info["trajectory"]["kind"] == "drone" and info["sensor"]["name"] == "os0-128"
     assert len(Sequence.open(out)) == 2
@@ -272,9 +312,18 @@ def test_second_robot_shares_part_of_the_first_robots_streets():
 def test_two_drones_share_streets_and_fly_each_place_at_its_height(tmp_path):
     from scipy.spatial import cKDTree
 
-    out = simulate_sequence(tmp_path / "dd", trajectory="multi", frames=300, seed=4, workers=1, robots=2,
-                            platforms=("drone", "drone"), trajectory_options={"altitude": (4.0, 12.0)},
-                            world_options={"blocks": 2}, sensor="vlp16")
+    out = simulate_sequence(
+        tmp_path / "dd",
+        trajectory="multi",
+        frames=300,
+        seed=4,
+        workers=1,
+        robots=2,
+        platforms=("drone", "drone"),
+        trajectory_options={"altitude": (4.0, 12.0)},
+        world_options={"blocks": 2},
+        sensor="vlp16",
+    )
     info = json.loads((out / "world.json").read_text())
     assert [r["trajectory"] for r in info["robots"]] == ["drone", "drone"]
     a, b = Sequence.open(out / "robot_a").positions, Sequence.open(out / "robot_b").positions
@@ -286,8 +335,7 @@ def test_two_drones_share_streets_and_fly_each_place_at_its_height(tmp_path):
 
 
 def test_drones_default_to_the_wide_field_of_view_sensor(tmp_path):
-    drone = simulate_sequence(tmp_path / "d", trajectory="drone", frames=2, workers=1,
-                              world_options={"blocks": 2})
+    drone = simulate_sequence(tmp_path / "d", trajectory="drone", frames=2, workers=1, world_options={"blocks": 2})
     car = simulate_sequence(tmp_path / "c", frames=1, workers=1, world_options=TINY)
     assert json.loads((drone / "world.json").read_text())["sensor"]["name"] == "os0-128"
     assert json.loads((car / "world.json").read_text())["sensor"]["name"] == "hdl64"
@@ -312,10 +360,13 @@ def _enclosing_sphere(radius: float = 25.0):
     return Raycaster(sphere.vertices, sphere.faces, np.full(len(sphere.faces), 3, np.int8))
 
 
-@pytest.mark.parametrize(("name", "beams", "columns", "top", "bottom", "max_range"), [
-    ("hdl32", 32, 2250, 10.67, -30.67, 100.0),
-    ("os1-64", 64, 1024, 22.5, -22.5, 120.0),
-])
+@pytest.mark.parametrize(
+    ("name", "beams", "columns", "top", "bottom", "max_range"),
+    [
+        ("hdl32", 32, 2250, 10.67, -30.67, 100.0),
+        ("os1-64", 64, 1024, 22.5, -22.5, 120.0),
+    ],
+)
 def test_new_spinning_sensors_follow_their_datasheets(name, beams, columns, top, bottom, max_range):
     sensor = get_sensor(name, range_noise=0.0, dropout=0.0, beam_bias=0.0, power_range=1e6, ego_box=None)
     assert (sensor.beams, sensor.columns, sensor.max_range) == (beams, columns, max_range)
@@ -373,11 +424,11 @@ def test_voxel_downsampling_keeps_one_point_per_voxel():
         out = voxel_downsample(points, 2.0, keep=keep)
         cells = np.floor(out[:, :3] / 2.0).astype(int)
         assert out.dtype == np.float32 and out.shape[1] == 4
-        assert len(out) <= 10 ** 3 and len(np.unique(cells, axis=0)) == len(out)  # one point per voxel
+        assert len(out) <= 10**3 and len(np.unique(cells, axis=0)) == len(out)  # one point per voxel
         assert len(out) == len(np.unique(np.floor(points[:, :3] / 2.0).astype(int), axis=0))
     first = voxel_downsample(points, 2.0, keep="first")
     np.testing.assert_array_equal(first[0], points[0])  # scan order: the first point's voxel comes first
-    assert len(voxel_downsample(points, 5.0)) <= 4 ** 3 < len(voxel_downsample(points, 1.0))
+    assert len(voxel_downsample(points, 5.0)) <= 4**3 < len(voxel_downsample(points, 1.0))
     with pytest.raises(ConfigError, match="voxel size must be positive"):
         voxel_downsample(points, 0.0)
 

@@ -53,8 +53,9 @@ def empty_scans(n: int):
 
 
 def oracle_pipeline(truth: np.ndarray, drift: float = 0.01, config: SlamConfig = SlamConfig()) -> SlamPipeline:
-    return SlamPipeline(DriftedOdometry(truth, drift, seed=3), GroundTruthProposer(truth), GroundTruthCloser(truth),
-                        config)
+    return SlamPipeline(
+        DriftedOdometry(truth, drift, seed=3), GroundTruthProposer(truth), GroundTruthCloser(truth), config
+    )
 
 
 @pytest.fixture(scope="module")
@@ -169,7 +170,6 @@ def test_config_rejects_bad_values():
         SlamPipeline(DriftedOdometry(rectangle_drive(0.1)), proposer=GroundTruthProposer(np.eye(4)[None]))
 
 
-
 # ---------------------------------------------------------------------- loops beyond the drift
 BEYOND = dict(width=200.0, height=120.0, laps=1.15)  # 640 m around, then 96 m of revisit
 NO_GROWTH = SlamConfig(loop_radius_growth=0.0, loop_rotation_growth_deg=0.0, descriptor_candidates=0)
@@ -183,8 +183,9 @@ def long_drive():
 def test_loop_beyond_the_drift_is_closed_by_the_grown_region(long_drive):
     """5 % drift puts the revisit tens of metres off: the seed's fixed 15 m region closes nothing, the grown
     one closes it, correctly, and records the radius it searched."""
-    fixed = run_slam(empty_scans(len(long_drive)), oracle_pipeline(long_drive, 0.05, NO_GROWTH), long_drive,
-                     progress=False)
+    fixed = run_slam(
+        empty_scans(len(long_drive)), oracle_pipeline(long_drive, 0.05, NO_GROWTH), long_drive, progress=False
+    )
     assert not fixed.pipeline.accepted_loops()
     grown = run_slam(empty_scans(len(long_drive)), oracle_pipeline(long_drive, 0.05), long_drive, progress=False)
     accepted = [i for i, r in enumerate(grown.loops) if r.status == "accepted"]
@@ -215,8 +216,10 @@ def test_grown_gate_still_rejects_a_loop_beyond_the_drift(long_drive):
     pipeline = oracle_pipeline(long_drive, 0.05, SlamConfig(distance_threshold=-1.0))
     run_slam(empty_scans(len(long_drive)), pipeline, long_drive, progress=False)
     query = pipeline.keyframes[-1]
-    place = min(pipeline.keyframes[:-30], key=lambda k: np.linalg.norm(long_drive[k.frame, :3, 3]
-                                                                         - long_drive[query.frame, :3, 3]))
+    place = min(
+        pipeline.keyframes[:-30],
+        key=lambda k: np.linalg.norm(long_drive[k.frame, :3, 3] - long_drive[query.frame, :3, 3]),
+    )
     truth = relative_pose(long_drive[place.frame], long_drive[query.frame])
     assert pipeline.add_loop(place.id, query.id, truth @ se3(rpy_matrix(0, 0, np.pi))).status == "rejected_gate"
     assert pipeline.add_loop(place.id, query.id, truth).status == "accepted"
@@ -244,8 +247,14 @@ def structured_world(seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     ground = np.column_stack([rng.uniform(-40, 70, 40000), rng.uniform(-40, 40, 40000), rng.normal(0, 0.01, 40000)])
     parts = [ground]
-    for (x0, y0), (x1, y1) in [((-30, -12), (60, -12)), ((-30, 14), (60, 14)), ((-30, -12), (-30, 14)),
-                               ((10, 14), (10, 30)), ((25, -30), (25, -12)), ((60, -12), (60, 14))]:
+    for (x0, y0), (x1, y1) in [
+        ((-30, -12), (60, -12)),
+        ((-30, 14), (60, 14)),
+        ((-30, -12), (-30, 14)),
+        ((10, 14), (10, 30)),
+        ((25, -30), (25, -12)),
+        ((60, -12), (60, 14)),
+    ]:
         t = rng.uniform(0, 1, 4000)
         parts.append(np.column_stack([x0 + t * (x1 - x0), y0 + t * (y1 - y0), rng.uniform(0, 4, 4000)]))
     for cx, cy in rng.uniform([-25, -10], [55, 12], size=(25, 2)):
@@ -309,8 +318,17 @@ def test_outputs_are_in_the_field_formats(oracle_run, tmp_path):
     assert len(rows) == len(oracle_run.loops)
     assert {r["status"] for r in rows} == {"accepted"}
     saved = json.loads((tmp_path / "report.json").read_text())
-    for key in ("sequence", "config", "findernet_version", "ate_odometry_m", "ate_optimized_m", "loops_accepted",
-                "loops_correct", "keyframes", "backend_ms"):
+    for key in (
+        "sequence",
+        "config",
+        "findernet_version",
+        "ate_odometry_m",
+        "ate_optimized_m",
+        "loops_accepted",
+        "loops_correct",
+        "keyframes",
+        "backend_ms",
+    ):
         assert key in saved
     assert saved["loops_correct"] == saved["loops_accepted"] > 0
     assert saved["ate_optimized_m"] < saved["ate_odometry_m"]
@@ -346,8 +364,22 @@ def test_cli_slam_on_a_sequence_folder(tmp_path, capsys):
     truth = rectangle_drive(1.3, step=2.0)
     seq = sequence_folder(tmp_path / "seq", truth)
     out = tmp_path / "out"
-    code = main(["slam", "--sequence", str(seq), "--out", str(out), "--odometry", "poses", "--drift", "1%",
-                 "--loops", "ground-truth", "--quiet"])
+    code = main(
+        [
+            "slam",
+            "--sequence",
+            str(seq),
+            "--out",
+            str(out),
+            "--odometry",
+            "poses",
+            "--drift",
+            "1%",
+            "--loops",
+            "ground-truth",
+            "--quiet",
+        ]
+    )
     assert code == 0
     report = json.loads((out / "report.json").read_text())
     assert report["config"]["drift"] == pytest.approx(0.01)
@@ -375,8 +407,10 @@ def test_findernet_loops_close_a_known_motion_and_skip_scans_without_ground():
     truth = se3(rpy_matrix(0.0, 0.0, np.radians(10.0)), [1.5, -0.8, 0.0])
     scene = synthetic_scene(0)
     no_ground = np.random.default_rng(0).normal(0, 10, (5000, 4)).astype(np.float32)
-    keyframes = [GraphKeyframe(i, i, 0.0, points, np.eye(4), 0.0)
-                 for i, points in enumerate([scene, transform_points(se3_inverse(truth), scene), no_ground])]
+    keyframes = [
+        GraphKeyframe(i, i, 0.0, points, np.eye(4), 0.0)
+        for i, points in enumerate([scene, transform_points(se3_inverse(truth), scene), no_ground])
+    ]
     for keyframe in keyframes:
         loops.add(keyframe)
     distances = loops.distances(keyframes[1], [keyframes[0], keyframes[2]])

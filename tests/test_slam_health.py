@@ -30,7 +30,8 @@ def test_health_segments_merge_steps_and_ignore_a_lone_residual():
     health.check(40, still, still, 0.0, 0.1)  # no time difference: no speed check, small residual
     segments = health.segments()
     assert [(s["first_frame"], s["last_frame"], s["reasons"], s["n_steps"]) for s in segments] == [
-        (20, 23, ["residual", "speed"], 3)]
+        (20, 23, ["residual", "speed"], 3)
+    ]
     assert segments[0]["max_step_m"] == pytest.approx(50.0) and segments[0]["max_speed_mps"] == pytest.approx(500.0)
     assert segments[0]["max_residual_m"] == 2.5
     report = health.report()
@@ -42,8 +43,17 @@ def sparse_town(tmp_path_factory):
     """A simulated town drive, HDL-32 voxelised at 0.5 m (keyframe-like clouds), 0.9 m and 0.1 s per scan."""
     from findernet.sim import simulate_sequence
 
-    return open_source(sequence=simulate_sequence(tmp_path_factory.mktemp("town") / "seq", world="town",
-                                                  sensor="hdl32", trajectory="loop", frames=100, seed=2, voxel=0.5))
+    return open_source(
+        sequence=simulate_sequence(
+            tmp_path_factory.mktemp("town") / "seq",
+            world="town",
+            sensor="hdl32",
+            trajectory="loop",
+            frames=100,
+            seed=2,
+            voxel=0.5,
+        )
+    )
 
 
 def _kiss_run(source, frames):
@@ -130,8 +140,9 @@ def test_an_invalid_odometry_pose_stops_slam_with_partial_outputs(tmp_path, monk
     seq = sequence_folder(tmp_path / "seq", drive)
     monkeypatch.setattr(slam_app, "make_odometry", lambda *args: _BrokenOdometry(drive))
     with pytest.raises(SlamError, match="outputs of the first 30 scans"):
-        slam_app.run(source=open_source(sequence=seq), out=tmp_path / "out", odometry="poses", loops="none",
-                     progress=False)
+        slam_app.run(
+            source=open_source(sequence=seq), out=tmp_path / "out", odometry="poses", loops="none", progress=False
+        )
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["frames"] == 30 and "frame 30" in report["stopped"]
     assert np.loadtxt(tmp_path / "out" / "optimized_kitti.txt").shape == (30, 12)
@@ -143,8 +154,9 @@ def test_unreadable_and_empty_scans_are_posed_by_odometry_alone(sparse_town):
     scans = list(sparse_town.scans())[:60]
     scans[30] = (scans[30][0], ScanReadError("000030.bin", "truncated"))
     scans[31] = (scans[31][0], np.zeros((0, 4), np.float32))
-    result = run_slam(iter(scans), SlamPipeline(KissOdometry()), sparse_town.ground_truth[:60], progress=False,
-                      skip_invalid=True)
+    result = run_slam(
+        iter(scans), SlamPipeline(KissOdometry()), sparse_town.ground_truth[:60], progress=False, skip_invalid=True
+    )
     assert [(s["frame"], s["error"]) for s in result.skipped] == [(30, "ScanReadError"), (31, "InvalidScanError")]
     assert len(result.odometry) == 60 and 30 not in result.keyframe_frames and 31 not in result.keyframe_frames
     assert result.ate()[0] < 0.3  # the constant-velocity prediction bridges the gap

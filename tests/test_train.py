@@ -43,8 +43,7 @@ def write_sequence(root, frames: int = 28, sensor_height: float = 1.7):
         local = local[np.hypot(local[:, 0], local[:, 1]) < 30]
         points = np.concatenate([np.c_[ground, np.zeros(len(ground))], local])
         points[:, 2] -= sensor_height
-        write_kitti_bin(root / "velodyne" / f"{k:06d}.bin",
-                        np.c_[points, np.zeros(len(points))].astype(np.float32))
+        write_kitti_bin(root / "velodyne" / f"{k:06d}.bin", np.c_[points, np.zeros(len(points))].astype(np.float32))
         poses.append(pose)
     write_poses(root / "poses.txt", np.array(poses))
     return root
@@ -55,8 +54,17 @@ def sequence(tmp_path_factory):
     return write_sequence(tmp_path_factory.mktemp("train") / "seq")
 
 
-TINY = TrainConfig(epochs=3, batch_size=4, triplets_per_epoch=8, lr=3e-3, hard_after=1, hard_candidates=2,
-                   val_exclusion=4, val_max_frames=12, seed=1)
+TINY = TrainConfig(
+    epochs=3,
+    batch_size=4,
+    triplets_per_epoch=8,
+    lr=3e-3,
+    hard_after=1,
+    hard_candidates=2,
+    val_exclusion=4,
+    val_max_frames=12,
+    seed=1,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -81,22 +89,37 @@ def test_miner_respects_distances(sequence):
 
 
 def test_tiny_training_lowers_loss_and_resumes(sequence, tmp_path):
-    report = run_train(sequences=[sequence], val=sequence, out=tmp_path, model="cpu", config=TINY,
-                       progress=False).report
+    report = run_train(
+        sequences=[sequence], val=sequence, out=tmp_path, model="cpu", config=TINY, progress=False
+    ).report
     rows = report["metrics"]
     assert len(rows) == 3
     assert rows[-1]["loss"] < rows[0]["loss"]
     assert 0.0 <= rows[-1]["val_ap_p1"] <= 1.0
-    for name in ("checkpoint.safetensors", "optimizer.safetensors", "state.json", "metrics.csv", "curves.png",
-                 "report.json"):
+    for name in (
+        "checkpoint.safetensors",
+        "optimizer.safetensors",
+        "state.json",
+        "metrics.csv",
+        "curves.png",
+        "report.json",
+    ):
         assert (tmp_path / name).is_file(), name
     assert list(csv.DictReader(open(tmp_path / "metrics.csv")))[-1]["epoch"] == "3"
     assert any(p.suffix == ".npy" for p in (tmp_path / "cache").iterdir())
     longer = TrainConfig(**{**TINY.__dict__, "epochs": 4})
-    resumed = run_train(sequences=[sequence], val=sequence, out=tmp_path, model="cpu", config=longer, resume=True,
-                        progress=False).report
+    resumed = run_train(
+        sequences=[sequence], val=sequence, out=tmp_path, model="cpu", config=longer, resume=True, progress=False
+    ).report
     assert [r["epoch"] for r in resumed["metrics"]] == [1, 2, 3, 4]
     assert resumed["metrics"][:3] == rows
     with pytest.raises(ConfigError, match="other settings"):
-        train([sequence], sequence, tmp_path, "cpu", TrainConfig(**{**TINY.__dict__, "lr": 0.1}), resume=True,
-              progress=False)
+        train(
+            [sequence],
+            sequence,
+            tmp_path,
+            "cpu",
+            TrainConfig(**{**TINY.__dict__, "lr": 0.1}),
+            resume=True,
+            progress=False,
+        )

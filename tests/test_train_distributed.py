@@ -19,8 +19,17 @@ from test_train import write_sequence
 # One epoch of random negatives, then one of hard negatives. A small lr: AdamW's first steps move every weight
 # by about lr whatever its gradient's size, so float32 rounding in gradients that are zero in exact arithmetic
 # (features.head.bias cancels in the difference layer) becomes a difference of up to ~0.2 lr (docs/models.md).
-TWO = TrainConfig(epochs=1, batch_size=4, triplets_per_epoch=8, lr=2e-5, hard_after=1, hard_candidates=2,
-                  val_exclusion=4, val_max_frames=12, seed=1)
+TWO = TrainConfig(
+    epochs=1,
+    batch_size=4,
+    triplets_per_epoch=8,
+    lr=2e-5,
+    hard_after=1,
+    hard_candidates=2,
+    val_exclusion=4,
+    val_max_frames=12,
+    seed=1,
+)
 TOLERANCE = 1e-5
 
 
@@ -32,9 +41,25 @@ def sequence(tmp_path_factory):
 def torchrun(sequence, out, config: TrainConfig, resume: bool = False) -> None:
     """``torchrun --standalone --nproc-per-node 2 -m findernet.cli train ...`` (a free loopback port)."""
     flags = [f"--{k.replace('_', '-')}={v}" for k, v in asdict(config).items() if k != "augment_rotation"]
-    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-               "-m", "findernet.cli", "train", "--sequences", str(sequence), "--val", str(sequence), "--out", str(out),
-               *flags, *(["--resume"] if resume else [])]
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc-per-node",
+        "2",
+        "-m",
+        "findernet.cli",
+        "train",
+        "--sequences",
+        str(sequence),
+        "--val",
+        str(sequence),
+        "--out",
+        str(out),
+        *flags,
+        *(["--resume"] if resume else []),
+    ]
     done = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
 

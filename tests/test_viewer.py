@@ -33,12 +33,19 @@ def test_slam_recording_has_trajectories_loops_and_bounded_scans(tmp_path):
     from findernet.apps.slam import run_slam
 
     truth = rectangle_drive(1.3, step=2.0)
-    scans = [(0.1 * k, np.random.default_rng(k).normal(size=(MAX_SCAN_POINTS + 500, 4)).astype(np.float32))
-             for k in range(len(truth))]
+    scans = [
+        (0.1 * k, np.random.default_rng(k).normal(size=(MAX_SCAN_POINTS + 500, 4)).astype(np.float32))
+        for k in range(len(truth))
+    ]
     result = run_slam(iter(scans), oracle_pipeline(truth), truth, len(truth), progress=False)
     rows = read_back(log_slam(result, tmp_path / "slam.rrd", iter(scans)))
-    for entity in ("/world/ground_truth", "/world/odometry", "/world/optimized", "/world/keyframes",
-                   "/world/loops/accepted"):
+    for entity in (
+        "/world/ground_truth",
+        "/world/odometry",
+        "/world/optimized",
+        "/world/keyframes",
+        "/world/loops/accepted",
+    ):
         assert rows[entity] == 1, entity
     assert rows["/world/sensor"] == len(truth)
     logged = sorted(e for e in rows if e.startswith("/world/scans/"))
@@ -76,8 +83,20 @@ def test_cli_slam_writes_a_recording_and_without_the_sdk_says_how_to_install_it(
     from findernet.cli import main
 
     seq = sequence_folder(tmp_path / "seq", rectangle_drive(1.0, step=4.0))
-    args = ["slam", "--sequence", str(seq), "--out", str(tmp_path / "out"), "--odometry", "poses",
-            "--loops", "ground-truth", "--quiet", "--rerun", str(tmp_path / "slam.rrd")]
+    args = [
+        "slam",
+        "--sequence",
+        str(seq),
+        "--out",
+        str(tmp_path / "out"),
+        "--odometry",
+        "poses",
+        "--loops",
+        "ground-truth",
+        "--quiet",
+        "--rerun",
+        str(tmp_path / "slam.rrd"),
+    ]
     assert main(args) == 0
     assert read_back(tmp_path / "slam.rrd")["/world/optimized"] == 1
     assert main(args[:-1] + [str(tmp_path)]) == 2 and "--rerun" in capsys.readouterr().err  # a folder

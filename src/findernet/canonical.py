@@ -166,8 +166,9 @@ def _required_inliers(points: int, config: CanonicalConfig) -> int:
     return max(3, min(config.min_inliers, int(config.min_inlier_share * points)))
 
 
-def _refine_near_foot(xyz: np.ndarray, plane: np.ndarray, config: CanonicalConfig,
-                      required: int) -> tuple[np.ndarray, int]:
+def _refine_near_foot(
+    xyz: np.ndarray, plane: np.ndarray, config: CanonicalConfig, required: int
+) -> tuple[np.ndarray, int]:
     """Least-squares refit on inliers within fit_radius of the sensor's foot (widened when fewer than required)."""
     radius = config.fit_radius
     threshold = 2.0 * config.inlier_threshold

@@ -113,8 +113,12 @@ class DEMConfig(Config):
             raise ConfigError(f"DEMConfig: size must be a multiple of 4 in 8..{MAX_DEM_SIZE}, got {self.size}")
         if not (math.isfinite(self.resolution) and self.resolution > 0):
             raise ConfigError(f"DEMConfig: resolution must be a positive number, got {self.resolution}")
-        if not (math.isfinite(self.ground_cell) and self.ground_cell > 0 and math.isfinite(self.max_height)
-                and self.max_height > 0):
+        if not (
+            math.isfinite(self.ground_cell)
+            and self.ground_cell > 0
+            and math.isfinite(self.max_height)
+            and self.max_height > 0
+        ):
             raise ConfigError("DEMConfig: ground_cell and max_height must be positive numbers")
         if self.height_reference not in ("plane", "local"):
             raise ConfigError(f"DEMConfig: height_reference must be 'plane' or 'local', got {self.height_reference!r}")

@@ -129,7 +129,7 @@ class _Column:
             grown = np.empty((max(2 * len(self._data), self._n + len(rows)), *self._data.shape[1:]), self._data.dtype)
             grown[: self._n] = self._data[: self._n]
             self._data = grown
-        self._data[self._n:self._n + len(rows)] = rows
+        self._data[self._n : self._n + len(rows)] = rows
         self._n += len(rows)
 
     @property
@@ -389,7 +389,8 @@ class PlaceDatabase:
         with self._transaction(what) as conn:
             conn.executemany("INSERT INTO meta VALUES (?, ?)", new_meta.items())
             conn.executemany(
-                f"INSERT INTO keyframes ({_COLUMNS.removeprefix('seq, ')}) VALUES ({', '.join('?' * 10)})", records)
+                f"INSERT INTO keyframes ({_COLUMNS.removeprefix('seq, ')}) VALUES ({', '.join('?' * 10)})", records
+            )
             if note_rows:
                 conn.execute(_NOTES_SCHEMA)
                 conn.executemany("INSERT INTO notes VALUES (?, ?, ?)", note_rows)
@@ -482,8 +483,11 @@ class PlaceDatabase:
     def descriptors(self) -> np.ndarray:
         """N x D float32 global descriptors, in insertion order (read from the store: N x D x 4 bytes)."""
         batches = list(self.descriptor_batches())
-        return np.concatenate(batches) if batches else np.zeros((0, int(self.meta.get("descriptor_dim", 0))),
-                                                                  dtype=np.float32)
+        return (
+            np.concatenate(batches)
+            if batches
+            else np.zeros((0, int(self.meta.get("descriptor_dim", 0))), dtype=np.float32)
+        )
 
     def descriptor_batches(self, batch: int = 65536, start: int = 0):
         """The intact records' descriptors in insertion order from the ``start``-th on, ``batch`` x D float32 at a
@@ -494,7 +498,8 @@ class PlaceDatabase:
         rows = []
         try:
             for keyframe_id, descriptor in self._conn.execute(
-                    "SELECT id, descriptor FROM keyframes WHERE seq > ? ORDER BY seq", (start if clean else 0,)):
+                "SELECT id, descriptor FROM keyframes WHERE seq > ? ORDER BY seq", (start if clean else 0,)
+            ):
                 if keyframe_id in skip:
                     continue
                 if drop:
@@ -556,14 +561,19 @@ class PlaceDatabase:
             raise DatabaseError(f"{self.path}: could not read the notes ({exc})") from exc
         bad = [note_id for note_id, text, crc in rows if _record_crc((note_id, text)) != crc]
         if bad:
-            raise CorruptRecordError(self.path, bad, [], f"{self.path}: note(s) {_listing(bad)} damaged "
-                                     "(checksum mismatch)")
+            raise CorruptRecordError(
+                self.path, bad, [], f"{self.path}: note(s) {_listing(bad)} damaged (checksum mismatch)"
+            )
         return {note_id: json.loads(text) for note_id, text, _ in rows}
 
     def _decode(self, row) -> PlaceRecord:
         if _record_crc(row[1:10]) != row[10]:
-            raise CorruptRecordError(self.path, [row[1]], [], f"{self.path}: keyframe {row[1]} is damaged "
-                                     "(checksum mismatch); the other records are unaffected")
+            raise CorruptRecordError(
+                self.path,
+                [row[1]],
+                [],
+                f"{self.path}: keyframe {row[1]} is damaged (checksum mismatch); the other records are unaffected",
+            )
         _, keyframe_id, timestamp, source, canonical, pose, descriptor, scale, offset, latent, _ = row
         shape = self.latent_shape
         scale = np.frombuffer(scale, dtype=np.float32)
@@ -594,8 +604,12 @@ class PlaceDatabase:
             write(scratch)
             with open(scratch, "rb+") as handle:
                 os.fsync(handle.fileno())
-            record = {"sha256": _file_sha256(scratch), "bytes": scratch.stat().st_size, "rows": int(rows),
-                      "settings": settings}
+            record = {
+                "sha256": _file_sha256(scratch),
+                "bytes": scratch.stat().st_size,
+                "rows": int(rows),
+                "settings": settings,
+            }
             os.replace(scratch, target)
         except OSError as exc:
             scratch.unlink(missing_ok=True)

@@ -32,8 +32,10 @@ class Ranks:
 
     def __post_init__(self):
         if self.world_size < 1 or not 0 <= self.rank < self.world_size or self.local_rank < 0:
-            raise ConfigError(f"distributed: need 0 <= RANK < WORLD_SIZE and LOCAL_RANK >= 0, got RANK {self.rank}, "
-                              f"WORLD_SIZE {self.world_size}, LOCAL_RANK {self.local_rank}")
+            raise ConfigError(
+                f"distributed: need 0 <= RANK < WORLD_SIZE and LOCAL_RANK >= 0, got RANK {self.rank}, "
+                f"WORLD_SIZE {self.world_size}, LOCAL_RANK {self.local_rank}"
+            )
 
     @property
     def main(self) -> bool:
@@ -46,8 +48,10 @@ class Ranks:
     def share(self, batch_size: int) -> slice:
         """This rank's part of a global batch of ``batch_size`` items: the same global batch as one process."""
         if batch_size % self.world_size:
-            raise ConfigError(f"distributed: the batch size ({batch_size}) is global and must be divisible by the "
-                              f"number of processes ({self.world_size})")
+            raise ConfigError(
+                f"distributed: the batch size ({batch_size}) is global and must be divisible by the "
+                f"number of processes ({self.world_size})"
+            )
         local = batch_size // self.world_size
         return slice(self.rank * local, (self.rank + 1) * local)
 
@@ -84,8 +88,12 @@ def process_group(device: str) -> Iterator[tuple[Ranks, torch.device]]:
         device = torch.device("cuda", ranks.local_rank)
         torch.cuda.set_device(device)
     if owned:
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo", init_method="env://",
-                                rank=ranks.rank, world_size=ranks.world_size)
+        dist.init_process_group(
+            "nccl" if device.type == "cuda" else "gloo",
+            init_method="env://",
+            rank=ranks.rank,
+            world_size=ranks.world_size,
+        )
     try:
         yield ranks, device
     finally:
@@ -135,7 +143,7 @@ class TrainingObjective(nn.Module):
         model = self.model
         dems = torch.cat([anchors, positives, negatives])
         latents = model.encode(dems)
-        recon = F.mse_loss(model.decode(latents), dems) / model.config.height_scale ** 2
+        recon = F.mse_loss(model.decode(latents), dems) / model.config.height_scale**2
         la, lp, ln = latents.split(len(anchors))
         d_ap, d_an = model.distance(torch.cat([la, la]), torch.cat([lp, ln])).split(len(anchors))
         triplet = F.relu(d_ap - d_an + self.margin).mean()
@@ -151,5 +159,6 @@ def parallel(objective: TrainingObjective, ranks: Ranks, device: torch.device) -
         return objective
     from torch.nn.parallel import DistributedDataParallel
 
-    return DistributedDataParallel(objective, device_ids=[device.index] if device.type == "cuda" else None,
-                                   forward_sync_buffers=False)
+    return DistributedDataParallel(
+        objective, device_ids=[device.index] if device.type == "cuda" else None, forward_sync_buffers=False
+    )

@@ -103,14 +103,17 @@ def interpolate_poses(trajectory: Trajectory, times: np.ndarray) -> np.ndarray:
     """The trajectory's poses at ``times``: SLERP of rotation, linear translation between the two stamps
     around each; a time outside the trajectory's span is a SequenceError (extrapolation would invent motion)."""
     if trajectory.times is None:
-        raise SequenceError(f"{trajectory.path}: a {trajectory.format.upper()} trajectory has no timestamps "
-                            "to interpolate at")
+        raise SequenceError(
+            f"{trajectory.path}: a {trajectory.format.upper()} trajectory has no timestamps to interpolate at"
+        )
     stamps, times = trajectory.times, np.asarray(times, dtype=np.float64)
     outside = np.flatnonzero((times < stamps[0]) | (times > stamps[-1]))
     if outside.size:
-        raise SequenceError(f"{trajectory.path}: covers t = {float(stamps[0])!r} .. {float(stamps[-1])!r} s, but "
-                            f"{outside.size} scan(s) lie outside it (first: scan {outside[0]} at "
-                            f"t = {float(times[outside[0]])!r} s)")
+        raise SequenceError(
+            f"{trajectory.path}: covers t = {float(stamps[0])!r} .. {float(stamps[-1])!r} s, but "
+            f"{outside.size} scan(s) lie outside it (first: scan {outside[0]} at "
+            f"t = {float(times[outside[0]])!r} s)"
+        )
     poses = np.tile(np.eye(4), (len(times), 1, 1))
     if len(stamps) == 1:
         poses[:] = trajectory.poses[0]

@@ -50,9 +50,16 @@ class LoopCloser:
     distance of a loop (default the detector's calibrated one); ``config`` / ``health``: as ``findernet slam``.
     """
 
-    def __init__(self, model="cpu", config: SlamConfig = SlamConfig(),
-                 health: OdometryHealthConfig = OdometryHealthConfig(), device: str = "cpu",
-                 threshold: float | None = None, closure_dem: str = "raw", dyt_yaw: bool = True):
+    def __init__(
+        self,
+        model="cpu",
+        config: SlamConfig = SlamConfig(),
+        health: OdometryHealthConfig = OdometryHealthConfig(),
+        device: str = "cpu",
+        threshold: float | None = None,
+        closure_dem: str = "raw",
+        dyt_yaw: bool = True,
+    ):
         if isinstance(model, str):
             from findernet.models import load_model
 
@@ -80,5 +87,10 @@ class LoopCloser:
 
     def _loop(self, record: LoopRecord) -> Loop:
         keyframes = self.pipeline.keyframes
-        return Loop(keyframes[record.b].frame, keyframes[record.a].frame, record.transform.copy(), record.fitness,
-                    record.place_distance)
+        return Loop(
+            keyframes[record.b].frame,
+            keyframes[record.a].frame,
+            record.transform.copy(),
+            record.fitness,
+            record.place_distance,
+        )

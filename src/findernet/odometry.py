@@ -41,11 +41,15 @@ class OdometryHealthConfig(Config):
     merge_gap: int = 2  # scans
 
     def __post_init__(self):
-        bad = [name for name in ("max_speed_mps", "max_turn_rate_dps", "max_residual_m")
-               if not (getattr(self, name) > 0 and np.isfinite(getattr(self, name)))]
+        bad = [
+            name
+            for name in ("max_speed_mps", "max_turn_rate_dps", "max_residual_m")
+            if not (getattr(self, name) > 0 and np.isfinite(getattr(self, name)))
+        ]
         if bad or self.min_residual_steps < 1 or self.merge_gap < 1:
-            raise ConfigError(f"OdometryHealthConfig: {bad or ''} must be positive and finite, "
-                              "min_residual_steps and merge_gap >= 1")
+            raise ConfigError(
+                f"OdometryHealthConfig: {bad or ''} must be positive and finite, min_residual_steps and merge_gap >= 1"
+            )
 
 
 def check_pose(pose: np.ndarray, what: str) -> np.ndarray:
@@ -54,8 +58,11 @@ def check_pose(pose: np.ndarray, what: str) -> np.ndarray:
     if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
         raise SlamError(f"{what}: pose is not a finite 4 x 4 matrix")
     rotation = pose[:3, :3]
-    if (np.abs(rotation.T @ rotation - np.eye(3)).max() > ROTATION_TOLERANCE
-            or abs(np.linalg.det(rotation) - 1.0) > ROTATION_TOLERANCE or np.any(pose[3] != (0, 0, 0, 1))):
+    if (
+        np.abs(rotation.T @ rotation - np.eye(3)).max() > ROTATION_TOLERANCE
+        or abs(np.linalg.det(rotation) - 1.0) > ROTATION_TOLERANCE
+        or np.any(pose[3] != (0, 0, 0, 1))
+    ):
         raise SlamError(f"{what}: pose rotation is not orthonormal with determinant 1")
     return pose
 
@@ -72,8 +79,9 @@ class KissOdometryConfig(Config):
 
     def __post_init__(self):
         if not 0 <= self.min_range < self.max_range:
-            raise ConfigError(f"KissOdometryConfig: need 0 <= min_range < max_range, got "
-                              f"{self.min_range}, {self.max_range}")
+            raise ConfigError(
+                f"KissOdometryConfig: need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}"
+            )
         if self.voxel_size is not None and self.voxel_size <= 0:
             raise ConfigError(f"KissOdometryConfig: voxel_size must be positive, got {self.voxel_size}")
 
@@ -169,10 +177,14 @@ class StampedOdometry:
 
         times = self.trajectory.times
         if not times[0] <= timestamp <= times[-1]:
-            raise SlamError(f"{self.name}: covers t = {float(times[0])!r} .. {float(times[-1])!r} s, but scan "
-                            f"{self._index} at t = {float(timestamp)!r} s lies outside it")
+            raise SlamError(
+                f"{self.name}: covers t = {float(times[0])!r} .. {float(times[-1])!r} s, but scan "
+                f"{self._index} at t = {float(timestamp)!r} s lies outside it"
+            )
         start = max(int(np.searchsorted(times, timestamp)) - 1, 0)  # the two poses around it: O(log n) a scan
-        window = replace(self.trajectory, poses=self.trajectory.poses[start: start + 2], times=times[start: start + 2])
+        window = replace(
+            self.trajectory, poses=self.trajectory.poses[start : start + 2], times=times[start : start + 2]
+        )
         self._index += 1
         return interpolate_poses(window, np.array([timestamp], dtype=np.float64))[0]
 
@@ -202,8 +214,10 @@ class DriftedOdometry:
     def step(self, points: np.ndarray | None, timestamp: float) -> np.ndarray:
         """The next drifted pose; the scan itself is not used (None, a scan that could not be read, is fine)."""
         if self._index >= len(self.poses):
-            raise InvalidScanError(f"DriftedOdometry: only {len(self.poses)} ground-truth poses, "
-                                   f"scan {self._index} at t={timestamp} has none")
+            raise InvalidScanError(
+                f"DriftedOdometry: only {len(self.poses)} ground-truth poses, "
+                f"scan {self._index} at t={timestamp} has none"
+            )
         if self._index > 0:
             truth = relative_pose(self.poses[self._index - 1], self.poses[self._index])
             self._pose = self._pose @ self._perturb(truth)

@@ -24,13 +24,20 @@ def descriptors(model: FinderNet, latents: np.ndarray, batch: int = 64) -> np.nd
     out = []
     with torch.inference_mode():
         for start in range(0, len(latents), batch):
-            out.append(model.global_descriptor(torch.from_numpy(latents[start:start + batch])).numpy())
+            out.append(model.global_descriptor(torch.from_numpy(latents[start : start + batch])).numpy())
     return np.concatenate(out)
 
 
-def best_matches(model: FinderNet, latents: np.ndarray, allowed: np.ndarray, top_k: int = 5,
-                 progress: bool = False, desc: str = "P1", verify: int = 0,
-                 offset_weight: float = DetectionConfig.offset_weight) -> tuple[np.ndarray, np.ndarray]:
+def best_matches(
+    model: FinderNet,
+    latents: np.ndarray,
+    allowed: np.ndarray,
+    top_k: int = 5,
+    progress: bool = False,
+    desc: str = "P1",
+    verify: int = 0,
+    offset_weight: float = DetectionConfig.offset_weight,
+) -> tuple[np.ndarray, np.ndarray]:
     """Each query's top-1 among its allowed scans (``allowed[i, j]``: query i may match scan j): top-k by
     descriptor, re-ranked by the learned distance and, with ``verify``, the best ``verify`` of those re-ordered
     by their decoded DEMs' registration (``detect.pick_verified``).
@@ -46,11 +53,12 @@ def best_matches(model: FinderNet, latents: np.ndarray, allowed: np.ndarray, top
             candidates = candidates[np.isfinite(similarity[i, candidates])]
             if not len(candidates):
                 continue
-            yaw, rotated = model.align(torch.from_numpy(latents[i:i + 1]), torch.from_numpy(latents[candidates]))
+            yaw, rotated = model.align(torch.from_numpy(latents[i : i + 1]), torch.from_numpy(latents[candidates]))
             distance = model.distance_aligned(rotated, torch.from_numpy(latents[candidates])).numpy().reshape(-1)
             if verify:
-                best, score = pick_verified(model, latents[i], latents[candidates], yaw.numpy(), distance, verify,
-                                            registration, offset_weight)
+                best, score = pick_verified(
+                    model, latents[i], latents[candidates], yaw.numpy(), distance, verify, registration, offset_weight
+                )
             else:
                 best, score = int(np.argmin(distance)), distance[int(np.argmin(distance))]
             best_index[i], best_distance[i] = candidates[best], score

@@ -29,6 +29,8 @@ def submap_scan(sequence, index: int, config: SubmapConfig = SubmapConfig()) -> 
     if sequence.poses is None:
         raise SequenceError(f"{sequence.root}: submap keyframes ({config.scans} scans) need the robot's poses")
     poses = sequence.poses
-    parts = [scan] + [transform_points(relative_pose(poses[index], poses[k]), sequence.scan(k))
-                      for k in submap_indices(index, config)[1:]]
+    parts = [scan] + [
+        transform_points(relative_pose(poses[index], poses[k]), sequence.scan(k))
+        for k in submap_indices(index, config)[1:]
+    ]
     return np.concatenate(parts)

@@ -87,22 +87,29 @@ def log_slam(result, path, scans: Iterable | None = None) -> Path:
     with _recording(path) as (rr, rec):
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         if result.ground_truth is not None:
-            rec.log("world/ground_truth", rr.LineStrips3D([result.ground_truth[:, :3, 3]], colors=[GREY]),
-                    static=True)
+            rec.log("world/ground_truth", rr.LineStrips3D([result.ground_truth[:, :3, 3]], colors=[GREY]), static=True)
         rec.log("world/odometry", rr.LineStrips3D([odometry[:, :3, 3]], colors=[RED]), static=True)
         rec.log("world/optimized", rr.LineStrips3D([optimized[:, :3, 3]], colors=[BLUE]), static=True)
         rec.log("world/keyframes", rr.Points3D(keyframes, radii=0.3, labels=[str(f) for f in frames]), static=True)
         accepted, wrong, rejected = [], [], []
         for index, record in enumerate(result.loops):
-            bucket = rejected if record.status != "accepted" else (
-                wrong if result.loop_correct and not result.loop_correct[index] else accepted)
+            bucket = (
+                rejected
+                if record.status != "accepted"
+                else (wrong if result.loop_correct and not result.loop_correct[index] else accepted)
+            )
             bucket.append((record.a, record.b))
-        for name, pairs, colour in (("accepted", accepted, GREEN), ("accepted_wrong", wrong, RED),
-                                    ("rejected", rejected, ORANGE)):
+        for name, pairs, colour in (
+            ("accepted", accepted, GREEN),
+            ("accepted_wrong", wrong, RED),
+            ("rejected", rejected, ORANGE),
+        ):
             _log_edges(rr, rec, f"world/loops/{name}", _edges(keyframes, pairs), colour)
-        rec.send_columns("world/sensor", indexes=[rr.TimeColumn("frame", sequence=np.arange(len(optimized)))],
-                         columns=rr.Transform3D.columns(translation=optimized[:, :3, 3],
-                                                        mat3x3=optimized[:, :3, :3]))
+        rec.send_columns(
+            "world/sensor",
+            indexes=[rr.TimeColumn("frame", sequence=np.arange(len(optimized)))],
+            columns=rr.Transform3D.columns(translation=optimized[:, :3, 3], mat3x3=optimized[:, :3, :3]),
+        )
         if scans is not None:
             wanted = set(frames[np.unique(np.linspace(0, len(frames) - 1, min(MAX_SCANS, len(frames))).astype(int))])
             for frame, (_, points) in enumerate(scans):
@@ -110,8 +117,10 @@ def log_slam(result, path, scans: Iterable | None = None) -> Path:
                     break
                 if frame in wanted and not isinstance(points, FinderNetError):
                     rec.set_time("frame", sequence=frame)
-                    rec.log(f"world/scans/{frame:06d}",
-                            rr.Points3D(transform_points(optimized[frame], _downsample(points, frame)), radii=0.05))
+                    rec.log(
+                        f"world/scans/{frame:06d}",
+                        rr.Points3D(transform_points(optimized[frame], _downsample(points, frame)), radii=0.05),
+                    )
     return Path(path)
 
 
@@ -140,20 +149,35 @@ def log_detection(sequence, pairs: list[tuple[int, int]], path, dem_config=None,
     return Path(path)
 
 
-def log_closure(points_a: np.ndarray, points_b: np.ndarray, closure, path, dem_a: np.ndarray | None = None,
-                dem_b: np.ndarray | None = None) -> Path:
+def log_closure(
+    points_a: np.ndarray,
+    points_b: np.ndarray,
+    closure,
+    path,
+    dem_a: np.ndarray | None = None,
+    dem_b: np.ndarray | None = None,
+) -> Path:
     """Write a loop closure to ``path``: both clouds in scan a's sensor frame after registration (query orange,
     retrieved blue, as registration.png), the pose and its verdict as text, and the two DEMs as images."""
     x, y, z, roll, pitch, yaw = closure.xyzrpy
     with _recording(path) as (rr, rec):
         rec.log("scan_a", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         rec.log("scan_a/query", rr.Points3D(_downsample(points_a), colors=[ORANGE], radii=0.05), static=True)
-        rec.log("scan_a/retrieved", rr.Points3D(transform_points(np.asarray(closure.T), _downsample(points_b, 1)),
-                                                colors=[BLUE], radii=0.05), static=True)
-        rec.log("closure", rr.TextDocument(
-            f"stage {closure.stage}, fitness {closure.fitness:.3f}: {'ACCEPTED' if closure.accepted else 'REJECTED'}\n"
-            f"x {x:+.3f} m, y {y:+.3f} m, z {z:+.3f} m, roll {roll:+.2f} deg, pitch {pitch:+.2f} deg, "
-            f"yaw {yaw:+.2f} deg"), static=True)
+        rec.log(
+            "scan_a/retrieved",
+            rr.Points3D(transform_points(np.asarray(closure.T), _downsample(points_b, 1)), colors=[BLUE], radii=0.05),
+            static=True,
+        )
+        rec.log(
+            "closure",
+            rr.TextDocument(
+                f"stage {closure.stage}, fitness {closure.fitness:.3f}: "
+                f"{'ACCEPTED' if closure.accepted else 'REJECTED'}\n"
+                f"x {x:+.3f} m, y {y:+.3f} m, z {z:+.3f} m, roll {roll:+.2f} deg, pitch {pitch:+.2f} deg, "
+                f"yaw {yaw:+.2f} deg"
+            ),
+            static=True,
+        )
         for name, heights in (("a", dem_a), ("b", dem_b)):
             if heights is not None:
                 _log_dem(rr, rec, f"dem/{name}", heights)

@@ -31,8 +31,17 @@ def yawed(points, yaw_deg):
 
 def test_scan_context_bins_follow_the_released_code():
     # ring = ceil(r / 4 m) - 1, sector = ceil(azimuth / 6 deg) - 1 (azimuth in [0, 360) from +x), both >= 0
-    points = np.array([[1.0, 0.0, 0.5, 0], [1.0, 0.01, 1.5, 0], [-50.0, 0.0, 3.0, 0], [0.0, 8.0, -4.0, 0],
-                       [80.0, 0.0, 1.0, 0], [90.0, 0.0, 9.0, 0]], np.float32)
+    points = np.array(
+        [
+            [1.0, 0.0, 0.5, 0],
+            [1.0, 0.01, 1.5, 0],
+            [-50.0, 0.0, 3.0, 0],
+            [0.0, 8.0, -4.0, 0],
+            [80.0, 0.0, 1.0, 0],
+            [90.0, 0.0, 9.0, 0],
+        ],
+        np.float32,
+    )
     desc = sc.scan_context(points)
     assert desc.matrix.shape == (20, 60) and desc.ring_key.shape == (20,) and sc.sector_key(desc.matrix).shape == (60,)
     assert desc.matrix[0, 0] == pytest.approx(3.5)  # (1, 0) and (1, 0.01): max height 1.5 + LIDAR_HEIGHT 2.0
@@ -89,8 +98,11 @@ def released_code_distance(sc1: np.ndarray, sc2: np.ndarray, radius: int) -> flo
     best = np.inf
     for s in {(init + i) % sectors for i in range(-radius, radius + 1)}:
         shifted = np.roll(sc2, s, axis=1)
-        sims = [a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) for a, b in zip(sc1.T, shifted.T, strict=True)
-                if np.any(a) and np.any(b)]
+        sims = [
+            a @ b / (np.linalg.norm(a) * np.linalg.norm(b))
+            for a, b in zip(sc1.T, shifted.T, strict=True)
+            if np.any(a) and np.any(b)
+        ]
         best = min(best, 1.0 - np.mean(sims))
     return best
 
@@ -129,8 +141,9 @@ def test_scan_context_variants_are_registered_and_say_which_they_are():
     from findernet.eval.methods import METHODS, MethodOptions, build_methods
 
     assert {"scancontext", "scancontext-paper", "scancontext-levelled"} <= set(METHODS)
-    released, paper, levelled = build_methods("scancontext,scancontext-paper,scancontext-levelled",
-                                              MethodOptions(candidates=7))
+    released, paper, levelled = build_methods(
+        "scancontext,scancontext-paper,scancontext-levelled", MethodOptions(candidates=7)
+    )
     assert (released.config.ring_key, released.config.search_radius, released.config.height_offset) == ("mean", 3, 2.0)
     assert (paper.config.ring_key, paper.config.search_radius, paper.config.height_offset) == ("occupancy", None, 2.0)
     assert (levelled.config.ring_key, levelled.config.search_radius, levelled.config.height_offset) == ("mean", 3, 0.0)
@@ -215,8 +228,10 @@ def test_m2dp_signature_rows_are_distributions():
 def test_m2dp_projection_axes_are_the_released_codes():
     config = m2dp_lib.M2DPConfig()
     x_axis, y_axis = m2dp_lib.projection_planes(config)
-    az, el = (a.ravel() for a in np.meshgrid(np.linspace(-np.pi / 2, np.pi / 2, 4), np.linspace(0, np.pi / 2, 16),
-                                              indexing="ij"))
+    az, el = (
+        a.ravel()
+        for a in np.meshgrid(np.linspace(-np.pi / 2, np.pi / 2, 4), np.linspace(0, np.pi / 2, 16), indexing="ij")
+    )
     normals = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
     np.testing.assert_allclose(x_axis, np.array([[1.0], [0.0], [0.0]]) - normals[0] * normals, atol=1e-12)
     length = np.sqrt(1 - normals[0] ** 2)  # not unit-normalized, as in M2DP.m
@@ -235,8 +250,9 @@ def reference_signature(cloud: np.ndarray, config: m2dp_lib.M2DPConfig) -> np.nd
     rows = []
     for azimuth in np.linspace(-np.pi / 2, np.pi / 2, config.azimuths):
         for elevation in np.linspace(0, np.pi / 2, config.elevations):
-            normal = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
-                               np.sin(elevation)])
+            normal = np.array(
+                [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+            )
             px = np.array([1.0, 0.0, 0.0]) - normal[0] * normal
             py = np.cross(normal, px)
             u, v = cloud @ px, cloud @ py

@@ -14,8 +14,20 @@ REPORT_KEYS = {"ap_p1", "max_f1_p1", "recall_at_1", "ap_p2", "max_f1_logg3d"}
 
 def test_eval_detection_end_to_end_with_scan_context(circuit_sequence, tmp_path):
     out = tmp_path / "report"
-    code = main(["eval", "detection", "--sequence", str(circuit_sequence), "--methods",
-                 "scancontext,scancontext-levelled", "--exclusion", "10", "--out", str(out)])
+    code = main(
+        [
+            "eval",
+            "detection",
+            "--sequence",
+            str(circuit_sequence),
+            "--methods",
+            "scancontext,scancontext-levelled",
+            "--exclusion",
+            "10",
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0
     report = json.loads((out / "report.json").read_text())
     assert {"sequence", "config", "findernet_version", "n_queries", "n_revisits", "methods"} <= set(report)
@@ -46,9 +58,28 @@ def test_findernet_method_runs_with_given_weights(circuit_sequence, tmp_path):
     torch.manual_seed(0)
     weights = save_weights(FinderNet(ModelConfig.cpu()), tmp_path / "random.safetensors")
     out = tmp_path / "fn"
-    code = main(["eval", "detection", "--sequence", str(circuit_sequence), "--methods", "findernet",
-                 "--exclusion", "10", "--stride", "4", "--candidates", "2", "--weights", str(weights),
-                 "--p2-max-model-pairs", "10", "--out", str(out)])
+    code = main(
+        [
+            "eval",
+            "detection",
+            "--sequence",
+            str(circuit_sequence),
+            "--methods",
+            "findernet",
+            "--exclusion",
+            "10",
+            "--stride",
+            "4",
+            "--candidates",
+            "2",
+            "--weights",
+            str(weights),
+            "--p2-max-model-pairs",
+            "10",
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0
     report = json.loads((out / "report.json").read_text())
     metrics = report["methods"]["findernet"]
@@ -64,9 +95,26 @@ def test_shipped_findernet_weights(circuit_sequence, tmp_path):
         build_methods("findernet", MethodOptions())
     except CheckpointError as exc:
         pytest.skip(f"no shipped FinderNet weights yet: {exc}")
-    code = main(["eval", "detection", "--sequence", str(circuit_sequence), "--methods", "findernet,findernet-network",
-                 "--exclusion", "10", "--stride", "2", "--candidates", "3", "--p2-max-model-pairs", "0",
-                 "--out", str(tmp_path)])
+    code = main(
+        [
+            "eval",
+            "detection",
+            "--sequence",
+            str(circuit_sequence),
+            "--methods",
+            "findernet,findernet-network",
+            "--exclusion",
+            "10",
+            "--stride",
+            "2",
+            "--candidates",
+            "3",
+            "--p2-max-model-pairs",
+            "0",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert code == 0
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["methods"]["findernet"]["ap_p1"] > 0.5 and report["methods"]["findernet-network"]["ap_p1"] > 0.5
@@ -75,8 +123,20 @@ def test_shipped_findernet_weights(circuit_sequence, tmp_path):
 
 
 def test_real_kitti_frames_without_revisits_give_null_metrics(kitti_head, tmp_path):
-    code = main(["eval", "detection", "--sequence", str(kitti_head), "--methods", "scancontext",
-                 "--exclusion", "8", "--out", str(tmp_path)])
+    code = main(
+        [
+            "eval",
+            "detection",
+            "--sequence",
+            str(kitti_head),
+            "--methods",
+            "scancontext",
+            "--exclusion",
+            "8",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert code == 0
     report = json.loads((tmp_path / "report.json").read_text())
     # 12 frames at 0.86 m per frame: frames more than 8 apart are >= 7.7 m apart, so no revisit
@@ -89,8 +149,20 @@ def test_bad_input_is_a_clear_error(circuit_sequence, tmp_path, capsys):
         build_methods("scancontext,nope")
     with pytest.raises(ConfigError, match="candidates"):
         MethodOptions(candidates=0)
-    code = main(["eval", "detection", "--sequence", str(circuit_sequence), "--methods", "scancontext",
-                 "--exclusion-seconds", "30", "--out", str(tmp_path)])
+    code = main(
+        [
+            "eval",
+            "detection",
+            "--sequence",
+            str(circuit_sequence),
+            "--methods",
+            "scancontext",
+            "--exclusion-seconds",
+            "30",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert code == 0  # times.txt exists: the time window is accepted; the 3.2 s drive leaves no pair
     assert json.loads((tmp_path / "report.json").read_text())["n_revisits"] == 0
     code = main(["eval", "detection", "--sequence", str(tmp_path / "missing"), "--out", str(tmp_path)])

@@ -45,8 +45,26 @@ def test_every_method_sees_the_same_rotated_clouds(circuit_sequence, tmp_path, m
     monkeypatch.setitem(methods_lib.METHODS, "rec-a", Recorder)
     monkeypatch.setitem(methods_lib.METHODS, "rec-b", Recorder)
     Recorder.seen = {}
-    code = main(["experiment", "six-dof", "--sequence", str(circuit_sequence), "--methods", "rec-a,rec-b",
-                 "--levels", "0,40", "--exclusion", "10", "--stride", "2", "--seed", "1", "--out", str(tmp_path)])
+    code = main(
+        [
+            "experiment",
+            "six-dof",
+            "--sequence",
+            str(circuit_sequence),
+            "--methods",
+            "rec-a,rec-b",
+            "--levels",
+            "0,40",
+            "--exclusion",
+            "10",
+            "--stride",
+            "2",
+            "--seed",
+            "1",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     assert code == 0
     a, b = np.array(Recorder.seen["rec-a"]), np.array(Recorder.seen["rec-b"])
     assert a.shape == (32, 3)  # 16 frames x 2 levels
@@ -55,8 +73,10 @@ def test_every_method_sees_the_same_rotated_clouds(circuit_sequence, tmp_path, m
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["levels"] == [0.0, 40.0]
     for name in ("rec-a", "rec-b"):
-        assert all(len(report["methods"][name][key]) == 2 for key in
-                   ("ap_p1", "max_f1_p1", "recall_at_1", "ap_p2", "max_f1_logg3d"))
+        assert all(
+            len(report["methods"][name][key]) == 2
+            for key in ("ap_p1", "max_f1_p1", "recall_at_1", "ap_p2", "max_f1_logg3d")
+        )
     assert report["methods"]["rec-a"] == report["methods"]["rec-b"]
     assert {"sequence", "config", "findernet_version", "n_queries", "n_revisits"} <= set(report)
     assert (tmp_path / "six_dof.png").stat().st_size > 1000
@@ -66,8 +86,9 @@ def test_levelling_keeps_scan_context_working_under_roll_and_pitch(circuit_seque
     from findernet.eval.metrics import Exclusion
     from findernet.eval.six_dof import evaluate_six_dof
 
-    report = evaluate_six_dof(circuit_sequence, "0,30", "scancontext,scancontext-levelled", Exclusion(frames=10),
-                              stride=1, progress=False)
+    report = evaluate_six_dof(
+        circuit_sequence, "0,30", "scancontext,scancontext-levelled", Exclusion(frames=10), stride=1, progress=False
+    )
     raw, levelled = report["methods"]["scancontext"]["ap_p2"], report["methods"]["scancontext-levelled"]["ap_p2"]
     assert levelled[1] > raw[1]  # at +-30 deg the raw descriptor degrades, the levelled one much less
     assert levelled[1] > 0.8

@@ -58,10 +58,14 @@ def test_full_sets_hold_out_each_factor_with_real_revisits():
     assert {"hdl32", "os1-64", "livox"} <= sensors
     assert {"hdl32", "os1-64", "livox"}.isdisjoint(t["sensor"] for t in training_specs())
     assert any(0 < k.get("voxel", 0) for k in kwargs.values())
-    assert any(k.get("trajectory_options", {}).get("opening") == "reverse" and
-               k["trajectory_options"]["lane"][0] >= 1.5 for k in kwargs.values())
-    assert any(k.get("world_options", {}).get("scene_change", 0) > 0 and
-               k["world_options"].get("vegetation_change", 0) > 0 for k in kwargs.values())
+    assert any(
+        k.get("trajectory_options", {}).get("opening") == "reverse" and k["trajectory_options"]["lane"][0] >= 1.5
+        for k in kwargs.values()
+    )
+    assert any(
+        k.get("world_options", {}).get("scene_change", 0) > 0 and k["world_options"].get("vegetation_change", 0) > 0
+        for k in kwargs.values()
+    )
     assert any(k.get("terrain") == "hilly" for k in kwargs.values())
     for held in HELD_OUT_SETS:
         assert 150 <= held.simulate_kwargs["frames"] <= 300 and held.holds_out and held.description

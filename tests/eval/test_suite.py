@@ -18,8 +18,14 @@ NCLT = Path(__file__).resolve().parents[3] / "shared" / "data" / "nclt_keyframes
 def small_suite(tmp_path_factory):
     """The small suite's held-out sets, every task, written once for the module."""
     out = tmp_path_factory.mktemp("suite")
-    report = suite.run(out=out, sets=suite.held_out_sets(small=True), data_root=out / "no-data", progress=False,
-                       pairs=20, log=lambda _: None).report
+    report = suite.run(
+        out=out,
+        sets=suite.held_out_sets(small=True),
+        data_root=out / "no-data",
+        progress=False,
+        pairs=20,
+        log=lambda _: None,
+    ).report
     return out, report
 
 
@@ -50,8 +56,14 @@ def test_a_rerun_keeps_finished_tasks(small_suite, monkeypatch):
         raise AssertionError("a finished task was run again")
 
     monkeypatch.setattr(suite, "_run_task", must_not_run)
-    again = suite.run(out=out, sets=suite.held_out_sets(small=True), data_root=out / "no-data", progress=False,
-                      pairs=20, log=lambda _: None).report
+    again = suite.run(
+        out=out,
+        sets=suite.held_out_sets(small=True),
+        data_root=out / "no-data",
+        progress=False,
+        pairs=20,
+        log=lambda _: None,
+    ).report
     assert again["rows"] == report["rows"]
 
 
@@ -66,16 +78,18 @@ def test_a_failing_task_is_reported_and_the_rest_still_runs(tmp_path, monkeypatc
 
     monkeypatch.setattr(suite, "_run_task", flaky)
     only = suite.SuiteSet(SMALL_SETS[0].name, "held-out simulated", ("dyt", "closure"), "tiny")
-    report = suite.run(out=tmp_path / "out", sets=(only,), sim_root=tmp_path / "seq", progress=False,
-                       log=lambda _: None).report
+    report = suite.run(
+        out=tmp_path / "out", sets=(only,), sim_root=tmp_path / "seq", progress=False, log=lambda _: None
+    ).report
     assert calls == ["dyt", "closure"]
     assert set(report["failures"]) == {f"{only.name}/dyt", f"{only.name}/closure"}
     assert not (tmp_path / "out" / only.name / "dyt" / "report.json").exists()  # retried next time
 
 
 def test_absent_real_sets_are_skipped_cleanly(tmp_path):
-    report = suite.run(out=tmp_path / "out", sets=suite.REAL_SETS, data_root=tmp_path / "nowhere", progress=False,
-                       log=lambda _: None).report
+    report = suite.run(
+        out=tmp_path / "out", sets=suite.REAL_SETS, data_root=tmp_path / "nowhere", progress=False, log=lambda _: None
+    ).report
     assert report["rows"] == [] and report["skipped_sets"] == [s.name for s in suite.REAL_SETS]
 
 
@@ -92,8 +106,9 @@ def test_cli_rejects_unknown_sets_and_a_file_as_out(tmp_path, capsys):
 def test_nclt_front_end_row(tmp_path):
     """The real set's front-end tasks through the suite (its detection runs in the full suite)."""
     front = suite.SuiteSet("nclt_keyframes", "real", ("canonicalizer", "dyt"), "NCLT", past_only=True)
-    report = suite.run(out=tmp_path, sets=(front,), data_root=NCLT.parent, progress=False, pairs=30,
-                       log=lambda _: None).report
+    report = suite.run(
+        out=tmp_path, sets=(front,), data_root=NCLT.parent, progress=False, pairs=30, log=lambda _: None
+    ).report
     row = report["rows"][0]
     assert row["kind"] == "real" and report["failures"] == {}
     assert 0.0 <= row["canonicalizer_fine_roll_deg"] < 90.0 and 0.0 <= row["dyt_mean_deg"] <= 180.0

@@ -27,8 +27,16 @@ def test_experiment_on_real_kitti(kitti_head, tmp_path):
     assert report["n"] == 6
     assert report["fine_roll_deg"] < 0.5 and report["fine_pitch_deg"] < 0.5
     saved = json.loads((tmp_path / "report.json").read_text())
-    for key in ("n", "coarse_roll_deg", "coarse_pitch_deg", "fine_roll_deg", "fine_pitch_deg",
-                "sequence", "config", "findernet_version"):
+    for key in (
+        "n",
+        "coarse_roll_deg",
+        "coarse_pitch_deg",
+        "fine_roll_deg",
+        "fine_pitch_deg",
+        "sequence",
+        "config",
+        "findernet_version",
+    ):
         assert key in saved
     assert (tmp_path / "canonicalizer_errors.png").stat().st_size > 0
     assert result.lines[0] == "6 pairs, rotations up to +-60 deg: mean |error| roll / pitch"

@@ -27,18 +27,79 @@ from findernet.io.ply import write_ply
 
 EXAMPLES = int(os.environ.get("FINDERNET_FUZZ_EXAMPLES", "200"))
 LONG_EXAMPLES = 10_000
-FUZZ = settings(deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
 RNG = np.random.default_rng(11)
 CLOUD = RNG.normal(scale=10.0, size=(12, 4)).astype(np.float32)
 CLOUD[:, 3] = RNG.uniform(0, 1, len(CLOUD))
-INTERESTING = [0, 1, 2, 3, 4, 7, 8, 12, 16, 255, 256, 65535, 65536, 2**31 - 1, 2**31, 2**32 - 1, 2**32,
-               2**63 - 1, 2**64, -1, -12, 10**12, 10**30]
-HEADER_WORDS = ["FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "POINTS", "DATA", "ascii", "binary",
-                "binary_compressed", "element", "vertex", "face", "property", "list", "float", "double",
-                "uchar", "int", "end_header", "format", "x", "y", "z", "intensity", "_", "F", "U", "I",
-                "nan", "inf", "-", "", "0", "1"]
+INTERESTING = [
+    0,
+    1,
+    2,
+    3,
+    4,
+    7,
+    8,
+    12,
+    16,
+    255,
+    256,
+    65535,
+    65536,
+    2**31 - 1,
+    2**31,
+    2**32 - 1,
+    2**32,
+    2**63 - 1,
+    2**64,
+    -1,
+    -12,
+    10**12,
+    10**30,
+]
+HEADER_WORDS = [
+    "FIELDS",
+    "SIZE",
+    "TYPE",
+    "COUNT",
+    "WIDTH",
+    "HEIGHT",
+    "POINTS",
+    "DATA",
+    "ascii",
+    "binary",
+    "binary_compressed",
+    "element",
+    "vertex",
+    "face",
+    "property",
+    "list",
+    "float",
+    "double",
+    "uchar",
+    "int",
+    "end_header",
+    "format",
+    "x",
+    "y",
+    "z",
+    "intensity",
+    "_",
+    "F",
+    "U",
+    "I",
+    "nan",
+    "inf",
+    "-",
+    "",
+    "0",
+    "1",
+]
 
 
 def _to_bytes(write, suffix: str, *args) -> bytes:
@@ -54,19 +115,22 @@ def _to_bytes(write, suffix: str, *args) -> bytes:
 
 def _pcd_seeds() -> list[bytes]:
     seeds = [_to_bytes(write_pcd, ".pcd", CLOUD, data) for data in ("ascii", "binary", "binary_compressed")]
-    header = (b"FIELDS intensity x _ y z\nSIZE 2 8 1 4 4\nTYPE U F U F F\nCOUNT 1 1 3 1 2\nWIDTH 4\nHEIGHT 1\n"
-              b"POINTS 4\nDATA binary\n")
+    header = (
+        b"FIELDS intensity x _ y z\nSIZE 2 8 1 4 4\nTYPE U F U F F\nCOUNT 1 1 3 1 2\nWIDTH 4\nHEIGHT 1\n"
+        b"POINTS 4\nDATA binary\n"
+    )
     record = np.dtype([("i", "<u2"), ("x", "<f8"), ("pad", "u1", (3,)), ("y", "<f4"), ("z", "<f4", (2,))])
     seeds.append(header + np.zeros(4, record).tobytes())
     return seeds
 
 
 def _ply_seeds() -> list[bytes]:
-    seeds = [_to_bytes(write_ply, ".ply", CLOUD, fmt) for fmt in ("ascii", "binary_little_endian",
-                                                                  "binary_big_endian")]
-    faces_first = (b"ply\nformat binary_little_endian 1.0\nelement face 2\nproperty list uchar int idx\n"
-                   b"element vertex 3\nproperty double x\nproperty float y\nproperty float z\n"
-                   b"property uchar intensity\nend_header\n")
+    seeds = [_to_bytes(write_ply, ".ply", CLOUD, fmt) for fmt in ("ascii", "binary_little_endian", "binary_big_endian")]
+    faces_first = (
+        b"ply\nformat binary_little_endian 1.0\nelement face 2\nproperty list uchar int idx\n"
+        b"element vertex 3\nproperty double x\nproperty float y\nproperty float z\n"
+        b"property uchar intensity\nend_header\n"
+    )
     faces_first += struct.pack("<B3iB2i", 3, 0, 1, 2, 2, 0, 1)
     faces_first += np.zeros(3, [("x", "<f8"), ("y", "<f4"), ("z", "<f4"), ("i", "u1")]).tobytes()
     seeds.append(faces_first)
@@ -81,8 +145,12 @@ def _npy_bytes(array: np.ndarray) -> bytes:
 
 def _npy_seeds() -> list[bytes]:
     rec = np.zeros(5, [("x", "<f4"), ("y", "<f4"), ("z", "<f8"), ("intensity", "u1")])
-    return [_npy_bytes(CLOUD), _npy_bytes(CLOUD[:, :3].astype(">f8")), _npy_bytes(np.asfortranarray(CLOUD)),
-            _npy_bytes(rec)]
+    return [
+        _npy_bytes(CLOUD),
+        _npy_bytes(CLOUD[:, :3].astype(">f8")),
+        _npy_bytes(np.asfortranarray(CLOUD)),
+        _npy_bytes(rec),
+    ]
 
 
 def _zip(members: dict[str, bytes], method: int) -> bytes:
@@ -94,9 +162,11 @@ def _zip(members: dict[str, bytes], method: int) -> bytes:
 
 
 def _npz_seeds() -> list[bytes]:
-    return [_zip({"points.npy": _npy_bytes(CLOUD)}, zipfile.ZIP_STORED),
-            _zip({"scan.npy": _npy_bytes(CLOUD)}, zipfile.ZIP_DEFLATED),
-            _zip({"meta.npy": _npy_bytes(np.arange(3)), "points.npy": _npy_bytes(CLOUD)}, zipfile.ZIP_DEFLATED)]
+    return [
+        _zip({"points.npy": _npy_bytes(CLOUD)}, zipfile.ZIP_STORED),
+        _zip({"scan.npy": _npy_bytes(CLOUD)}, zipfile.ZIP_DEFLATED),
+        _zip({"meta.npy": _npy_bytes(np.arange(3)), "points.npy": _npy_bytes(CLOUD)}, zipfile.ZIP_DEFLATED),
+    ]
 
 
 def _las(path, point_format: int, version: str) -> None:
@@ -110,13 +180,38 @@ def _las_seeds(suffix: str) -> list[bytes]:
     return [_to_bytes(_las, suffix, fmt, version) for fmt, version in ((3, "1.2"), (6, "1.4"))]
 
 
-SEEDS = {".pcd": _pcd_seeds(), ".ply": _ply_seeds(), ".npy": _npy_seeds(), ".npz": _npz_seeds(),
-         ".las": _las_seeds(".las"), ".laz": _las_seeds(".laz"), ".bin": [CLOUD.tobytes()]}
-MAGIC = {".pcd": b"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\n", ".ply": b"ply\nformat ascii 1.0\n",
-         ".npy": b"\x93NUMPY\x01\x00", ".npz": b"PK\x03\x04", ".las": b"LASF", ".laz": b"LASF", ".bin": b""}
+SEEDS = {
+    ".pcd": _pcd_seeds(),
+    ".ply": _ply_seeds(),
+    ".npy": _npy_seeds(),
+    ".npz": _npz_seeds(),
+    ".las": _las_seeds(".las"),
+    ".laz": _las_seeds(".laz"),
+    ".bin": [CLOUD.tobytes()],
+}
+MAGIC = {
+    ".pcd": b"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\n",
+    ".ply": b"ply\nformat ascii 1.0\n",
+    ".npy": b"\x93NUMPY\x01\x00",
+    ".npz": b"PK\x03\x04",
+    ".las": b"LASF",
+    ".laz": b"LASF",
+    ".bin": b"",
+}
 # Binary count/offset fields worth hitting directly: (offset, struct code).
-LAS_FIELDS = [(24, "B"), (25, "B"), (94, "<H"), (96, "<I"), (100, "<I"), (104, "B"), (105, "<H"), (107, "<I"),
-              (235, "<Q"), (243, "<I"), (247, "<Q")]
+LAS_FIELDS = [
+    (24, "B"),
+    (25, "B"),
+    (94, "<H"),
+    (96, "<I"),
+    (100, "<I"),
+    (104, "B"),
+    (105, "<H"),
+    (107, "<I"),
+    (235, "<Q"),
+    (243, "<I"),
+    (247, "<Q"),
+]
 
 
 def _header_end(data: bytes, suffix: str) -> int:
@@ -136,7 +231,7 @@ def mutated(draw, suffix: str) -> bytes:
     data = bytearray(draw(st.sampled_from(SEEDS[suffix])))
     head = _header_end(bytes(data), suffix)
     if kind == "truncate":
-        return bytes(data[:draw(st.integers(0, len(data)))])
+        return bytes(data[: draw(st.integers(0, len(data)))])
     if kind == "bytes":
         for _ in range(draw(st.integers(1, 8))):
             limit = draw(st.sampled_from([head, len(data)])) - 1
@@ -144,12 +239,13 @@ def mutated(draw, suffix: str) -> bytes:
         return bytes(data)
     if kind == "splice":
         at = draw(st.integers(0, len(data)))
-        return bytes(data[:at]) + draw(st.binary(max_size=64)) + bytes(data[at + draw(st.integers(0, 64)):])
+        return bytes(data[:at]) + draw(st.binary(max_size=64)) + bytes(data[at + draw(st.integers(0, 64)) :])
     if kind == "field" and suffix in (".las", ".laz"):
         offset, code = draw(st.sampled_from(LAS_FIELDS))
         bits = 8 * struct.calcsize(code)
-        value = draw(st.one_of(st.sampled_from([v for v in INTERESTING if 0 <= v < 2**bits]),
-                               st.integers(0, 2**bits - 1)))
+        value = draw(
+            st.one_of(st.sampled_from([v for v in INTERESTING if 0 <= v < 2**bits]), st.integers(0, 2**bits - 1))
+        )
         struct.pack_into(code, data, offset, value)
         return bytes(data)
     text = data[:head].decode("latin-1")
@@ -158,7 +254,7 @@ def mutated(draw, suffix: str) -> bytes:
         if numbers:
             match = draw(st.sampled_from(numbers))
             value = draw(st.one_of(st.sampled_from(INTERESTING), st.integers(-(2**70), 2**70)))
-            text = text[:match.start()] + str(value) + text[match.end():]
+            text = text[: match.start()] + str(value) + text[match.end() :]
     else:
         lines = text.split("\n")
         k = draw(st.integers(0, len(lines) - 1))

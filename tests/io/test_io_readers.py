@@ -32,10 +32,12 @@ def pcd_bytes(columns: list[tuple[str, str, np.ndarray]], data: str, header_extr
     kinds = {"f": "F", "i": "I", "u": "U"}
     dts = [np.dtype(dt) for _, dt, _ in columns]
     counts = [1 if v.ndim == 1 else v.shape[1] for _, _, v in columns]
-    header = (f"# hand-made\nVERSION 0.7\nFIELDS {' '.join(c[0] for c in columns)}\n"
-              f"SIZE {' '.join(str(d.itemsize) for d in dts)}\nTYPE {' '.join(kinds[d.kind] for d in dts)}\n"
-              f"COUNT {' '.join(map(str, counts))}\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
-              f"{header_extra}POINTS {n}\nDATA {data}\n").encode()
+    header = (
+        f"# hand-made\nVERSION 0.7\nFIELDS {' '.join(c[0] for c in columns)}\n"
+        f"SIZE {' '.join(str(d.itemsize) for d in dts)}\nTYPE {' '.join(kinds[d.kind] for d in dts)}\n"
+        f"COUNT {' '.join(map(str, counts))}\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
+        f"{header_extra}POINTS {n}\nDATA {data}\n"
+    ).encode()
     values = [v.reshape(n, -1).astype(dt) for (_, _, v), dt in zip(columns, dts, strict=True)]
     if data == "ascii":
         rows = [" ".join(" ".join(repr(x.item()) for x in v[k]) for v in values) for k in range(n)]
@@ -53,6 +55,7 @@ def pcd_bytes(columns: list[tuple[str, str, np.ndarray]], data: str, header_extr
 
 
 # ---- round trips -------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("data", ["ascii", "binary", "binary_compressed"])
 def test_pcd_round_trip(tmp_path, cloud, data):
@@ -79,19 +82,31 @@ def test_pcd_any_field_order_types_counts_and_padding(tmp_path, cloud, data):
 
 
 def test_pcd_without_intensity_and_short_i_name(tmp_path, cloud):
-    (tmp_path / "a.pcd").write_bytes(pcd_bytes([("x", "f4", cloud[:, 0]), ("y", "f4", cloud[:, 1]),
-                                                ("z", "f4", cloud[:, 2])], "binary"))
+    (tmp_path / "a.pcd").write_bytes(
+        pcd_bytes([("x", "f4", cloud[:, 0]), ("y", "f4", cloud[:, 1]), ("z", "f4", cloud[:, 2])], "binary")
+    )
     got = read_scan(tmp_path / "a.pcd")
     np.testing.assert_array_equal(got[:, :3], cloud[:, :3])
     assert np.all(got[:, 3] == 0)
-    (tmp_path / "b.pcd").write_bytes(pcd_bytes([("i", "u1", np.full(len(cloud), 9)), ("x", "f4", cloud[:, 0]),
-                                                ("y", "f4", cloud[:, 1]), ("z", "f4", cloud[:, 2])], "ascii"))
+    (tmp_path / "b.pcd").write_bytes(
+        pcd_bytes(
+            [
+                ("i", "u1", np.full(len(cloud), 9)),
+                ("x", "f4", cloud[:, 0]),
+                ("y", "f4", cloud[:, 1]),
+                ("z", "f4", cloud[:, 2]),
+            ],
+            "ascii",
+        )
+    )
     assert np.all(read_scan(tmp_path / "b.pcd")[:, 3] == 9)
 
 
 def test_pcd_organized_cloud_with_crlf_header(tmp_path):
-    text = ("VERSION .7\r\nFIELDS x y z\r\nSIZE 4 4 4\r\nTYPE F F F\r\nWIDTH 2\r\nHEIGHT 2\r\n"
-            "POINTS 4\r\nDATA ascii\r\n1 2 3\r\n4 5 6\r\n7 8 9\r\n10 11 12\r\n")
+    text = (
+        "VERSION .7\r\nFIELDS x y z\r\nSIZE 4 4 4\r\nTYPE F F F\r\nWIDTH 2\r\nHEIGHT 2\r\n"
+        "POINTS 4\r\nDATA ascii\r\n1 2 3\r\n4 5 6\r\n7 8 9\r\n10 11 12\r\n"
+    )
     (tmp_path / "o.pcd").write_text(text, newline="")
     np.testing.assert_array_equal(read_scan(tmp_path / "o.pcd")[:, 2], [3, 6, 9, 12])
 
@@ -122,23 +137,29 @@ def test_ply_round_trip(tmp_path, cloud, fmt):
 def test_ply_mixed_types_any_order_and_faces_first(tmp_path, cloud, fmt):
     n = len(cloud)
     order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt)
-    header = (f"ply\nformat {fmt} 1.0\ncomment faces come first\nelement face 2\n"
-              "property list uchar int vertex_indices\nproperty uchar flag\n"
-              f"element vertex {n}\nproperty double z\nproperty uchar red\nproperty ushort intensity\n"
-              "property float y\nproperty float x\nend_header\n")
+    header = (
+        f"ply\nformat {fmt} 1.0\ncomment faces come first\nelement face 2\n"
+        "property list uchar int vertex_indices\nproperty uchar flag\n"
+        f"element vertex {n}\nproperty double z\nproperty uchar red\nproperty ushort intensity\n"
+        "property float y\nproperty float x\nend_header\n"
+    )
     intensity = np.arange(n) % 500
     faces = [[0, 1, 2], [3, 4, 5, 6]]
     if order is None:
         body = "".join(f"{len(f)} {' '.join(map(str, f))} 1\n" for f in faces)
-        body += "".join(f"{repr(float(cloud[k, 2]))} 7 {intensity[k]} {repr(float(cloud[k, 1]))} "
-                        f"{repr(float(cloud[k, 0]))}\n" for k in range(n))
+        body += "".join(
+            f"{repr(float(cloud[k, 2]))} 7 {intensity[k]} {repr(float(cloud[k, 1]))} {repr(float(cloud[k, 0]))}\n"
+            for k in range(n)
+        )
         data = header.encode() + body.encode()
     else:
         data = header.encode()
         for f in faces:
             data += struct.pack(f"{order}B{len(f)}iB", len(f), *f, 1)
-        rows = np.zeros(n, np.dtype([("z", order + "f8"), ("r", "u1"), ("i", order + "u2"),
-                                     ("y", order + "f4"), ("x", order + "f4")]))
+        rows = np.zeros(
+            n,
+            np.dtype([("z", order + "f8"), ("r", "u1"), ("i", order + "u2"), ("y", order + "f4"), ("x", order + "f4")]),
+        )
         rows["z"], rows["r"], rows["i"], rows["y"], rows["x"] = cloud[:, 2], 7, intensity, cloud[:, 1], cloud[:, 0]
         data += rows.tobytes() + b"trailing element data is ignored"
     (tmp_path / "m.ply").write_bytes(data)
@@ -148,8 +169,10 @@ def test_ply_mixed_types_any_order_and_faces_first(tmp_path, cloud, fmt):
 
 
 def test_ply_cr_line_ends_and_vertex_list_property(tmp_path):
-    header = ("ply\rformat ascii 1.0\relement vertex 2\rproperty float x\rproperty float y\rproperty float z\r"
-              "property list uchar float normal\rproperty uchar intensity\rend_header\r")
+    header = (
+        "ply\rformat ascii 1.0\relement vertex 2\rproperty float x\rproperty float y\rproperty float z\r"
+        "property list uchar float normal\rproperty uchar intensity\rend_header\r"
+    )
     (tmp_path / "l.ply").write_bytes((header + "1 2 3 3 0 0 1 9\r4 5 6 1 0 7\r").encode())
     np.testing.assert_array_equal(read_scan(tmp_path / "l.ply"), [[1, 2, 3, 9], [4, 5, 6, 7]])
     listed_x = header.replace("property float x", "property list uchar float x")
@@ -230,6 +253,7 @@ def test_real_kitti_frame_through_pcd(tmp_path, kitti_head, data):
 
 # ---- NaN / Inf -----------------------------------------------------------------------------------
 
+
 def _write_any(path: Path, pts: np.ndarray) -> None:
     suffix = path.suffix
     if suffix == ".pcd":
@@ -260,8 +284,10 @@ def test_nan_and_inf_rows_are_dropped_and_counted(tmp_path, cloud, suffix, caplo
 
 
 def test_pcd_ascii_nan_and_double_overflow_are_dropped(tmp_path):
-    text = ("FIELDS x y z\nSIZE 8 8 8\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 3\nHEIGHT 1\nPOINTS 3\nDATA ascii\n"
-            "1 2 3\nnan nan nan\n1e300 0 0\n")
+    text = (
+        "FIELDS x y z\nSIZE 8 8 8\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 3\nHEIGHT 1\nPOINTS 3\nDATA ascii\n"
+        "1 2 3\nnan nan nan\n1e300 0 0\n"
+    )
     (tmp_path / "n.pcd").write_text(text)
     points, dropped = read_scan(tmp_path / "n.pcd", return_dropped=True)
     assert dropped == 2
@@ -274,6 +300,7 @@ def test_clean_scan_reports_zero_dropped(tmp_path, cloud):
 
 
 # ---- bad input -----------------------------------------------------------------------------------
+
 
 def test_truncated_kitti_bin(tmp_path, cloud):
     (tmp_path / "t.bin").write_bytes(cloud.tobytes()[:-6])
@@ -299,23 +326,27 @@ def test_missing_and_empty_files(tmp_path, suffix):
         read_scan(tmp_path / f"dir{suffix}")
 
 
-GOOD_HEADER = ("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 1\n"
-               "POINTS 2\nDATA ascii\n")
+GOOD_HEADER = (
+    "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n"
+)
 
 
-@pytest.mark.parametrize(("old", "new", "message"), [
-    ("DATA ascii\n", "", "no 'DATA' line"),
-    ("SIZE 4 4 4\n", "SIZE 4 4\n", "3 FIELDS but 2 SIZE"),
-    ("SIZE 4 4 4\n", "SIZE 4 four 4\n", "SIZE must be integers"),
-    ("TYPE F F F\n", "TYPE F F Q\n", "unsupported TYPE Q SIZE 4"),
-    ("COUNT 1 1 1\n", "COUNT 1 0 1\n", "COUNT values must be >= 1"),
-    ("COUNT 1 1 1\n", "COUNT 1 1 1000000000000\n", "bytes per point"),
-    ("WIDTH 2\n", "WIDTH -2\n", "WIDTH values must be >= 0"),
-    ("WIDTH 2\n", "", "no WIDTH line"),
-    ("FIELDS x y z\n", "FIELDS x y w\n", "no field z"),
-    ("DATA ascii\n", "DATA zip\n", "DATA 'zip'"),
-    ("HEIGHT 1\n", "HEIGHT 1\nHEIGHT 1\n", "HEIGHT appears twice"),
-])
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ("DATA ascii\n", "", "no 'DATA' line"),
+        ("SIZE 4 4 4\n", "SIZE 4 4\n", "3 FIELDS but 2 SIZE"),
+        ("SIZE 4 4 4\n", "SIZE 4 four 4\n", "SIZE must be integers"),
+        ("TYPE F F F\n", "TYPE F F Q\n", "unsupported TYPE Q SIZE 4"),
+        ("COUNT 1 1 1\n", "COUNT 1 0 1\n", "COUNT values must be >= 1"),
+        ("COUNT 1 1 1\n", "COUNT 1 1 1000000000000\n", "bytes per point"),
+        ("WIDTH 2\n", "WIDTH -2\n", "WIDTH values must be >= 0"),
+        ("WIDTH 2\n", "", "no WIDTH line"),
+        ("FIELDS x y z\n", "FIELDS x y w\n", "no field z"),
+        ("DATA ascii\n", "DATA zip\n", "DATA 'zip'"),
+        ("HEIGHT 1\n", "HEIGHT 1\nHEIGHT 1\n", "HEIGHT appears twice"),
+    ],
+)
 def test_malformed_pcd_header(tmp_path, old, new, message):
     (tmp_path / "h.pcd").write_text(GOOD_HEADER.replace(old, new) + "1 2 3\n4 5 6\n")
     with pytest.raises(ScanReadError, match=message) as info:
@@ -327,8 +358,13 @@ def test_malformed_pcd_header(tmp_path, old, new, message):
 def test_pcd_wrong_counts(tmp_path, cloud, data):
     write_pcd(tmp_path / "c.pcd", cloud, data)
     raw = (tmp_path / "c.pcd").read_bytes()
-    for old, new in [(b"POINTS 257", b"POINTS 256"), (b"WIDTH 257\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 257",
-                                                       b"WIDTH 300\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 300")]:
+    for old, new in [
+        (b"POINTS 257", b"POINTS 256"),
+        (
+            b"WIDTH 257\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 257",
+            b"WIDTH 300\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 300",
+        ),
+    ]:
         (tmp_path / "w.pcd").write_bytes(raw.replace(old, new))
         with pytest.raises(ScanReadError, match="wrong counts|truncated") as info:
             read_scan(tmp_path / "w.pcd")
@@ -360,18 +396,21 @@ def test_pcd_non_numeric_ascii_value(tmp_path):
         read_scan(tmp_path / "v.pcd")
 
 
-@pytest.mark.parametrize(("old", "new", "message"), [
-    ("ply\n", "plx\n", "malformed PLY: line 1: expected 'ply'"),
-    ("format binary_little_endian 1.0\n", "format binary_middle_endian 1.0\n", "don't understand format"),
-    ("element vertex 257\n", "element vertex many\n", "expected integer count"),
-    ("element vertex 257\n", "element vertex 300\n", "element 'vertex': row 257: early end-of-file"),
-    ("element vertex 257\n", "element vertex 10000000000\n", "declares 10000000000 rows, the file has"),
-    ("element vertex 257\n", "element vertex -1\n", "declares -1 rows"),
-    ("property float x\n", "property quad x\n", "field type 'quad'"),
-    ("property float z\n", "property float w\n", "no property z"),
-    ("end_header\n", "", "no 'end_header' line"),
-    ("element vertex 257\n", "element face 257\n", "no vertex element"),
-])
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ("ply\n", "plx\n", "malformed PLY: line 1: expected 'ply'"),
+        ("format binary_little_endian 1.0\n", "format binary_middle_endian 1.0\n", "don't understand format"),
+        ("element vertex 257\n", "element vertex many\n", "expected integer count"),
+        ("element vertex 257\n", "element vertex 300\n", "element 'vertex': row 257: early end-of-file"),
+        ("element vertex 257\n", "element vertex 10000000000\n", "declares 10000000000 rows, the file has"),
+        ("element vertex 257\n", "element vertex -1\n", "declares -1 rows"),
+        ("property float x\n", "property quad x\n", "field type 'quad'"),
+        ("property float z\n", "property float w\n", "no property z"),
+        ("end_header\n", "", "no 'end_header' line"),
+        ("element vertex 257\n", "element face 257\n", "no vertex element"),
+    ],
+)
 def test_malformed_ply(tmp_path, cloud, old, new, message):
     write_ply(tmp_path / "c.ply", cloud)
     raw = (tmp_path / "c.ply").read_bytes()

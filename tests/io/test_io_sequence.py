@@ -56,8 +56,9 @@ def _synthetic(root: Path, frames: list[int], n_poses: int, tr: np.ndarray | Non
     write_poses(root / "poses.txt", poses)
     np.savetxt(root / "times.txt", 0.1 * np.arange(n_poses))
     if tr is not None:
-        (root / "calib.txt").write_text("P0: " + " ".join(["0"] * 12) + "\nTr: " +
-                                        " ".join(f"{v:.12e}" for v in tr[:3].ravel()) + "\n")
+        (root / "calib.txt").write_text(
+            "P0: " + " ".join(["0"] * 12) + "\nTr: " + " ".join(f"{v:.12e}" for v in tr[:3].ravel()) + "\n"
+        )
     return poses
 
 
@@ -92,18 +93,23 @@ def test_sequence_without_poses(tmp_path):
         seq.require_poses()
 
 
-@pytest.mark.parametrize(("setup", "message"), [
-    (lambda root: (root / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n"),
-     r"poses.txt: 1 line but scan 000005.pcd is frame 5, which needs line 6$"),
-    (lambda root: (root / "poses.txt").write_text("1 2 3\n" * 6), "12 numbers per line"),
-    (lambda root: (root / "poses.txt").write_text(""), "empty"),
-    (lambda root: (root / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 nan 0\n" * 6), "NaN"),
-    (lambda root: (root / "times.txt").write_text("0.1\nabc\n"), "times.txt: not one time"),
-    (lambda root: (root / "times.txt").write_text("0.1\n"), "times.txt: 1 line but scan 000005.pcd is frame 5"),
-    (lambda root: (root / "calib.txt").write_text("Tr: 1 2 3\n"), "Tr line has 3 numbers"),
-    (lambda root: (root / "calib.txt").write_text("P0: 1\n"), "no 'Tr:' line"),
-    (lambda root: write_kitti_bin(root / "velodyne" / "5.bin", np.zeros((1, 4))), "share a frame number"),
-])
+@pytest.mark.parametrize(
+    ("setup", "message"),
+    [
+        (
+            lambda root: (root / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n"),
+            r"poses.txt: 1 line but scan 000005.pcd is frame 5, which needs line 6$",
+        ),
+        (lambda root: (root / "poses.txt").write_text("1 2 3\n" * 6), "12 numbers per line"),
+        (lambda root: (root / "poses.txt").write_text(""), "empty"),
+        (lambda root: (root / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 nan 0\n" * 6), "NaN"),
+        (lambda root: (root / "times.txt").write_text("0.1\nabc\n"), "times.txt: not one time"),
+        (lambda root: (root / "times.txt").write_text("0.1\n"), "times.txt: 1 line but scan 000005.pcd is frame 5"),
+        (lambda root: (root / "calib.txt").write_text("Tr: 1 2 3\n"), "Tr line has 3 numbers"),
+        (lambda root: (root / "calib.txt").write_text("P0: 1\n"), "no 'Tr:' line"),
+        (lambda root: write_kitti_bin(root / "velodyne" / "5.bin", np.zeros((1, 4))), "share a frame number"),
+    ],
+)
 def test_bad_sequence_folders(tmp_path, setup, message):
     _synthetic(tmp_path, [0, 5], n_poses=6)
     setup(tmp_path)
@@ -157,16 +163,28 @@ def test_numbers_longer_than_the_padding_and_hidden_files(tmp_path):
     np.testing.assert_array_equal(seq.positions[:, 0], [98, 99, 100, 1000])
 
 
-@pytest.mark.parametrize(("names", "message"), [
-    (["9.bin", "10.bin", "011.bin"], r"mix zero-padding widths: 9\.bin, 10\.bin not padded to 3 digits like 011\.bin"),
-    (["000000.bin", "000001.bin", "2.bin"], r"2\.bin not padded to 6 digits like 000000\.bin"),
-    (["0007.bin", "008.bin"], r"008\.bin not padded to 4 digits like 0007\.bin"),
-    (["7.bin", "007.bin", "8.bin"], r"share a frame number: 007\.bin, 7\.bin$"),
-    (["000001.bin", "000001.npy"], r"share a frame number: 000001\.bin, 000001\.npy$"),
-    (["000000.bin", "scan.bin", "000001_old.bin", "-1.bin", "1e3.bin", "\u0663.bin"],
-     r"scan names must be frame numbers \(000123\.bin\); not numbers: -1\.bin, 000001_old\.bin, 1e3\.bin, scan\.bin,"),
-    ([f"x{k}.bin" for k in range(9)], r"not numbers: x0\.bin, x1\.bin, x2\.bin, x3\.bin, x4\.bin, x5\.bin and 3 more$"),
-])
+@pytest.mark.parametrize(
+    ("names", "message"),
+    [
+        (
+            ["9.bin", "10.bin", "011.bin"],
+            r"mix zero-padding widths: 9\.bin, 10\.bin not padded to 3 digits like 011\.bin",
+        ),
+        (["000000.bin", "000001.bin", "2.bin"], r"2\.bin not padded to 6 digits like 000000\.bin"),
+        (["0007.bin", "008.bin"], r"008\.bin not padded to 4 digits like 0007\.bin"),
+        (["7.bin", "007.bin", "8.bin"], r"share a frame number: 007\.bin, 7\.bin$"),
+        (["000001.bin", "000001.npy"], r"share a frame number: 000001\.bin, 000001\.npy$"),
+        (
+            ["000000.bin", "scan.bin", "000001_old.bin", "-1.bin", "1e3.bin", "\u0663.bin"],
+            r"scan names must be frame numbers \(000123\.bin\); not numbers: -1\.bin, 000001_old\.bin, 1e3\.bin, "
+            r"scan\.bin,",
+        ),
+        (
+            [f"x{k}.bin" for k in range(9)],
+            r"not numbers: x0\.bin, x1\.bin, x2\.bin, x3\.bin, x4\.bin, x5\.bin and 3 more$",
+        ),
+    ],
+)
 def test_ambiguous_scan_names_are_errors_naming_the_files(tmp_path, names, message):
     _named(tmp_path, [], n_poses=10)
     for name in names:
@@ -177,8 +195,11 @@ def test_ambiguous_scan_names_are_errors_naming_the_files(tmp_path, names, messa
 
 def test_pose_and_time_lines_go_by_frame_number_not_by_file(tmp_path):
     _named(tmp_path, [f"{k:06d}.bin" for k in range(1, 6)], n_poses=5)  # numbered from 1, one line per file
-    with pytest.raises(SequenceError, match=r"poses.txt: 5 lines but scan 000005.bin is frame 5, which needs "
-                                            r"line 6; 5 is the number of scans, but lines go by frame number"):
+    with pytest.raises(
+        SequenceError,
+        match=r"poses.txt: 5 lines but scan 000005.bin is frame 5, which needs "
+        r"line 6; 5 is the number of scans, but lines go by frame number",
+    ):
         Sequence.open(tmp_path)
 
 
@@ -190,14 +211,20 @@ def _pose_line(rotation, translation=(1.0, 2.0, 3.0)) -> str:
 NEAR_ROTATION = rpy_matrix(0.1, 0.2, 0.3) + 4e-4 * np.triu(np.ones((3, 3)))  # |R^T R - I| about 9e-4
 
 
-@pytest.mark.parametrize(("bad_line", "message"), [
-    (_pose_line(np.zeros((3, 3))), r"poses.txt line 4: rotation is not orthonormal \(max \|R\^T R - I\| = 1, "
-                                   r"tolerance 0.001\)"),
-    (_pose_line(1.01 * np.eye(3)), r"line 4: rotation is not orthonormal \(max \|R\^T R - I\| = 0.0201"),
-    (_pose_line(np.diag([1.0, 1.0, -1.0])), r"line 4: rotation is a reflection \(determinant -1.000\)"),
-    (_pose_line(np.eye(3), (0.0, np.inf, 0.0)), "line 4: contains NaN or Inf"),
-    (_pose_line(np.eye(3)).replace("1.000000000e+00", "nan", 1), "line 4: contains NaN or Inf"),
-])
+@pytest.mark.parametrize(
+    ("bad_line", "message"),
+    [
+        (
+            _pose_line(np.zeros((3, 3))),
+            r"poses.txt line 4: rotation is not orthonormal \(max \|R\^T R - I\| = 1, "
+            r"tolerance 0.001\)",
+        ),
+        (_pose_line(1.01 * np.eye(3)), r"line 4: rotation is not orthonormal \(max \|R\^T R - I\| = 0.0201"),
+        (_pose_line(np.diag([1.0, 1.0, -1.0])), r"line 4: rotation is a reflection \(determinant -1.000\)"),
+        (_pose_line(np.eye(3), (0.0, np.inf, 0.0)), "line 4: contains NaN or Inf"),
+        (_pose_line(np.eye(3)).replace("1.000000000e+00", "nan", 1), "line 4: contains NaN or Inf"),
+    ],
+)
 def test_poses_must_be_rigid_motions(tmp_path, bad_line, message):
     _named(tmp_path, ["000000.bin", "000001.bin"])
     good = _pose_line(rpy_matrix(0.1, 0.2, 0.3))
@@ -212,11 +239,14 @@ def test_rotations_within_the_tolerance_are_kept_as_given(tmp_path):
     np.testing.assert_allclose(Sequence.open(tmp_path).poses[1, :3, :3], NEAR_ROTATION, atol=1e-9)
 
 
-@pytest.mark.parametrize(("tr_line", "message"), [
-    ("Tr: " + _pose_line(2 * np.eye(3)), r"calib.txt: Tr line: rotation is not orthonormal"),
-    ("Tr: " + _pose_line(-np.eye(3)), r"calib.txt: Tr line: rotation is a reflection"),
-    ("Tr: " + _pose_line(np.eye(3), (0, 0, np.nan)), r"calib.txt: Tr line contains NaN or Inf"),
-])
+@pytest.mark.parametrize(
+    ("tr_line", "message"),
+    [
+        ("Tr: " + _pose_line(2 * np.eye(3)), r"calib.txt: Tr line: rotation is not orthonormal"),
+        ("Tr: " + _pose_line(-np.eye(3)), r"calib.txt: Tr line: rotation is a reflection"),
+        ("Tr: " + _pose_line(np.eye(3), (0, 0, np.nan)), r"calib.txt: Tr line contains NaN or Inf"),
+    ],
+)
 def test_calibration_must_be_a_rigid_motion(tmp_path, tr_line, message):
     _named(tmp_path, ["000000.bin"], n_poses=1)
     (tmp_path / "calib.txt").write_text(tr_line + "\n")
@@ -224,13 +254,19 @@ def test_calibration_must_be_a_rigid_motion(tmp_path, tr_line, message):
         Sequence.open(tmp_path)
 
 
-@pytest.mark.parametrize(("times", "message"), [
-    ("0.0\n0.1\n0.3\n0.2\n0.4\n", r"times.txt line 4: 0.2 s is not later than line 3 \(0.3 s\); times must increase"),
-    ("0.0\n0.1\n0.1\n0.2\n", r"times.txt line 3: 0.1 s is not later than line 2 \(0.1 s\)"),
-    ("0.0\n0.1\nnan\n0.3\n", r"times.txt line 3: not a finite time \(nan\)"),
-    ("0.0\n-inf\n", r"times.txt line 2: not a finite time \(-inf\)"),
-    ("0.0 1\n0.1 2\n", r"times.txt: expected one number per line, got 2"),
-])
+@pytest.mark.parametrize(
+    ("times", "message"),
+    [
+        (
+            "0.0\n0.1\n0.3\n0.2\n0.4\n",
+            r"times.txt line 4: 0.2 s is not later than line 3 \(0.3 s\); times must increase",
+        ),
+        ("0.0\n0.1\n0.1\n0.2\n", r"times.txt line 3: 0.1 s is not later than line 2 \(0.1 s\)"),
+        ("0.0\n0.1\nnan\n0.3\n", r"times.txt line 3: not a finite time \(nan\)"),
+        ("0.0\n-inf\n", r"times.txt line 2: not a finite time \(-inf\)"),
+        ("0.0 1\n0.1 2\n", r"times.txt: expected one number per line, got 2"),
+    ],
+)
 def test_times_must_be_finite_and_strictly_increasing(tmp_path, times, message):
     _named(tmp_path, ["000000.bin", "000001.bin"], n_poses=5)
     (tmp_path / "times.txt").write_text(times)

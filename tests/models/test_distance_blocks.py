@@ -31,8 +31,7 @@ def _cpu_row_bytes(model: FinderNet) -> int:
     return 4 * 30 * model.distance_cnn.convs[0].out_channels * 4
 
 
-@pytest.mark.parametrize("rows_budget", [0, 3, 14, None], ids=["one-row-bands", "bands-of-3", "pairs-of-2",
-                                                             "default"])
+@pytest.mark.parametrize("rows_budget", [0, 3, 14, None], ids=["one-row-bands", "bands-of-3", "pairs-of-2", "default"])
 def test_every_banding_gives_the_volume_distance(cpu, monkeypatch, rows_budget):
     if rows_budget is not None:  # 0: one row per band, one pair per group; 14: two whole pairs per group
         monkeypatch.setattr(difference, "BLOCK_BYTES", max(1, rows_budget * _cpu_row_bytes(cpu)))

@@ -82,7 +82,7 @@ def test_rotate_is_a_quarter_turn_permutation():
 def test_fft_correlation_equals_concatenated_sliding_product():
     a, b = torch.randn(2, 6, 36), torch.randn(2, 6, 36)
     a_cat = torch.cat([a, a], dim=-1)
-    slid = torch.stack([(a_cat[:, :, s:s + 36] * b).sum((1, 2)) for s in range(36)], dim=-1)
+    slid = torch.stack([(a_cat[:, :, s : s + 36] * b).sum((1, 2)) for s in range(36)], dim=-1)
     assert torch.allclose(cyclic_correlation(a, b), slid, atol=1e-4)
 
 
@@ -109,4 +109,3 @@ def test_one_latent_against_many_equals_the_paired_form(turned, variant):
         yaw_pairs, rotated_pairs, _ = dyt(latent_a[:12], latents_b[::30])
     assert torch.allclose(yaw_one, yaw_pairs, atol=1e-6)
     assert torch.allclose(rotated_one, rotated_pairs, atol=1e-6)
-

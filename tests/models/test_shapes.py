@@ -145,7 +145,7 @@ def test_measure_decoder_offset_finds_a_known_displacement():
         heights = np.zeros((200, 200), np.float32)
         for _ in range(80):
             r, c = rng.integers(10, 190, 2)
-            heights[r:r + rng.integers(3, 10), c:c + rng.integers(3, 10)] = rng.uniform(0.5, 5)
+            heights[r : r + rng.integers(3, 10), c : c + rng.integers(3, 10)] = rng.uniform(0.5, 5)
         dems.append(heights)
     row, col = measure_decoder_offset(_ShiftingAutoencoder((0.5, -1.25)), dems)
     assert abs(row - 0.5) < 0.1 and abs(col + 1.25) < 0.1, (row, col)

@@ -25,12 +25,31 @@ class Agents:
 
     def start(self, name: str, robot: str, *flags: str) -> tuple[subprocess.Popen, object]:
         events = self.tmp_path / f"{name}.jsonl"
-        command = [sys.executable, "-m", "findernet.cli", "agent", "--robot", robot, "--weights", str(self.weights),
-                   "--threshold", "1e9", "--max-closures", "10", "--sync-period", "0.5", "--events", str(events),
-                   "--duration", "200", *flags]
+        command = [
+            sys.executable,
+            "-m",
+            "findernet.cli",
+            "agent",
+            "--robot",
+            robot,
+            "--weights",
+            str(self.weights),
+            "--threshold",
+            "1e9",
+            "--max-closures",
+            "10",
+            "--sync-period",
+            "0.5",
+            "--events",
+            str(events),
+            "--duration",
+            "200",
+            *flags,
+        ]
         log = open(self.tmp_path / f"{name}.log", "w")
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env={**os.environ,
-                                   "OMP_NUM_THREADS": "1"})
+        process = subprocess.Popen(
+            command, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"}
+        )
         self.processes.append(process)
         return process, events
 
@@ -49,8 +68,10 @@ class Agents:
                 return found
             for process in self.processes:
                 if process.poll() not in (None, 0, -signal.SIGKILL, -signal.SIGTERM):
-                    pytest.fail(f"an agent died (rc {process.returncode}): "
-                                + "".join(p.read_text()[-2000:] for p in self.tmp_path.glob("*.log")))
+                    pytest.fail(
+                        f"an agent died (rc {process.returncode}): "
+                        + "".join(p.read_text()[-2000:] for p in self.tmp_path.glob("*.log"))
+                    )
             time.sleep(0.2)
         pytest.fail(f"timed out waiting for {what} in {path.name}: {self.events(path)[-5:]}")
 
@@ -85,25 +106,42 @@ def write_test_certificates(folder, names) -> None:
 
     def builder(subject: str, issuer: str, public_key):
         now = datetime.datetime.now(datetime.UTC)
-        return (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject)]))
-                .issuer_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, issuer)])).public_key(public_key)
-                .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(hours=1))
-                .not_valid_after(now + datetime.timedelta(days=1)))
+        return (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject)]))
+            .issuer_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, issuer)]))
+            .public_key(public_key)
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(hours=1))
+            .not_valid_after(now + datetime.timedelta(days=1))
+        )
 
     ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca = (builder("findernet-test-ca", "findernet-test-ca", ca_key.public_key())
-          .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True).sign(ca_key, hashes.SHA256()))
+    ca = (
+        builder("findernet-test-ca", "findernet-test-ca", ca_key.public_key())
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )
     (folder / "ca.pem").write_bytes(ca.public_bytes(serialization.Encoding.PEM))
     for name in names:
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = (builder(name, "findernet-test-ca", key.public_key())
-                .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost"),
-                                                            x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
-                               critical=False)
-                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                                      ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
-                .sign(ca_key, hashes.SHA256()))
+        cert = (
+            builder(name, "findernet-test-ca", key.public_key())
+            .add_extension(
+                x509.SubjectAlternativeName(
+                    [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+                ),
+                critical=False,
+            )
+            .add_extension(
+                x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                critical=False,
+            )
+            .sign(ca_key, hashes.SHA256())
+        )
         (folder / f"{name}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-        (folder / f"{name}.key").write_bytes(key.private_bytes(serialization.Encoding.PEM,
-                                                               serialization.PrivateFormat.PKCS8,
-                                                               serialization.NoEncryption()))
+        (folder / f"{name}.key").write_bytes(
+            key.private_bytes(
+                serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+            )
+        )

@@ -26,8 +26,10 @@ def robot_sequences(tmp_path_factory):
     c = [sensor_pose(-40.0 + 12.0 * k, -90.0, -30.0) for k in range(4)]
     b[2] = sensor_pose(a[3][0, 3] + 1.0, 0.6, 15.0)
     c[1] = sensor_pose(a[1][0, 3] - 0.8, -0.5, 185.0)
-    return {name: write_sequence(root / name, world, poses, seed)
-            for seed, (name, poses) in enumerate({"A": a, "B": b, "C": c}.items())}
+    return {
+        name: write_sequence(root / name, world, poses, seed)
+        for seed, (name, poses) in enumerate({"A": a, "B": b, "C": c}.items())
+    }
 
 
 @pytest.fixture

@@ -79,7 +79,6 @@ def pooling_model(seed: int = 0) -> FinderNet:
     return model
 
 
-
 def free_ports(n: int) -> list[int]:
     """n distinct free TCP ports on the loopback interface."""
     sockets = []

@@ -32,11 +32,21 @@ def _check_pose(loop, sequences):
 
 def test_two_agents_find_the_planted_loop_and_a_late_agent_catches_up(agents, robot_sequences):
     port_a, port_b = free_ports(2)
-    _, events_a = agents.start("A", "A", "--sequence", str(robot_sequences["A"]), "--publish",
-                               "--listen", ENDPOINT.format(port_a))
+    _, events_a = agents.start(
+        "A", "A", "--sequence", str(robot_sequences["A"]), "--publish", "--listen", ENDPOINT.format(port_a)
+    )
     agents.wait(events_a, lambda ev: [e for e in ev if e["event"] == "own_done"], what="A's keyframes")
-    _, events_b = agents.start("B", "B", "--sequence", str(robot_sequences["B"]), "--detect",
-                               "--listen", ENDPOINT.format(port_b), "--connect", ENDPOINT.format(port_a))
+    _, events_b = agents.start(
+        "B",
+        "B",
+        "--sequence",
+        str(robot_sequences["B"]),
+        "--detect",
+        "--listen",
+        ENDPOINT.format(port_b),
+        "--connect",
+        ENDPOINT.format(port_a),
+    )
     loop = agents.wait(events_b, lambda ev: loop_between(ev, "B", 2, "A", 3), what="loop B/2 - A/3")
     _check_pose(loop, robot_sequences)
     agents.wait(events_b, lambda ev: len([e for e in ev if e["event"] == "keyframe"]) >= 6, what="6 keyframes")
@@ -56,33 +66,79 @@ def test_two_agents_find_the_planted_loop_and_a_late_agent_catches_up(agents, ro
 
 def test_three_agents_find_both_planted_loops(agents, robot_sequences):
     port_a, port_b, port_c = free_ports(3)
-    _, events_a = agents.start("A", "A", "--sequence", str(robot_sequences["A"]), "--detect",
-                               "--listen", ENDPOINT.format(port_a))
+    _, events_a = agents.start(
+        "A", "A", "--sequence", str(robot_sequences["A"]), "--detect", "--listen", ENDPOINT.format(port_a)
+    )
     for name, port in (("B", port_b), ("C", port_c)):
-        agents.start(name, name, "--sequence", str(robot_sequences[name]), "--publish",
-                     "--listen", ENDPOINT.format(port), "--connect", ENDPOINT.format(port_a))
-    both = agents.wait(events_a, lambda ev: (loop_between(ev, "A", 3, "B", 2), loop_between(ev, "A", 1, "C", 1))
-                       if loop_between(ev, "A", 3, "B", 2) and loop_between(ev, "A", 1, "C", 1) else None,
-                       what="loops A/3 - B/2 and A/1 - C/1")
+        agents.start(
+            name,
+            name,
+            "--sequence",
+            str(robot_sequences[name]),
+            "--publish",
+            "--listen",
+            ENDPOINT.format(port),
+            "--connect",
+            ENDPOINT.format(port_a),
+        )
+    both = agents.wait(
+        events_a,
+        lambda ev: (
+            (loop_between(ev, "A", 3, "B", 2), loop_between(ev, "A", 1, "C", 1))
+            if loop_between(ev, "A", 3, "B", 2) and loop_between(ev, "A", 1, "C", 1)
+            else None
+        ),
+        what="loops A/3 - B/2 and A/1 - C/1",
+    )
     for loop in both:
         _check_pose(loop, robot_sequences)
-    far = [e for e in agents.events(events_a, "loop")
-           if "B" in (e["query_robot"], e["match_robot"]) and 2 not in (e["query_keyframe"], e["match_keyframe"])]
+    far = [
+        e
+        for e in agents.events(events_a, "loop")
+        if "B" in (e["query_robot"], e["match_robot"]) and 2 not in (e["query_keyframe"], e["match_keyframe"])
+    ]
     assert not far, f"B's other scans are 90 m away from A's: no loop expected, got {far}"
 
 
 def test_killed_and_restarted_agent_catches_up_without_gaps_or_duplicates(agents, robot_sequences, tmp_path):
     port_a, port_b = free_ports(2)
-    _, events_a = agents.start("A", "A", "--sequence", str(robot_sequences["A"]), "--publish", "--period", "1.0",
-                               "--listen", ENDPOINT.format(port_a))
+    _, events_a = agents.start(
+        "A",
+        "A",
+        "--sequence",
+        str(robot_sequences["A"]),
+        "--publish",
+        "--period",
+        "1.0",
+        "--listen",
+        ENDPOINT.format(port_a),
+    )
     state = tmp_path / "state_B"
-    first, events_1 = agents.start("B1", "B", "--detect", "--state", str(state), "--listen", ENDPOINT.format(port_b),
-                                   "--connect", ENDPOINT.format(port_a))
+    first, events_1 = agents.start(
+        "B1",
+        "B",
+        "--detect",
+        "--state",
+        str(state),
+        "--listen",
+        ENDPOINT.format(port_b),
+        "--connect",
+        ENDPOINT.format(port_a),
+    )
     agents.wait(events_1, lambda ev: len([e for e in ev if e["event"] == "keyframe"]) >= 2, what="2 keyframes")
     first.send_signal(signal.SIGKILL)
     first.wait(10)
-    _, events_2 = agents.start("B2", "B", "--detect", "--state", str(state), "--listen", ENDPOINT.format(port_b),
-                               "--connect", ENDPOINT.format(port_a))
+    _, events_2 = agents.start(
+        "B2",
+        "B",
+        "--detect",
+        "--state",
+        str(state),
+        "--listen",
+        ENDPOINT.format(port_b),
+        "--connect",
+        ENDPOINT.format(port_a),
+    )
     agents.wait(events_a, lambda ev: [e for e in ev if e["event"] == "own_done"], what="A done")
 
     def complete(ev):
@@ -150,8 +206,11 @@ def test_malformed_and_oversized_messages_are_rejected_and_the_agent_keeps_servi
         reshaped = wire.encode(wire.KeyframeMessage("X", 9, 1.0, latent.reshape(4, 25, 100), model_tag=tag))
         session.put("findernet/X/keyframes/9", reshaped, **block)  # well-formed, but not this model's shape
         session.put("findernet/X/keyframes/7", valid, **block)
-        agents.wait(events, lambda ev: [e for e in ev if e["event"] == "keyframe" and e["keyframe"] == 7],
-                    what="the valid keyframe after the malformed batch")
+        agents.wait(
+            events,
+            lambda ev: [e for e in ev if e["event"] == "keyframe" and e["keyframe"] == 7],
+            what="the valid keyframe after the malformed batch",
+        )
     rejected = agents.events(events, "rejected")
     assert len(rejected) >= 1000 + 4
     assert all(e["reason"] for e in rejected)
@@ -162,8 +221,9 @@ def test_malformed_and_oversized_messages_are_rejected_and_the_agent_keeps_servi
 
 def test_two_agents_with_the_same_robot_id_give_a_clear_error(agents, robot_sequences):
     (port,) = free_ports(1)
-    _, events = agents.start("A1", "A", "--sequence", str(robot_sequences["A"]), "--publish",
-                             "--listen", ENDPOINT.format(port))
+    _, events = agents.start(
+        "A1", "A", "--sequence", str(robot_sequences["A"]), "--publish", "--listen", ENDPOINT.format(port)
+    )
     agents.wait(events, lambda ev: [e for e in ev if e["event"] == "started"], what="first agent A")
     second, _ = agents.start("A2", "A", "--detect", "--connect", ENDPOINT.format(port))
     agents.processes.remove(second)
@@ -173,13 +233,16 @@ def test_two_agents_with_the_same_robot_id_give_a_clear_error(agents, robot_sequ
     assert agents.processes[0].poll() is None, "the first agent keeps running"
 
 
-@pytest.mark.parametrize("flags, message", [
-    (["--robot", "A", "--publish"], "--publish needs --sequence"),
-    (["--robot", "A"], "give --publish, --detect or both"),
-    (["--robot", "A/b", "--detect"], "robot id 'A/b'"),
-    (["--robot", "A", "--detect", "--connect", "http://127.0.0.1:7447"], "bad Zenoh endpoint"),
-    (["--robot", "A", "--detect", "--mode", "client"], "client mode needs"),
-])
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--robot", "A", "--publish"], "--publish needs --sequence"),
+        (["--robot", "A"], "give --publish, --detect or both"),
+        (["--robot", "A/b", "--detect"], "robot id 'A/b'"),
+        (["--robot", "A", "--detect", "--connect", "http://127.0.0.1:7447"], "bad Zenoh endpoint"),
+        (["--robot", "A", "--detect", "--mode", "client"], "client mode needs"),
+    ],
+)
 def test_agent_command_rejects_bad_options_clearly(flags, message, model_weights, capsys):
     from findernet.cli import main
 
@@ -193,6 +256,23 @@ def test_agent_refuses_submap_keyframes_without_poses(tmp_path, robot_sequences,
     (tmp_path / "velodyne").mkdir()
     scan = Sequence.open(robot_sequences["A"]).scan_paths[0]
     (tmp_path / "velodyne" / scan.name).write_bytes(scan.read_bytes())
-    assert main(["agent", "--weights", str(model_weights), "--duration", "1", "--robot", "A", "--publish",
-                 "--sequence", str(tmp_path), "--submap-scans", "2"]) == 2
+    assert (
+        main(
+            [
+                "agent",
+                "--weights",
+                str(model_weights),
+                "--duration",
+                "1",
+                "--robot",
+                "A",
+                "--publish",
+                "--sequence",
+                str(tmp_path),
+                "--submap-scans",
+                "2",
+            ]
+        )
+        == 2
+    )
     assert "--submap-scans 2 needs the robot's poses" in capsys.readouterr().err

@@ -45,8 +45,27 @@ def revisit_sequence(tmp_path_factory):
 
 def test_bandwidth_command_writes_report_and_table(tmp_path, revisit_sequence, model_weights):
     out = tmp_path / "out"
-    assert main(["experiment", "bandwidth", "--sequence", str(revisit_sequence), "--scans", "7", "--exclusion", "2",
-                 "--bits-sweep", "2", "--weights", str(model_weights), "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "experiment",
+                "bandwidth",
+                "--sequence",
+                str(revisit_sequence),
+                "--scans",
+                "7",
+                "--exclusion",
+                "2",
+                "--bits-sweep",
+                "2",
+                "--weights",
+                str(model_weights),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     report = json.loads((out / "report.json").read_text())
     for key in ("sequence", "config", "findernet_version", "n_scans", "bytes", "ap_p1_float", "ap_p1_wire"):
         assert key in report
@@ -61,15 +80,43 @@ def test_bandwidth_command_rejects_bad_bit_widths(tmp_path, revisit_sequence, ca
     with pytest.raises(SystemExit) as exit_:
         main(["experiment", "bandwidth", "--sequence", str(revisit_sequence), "--bits", "9", "--out", str(tmp_path)])
     assert exit_.value.code == 2 and "--bits: must be in 1..8" in capsys.readouterr().err
-    assert main(["experiment", "bandwidth", "--sequence", str(revisit_sequence), "--bits-sweep", "8,9",
-                 "--out", str(tmp_path)]) == 2
+    assert (
+        main(
+            [
+                "experiment",
+                "bandwidth",
+                "--sequence",
+                str(revisit_sequence),
+                "--bits-sweep",
+                "8,9",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 2
+    )
     assert "1..8 bits" in capsys.readouterr().err
 
 
 def test_multi_robot_command_detects_and_closes_the_planted_revisit(tmp_path, robot_sequences, model_weights):
     out = tmp_path / "out"
-    assert main(["experiment", "multi-robot", "--database", str(robot_sequences["A"]), "--queries",
-                 str(robot_sequences["B"]), "--weights", str(model_weights), "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "experiment",
+                "multi-robot",
+                "--database",
+                str(robot_sequences["A"]),
+                "--queries",
+                str(robot_sequences["B"]),
+                "--weights",
+                str(model_weights),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     report = json.loads((out / "report.json").read_text())
     for key in ("sequence", "config", "findernet_version", "ap_p1", "rte_m", "rre_deg", "n_queries"):
         assert key in report
@@ -81,13 +128,41 @@ def test_multi_robot_command_detects_and_closes_the_planted_revisit(tmp_path, ro
 
 def test_multi_robot_command_builds_submap_keyframes_when_asked(tmp_path, robot_sequences, model_weights):
     out = tmp_path / "out"
-    assert main(["experiment", "multi-robot", "--database", str(robot_sequences["A"]), "--queries",
-                 str(robot_sequences["B"]), "--weights", str(model_weights), "--submap-scans", "2",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "experiment",
+                "multi-robot",
+                "--database",
+                str(robot_sequences["A"]),
+                "--queries",
+                str(robot_sequences["B"]),
+                "--weights",
+                str(model_weights),
+                "--submap-scans",
+                "2",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     report = json.loads((out / "report.json").read_text())
     assert report["config"]["submap"] == {"scans": 2, "step": 1} and report["n_queries"] == 5
     assert "keyframes of 2 scans, 1 apart" in (out / "summary.md").read_text()
     with pytest.raises(SystemExit) as exit_:
-        main(["experiment", "multi-robot", "--database", str(robot_sequences["A"]), "--queries",
-              str(robot_sequences["B"]), "--submap-step", "0", "--out", str(out)])
+        main(
+            [
+                "experiment",
+                "multi-robot",
+                "--database",
+                str(robot_sequences["A"]),
+                "--queries",
+                str(robot_sequences["B"]),
+                "--submap-step",
+                "0",
+                "--out",
+                str(out),
+            ]
+        )
     assert exit_.value.code == 2

@@ -74,9 +74,18 @@ def test_agents_in_client_mode_catch_up_through_a_zenoh_router(agents, tmp_path)
     """The deployment topology of docs/multirobot-fleet.md on loopback: a session in router mode (the routing
     zenohd runs; the Python package ships no zenohd) and every agent its client."""
     (port,) = free_ports(1)
-    router = zenoh.open(zenoh.Config.from_json5(json.dumps({
-        "mode": "router", "listen": {"endpoints": [ENDPOINT.format(port)]}, "connect": {"endpoints": []},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}})))
+    router = zenoh.open(
+        zenoh.Config.from_json5(
+            json.dumps(
+                {
+                    "mode": "router",
+                    "listen": {"endpoints": [ENDPOINT.format(port)]},
+                    "connect": {"endpoints": []},
+                    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                }
+            )
+        )
+    )
     client = ("--mode", "client", "--connect", ENDPOINT.format(port))
     try:
         for k, robot in enumerate(ROBOTS[:2]):

@@ -15,8 +15,12 @@ def test_decoded_dem_cache_is_bounded(tmp_path, monkeypatch):
     detector = keyframes.InterRobotDetector(model, "A", tmp_path)
     monkeypatch.setattr(keyframes, "DECODED_CACHE", 2)
     rng = np.random.default_rng(0)
-    frames = [wire.KeyframeMessage("B", k, 0.0, rng.random((4, 50, 50), dtype=np.float32), 0.0, 0.0,
-                            np.zeros(4, np.float32), 1.8) for k in range(4)]
+    frames = [
+        wire.KeyframeMessage(
+            "B", k, 0.0, rng.random((4, 50, 50), dtype=np.float32), 0.0, 0.0, np.zeros(4, np.float32), 1.8
+        )
+        for k in range(4)
+    ]
     first = detector.decoded_dem(frames[0]).copy()
     for frame in frames[1:]:
         detector.decoded_dem(frame)
@@ -31,8 +35,9 @@ def test_received_keyframes_are_matched_behind_the_store_and_the_backlog_survive
     rng = np.random.default_rng(0)
 
     def frame(robot, k):
-        return wire.KeyframeMessage(robot, k, 0.0, rng.random((4, 50, 50), dtype=np.float32), 0.0, 0.0,
-                             np.zeros(4, np.float32), 1.8)
+        return wire.KeyframeMessage(
+            robot, k, 0.0, rng.random((4, 50, 50), dtype=np.float32), 0.0, 0.0, np.zeros(4, np.float32), 1.8
+        )
 
     detector = keyframes.InterRobotDetector(model, "A", tmp_path)
     detector.add(frame("A", 0))

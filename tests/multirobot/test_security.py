@@ -40,29 +40,68 @@ def _ids(events, robot: str) -> list[int]:
     return sorted(e["keyframe"] for e in events if e["event"] == "keyframe" and e["robot"] == robot)
 
 
-def test_signed_exchange_refuses_forgeries_and_serves_the_genuine_peer(agents, robot_sequences, model_weights,
-                                                                      tmp_path):
+def test_signed_exchange_refuses_forgeries_and_serves_the_genuine_peer(
+    agents, robot_sequences, model_weights, tmp_path
+):
     trust = tmp_path / "trust.json"
     for robot in ("A", "B", "C", "F"):  # F, the forger, has a key of its own but is not in B's trust file
-        assert main(["keys", "--robot", robot, "--key", str(tmp_path / f"{robot}.key"),
-                     "--trust", str(trust if robot != "F" else tmp_path / "forger.json")]) == 0
+        assert (
+            main(
+                [
+                    "keys",
+                    "--robot",
+                    robot,
+                    "--key",
+                    str(tmp_path / f"{robot}.key"),
+                    "--trust",
+                    str(trust if robot != "F" else tmp_path / "forger.json"),
+                ]
+            )
+            == 0
+        )
     port_a, port_b = free_ports(2)
-    _, events_a = agents.start("A", "A", "--sequence", str(robot_sequences["A"]), "--publish",
-                               "--key", str(tmp_path / "A.key"), "--trust", str(trust),
-                               "--listen", ENDPOINT.format(port_a))
+    _, events_a = agents.start(
+        "A",
+        "A",
+        "--sequence",
+        str(robot_sequences["A"]),
+        "--publish",
+        "--key",
+        str(tmp_path / "A.key"),
+        "--trust",
+        str(trust),
+        "--listen",
+        ENDPOINT.format(port_a),
+    )
     agents.wait(events_a, lambda ev: [e for e in ev if e["event"] == "own_done"], what="A's keyframes")
     state = tmp_path / "state_B"
-    process_b, events_b = agents.start("B", "B", "--sequence", str(robot_sequences["B"]), "--detect", "--state",
-                                       str(state), "--key", str(tmp_path / "B.key"), "--trust", str(trust),
-                                       "--listen", ENDPOINT.format(port_b), "--connect", ENDPOINT.format(port_a))
+    process_b, events_b = agents.start(
+        "B",
+        "B",
+        "--sequence",
+        str(robot_sequences["B"]),
+        "--detect",
+        "--state",
+        str(state),
+        "--key",
+        str(tmp_path / "B.key"),
+        "--trust",
+        str(trust),
+        "--listen",
+        ENDPOINT.format(port_b),
+        "--connect",
+        ENDPOINT.format(port_a),
+    )
     agents.wait(events_b, lambda ev: [e for e in ev if e["event"] == "started"], what="B up")
     forger = load_signer(tmp_path / "F.key", "F")
     (genuine,), _ = make_wire_keyframes(pooling_model(), Sequence.open(robot_sequences["A"]), [3], "A", progress=False)
     with _session(port_b) as session:
         token = session.liveliness().declare_token("findernet/B/alive/1_0a")  # "older" than B: used to stop it
         fake = json.dumps({"robot": "A", "ids": list(range(1000))}).encode()
-        manifest = session.declare_queryable("findernet/A/manifest", lambda q: q.reply(
-            "findernet/A/manifest", fake, attachment=forger.sign("findernet/A/manifest", fake)))
+        manifest = session.declare_queryable(
+            "findernet/A/manifest",
+            lambda q: q.reply("findernet/A/manifest", fake, attachment=forger.sign("findernet/A/manifest", fake)),
+        )
         _wait_for_answer(session, "findernet/B/manifest")
         (reply,) = [r.ok for r in session.get("findernet/A/keyframes/*?ids=3", timeout=5.0) if r.ok is not None]
         real_message, real_signature = reply.payload.to_bytes(), reply.attachment.to_bytes()
@@ -118,8 +157,11 @@ def test_a_differing_second_copy_is_logged_as_a_conflict_and_the_first_kept(agen
         first = wire.encode(_keyframe(tag, 1))
         for message in (first, first, wire.encode(_keyframe(tag, 2)), wire.encode(_keyframe(tag, 1, 5.0))):
             session.put(keyframe_key("X", 7), message, **BLOCK)
-        conflicts = agents.wait(events, lambda ev: [e for e in ev if e["event"] == "conflict"][1:] and
-                                [e for e in ev if e["event"] == "conflict"], what="2 conflicts")
+        conflicts = agents.wait(
+            events,
+            lambda ev: [e for e in ev if e["event"] == "conflict"][1:] and [e for e in ev if e["event"] == "conflict"],
+            what="2 conflicts",
+        )
     assert [e["fields"] for e in conflicts] == [["latent"], ["timestamp"]], "the identical copy is no conflict"
     assert _ids(agents.events(events), "X") == [7]
     assert agents.events(events, "unauthenticated"), "an agent without a trust list says so"
@@ -162,8 +204,7 @@ def test_catch_up_is_bounded_and_hostile_queries_stay_inside_the_callback(agents
     assert "Traceback" not in (agents.tmp_path / "B.log").read_text()
 
 
-def test_tls_with_mutual_authentication_and_access_control_admits_only_the_fleet(agents, robot_sequences,
-                                                                                 tmp_path):
+def test_tls_with_mutual_authentication_and_access_control_admits_only_the_fleet(agents, robot_sequences, tmp_path):
     certificates = tmp_path / "tls"
     certificates.mkdir()
     write_test_certificates(certificates, ["robot-A", "robot-B", "robot-C"])
@@ -172,10 +213,28 @@ def test_tls_with_mutual_authentication_and_access_control_admits_only_the_fleet
         (tmp_path / f"robot-{robot}.json5").write_text(example.replace("robot-A.", f"robot-{robot}."))
     port_a, port_b, port_plain = free_ports(3)
     tls = "tls/127.0.0.1:{}"
-    agents.start("A", "A", "--sequence", str(robot_sequences["A"]), "--publish",
-                 "--zenoh-config", str(tmp_path / "robot-A.json5"), "--listen", tls.format(port_a))
-    _, events_b = agents.start("B", "B", "--detect", "--zenoh-config", str(tmp_path / "robot-B.json5"),
-                               "--listen", tls.format(port_b), "--connect", tls.format(port_a))
+    agents.start(
+        "A",
+        "A",
+        "--sequence",
+        str(robot_sequences["A"]),
+        "--publish",
+        "--zenoh-config",
+        str(tmp_path / "robot-A.json5"),
+        "--listen",
+        tls.format(port_a),
+    )
+    _, events_b = agents.start(
+        "B",
+        "B",
+        "--detect",
+        "--zenoh-config",
+        str(tmp_path / "robot-B.json5"),
+        "--listen",
+        tls.format(port_b),
+        "--connect",
+        tls.format(port_a),
+    )
     agents.wait(events_b, lambda ev: len(_ids(ev, "A")) >= 6, what="A's keyframes over TLS")
     (genuine,), _ = make_wire_keyframes(pooling_model(), Sequence.open(robot_sequences["A"]), [3], "A", progress=False)
     genuine.keyframe_id = 50
@@ -183,14 +242,22 @@ def test_tls_with_mutual_authentication_and_access_control_admits_only_the_fleet
     genuine.robot, genuine.keyframe_id = "C", 1
     own = wire.encode(genuine)
     (tmp_path / "robot-C.json5").write_text(example.replace("robot-A.", "robot-C."))
-    no_certificate = json.dumps({"mode": "peer", "listen": {"endpoints": []},
-                                 "connect": {"endpoints": [tls.format(port_b)]},
-                                 "scouting": {"multicast": {"enabled": False}},
-                                 "transport": {"link": {"tls": {"root_ca_certificate": str(certificates / "ca.pem")}}}})
-    configs = [zenoh.Config.from_json5(no_certificate),
-               zenoh_config(listen=(), connect=(ENDPOINT.format(port_b),))]  # plain TCP to a TLS port
-    robot_c = zenoh_config(listen=(tls.format(port_plain),), connect=(tls.format(port_b),),
-                           file=tmp_path / "robot-C.json5")
+    no_certificate = json.dumps(
+        {
+            "mode": "peer",
+            "listen": {"endpoints": []},
+            "connect": {"endpoints": [tls.format(port_b)]},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"link": {"tls": {"root_ca_certificate": str(certificates / "ca.pem")}}},
+        }
+    )
+    configs = [
+        zenoh.Config.from_json5(no_certificate),
+        zenoh_config(listen=(), connect=(ENDPOINT.format(port_b),)),
+    ]  # plain TCP to a TLS port
+    robot_c = zenoh_config(
+        listen=(tls.format(port_plain),), connect=(tls.format(port_b),), file=tmp_path / "robot-C.json5"
+    )
     sessions = [zenoh.open(config) for config in configs]
     try:
         for session in sessions:

@@ -78,17 +78,21 @@ def test_generated_key_is_private_and_never_overwritten(tmp_path):
 
 def _ec_key(path):
     pem = ec.generate_private_key(ec.SECP256R1()).private_bytes(
-        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
     path.write_bytes(pem)
     path.chmod(0o600)
 
 
-@pytest.mark.parametrize("setup, message", [
-    (lambda p: None, "cannot read the private key"),
-    (lambda p: (p.write_text("not a key"), p.chmod(0o600)), "not an unencrypted PEM private key"),
-    (lambda p: (generate_key(p), p.chmod(0o644)), "readable by other users (mode 0644)"),
-    (_ec_key, "expected Ed25519"),
-])
+@pytest.mark.parametrize(
+    "setup, message",
+    [
+        (lambda p: None, "cannot read the private key"),
+        (lambda p: (p.write_text("not a key"), p.chmod(0o600)), "not an unencrypted PEM private key"),
+        (lambda p: (generate_key(p), p.chmod(0o644)), "readable by other users (mode 0644)"),
+        (_ec_key, "expected Ed25519"),
+    ],
+)
 def test_bad_private_key_files_raise_one_line_errors(tmp_path, setup, message):
     path = tmp_path / "robot.key"
     setup(path)
@@ -97,15 +101,18 @@ def test_bad_private_key_files_raise_one_line_errors(tmp_path, setup, message):
     assert "\n" not in str(error.value)
 
 
-@pytest.mark.parametrize("content, message", [
-    (None, "cannot read the trust file"),
-    ("{not json", "trust file is not JSON"),
-    ('{"A": "key"}', 'trust file must be {"robots"'),
-    ('{"robots": {"A": 5}}', 'trust file must be {"robots"'),
-    ('{"robots": {"A": "not base64!"}}', "robot 'A': not a base64 32-byte Ed25519 public key"),
-    ('{"robots": {"A": "' + base64.b64encode(b"short").decode() + '"}}', "robot 'A'"),
-    ('{"robots": {"A/b": "' + base64.b64encode(bytes(32)).decode() + '"}}', "robot 'A/b'"),
-])
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (None, "cannot read the trust file"),
+        ("{not json", "trust file is not JSON"),
+        ('{"A": "key"}', 'trust file must be {"robots"'),
+        ('{"robots": {"A": 5}}', 'trust file must be {"robots"'),
+        ('{"robots": {"A": "not base64!"}}', "robot 'A': not a base64 32-byte Ed25519 public key"),
+        ('{"robots": {"A": "' + base64.b64encode(b"short").decode() + '"}}', "robot 'A'"),
+        ('{"robots": {"A/b": "' + base64.b64encode(bytes(32)).decode() + '"}}', "robot 'A/b'"),
+    ],
+)
 def test_bad_trust_files_raise_one_line_errors(tmp_path, content, message):
     path = tmp_path / "trust.json"
     if content is not None:
@@ -129,29 +136,34 @@ def test_keys_command_writes_the_key_and_the_trust_entry(tmp_path, capsys):
     assert "cannot create the private key" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("flags, message", [
-    (["--key", "missing.key"], "missing.key: cannot read the private key"),
-    (["--trust", "missing.json"], "missing.json: cannot read the trust file"),
-    (["--key", "A.key", "--trust", "other.json"], "robot 'A' is listed with another public key"),
-    (["--zenoh-config", "missing.json5"], "missing.json5: not a usable Zenoh configuration"),
-])
-def test_agent_command_rejects_bad_key_trust_and_zenoh_files(tmp_path, flags, message, model_weights, capsys,
-                                                            monkeypatch):
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--key", "missing.key"], "missing.key: cannot read the private key"),
+        (["--trust", "missing.json"], "missing.json: cannot read the trust file"),
+        (["--key", "A.key", "--trust", "other.json"], "robot 'A' is listed with another public key"),
+        (["--zenoh-config", "missing.json5"], "missing.json5: not a usable Zenoh configuration"),
+    ],
+)
+def test_agent_command_rejects_bad_key_trust_and_zenoh_files(
+    tmp_path, flags, message, model_weights, capsys, monkeypatch
+):
     from findernet.cli import main
 
     monkeypatch.chdir(tmp_path)
     generate_key(tmp_path / "A.key")
     add_to_trust(tmp_path / "other.json", "A", public_key_text(generate_key(tmp_path / "other.key").public_key()))
-    assert main(["agent", "--weights", str(model_weights), "--duration", "1", "--robot", "A", "--detect",
-                 *flags]) == 2
+    assert main(["agent", "--weights", str(model_weights), "--duration", "1", "--robot", "A", "--detect", *flags]) == 2
     error = capsys.readouterr().err.strip().splitlines()
     assert message in error[-1], error
 
 
 def test_zenoh_config_file_settings_stand_unless_flags_override_them(tmp_path):
     path = tmp_path / "zenoh.json5"
-    path.write_text('{mode: "peer", listen: {endpoints: ["tls/127.0.0.1:7447"]}, // comment\n'
-                    'transport: {link: {tls: {enable_mtls: true}}}}')
+    path.write_text(
+        '{mode: "peer", listen: {endpoints: ["tls/127.0.0.1:7447"]}, // comment\n'
+        "transport: {link: {tls: {enable_mtls: true}}}}"
+    )
     config = zenoh_config(file=path)
     assert json.loads(config.get_json("listen/endpoints")) == ["tls/127.0.0.1:7447"]
     assert json.loads(config.get_json("transport/link/tls/enable_mtls")) is True

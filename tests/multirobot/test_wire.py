@@ -20,16 +20,24 @@ def _sparse_latent(seed: int = 0, shape=(4, 50, 50)) -> np.ndarray:
     rng = np.random.default_rng(seed)
     latent = np.maximum(rng.normal(size=shape), 0).astype(np.float32)
     yy, xx = np.mgrid[: shape[1], : shape[2]]
-    latent *= ((yy - shape[1] / 2) ** 2 + (xx - shape[2] / 2) ** 2 < (shape[1] / 3) ** 2)
+    latent *= (yy - shape[1] / 2) ** 2 + (xx - shape[2] / 2) ** 2 < (shape[1] / 3) ** 2
     return latent
 
 
 def _keyframe(pose: bool = True, seed: int = 0) -> wire.KeyframeMessage:
     return wire.KeyframeMessage(
-        robot="drone_A", keyframe_id=42, timestamp=12.5, latent=_sparse_latent(seed), roll_deg=3.0,
-        pitch_deg=-4.5, plane=np.array([0.05, -0.07, 0.99, 1.73], np.float32), sensor_height=1.73,
+        robot="drone_A",
+        keyframe_id=42,
+        timestamp=12.5,
+        latent=_sparse_latent(seed),
+        roll_deg=3.0,
+        pitch_deg=-4.5,
+        plane=np.array([0.05, -0.07, 0.99, 1.73], np.float32),
+        sensor_height=1.73,
         pose=np.array([[0, -1, 0, 10.0], [1, 0, 0, -3.0], [0, 0, 1, 0.5], [0, 0, 0, 1]]) if pose else None,
-        covariance=np.diag([0.1, 0.1, 0.2, 0.01, 0.01, 0.02]) if pose else None, model_tag=0xDEADBEEF)
+        covariance=np.diag([0.1, 0.1, 0.2, 0.01, 0.01, 0.02]) if pose else None,
+        model_tag=0xDEADBEEF,
+    )
 
 
 VALID = wire.encode(_keyframe(), bits=4)
@@ -40,8 +48,12 @@ VALID = wire.encode(_keyframe(), bits=4)
 def test_round_trip_keeps_every_field_and_bounds_the_quantization_error(bits, pose):
     original = _keyframe(pose)
     decoded = wire.decode(wire.encode(original, bits=bits))
-    assert (decoded.robot, decoded.keyframe_id, decoded.timestamp, decoded.model_tag) == ("drone_A", 42, 12.5,
-                                                                                          0xDEADBEEF)
+    assert (decoded.robot, decoded.keyframe_id, decoded.timestamp, decoded.model_tag) == (
+        "drone_A",
+        42,
+        12.5,
+        0xDEADBEEF,
+    )
     assert decoded.roll_deg == pytest.approx(3.0) and decoded.pitch_deg == pytest.approx(-4.5)
     np.testing.assert_allclose(decoded.plane, original.plane, rtol=1e-6)
     if pose:
@@ -90,17 +102,20 @@ def _payload_offset(message: bytes) -> int:
     return 8 + 1 + robot_len + 16 + 28 + pose + 6 + 8 * 4
 
 
-@pytest.mark.parametrize("mutate, reason", [
-    (lambda m: b"XXXX" + m[4:], "magic"),
-    (lambda m: _recrc(m[:4] + bytes([99]) + m[5:-4]), "version"),
-    (lambda m: _recrc(m[:5] + bytes([0x80 | m[5]]) + m[6:-4]), "flags"),
-    (lambda m: _recrc(m[:6] + bytes([0]) + m[7:-4]), "bits"),
-    (lambda m: m[:-1] + bytes([m[-1] ^ 1]), "CRC32"),
-    (lambda m: m[:30], "CRC32|truncated"),
-    (lambda m: b"", "truncated"),
-    (lambda m: _recrc(m[:-4] + b"trailing"), "payload length"),
-    (lambda m: _recrc(m[:8] + bytes([0]) + m[9 + m[8]:-4]), "robot id|truncated"),
-])
+@pytest.mark.parametrize(
+    "mutate, reason",
+    [
+        (lambda m: b"XXXX" + m[4:], "magic"),
+        (lambda m: _recrc(m[:4] + bytes([99]) + m[5:-4]), "version"),
+        (lambda m: _recrc(m[:5] + bytes([0x80 | m[5]]) + m[6:-4]), "flags"),
+        (lambda m: _recrc(m[:6] + bytes([0]) + m[7:-4]), "bits"),
+        (lambda m: m[:-1] + bytes([m[-1] ^ 1]), "CRC32"),
+        (lambda m: m[:30], "CRC32|truncated"),
+        (lambda m: b"", "truncated"),
+        (lambda m: _recrc(m[:-4] + b"trailing"), "payload length"),
+        (lambda m: _recrc(m[:8] + bytes([0]) + m[9 + m[8] : -4]), "robot id|truncated"),
+    ],
+)
 def test_each_malformation_is_rejected_with_its_reason(mutate, reason):
     with pytest.raises(WireFormatError, match=reason):
         wire.decode(mutate(VALID))
@@ -111,7 +126,7 @@ def _with_payload(message: bytes, payload: bytes, shape=None) -> bytes:
     at = _payload_offset(message)
     head = message[:at]
     if shape is not None:
-        head = head[: at - 6 - 32] + struct.pack("<3H", *shape) + head[at - 32:]
+        head = head[: at - 6 - 32] + struct.pack("<3H", *shape) + head[at - 32 :]
     return _recrc(head + struct.pack("<I", len(payload)) + payload)
 
 
@@ -155,8 +170,11 @@ def _apply(message: bytes, edits) -> bytes:
     return bytes(data)
 
 
-EDITS = st.lists(st.tuples(st.sampled_from(["flip", "delete", "insert", "truncate"]),
-                           st.integers(0, 10_000), st.integers(0, 255)), min_size=1, max_size=6)
+EDITS = st.lists(
+    st.tuples(st.sampled_from(["flip", "delete", "insert", "truncate"]), st.integers(0, 10_000), st.integers(0, 255)),
+    min_size=1,
+    max_size=6,
+)
 
 
 @settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -195,7 +213,7 @@ def _with_pose_value(message: bytes, index: int, value: float) -> bytes:
     start = 8 + 1 + message[8] + 16 + 28
     offset = start + (8 * index if index < 12 else 96 + 4 * (index - 12))
     packed = struct.pack("<d", value) if index < 12 else struct.pack("<f", value)
-    return _recrc(message[:offset] + packed + message[offset + len(packed):-4])
+    return _recrc(message[:offset] + packed + message[offset + len(packed) : -4])
 
 
 @pytest.mark.parametrize("index, value", [(3, 1e300), (7, -2e6), (0, float("nan")), (12, 1e30), (15, float("inf"))])

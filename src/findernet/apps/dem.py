@@ -37,10 +37,18 @@ def run(*, scan: Path, out: Path, config: DEMConfig = DEMConfig()) -> RunResult:
     points = read_scan(scan)
     canonical, dem = dem_from_points(points, config)
     save_dem_png(dem, png)
-    report = {"scan": str(scan), "points": len(points), "roll_deg": canonical.roll_deg,
-              "pitch_deg": canonical.pitch_deg, "sensor_height_m": canonical.sensor_height,
-              "occupancy": dem.occupancy}
-    lines = [f"{scan}: {len(points)} points, roll {canonical.roll_deg:+.2f} deg, "
-             f"pitch {canonical.pitch_deg:+.2f} deg, sensor {canonical.sensor_height:.2f} m above ground, "
-             f"{dem.occupancy:.1%} cells occupied", f"wrote {png} and {png.with_suffix('.npy')}"]
+    report = {
+        "scan": str(scan),
+        "points": len(points),
+        "roll_deg": canonical.roll_deg,
+        "pitch_deg": canonical.pitch_deg,
+        "sensor_height_m": canonical.sensor_height,
+        "occupancy": dem.occupancy,
+    }
+    lines = [
+        f"{scan}: {len(points)} points, roll {canonical.roll_deg:+.2f} deg, "
+        f"pitch {canonical.pitch_deg:+.2f} deg, sensor {canonical.sensor_height:.2f} m above ground, "
+        f"{dem.occupancy:.1%} cells occupied",
+        f"wrote {png} and {png.with_suffix('.npy')}",
+    ]
     return RunResult(report, lines, [png, png.with_suffix(".npy")])

@@ -40,16 +40,27 @@ class _ResultFiles:
 
     def __call__(self, run: SequenceRun) -> None:
         mode = "a" if self.run is not None else "w"
-        new = [m for m in run.best[self.written:] if m is not None]
-        for name, matches, flag in (("loops.csv", [m for m in new if m.is_loop], False),
-                                    ("best_matches.csv", new, True)):
+        new = [m for m in run.best[self.written :] if m is not None]
+        for name, matches, flag in (
+            ("loops.csv", [m for m in new if m.is_loop], False),
+            ("best_matches.csv", new, True),
+        ):
             with open(self.out / name, mode, newline="") as handle:
                 writer = csv.writer(handle)
                 if mode == "w":
                     writer.writerow(CSV_HEADER + (["is_loop"] if flag else []))
-                writer.writerows([m.query_id, m.candidate_id, f"{m.distance:.6g}", f"{m.yaw_deg:.3f}",
-                                  f"{m.fitness:.4f}", f"{m.offset:.3f}", *([int(m.is_loop)] if flag else [])]
-                                 for m in matches)
+                writer.writerows(
+                    [
+                        m.query_id,
+                        m.candidate_id,
+                        f"{m.distance:.6g}",
+                        f"{m.yaw_deg:.3f}",
+                        f"{m.fitness:.4f}",
+                        f"{m.offset:.3f}",
+                        *([int(m.is_loop)] if flag else []),
+                    ]
+                    for m in matches
+                )
         self.run, self.written = run, len(run.best)
 
 
@@ -62,9 +73,21 @@ def read_loop_pairs(out) -> list[tuple[int, int]]:
         return [(int(row["query"]), int(row["match"])) for row in csv.DictReader(handle)]
 
 
-def run(*, sequence: Path, out: Path, model, model_name: str, detection: DetectionConfig, exclusion: int = 50,
-        db: Path | None = None, use_poses: bool = False, progress: bool = True, skip_invalid: bool = True,
-        resume: bool = False, rerun: Path | None = None) -> RunResult:
+def run(
+    *,
+    sequence: Path,
+    out: Path,
+    model,
+    model_name: str,
+    detection: DetectionConfig,
+    exclusion: int = 50,
+    db: Path | None = None,
+    use_poses: bool = False,
+    progress: bool = True,
+    skip_invalid: bool = True,
+    resume: bool = False,
+    rerun: Path | None = None,
+) -> RunResult:
     """Process ``sequence`` in order into the place database ``db`` (default OUT/places.db) and OUT's files;
     ``resume`` continues the database an interrupted run left (a fresh one when there is none)."""
     sequence = Sequence.open(sequence)
@@ -72,13 +95,23 @@ def run(*, sequence: Path, out: Path, model, model_name: str, detection: Detecti
     out.mkdir(parents=True, exist_ok=True)
     db = Path(db) if db is not None else out / "places.db"
     if not resume and db.is_file() and db.stat().st_size > 0:
-        raise DatabaseError(f"{db}: already exists; continue that run with --resume, or delete it or pass "
-                            "another --db to start a new one")
+        raise DatabaseError(
+            f"{db}: already exists; continue that run with --resume, or delete it or pass "
+            "another --db to start a new one"
+        )
     files = _ResultFiles(out)
     with PlaceDatabase(db) as database:
         detector = LoopDetector(model, database, detection)
-        write = partial(_write_report, sequence=sequence, out=out, model_name=model_name, detection=detection,
-                        exclusion=exclusion, use_poses=use_poses, database=database)
+        write = partial(
+            _write_report,
+            sequence=sequence,
+            out=out,
+            model_name=model_name,
+            detection=detection,
+            exclusion=exclusion,
+            use_poses=use_poses,
+            database=database,
+        )
 
         def on_scan(run: SequenceRun) -> None:
             first = files.run is None
@@ -88,8 +121,16 @@ def run(*, sequence: Path, out: Path, model, model_name: str, detection: Detecti
 
         error = None
         try:
-            detect_sequence(detector, sequence, exclusion, use_poses=use_poses, progress=progress,
-                            skip_invalid=skip_invalid, resume=resume, on_scan=on_scan)
+            detect_sequence(
+                detector,
+                sequence,
+                exclusion,
+                use_poses=use_poses,
+                progress=progress,
+                skip_invalid=skip_invalid,
+                resume=resume,
+                on_scan=on_scan,
+            )
         except BaseException as exc:
             error = f"{type(exc).__name__}: {exc}"
             raise
@@ -97,10 +138,16 @@ def run(*, sequence: Path, out: Path, model, model_name: str, detection: Detecti
             if files.run is not None:
                 report = write(files.run, error=error, completed=error is None)
                 if error is not None:
-                    log.warning("%s: stopped after %d of %d scans (%s); results so far written, continue with "
-                                "--resume", out, len(files.run.frame_ids), len(sequence), error)
-    result = RunResult(report, _summary(report, out), [out / "loops.csv", out / "best_matches.csv",
-                                                       out / "report.json"])
+                    log.warning(
+                        "%s: stopped after %d of %d scans (%s); results so far written, continue with --resume",
+                        out,
+                        len(files.run.frame_ids),
+                        len(sequence),
+                        error,
+                    )
+    result = RunResult(
+        report, _summary(report, out), [out / "loops.csv", out / "best_matches.csv", out / "report.json"]
+    )
     if rerun is not None:
         from findernet.viewer import log_detection
 
@@ -118,9 +165,10 @@ def _summary(report: dict, out: Path) -> list[str]:
     if skipped["count"]:
         kinds = ", ".join(f"{n} {kind}" for kind, n in Counter(s["error"] for s in skipped["scans"]).most_common())
         lines.append(f"skipped {skipped['count']} of {report['n_scans']} scans ({kinds}); reasons in report.json")
-    lines.append(f"{report['n_scans']} scans, {report['n_queries']} queries, {report['loops']} loops at distance <= "
-                 f"{report['threshold']:g}"
-                 + (f", {report['loops_correct']} within 4 m" if "loops_correct" in report else ""))
+    lines.append(
+        f"{report['n_scans']} scans, {report['n_queries']} queries, {report['loops']} loops at distance <= "
+        f"{report['threshold']:g}" + (f", {report['loops_correct']} within 4 m" if "loops_correct" in report else "")
+    )
     timing = report["median_ms"]["total"]
     if timing is not None:
         lines.append(f"median query {timing:.1f} ms; {report['bytes_per_keyframe']:.0f} bytes per keyframe")
@@ -128,17 +176,31 @@ def _summary(report: dict, out: Path) -> list[str]:
     return lines
 
 
-def _write_report(run: SequenceRun, sequence, out: Path, model_name: str, detection: DetectionConfig,
-                  exclusion: int, use_poses: bool, database: PlaceDatabase, error: str | None,
-                  completed: bool) -> dict:
+def _write_report(
+    run: SequenceRun,
+    sequence,
+    out: Path,
+    model_name: str,
+    detection: DetectionConfig,
+    exclusion: int,
+    use_poses: bool,
+    database: PlaceDatabase,
+    error: str | None,
+    completed: bool,
+) -> dict:
     """report.json of a (possibly partial) run; returns it."""
     storage = database.stats()
-    timing_ms = {stage: float(np.median([t[stage] for t in run.timings]) * 1e3) if run.timings else None
-                 for stage in STAGES}
+    timing_ms = {
+        stage: float(np.median([t[stage] for t in run.timings]) * 1e3) if run.timings else None for stage in STAGES
+    }
     report = {
         "sequence": str(sequence.root),
-        "config": {"model": model_name, "detection": detection.to_dict(), "exclusion_frames": exclusion,
-                   "candidates": "pose-prior radius" if use_poses else "faiss top-k global descriptor"},
+        "config": {
+            "model": model_name,
+            "detection": detection.to_dict(),
+            "exclusion_frames": exclusion,
+            "candidates": "pose-prior radius" if use_poses else "faiss top-k global descriptor",
+        },
         "completed": completed,
         "error": error,
         "n_scans": len(sequence),
@@ -157,8 +219,9 @@ def _write_report(run: SequenceRun, sequence, out: Path, model_name: str, detect
     if sequence.poses is not None:
         positions = sequence.positions
         index = {int(f): i for i, f in enumerate(sequence.frame_ids)}
-        correct = [np.linalg.norm(positions[index[m.query_id]] - positions[index[m.candidate_id]]) < 4.0
-                   for m in run.loops]
+        correct = [
+            np.linalg.norm(positions[index[m.query_id]] - positions[index[m.candidate_id]]) < 4.0 for m in run.loops
+        ]
         report["loops_correct"] = int(np.sum(correct))
         p1 = p1_summary(run, sequence, exclusion)
         report["n_revisits"] = p1.pop("n_revisits")

@@ -22,48 +22,105 @@ DEFAULT_METHODS = "findernet,scancontext,scancontext-levelled,m2dp"
 TABLE_METRICS = ("ap_p1", "max_f1_p1", "recall_at_1", "ap_p2", "max_f1_logg3d")
 
 
-def run_detection(*, sequence, out, methods: str = DEFAULT_METHODS, exclusion: Exclusion = Exclusion(),
-                  stride: int = 1, max_frames: int | None = None, options: MethodOptions = MethodOptions(),
-                  progress: bool = True) -> RunResult:
+def run_detection(
+    *,
+    sequence,
+    out,
+    methods: str = DEFAULT_METHODS,
+    exclusion: Exclusion = Exclusion(),
+    stride: int = 1,
+    max_frames: int | None = None,
+    options: MethodOptions = MethodOptions(),
+    progress: bool = True,
+) -> RunResult:
     """Every method on ``sequence``: OUT/report.json and the P1 / P2 curves in OUT/pr_curves.png."""
     evaluation = evaluate_detection(sequence, methods, exclusion, stride, max_frames, options, progress)
     report, out = evaluation.report, Path(out)
-    files = [write_report(out, report),
-             plot_pr_curves(evaluation.results, out / "pr_curves.png", f"{Path(sequence).name}: "
-                            f"{report['n_frames']} scans, {report['n_revisits']} revisit queries")]
+    files = [
+        write_report(out, report),
+        plot_pr_curves(
+            evaluation.results,
+            out / "pr_curves.png",
+            f"{Path(sequence).name}: {report['n_frames']} scans, {report['n_revisits']} revisit queries",
+        ),
+    ]
     lines = [*detection_table(report), f"wrote {out}/report.json and {out}/pr_curves.png"]
     return RunResult(report, lines, files)
 
 
-def run_six_dof(*, sequence, out, levels="0,10,20,30,40,50,60", methods: str = DEFAULT_METHODS,
-                exclusion: Exclusion = Exclusion(), stride: int = 1, max_frames: int | None = None, seed: int = 0,
-                options: MethodOptions = MethodOptions(), progress: bool = True) -> RunResult:
+def run_six_dof(
+    *,
+    sequence,
+    out,
+    levels="0,10,20,30,40,50,60",
+    methods: str = DEFAULT_METHODS,
+    exclusion: Exclusion = Exclusion(),
+    stride: int = 1,
+    max_frames: int | None = None,
+    seed: int = 0,
+    options: MethodOptions = MethodOptions(),
+    progress: bool = True,
+) -> RunResult:
     """Every method at every roll / pitch level: OUT/report.json and Fig 11 in OUT/six_dof.png."""
     report = evaluate_six_dof(sequence, levels, methods, exclusion, stride, max_frames, seed, options, progress)
     out = Path(out)
     files = [write_report(out, report), plot_levels(report, out / "six_dof.png")]
-    lines = [f"levels {report['levels']}", *detection_table(report, metrics=("ap_p1",)),
-             f"wrote {out}/report.json and {out}/six_dof.png"]
+    lines = [
+        f"levels {report['levels']}",
+        *detection_table(report, metrics=("ap_p1",)),
+        f"wrote {out}/report.json and {out}/six_dof.png",
+    ]
     return RunResult(report, lines, files)
 
 
-def run_closure(*, sequence, out, model, grid: DEMConfig, model_name: str = "none", weights=None,
-                config: ClosureConfig = ClosureConfig(), exclusion: Exclusion = Exclusion(),
-                max_distance: float = 4.0, max_pairs: int | None = None, seed: int = 0, negatives: int = 0,
-                progress: bool = True) -> RunResult:
+def run_closure(
+    *,
+    sequence,
+    out,
+    model,
+    grid: DEMConfig,
+    model_name: str = "none",
+    weights=None,
+    config: ClosureConfig = ClosureConfig(),
+    exclusion: Exclusion = Exclusion(),
+    max_distance: float = 4.0,
+    max_pairs: int | None = None,
+    seed: int = 0,
+    negatives: int = 0,
+    progress: bool = True,
+) -> RunResult:
     """Closure on the loop pairs of ``sequence`` (``model`` None: raw DEMs on ``grid``): OUT/report.json,
     pairs.json, negatives.json (when any negative pair closed) and the error histograms in closure_errors.png."""
-    evaluation = evaluate_closure(sequence, model, grid, model_name, weights, config, exclusion, max_distance,
-                                  max_pairs, seed, negatives, progress)
+    evaluation = evaluate_closure(
+        sequence,
+        model,
+        grid,
+        model_name,
+        weights,
+        config,
+        exclusion,
+        max_distance,
+        max_pairs,
+        seed,
+        negatives,
+        progress,
+    )
     report, out = evaluation.report, Path(out)
     files = [write_report(out, report), _write_rows(out / "pairs.json", evaluation.pairs)]
     if evaluation.negatives:
         files.append(_write_rows(out / "negatives.json", evaluation.negatives))
-    files.append(plot_histograms(evaluation.errors, out / "closure_errors.png",
-                                 f"{Path(report['sequence']).name}: closure errors over {report['n_pairs']} loop "
-                                 f"pairs < {max_distance:g} m"))
-    return RunResult(report, [*closure_lines(report, sequence, max_distance),
-                              f"wrote {out}/report.json and closure_errors.png"], files)
+    files.append(
+        plot_histograms(
+            evaluation.errors,
+            out / "closure_errors.png",
+            f"{Path(report['sequence']).name}: closure errors over {report['n_pairs']} loop pairs < {max_distance:g} m",
+        )
+    )
+    return RunResult(
+        report,
+        [*closure_lines(report, sequence, max_distance), f"wrote {out}/report.json and closure_errors.png"],
+        files,
+    )
 
 
 def _write_rows(path: Path, rows: list[dict]) -> Path:
@@ -79,8 +136,10 @@ def detection_table(report: dict, metrics=TABLE_METRICS) -> list[str]:
             return " ".join(cell(v) for v in value)
         return "  n/a" if value is None else f"{value:.3f}"
 
-    lines = [f"{report['n_queries']} queries, {report['n_revisits']} with a revisit < 4 m "
-             f"({report['protocol']['exclusion']})"]
+    lines = [
+        f"{report['n_queries']} queries, {report['n_revisits']} with a revisit < 4 m "
+        f"({report['protocol']['exclusion']})"
+    ]
     for name, values in report["methods"].items():
         lines.append(f"  {name:22s} " + "  ".join(f"{m} {cell(values[m])}" for m in metrics))
     return lines
@@ -88,20 +147,26 @@ def detection_table(report: dict, metrics=TABLE_METRICS) -> list[str]:
 
 def closure_lines(report: dict, sequence, max_distance: float) -> list[str]:
     """Success rates and mean errors of both stages, then the verification's false accepts when measured."""
-    lines = [f"{sequence}: {report['n_pairs']} of {report['n_pairs_total']} loop pairs "
-             f"(< {max_distance:g} m, {report['config']['exclusion']})"]
+    lines = [
+        f"{sequence}: {report['n_pairs']} of {report['n_pairs_total']} loop pairs "
+        f"(< {max_distance:g} m, {report['config']['exclusion']})"
+    ]
     for stage, label in (("dem", "DEM only  "), ("icp", "DEM + GICP")):
         s = report[stage]
-        lines.append(f"{label}: success {s['success_rate']:.1%}, mean error {s['rte_m']:.3f} m / "
-                     f"{s['rre_deg']:.3f} deg (successful), {s['rte_all_m']:.3f} m / {s['rre_all_deg']:.3f} deg "
-                     f"(all), {report['ms_per_pair'][stage]['median']:.1f} ms per pair")
+        lines.append(
+            f"{label}: success {s['success_rate']:.1%}, mean error {s['rte_m']:.3f} m / "
+            f"{s['rre_deg']:.3f} deg (successful), {s['rte_all_m']:.3f} m / {s['rre_all_deg']:.3f} deg "
+            f"(all), {report['ms_per_pair'][stage]['median']:.1f} ms per pair"
+        )
     v = report["verification"]
     if v and v["n_negatives"]:
-        lines.append(f"verification on {v['n_negatives']} pairs > {v['min_distance_m']:g} m apart: accepted with a "
-                     f"wrong pose DEM only {v['dem_false_accept_rate']:.1%}, DEM + GICP "
-                     f"{v['icp_false_accept_rate']:.1%} (accepted at all {v['dem_accept_rate']:.1%} / "
-                     f"{v['icp_accept_rate']:.1%}); loop pairs accepted {report['dem']['accept_rate']:.1%} / "
-                     f"{report['icp']['accept_rate']:.1%}")
+        lines.append(
+            f"verification on {v['n_negatives']} pairs > {v['min_distance_m']:g} m apart: accepted with a "
+            f"wrong pose DEM only {v['dem_false_accept_rate']:.1%}, DEM + GICP "
+            f"{v['icp_false_accept_rate']:.1%} (accepted at all {v['dem_accept_rate']:.1%} / "
+            f"{v['icp_accept_rate']:.1%}); loop pairs accepted {report['dem']['accept_rate']:.1%} / "
+            f"{report['icp']['accept_rate']:.1%}"
+        )
     return lines
 
 
@@ -130,8 +195,12 @@ def plot_levels(report: dict, path: Path) -> Path:
         for name, metrics in report["methods"].items():
             ap = [np.nan if v is None else v for v in metrics["ap_p1"]]
             ax.plot(report["levels"], ap, marker="o", label=name)
-        ax.set(xlabel="roll / pitch level L (deg): uniform in (-L, L), random yaw", ylabel="average precision (P1)",
-               ylim=(0, 1.02), title="6-DOF experiment (seed 7.6, Fig 11)")
+        ax.set(
+            xlabel="roll / pitch level L (deg): uniform in (-L, L), random yaw",
+            ylabel="average precision (P1)",
+            ylim=(0, 1.02),
+            title="6-DOF experiment (seed 7.6, Fig 11)",
+        )
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         fig.tight_layout()
@@ -141,16 +210,19 @@ def plot_levels(report: dict, path: Path) -> Path:
 def plot_histograms(errors: dict[str, np.ndarray], path: Path, title: str) -> Path:
     """Translation and rotation error histograms (log bins) of each stage, success thresholds marked."""
     with figure(path, 1, 2, dpi=110, figsize=(11, 4)) as (fig, axes):
-        for column, (ax, unit, threshold) in enumerate(zip(axes, ("m", "deg"), (SUCCESS_M, SUCCESS_DEG),
-                                                           strict=True)):
+        for column, (ax, unit, threshold) in enumerate(zip(axes, ("m", "deg"), (SUCCESS_M, SUCCESS_DEG), strict=True)):
             values = [errors[stage][:, column] for stage in STAGES]
             finite = np.concatenate([v[np.isfinite(v)] for v in values])
             low = max(1e-4, float(finite.min()) if len(finite) else 1e-3)
             high = max(threshold * 10, float(finite.max()) if len(finite) else 1.0)
             bins = np.logspace(np.log10(low), np.log10(high), 40)
             for stage, v in zip(STAGES, values, strict=True):
-                ax.hist(np.clip(v[np.isfinite(v)], low, high), bins=bins, alpha=0.6,
-                        label=f"{'DEM only' if stage == 'dem' else 'DEM + GICP'} (n={np.isfinite(v).sum()})")
+                ax.hist(
+                    np.clip(v[np.isfinite(v)], low, high),
+                    bins=bins,
+                    alpha=0.6,
+                    label=f"{'DEM only' if stage == 'dem' else 'DEM + GICP'} (n={np.isfinite(v).sum()})",
+                )
             ax.axvline(threshold, color="k", ls="--", lw=1, label=f"success < {threshold:g} {unit}")
             ax.set_xscale("log")
             ax.set_xlabel(f"{'translation' if unit == 'm' else 'rotation'} error ({unit})")

@@ -15,18 +15,21 @@ from findernet.models import FinderNet
 from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION
 
 
-def run_canonicalizer(sequence, *, out, pairs: int = 100, max_deg: float = 60.0, seed: int = 0,
-                      progress: bool = True) -> RunResult:
+def run_canonicalizer(
+    sequence, *, out, pairs: int = 100, max_deg: float = 60.0, seed: int = 0, progress: bool = True
+) -> RunResult:
     """Roll/pitch error of coarse vs fine levelling: ``out``/report.json and canonicalizer_errors.png."""
     result = canonicalizer.run_canonicalizer_experiment(sequence, pairs, max_deg, seed=seed, progress=progress)
     r = result.report
     out = Path(out)
     files = [write_report(out, r), plot_canonicalizer(result.coarse, result.fine, out / "canonicalizer_errors.png")]
-    lines = [f"{r['n']} pairs, rotations up to +-{r['max_deg']} deg: mean |error| roll / pitch",
-             f"  coarse (RANSAC)       {r['coarse_roll_deg']:.3f} / {r['coarse_pitch_deg']:.3f} deg",
-             f"  fine (least squares)  {r['fine_roll_deg']:.3f} / {r['fine_pitch_deg']:.3f} deg",
-             "  seed paper            coarse 3.249 / 4.158, fine 1.260 / 1.352 deg",
-             f"wrote {out}/report.json"]
+    lines = [
+        f"{r['n']} pairs, rotations up to +-{r['max_deg']} deg: mean |error| roll / pitch",
+        f"  coarse (RANSAC)       {r['coarse_roll_deg']:.3f} / {r['coarse_pitch_deg']:.3f} deg",
+        f"  fine (least squares)  {r['fine_roll_deg']:.3f} / {r['fine_pitch_deg']:.3f} deg",
+        "  seed paper            coarse 3.249 / 4.158, fine 1.260 / 1.352 deg",
+        f"wrote {out}/report.json",
+    ]
     return RunResult(r, lines, files)
 
 
@@ -36,8 +39,7 @@ def plot_canonicalizer(coarse: np.ndarray, fine: np.ndarray, path: Path) -> Path
         top = max(float(np.percentile(coarse, 99)), 0.5)
         bins = np.linspace(0, top, 30)
         for ax, column, name in zip(axes, (0, 1), ("roll", "pitch"), strict=True):
-            ax.hist(coarse[:, column], bins=bins, alpha=0.6,
-                    label=f"coarse (mean {coarse[:, column].mean():.2f} deg)")
+            ax.hist(coarse[:, column], bins=bins, alpha=0.6, label=f"coarse (mean {coarse[:, column].mean():.2f} deg)")
             ax.hist(fine[:, column], bins=bins, alpha=0.6, label=f"fine (mean {fine[:, column].mean():.2f} deg)")
             ax.set_xlabel(f"absolute {name} error (deg)")
             ax.legend()
@@ -47,15 +49,35 @@ def plot_canonicalizer(coarse: np.ndarray, fine: np.ndarray, path: Path) -> Path
     return path
 
 
-def run_dyt(sequence, *, out, model: str = "cpu", weights=None, pairs: int = 100, synthetic: int = 20,
-            max_distance: float = 4.0, exclusion: int = 50, seed: int = 0, device: str = "cpu",
-            progress: bool = True) -> RunResult:
+def run_dyt(
+    sequence,
+    *,
+    out,
+    model: str = "cpu",
+    weights=None,
+    pairs: int = 100,
+    synthetic: int = 20,
+    max_distance: float = 4.0,
+    exclusion: int = 50,
+    seed: int = 0,
+    device: str = "cpu",
+    progress: bool = True,
+) -> RunResult:
     """Yaw error of both DYT variants: ``out``/report.json and, with an example to draw, fig9_dyt.png."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    result = dyt.run_dyt_experiment(sequence, pairs, model=model, weights=weights, seed=seed,
-                                    max_distance=max_distance, exclusion=exclusion, synthetic=synthetic,
-                                    device=device, progress=progress)
+    result = dyt.run_dyt_experiment(
+        sequence,
+        pairs,
+        model=model,
+        weights=weights,
+        seed=seed,
+        max_distance=max_distance,
+        exclusion=exclusion,
+        synthetic=synthetic,
+        device=device,
+        progress=progress,
+    )
     r = result.report
     files = [write_report(out, r, indent=1)]
     if result.examples:
@@ -73,8 +95,9 @@ def plot_fig9(examples: list[dict], path: Path) -> Path:
     variant's response over yaw (the spectral one has twin peaks psi, psi + 180: phase correlation picks)."""
     with figure(path, len(examples), 4, dpi=90, figsize=(14, 3.2 * len(examples)), squeeze=False) as (fig, axes):
         for row, example in zip(axes, examples, strict=True):
-            for ax, key, title in zip(row[:3], ("a", "b", "rotated"), ("latent A", "latent B", "A after DYT"),
-                                      strict=True):
+            for ax, key, title in zip(
+                row[:3], ("a", "b", "rotated"), ("latent A", "latent B", "A after DYT"), strict=True
+            ):
                 ax.imshow(example[key], cmap="magma", interpolation="nearest")
                 ax.set_title(f"{title} ({example['label']})" if key == "a" else title, fontsize=9)
                 ax.axis("off")
@@ -90,23 +113,69 @@ def plot_fig9(examples: list[dict], path: Path) -> Path:
     return path
 
 
-def run_bandwidth(sequence, model: FinderNet, *, out, weights: str, scans: int = 100, bits: int = 8,
-                  bits_sweep=(8, 6, 4, 3, 2), budget: int = 2048, ap_sequence=None, ap_stride: int = 1,
-                  ap_max_frames: int | None = None, exclusion: Exclusion = Exclusion(),
-                  top_k: int = 5) -> RunResult:
+def run_bandwidth(
+    sequence,
+    model: FinderNet,
+    *,
+    out,
+    weights: str,
+    scans: int = 100,
+    bits: int = 8,
+    bits_sweep=(8, 6, 4, 3, 2),
+    budget: int = 2048,
+    ap_sequence=None,
+    ap_stride: int = 1,
+    ap_max_frames: int | None = None,
+    exclusion: Exclusion = Exclusion(),
+    top_k: int = 5,
+) -> RunResult:
     """Bytes per keyframe of each representation and the wire latent's P1 AP: ``out``/report.json and table.md."""
-    report = bandwidth.run_bandwidth(sequence, model, scans, bits, bits_sweep, ap_sequence, ap_stride, ap_max_frames,
-                                     exclusion, top_k, weights, budget)
+    report = bandwidth.run_bandwidth(
+        sequence,
+        model,
+        scans,
+        bits,
+        bits_sweep,
+        ap_sequence,
+        ap_stride,
+        ap_max_frames,
+        exclusion,
+        top_k,
+        weights,
+        budget,
+    )
     return _with_markdown(report, bandwidth.markdown_table(report), Path(out), "table.md")
 
 
-def run_multi_robot(database, queries, model: FinderNet, *, out, weights: str, bits: int = 8,
-                    top_k: int = INTER_ROBOT_DETECTION.top_k, verify: int = INTER_ROBOT_DETECTION.verify,
-                    stride: int = 1, max_frames: int | None = None, dyt_prior: bool = True,
-                    submap: SubmapConfig = SubmapConfig()) -> RunResult:
+def run_multi_robot(
+    database,
+    queries,
+    model: FinderNet,
+    *,
+    out,
+    weights: str,
+    bits: int = 8,
+    top_k: int = INTER_ROBOT_DETECTION.top_k,
+    verify: int = INTER_ROBOT_DETECTION.verify,
+    stride: int = 1,
+    max_frames: int | None = None,
+    dyt_prior: bool = True,
+    submap: SubmapConfig = SubmapConfig(),
+) -> RunResult:
     """Robot B's queries against robot A's database through the wire: ``out``/report.json and summary.md."""
-    report = multi_robot.run_multi_robot(database, queries, model, bits, top_k, stride, max_frames,
-                                         dyt_prior=dyt_prior, weights=weights, verify=verify, submap=submap)
+    report = multi_robot.run_multi_robot(
+        database,
+        queries,
+        model,
+        bits,
+        top_k,
+        stride,
+        max_frames,
+        dyt_prior=dyt_prior,
+        weights=weights,
+        verify=verify,
+        submap=submap,
+    )
     return _with_markdown(report, multi_robot.markdown_summary(report), Path(out), "summary.md")
 
 

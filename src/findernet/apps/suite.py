@@ -61,9 +61,14 @@ class SuiteSet:
 
 
 REAL_SETS = (
-    SuiteSet("nclt_keyframes", "real", TASKS,
-             "NCLT 2013-01-10, 400 voxel-filtered HDL-32E keyframes (2-5k points) on a Segway, opposite-direction "
-             "revisit, SLAM + RTK truth", past_only=True),
+    SuiteSet(
+        "nclt_keyframes",
+        "real",
+        TASKS,
+        "NCLT 2013-01-10, 400 voxel-filtered HDL-32E keyframes (2-5k points) on a Segway, opposite-direction "
+        "revisit, SLAM + RTK truth",
+        past_only=True,
+    ),
     SuiteSet("kitti00_head", "real", ("canonicalizer",), "KITTI 00, 12 frames, HDL-64E (no loop: front end only)"),
 )
 
@@ -71,8 +76,9 @@ REAL_SETS = (
 def held_out_sets(small: bool) -> tuple[SuiteSet, ...]:
     """The held-out simulated sets of ``findernet.eval.heldout`` as suite sets: the tiny ones or the full ones."""
     sets = SMALL_SETS if small else HELD_OUT_SETS
-    return tuple(SuiteSet(s.name, "held-out simulated", TASKS, f"{s.description} Holds out: {s.holds_out}.")
-                 for s in sets)
+    return tuple(
+        SuiteSet(s.name, "held-out simulated", TASKS, f"{s.description} Holds out: {s.holds_out}.") for s in sets
+    )
 
 
 def suite_sets(small: bool = False) -> tuple[SuiteSet, ...]:
@@ -93,21 +99,35 @@ def choose_sets(small: bool = False, names: str | None = None) -> tuple[SuiteSet
     return tuple(known[name] for name in wanted)
 
 
-def _run_task(task: str, sequence: Path, out: Path, suite_set: SuiteSet, model: str, weights, pairs: int,
-              progress: bool) -> dict:
+def _run_task(
+    task: str, sequence: Path, out: Path, suite_set: SuiteSet, model: str, weights, pairs: int, progress: bool
+) -> dict:
     """One task of one set, its report written under ``out``; returns the report."""
     if task == "detection":
         options = MethodOptions(model=model, weights=weights, max_p2_model_pairs=0)
-        return run_detection(sequence=sequence, out=out, methods=",".join(DETECTION_METHODS),
-                             exclusion=Exclusion(past_only=suite_set.past_only), options=options,
-                             progress=progress).report
+        return run_detection(
+            sequence=sequence,
+            out=out,
+            methods=",".join(DETECTION_METHODS),
+            exclusion=Exclusion(past_only=suite_set.past_only),
+            options=options,
+            progress=progress,
+        ).report
     if task == "canonicalizer":
         return run_canonicalizer(sequence, out=out, pairs=pairs, max_deg=60.0, progress=progress).report
     if task == "dyt":
         return run_dyt(sequence, out=out, model=model, weights=weights, pairs=pairs, progress=progress).report
     closure, grid = closure_model(model, weights=weights)
-    return run_closure(sequence=sequence, out=out, model=closure, grid=grid, model_name=model, weights=weights,
-                       max_pairs=pairs, progress=progress).report
+    return run_closure(
+        sequence=sequence,
+        out=out,
+        model=closure,
+        grid=grid,
+        model_name=model,
+        weights=weights,
+        max_pairs=pairs,
+        progress=progress,
+    ).report
 
 
 def _row(suite_set: SuiteSet, reports: dict) -> dict:
@@ -140,13 +160,24 @@ def _row(suite_set: SuiteSet, reports: dict) -> dict:
 
 
 COLUMNS = (  # (report key, markdown header)
-    ("scans", "scans"), ("points_per_scan", "points"), ("revisit_queries", "revisits"),
-    ("p1_ap/findernet", "FinderNet"), ("p1_ap/findernet-network", "network alone"),
-    ("p1_ap/scancontext", "Scan Context"), ("p1_ap/scancontext-levelled", "levelled SC"), ("p1_ap/m2dp", "M2DP"),
-    ("candidate_recall/findernet", "FinderNet recall@10"), ("candidate_recall/scancontext", "SC recall@10"),
-    ("canonicalizer_fine_roll_deg", "tilt roll °"), ("canonicalizer_fine_pitch_deg", "tilt pitch °"),
-    ("canonicalizer_over_5deg", "tilt > 5°"), ("dyt_mean_deg", "DYT mean °"), ("dyt_p95_deg", "DYT p95 °"),
-    ("dyt_flips", "DYT > 90°"), ("closure_success", "closure success"), ("closure_m", "closure m"),
+    ("scans", "scans"),
+    ("points_per_scan", "points"),
+    ("revisit_queries", "revisits"),
+    ("p1_ap/findernet", "FinderNet"),
+    ("p1_ap/findernet-network", "network alone"),
+    ("p1_ap/scancontext", "Scan Context"),
+    ("p1_ap/scancontext-levelled", "levelled SC"),
+    ("p1_ap/m2dp", "M2DP"),
+    ("candidate_recall/findernet", "FinderNet recall@10"),
+    ("candidate_recall/scancontext", "SC recall@10"),
+    ("canonicalizer_fine_roll_deg", "tilt roll °"),
+    ("canonicalizer_fine_pitch_deg", "tilt pitch °"),
+    ("canonicalizer_over_5deg", "tilt > 5°"),
+    ("dyt_mean_deg", "DYT mean °"),
+    ("dyt_p95_deg", "DYT p95 °"),
+    ("dyt_flips", "DYT > 90°"),
+    ("closure_success", "closure success"),
+    ("closure_m", "closure m"),
     ("closure_deg", "closure °"),
 )
 
@@ -168,8 +199,18 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run(*, out, sets: tuple[SuiteSet, ...] | None = None, data_root=None, sim_root=None, model: str = "cpu",
-        weights=None, pairs: int = 100, progress: bool = True, log: Callable[[str], None] = print) -> RunResult:
+def run(
+    *,
+    out,
+    sets: tuple[SuiteSet, ...] | None = None,
+    data_root=None,
+    sim_root=None,
+    model: str = "cpu",
+    weights=None,
+    pairs: int = 100,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> RunResult:
     """Run every task of every set (keeping tasks a previous run finished); write report.json and suite.md.
 
     ``log`` gets a line as each task starts, fails or a set is skipped; the result's lines are the table, the
@@ -209,15 +250,22 @@ def run(*, out, sets: tuple[SuiteSet, ...] | None = None, data_root=None, sim_ro
         if suite_set.kind != "real":
             row["points_per_scan"] = median_points(sequence)
         rows.append({**row, "description": suite_set.description, "sequence": str(sequence)})
-    report = json_safe({
-        "config": model, "weights": None if weights is None else str(weights),
-        "pairs": pairs, "data_root": str(data_root),
-        "detection_methods": list(DETECTION_METHODS), "rows": rows, "skipped_sets": skipped,
-        "failures": failures, "seconds": seconds,
-        "protocol": "P1/P2 as docs/evaluation.md (4 m, 50-frame exclusion; NCLT past-only); canonicalizer: random "
-                    "roll/pitch up to +-60 deg on pairs < 4 m; DYT: revisit pairs < 4 m, > 50 frames apart; "
-                    "closure: DEM stage on decoded DEMs, success < 2 m and < 5 deg",
-    })
+    report = json_safe(
+        {
+            "config": model,
+            "weights": None if weights is None else str(weights),
+            "pairs": pairs,
+            "data_root": str(data_root),
+            "detection_methods": list(DETECTION_METHODS),
+            "rows": rows,
+            "skipped_sets": skipped,
+            "failures": failures,
+            "seconds": seconds,
+            "protocol": "P1/P2 as docs/evaluation.md (4 m, 50-frame exclusion; NCLT past-only); canonicalizer: random "
+            "roll/pitch up to +-60 deg on pairs < 4 m; DYT: revisit pairs < 4 m, > 50 frames apart; "
+            "closure: DEM stage on decoded DEMs, success < 2 m and < 5 deg",
+        }
+    )
     table = markdown_table(rows)
     report_path, table_path = write_report(out_dir, report), out_dir / "suite.md"
     table_path.write_text(table)

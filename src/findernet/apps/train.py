@@ -48,22 +48,43 @@ def _epoch_writer(out: Path, progress: bool):
     def on_epoch(rows: list[dict]) -> None:
         row = rows[-1]
         if progress:
-            print(f"epoch {row['epoch']}: loss {row['loss']:.4f} (triplet {row['triplet_loss']:.4f}, recon "
-                  f"{row['recon_loss']:.5f}), val AP(P1) {row['val_ap_p1']:.3f}, R@1 {row['val_recall_at_1']:.3f}")
+            print(
+                f"epoch {row['epoch']}: loss {row['loss']:.4f} (triplet {row['triplet_loss']:.4f}, recon "
+                f"{row['recon_loss']:.5f}), val AP(P1) {row['val_ap_p1']:.3f}, R@1 {row['val_recall_at_1']:.3f}"
+            )
         plot_curves(rows, out / CURVES_FILE)
 
     return on_epoch
 
 
-def run_train(*, sequences: Sequence[Path], val: Path | None, out: Path, model: str = "cpu",
-              config: TrainConfig = TrainConfig(), device: str = "cpu", resume: bool = False,
-              init: Path | None = None, progress: bool = True) -> RunResult:
+def run_train(
+    *,
+    sequences: Sequence[Path],
+    val: Path | None,
+    out: Path,
+    model: str = "cpu",
+    config: TrainConfig = TrainConfig(),
+    device: str = "cpu",
+    resume: bool = False,
+    init: Path | None = None,
+    progress: bool = True,
+) -> RunResult:
     """Train (or resume) into ``out``; rank 0 of a torchrun launch alone writes report.json and reports it."""
     from findernet.distributed import ranks_from_env
 
     out = Path(out)
-    report = train(sequences, val, out, model, config, device=device, resume=resume, progress=progress,
-                   init_weights=init, on_epoch=_epoch_writer(out, progress))
+    report = train(
+        sequences,
+        val,
+        out,
+        model,
+        config,
+        device=device,
+        resume=resume,
+        progress=progress,
+        init_weights=init,
+        on_epoch=_epoch_writer(out, progress),
+    )
     if not ranks_from_env().main:
         return RunResult(report)
     path = write_report(out, report, indent=1)
@@ -71,8 +92,15 @@ def run_train(*, sequences: Sequence[Path], val: Path | None, out: Path, model: 
     return RunResult(report, [line], [out / WEIGHTS_FILE, out / "metrics.csv", out / CURVES_FILE, path])
 
 
-def run_recipe(*, out: Path, data: Path | None = None, models: Sequence[str] = ("cpu", "paper"),
-               epochs: int | None = None, device: str = "cpu", install: Path | None = None) -> RunResult:
+def run_recipe(
+    *,
+    out: Path,
+    data: Path | None = None,
+    models: Sequence[str] = ("cpu", "paper"),
+    epochs: int | None = None,
+    device: str = "cpu",
+    install: Path | None = None,
+) -> RunResult:
     """Simulate, train each configuration (resumable), and install weights + model cards into ``install``
     (default: the package's findernet/weights); the report holds the cards by configuration."""
     import torch
@@ -88,8 +116,15 @@ def run_recipe(*, out: Path, data: Path | None = None, models: Sequence[str] = (
         config = RECIPE_TRAINING[name]
         if epochs:
             config = TrainConfig.from_dict({**config.to_dict(), "epochs": epochs})
-        report = run_train(sequences=train_folders, val=val_folder, out=out / name, model=name, config=config,
-                           device=device, resume=True).report
+        report = run_train(
+            sequences=train_folders,
+            val=val_folder,
+            out=out / name,
+            model=name,
+            config=config,
+            device=device,
+            resume=True,
+        ).report
         model = load_weights(FinderNet(ModelConfig.named(name)), out / name / WEIGHTS_FILE)
         model.config = calibrate_decoder(model, val_folder, out / name / "cache")
         weights = save_weights(model, install / f"{name}.safetensors", half=RECIPE_HALF[name])

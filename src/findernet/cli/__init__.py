@@ -45,12 +45,21 @@ def build_parser() -> argparse.ArgumentParser:
 def _add_common(parser, default) -> None:
     """--threads and --config, accepted before the command and after it (after it wins: a sub-command's value
     replaces the top level's, so only the top level has a default)."""
-    parser.add_argument("--threads", type=COUNT, default=default,
-                        help="CPU threads of torch, FAISS and BLAS (default $FINDERNET_THREADS or 1; 1 is fastest "
-                        "on a busy machine)")
-    parser.add_argument("--config", dest="config_file", type=Path, default=default, metavar="FILE",
-                        help="options from a YAML or TOML file, e.g. the config.yaml of an earlier run (flags given "
-                        "here win); the model is chosen with --model")
+    parser.add_argument(
+        "--threads",
+        type=COUNT,
+        default=default,
+        help="CPU threads of torch, FAISS and BLAS (default $FINDERNET_THREADS or 1; 1 is fastest on a busy machine)",
+    )
+    parser.add_argument(
+        "--config",
+        dest="config_file",
+        type=Path,
+        default=default,
+        metavar="FILE",
+        help="options from a YAML or TOML file, e.g. the config.yaml of an earlier run (flags given "
+        "here win); the model is chosen with --model",
+    )
 
 
 def main(argv=None) -> int:
@@ -80,8 +89,11 @@ def main(argv=None) -> int:
     except Exception as exc:  # a library's own failure: one line, the traceback only on request
         if os.environ.get("FINDERNET_TRACEBACK"):
             raise
-        print(f"findernet: error: unexpected {type(exc).__name__}: {exc} (a bug: please report it; "
-              "FINDERNET_TRACEBACK=1 shows the traceback)", file=sys.stderr)
+        print(
+            f"findernet: error: unexpected {type(exc).__name__}: {exc} (a bug: please report it; "
+            "FINDERNET_TRACEBACK=1 shows the traceback)",
+            file=sys.stderr,
+        )
         return 3
     return int(result or 0)
 

@@ -20,6 +20,5 @@ def register(commands, experiment, evaluate):
 def run_demo(args):
     from findernet.apps import demo
 
-    result = demo.run(out=args.out, frames=args.frames, seed=args.seed, full=not args.frontend_only,
-                      rerun=args.rerun)
+    result = demo.run(out=args.out, frames=args.frames, seed=args.seed, full=not args.frontend_only, rerun=args.rerun)
     print(result.summary())

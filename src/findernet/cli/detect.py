@@ -32,31 +32,55 @@ DETECTION_OPTIONS = {
 
 def register(commands, experiment, evaluate):
     p = commands.add_parser(
-        "detect", help="find loops in a sequence: query each scan against the older ones, then store it",
+        "detect",
+        help="find loops in a sequence: query each scan against the older ones, then store it",
         description="Process a KITTI-layout sequence in order. Each scan is canonicalized, rasterized and "
         "encoded, queried against the stored keyframes outside the exclusion window (FAISS top-k on the "
         "global descriptor, or the pose-prior radius with --use-poses; then DYT + Difference-CNN re-ranking, "
         "then DEM-registration verification of the best --verify), and added to the place database together with "
         "what it found. loops.csv (query, match, distance, yaw_deg, fitness) and best_matches.csv grow as scans "
         "are processed; report.json says whether the run completed and which scans were skipped. An interrupted "
-        "run continues with --resume and ends as an uninterrupted one would.")
+        "run continues with --resume and ends as an uninterrupted one would.",
+    )
     add_sequence(p)
     add_out(p)
     add_model(p)
-    add_config_options(p, DetectionConfig, DETECTION_OPTIONS,
-                       types={"threshold": number(), "top_k": COUNT, "verify": NON_NEGATIVE, "radius": METRES})
-    p.add_argument("--exclusion", type=NON_NEGATIVE, default=50,
-                   help="the most recent scans a query may not match (default 50 frames)")
-    p.add_argument("--use-poses", action="store_true",
-                   help="use the sequence's poses as pose priors (radius search) instead of FAISS")
-    p.add_argument("--db", type=Path, default=None,
-                   help="place database to create, or to continue with --resume (default OUT/places.db)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the run that left the place database (same model and detection options "
-                   "required); the scans it stored are not processed again")
-    p.add_argument("--skip-invalid", action=argparse.BooleanOptionalAction, default=True,
-                   help="skip scans that cannot be read or levelled, listed in report.json (default); "
-                   "--no-skip-invalid stops at the first one")
+    add_config_options(
+        p,
+        DetectionConfig,
+        DETECTION_OPTIONS,
+        types={"threshold": number(), "top_k": COUNT, "verify": NON_NEGATIVE, "radius": METRES},
+    )
+    p.add_argument(
+        "--exclusion",
+        type=NON_NEGATIVE,
+        default=50,
+        help="the most recent scans a query may not match (default 50 frames)",
+    )
+    p.add_argument(
+        "--use-poses",
+        action="store_true",
+        help="use the sequence's poses as pose priors (radius search) instead of FAISS",
+    )
+    p.add_argument(
+        "--db",
+        type=Path,
+        default=None,
+        help="place database to create, or to continue with --resume (default OUT/places.db)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run that left the place database (same model and detection options "
+        "required); the scans it stored are not processed again",
+    )
+    p.add_argument(
+        "--skip-invalid",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="skip scans that cannot be read or levelled, listed in report.json (default); "
+        "--no-skip-invalid stops at the first one",
+    )
     add_device(p)
     add_rerun(p)
     p.set_defaults(func=run_detect)
@@ -67,8 +91,17 @@ def run_detect(args):
     from findernet.models import load_model
 
     model = load_model(args.model, device=args.device, weights=args.weights)
-    result = detect.run(sequence=args.sequence, out=args.out, model=model, model_name=args.model,
-                        detection=config_from_options(DetectionConfig, args, DETECTION_OPTIONS),
-                        exclusion=args.exclusion, db=args.db, use_poses=args.use_poses,
-                        skip_invalid=args.skip_invalid, resume=args.resume, rerun=args.rerun)
+    result = detect.run(
+        sequence=args.sequence,
+        out=args.out,
+        model=model,
+        model_name=args.model,
+        detection=config_from_options(DetectionConfig, args, DETECTION_OPTIONS),
+        exclusion=args.exclusion,
+        db=args.db,
+        use_poses=args.use_poses,
+        skip_invalid=args.skip_invalid,
+        resume=args.resume,
+        rerun=args.rerun,
+    )
     print(result.summary())

@@ -33,8 +33,9 @@ def _add_canonicalizer(experiment):
     p = experiment.add_parser("canonicalizer", help="roll/pitch error of coarse vs fine ground alignment (seed 7.5.1)")
     add_sequence(p, help="KITTI-layout sequence folder")
     p.add_argument("--pairs", type=COUNT, default=100, help="pairs of scans < 4 m apart to rotate (default 100)")
-    p.add_argument("--max-deg", type=number(0, 90), default=60.0,
-                   help="roll/pitch drawn uniformly in +-this, 0-90 (default 60)")
+    p.add_argument(
+        "--max-deg", type=number(0, 90), default=60.0, help="roll/pitch drawn uniformly in +-this, 0-90 (default 60)"
+    )
     add_seed(p)
     add_out(p, default=Path("canonicalizer"))
     p.set_defaults(func=_run_canonicalizer)
@@ -49,20 +50,26 @@ def _run_canonicalizer(args):
 
 def _add_bandwidth(experiment):
     p = experiment.add_parser(
-        "bandwidth", help="bytes per keyframe: raw cloud, range image, DEM, latent, latent on the wire (Table 6)",
+        "bandwidth",
+        help="bytes per keyframe: raw cloud, range image, DEM, latent, latent on the wire (Table 6)",
         description="Seed 7.5.2 / Table 6 on your frames: mean bytes per keyframe of the raw cloud, a 64 x 1024 "
         "range image (uint16 cm + zstd-19), the DEM (uint8 0.1 m + zstd-19), the float32 latent and the wire "
         "message, with ratios to raw; plus P1 AP of the wire latent against the float latent for each "
         "quantization width, on --ap-sequence (default: --sequence, if it has revisits). Writes report.json "
-        "and table.md.")
+        "and table.md.",
+    )
     add_sequence(p, help="KITTI-layout folder whose scans are measured")
     p.add_argument("--scans", type=COUNT, default=100, help="scans measured from the start (default 100)")
     add_out(p)
     add_model(p)
     p.add_argument("--bits", type=BITS, default=8, help="wire quantization bits reported as latent_wire (default 8)")
     p.add_argument("--bits-sweep", default="8,6,4,3,2", help="other widths measured (default 8,6,4,3,2)")
-    p.add_argument("--budget", type=NON_NEGATIVE, default=2048,
-                   help="also report the widths rate control picks to fit this many bytes (default 2048)")
+    p.add_argument(
+        "--budget",
+        type=NON_NEGATIVE,
+        default=2048,
+        help="also report the widths rate control picks to fit this many bytes (default 2048)",
+    )
     p.add_argument("--ap-sequence", type=Path, default=None, help="sequence with revisits for the P1 AP comparison")
     p.add_argument("--ap-stride", type=COUNT, default=1, help="use every K-th scan of the AP sequence (default 1)")
     p.add_argument("--ap-max-frames", type=COUNT, default=None, help="at most N scans of the AP sequence")
@@ -83,31 +90,52 @@ def _run_bandwidth(args):
     if not all(1 <= b <= 8 for b in sweep):
         raise ConfigError("quantization widths must lie in 1..8 bits")
     model = get_model(args.model, args.weights)
-    result = run_bandwidth(args.sequence, model, out=args.out, weights=str(args.weights or f"shipped {args.model}"),
-                           scans=args.scans, bits=args.bits, bits_sweep=sweep, budget=args.budget,
-                           ap_sequence=args.ap_sequence, ap_stride=args.ap_stride, ap_max_frames=args.ap_max_frames,
-                           exclusion=Exclusion(frames=args.exclusion), top_k=args.top_k)
+    result = run_bandwidth(
+        args.sequence,
+        model,
+        out=args.out,
+        weights=str(args.weights or f"shipped {args.model}"),
+        scans=args.scans,
+        bits=args.bits,
+        bits_sweep=sweep,
+        budget=args.budget,
+        ap_sequence=args.ap_sequence,
+        ap_stride=args.ap_stride,
+        ap_max_frames=args.ap_max_frames,
+        exclusion=Exclusion(frames=args.exclusion),
+        top_k=args.top_k,
+    )
     print(result.summary())
 
 
 def _add_multi_robot(experiment):
     p = experiment.add_parser(
-        "multi-robot", help="inter-robot loop detection and closure: robot A's database, robot B's queries",
+        "multi-robot",
+        help="inter-robot loop detection and closure: robot A's database, robot B's queries",
         description="Seed 7.5.3: every scan of both robots goes through the front-end and the wire format; "
         "each query of B is matched against all of A's keyframes (P1 AP, no exclusion), and loops are "
         "closed on the decoded DEMs (DYT yaw prior, no raw clouds). Both folders need poses in one shared "
         "world frame (e.g. 'findernet simulate --trajectory multi' writes robot_a/ and robot_b/). Writes "
-        "report.json and summary.md.")
+        "report.json and summary.md.",
+    )
     p.add_argument("--database", type=Path, required=True, help="robot A's sequence folder (the database)")
     p.add_argument("--queries", type=Path, required=True, help="robot B's sequence folder (the queries)")
     add_out(p)
     add_model(p)
     p.add_argument("--bits", type=BITS, default=8, help="wire quantization bits, 1-8 (default 8)")
-    p.add_argument("--top-k", type=COUNT, default=None, help="descriptor candidates re-ranked per query (default "
-                   "300, as the agents' detector)")
-    p.add_argument("--verify", type=NON_NEGATIVE, default=None,
-                   help="best re-ranked candidates verified on their decoded DEMs (default 60, as the agents' "
-                   "detector; 0 = the network's distance alone)")
+    p.add_argument(
+        "--top-k",
+        type=COUNT,
+        default=None,
+        help="descriptor candidates re-ranked per query (default 300, as the agents' detector)",
+    )
+    p.add_argument(
+        "--verify",
+        type=NON_NEGATIVE,
+        default=None,
+        help="best re-ranked candidates verified on their decoded DEMs (default 60, as the agents' "
+        "detector; 0 = the network's distance alone)",
+    )
     p.add_argument("--stride", type=COUNT, default=1, help="use every K-th scan of both robots (default 1)")
     p.add_argument("--max-frames", type=COUNT, default=None, help="at most N scans per robot (after --stride)")
     p.add_argument("--no-dyt-prior", action="store_true", help="closure yaw searched over the full circle")
@@ -129,10 +157,20 @@ def _run_multi_robot(args):
 
     model = get_model(args.model, args.weights)
     detection = inter_robot_detection(args)
-    result = run_multi_robot(args.database, args.queries, model, out=args.out,
-                             weights=str(args.weights or f"shipped {args.model}"), bits=args.bits,
-                             top_k=detection.top_k, verify=detection.verify, stride=args.stride,
-                             max_frames=args.max_frames, dyt_prior=not args.no_dyt_prior, submap=submap_config(args))
+    result = run_multi_robot(
+        args.database,
+        args.queries,
+        model,
+        out=args.out,
+        weights=str(args.weights or f"shipped {args.model}"),
+        bits=args.bits,
+        top_k=detection.top_k,
+        verify=detection.verify,
+        stride=args.stride,
+        max_frames=args.max_frames,
+        dyt_prior=not args.no_dyt_prior,
+        submap=submap_config(args),
+    )
     print(result.summary())
 
 
@@ -140,11 +178,16 @@ def _add_dyt(experiment):
     p = experiment.add_parser("dyt", help="yaw error of both DYT variants on revisit pairs + known yaws (seed 7.5.1)")
     add_sequence(p, help="KITTI-layout sequence folder with poses")
     p.add_argument("--pairs", type=COUNT, default=100, help="scan pairs < 4 m apart (default 100)")
-    p.add_argument("--synthetic", type=NON_NEGATIVE, default=20,
-                   help="scans turned by a known yaw (0, 45, 90, 135, 180, 270 deg, then random; default 20)")
+    p.add_argument(
+        "--synthetic",
+        type=NON_NEGATIVE,
+        default=20,
+        help="scans turned by a known yaw (0, 45, 90, 135, 180, 270 deg, then random; default 20)",
+    )
     add_model(p)
-    p.add_argument("--exclusion", type=NON_NEGATIVE, default=50,
-                   help="revisits are > this many frames apart (default 50)")
+    p.add_argument(
+        "--exclusion", type=NON_NEGATIVE, default=50, help="revisits are > this many frames apart (default 50)"
+    )
     p.add_argument("--max-distance", type=METRES, default=4.0, help="pair distance limit in metres (default 4)")
     add_seed(p)
     add_device(p)
@@ -155,7 +198,16 @@ def _add_dyt(experiment):
 def _run_dyt(args):
     from findernet.apps.experiments import run_dyt
 
-    result = run_dyt(args.sequence, out=args.out, model=args.model, weights=args.weights, pairs=args.pairs,
-                     synthetic=args.synthetic, max_distance=args.max_distance, exclusion=args.exclusion,
-                     seed=args.seed, device=args.device)
+    result = run_dyt(
+        args.sequence,
+        out=args.out,
+        model=args.model,
+        weights=args.weights,
+        pairs=args.pairs,
+        synthetic=args.synthetic,
+        max_distance=args.max_distance,
+        exclusion=args.exclusion,
+        seed=args.seed,
+        device=args.device,
+    )
     print(result.summary())

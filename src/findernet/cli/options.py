@@ -117,16 +117,24 @@ def add_seed(parser, help: str = "random seed (default 0)"):
 
 
 def add_rerun(parser):
-    parser.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
-                        help="also write a 3D recording for the Rerun viewer (needs findernet[viewer]; "
-                        "docs/viewer.md)")
+    parser.add_argument(
+        "--rerun",
+        type=Path,
+        default=None,
+        metavar="FILE.rrd",
+        help="also write a 3D recording for the Rerun viewer (needs findernet[viewer]; docs/viewer.md)",
+    )
 
 
 def add_submap(parser):
     """--submap-scans and --submap-step: keyframes merged from several of the robot's scans."""
-    parser.add_argument("--submap-scans", type=COUNT, default=1,
-                        help="scans merged into each keyframe, the newest included, moved into its frame by the "
-                        "sequence's poses (default 1: each scan alone; drones at altitude: 20 with --submap-step 2)")
+    parser.add_argument(
+        "--submap-scans",
+        type=COUNT,
+        default=1,
+        help="scans merged into each keyframe, the newest included, moved into its frame by the "
+        "sequence's poses (default 1: each scan alone; drones at altitude: 20 with --submap-step 2)",
+    )
     parser.add_argument("--submap-step", type=COUNT, default=1, help="scans between two merged scans (default 1)")
 
 

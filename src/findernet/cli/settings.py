@@ -62,7 +62,7 @@ def _command(parser, argv: list[str]) -> tuple[list[str], argparse.ArgumentParse
     """The sub-command named by the leading words of ``argv`` (after any top-level options)."""
     words = [w for w in argv if not w.startswith("-")]
     for names, command in sorted(runnable_commands(parser), key=lambda item: -len(item[0])):
-        if any(words[k:k + len(names)] == names for k in range(min(len(words), 3))):
+        if any(words[k : k + len(names)] == names for k in range(min(len(words), 3))):
             return names, command
     raise ConfigError("--config: name the command it is for, e.g. 'findernet detect --config FILE'")
 
@@ -76,15 +76,18 @@ def apply_config_file(parser, argv: list[str]) -> None:
     words, command = _command(parser, argv)
     if "options" in values:  # a config.yaml as runs write it
         if values.get("command", " ".join(words)) != " ".join(words):
-            raise ConfigError(f"--config {path}: written by 'findernet {values['command']}', not "
-                              f"'findernet {' '.join(words)}'")
+            raise ConfigError(
+                f"--config {path}: written by 'findernet {values['command']}', not 'findernet {' '.join(words)}'"
+            )
         values = values["options"] or {}
     actions = {a.dest: a for a in command._actions if a.dest not in INTERNAL | {"help"}}
     for key, value in values.items():
         action = actions.get(str(key).replace("-", "_"))
         if action is None:
-            raise ConfigError(f"--config {path}: 'findernet {' '.join(words)}' has no option {key!r}; known: "
-                              f"{', '.join(sorted(actions))}")
+            raise ConfigError(
+                f"--config {path}: 'findernet {' '.join(words)}' has no option {key!r}; known: "
+                f"{', '.join(sorted(actions))}"
+            )
         command.set_defaults(**{action.dest: _converted(action, value, f"--config {path}: {key}")})
         action.required = False
         if not action.option_strings:

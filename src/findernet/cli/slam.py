@@ -46,63 +46,117 @@ def parse_odometry(text: str):
     if text in ODOMETRY_KINDS:
         return text
     if not Path(text).is_file():
-        raise argparse.ArgumentTypeError(f"expected kiss, poses or an existing KITTI / TUM trajectory file, "
-                                         f"got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"expected kiss, poses or an existing KITTI / TUM trajectory file, got {text!r}"
+        )
     return Path(text)
 
 
 def register(commands, experiment, evaluate):
     p = commands.add_parser(
-        "slam", help="LiDAR SLAM: KISS-ICP odometry + FinderNet loop closures on a GTSAM iSAM2 pose graph",
+        "slam",
+        help="LiDAR SLAM: KISS-ICP odometry + FinderNet loop closures on a GTSAM iSAM2 pose graph",
         description="Odometry (KISS-ICP, or your own: a trajectory file with --odometry FILE, a bag's topic with "
         "--odometry-topic), keyframes, FinderNet "
         "loop candidates within 15 m of the current estimate (growing with the distance since the last loop, "
         "plus the best by global descriptor), "
         "closure, robust loop factors and iSAM2. Writes optimized/odometry trajectories (KITTI and TUM), "
-        "pose_graph.g2o, loops.csv, report.json and trajectory.png to --out.")
+        "pose_graph.g2o, loops.csv, report.json and trajectory.png to --out.",
+    )
     source = p.add_mutually_exclusive_group(required=True)
     add_sequence(source, required=False)
     source.add_argument("--bag", type=Path, help="ROS1 .bag, or ROS2 bag folder / .mcap / .db3, of PointCloud2")
     p.add_argument("--topic", default="/points", help="PointCloud2 topic of --bag (default /points)")
-    p.add_argument("--odometry-topic", default=None, metavar="TOPIC",
-                   help="needs --bag: your odometry from this nav_msgs/Odometry (pose.pose) or "
-                   "geometry_msgs/PoseStamped (pose) topic of the same bag, interpolated at each scan's stamp; loops "
-                   "are closed on it as with --odometry FILE (docs/odometry.md)")
+    p.add_argument(
+        "--odometry-topic",
+        default=None,
+        metavar="TOPIC",
+        help="needs --bag: your odometry from this nav_msgs/Odometry (pose.pose) or "
+        "geometry_msgs/PoseStamped (pose) topic of the same bag, interpolated at each scan's stamp; loops "
+        "are closed on it as with --odometry FILE (docs/odometry.md)",
+    )
     add_out(p, default=Path("slam-out"))
-    p.add_argument("--odometry", type=parse_odometry, default=None, metavar="{kiss,poses,FILE}",
-                   help="kiss: KISS-ICP on the scans (default); poses: ground truth with --drift injected "
-                   "(controlled tests); FILE: your own odometry as a KITTI (12 numbers per line) or TUM "
-                   "(t x y z qx qy qz qw) trajectory, one pose per scan or, TUM, interpolated at times.txt or a bag's "
-                   "stamps (docs/odometry.md)")
-    p.add_argument("--drift", type=parse_drift, default=0.01,
-                   help="drift injected by --odometry poses, a fraction or a percentage (default 0.01 = 1%%)")
-    p.add_argument("--loops", choices=["findernet", "ground-truth", "none"], default="findernet",
-                   help="loop source: FinderNet with the shipped weights (default), an oracle from the ground "
-                   "truth, or none (odometry only)")
+    p.add_argument(
+        "--odometry",
+        type=parse_odometry,
+        default=None,
+        metavar="{kiss,poses,FILE}",
+        help="kiss: KISS-ICP on the scans (default); poses: ground truth with --drift injected "
+        "(controlled tests); FILE: your own odometry as a KITTI (12 numbers per line) or TUM "
+        "(t x y z qx qy qz qw) trajectory, one pose per scan or, TUM, interpolated at times.txt or a bag's "
+        "stamps (docs/odometry.md)",
+    )
+    p.add_argument(
+        "--drift",
+        type=parse_drift,
+        default=0.01,
+        help="drift injected by --odometry poses, a fraction or a percentage (default 0.01 = 1%%)",
+    )
+    p.add_argument(
+        "--loops",
+        choices=["findernet", "ground-truth", "none"],
+        default="findernet",
+        help="loop source: FinderNet with the shipped weights (default), an oracle from the ground "
+        "truth, or none (odometry only)",
+    )
     add_model(p)
     add_device(p)
-    p.add_argument("--threshold", type=number(), default=None,
-                   help="place-distance threshold of a loop (default: the detector's calibrated one)")
-    p.add_argument("--closure-dem", choices=["raw", "decoded"], default="raw",
-                   help="close loops on the rasterized DEMs or on the autoencoder's decoded ones (seed 7.5.3)")
-    p.add_argument("--yaw-search", action="store_true",
-                   help="closure searches every yaw (Fourier-Mellin) instead of a window around DYT's estimate")
-    p.add_argument("--kernel", choices=["cauchy", "dcs", "none"], default="cauchy",
-                   help="robust kernel of loop factors (default cauchy)")
-    add_config_options(p, SlamConfig, SLAM_OPTIONS, types={"keyframe_distance": METRES, "loop_radius": METRES,
-                                                           "loop_radius_growth": number(low=0.0),
-                                                           "loop_radius_max": METRES})
+    p.add_argument(
+        "--threshold",
+        type=number(),
+        default=None,
+        help="place-distance threshold of a loop (default: the detector's calibrated one)",
+    )
+    p.add_argument(
+        "--closure-dem",
+        choices=["raw", "decoded"],
+        default="raw",
+        help="close loops on the rasterized DEMs or on the autoencoder's decoded ones (seed 7.5.3)",
+    )
+    p.add_argument(
+        "--yaw-search",
+        action="store_true",
+        help="closure searches every yaw (Fourier-Mellin) instead of a window around DYT's estimate",
+    )
+    p.add_argument(
+        "--kernel",
+        choices=["cauchy", "dcs", "none"],
+        default="cauchy",
+        help="robust kernel of loop factors (default cauchy)",
+    )
+    add_config_options(
+        p,
+        SlamConfig,
+        SLAM_OPTIONS,
+        types={
+            "keyframe_distance": METRES,
+            "loop_radius": METRES,
+            "loop_radius_growth": number(low=0.0),
+            "loop_radius_max": METRES,
+        },
+    )
     add_config_options(p, KissOdometryConfig, KISS_OPTIONS, types={"max_range": METRES, "voxel_size": METRES})
-    p.add_argument("--max-speed", type=number(positive=True), default=40.0,
-                   help="odometry health: a step faster than this (m/s) is suspect (default 40)")
-    p.add_argument("--max-residual", type=METRES, default=1.5,
-                   help="odometry health: KISS-ICP median registration residual (m) above which a step is suspect "
-                   "(default 1.5)")
+    p.add_argument(
+        "--max-speed",
+        type=number(positive=True),
+        default=40.0,
+        help="odometry health: a step faster than this (m/s) is suspect (default 40)",
+    )
+    p.add_argument(
+        "--max-residual",
+        type=METRES,
+        default=1.5,
+        help="odometry health: KISS-ICP median registration residual (m) above which a step is suspect (default 1.5)",
+    )
     p.add_argument("--max-frames", type=int, default=None, help="only the first N scans")
     add_seed(p, help="seed of the injected drift and oracle noise")
-    p.add_argument("--skip-invalid", action=argparse.BooleanOptionalAction, default=True,
-                   help="a scan that cannot be read is posed by the odometry's prediction alone and listed in "
-                   "report.json (default); --no-skip-invalid stops there, writing the outputs so far")
+    p.add_argument(
+        "--skip-invalid",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="a scan that cannot be read is posed by the odometry's prediction alone and listed in "
+        "report.json (default); --no-skip-invalid stops there, writing the outputs so far",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_rerun(p)
     p.set_defaults(func=run_slam)
@@ -121,15 +175,27 @@ def run_slam(args):
         raise ConfigError("--odometry-topic and --odometry both give the odometry: choose one")
     source = open_source(sequence=args.sequence, bag=args.bag, topic=args.topic, max_frames=args.max_frames)
     model = load_model(args.model, device=args.device, weights=args.weights) if args.loops == "findernet" else None
-    result = slam.run(source=source, out=args.out, model=model, model_name=args.model,
-                      odometry=args.odometry or "kiss", drift=args.drift, loops=args.loops,
-                      config=config_from_options(SlamConfig, args, SLAM_OPTIONS, kernel=args.kernel,
-                                                 distance_threshold=args.threshold),
-                      seed=args.seed, closure_dem=args.closure_dem, dyt_yaw=not args.yaw_search,
-                      kiss_config=config_from_options(KissOdometryConfig, args, KISS_OPTIONS),
-                      health=OdometryHealthConfig(max_speed_mps=args.max_speed, max_residual_m=args.max_residual),
-                      progress=not args.quiet, skip_invalid=args.skip_invalid, odometry_topic=args.odometry_topic,
-                      rerun=args.rerun)
+    result = slam.run(
+        source=source,
+        out=args.out,
+        model=model,
+        model_name=args.model,
+        odometry=args.odometry or "kiss",
+        drift=args.drift,
+        loops=args.loops,
+        config=config_from_options(
+            SlamConfig, args, SLAM_OPTIONS, kernel=args.kernel, distance_threshold=args.threshold
+        ),
+        seed=args.seed,
+        closure_dem=args.closure_dem,
+        dyt_yaw=not args.yaw_search,
+        kiss_config=config_from_options(KissOdometryConfig, args, KISS_OPTIONS),
+        health=OdometryHealthConfig(max_speed_mps=args.max_speed, max_residual_m=args.max_residual),
+        progress=not args.quiet,
+        skip_invalid=args.skip_invalid,
+        odometry_topic=args.odometry_topic,
+        rerun=args.rerun,
+    )
     for warning in result.warnings:
         print(warning, file=sys.stderr)
     print(result.summary())

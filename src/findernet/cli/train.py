@@ -10,20 +10,31 @@ from findernet.train import TrainConfig
 
 
 def register(commands, experiment, evaluate):
-    p = commands.add_parser("train", help="train FinderNet on sequences with poses (triplet + reconstruction loss)",
-                            description="Triplets from ground-truth poses (positive < 3 m, negative > 20 m), "
-                            "AdamW, per-epoch protocol-1 AP on --val, resumable checkpoints in --out.")
+    p = commands.add_parser(
+        "train",
+        help="train FinderNet on sequences with poses (triplet + reconstruction loss)",
+        description="Triplets from ground-truth poses (positive < 3 m, negative > 20 m), "
+        "AdamW, per-epoch protocol-1 AP on --val, resumable checkpoints in --out.",
+    )
     add_train_arguments(p)
     p.set_defaults(func=_run_train)
 
-    p = commands.add_parser("recipe", help="regenerate the shipped weights (simulate, train)",
-                            description="Simulate the recipe's sequences, train each model configuration "
-                            "(resumable: rerunning continues) and install its weights and model card "
-                            "(docs/models.md).")
+    p = commands.add_parser(
+        "recipe",
+        help="regenerate the shipped weights (simulate, train)",
+        description="Simulate the recipe's sequences, train each model configuration "
+        "(resumable: rerunning continues) and install its weights and model card "
+        "(docs/models.md).",
+    )
     p.add_argument("--out", type=Path, required=True, help="work folder (data, checkpoints, metrics)")
     p.add_argument("--data", type=Path, help="where the simulated sequences live (default OUT/data)")
-    p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS),
-                   help="model configurations to regenerate (default: all)")
+    p.add_argument(
+        "--models",
+        nargs="+",
+        choices=MODELS,
+        default=list(MODELS),
+        help="model configurations to regenerate (default: all)",
+    )
     p.add_argument("--epochs", type=int, help="override the recipe's epochs")
     add_device(p)
     p.add_argument("--install", type=Path, help="where to write the weights (default: the package)")
@@ -39,29 +50,47 @@ def add_train_arguments(parser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from DIR/state.json")
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     parser.add_argument("--init", type=Path, help="start from these weights (safetensors) instead of random")
-    parser.add_argument("--augment-rotation", dest="augment_rotation", action="store_true", default=None,
-                        help="rotate anchors by a random yaw (ablation: the method claims it is not needed)")
+    parser.add_argument(
+        "--augment-rotation",
+        dest="augment_rotation",
+        action="store_true",
+        default=None,
+        help="rotate anchors by a random yaw (ablation: the method claims it is not needed)",
+    )
     defaults = TrainConfig()
     for f in fields(TrainConfig):
         if f.name == "augment_rotation":
             continue
         default = getattr(defaults, f.name)
-        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name,
-                            type=number() if isinstance(default, float) else type(default), default=None,
-                            help=f"default {default}")
+        parser.add_argument(
+            "--" + f.name.replace("_", "-"),
+            dest=f.name,
+            type=number() if isinstance(default, float) else type(default),
+            default=None,
+            help=f"default {default}",
+        )
 
 
 def train_config(args) -> TrainConfig:
     """The TrainConfig of the flags given (the others keep their defaults)."""
-    return TrainConfig.from_dict({f.name: getattr(args, f.name) for f in fields(TrainConfig)
-                                  if getattr(args, f.name, None) is not None})
+    return TrainConfig.from_dict(
+        {f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name, None) is not None}
+    )
 
 
 def _run_train(args):
     from findernet.apps.train import run_train
 
-    result = run_train(sequences=args.sequences, val=args.val, out=args.out, model=args.model,
-                       config=train_config(args), device=args.device, resume=args.resume, init=args.init)
+    result = run_train(
+        sequences=args.sequences,
+        val=args.val,
+        out=args.out,
+        model=args.model,
+        config=train_config(args),
+        device=args.device,
+        resume=args.resume,
+        init=args.init,
+    )
     if result.lines:  # rank 0 of a torchrun launch reports, the other processes stay quiet
         print(result.summary())
 
@@ -69,6 +98,7 @@ def _run_train(args):
 def _run_recipe(args):
     from findernet.apps.train import run_recipe
 
-    result = run_recipe(out=args.out, data=args.data, models=args.models, epochs=args.epochs, device=args.device,
-                        install=args.install)
+    result = run_recipe(
+        out=args.out, data=args.data, models=args.models, epochs=args.epochs, device=args.device, install=args.install
+    )
     print(result.summary())

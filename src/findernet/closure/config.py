@@ -50,8 +50,14 @@ class ClosureConfig(Config):
             raise ConfigError("ClosureConfig: upsample >= 1 and yaw_window_deg > 0 required")
         if self.icp_method not in ("ICP", "PLANE_ICP", "GICP", "VGICP"):
             raise ConfigError(f"ClosureConfig: icp_method is one of ICP PLANE_ICP GICP VGICP, not {self.icp_method!r}")
-        positive = ("icp_voxel", "icp_max_range", "icp_max_correspondence", "fitness_distance",
-                    "fitness_range", "height_tolerance")
+        positive = (
+            "icp_voxel",
+            "icp_max_range",
+            "icp_max_correspondence",
+            "fitness_distance",
+            "fitness_range",
+            "height_tolerance",
+        )
         bad = [name for name in positive if getattr(self, name) <= 0]
         if bad:
             raise ConfigError(f"ClosureConfig: {', '.join(bad)} must be positive")
@@ -90,9 +96,18 @@ class LoopClosure:
         x, y, z, roll, pitch, yaw = self.xyzrpy
         return {
             "T": np.round(self.T, 9).tolist(),
-            "x_m": x, "y_m": y, "z_m": z, "roll_deg": roll, "pitch_deg": pitch, "yaw_deg": yaw,
-            "stage": self.stage, "fitness": self.fitness, "accepted": self.accepted,
-            "dem_fitness": self.dem_fitness, "peak": self.peak, "psr": self.psr,
+            "x_m": x,
+            "y_m": y,
+            "z_m": z,
+            "roll_deg": roll,
+            "pitch_deg": pitch,
+            "yaw_deg": yaw,
+            "stage": self.stage,
+            "fitness": self.fitness,
+            "accepted": self.accepted,
+            "dem_fitness": self.dem_fitness,
+            "peak": self.peak,
+            "psr": self.psr,
             "T_dem": np.round(self.T_dem, 9).tolist(),
             "yaw_prior_deg": None if self.yaw_prior is None else float(np.degrees(self.yaw_prior)),
             "icp_iterations": self.icp_iterations,

@@ -36,8 +36,9 @@ def prepare_cloud(canonical, config: ClosureConfig = ClosureConfig(), name: str 
     xyz = xyz[np.einsum("ij,ij->i", xyz, xyz) < config.icp_max_range**2]
     if len(xyz) < 10:
         raise InvalidScanError(f"{name}: {len(xyz)} usable points within {config.icp_max_range} m; ICP needs 10")
-    cloud, tree = small_gicp.preprocess_points(xyz, downsampling_resolution=config.icp_voxel,
-                                               num_threads=config.num_threads)
+    cloud, tree = small_gicp.preprocess_points(
+        xyz, downsampling_resolution=config.icp_voxel, num_threads=config.num_threads
+    )
     sampled = cloud.points()[:, :3] @ transform[:3, :3].T + transform[:3, 3]
     keep = (sampled[:, 2] > config.structure_height) & (np.hypot(sampled[:, 0], sampled[:, 1]) < config.fitness_range)
     structure = np.ascontiguousarray(sampled[keep])
@@ -65,7 +66,12 @@ def refine_icp(cloud_a: IcpCloud, cloud_b: IcpCloud, T_init: np.ndarray, config:
     import small_gicp
 
     return small_gicp.align(
-        cloud_a.cloud, cloud_b.cloud, cloud_a.tree, init_T_target_source=np.asarray(T_init, dtype=np.float64),
-        registration_type=config.icp_method, max_correspondence_distance=config.icp_max_correspondence,
-        num_threads=config.num_threads, max_iterations=config.icp_max_iterations,
+        cloud_a.cloud,
+        cloud_b.cloud,
+        cloud_a.tree,
+        init_T_target_source=np.asarray(T_init, dtype=np.float64),
+        registration_type=config.icp_method,
+        max_correspondence_distance=config.icp_max_correspondence,
+        num_threads=config.num_threads,
+        max_iterations=config.icp_max_iterations,
     )

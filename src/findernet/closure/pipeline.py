@@ -20,10 +20,19 @@ def compose(canonical_a, canonical_b, planar: np.ndarray) -> np.ndarray:
     """T_ab between the sensor frames: inv(C_a) . planar . C_b (C = sensor -> canonical)."""
     return se3_inverse(np.asarray(canonical_a.transform)) @ planar @ np.asarray(canonical_b.transform)
 
-def close(canonical_a, canonical_b, dem_a, dem_b, yaw_prior: float | None = None,
-          config: ClosureConfig = ClosureConfig(), resolution: float | None = None,
-          clouds: tuple[IcpCloud, IcpCloud] | None = None, decoded: bool = False,
-          decoder_offset=(0.0, 0.0)) -> LoopClosure:
+
+def close(
+    canonical_a,
+    canonical_b,
+    dem_a,
+    dem_b,
+    yaw_prior: float | None = None,
+    config: ClosureConfig = ClosureConfig(),
+    resolution: float | None = None,
+    clouds: tuple[IcpCloud, IcpCloud] | None = None,
+    decoded: bool = False,
+    decoder_offset=(0.0, 0.0),
+) -> LoopClosure:
     """Relative pose T_ab (maps points of scan b into sensor frame a) of two canonicalized scans.
 
     ``dem_a``/``dem_b`` are their DEMs (raw or decoded; DEM objects, or arrays plus ``resolution``).
@@ -41,9 +50,15 @@ def close(canonical_a, canonical_b, dem_a, dem_b, yaw_prior: float | None = None
     registration = register_dems(dem_a, dem_b, resolution, yaw_prior, config, decoder_offset if decoded else (0.0, 0.0))
     T_dem = compose(canonical_a, canonical_b, registration.matrix)
     closure = LoopClosure(
-        T=T_dem, yaw=registration.yaw, fitness=registration.fitness, stage="dem",
+        T=T_dem,
+        yaw=registration.yaw,
+        fitness=registration.fitness,
+        stage="dem",
         accepted=registration_verified(registration, config),
-        T_dem=T_dem, dem_fitness=registration.fitness, peak=registration.peak, psr=registration.psr,
+        T_dem=T_dem,
+        dem_fitness=registration.fitness,
+        peak=registration.peak,
+        psr=registration.psr,
         translation_xy=(float(registration.translation[0]), float(registration.translation[1])),
         yaw_prior=None if yaw_prior is None else float(yaw_prior),
     )
@@ -54,14 +69,21 @@ def close(canonical_a, canonical_b, dem_a, dem_b, yaw_prior: float | None = None
     return refine_closure(closure, clouds[0], clouds[1], config)
 
 
-def refine_closure(closure: LoopClosure, cloud_a: IcpCloud, cloud_b: IcpCloud,
-                   config: ClosureConfig = ClosureConfig()) -> LoopClosure:
+def refine_closure(
+    closure: LoopClosure, cloud_a: IcpCloud, cloud_b: IcpCloud, config: ClosureConfig = ClosureConfig()
+) -> LoopClosure:
     """GICP-refine a DEM closure on the clouds and verify it by the structure inlier ratio."""
     result = refine_icp(cloud_a, cloud_b, closure.T_dem, config)
     T = np.asarray(result.T_target_source)
     fitness = structure_fitness(cloud_a, cloud_b, T, config)
-    return replace(closure, T=T, fitness=fitness, stage="icp", accepted=fitness >= config.min_icp_fitness,
-                   icp_iterations=int(result.iterations))
+    return replace(
+        closure,
+        T=T,
+        fitness=fitness,
+        stage="icp",
+        accepted=fitness >= config.min_icp_fitness,
+        icp_iterations=int(result.iterations),
+    )
 
 
 @dataclass(frozen=True)
@@ -81,8 +103,14 @@ def default_dem_config(model=None):
     return model.config.dem if model is not None else DEMConfig(size=200, resolution=0.25)
 
 
-def prepare_scan(points: np.ndarray, model=None, config: ClosureConfig = ClosureConfig(), dem_config=None,
-                 canonical_config=None, name: str = "scan") -> ClosureInput:
+def prepare_scan(
+    points: np.ndarray,
+    model=None,
+    config: ClosureConfig = ClosureConfig(),
+    dem_config=None,
+    canonical_config=None,
+    name: str = "scan",
+) -> ClosureInput:
     """Canonicalize and rasterize a raw scan; with a model, encode it and keep the decoded DEM."""
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3 or len(points) == 0:
@@ -113,13 +141,23 @@ def close_inputs(a: ClosureInput, b: ClosureInput, model=None, config: ClosureCo
             yaw_prior = float(model.align(a.latent, b.latent)[0][0])
     clouds = (a.cloud, b.cloud) if a.cloud is not None and b.cloud is not None else None
     both_decoded = model is not None and a.decoded and b.decoded
-    return close(a.canonical, b.canonical, a.heights, b.heights, yaw_prior, config, a.resolution, clouds,
-                 decoded=a.decoded or b.decoded,
-                 decoder_offset=model.config.decoder_offset if both_decoded else (0.0, 0.0))
+    return close(
+        a.canonical,
+        b.canonical,
+        a.heights,
+        b.heights,
+        yaw_prior,
+        config,
+        a.resolution,
+        clouds,
+        decoded=a.decoded or b.decoded,
+        decoder_offset=model.config.decoder_offset if both_decoded else (0.0, 0.0),
+    )
 
 
-def close_scans(points_a: np.ndarray, points_b: np.ndarray, model=None,
-                config: ClosureConfig = ClosureConfig(), dem_config=None) -> LoopClosure:
+def close_scans(
+    points_a: np.ndarray, points_b: np.ndarray, model=None, config: ClosureConfig = ClosureConfig(), dem_config=None
+) -> LoopClosure:
     """The whole closure from two raw clouds: T_ab maps points of scan b into scan a's sensor frame."""
     a = prepare_scan(points_a, model, config, dem_config, name="scan a")
     b = prepare_scan(points_b, model, config, dem_config, name="scan b")

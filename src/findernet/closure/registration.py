@@ -73,8 +73,9 @@ def _parabola_offset(left: float, centre: float, right: float) -> float:
     return float(np.clip(0.5 * (left - right) / denom, -0.5, 0.5))
 
 
-def fourier_mellin_yaw(spectrum_a: np.ndarray, spectrum_b: np.ndarray, config: ClosureConfig,
-                       prior: float | None = None) -> float:
+def fourier_mellin_yaw(
+    spectrum_a: np.ndarray, spectrum_b: np.ndarray, config: ClosureConfig, prior: float | None = None
+) -> float:
     """Yaw modulo pi (radians) with A(x) ~ B(Rz(-yaw) x - t), from the rfft2 spectra of the windowed DEMs.
 
     |F_A|(k) = |F_B|(Rz(-yaw) k) whatever t is, so the yaw is the cyclic lag that best correlates
@@ -147,16 +148,17 @@ def _correlation_peak(cross: np.ndarray, sidelobe: int = 5) -> tuple[np.ndarray,
     r, c = np.unravel_index(flat, surface.shape)
     height = float(surface[r, c])
     rolled = np.roll(surface, (sidelobe - r, sidelobe - c), axis=(0, 1))  # peak window at the corner
-    rest = rolled[2 * sidelobe + 1:].ravel()
-    rest = np.concatenate([rest, rolled[: 2 * sidelobe + 1, 2 * sidelobe + 1:].ravel()])
+    rest = rolled[2 * sidelobe + 1 :].ravel()
+    rest = np.concatenate([rest, rolled[: 2 * sidelobe + 1, 2 * sidelobe + 1 :].ravel()])
     psr = (height - float(rest.mean())) / (float(rest.std()) + 1e-12)
     peak = np.array([r, c], dtype=np.float64)
     size = np.array(surface.shape)
     return np.where(peak > size / 2, peak - size, peak), height, psr
 
 
-def phase_correlate(a: np.ndarray, b: np.ndarray, upsample: int = 20, limit: float | None = None
-                    ) -> tuple[np.ndarray, float]:
+def phase_correlate(
+    a: np.ndarray, b: np.ndarray, upsample: int = 20, limit: float | None = None
+) -> tuple[np.ndarray, float]:
     """Shift d (cells, signed, sub-cell) with A(p) ~ B(p - d), and the correlation peak height;
     ``limit`` keeps only frequencies below it (cycles per cell)."""
     cross = _normalized_cross_power(_spectrum(a), _spectrum(b), limit)
@@ -166,8 +168,9 @@ def phase_correlate(a: np.ndarray, b: np.ndarray, upsample: int = 20, limit: flo
     return _upsampled_peak(cross, peak, upsample)
 
 
-def dem_fitness(a: np.ndarray, b: np.ndarray, registration_yaw: float, shift: np.ndarray,
-                config: ClosureConfig) -> float:
+def dem_fitness(
+    a: np.ndarray, b: np.ndarray, registration_yaw: float, shift: np.ndarray, config: ClosureConfig
+) -> float:
     """Agreement of the non-ground structure after alignment: matched structure cells / all structure cells.
 
     Only the cells both DEMs cover count. A structure cell matches when the other DEM has structure
@@ -202,8 +205,14 @@ def _heights(dem, name: str) -> tuple[np.ndarray, float | None]:
     return heights, getattr(dem, "resolution", None)
 
 
-def register_dems(dem_a, dem_b, resolution: float | None = None, yaw_prior: float | None = None,
-                  config: ClosureConfig = ClosureConfig(), decoder_offset=(0.0, 0.0)) -> DemRegistration:
+def register_dems(
+    dem_a,
+    dem_b,
+    resolution: float | None = None,
+    yaw_prior: float | None = None,
+    config: ClosureConfig = ClosureConfig(),
+    decoder_offset=(0.0, 0.0),
+) -> DemRegistration:
     """Planar motion (yaw, tx, ty) of canonical frame b into canonical frame a from two DEMs.
 
     DEMs are ``findernet.dem.DEM`` objects or H x W arrays (raw or decoded; then ``resolution`` is needed).

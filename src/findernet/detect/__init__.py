@@ -15,6 +15,21 @@ from findernet.detect.detector import (
 from findernet.detect.index import INDEX_FILE, IndexConfig
 from findernet.detect.sequence import SKIPPABLE, SequenceRun, SkippedScan, detect_sequence, detection_settings
 
-__all__ = ["FRONT_END", "INDEX_FILE", "SKIPPABLE", "STAGES", "DetectionConfig", "IndexConfig", "LoopDetector",
-           "Match", "QueryTimings", "SequenceRun", "SkippedScan", "Verification", "detect_sequence",
-           "detection_settings", "pick_verified", "verify_candidates"]
+__all__ = [
+    "FRONT_END",
+    "INDEX_FILE",
+    "SKIPPABLE",
+    "STAGES",
+    "DetectionConfig",
+    "IndexConfig",
+    "LoopDetector",
+    "Match",
+    "QueryTimings",
+    "SequenceRun",
+    "SkippedScan",
+    "Verification",
+    "detect_sequence",
+    "detection_settings",
+    "pick_verified",
+    "verify_candidates",
+]

@@ -68,14 +68,17 @@ class DetectionConfig(Config):
 
     def __post_init__(self):
         if self.radius <= 0 or self.top_k < 1 or self.max_radius_candidates < 1 or self.batch_size < 1:
-            raise ConfigError("DetectionConfig: radius > 0, top_k >= 1, max_radius_candidates >= 1 and "
-                              "batch_size >= 1 required")
+            raise ConfigError(
+                "DetectionConfig: radius > 0, top_k >= 1, max_radius_candidates >= 1 and batch_size >= 1 required"
+            )
         if self.verify < 0 or self.offset_weight < 0:
-            raise ConfigError(f"DetectionConfig: verify and offset_weight must be >= 0, got {self.verify} and "
-                              f"{self.offset_weight}")
+            raise ConfigError(
+                f"DetectionConfig: verify and offset_weight must be >= 0, got {self.verify} and {self.offset_weight}"
+            )
         if self.verified_threshold is not None and not math.isfinite(self.verified_threshold):
-            raise ConfigError(f"DetectionConfig: verified_threshold must be finite or None, got "
-                              f"{self.verified_threshold}")
+            raise ConfigError(
+                f"DetectionConfig: verified_threshold must be finite or None, got {self.verified_threshold}"
+            )
 
 
 @dataclass(frozen=True)
@@ -127,8 +130,12 @@ def verify_candidates(model, query_latent, candidate_latents, yaws, config: Clos
     come from ``closure.decoded_config``."""
     from findernet.models import decode_latents
 
-    dems = decode_latents(model, np.concatenate([np.asarray(query_latent, dtype=np.float32)[None],
-                                                 np.asarray(candidate_latents, dtype=np.float32)]))
+    dems = decode_latents(
+        model,
+        np.concatenate(
+            [np.asarray(query_latent, dtype=np.float32)[None], np.asarray(candidate_latents, dtype=np.float32)]
+        ),
+    )
     results = []
     for dem, yaw in zip(dems[1:], yaws, strict=True):
         try:
@@ -136,19 +143,31 @@ def verify_candidates(model, query_latent, candidate_latents, yaws, config: Clos
         except ClosureError:
             results.append(Verification(0.0, 0.0, 0.0, False))
             continue
-        results.append(Verification(float(registration.fitness), float(registration.psr),
-                                    float(np.hypot(*registration.translation)),
-                                    registration_verified(registration, config)))
+        results.append(
+            Verification(
+                float(registration.fitness),
+                float(registration.psr),
+                float(np.hypot(*registration.translation)),
+                registration_verified(registration, config),
+            )
+        )
     return results
 
 
-def pick_verified(model, query_latent, candidate_latents, yaws, distances, verify: int, config: ClosureConfig,
-                  offset_weight: float = DetectionConfig.offset_weight) -> tuple[int, float]:
+def pick_verified(
+    model,
+    query_latent,
+    candidate_latents,
+    yaws,
+    distances,
+    verify: int,
+    config: ClosureConfig,
+    offset_weight: float = DetectionConfig.offset_weight,
+) -> tuple[int, float]:
     """Stage (c) for a query of the evaluation code: of the ``verify`` candidates nearest by learned
     distance, the one whose decoded DEM verifies best; returns (its position, its Verification.score)."""
     head = np.argsort(distances, kind="stable")[:verify]
-    checks = verify_candidates(model, query_latent, np.asarray(candidate_latents)[head], np.asarray(yaws)[head],
-                               config)
+    checks = verify_candidates(model, query_latent, np.asarray(candidate_latents)[head], np.asarray(yaws)[head], config)
     scores = [c.score(offset_weight) for c in checks]
     best = int(np.argmin(scores))
     return int(head[best]), scores[best]
@@ -176,9 +195,15 @@ class LoopDetector:
     saved one that does not verify, is rebuilt from the store's descriptors, streamed).
     """
 
-    def __init__(self, model, database: PlaceDatabase, config: DetectionConfig | None = None,
-                 canonical_config: CanonicalConfig | None = None, closure: ClosureConfig | None = None,
-                 save_every: int = 10_000):
+    def __init__(
+        self,
+        model,
+        database: PlaceDatabase,
+        config: DetectionConfig | None = None,
+        canonical_config: CanonicalConfig | None = None,
+        closure: ClosureConfig | None = None,
+        save_every: int = 10_000,
+    ):
         self.model = model.eval()
         self.database = database
         self.config = config or DetectionConfig()
@@ -219,11 +244,16 @@ class LoopDetector:
         except RuntimeError as exc:
             log.warning("%s: not readable by this FAISS (%s); rebuilding it", path, str(exc).splitlines()[0])
             return None
-        expected = (isinstance(index, faiss.IndexIVFFlat) and index.ntotal == rows
-                    and index.nlist == self.config.index.nlist and index.metric_type == faiss.METRIC_INNER_PRODUCT)
+        expected = (
+            isinstance(index, faiss.IndexIVFFlat)
+            and index.ntotal == rows
+            and index.nlist == self.config.index.nlist
+            and index.metric_type == faiss.METRIC_INNER_PRODUCT
+        )
         if not expected:
-            log.warning("%s: not the index recorded (%s of %d vectors); rebuilding it", path, type(index).__name__,
-                        index.ntotal)
+            log.warning(
+                "%s: not the index recorded (%s of %d vectors); rebuilding it", path, type(index).__name__, index.ntotal
+            )
             return None
         return index
 
@@ -232,8 +262,9 @@ class LoopDetector:
         filling a new one (a flat index is not saved: rebuilding it costs what reading it would); DatabaseError
         if it cannot be written."""
         if isinstance(self.index, faiss.IndexIVF):
-            self.database.save_derived(INDEX_FILE, partial(write_index, self.index), self.index.ntotal,
-                                       self._index_settings())
+            self.database.save_derived(
+                INDEX_FILE, partial(write_index, self.index), self.index.ntotal, self._index_settings()
+            )
             self._saved_rows = self.index.ntotal
 
     def _save_when_due(self) -> None:
@@ -269,10 +300,16 @@ class LoopDetector:
             latent = self.model.encode(heights)
             descriptor = self.model.global_descriptor(latent)
         keyframe = PlaceRecord(
-            id=int(keyframe_id), latent=latent[0].cpu().numpy(), descriptor=descriptor[0].cpu().numpy(),
-            roll_deg=canonical.roll_deg, pitch_deg=canonical.pitch_deg, plane=np.asarray(canonical.plane),
-            sensor_height=canonical.sensor_height, timestamp=timestamp,
-            pose_prior=None if pose_prior is None else np.asarray(pose_prior, dtype=np.float64), source=source,
+            id=int(keyframe_id),
+            latent=latent[0].cpu().numpy(),
+            descriptor=descriptor[0].cpu().numpy(),
+            roll_deg=canonical.roll_deg,
+            pitch_deg=canonical.pitch_deg,
+            plane=np.asarray(canonical.plane),
+            sensor_height=canonical.sensor_height,
+            timestamp=timestamp,
+            pose_prior=None if pose_prior is None else np.asarray(pose_prior, dtype=np.float64),
+            source=source,
         )
         timings.add("encode", started)
         return keyframe
@@ -298,8 +335,9 @@ class LoopDetector:
         self.index = self.config.index.grown(self.index, rows)
         self.index.add(rows)
 
-    def add_scan(self, points, pose_prior=None, timestamp=None, keyframe_id: int | None = None,
-                 source: str = "") -> PlaceRecord:
+    def add_scan(
+        self, points, pose_prior=None, timestamp=None, keyframe_id: int | None = None, source: str = ""
+    ) -> PlaceRecord:
         """canonicalize -> DEM -> encode -> store; the id defaults to the next free integer."""
         if keyframe_id is None:
             keyframe_id = int(self.database.ids.max()) + 1 if len(self.database) else 0
@@ -381,7 +419,7 @@ class LoopDetector:
         step = self.config.batch_size
         with torch.inference_mode():
             for start in range(0, len(ids), step):
-                batch = torch.from_numpy(self.database.latents(ids[start:start + step])).to(self.model.device)
+                batch = torch.from_numpy(self.database.latents(ids[start : start + step])).to(self.model.device)
                 yaw, rotated = self.model.align(query_latent, batch)
                 distances.append(self.model.distance_aligned(rotated, batch).float().cpu().numpy())
                 yaws.append(yaw.float().cpu().numpy())
@@ -392,8 +430,15 @@ class LoopDetector:
         prior_distance = nan if prior_distance is None else prior_distance
         threshold = self.config.threshold
         return [
-            Match(query_id, int(ids[k]), float(distances[k]), float(yaws[k]), bool(distances[k] <= threshold),
-                  float(similarity[k]), float(prior_distance[k]))
+            Match(
+                query_id,
+                int(ids[k]),
+                float(distances[k]),
+                float(yaws[k]),
+                bool(distances[k] <= threshold),
+                float(similarity[k]),
+                float(prior_distance[k]),
+            )
             for k in order
         ]
 
@@ -401,18 +446,28 @@ class LoopDetector:
         """Stage (c): register the decoded DEMs of the query and of its ``verify`` best candidates, with
         DYT's yaw as prior; those re-ordered by Verification.score first, then the unverified rest (never a
         loop)."""
-        head, rest = matches[: self.config.verify], matches[self.config.verify:]
-        registrations = verify_candidates(self.model, keyframe.latent,
-                                          self.database.latents(np.array([m.candidate_id for m in head])),
-                                          [m.yaw for m in head], self.registration_config)
+        head, rest = matches[: self.config.verify], matches[self.config.verify :]
+        registrations = verify_candidates(
+            self.model,
+            keyframe.latent,
+            self.database.latents(np.array([m.candidate_id for m in head])),
+            [m.yaw for m in head],
+            self.registration_config,
+        )
         weight, threshold = self.config.offset_weight, self.config.verified_threshold
         verified = []
         for match, check in zip(head, registrations, strict=True):
             score = check.score(weight)
             decided = match.is_loop if threshold is None else score <= threshold
-            verified.append(replace(match, fitness=check.fitness, psr=check.psr, offset=check.offset,
-                                    verification=score, is_loop=check.accepted and decided))
+            verified.append(
+                replace(
+                    match,
+                    fitness=check.fitness,
+                    psr=check.psr,
+                    offset=check.offset,
+                    verification=score,
+                    is_loop=check.accepted and decided,
+                )
+            )
         verified.sort(key=lambda m: m.score)
         return verified + [replace(m, is_loop=False) for m in rest]
-
-

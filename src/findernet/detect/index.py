@@ -56,9 +56,11 @@ class IndexConfig(Config):
 
     def __post_init__(self):
         if self.nlist < 1 or not 1 <= self.nprobe <= self.nlist or self.flat_max < 39 * self.nlist:
-            raise ConfigError(f"IndexConfig: nlist >= 1, 1 <= nprobe <= nlist and flat_max >= 39 x nlist (k-means "
-                              f"training points) required, got flat_max {self.flat_max}, nlist {self.nlist}, nprobe "
-                              f"{self.nprobe}")
+            raise ConfigError(
+                f"IndexConfig: nlist >= 1, 1 <= nprobe <= nlist and flat_max >= 39 x nlist (k-means "
+                f"training points) required, got flat_max {self.flat_max}, nlist {self.nlist}, nprobe "
+                f"{self.nprobe}"
+            )
 
     def grown(self, index, rows: np.ndarray):
         """The index to add ``rows`` to: a new flat one, the same one, or an inverted file trained on the flat
@@ -85,5 +87,3 @@ class IndexConfig(Config):
                 probes = min(probes, math.ceil(self.nprobe * index.ntotal / eligible))
             return index.search(rows, k, params=faiss.SearchParametersIVF(sel=selector, nprobe=probes))
         return index.search(rows, k, params=faiss.SearchParameters(sel=selector))
-
-

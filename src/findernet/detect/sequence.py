@@ -55,8 +55,9 @@ class SequenceRun:
     def loops(self) -> list[Match]:
         return [m for m in self.best if m is not None and m.is_loop]
 
-    def record(self, frame: int, match: Match | None = None, seconds: dict | None = None,
-               skipped: SkippedScan | None = None) -> None:
+    def record(
+        self, frame: int, match: Match | None = None, seconds: dict | None = None, skipped: SkippedScan | None = None
+    ) -> None:
         """Append one processed scan."""
         self.frame_ids.append(int(frame))
         self.best.append(match)
@@ -85,18 +86,27 @@ def detection_settings(detector: LoopDetector, exclusion: int, use_poses: bool, 
     for key, value in sorted(detector.model.state_dict().items()):
         digest.update(key.encode())
         digest.update(value.detach().cpu().contiguous().numpy().tobytes())
-    settings = {"model": detector.model.config.to_dict(), "weights_sha256": digest.hexdigest(),
-                "detection": detector.config.to_dict(), "canonical": detector.canonical_config.to_dict(),
-                "registration": detector.registration_config.to_dict(), "exclusion_frames": int(exclusion),
-                "use_poses": bool(use_poses), "exhaustive": bool(exhaustive)}
+    settings = {
+        "model": detector.model.config.to_dict(),
+        "weights_sha256": digest.hexdigest(),
+        "detection": detector.config.to_dict(),
+        "canonical": detector.canonical_config.to_dict(),
+        "registration": detector.registration_config.to_dict(),
+        "exclusion_frames": int(exclusion),
+        "use_poses": bool(use_poses),
+        "exhaustive": bool(exhaustive),
+    }
     return json.loads(json.dumps(settings))
 
 
 def _differences(old, new, prefix: str = "") -> list[str]:
     """'key: old -> new' for every leaf where two JSON trees differ."""
     if isinstance(old, dict) and isinstance(new, dict):
-        return [line for key in sorted(set(old) | set(new), key=str)
-                for line in _differences(old.get(key), new.get(key), f"{prefix}{key}.")]
+        return [
+            line
+            for key in sorted(set(old) | set(new), key=str)
+            for line in _differences(old.get(key), new.get(key), f"{prefix}{key}.")
+        ]
     return [] if old == new else [f"{prefix.rstrip('.')}: {old} -> {new}"]
 
 
@@ -106,13 +116,17 @@ def _check_settings(database: PlaceDatabase, settings: dict, resume: bool) -> No
     if resume and stored is not None:
         changed = _differences(json.loads(stored), settings)
         if changed:
-            raise DatabaseError(f"{database.path}: built with other settings than this run's ({'; '.join(changed)}); "
-                                "resume with the model and detection options it was made with, or start a new "
-                                "database")
+            raise DatabaseError(
+                f"{database.path}: built with other settings than this run's ({'; '.join(changed)}); "
+                "resume with the model and detection options it was made with, or start a new "
+                "database"
+            )
         return
     if resume and len(database):
-        raise DatabaseError(f"{database.path}: holds {len(database)} keyframes but no detect settings (not made by "
-                            "'findernet detect', or by a version that could not resume); it cannot be resumed")
+        raise DatabaseError(
+            f"{database.path}: holds {len(database)} keyframes but no detect settings (not made by "
+            "'findernet detect', or by a version that could not resume); it cannot be resumed"
+        )
     database.set_meta({SETTINGS_KEY: json.dumps(settings, sort_keys=True)})
 
 
@@ -124,21 +138,31 @@ def _resumed_run(database: PlaceDatabase, frame_ids: list[int]) -> SequenceRun:
         done += 1
     stray = sorted(set(notes) - set(frame_ids[:done]))
     if stray:
-        raise DatabaseError(f"{database.path}: holds results of frames {stray[:10]} that are not among this "
-                            f"sequence's first {done} scans: made from another sequence, or scans were renamed")
+        raise DatabaseError(
+            f"{database.path}: holds results of frames {stray[:10]} that are not among this "
+            f"sequence's first {done} scans: made from another sequence, or scans were renamed"
+        )
     run = SequenceRun(resumed=done)
     for frame in frame_ids[:done]:
         run.record(frame, **_from_note(frame, notes[frame]))
     skipped = {s.frame for s in run.skipped}
     if database.ids.tolist() != [f for f in run.frame_ids if f not in skipped]:
-        raise DatabaseError(f"{database.path}: its keyframes and its per-scan results disagree; it cannot be "
-                            "resumed")
+        raise DatabaseError(f"{database.path}: its keyframes and its per-scan results disagree; it cannot be resumed")
     return run
 
 
-def detect_sequence(detector: LoopDetector, sequence, exclusion: int = 50, use_poses: bool = False,
-                    exhaustive: bool = False, progress: bool = True, keyframes=None, skip_invalid: bool = False,
-                    resume: bool = False, on_scan=None) -> SequenceRun:
+def detect_sequence(
+    detector: LoopDetector,
+    sequence,
+    exclusion: int = 50,
+    use_poses: bool = False,
+    exhaustive: bool = False,
+    progress: bool = True,
+    keyframes=None,
+    skip_invalid: bool = False,
+    resume: bool = False,
+    on_scan=None,
+) -> SequenceRun:
     """Process a sequence in order: query each scan against the stored keyframes of scans more than
     ``exclusion`` frames (positions in the sequence) older, then store it with what it found.
 
@@ -162,14 +186,25 @@ def detect_sequence(detector: LoopDetector, sequence, exclusion: int = 50, use_p
     if on_scan is not None:
         on_scan(run)
     start = len(run.frame_ids)
-    for k in tqdm(range(start, len(sequence)), desc="detect", unit="scan", initial=start, total=len(sequence),
-                  disable=not progress):
+    for k in tqdm(
+        range(start, len(sequence)),
+        desc="detect",
+        unit="scan",
+        initial=start,
+        total=len(sequence),
+        disable=not progress,
+    ):
         frame_id = frame_ids[k]
         if keyframes is None:
             path = sequence.scan_paths[k]
             try:
-                keyframe = detector.make_keyframe(path, frame_id, None if poses is None else poses[k],
-                                                  None if times is None else float(times[k]), str(path))
+                keyframe = detector.make_keyframe(
+                    path,
+                    frame_id,
+                    None if poses is None else poses[k],
+                    None if times is None else float(times[k]),
+                    str(path),
+                )
             except SKIPPABLE as exc:
                 if not skip_invalid:
                     raise
@@ -186,8 +221,12 @@ def detect_sequence(detector: LoopDetector, sequence, exclusion: int = 50, use_p
         match = seconds = None
         eligible = bisect.bisect_left(stored, k - exclusion)
         if eligible:
-            matches = detector.query(keyframe, keyframe.pose_prior if use_poses else None,
-                                     exclude_recent=len(stored) - eligible, exhaustive=exhaustive)
+            matches = detector.query(
+                keyframe,
+                keyframe.pose_prior if use_poses else None,
+                exclude_recent=len(stored) - eligible,
+                exhaustive=exhaustive,
+            )
             match = matches[0] if matches else None
             seconds = {**detector.timings.seconds, **front}
             seconds["total"] += sum(front.values())

@@ -123,8 +123,13 @@ class _InputCache:
         if k not in self.items:
             start = time.perf_counter()
             try:
-                self.items[k] = prepare_scan(self.sequence.scan(k), self.model, self.config, self.dem_config,
-                                             name=str(self.sequence.scan_paths[k]))
+                self.items[k] = prepare_scan(
+                    self.sequence.scan(k),
+                    self.model,
+                    self.config,
+                    self.dem_config,
+                    name=str(self.sequence.scan_paths[k]),
+                )
             except FinderNetError as exc:
                 self.items[k] = exc
             self.prepare_s += time.perf_counter() - start
@@ -169,25 +174,50 @@ def _false_accepts(sequence, cache, model, config: ClosureConfig, negatives: int
             metres, degrees = pose_error(result.T, truth)
             accepted[stage].append(result.accepted)
             wrong[stage].append(result.accepted and not (metres < SUCCESS_M and degrees < SUCCESS_DEG))
-        rows.append({"query": int(sequence.frame_ids[i]), "match": int(sequence.frame_ids[j]),
-                     "distance_m": float(np.linalg.norm(truth[:3, 3])), "dem_fitness": closure.dem_fitness,
-                     "psr": closure.psr, "icp_fitness": refined.fitness, "dem_accepted": closure.accepted,
-                     "icp_accepted": refined.accepted, "dem_wrong": wrong["dem"][-1], "icp_wrong": wrong["icp"][-1]})
-        for key, value in (("dem_fitness", closure.dem_fitness), ("psr", closure.psr),
-                           ("icp_fitness", refined.fitness)):
+        rows.append(
+            {
+                "query": int(sequence.frame_ids[i]),
+                "match": int(sequence.frame_ids[j]),
+                "distance_m": float(np.linalg.norm(truth[:3, 3])),
+                "dem_fitness": closure.dem_fitness,
+                "psr": closure.psr,
+                "icp_fitness": refined.fitness,
+                "dem_accepted": closure.accepted,
+                "icp_accepted": refined.accepted,
+                "dem_wrong": wrong["dem"][-1],
+                "icp_wrong": wrong["icp"][-1],
+            }
+        )
+        for key, value in (
+            ("dem_fitness", closure.dem_fitness),
+            ("psr", closure.psr),
+            ("icp_fitness", refined.fitness),
+        ):
             scores[key].append(value)
-    return {"n_negatives": len(accepted["dem"]), "min_distance_m": NEGATIVE_M, "pairs": rows,
-            **{f"{stage}_false_accept_rate": float(np.mean(wrong[stage])) if wrong[stage] else None
-               for stage in STAGES},
-            **{f"{stage}_accept_rate": float(np.mean(accepted[stage])) if accepted[stage] else None
-               for stage in STAGES},
-            **{f"{key}_max": float(np.max(v)) if v else None for key, v in scores.items()}}
+    return {
+        "n_negatives": len(accepted["dem"]),
+        "min_distance_m": NEGATIVE_M,
+        "pairs": rows,
+        **{f"{stage}_false_accept_rate": float(np.mean(wrong[stage])) if wrong[stage] else None for stage in STAGES},
+        **{f"{stage}_accept_rate": float(np.mean(accepted[stage])) if accepted[stage] else None for stage in STAGES},
+        **{f"{key}_max": float(np.max(v)) if v else None for key, v in scores.items()},
+    }
 
 
-def evaluate_closure(sequence_path, model, grid: DEMConfig, model_name: str = "none", weights=None,
-                     config: ClosureConfig = ClosureConfig(), exclusion: Exclusion = Exclusion(),
-                     max_distance: float = 4.0, max_pairs: int | None = None, seed: int = 0, negatives: int = 0,
-                     progress: bool = True) -> ClosureEvaluation:
+def evaluate_closure(
+    sequence_path,
+    model,
+    grid: DEMConfig,
+    model_name: str = "none",
+    weights=None,
+    config: ClosureConfig = ClosureConfig(),
+    exclusion: Exclusion = Exclusion(),
+    max_distance: float = 4.0,
+    max_pairs: int | None = None,
+    seed: int = 0,
+    negatives: int = 0,
+    progress: bool = True,
+) -> ClosureEvaluation:
     """Run DEM-only and DEM+GICP closure on the sequence's loop pairs.
 
     ``model`` None registers raw DEMs on ``grid``; a FinderNet model (``closure_model``) closes on its decoded
@@ -201,8 +231,10 @@ def evaluate_closure(sequence_path, model, grid: DEMConfig, model_name: str = "n
     dem_only = replace(config, icp=False)
     all_pairs = loop_pairs(sequence.positions, sequence.frame_ids, sequence.times, exclusion, max_distance)
     if len(all_pairs) == 0:
-        raise SequenceError(f"{sequence.root}: no ground-truth loop pairs closer than {max_distance} m outside "
-                            f"the exclusion window ({exclusion.describe()})")
+        raise SequenceError(
+            f"{sequence.root}: no ground-truth loop pairs closer than {max_distance} m outside "
+            f"the exclusion window ({exclusion.describe()})"
+        )
     pairs = subsample_pairs(all_pairs, max_pairs, seed)
 
     config = replace(config, icp=True)
@@ -215,8 +247,12 @@ def evaluate_closure(sequence_path, model, grid: DEMConfig, model_name: str = "n
         truth = relative_pose(poses[i], poses[j])
         yaw_true = float(np.degrees(matrix_rpy(truth[:3, :3])[2]))
         classes.append(heading_class(yaw_true))
-        row = {"query": int(sequence.frame_ids[i]), "match": int(sequence.frame_ids[j]),
-               "distance_m": float(np.linalg.norm(truth[:3, 3])), "yaw_true_deg": yaw_true}
+        row = {
+            "query": int(sequence.frame_ids[i]),
+            "match": int(sequence.frame_ids[j]),
+            "distance_m": float(np.linalg.norm(truth[:3, 3])),
+            "yaw_true_deg": yaw_true,
+        }
         try:
             a, b = cache(int(i)), cache(int(j))
             start = time.perf_counter()
@@ -232,34 +268,56 @@ def evaluate_closure(sequence_path, model, grid: DEMConfig, model_name: str = "n
         for stage, result in (("dem", closure), ("icp", refined)):
             errors[stage][n] = pose_error(result.T, truth)
             accepted[stage][n] = result.accepted
-        rows.append({**row, "dem_error": errors["dem"][n].tolist(), "icp_error": errors["icp"][n].tolist(),
-                     "dem_fitness": closure.dem_fitness, "peak": closure.peak, "psr": closure.psr,
-                     "icp_fitness": refined.fitness})
+        rows.append(
+            {
+                **row,
+                "dem_error": errors["dem"][n].tolist(),
+                "icp_error": errors["icp"][n].tolist(),
+                "dem_fitness": closure.dem_fitness,
+                "peak": closure.peak,
+                "psr": closure.psr,
+                "icp_fitness": refined.fitness,
+            }
+        )
 
     verification = _false_accepts(sequence, cache, model, config, negatives, seed, progress)
     negative_rows = verification.pop("pairs") if verification else []
     classes = np.array(classes)
     report = {
         "sequence": str(sequence.root),
-        "config": {"closure": config.to_dict(), "dem": grid.to_dict(), "model": model_name,
-                   "weights": None if weights is None else str(weights), "max_distance_m": max_distance,
-                   "exclusion": exclusion.describe(), "max_pairs": max_pairs,
-                   "seed": seed, "success": f"translation < {SUCCESS_M:g} m and rotation < {SUCCESS_DEG:g} deg"},
+        "config": {
+            "closure": config.to_dict(),
+            "dem": grid.to_dict(),
+            "model": model_name,
+            "weights": None if weights is None else str(weights),
+            "max_distance_m": max_distance,
+            "exclusion": exclusion.describe(),
+            "max_pairs": max_pairs,
+            "seed": seed,
+            "success": f"translation < {SUCCESS_M:g} m and rotation < {SUCCESS_DEG:g} deg",
+        },
         "n_pairs": int(len(pairs)),
         "n_pairs_total": int(len(all_pairs)),
         "dem": summarize(errors["dem"], accepted["dem"]),
         "icp": summarize(errors["icp"], accepted["icp"]),
         "by_heading": {
-            name: {"n_pairs": int((classes == name).sum()),
-                   **{stage: summarize(errors[stage][classes == name]) for stage in STAGES}}
-            for name in ("same", "orthogonal", "opposite") if (classes == name).any()
+            name: {
+                "n_pairs": int((classes == name).sum()),
+                **{stage: summarize(errors[stage][classes == name]) for stage in STAGES},
+            }
+            for name in ("same", "orthogonal", "opposite")
+            if (classes == name).any()
         },
         "verification": verification,
-        "ms_per_pair": {stage: {"mean": 1e3 * float(np.mean(timing[stage])) if timing[stage] else None,
-                                "median": 1e3 * float(np.median(timing[stage])) if timing[stage] else None}
-                        for stage in STAGES},
+        "ms_per_pair": {
+            stage: {
+                "mean": 1e3 * float(np.mean(timing[stage])) if timing[stage] else None,
+                "median": 1e3 * float(np.median(timing[stage])) if timing[stage] else None,
+            }
+            for stage in STAGES
+        },
         "ms_prepare_per_scan": 1e3 * cache.prepare_s / max(1, cache.prepared),
         "timing_note": "ms_per_pair excludes per-scan preparation (canonicalize, rasterize, encode, GICP "
-                       "preprocessing), which ms_prepare_per_scan reports; icp includes the DEM stage",
+        "preprocessing), which ms_prepare_per_scan reports; icp includes the DEM stage",
     }
     return ClosureEvaluation(json_safe(report), json_safe(rows), json_safe(negative_rows), errors)

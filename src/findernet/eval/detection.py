@@ -60,8 +60,14 @@ def select_frames(sequence: Sequence, stride: int = 1, max_frames: int | None = 
     return indices[:max_frames] if max_frames is not None else indices
 
 
-def describe_frames(sequence: Sequence, indices, methods: list[DetectionMethod], rotations=None,
-                    progress: bool = True, label: str = "describe") -> list[Described]:
+def describe_frames(
+    sequence: Sequence,
+    indices,
+    methods: list[DetectionMethod],
+    rotations=None,
+    progress: bool = True,
+    label: str = "describe",
+) -> list[Described]:
     """Read each selected scan once, optionally rotate it (``rotations[k]``, 3 x 3, about the sensor),
     and describe it with every method: all methods see exactly the same cloud."""
     descriptors = {m.name: [] for m in methods}
@@ -101,8 +107,10 @@ def top1_matches(described: Described, allowed: np.ndarray, positions, progress:
         return best_index, best_distance, nearest_candidate
     allowed_bank = allowed[np.ix_(frames, frames)]
     method = described.method
-    candidates = [np.asarray(method.candidates(described.bank, q, allowed_bank[q]), dtype=np.int64)
-                  for q in tqdm(range(len(frames)), desc=f"P1 {method.name}", unit="query", disable=not progress)]
+    candidates = [
+        np.asarray(method.candidates(described.bank, q, allowed_bank[q]), dtype=np.int64)
+        for q in tqdm(range(len(frames)), desc=f"P1 {method.name}", unit="query", disable=not progress)
+    ]
     positions = np.asarray(positions)
     for q, chosen in enumerate(candidates):
         if len(chosen):
@@ -115,11 +123,17 @@ def top1_matches(described: Described, allowed: np.ndarray, positions, progress:
     targets = np.concatenate(candidates)
     # every (query, candidate) pair in one call, so a learned distance runs in full batches
     distances = method.pair_distances(described.bank, queries, targets, progress=progress)
-    slices = tqdm(list(enumerate(zip(np.cumsum(counts) - counts, counts, strict=True))), unit="query",
-                  desc=f"P1 {method.name} pick", disable=not progress)
+    slices = tqdm(
+        list(enumerate(zip(np.cumsum(counts) - counts, counts, strict=True))),
+        unit="query",
+        desc=f"P1 {method.name} pick",
+        disable=not progress,
+    )
     for q, (start, count) in slices:
         if count:
-            k, score = method.choose(described.bank, q, targets[start:start + count], distances[start:start + count])
+            k, score = method.choose(
+                described.bank, q, targets[start : start + count], distances[start : start + count]
+            )
             best_index[frames[q]] = frames[targets[start + k]]
             best_distance[frames[q]] = score
     return best_index, best_distance, nearest_candidate
@@ -147,17 +161,21 @@ def score_method(described: Described, positions, allowed, progress: bool = True
     top1 = evaluate_top1(best_index, best_distance, positions, allowed)
     matrix = pair_distances(described)
     p2 = evaluate_pairs(matrix, positions, allowed) if matrix is not None else None
-    metrics = {**top1.summary(), "ap_p2": p2.average_precision if p2 else None,
-               "max_f1_p2": p2.max_f1 if p2 else None,
-               "candidate_recall": candidate_recall(nearest_candidate, positions, allowed)}
+    metrics = {
+        **top1.summary(),
+        "ap_p2": p2.average_precision if p2 else None,
+        "max_f1_p2": p2.max_f1 if p2 else None,
+        "candidate_recall": candidate_recall(nearest_candidate, positions, allowed),
+    }
     n_valid = int(described.valid.sum())
     details = {
         "n_failed": len(described.failures),
         "failures": dict(list(described.failures.items())[:20]),
         "describe_ms": 1000 * described.seconds / max(len(described.valid), 1),
         "query_ms": 1000 * query_seconds / max(n_valid, 1),
-        "p2": "full distance matrix" if p2 else
-              f"skipped: {n_valid ** 2} pairs exceed the method's budget of {method.max_p2_pairs}",
+        "p2": "full distance matrix"
+        if p2
+        else f"skipped: {n_valid**2} pairs exceed the method's budget of {method.max_p2_pairs}",
         **method.summary(),
     }
     return MethodResult(method.name, metrics, top1.p1, p2, details)
@@ -196,8 +214,9 @@ def json_safe(value):
     return value
 
 
-def prepare_run(sequence_path, methods, exclusion: Exclusion, stride: int, max_frames: int | None,
-                options: MethodOptions):
+def prepare_run(
+    sequence_path, methods, exclusion: Exclusion, stride: int, max_frames: int | None, options: MethodOptions
+):
     """(sequence, frame indices, methods, query x database mask, positions) shared by the detection runs."""
     sequence = Sequence.open(sequence_path)
     sequence.require_poses()
@@ -216,12 +235,19 @@ class DetectionEvaluation:
     results: list[MethodResult]
 
 
-def evaluate_detection(sequence_path, methods="findernet,scancontext,scancontext-levelled,m2dp",
-                       exclusion: Exclusion = Exclusion(), stride: int = 1, max_frames: int | None = None,
-                       options: MethodOptions = MethodOptions(), progress: bool = True) -> DetectionEvaluation:
+def evaluate_detection(
+    sequence_path,
+    methods="findernet,scancontext,scancontext-levelled,m2dp",
+    exclusion: Exclusion = Exclusion(),
+    stride: int = 1,
+    max_frames: int | None = None,
+    options: MethodOptions = MethodOptions(),
+    progress: bool = True,
+) -> DetectionEvaluation:
     """Describe and score every method on the sequence; the report holds the keys of docs/reports.md."""
-    sequence, indices, detectors, allowed, positions = prepare_run(sequence_path, methods, exclusion, stride,
-                                                                   max_frames, options)
+    sequence, indices, detectors, allowed, positions = prepare_run(
+        sequence_path, methods, exclusion, stride, max_frames, options
+    )
     described = describe_frames(sequence, indices, detectors, progress=progress)
     results = [score_method(d, positions, allowed, progress) for d in described]
     reference = evaluate_top1(np.full(len(indices), -1), np.full(len(indices), np.inf), positions, allowed)

@@ -79,50 +79,83 @@ HELD_OUT_SETS: tuple[HeldOutSet, ...] = (
         "heldout_hdl32_town",
         dict(world="town", sensor="hdl32", trajectory="loop", frames=300, seed=101, world_options=_WORLD),
         description="Velodyne HDL-32E (32 beams +10.67 .. -30.67 deg, 2250 columns) on a town loop: same-direction "
-                    "revisits.",
-        holds_out="sensor: HDL-32E (training: HDL-64E, VLP-16, OS0-128)"),
+        "revisits.",
+        holds_out="sensor: HDL-32E (training: HDL-64E, VLP-16, OS0-128)",
+    ),
     HeldOutSet(
         "heldout_os1_64_suburb",
         dict(world="suburb", sensor="os1-64", trajectory="loop", frames=300, seed=102, world_options=_WORLD),
-        description="Ouster OS1-64 (64 beams over +-22.5 deg, 1024 columns) on a suburb loop: same-direction "
-                    "revisits.",
-        holds_out="sensor: OS1-64 (training: HDL-64E, VLP-16, OS0-128)"),
+        description="Ouster OS1-64 (64 beams over +-22.5 deg, 1024 columns) on a suburb loop: same-direction revisits.",
+        holds_out="sensor: OS1-64 (training: HDL-64E, VLP-16, OS0-128)",
+    ),
     HeldOutSet(
         "heldout_keyframes_town",
-        dict(world="town", sensor="hdl64", trajectory="loop", frames=300, seed=103, world_options=_WORLD,
-             trajectory_options={"step": 1.5}),
+        dict(
+            world="town",
+            sensor="hdl64",
+            trajectory="loop",
+            frames=300,
+            seed=103,
+            world_options=_WORLD,
+            trajectory_options={"step": 1.5},
+        ),
         post={"voxel": 1.0},
         description="HDL-64E scans voxel-downsampled to one centroid per 1 m voxel (~2.5-4.5k points), one keyframe "
-                    "every 1.5 m: same- and opposite-direction revisits.",
-        holds_out="sparse keyframe-like clouds (training: raw ~100k-point sweeps every 0.9 m)"),
+        "every 1.5 m: same- and opposite-direction revisits.",
+        holds_out="sparse keyframe-like clouds (training: raw ~100k-point sweeps every 0.9 m)",
+    ),
     HeldOutSet(
         "heldout_lane_change_town",
-        dict(world="town", sensor="hdl64", trajectory="loop", frames=300, seed=104, world_options=_WORLD,
-             trajectory_options={"lane": (1.5, 1.9), "opening": "reverse"}),
+        dict(
+            world="town",
+            sensor="hdl64",
+            trajectory="loop",
+            frames=300,
+            seed=104,
+            world_options=_WORLD,
+            trajectory_options={"lane": (1.5, 1.9), "opening": "reverse"},
+        ),
         description="HDL-64E: a block loop, a U-turn and the loop driven backwards in the other lane; every "
-                    "revisit is opposite-direction and 3-3.8 m sideways.",
-        holds_out="lane-change revisits: opposite direction, 3-4 m sideways (training: mostly same lane)"),
+        "revisit is opposite-direction and 3-3.8 m sideways.",
+        holds_out="lane-change revisits: opposite direction, 3-4 m sideways (training: mostly same lane)",
+    ),
     HeldOutSet(
         "heldout_scene_change_suburb",
-        dict(world="suburb", sensor="hdl64", trajectory="loop", frames=300, seed=105,
-             world_options={**_WORLD, "parked_cars": 1.5, "scene_change": 0.6, "vegetation_change": 0.5}),
+        dict(
+            world="suburb",
+            sensor="hdl64",
+            trajectory="loop",
+            frames=300,
+            seed=105,
+            world_options={**_WORLD, "parked_cars": 1.5, "scene_change": 0.6, "vegetation_change": 0.5},
+        ),
         description="HDL-64E in a suburb whose second half (frames 150+) sees 60 % of parked cars removed / moved "
-                    "/ added and 50 % of bushes and tree crowns cut down, pruned or grown: every revisit crosses "
-                    "the change.",
-        holds_out="scene change between visits: parked cars and vegetation (training: a static world)"),
+        "/ added and 50 % of bushes and tree crowns cut down, pruned or grown: every revisit crosses "
+        "the change.",
+        holds_out="scene change between visits: parked cars and vegetation (training: a static world)",
+    ),
     HeldOutSet(
         "heldout_hilly_suburb",
-        dict(world="suburb", sensor="hdl64", trajectory="loop", frames=300, seed=106, world_options=_WORLD,
-             terrain="hilly"),
+        dict(
+            world="suburb",
+            sensor="hdl64",
+            trajectory="loop",
+            frames=300,
+            seed=106,
+            world_options=_WORLD,
+            terrain="hilly",
+        ),
         description="HDL-64E on hilly ground (terrain 'hilly': 6 m relief over 120-300 m wavelengths): the drive "
-                    "climbs 4 m, the car pitching and rolling up to ~5 deg (rolling ground: ~1 m, 2 deg).",
-        holds_out="hilly ground (training: rolling ground, ~1.5 m relief, <= 2 % tilt)"),
+        "climbs 4 m, the car pitching and rolling up to ~5 deg (rolling ground: ~1 m, 2 deg).",
+        holds_out="hilly ground (training: rolling ground, ~1.5 m relief, <= 2 % tilt)",
+    ),
     HeldOutSet(
         "heldout_livox_town",
         dict(world="town", sensor="livox", trajectory="loop", frames=300, seed=107, world_options=_WORLD),
         description="Livox Avia-like solid-state sensor: a 70.4 deg forward cone, non-repetitive rosette (24000 "
-                    "rays per frame, different every frame); same-direction revisits.",
-        holds_out="limited field of view, non-repetitive pattern (training: 360 deg spinning sensors)"),
+        "rays per frame, different every frame); same-direction revisits.",
+        holds_out="limited field of view, non-repetitive pattern (training: 360 deg spinning sensors)",
+    ),
 )
 
 SMALL_SETS: tuple[HeldOutSet, ...] = (
@@ -130,15 +163,26 @@ SMALL_SETS: tuple[HeldOutSet, ...] = (
         "heldout_tiny_livox_suburb",
         dict(world="suburb", sensor="livox", trajectory="loop", frames=60, seed=190, world_options=_TINY_WORLD),
         description="60 frames round one 12 m suburb block with the Livox-like sensor: the loop closes once.",
-        holds_out="limited field of view (tiny test set)", small=True),
+        holds_out="limited field of view (tiny test set)",
+        small=True,
+    ),
     HeldOutSet(
         "heldout_tiny_keyframes_hilly_suburb",
-        dict(world="suburb", sensor="os1-64", trajectory="loop", frames=60, seed=191, terrain="hilly",
-             world_options={**_TINY_WORLD, "vegetation_change": 0.5}),
+        dict(
+            world="suburb",
+            sensor="os1-64",
+            trajectory="loop",
+            frames=60,
+            seed=191,
+            terrain="hilly",
+            world_options={**_TINY_WORLD, "vegetation_change": 0.5},
+        ),
         post={"voxel": 0.8},
         description="60 frames round one 12 m suburb block, OS1-64 scans voxel-downsampled (0.8 m), hilly ground, "
-                    "vegetation changed in the second half.",
-        holds_out="sensor + sparse clouds + hills + vegetation change (tiny test set)", small=True),
+        "vegetation changed in the second half.",
+        holds_out="sensor + sparse clouds + hills + vegetation change (tiny test set)",
+        small=True,
+    ),
 )
 
 
@@ -160,10 +204,16 @@ def _spec_key(name: str, spec: dict) -> dict:
     from findernet.sim.sequence import DRONE_SENSOR, PRESETS
 
     trajectory = spec.get("trajectory", "loop")
-    sensor = spec.get("sensor") or (DRONE_SENSOR if trajectory == "drone"
-                                    else PRESETS[spec.get("preset", "default")]["sensor"])
-    return {"name": name, "world": spec.get("world", "town"), "sensor": get_sensor(sensor).name,
-            "seed": int(spec.get("seed", 0)), "trajectory": trajectory}
+    sensor = spec.get("sensor") or (
+        DRONE_SENSOR if trajectory == "drone" else PRESETS[spec.get("preset", "default")]["sensor"]
+    )
+    return {
+        "name": name,
+        "world": spec.get("world", "town"),
+        "sensor": get_sensor(sensor).name,
+        "seed": int(spec.get("seed", 0)),
+        "trajectory": trajectory,
+    }
 
 
 def training_specs(recipe=None) -> list[dict]:
@@ -198,19 +248,24 @@ def assert_disjoint(held_out=None, recipe=None) -> None:
             if h["name"] == t["name"]:
                 problems.append(f"{name}: same name as the training sequence {t['name']}")
             elif (h["world"], h["sensor"], h["seed"]) == (t["world"], t["sensor"], t["seed"]):
-                problems.append(f"{name}: same (world, sensor, seed) = ({h['world']}, {h['sensor']}, {h['seed']}) "
-                                f"as the training sequence {t['name']}")
+                problems.append(
+                    f"{name}: same (world, sensor, seed) = ({h['world']}, {h['sensor']}, {h['seed']}) "
+                    f"as the training sequence {t['name']}"
+                )
             elif h["seed"] == t["seed"]:
-                problems.append(f"{name}: same seed {h['seed']} as the training sequence {t['name']} "
-                                f"({t['world']}/{t['sensor']}): grid worlds of one seed share streets, terrain "
-                                "and route")
+                problems.append(
+                    f"{name}: same seed {h['seed']} as the training sequence {t['name']} "
+                    f"({t['world']}/{t['sensor']}): grid worlds of one seed share streets, terrain "
+                    "and route"
+                )
     if problems:
         raise HeldOutOverlapError("held-out sets overlap the training recipe:\n  " + "\n  ".join(problems))
 
 
 # --- revisits -------------------------------------------------------------------------------------------------
-def revisit_queries(positions: np.ndarray, radius: float = REVISIT_RADIUS,
-                    exclusion: int = REVISIT_EXCLUSION) -> np.ndarray:
+def revisit_queries(
+    positions: np.ndarray, radius: float = REVISIT_RADIUS, exclusion: int = REVISIT_EXCLUSION
+) -> np.ndarray:
     """Frames closer than ``radius`` m to a frame more than ``exclusion`` frames earlier (sorted indices)."""
     from findernet.geometry import revisit_pairs
 
@@ -251,9 +306,14 @@ def sequence_summary(folder: Path) -> dict:
         yaw = np.arctan2(seq.poses[:, 1, 0], seq.poses[:, 0, 0])
         turn = np.degrees(np.abs((yaw[nearest[:, 0]] - yaw[nearest[:, 1]] + np.pi) % (2 * np.pi) - np.pi))
         opposite = int(np.sum(turn > 150))
-    return {"frames": int(len(seq)), "points_median": float(np.median(points)), "points_min": int(points.min()),
-            "points_max": int(points.max()), "revisit_queries": int(len(np.unique(pairs[:, 0]))),
-            "opposite_direction_queries": opposite}
+    return {
+        "frames": int(len(seq)),
+        "points_median": float(np.median(points)),
+        "points_min": int(points.min()),
+        "points_max": int(points.max()),
+        "revisit_queries": int(len(np.unique(pairs[:, 0]))),
+        "opposite_direction_queries": opposite,
+    }
 
 
 # --- generation -----------------------------------------------------------------------------------------------
@@ -290,9 +350,10 @@ def materialise(held_out: HeldOutSet | str, root: Path, workers: int = 1, progre
     if folder.exists():
         foreign = sorted(p.name for p in folder.iterdir() if p.name not in _SEQUENCE_ENTRIES)
         if foreign or not folder.is_dir():
-            raise ConfigError(f"{folder} holds more than a simulated sequence ({', '.join(foreign[:3])}); "
-                              "not overwriting it - move it away or pick another root")
+            raise ConfigError(
+                f"{folder} holds more than a simulated sequence ({', '.join(foreign[:3])}); "
+                "not overwriting it - move it away or pick another root"
+            )
         shutil.rmtree(folder)
     simulate_sequence(folder, workers=workers, progress=progress, **kwargs)
     return folder
-

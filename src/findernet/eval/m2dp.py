@@ -111,7 +111,7 @@ def signature_matrix(points: np.ndarray, config: M2DPConfig = M2DPConfig()) -> n
     ring_scale = np.float32(config.rings**2 / max_rho)
     sector_scale = np.float32(config.sectors / (2 * np.pi))
     for start in range(0, len(cloud), 8192):  # small blocks stay in cache: points x planes at a time
-        chunk = cloud[start:start + 8192]
+        chunk = cloud[start : start + 8192]
         # broadcast multiply-adds instead of a tiny matmul: threaded BLAS costs more than it saves here
         u = chunk[:, 0:1] * x_axis[0] + chunk[:, 1:2] * x_axis[1] + chunk[:, 2:3] * x_axis[2]
         v = chunk[:, 0:1] * y_axis[0] + chunk[:, 1:2] * y_axis[1] + chunk[:, 2:3] * y_axis[2]

@@ -114,8 +114,9 @@ class PaperScanContextMethod(ScanContextMethod):
     name = "scancontext-paper"
 
     def __init__(self, options: MethodOptions):
-        super().__init__(options, sc.ScanContextConfig(candidates=options.candidates, ring_key="occupancy",
-                                                       search_ratio=None))
+        super().__init__(
+            options, sc.ScanContextConfig(candidates=options.candidates, ring_key="occupancy", search_ratio=None)
+        )
 
 
 class LevelledScanContextMethod(ScanContextMethod):
@@ -158,11 +159,17 @@ class M2DPMethod(DetectionMethod):
 
     def summary(self):
         c = self.config
-        signs = ("MATLAB pca's (released code)" if c.axis_signs == "matlab"
-                 else "positive third moment (not the released code's: keeps rotation invariance)")
-        return {**super().summary(), "variant": "authors' released MATLAB code (M2DP.m)",
-                "principal_axis_signs": signs,
-                "descriptor": f"{c.length} values (p {c.azimuths}, q {c.elevations}, l {c.rings}, t {c.sectors})"}
+        signs = (
+            "MATLAB pca's (released code)"
+            if c.axis_signs == "matlab"
+            else "positive third moment (not the released code's: keeps rotation invariance)"
+        )
+        return {
+            **super().summary(),
+            "variant": "authors' released MATLAB code (M2DP.m)",
+            "principal_axis_signs": signs,
+            "descriptor": f"{c.length} values (p {c.azimuths}, q {c.elevations}, l {c.rings}, t {c.sectors})",
+        }
 
 
 class FinderNetMethod(DetectionMethod):
@@ -183,8 +190,9 @@ class FinderNetMethod(DetectionMethod):
         try:
             self.model = load_model(options.model, options.device, weights=options.weights)
         except CheckpointError as exc:
-            raise CheckpointError(f"{exc} (method 'findernet': pass --weights PATH, or leave findernet out of "
-                                  "--methods)") from exc
+            raise CheckpointError(
+                f"{exc} (method 'findernet': pass --weights PATH, or leave findernet out of --methods)"
+            ) from exc
         self.weights = str(options.weights) if options.weights else f"shipped ({options.model})"
         self.k = options.candidates
         self.max_p2_pairs = options.max_p2_model_pairs
@@ -225,9 +233,9 @@ class FinderNetMethod(DetectionMethod):
         starts = range(0, len(a), self.batch_pairs)
         with torch.no_grad():
             for start in tqdm(starts, desc="findernet pairs", unit="batch", disable=not progress or len(starts) < 2):
-                batch_a = latents[a[start:start + self.batch_pairs]].to(device)
-                batch_b = latents[b[start:start + self.batch_pairs]].to(device)
-                out[start:start + len(batch_a)] = self.model.distance(batch_a, batch_b).reshape(-1).cpu().numpy()
+                batch_a = latents[a[start : start + self.batch_pairs]].to(device)
+                batch_b = latents[b[start : start + self.batch_pairs]].to(device)
+                out[start : start + len(batch_a)] = self.model.distance(batch_a, batch_b).reshape(-1).cpu().numpy()
         return out
 
     def choose(self, bank, query, candidates, distances):
@@ -243,8 +251,16 @@ class FinderNetMethod(DetectionMethod):
         chosen = latents[candidates[head]]
         with torch.no_grad():
             yaws = self.model.align(latents[[query]].to(device), chosen.to(device))[0].cpu().numpy()
-        best, score = pick_verified(self.model, latents[query], chosen.numpy(), yaws, distances[head], self.verify,
-                                    self.registration, self.offset_weight)
+        best, score = pick_verified(
+            self.model,
+            latents[query],
+            chosen.numpy(),
+            yaws,
+            distances[head],
+            self.verify,
+            self.registration,
+            self.offset_weight,
+        )
         return int(head[best]), score
 
     def candidates(self, bank, query, allowed):
@@ -255,15 +271,22 @@ class FinderNetMethod(DetectionMethod):
         return allowed_idx[np.argpartition(gaps, self.k - 1)[: self.k]]
 
     def summary(self):
-        verify = (f", then DEM registration of the best {self.verify} (fitness - {self.offset_weight} per m of "
-                  "offset)") if self.verify else ""
-        return {"preselection": f"global descriptor, {self.k} nearest (L2)", "rerank": f"model.distance (DYT){verify}",
-                "model_config": self.model.config.name, "weights": self.weights}
+        verify = (
+            (f", then DEM registration of the best {self.verify} (fitness - {self.offset_weight} per m of offset)")
+            if self.verify
+            else ""
+        )
+        return {
+            "preselection": f"global descriptor, {self.k} nearest (L2)",
+            "rerank": f"model.distance (DYT){verify}",
+            "model_config": self.model.config.name,
+            "weights": self.weights,
+        }
 
 
 METHODS: dict[str, Callable[[MethodOptions], DetectionMethod]] = {
-    cls.name: cls for cls in (FinderNetMethod, ScanContextMethod, PaperScanContextMethod, LevelledScanContextMethod,
-                              M2DPMethod)
+    cls.name: cls
+    for cls in (FinderNetMethod, ScanContextMethod, PaperScanContextMethod, LevelledScanContextMethod, M2DPMethod)
 }
 METHODS["findernet-network"] = lambda options: FinderNetMethod(options, verify=0)
 

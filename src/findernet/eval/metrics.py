@@ -163,8 +163,7 @@ def evaluate_top1(best_index, best_distance, positions, allowed) -> Top1Result:
     p1 = sweep(distance, correct, ~correct, revisit & ~correct, revisit)
 
     revisit3 = nearest <= LOGG3D_POSITIVE_M
-    logg3d = sweep(distance, match_gt <= LOGG3D_POSITIVE_M, match_gt > LOGG3D_NEGATIVE_M,
-                   np.zeros(n, bool), revisit3)
+    logg3d = sweep(distance, match_gt <= LOGG3D_POSITIVE_M, match_gt > LOGG3D_NEGATIVE_M, np.zeros(n, bool), revisit3)
     n_revisits = int(revisit.sum())
     recall_at_1 = float((correct & revisit).sum() / n_revisits) if n_revisits else float("nan")
     return Top1Result(p1, logg3d, recall_at_1, n, n_revisits)

@@ -88,16 +88,29 @@ class ScanContextConfig(Config):
 
     def describe(self) -> dict:
         """The settings in words, for reports."""
-        ring_key = ("row mean height (authors' released code)" if self.ring_key == "mean"
-                    else "share of occupied bins per ring (paper)")
+        ring_key = (
+            "row mean height (authors' released code)"
+            if self.ring_key == "mean"
+            else "share of occupied bins per ring (paper)"
+        )
         radius = self.search_radius
-        shift = ("every column shift (paper)" if radius is None else
-                 f"sector-key (column mean) initial shift, then +-{radius} of {self.sectors} columns "
-                 f"(SEARCH_RATIO {self.search_ratio}, authors' released code)")
-        return {"variant": self.variant, "ring_key": ring_key, "shift_search": shift,
-                "column_distance": "mean 1 - cosine over the columns non-empty in both scans",
-                "preselection": f"ring key, {self.candidates} nearest (L2)", "rings": self.rings,
-                "sectors": self.sectors, "max_range_m": self.max_range, "height_offset_m": self.height_offset}
+        shift = (
+            "every column shift (paper)"
+            if radius is None
+            else f"sector-key (column mean) initial shift, then +-{radius} of {self.sectors} columns "
+            f"(SEARCH_RATIO {self.search_ratio}, authors' released code)"
+        )
+        return {
+            "variant": self.variant,
+            "ring_key": ring_key,
+            "shift_search": shift,
+            "column_distance": "mean 1 - cosine over the columns non-empty in both scans",
+            "preselection": f"ring key, {self.candidates} nearest (L2)",
+            "rings": self.rings,
+            "sectors": self.sectors,
+            "max_range_m": self.max_range,
+            "height_offset_m": self.height_offset,
+        }
 
 
 @dataclass(frozen=True)
@@ -150,8 +163,9 @@ def _unit_columns(matrices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _cross_correlation(queries: np.ndarray, database: np.ndarray) -> np.ndarray:
     """Q x D x n: sum over j of queries[q, j] * database[d, j + n] (indices mod the last axis)."""
     n = queries.shape[-1]
-    return np.fft.irfft(np.conj(np.fft.rfft(queries, axis=-1))[:, None, :] * np.fft.rfft(database, axis=-1)[None],
-                        n=n, axis=-1)
+    return np.fft.irfft(
+        np.conj(np.fft.rfft(queries, axis=-1))[:, None, :] * np.fft.rfft(database, axis=-1)[None], n=n, axis=-1
+    )
 
 
 def shift_distances(queries: np.ndarray, database: np.ndarray) -> np.ndarray:
@@ -193,8 +207,9 @@ def searched_distances(queries: np.ndarray, database: np.ndarray, radius: int | 
     else:
         initial = sector_key_shifts(sector_key(queries), sector_key(database))
         window = window_shifts(initial, radius, queries.shape[-1])
-        shift = np.take_along_axis(window, np.argmin(np.take_along_axis(per_shift, window, -1), -1)[..., None],
-                                   -1)[..., 0]
+        shift = np.take_along_axis(window, np.argmin(np.take_along_axis(per_shift, window, -1), -1)[..., None], -1)[
+            ..., 0
+        ]
     return np.take_along_axis(per_shift, shift[..., None], -1)[..., 0], shift
 
 
@@ -206,8 +221,9 @@ def distance(a: ScanContext, b: ScanContext, config: ScanContextConfig = ScanCon
     return float(dist[0, 0]), int(shift[0, 0])
 
 
-def distance_matrix(queries: np.ndarray, database: np.ndarray, config: ScanContextConfig = ScanContextConfig(),
-                    max_bytes: int = 1 << 27) -> np.ndarray:
+def distance_matrix(
+    queries: np.ndarray, database: np.ndarray, config: ScanContextConfig = ScanContextConfig(), max_bytes: int = 1 << 27
+) -> np.ndarray:
     """Q x D distances between stacks of matrices under ``config``'s shift search, in memory-bounded row
     blocks."""
     queries = np.asarray(queries)
@@ -216,7 +232,9 @@ def distance_matrix(queries: np.ndarray, database: np.ndarray, config: ScanConte
     block = max(1, max_bytes // per_row)
     out = np.empty((len(queries), len(database)))
     for start in range(0, len(queries), block):
-        out[start:start + block] = searched_distances(queries[start:start + block], database, config.search_radius)[0]
+        out[start : start + block] = searched_distances(queries[start : start + block], database, config.search_radius)[
+            0
+        ]
     return out
 
 

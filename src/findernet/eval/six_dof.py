@@ -40,14 +40,22 @@ def level_rotations(n: int, level_deg: float, seed: int = 0) -> np.ndarray:
     return np.stack([rpy_matrix(r, p, y) for r, p, y in zip(roll, pitch, yaw, strict=True)])
 
 
-def evaluate_six_dof(sequence_path, levels=(0, 10, 20, 30, 40, 50, 60),
-                     methods="findernet,scancontext,scancontext-levelled,m2dp", exclusion: Exclusion = Exclusion(),
-                     stride: int = 1, max_frames: int | None = None, seed: int = 0,
-                     options: MethodOptions = MethodOptions(), progress: bool = True) -> dict:
+def evaluate_six_dof(
+    sequence_path,
+    levels=(0, 10, 20, 30, 40, 50, 60),
+    methods="findernet,scancontext,scancontext-levelled,m2dp",
+    exclusion: Exclusion = Exclusion(),
+    stride: int = 1,
+    max_frames: int | None = None,
+    seed: int = 0,
+    options: MethodOptions = MethodOptions(),
+    progress: bool = True,
+) -> dict:
     """Every method at every level; report with ``levels`` and one list per metric (docs/reports.md)."""
     levels = parse_levels(levels)
-    sequence, indices, detectors, allowed, positions = prepare_run(sequence_path, methods, exclusion, stride,
-                                                                   max_frames, options)
+    sequence, indices, detectors, allowed, positions = prepare_run(
+        sequence_path, methods, exclusion, stride, max_frames, options
+    )
     per_method = {m.name: {key: [] for key in METRICS} for m in detectors}
     failures = {m.name: [] for m in detectors}
     for level in levels:
@@ -59,18 +67,22 @@ def evaluate_six_dof(sequence_path, levels=(0, 10, 20, 30, 40, 50, 60),
                 per_method[d.method.name][key].append(result.metrics[key])
             failures[d.method.name].append(result.details["n_failed"])
     reference = evaluate_top1(np.full(len(indices), -1), np.full(len(indices), np.inf), positions, allowed)
-    return json_safe({
-        "sequence": str(sequence_path),
-        "config": options.model,
-        "levels": levels,
-        "seed": seed,
-        "n_frames": len(indices),
-        "n_queries": reference.n_queries,
-        "n_revisits": reference.n_revisits,
-        "protocol": {**protocol_summary(exclusion),
-                     "rotations": "per cloud: roll, pitch ~ U(-L, L) deg, yaw ~ U(-180, 180) deg, about the "
-                                  "sensor, identical for every method"},
-        "methods": per_method,
-        "n_failed": failures,
-        "method_details": {m.name: m.summary() for m in detectors},
-    })
+    return json_safe(
+        {
+            "sequence": str(sequence_path),
+            "config": options.model,
+            "levels": levels,
+            "seed": seed,
+            "n_frames": len(indices),
+            "n_queries": reference.n_queries,
+            "n_revisits": reference.n_revisits,
+            "protocol": {
+                **protocol_summary(exclusion),
+                "rotations": "per cloud: roll, pitch ~ U(-L, L) deg, yaw ~ U(-180, 180) deg, about the "
+                "sensor, identical for every method",
+            },
+            "methods": per_method,
+            "n_failed": failures,
+            "method_details": {m.name: m.summary() for m in detectors},
+        }
+    )

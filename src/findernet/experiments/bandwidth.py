@@ -75,8 +75,7 @@ def wire_latents(latents: np.ndarray, bits: int, robot: str = "bandwidth") -> tu
 
 def _front_end(model: FinderNet, sequence: Sequence, indices, desc: str):
     """(DEMs, latents) of the chosen scans, in order."""
-    dems = [dem_from_points(sequence.scan(k), model.config.dem)[1]
-            for k in tqdm(indices, desc=desc, unit="scan")]
+    dems = [dem_from_points(sequence.scan(k), model.config.dem)[1] for k in tqdm(indices, desc=desc, unit="scan")]
     return dems, encode_dems(model, dems)
 
 
@@ -85,9 +84,20 @@ def _ap(model, latents, positions, allowed, top_k, desc) -> float:
     return float(evaluate_top1(index, distance, positions, allowed).summary()["ap_p1"])
 
 
-def run_bandwidth(sequence_dir, model: FinderNet, scans: int = 100, bits: int = wire.DEFAULT_BITS,
-                  bits_sweep=(8, 6, 4, 3, 2), ap_sequence=None, ap_stride: int = 1, ap_max_frames: int | None = None,
-                  exclusion: Exclusion = Exclusion(), top_k: int = 5, weights: str = "", budget: int = 2048) -> dict:
+def run_bandwidth(
+    sequence_dir,
+    model: FinderNet,
+    scans: int = 100,
+    bits: int = wire.DEFAULT_BITS,
+    bits_sweep=(8, 6, 4, 3, 2),
+    ap_sequence=None,
+    ap_stride: int = 1,
+    ap_max_frames: int | None = None,
+    exclusion: Exclusion = Exclusion(),
+    top_k: int = 5,
+    weights: str = "",
+    budget: int = 2048,
+) -> dict:
     """Bytes per keyframe of every representation on ``scans`` scans of ``sequence_dir``, and P1 AP of
     the wire latent vs the float latent on ``ap_sequence`` (default: ``sequence_dir`` if it has revisits)."""
     sequence = Sequence.open(sequence_dir)
@@ -97,8 +107,11 @@ def run_bandwidth(sequence_dir, model: FinderNet, scans: int = 100, bits: int = 
     paper_grid = DEMConfig()
     for k in tqdm(indices, desc="representations", unit="scan"):
         points = sequence.scan(k)
-        raw.append(Path(sequence.scan_paths[k]).stat().st_size if sequence.scan_paths[k].suffix == ".bin"
-                   else points.astype(np.float32).nbytes)
+        raw.append(
+            Path(sequence.scan_paths[k]).stat().st_size
+            if sequence.scan_paths[k].suffix == ".bin"
+            else points.astype(np.float32).nbytes
+        )
         ranges.append(_zstd(range_image(points).tobytes()))
         canonical = canonicalize(points)
         paper_dems.append(dem_bytes(rasterize(canonical, paper_grid).heights))
@@ -122,24 +135,44 @@ def run_bandwidth(sequence_dir, model: FinderNet, scans: int = 100, bits: int = 
     }
     report = {
         "sequence": str(sequence_dir),
-        "config": {"model": model.config.name, "weights": weights, "bits": bits, "scans": int(scans),
-                   "dem": model.config.dem.to_dict(), "latent_shape": list(latents.shape[1:]),
-                   "range_image": {"rows": 64, "cols": 1024, "fov_deg": list(HDL64_FOV_DEG), "units": "cm uint16"},
-                   "zstd_level": ZSTD_LEVEL, "top_k": top_k, "exclusion": exclusion.describe()},
+        "config": {
+            "model": model.config.name,
+            "weights": weights,
+            "bits": bits,
+            "scans": int(scans),
+            "dem": model.config.dem.to_dict(),
+            "latent_shape": list(latents.shape[1:]),
+            "range_image": {"rows": 64, "cols": 1024, "fov_deg": list(HDL64_FOV_DEG), "units": "cm uint16"},
+            "zstd_level": ZSTD_LEVEL,
+            "top_k": top_k,
+            "exclusion": exclusion.describe(),
+        },
         "n_scans": len(indices),
         "bytes": per_keyframe,
-        "bytes_median": {"raw": float(np.median(raw)), "range_image": float(np.median(ranges)),
-                         "dem": float(np.median([dem_bytes(d.heights) for d in dems])),
-                         "latent_wire": float(np.median(wire_sizes[bits]))},
+        "bytes_median": {
+            "raw": float(np.median(raw)),
+            "range_image": float(np.median(ranges)),
+            "dem": float(np.median([dem_bytes(d.heights) for d in dems])),
+            "latent_wire": float(np.median(wire_sizes[bits])),
+        },
         "dem_paper_grid": float(np.mean(paper_dems)),
         "ratio_to_raw": {key: per_keyframe["raw"] / value for key, value in per_keyframe.items()},
-        "wire_by_bits": {str(b): {"bytes": float(np.mean(wire_sizes[b])), "max_bytes": int(np.max(wire_sizes[b]))}
-                         for b in sweep},
-        "within_budget": {"max_bytes": budget, "fits": len(fits), "of": len(fitted),
-                          "bytes_mean": float(np.mean([f[0] for f in fits])) if fits else None,
-                          "bits_mean": float(np.mean([f[1] for f in fits])) if fits else None,
-                          "bits_min": int(min(f[1] for f in fits)) if fits else None},
-        "ap_sequence": None, "ap_p1_float": None, "ap_p1_wire": None, "n_queries": 0, "n_revisits": 0,
+        "wire_by_bits": {
+            str(b): {"bytes": float(np.mean(wire_sizes[b])), "max_bytes": int(np.max(wire_sizes[b]))} for b in sweep
+        },
+        "within_budget": {
+            "max_bytes": budget,
+            "fits": len(fits),
+            "of": len(fitted),
+            "bytes_mean": float(np.mean([f[0] for f in fits])) if fits else None,
+            "bits_mean": float(np.mean([f[1] for f in fits])) if fits else None,
+            "bits_min": int(min(f[1] for f in fits)) if fits else None,
+        },
+        "ap_sequence": None,
+        "ap_p1_float": None,
+        "ap_p1_wire": None,
+        "n_queries": 0,
+        "n_revisits": 0,
     }
     ap_dir = ap_sequence if ap_sequence is not None else sequence_dir
     ap_seq = Sequence.open(ap_dir)
@@ -156,8 +189,12 @@ def run_bandwidth(sequence_dir, model: FinderNet, scans: int = 100, bits: int = 
     else:
         ap_latents = _front_end(model, ap_seq, ap_indices, "encode (AP sequence)")[1]
     result = evaluate_top1(*best_matches(model, ap_latents, allowed, top_k, True, "P1 float"), positions, allowed)
-    report.update(ap_sequence=str(ap_dir), ap_p1_float=float(result.p1.average_precision),
-                  n_queries=result.n_queries, n_revisits=result.n_revisits)
+    report.update(
+        ap_sequence=str(ap_dir),
+        ap_p1_float=float(result.p1.average_precision),
+        n_queries=result.n_queries,
+        n_revisits=result.n_revisits,
+    )
     for b in sweep:
         ap = _ap(model, wire_latents(ap_latents, b)[1], positions, allowed, top_k, f"P1 {b}-bit")
         report["wire_by_bits"][str(b)]["ap_p1"] = ap
@@ -173,32 +210,45 @@ def _kb(value) -> str:
 def markdown_table(report: dict) -> str:
     """Table 6 (bytes per keyframe and per 100 scans, ratio to raw) plus the bits sweep."""
     b = report["bytes"]
-    names = [("raw", "raw point cloud (float32 x 4)"),
-             ("range_image", "range image 64 x 1024, uint16 cm + zstd-19"),
-             ("dem", f"DEM {report['config']['dem']['size']}^2 uint8 0.1 m + zstd-19"),
-             ("latent_fp32", "latent, float32"),
-             ("latent_wire", f"latent on the wire ({report['config']['bits']}-bit)")]
-    lines = [f"Bandwidth on {report['sequence']} ({report['n_scans']} scans, model {report['config']['model']}, "
-             f"latent {' x '.join(map(str, report['config']['latent_shape']))})", "",
-             "| representation | kB / keyframe | kB / 100 scans | ratio to raw |", "|---|---:|---:|---:|"]
+    names = [
+        ("raw", "raw point cloud (float32 x 4)"),
+        ("range_image", "range image 64 x 1024, uint16 cm + zstd-19"),
+        ("dem", f"DEM {report['config']['dem']['size']}^2 uint8 0.1 m + zstd-19"),
+        ("latent_fp32", "latent, float32"),
+        ("latent_wire", f"latent on the wire ({report['config']['bits']}-bit)"),
+    ]
+    lines = [
+        f"Bandwidth on {report['sequence']} ({report['n_scans']} scans, model {report['config']['model']}, "
+        f"latent {' x '.join(map(str, report['config']['latent_shape']))})",
+        "",
+        "| representation | kB / keyframe | kB / 100 scans | ratio to raw |",
+        "|---|---:|---:|---:|",
+    ]
     for key, label in names:
         lines.append(f"| {label} | {_kb(b[key])} | {b[key] * 100 / 1000:.0f} | {b['raw'] / b[key]:.0f}x |")
-    lines.append(f"| DEM 500^2 x 0.1 m (seed grid) uint8 + zstd-19 | {_kb(report['dem_paper_grid'])} | "
-                 f"{report['dem_paper_grid'] * 100 / 1000:.0f} | {b['raw'] / report['dem_paper_grid']:.0f}x |")
+    lines.append(
+        f"| DEM 500^2 x 0.1 m (seed grid) uint8 + zstd-19 | {_kb(report['dem_paper_grid'])} | "
+        f"{report['dem_paper_grid'] * 100 / 1000:.0f} | {b['raw'] / report['dem_paper_grid']:.0f}x |"
+    )
     fit = report["within_budget"]
     if fit["bits_mean"] is not None:
-        lines.append(f"\nRate control to {fit['max_bytes']} bytes: {fit['fits']}/{fit['of']} keyframes fit, "
-                     f"{fit['bits_mean']:.1f} bits on average (min {fit['bits_min']}), {fit['bytes_mean']:.0f} bytes.")
+        lines.append(
+            f"\nRate control to {fit['max_bytes']} bytes: {fit['fits']}/{fit['of']} keyframes fit, "
+            f"{fit['bits_mean']:.1f} bits on average (min {fit['bits_min']}), {fit['bytes_mean']:.0f} bytes."
+        )
     lines += ["", "| bits | bytes / keyframe (mean) | max | P1 AP | AP loss vs float |", "|---:|---:|---:|---:|---:|"]
     base = report.get("ap_p1_float")
     for bits, row in report["wire_by_bits"].items():
         ap = row.get("ap_p1")
         loss = f"{base - ap:+.3f}" if ap is not None and base is not None else "n/a"
-        lines.append(f"| {bits} | {row['bytes']:.0f} | {row['max_bytes']} | "
-                     f"{'n/a' if ap is None else f'{ap:.3f}'} | {loss} |")
+        lines.append(
+            f"| {bits} | {row['bytes']:.0f} | {row['max_bytes']} | {'n/a' if ap is None else f'{ap:.3f}'} | {loss} |"
+        )
     if base is not None:
-        lines.append(f"\nP1 AP float latent: {base:.3f} on {report['ap_sequence']} ({report['n_queries']} queries, "
-                     f"{report['n_revisits']} with a revisit < 4 m, {report['config']['exclusion']}).")
+        lines.append(
+            f"\nP1 AP float latent: {base:.3f} on {report['ap_sequence']} ({report['n_queries']} queries, "
+            f"{report['n_revisits']} with a revisit < 4 m, {report['config']['exclusion']})."
+        )
     else:
         lines.append("\nNo P1 AP: the AP sequence has no poses or no revisit outside the exclusion window.")
     return "\n".join(lines) + "\n"

@@ -48,9 +48,14 @@ class CanonicalizerResult:
     fine: np.ndarray  # pairs x 2
 
 
-def run_canonicalizer_experiment(sequence_path, pairs: int = 100, max_deg: float = 60.0, seed: int = 0,
-                                 config: CanonicalConfig = CanonicalConfig(),
-                                 progress: bool = True) -> CanonicalizerResult:
+def run_canonicalizer_experiment(
+    sequence_path,
+    pairs: int = 100,
+    max_deg: float = 60.0,
+    seed: int = 0,
+    config: CanonicalConfig = CanonicalConfig(),
+    progress: bool = True,
+) -> CanonicalizerResult:
     """Level ``pairs`` randomly tilted pairs of nearby scans with both stages and measure the tilt left."""
     if pairs < 1 or not 0 <= max_deg <= 89:
         raise ConfigError("experiment canonicalizer: --pairs >= 1 and 0 <= --max-deg <= 89 required")
@@ -82,14 +87,25 @@ def run_canonicalizer_experiment(sequence_path, pairs: int = 100, max_deg: float
         raise NoGroundPlaneError(f"{sequence.root}: no pair could be levelled")
     coarse, fine = np.array(errors["coarse"]), np.array(errors["fine"])
     report = {
-        "sequence": str(sequence.root), "config": config.to_dict(),
-        "n": int(len(fine)), "max_deg": max_deg, "seed": seed,
-        "coarse_roll_deg": float(coarse[:, 0].mean()), "coarse_pitch_deg": float(coarse[:, 1].mean()),
-        "fine_roll_deg": float(fine[:, 0].mean()), "fine_pitch_deg": float(fine[:, 1].mean()),
-        "coarse_p95_deg": float(np.percentile(coarse, 95)), "fine_p95_deg": float(np.percentile(fine, 95)),
+        "sequence": str(sequence.root),
+        "config": config.to_dict(),
+        "n": int(len(fine)),
+        "max_deg": max_deg,
+        "seed": seed,
+        "coarse_roll_deg": float(coarse[:, 0].mean()),
+        "coarse_pitch_deg": float(coarse[:, 1].mean()),
+        "fine_roll_deg": float(fine[:, 0].mean()),
+        "fine_pitch_deg": float(fine[:, 1].mean()),
+        "coarse_p95_deg": float(np.percentile(coarse, 95)),
+        "fine_p95_deg": float(np.percentile(fine, 95)),
         "fine_median_deg": float(np.median(fine.max(axis=1))),
-        "fine_over_5deg": int((fine.max(axis=1) > 5.0).sum()), "not_levelled": failed,
-        "seed_paper": {"coarse_roll_deg": 3.249, "coarse_pitch_deg": 4.158, "fine_roll_deg": 1.260,
-                       "fine_pitch_deg": 1.352},
+        "fine_over_5deg": int((fine.max(axis=1) > 5.0).sum()),
+        "not_levelled": failed,
+        "seed_paper": {
+            "coarse_roll_deg": 3.249,
+            "coarse_pitch_deg": 4.158,
+            "fine_roll_deg": 1.260,
+            "fine_pitch_deg": 1.352,
+        },
     }
     return CanonicalizerResult(report, coarse, fine)

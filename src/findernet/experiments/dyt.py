@@ -53,10 +53,16 @@ def _errors_deg(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
 def _summary(errors: np.ndarray) -> dict:
     if len(errors) == 0:
         return {"n": 0}
-    return {"n": int(len(errors)), "mean_deg": float(errors.mean()), "median_deg": float(np.median(errors)),
-            "p95_deg": float(np.percentile(errors, 95)), "max_deg": float(errors.max()),
-            "within_1deg": float((errors <= 1.0).mean()), "within_5deg": float((errors <= 5.0).mean()),
-            "over_90deg": int((errors > 90.0).sum())}
+    return {
+        "n": int(len(errors)),
+        "mean_deg": float(errors.mean()),
+        "median_deg": float(np.median(errors)),
+        "p95_deg": float(np.percentile(errors, 95)),
+        "max_deg": float(errors.max()),
+        "within_1deg": float((errors <= 1.0).mean()),
+        "within_5deg": float((errors <= 5.0).mean()),
+        "over_90deg": int((errors > 90.0).sum()),
+    }
 
 
 class _Front:
@@ -111,9 +117,18 @@ def _load(model: str, weights, device: str, seed: int) -> tuple[FinderNet, str]:
     return network, f"random initialization (torch seed {seed}): no shipped weights"
 
 
-def run_dyt_experiment(sequence_path, pairs: int = 100, model: str = "cpu", weights=None, seed: int = 0,
-                       max_distance: float = 4.0, exclusion: int = 50, synthetic: int = 20, device: str = "cpu",
-                       progress: bool = True) -> DytResult:
+def run_dyt_experiment(
+    sequence_path,
+    pairs: int = 100,
+    model: str = "cpu",
+    weights=None,
+    seed: int = 0,
+    max_distance: float = 4.0,
+    exclusion: int = 50,
+    synthetic: int = 20,
+    device: str = "cpu",
+    progress: bool = True,
+) -> DytResult:
     """Measure both DYT variants of the ``model`` configuration (its ``weights``, else the shipped ones, else a
     seeded random initialization) on revisit pairs and known yaws."""
     if pairs < 1 or synthetic < 0:
@@ -154,8 +169,9 @@ def run_dyt_experiment(sequence_path, pairs: int = 100, model: str = "cpu", weig
         aligned = _align_variants(network, latent_a, latent_b)
         results["synthetic"].append((truth, {v: float(r[0]) for v, r in aligned.items()}))
         if yaw_deg in (90.0, 180.0):
-            examples.append(_example(f"synthetic {yaw_deg:g} deg", latent_a, latent_b, aligned, network.config.dyt,
-                                     truth))
+            examples.append(
+                _example(f"synthetic {yaw_deg:g} deg", latent_a, latent_b, aligned, network.config.dyt, truth)
+            )
     variants = {}
     for variant in ("polar", "spectral"):
         variants[variant] = {}
@@ -166,11 +182,20 @@ def run_dyt_experiment(sequence_path, pairs: int = 100, model: str = "cpu", weig
     if headline["n"] == 0:
         raise SequenceError(f"{sequence_path}: no pair could be canonicalized (no ground plane)")
     report = {
-        "sequence": str(sequence_path), "config": model,
-        "n": headline["n"], "yaw_error_deg": headline["mean_deg"], "yaw_error_deg_p95": headline["p95_deg"],
-        "yaw_error_deg_median": headline["median_deg"], "default_variant": network.config.dyt,
-        "variants": variants, "pairs": kind, "n_synthetic": len(results["synthetic"]), "skipped_scans": skipped,
-        "weights": weights_used, "seed": seed, "yaw_bins": network.config.yaw_bins,
+        "sequence": str(sequence_path),
+        "config": model,
+        "n": headline["n"],
+        "yaw_error_deg": headline["mean_deg"],
+        "yaw_error_deg_p95": headline["p95_deg"],
+        "yaw_error_deg_median": headline["median_deg"],
+        "default_variant": network.config.dyt,
+        "variants": variants,
+        "pairs": kind,
+        "n_synthetic": len(results["synthetic"]),
+        "skipped_scans": skipped,
+        "weights": weights_used,
+        "seed": seed,
+        "yaw_bins": network.config.yaw_bins,
         "ground_truth": "yaw of C_a . relative_pose(pose_a, pose_b) . inv(C_b) (canonical frames)",
         "seed_paper_yaw_error_deg": 3.12,
     }
@@ -179,7 +204,12 @@ def run_dyt_experiment(sequence_path, pairs: int = 100, model: str = "cpu", weig
 
 def _example(label, latent_a, latent_b, aligned, variant, truth) -> dict:
     yaw, rotated, _ = aligned[variant]
-    return {"label": label, "a": latent_a[0].mean(0).cpu().numpy(), "b": latent_b[0].mean(0).cpu().numpy(),
-            "rotated": rotated[0].mean(0).cpu().numpy(),
-            "responses": {v: r[2][0].cpu().numpy() for v, r in aligned.items()},
-            "yaw": float(yaw[0]), "truth": truth}
+    return {
+        "label": label,
+        "a": latent_a[0].mean(0).cpu().numpy(),
+        "b": latent_b[0].mean(0).cpu().numpy(),
+        "rotated": rotated[0].mean(0).cpu().numpy(),
+        "responses": {v: r[2][0].cpu().numpy() for v, r in aligned.items()},
+        "yaw": float(yaw[0]),
+        "truth": truth,
+    }

@@ -34,8 +34,14 @@ from findernet.retrieval import best_matches
 SUCCESS_M, SUCCESS_DEG = 2.0, 5.0  # closure success of docs/evaluation.md
 
 
-def _close_pair(model, query: wire.KeyframeMessage, match: wire.KeyframeMessage, truth: np.ndarray,
-                config: ClosureConfig, dyt_prior: bool) -> dict:
+def _close_pair(
+    model,
+    query: wire.KeyframeMessage,
+    match: wire.KeyframeMessage,
+    truth: np.ndarray,
+    config: ClosureConfig,
+    dyt_prior: bool,
+) -> dict:
     """Closure of one pair on the decoded DEMs and its error against the ground truth."""
     yaw = None
     if dyt_prior:
@@ -43,9 +49,17 @@ def _close_pair(model, query: wire.KeyframeMessage, match: wire.KeyframeMessage,
             yaw = float(model.align(torch.from_numpy(query.latent)[None], torch.from_numpy(match.latent)[None])[0])
     query_dem, match_dem = decode_latents(model, np.stack([query.latent, match.latent]))
     try:
-        closure = close(query, match, query_dem, match_dem, yaw_prior=yaw, config=config,
-                        resolution=model.config.dem.resolution, decoded=True,
-                        decoder_offset=model.config.decoder_offset)
+        closure = close(
+            query,
+            match,
+            query_dem,
+            match_dem,
+            yaw_prior=yaw,
+            config=config,
+            resolution=model.config.dem.resolution,
+            decoded=True,
+            decoder_offset=model.config.decoder_offset,
+        )
     except ClosureError as exc:
         return {"metres": float("inf"), "degrees": float("inf"), "accepted": False, "error": str(exc)}
     metres, degrees = pose_error(closure.T, truth)
@@ -55,24 +69,43 @@ def _close_pair(model, query: wire.KeyframeMessage, match: wire.KeyframeMessage,
 def _summary(errors: list[dict]) -> dict:
     """Closure figures (docs/evaluation.md) over a list of pair errors."""
     if not errors:
-        return {"n_pairs": 0, "success_rate": None, "rte_m": None, "rre_deg": None, "rte_all_m": None,
-                "rre_all_deg": None}
+        return {
+            "n_pairs": 0,
+            "success_rate": None,
+            "rte_m": None,
+            "rre_deg": None,
+            "rte_all_m": None,
+            "rre_all_deg": None,
+        }
     metres = np.array([e["metres"] for e in errors])
     degrees = np.array([e["degrees"] for e in errors])
     success = (metres < SUCCESS_M) & (degrees < SUCCESS_DEG)
     finite = np.isfinite(metres)
-    return {"n_pairs": len(errors), "success_rate": float(success.mean()),
-            "rte_m": float(metres[success].mean()) if success.any() else None,
-            "rre_deg": float(degrees[success].mean()) if success.any() else None,
-            "rte_all_m": float(metres[finite].mean()) if finite.any() else None,
-            "rre_all_deg": float(degrees[finite].mean()) if finite.any() else None,
-            "n_failed": int((~finite).sum())}
+    return {
+        "n_pairs": len(errors),
+        "success_rate": float(success.mean()),
+        "rte_m": float(metres[success].mean()) if success.any() else None,
+        "rre_deg": float(degrees[success].mean()) if success.any() else None,
+        "rte_all_m": float(metres[finite].mean()) if finite.any() else None,
+        "rre_all_deg": float(degrees[finite].mean()) if finite.any() else None,
+        "n_failed": int((~finite).sum()),
+    }
 
 
-def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wire.DEFAULT_BITS,
-                    top_k: int = INTER_ROBOT_DETECTION.top_k, stride: int = 1, max_frames: int | None = None,
-                    closure: ClosureConfig | None = None, dyt_prior: bool = True, weights: str = "",
-                    verify: int = INTER_ROBOT_DETECTION.verify, submap: SubmapConfig = SubmapConfig()) -> dict:
+def run_multi_robot(
+    database_dir,
+    queries_dir,
+    model: FinderNet,
+    bits: int = wire.DEFAULT_BITS,
+    top_k: int = INTER_ROBOT_DETECTION.top_k,
+    stride: int = 1,
+    max_frames: int | None = None,
+    closure: ClosureConfig | None = None,
+    dyt_prior: bool = True,
+    weights: str = "",
+    verify: int = INTER_ROBOT_DETECTION.verify,
+    submap: SubmapConfig = SubmapConfig(),
+) -> dict:
     """Inter-robot P1 AP of B's queries against A's database, and closure errors; the report dict."""
     closure = closure or ClosureConfig(icp=False)
     robots = {}
@@ -90,8 +123,16 @@ def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wir
     positions = np.concatenate([db_poses[:, :3, 3], query_poses[:, :3, 3]])
     allowed = np.zeros((n_db + n_query, n_db + n_query), bool)
     allowed[n_db:, :n_db] = True
-    best_index, best_distance = best_matches(model, latents, allowed, top_k, progress=True, desc="inter-robot P1",
-                                             verify=verify, offset_weight=INTER_ROBOT_DETECTION.offset_weight)
+    best_index, best_distance = best_matches(
+        model,
+        latents,
+        allowed,
+        top_k,
+        progress=True,
+        desc="inter-robot P1",
+        verify=verify,
+        offset_weight=INTER_ROBOT_DETECTION.offset_weight,
+    )
     result = evaluate_top1(best_index, best_distance, positions, allowed)
 
     gt = cdist(query_poses[:, :3, 3], db_poses[:, :3, 3])
@@ -99,21 +140,33 @@ def run_multi_robot(database_dir, queries_dir, model: FinderNet, bits: int = wir
     gt_errors = []
     for i in tqdm(revisits, desc="closure (ground-truth pairs)", unit="pair"):
         j = int(np.argmin(gt[i]))
-        gt_errors.append(_close_pair(model, queries[i], db[j], relative_pose(query_poses[i], db_poses[j]),
-                                     closure, dyt_prior))
+        gt_errors.append(
+            _close_pair(model, queries[i], db[j], relative_pose(query_poses[i], db_poses[j]), closure, dyt_prior)
+        )
     detected_errors = []
     for i in range(n_query):
         j = int(best_index[n_db + i])
         if j >= 0 and gt[i, j] < POSITIVE_M:
-            detected_errors.append(_close_pair(model, queries[i], db[j], relative_pose(query_poses[i], db_poses[j]),
-                                               closure, dyt_prior))
+            detected_errors.append(
+                _close_pair(model, queries[i], db[j], relative_pose(query_poses[i], db_poses[j]), closure, dyt_prior)
+            )
     on_gt = _summary(gt_errors)
     return {
         "sequence": {"database": str(database_dir), "queries": str(queries_dir)},
-        "config": {"model": model.config.name, "weights": weights, "bits": bits, "top_k": top_k, "verify": verify,
-                   "offset_weight": INTER_ROBOT_DETECTION.offset_weight, "submap": submap.to_dict(), "stride": stride,
-                   "max_frames": max_frames, "dyt_prior": dyt_prior, "closure": closure.to_dict(),
-                   "protocol": "P1: each query of B against every keyframe of A, no exclusion; TP < 4 m"},
+        "config": {
+            "model": model.config.name,
+            "weights": weights,
+            "bits": bits,
+            "top_k": top_k,
+            "verify": verify,
+            "offset_weight": INTER_ROBOT_DETECTION.offset_weight,
+            "submap": submap.to_dict(),
+            "stride": stride,
+            "max_frames": max_frames,
+            "dyt_prior": dyt_prior,
+            "closure": closure.to_dict(),
+            "protocol": "P1: each query of B against every keyframe of A, no exclusion; TP < 4 m",
+        },
         "ap_p1": float(result.p1.average_precision),
         "max_f1_p1": float(result.p1.max_f1),
         "recall_at_1": float(result.recall_at_1),
@@ -142,18 +195,27 @@ def markdown_summary(report: dict) -> str:
     def num(value, fmt=".3f"):
         return "n/a" if value is None else format(value, fmt)
 
-    return "\n".join([
-        f"Multi-robot: database {report['sequence']['database']} ({report['n_database']} keyframes), queries "
-        f"{report['sequence']['queries']} ({report['n_queries']}, {report['n_revisits']} with a revisit < 4 m); "
-        f"model {report['config']['model']}, {report['config']['bits']}-bit wire latents "
-        f"({report['bytes_per_keyframe']['queries']:.0f} B per keyframe){_submap_words(report)}", "",
-        "| metric | value |", "|---|---:|",
-        f"| P1 AP | {num(report['ap_p1'])} |", f"| max F1 (P1) | {num(report['max_f1_p1'])} |",
-        f"| Recall@1 | {num(report['recall_at_1'])} |",
-        f"| closure, ground-truth pairs: mean error (all) | {num(gt['rte_all_m'], '.2f')} m / "
-        f"{num(gt['rre_all_deg'], '.2f')} deg |",
-        f"| closure, ground-truth pairs: success rate (< 2 m, < 5 deg) | {num(gt['success_rate'])} |",
-        f"| closure, ground-truth pairs: mean error (successful) | {num(gt['rte_m'], '.2f')} m / "
-        f"{num(gt['rre_deg'], '.2f')} deg |",
-        f"| closure, detected true loops: success rate | {num(det['success_rate'])} ({det['n_pairs']} loops) |",
-    ]) + "\n"
+    return (
+        "\n".join(
+            [
+                f"Multi-robot: database {report['sequence']['database']} ({report['n_database']} keyframes), queries "
+                f"{report['sequence']['queries']} ({report['n_queries']}, {report['n_revisits']} with a revisit "
+                "< 4 m); "
+                f"model {report['config']['model']}, {report['config']['bits']}-bit wire latents "
+                f"({report['bytes_per_keyframe']['queries']:.0f} B per keyframe){_submap_words(report)}",
+                "",
+                "| metric | value |",
+                "|---|---:|",
+                f"| P1 AP | {num(report['ap_p1'])} |",
+                f"| max F1 (P1) | {num(report['max_f1_p1'])} |",
+                f"| Recall@1 | {num(report['recall_at_1'])} |",
+                f"| closure, ground-truth pairs: mean error (all) | {num(gt['rte_all_m'], '.2f')} m / "
+                f"{num(gt['rre_all_deg'], '.2f')} deg |",
+                f"| closure, ground-truth pairs: success rate (< 2 m, < 5 deg) | {num(gt['success_rate'])} |",
+                f"| closure, ground-truth pairs: mean error (successful) | {num(gt['rte_m'], '.2f')} m / "
+                f"{num(gt['rre_deg'], '.2f')} deg |",
+                f"| closure, detected true loops: success rate | {num(det['success_rate'])} ({det['n_pairs']} loops) |",
+            ]
+        )
+        + "\n"
+    )

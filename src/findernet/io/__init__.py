@@ -13,5 +13,12 @@ from findernet.io.registry import ScanReadResult, as_xyzi, read_scan, register_r
 from findernet.io.samples import sample_sequence_path
 from findernet.io.sequence import Sequence
 
-__all__ = ["ScanReadResult", "Sequence", "as_xyzi", "read_scan", "register_reader", "sample_sequence_path",
-           "supported_extensions"]
+__all__ = [
+    "ScanReadResult",
+    "Sequence",
+    "as_xyzi",
+    "read_scan",
+    "register_reader",
+    "sample_sequence_path",
+    "supported_extensions",
+]

@@ -37,16 +37,24 @@ def check_las_header(path, raw: bytes, file_size: int) -> None:
     if major != 1 or minor > 4:
         raise ScanReadError(path, f"unsupported LAS version {major}.{minor}")
     if not 227 <= header_size <= point_offset <= file_size:
-        raise ScanReadError(path, f"corrupt LAS header: header size {header_size} and point data offset "
-                                  f"{point_offset} do not fit a {file_size}-byte file")
+        raise ScanReadError(
+            path,
+            f"corrupt LAS header: header size {header_size} and point data offset "
+            f"{point_offset} do not fit a {file_size}-byte file",
+        )
     if n_vlrs * _VLR_HEADER_BYTES > point_offset - header_size:
-        raise ScanReadError(path, f"corrupt LAS header: {n_vlrs} VLRs cannot fit in the "
-                                  f"{point_offset - header_size} bytes before the point data")
+        raise ScanReadError(
+            path,
+            f"corrupt LAS header: {n_vlrs} VLRs cannot fit in the "
+            f"{point_offset - header_size} bytes before the point data",
+        )
     if minor >= 4 and len(raw) >= 247:
         evlr_start, n_evlrs = struct.unpack_from("<QI", raw, 235)
         if n_evlrs and (evlr_start > file_size or n_evlrs * _EVLR_HEADER_BYTES > file_size - evlr_start):
-            raise ScanReadError(path, f"corrupt LAS header: {n_evlrs} extended VLRs at byte {evlr_start} "
-                                      f"do not fit a {file_size}-byte file")
+            raise ScanReadError(
+                path,
+                f"corrupt LAS header: {n_evlrs} extended VLRs at byte {evlr_start} do not fit a {file_size}-byte file",
+            )
 
 
 def check_laz_chunk_table(path, stream, point_offset: int, record_length: int, file_size: int) -> None:
@@ -68,14 +76,26 @@ def check_laz_chunk_table(path, stream, point_offset: int, record_length: int, f
     _version, n_chunks = struct.unpack("<II", stream.read(8))
     most = (table_offset - point_offset - 8) // max(record_length, 1)
     if n_chunks > most:
-        raise ScanReadError(path, f"corrupt LAZ: chunk table lists {n_chunks} chunks, the compressed data "
-                                  f"has room for at most {most}")
+        raise ScanReadError(
+            path, f"corrupt LAZ: chunk table lists {n_chunks} chunks, the compressed data has room for at most {most}"
+        )
 
 
 def _errors():
     """Exception types laspy and lazrs raise on corrupt input (lazrs errors derive from RuntimeError)."""
-    return (laspy.errors.LaspyException, RuntimeError, ValueError, OSError, EOFError, KeyError, IndexError,
-            TypeError, OverflowError, ArithmeticError, AttributeError)
+    return (
+        laspy.errors.LaspyException,
+        RuntimeError,
+        ValueError,
+        OSError,
+        EOFError,
+        KeyError,
+        IndexError,
+        TypeError,
+        OverflowError,
+        ArithmeticError,
+        AttributeError,
+    )
 
 
 @register_reader(".las", ".laz")
@@ -95,8 +115,11 @@ def read_las(path: Path) -> np.ndarray:
             declared = int(header.point_count)
             record = header.point_format.size
             if not header.are_points_compressed and header.offset_to_point_data + declared * record > file_size:
-                raise ScanReadError(path, f"truncated LAS: header declares {declared} points x {record} bytes "
-                                          f"after byte {header.offset_to_point_data}, file has {file_size} bytes")
+                raise ScanReadError(
+                    path,
+                    f"truncated LAS: header declares {declared} points x {record} bytes "
+                    f"after byte {header.offset_to_point_data}, file has {file_size} bytes",
+                )
             chunks = []
             for chunk in reader.chunk_iterator(_CHUNK_POINTS):
                 intensity = np.asarray(chunk.intensity, dtype=np.float64) / 65535.0
@@ -117,7 +140,10 @@ def read_las(path: Path) -> np.ndarray:
         raise ScanReadError(path, f"wrong counts: header declares {declared} points, the file holds {len(points)}")
     coordinates = np.abs(points[:, :3])
     if np.any(coordinates[np.isfinite(coordinates)] > _FLOAT32_SAFE_METRES):
-        logger.warning("%s: coordinates beyond %.0f m lose precision as float32; "
-                       "shift the cloud to a local origin first", path, _FLOAT32_SAFE_METRES)
+        logger.warning(
+            "%s: coordinates beyond %.0f m lose precision as float32; shift the cloud to a local origin first",
+            path,
+            _FLOAT32_SAFE_METRES,
+        )
     with np.errstate(over="ignore", invalid="ignore"):
         return points.astype(np.float32)

@@ -45,8 +45,9 @@ def _read_npy_stream(path, stream, available: int, what: str) -> np.ndarray:
     needed = count * dtype.itemsize
     have = available - stream.tell()
     if needed != have:
-        raise ScanReadError(path, f"{what}: header declares shape {shape} of {dtype} = {needed} bytes, "
-                                  f"file holds {have}")
+        raise ScanReadError(
+            path, f"{what}: header declares shape {shape} of {dtype} = {needed} bytes, file holds {have}"
+        )
     array = np.frombuffer(stream.read(needed), dtype=dtype, count=count)
     return array.reshape(shape, order="F" if fortran else "C")
 
@@ -56,8 +57,10 @@ def _to_points(path, array: np.ndarray, what: str) -> np.ndarray:
         lowered = {name.lower(): name for name in array.dtype.names}
         missing = [axis for axis in "xyz" if axis not in lowered]
         if missing:
-            raise ScanReadError(path, f"{what}: structured array lacks field {', '.join(missing)} "
-                                      f"(fields {', '.join(array.dtype.names)})")
+            raise ScanReadError(
+                path,
+                f"{what}: structured array lacks field {', '.join(missing)} (fields {', '.join(array.dtype.names)})",
+            )
         names = [lowered[axis] for axis in "xyz"]
         names += [lowered[n] for n in INTENSITY_NAMES if n in lowered][:1]
         columns = []
@@ -92,12 +95,23 @@ def read_npz(path: Path) -> np.ndarray:
             elif len(members) == 1:
                 key = next(iter(members))
             else:
-                raise ScanReadError(path, f".npz has no 'points' array and {len(members)} arrays "
-                                          f"({', '.join(sorted(members)) or 'none'}); which one is the cloud?")
+                raise ScanReadError(
+                    path,
+                    f".npz has no 'points' array and {len(members)} arrays "
+                    f"({', '.join(sorted(members)) or 'none'}); which one is the cloud?",
+                )
             info = members[key]
             with archive.open(info) as stream:
                 array = _read_npy_stream(path, stream, info.file_size, f".npz array {key!r}")
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, lzma.LZMAError, EOFError, OSError,
-            NotImplementedError, RuntimeError) as exc:
+    except (
+        zipfile.BadZipFile,
+        zipfile.LargeZipFile,
+        zlib.error,
+        lzma.LZMAError,
+        EOFError,
+        OSError,
+        NotImplementedError,
+        RuntimeError,
+    ) as exc:
         raise ScanReadError(path, f"not a readable .npz archive ({type(exc).__name__}: {exc})") from None
     return _to_points(path, array, f".npz array {key!r}")

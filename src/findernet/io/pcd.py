@@ -25,8 +25,18 @@ from findernet.io.registry import as_xyzi, register_reader
 INTENSITY_NAMES = ("intensity", "i", "reflectance")
 _MAX_HEADER_BYTES = 1 << 16
 _MAX_RECORD_BYTES = 1 << 20  # far above any real point layout; keeps numpy dtypes within C int sizes
-_DTYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 1): "<i1", ("I", 2): "<i2", ("I", 4): "<i4", ("I", 8): "<i8",
-           ("U", 1): "<u1", ("U", 2): "<u2", ("U", 4): "<u4", ("U", 8): "<u8"}
+_DTYPES = {
+    ("F", 4): "<f4",
+    ("F", 8): "<f8",
+    ("I", 1): "<i1",
+    ("I", 2): "<i2",
+    ("I", 4): "<i4",
+    ("I", 8): "<i8",
+    ("U", 1): "<u1",
+    ("U", 2): "<u2",
+    ("U", 4): "<u4",
+    ("U", 8): "<u8",
+}
 # One 3-byte LZF back-reference expands to at most 264 bytes: no valid stream inflates by more, so a
 # larger declared size is refused before liblzf allocates it.
 _LZF_MAX_RATIO = 88
@@ -48,8 +58,12 @@ class PcdHeader:
 
     def record_dtype(self) -> np.dtype:
         """One point as a packed structured dtype (field k is named ``f{k}``: names may repeat)."""
-        return np.dtype([(f"f{k}", _DTYPES[(t, s)], (c,)) for k, (t, s, c)
-                         in enumerate(zip(self.types, self.sizes, self.counts, strict=True))])
+        return np.dtype(
+            [
+                (f"f{k}", _DTYPES[(t, s)], (c,))
+                for k, (t, s, c) in enumerate(zip(self.types, self.sizes, self.counts, strict=True))
+            ]
+        )
 
     def column(self, names) -> int | None:
         lowered = [f.lower() for f in self.fields]
@@ -76,8 +90,11 @@ def parse_pcd_header(path, raw: bytes) -> PcdHeader:
     while True:
         end = raw.find(b"\n", offset)
         if end < 0 or end > _MAX_HEADER_BYTES:
-            raise ScanReadError(path, "malformed PCD header: no 'DATA' line" +
-                                ("" if end < 0 else f" within the first {_MAX_HEADER_BYTES} bytes"))
+            raise ScanReadError(
+                path,
+                "malformed PCD header: no 'DATA' line"
+                + ("" if end < 0 else f" within the first {_MAX_HEADER_BYTES} bytes"),
+            )
         line = raw[offset:end].decode("ascii", errors="replace").strip()
         offset = end + 1
         if not line or line.startswith("#"):
@@ -99,8 +116,11 @@ def parse_pcd_header(path, raw: bytes) -> PcdHeader:
     types = [t.upper() for t in entries["TYPE"]]
     counts = _ints(path, "COUNT", entries["COUNT"], 1) if "COUNT" in entries else [1] * len(fields)
     if not fields or not len(fields) == len(sizes) == len(types) == len(counts):
-        raise ScanReadError(path, f"malformed PCD header: {len(fields)} FIELDS but {len(sizes)} SIZE, "
-                                  f"{len(types)} TYPE and {len(counts)} COUNT values")
+        raise ScanReadError(
+            path,
+            f"malformed PCD header: {len(fields)} FIELDS but {len(sizes)} SIZE, "
+            f"{len(types)} TYPE and {len(counts)} COUNT values",
+        )
     for name, t, s in zip(fields, types, sizes, strict=True):
         if (t, s) not in _DTYPES:
             raise ScanReadError(path, f"malformed PCD header: field {name!r} has unsupported TYPE {t} SIZE {s}")
@@ -114,8 +134,10 @@ def parse_pcd_header(path, raw: bytes) -> PcdHeader:
     height = _ints(path, "HEIGHT", entries.get("HEIGHT", ["1"]), 0)[0]
     points = _ints(path, "POINTS", entries["POINTS"], 0)[0] if "POINTS" in entries else width * height
     if points != width * height:
-        raise ScanReadError(path, f"wrong counts in PCD header: POINTS {points} but WIDTH x HEIGHT = "
-                                  f"{width} x {height} = {width * height}")
+        raise ScanReadError(
+            path,
+            f"wrong counts in PCD header: POINTS {points} but WIDTH x HEIGHT = {width} x {height} = {width * height}",
+        )
     data = entries["DATA"][0].lower() if entries["DATA"] else ""
     if data not in ("ascii", "binary", "binary_compressed"):
         raise ScanReadError(path, f"malformed PCD header: DATA {data!r} is not ascii, binary or binary_compressed")
@@ -131,8 +153,11 @@ def _decode_ascii(path, header: PcdHeader, body: bytes) -> list[np.ndarray]:
     per_point = sum(header.counts)
     tokens = body.split()
     if len(tokens) != header.points * per_point:
-        raise ScanReadError(path, f"wrong counts: PCD ascii data has {len(tokens)} values, header declares "
-                                  f"{header.points} points x {per_point} values = {header.points * per_point}")
+        raise ScanReadError(
+            path,
+            f"wrong counts: PCD ascii data has {len(tokens)} values, header declares "
+            f"{header.points} points x {per_point} values = {header.points * per_point}",
+        )
     try:
         values = np.array(tokens, dtype=np.float64).reshape(header.points, per_point)
     except ValueError:
@@ -165,11 +190,14 @@ def _inflate(path, packed: bytes, size: int) -> bytes:
     except ValueError as exc:
         raise ScanReadError(path, f"corrupt PCD binary_compressed data: {exc}") from None
     if inflated is None:
-        raise ScanReadError(path, f"corrupt PCD binary_compressed data: LZF stream inflates past the declared "
-                                  f"{size} bytes")
+        raise ScanReadError(
+            path, f"corrupt PCD binary_compressed data: LZF stream inflates past the declared {size} bytes"
+        )
     if len(inflated) != size:
-        raise ScanReadError(path, f"corrupt PCD binary_compressed data: LZF stream inflates to {len(inflated)} "
-                                  f"bytes, header declares {size}")
+        raise ScanReadError(
+            path,
+            f"corrupt PCD binary_compressed data: LZF stream inflates to {len(inflated)} bytes, header declares {size}",
+        )
     return inflated
 
 
@@ -177,33 +205,47 @@ def _inflate(path, packed: bytes, size: int) -> bytes:
 def read_pcd(path: Path) -> np.ndarray:
     raw = Path(path).read_bytes()
     header = parse_pcd_header(path, raw)
-    body = raw[header.data_offset:]
+    body = raw[header.data_offset :]
     record_size = header.record_dtype().itemsize
     expected = header.points * record_size
     if header.data == "ascii":
         columns = _decode_ascii(path, header, body)
     elif header.data == "binary":
         if len(body) < expected:
-            raise ScanReadError(path, f"truncated PCD binary data: {len(body)} bytes, header declares "
-                                      f"{header.points} points x {record_size} bytes = {expected}")
+            raise ScanReadError(
+                path,
+                f"truncated PCD binary data: {len(body)} bytes, header declares "
+                f"{header.points} points x {record_size} bytes = {expected}",
+            )
         if len(body) - expected >= record_size:
-            raise ScanReadError(path, f"wrong counts: PCD binary data holds {len(body) // record_size} points, "
-                                      f"header declares {header.points}")
+            raise ScanReadError(
+                path,
+                f"wrong counts: PCD binary data holds {len(body) // record_size} points, "
+                f"header declares {header.points}",
+            )
         columns = _decode_records(header, body)
     else:
         if len(body) < 8:
             raise ScanReadError(path, "truncated PCD binary_compressed data: no size words after DATA")
         compressed_size, uncompressed_size = struct.unpack_from("<II", body)
         if compressed_size > len(body) - 8:
-            raise ScanReadError(path, f"truncated PCD binary_compressed data: {len(body) - 8} bytes, "
-                                      f"header declares {compressed_size} compressed bytes")
+            raise ScanReadError(
+                path,
+                f"truncated PCD binary_compressed data: {len(body) - 8} bytes, "
+                f"header declares {compressed_size} compressed bytes",
+            )
         if uncompressed_size != expected:
-            raise ScanReadError(path, f"wrong counts: compressed block inflates to {uncompressed_size} bytes, "
-                                      f"header declares {header.points} points x {record_size} bytes = {expected}")
+            raise ScanReadError(
+                path,
+                f"wrong counts: compressed block inflates to {uncompressed_size} bytes, "
+                f"header declares {header.points} points x {record_size} bytes = {expected}",
+            )
         if uncompressed_size > _LZF_MAX_RATIO * compressed_size + 264:
-            raise ScanReadError(path, f"corrupt PCD binary_compressed data: {compressed_size} bytes cannot "
-                                      f"inflate to {uncompressed_size}")
-        inflated = _inflate(path, body[8:8 + compressed_size], uncompressed_size)
+            raise ScanReadError(
+                path,
+                f"corrupt PCD binary_compressed data: {compressed_size} bytes cannot inflate to {uncompressed_size}",
+            )
+        inflated = _inflate(path, body[8 : 8 + compressed_size], uncompressed_size)
         columns = _decode_columns(header, inflated)
     intensity = header.column(INTENSITY_NAMES)
     picked = [columns[header.column([axis])] for axis in "xyz"]
@@ -223,9 +265,11 @@ def write_pcd(path, points: np.ndarray, data: str = "binary") -> None:
     if data not in ("ascii", "binary", "binary_compressed"):
         raise ConfigError(f"data must be ascii, binary or binary_compressed, got {data!r}")
     n = len(pts)
-    header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n"
-              f"SIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\n"
-              f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n").encode("ascii")
+    header = (
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n"
+        f"SIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\n"
+        f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n"
+    ).encode("ascii")
     if data == "ascii":
         body = "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in pts.tolist()).encode("ascii")
     elif data == "binary":

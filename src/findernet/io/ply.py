@@ -33,10 +33,16 @@ def _check_header(path, stream) -> None:
             return
         if len(words) == 3 and words[0] == b"element" and words[2].lstrip(b"-").isdigit():
             if not 0 <= int(words[2]) <= size:
-                raise ScanReadError(path, f"malformed PLY header: element {words[1].decode(errors='replace')!r} "
-                                          f"declares {int(words[2])} rows, the file has {size} bytes")
-    raise ScanReadError(path, "malformed PLY header: no 'end_header' line" +
-                        (f" within the first {_MAX_HEADER_BYTES} bytes" if len(head) == _MAX_HEADER_BYTES else ""))
+                raise ScanReadError(
+                    path,
+                    f"malformed PLY header: element {words[1].decode(errors='replace')!r} "
+                    f"declares {int(words[2])} rows, the file has {size} bytes",
+                )
+    raise ScanReadError(
+        path,
+        "malformed PLY header: no 'end_header' line"
+        + (f" within the first {_MAX_HEADER_BYTES} bytes" if len(head) == _MAX_HEADER_BYTES else ""),
+    )
 
 
 @register_reader(".ply")
@@ -60,8 +66,9 @@ def read_ply(path: Path) -> np.ndarray:
     wanted = [by_name[axis] for axis in "xyz"] + [by_name[n] for n in INTENSITY_NAMES if n in by_name][:1]
     lists = [p.name for p in wanted if isinstance(p, PlyListProperty)]
     if lists:
-        raise ScanReadError(path, f"PLY vertex property {', '.join(lists)} is a list; "
-                                  "x, y, z and intensity must be scalars")
+        raise ScanReadError(
+            path, f"PLY vertex property {', '.join(lists)} is a list; x, y, z and intensity must be scalars"
+        )
     with np.errstate(over="ignore", invalid="ignore"):
         return np.stack([vertex.data[p.name].astype(np.float32) for p in wanted], axis=1)
 

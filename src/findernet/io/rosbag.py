@@ -146,8 +146,9 @@ def _pointcloud_connections(reader, path: Path, topic: str):
 
 
 def _every_topic(topics: dict[str, str]) -> str:
-    return "topics in this bag: " + (", ".join(f"{name} ({msgtype})" for name, msgtype in sorted(topics.items()))
-                                     or "none")
+    return "topics in this bag: " + (
+        ", ".join(f"{name} ({msgtype})" for name, msgtype in sorted(topics.items())) or "none"
+    )
 
 
 def _topic_connections(reader, path: Path, topic: str, msgtypes: tuple[str, ...], listing):
@@ -159,8 +160,9 @@ def _topic_connections(reader, path: Path, topic: str, msgtypes: tuple[str, ...]
     if topic not in topics:
         raise BagTopicError(path, f"no topic {topic!r}; {listing(topics)}")
     if topics[topic] not in msgtypes:
-        raise BagTopicError(path, f"topic {topic!r} carries {topics[topic]}, not {' or '.join(msgtypes)}; "
-                                  f"{listing(topics)}")
+        raise BagTopicError(
+            path, f"topic {topic!r} carries {topics[topic]}, not {' or '.join(msgtypes)}; {listing(topics)}"
+        )
     return connections
 
 
@@ -185,8 +187,10 @@ def read_bag_poses(path, topic: str) -> tuple[str, np.ndarray, np.ndarray]:
                 stamp = _stamp_seconds(message, bag_time_ns)
                 pose = message.pose.pose if msgtype == ODOMETRY else message.pose
                 position, orientation = pose.position, pose.orientation
-                row = np.array([position.x, position.y, position.z,
-                                orientation.x, orientation.y, orientation.z, orientation.w], dtype=np.float64)
+                row = np.array(
+                    [position.x, position.y, position.z, orientation.x, orientation.y, orientation.z, orientation.w],
+                    dtype=np.float64,
+                )
             if not np.isfinite(row).all():
                 raise ScanReadError(path, f"{where}: pose contains NaN or Inf")
             norm = float(np.linalg.norm(row[3:]))  # any other norm is normalized (poses_from_quaternions)
@@ -202,9 +206,12 @@ def read_bag_poses(path, topic: str) -> tuple[str, np.ndarray, np.ndarray]:
     repeated = np.flatnonzero(np.diff(stamps) == 0)
     conflicting = repeated[np.abs(poses[repeated + 1] - poses[repeated]).max(axis=(1, 2)) > 1e-9]
     if conflicting.size:
-        first, second = sorted(order[conflicting[0]: conflicting[0] + 2])
-        raise ScanReadError(path, f"{topic} messages {first} and {second}: the same stamp t = "
-                                  f"{float(stamps[conflicting[0]])!r} s with different poses")
+        first, second = sorted(order[conflicting[0] : conflicting[0] + 2])
+        raise ScanReadError(
+            path,
+            f"{topic} messages {first} and {second}: the same stamp t = "
+            f"{float(stamps[conflicting[0]])!r} s with different poses",
+        )
     keep = np.setdiff1d(np.arange(len(stamps)), repeated + 1)
     return msgtype, stamps[keep], poses[keep]
 
@@ -229,8 +236,11 @@ def _point_fields(message, source: str) -> list[tuple[str, str, int]]:
             raise ScanReadError(source, f"PointCloud2 field {name!r} has count {field.count}, expected 1")
         size = np.dtype(_FIELD_TYPES[field.datatype]).itemsize
         if field.offset + size > message.point_step:
-            raise ScanReadError(source, f"PointCloud2 field {name!r} at offset {field.offset} ({size} bytes) "
-                                        f"ends beyond point_step {message.point_step}")
+            raise ScanReadError(
+                source,
+                f"PointCloud2 field {name!r} at offset {field.offset} ({size} bytes) "
+                f"ends beyond point_step {message.point_step}",
+            )
         layout.append((name, endian + _FIELD_TYPES[field.datatype], int(field.offset)))
     return layout
 
@@ -246,8 +256,11 @@ def pointcloud2_to_array(message, source: str = "PointCloud2") -> np.ndarray:
     point_step, row_step = int(message.point_step), int(message.row_step)
     data = np.asarray(message.data, dtype=np.uint8)
     if row_step < width * point_step or len(data) < height * row_step:
-        raise ScanReadError(source, f"PointCloud2 of {width} x {height} points, point_step {point_step}, "
-                                    f"row_step {row_step} does not fit its {len(data)} data bytes")
+        raise ScanReadError(
+            source,
+            f"PointCloud2 of {width} x {height} points, point_step {point_step}, "
+            f"row_step {row_step} does not fit its {len(data)} data bytes",
+        )
     if width * height == 0:
         return np.zeros((0, 4), np.float32)
     names, formats, offsets = zip(*layout, strict=True)

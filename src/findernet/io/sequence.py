@@ -78,8 +78,10 @@ def _read_times(path: Path) -> np.ndarray:
     steps = np.diff(times)
     if np.any(steps <= 0):
         line = int(np.argmax(steps <= 0)) + 2
-        raise SequenceError(f"{path} line {line}: {float(times[line - 1])!r} s is not later than line {line - 1} "
-                            f"({float(times[line - 2])!r} s); times must increase strictly")
+        raise SequenceError(
+            f"{path} line {line}: {float(times[line - 1])!r} s is not later than line {line - 1} "
+            f"({float(times[line - 2])!r} s); times must increase strictly"
+        )
     return times
 
 
@@ -87,11 +89,15 @@ def _lines_for(path: Path, rows: np.ndarray, scan_paths: list[Path], frame_ids: 
     """The rows of a poses or times file for the scans: line k + 1 holds frame number k (docs/sequence-format.md)."""
     last = int(frame_ids[-1])
     if last >= len(rows):
-        hint = (f"; {len(rows)} is the number of scans, but lines go by frame number, not by file"
-                if len(rows) == len(scan_paths) else "")
+        hint = (
+            f"; {len(rows)} is the number of scans, but lines go by frame number, not by file"
+            if len(rows) == len(scan_paths)
+            else ""
+        )
         lines = f"{len(rows)} line{'' if len(rows) == 1 else 's'}"
-        raise SequenceError(f"{path}: {lines} but scan {scan_paths[-1].name} is frame {last}, "
-                            f"which needs line {last + 1}{hint}")
+        raise SequenceError(
+            f"{path}: {lines} but scan {scan_paths[-1].name} is frame {last}, which needs line {last + 1}{hint}"
+        )
     return rows[frame_ids]
 
 
@@ -121,8 +127,10 @@ def scan_files(scan_dir: Path) -> tuple[np.ndarray, list[Path]]:
     misfits = [p.name for p in scans if p.stem != f"{int(p.stem):0{width}d}"]
     if misfits:
         padded = next(p.name for p in scans if len(p.stem) == width and p.stem.startswith("0"))
-        raise SequenceError(f"{scan_dir}: scan names mix zero-padding widths: {_some(misfits)} not padded to "
-                            f"{width} digits like {padded}; name every scan by its frame number at one width")
+        raise SequenceError(
+            f"{scan_dir}: scan names mix zero-padding widths: {_some(misfits)} not padded to "
+            f"{width} digits like {padded}; name every scan by its frame number at one width"
+        )
     return frame_ids, scans
 
 

@@ -29,8 +29,10 @@ def read_trajectory(path) -> Trajectory:
     rows = _read_numbers(path, ndmin=2, what="a KITTI (12 numbers per line) or TUM (8 numbers per line) trajectory")
     kind = TRAJECTORY_FORMATS.get(rows.shape[1])
     if kind is None:
-        raise SequenceError(f"{path}: {rows.shape[1]} numbers per line; a trajectory is KITTI (12: a 3 x 4 [R|t]) "
-                            "or TUM (8: t x y z qx qy qz qw)")
+        raise SequenceError(
+            f"{path}: {rows.shape[1]} numbers per line; a trajectory is KITTI (12: a 3 x 4 [R|t]) "
+            "or TUM (8: t x y z qx qy qz qw)"
+        )
     if kind == "kitti":
         poses, times = _read_matrices(path), None
     else:
@@ -40,13 +42,17 @@ def read_trajectory(path) -> Trajectory:
         norms = np.linalg.norm(rows[:, 4:], axis=1)
         bad = np.flatnonzero(np.abs(norms - 1.0) > QUATERNION_TOLERANCE)
         if bad.size:
-            raise SequenceError(f"{path} line {bad[0] + 1}: quaternion norm {norms[bad[0]]:.6g} is not 1 "
-                                f"(tolerance {QUATERNION_TOLERANCE:g})")
+            raise SequenceError(
+                f"{path} line {bad[0] + 1}: quaternion norm {norms[bad[0]]:.6g} is not 1 "
+                f"(tolerance {QUATERNION_TOLERANCE:g})"
+            )
         times = rows[:, 0]
         late = np.flatnonzero(np.diff(times) <= 0)
         if late.size:
-            raise SequenceError(f"{path} line {late[0] + 2}: t = {float(times[late[0] + 1])!r} s is not later "
-                                f"than line {late[0] + 1}; times must increase strictly")
+            raise SequenceError(
+                f"{path} line {late[0] + 2}: t = {float(times[late[0] + 1])!r} s is not later "
+                f"than line {late[0] + 1}; times must increase strictly"
+            )
         poses = poses_from_quaternions(rows[:, 1:])
     poses[:, :3, :3] = Rotation.from_matrix(poses[:, :3, :3]).as_matrix()
     return Trajectory(path, kind, poses, times)

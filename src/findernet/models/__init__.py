@@ -12,6 +12,21 @@ from findernet.models.dyt import YawTransformer
 from findernet.models.finder import FinderNet
 from findernet.models.inference import decode_latents, encode_dems
 
-__all__ = ["FORMAT", "WEIGHTS_DIR", "ModelConfig", "FinderNet", "load_model", "encode_dems", "decode_latents",
-           "save_weights", "load_weights", "read_weights", "weights_path", "Autoencoder", "YawTransformer",
-           "FeatureNet", "DifferenceLayer", "DistanceCNN"]
+__all__ = [
+    "FORMAT",
+    "WEIGHTS_DIR",
+    "ModelConfig",
+    "FinderNet",
+    "load_model",
+    "encode_dems",
+    "decode_latents",
+    "save_weights",
+    "load_weights",
+    "read_weights",
+    "weights_path",
+    "Autoencoder",
+    "YawTransformer",
+    "FeatureNet",
+    "DifferenceLayer",
+    "DistanceCNN",
+]

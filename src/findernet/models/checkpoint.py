@@ -58,8 +58,18 @@ def read_weights(path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
 
 
 # What the weights are tied to; the rest (DYT variant, descriptor, DEM height settings) comes from the file.
-_WEIGHT_FIELDS = ("name", "hidden_channels", "latent_channels", "height_scale", "feature_width", "feature_stages",
-                  "feature_channels", "feature_grid", "cnn_channels", "hidden")
+_WEIGHT_FIELDS = (
+    "name",
+    "hidden_channels",
+    "latent_channels",
+    "height_scale",
+    "feature_width",
+    "feature_stages",
+    "feature_channels",
+    "feature_grid",
+    "cnn_channels",
+    "hidden",
+)
 
 
 def _config_differences(found: ModelConfig, expected: ModelConfig, strict: bool) -> list[str]:
@@ -86,10 +96,15 @@ def _assign(model: FinderNet, tensors: dict, path) -> FinderNet:
     missing = sorted(set(expected) - set(tensors))
     unexpected = sorted(set(tensors) - set(expected))
     if missing or unexpected:
-        raise CheckpointError(f"{path}: missing tensors {missing[:5]}{'...' if len(missing) > 5 else ''}, "
-                              f"unexpected tensors {unexpected[:5]}")
-    wrong = [f"{k} {tuple(tensors[k].shape)} != {tuple(v.shape)}" for k, v in expected.items()
-             if tuple(tensors[k].shape) != tuple(v.shape)]
+        raise CheckpointError(
+            f"{path}: missing tensors {missing[:5]}{'...' if len(missing) > 5 else ''}, "
+            f"unexpected tensors {unexpected[:5]}"
+        )
+    wrong = [
+        f"{k} {tuple(tensors[k].shape)} != {tuple(v.shape)}"
+        for k, v in expected.items()
+        if tuple(tensors[k].shape) != tuple(v.shape)
+    ]
     if wrong:
         raise CheckpointError(f"{path}: wrong tensor shapes: " + "; ".join(wrong[:5]))
     bad = [k for k, v in tensors.items() if v.is_floating_point() and not torch.isfinite(v).all()]

@@ -63,8 +63,15 @@ class ModelConfig(Config):
     def cpu(cls, **overrides) -> ModelConfig:
         """Real-time CPU variant: DEM 200 x 200 at 0.25 m (same 50 x 50 m), latent 4 x 50 x 50,
         features 10 x 8 x 8, difference volume 10 x 64 x 64, CNN 32 -> 16 -> 4 channels."""
-        base = cls(name="cpu", dem=DEMConfig(size=200, resolution=0.25), polar_radii=24, feature_width=16,
-                   feature_grid=8, cnn_channels=(32, 16, 4), hidden=(100, 10))
+        base = cls(
+            name="cpu",
+            dem=DEMConfig(size=200, resolution=0.25),
+            polar_radii=24,
+            feature_width=16,
+            feature_grid=8,
+            cnn_channels=(32, 16, 4),
+            hidden=(100, 10),
+        )
         return replace(base, **overrides)
 
     @classmethod

@@ -82,9 +82,12 @@ class DistanceCNN(nn.Module):
         super().__init__()
         c1, c2, c3 = channels
         self.convs = nn.Sequential(
-            nn.Conv2d(in_channels, c1, 5, stride=2), nn.ReLU(),
-            nn.Conv2d(c1, c2, 5, stride=2), nn.ReLU(),
-            nn.Conv2d(c2, c3, 1, stride=2), nn.ReLU(),
+            nn.Conv2d(in_channels, c1, 5, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(c1, c2, 5, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(c2, c3, 1, stride=2),
+            nn.ReLU(),
         )
         side = conv_out(conv_out(conv_out(size, 5, 2), 5, 2), 1, 2)
         if side < 1:
@@ -125,7 +128,7 @@ class DistanceCNN(nn.Module):
         group = max(1, BLOCK_BYTES // (row_bytes * side2))
         outputs = []
         for start in range(0, a.shape[0], group):
-            a_group, b_group = a[start:start + group], b[start:start + group, None]
+            a_group, b_group = a[start : start + group], b[start : start + group, None]
             rows = max(1, BLOCK_BYTES // (row_bytes * a_group.shape[0]))
             bands = []
             for m0 in range(0, side2, rows):

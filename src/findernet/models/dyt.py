@@ -141,8 +141,9 @@ def correlation_peak(a: torch.Tensor, b: torch.Tensor, whitening: float = 0.5) -
 class YawTransformer(nn.Module):
     """DYT over latents of a fixed square size; see the module docstring for the conventions."""
 
-    def __init__(self, latent_size: int, variant: str = "spectral", n_angles: int = 360, n_radii: int = 32,
-                 window: int = 3):
+    def __init__(
+        self, latent_size: int, variant: str = "spectral", n_angles: int = 360, n_radii: int = 32, window: int = 3
+    ):
         super().__init__()
         if variant not in VARIANTS:
             raise ValueError(f"unknown DYT variant {variant!r}; known: {VARIANTS}")
@@ -154,8 +155,9 @@ class YawTransformer(nn.Module):
         padded = 2 * latent_size
         dc = ((padded // 2) + 0.5) / padded * 2 - 1
         # Spectral radii start one frequency bin out (the DC term only carries the mean height).
-        self.register_buffer("spectral_grid", polar_grid(n_angles, n_radii, 2.0 / latent_size, 1.0, (dc, dc)),
-                             persistent=False)
+        self.register_buffer(
+            "spectral_grid", polar_grid(n_angles, n_radii, 2.0 / latent_size, 1.0, (dc, dc)), persistent=False
+        )
         self.register_buffer("window_2d", hann_disc(latent_size), persistent=False)
 
     def correlation(self, latent_a: torch.Tensor, latent_b: torch.Tensor) -> torch.Tensor:

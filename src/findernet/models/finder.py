@@ -19,13 +19,20 @@ class FinderNet(nn.Module):
         super().__init__()
         self.config = config = config or ModelConfig.cpu()
         self.autoencoder = Autoencoder(config.hidden_channels, config.latent_channels)
-        self.yaw_transformer = YawTransformer(config.latent_size, config.dyt, config.yaw_bins, config.polar_radii,
-                                              config.dyt_window)
-        self.features = FeatureNet(config.latent_channels, config.feature_width, config.feature_stages,
-                                   config.feature_channels, config.feature_grid)
+        self.yaw_transformer = YawTransformer(
+            config.latent_size, config.dyt, config.yaw_bins, config.polar_radii, config.dyt_window
+        )
+        self.features = FeatureNet(
+            config.latent_channels,
+            config.feature_width,
+            config.feature_stages,
+            config.feature_channels,
+            config.feature_grid,
+        )
         self.difference = DifferenceLayer()
-        self.distance_cnn = DistanceCNN(config.feature_channels, config.feature_grid ** 2, config.cnn_channels,
-                                        config.hidden)
+        self.distance_cnn = DistanceCNN(
+            config.feature_channels, config.feature_grid**2, config.cnn_channels, config.hidden
+        )
 
     @property
     def device(self) -> torch.device:
@@ -70,13 +77,16 @@ class FinderNet(nn.Module):
         self._check_latents(latent_a, "latent_a")
         self._check_latents(latent_b, "latent_b")
         if latent_a.shape[0] not in (1, latent_b.shape[0]):
-            raise ShapeMismatchError(f"align compares pairs: latent_a holds {latent_a.shape[0]} latents, "
-                                     f"latent_b {latent_b.shape[0]}; pass one latent_a or as many as latent_b")
+            raise ShapeMismatchError(
+                f"align compares pairs: latent_a holds {latent_a.shape[0]} latents, "
+                f"latent_b {latent_b.shape[0]}; pass one latent_a or as many as latent_b"
+            )
         yaw, rotated, _ = self.yaw_transformer(latent_a, latent_b)
         return yaw, rotated
 
-    def distance_aligned(self, rotated_a: torch.Tensor, latent_b: torch.Tensor,
-                         features_b: torch.Tensor | None = None) -> torch.Tensor:
+    def distance_aligned(
+        self, rotated_a: torch.Tensor, latent_b: torch.Tensor, features_b: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Distance (B) between yaw-aligned latents: FeatureNet -> Difference Layer -> Table 5 CNN.
 
         ``features_b`` = self.features(latent_b) when already computed (a database's features are reusable).

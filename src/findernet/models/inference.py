@@ -13,7 +13,7 @@ def encode_dems(model: FinderNet, dems, batch_size: int = 32) -> np.ndarray:
     out = []
     with torch.no_grad():
         for start in range(0, len(dems), batch_size):
-            chunk = [np.asarray(getattr(d, "heights", d), dtype=np.float32) for d in dems[start:start + batch_size]]
+            chunk = [np.asarray(getattr(d, "heights", d), dtype=np.float32) for d in dems[start : start + batch_size]]
             batch = torch.from_numpy(np.stack(chunk)[:, None]).to(model.device)
             out.append(model.encode(batch).cpu().numpy())
     if not out:

@@ -170,13 +170,15 @@ class Agent:
         self.signer = None if options.key is None else load_signer(options.key, self.robot)
         self.trust = None if options.trust is None else load_trust(options.trust)
         if self.signer and self.trust and self.trust.public_key(self.robot) not in (None, self.signer.public_key):
-            raise KeyFileError(f"{options.trust}: robot {self.robot!r} is listed with another public key than "
-                               f"the one of {options.key}")
+            raise KeyFileError(
+                f"{options.trust}: robot {self.robot!r} is listed with another public key than the one of {options.key}"
+            )
         self.events = EventLog(options.events)
         self._temporary = None if options.state else tempfile.mkdtemp(prefix=f"findernet-{self.robot}-")
         state = Path(options.state or self._temporary)
-        self.detector = InterRobotDetector(model, self.robot, state, options.detection, dyt_prior=options.dyt_prior,
-                                           max_closures=options.max_closures)
+        self.detector = InterRobotDetector(
+            model, self.robot, state, options.detection, dyt_prior=options.dyt_prior, max_closures=options.max_closures
+        )
         self.model_tag = self.detector.model_tag
         self._inbox: queue.Queue = queue.Queue()
         self._own: dict[int, tuple[bytes, bytes | None]] = {}  # id -> (message, signature)
@@ -195,8 +197,10 @@ class Agent:
             self.events("restored", robot=robot, ids=sorted(self.detector.known(robot)))
         for keyframe in self.detector.keyframes(self.robot):
             message = self._encode(keyframe)
-            self._own[keyframe.keyframe_id] = (message, self._sign(keyframe_key(self.robot, keyframe.keyframe_id),
-                                                                   message))
+            self._own[keyframe.keyframe_id] = (
+                message,
+                self._sign(keyframe_key(self.robot, keyframe.keyframe_id), message),
+            )
 
     def _encode(self, keyframe: wire.KeyframeMessage) -> bytes:
         """The wire message of an own keyframe: ``bits`` wide, or narrower to fit ``max_bytes``."""
@@ -240,29 +244,46 @@ class Agent:
         guard = self._guard
         if options.detect:
             self._subscriber = self.session.declare_subscriber(
-                f"{PREFIX}/*/keyframes/*", guard("keyframe subscriber", lambda s: self._incoming("subscriber", s)),
-                allowed_origin=zenoh.Locality.REMOTE)
+                f"{PREFIX}/*/keyframes/*",
+                guard("keyframe subscriber", lambda s: self._incoming("subscriber", s)),
+                allowed_origin=zenoh.Locality.REMOTE,
+            )
         self._queryables = [
-            self.session.declare_queryable(f"{PREFIX}/{self.robot}/keyframes/*",
-                                           guard("keyframe queryable", self._serve_keyframes)),
-            self.session.declare_queryable(f"{PREFIX}/{self.robot}/manifest",
-                                           guard("manifest queryable", self._serve_manifest)),
+            self.session.declare_queryable(
+                f"{PREFIX}/{self.robot}/keyframes/*", guard("keyframe queryable", self._serve_keyframes)
+            ),
+            self.session.declare_queryable(
+                f"{PREFIX}/{self.robot}/manifest", guard("manifest queryable", self._serve_manifest)
+            ),
             self.session.declare_queryable(f"{PREFIX}/{self.robot}/loops", guard("loops queryable", self._serve_loops)),
         ]
         self._liveliness = self.session.liveliness().declare_subscriber(
-            f"{PREFIX}/*/alive/*", guard("liveliness", lambda s: self._inbox.put(("alive", s.kind, str(s.key_expr)))),
-            history=True)
+            f"{PREFIX}/*/alive/*",
+            guard("liveliness", lambda s: self._inbox.put(("alive", s.kind, str(s.key_expr)))),
+            history=True,
+        )
         self._token = self.session.liveliness().declare_token(f"{PREFIX}/{self.robot}/alive/{self.token}")
         endpoints = {name: json.loads(config.get_json(f"{name}/endpoints")) for name in ("listen", "connect")}
-        self.events("started", robot=self.robot, zid=str(self.session.zid()), publish=options.publish,
-                    detect=options.detect, signed=self.signer is not None, verified=self.trust is not None,
-                    **endpoints)
+        self.events(
+            "started",
+            robot=self.robot,
+            zid=str(self.session.zid()),
+            publish=options.publish,
+            detect=options.detect,
+            signed=self.signer is not None,
+            verified=self.trust is not None,
+            **endpoints,
+        )
         if self.trust is None:
-            self._insecure("unauthenticated", "no trust list (--trust): keyframes from any peer are accepted, "
-                           "and any peer can claim any robot id")
+            self._insecure(
+                "unauthenticated",
+                "no trust list (--trust): keyframes from any peer are accepted, and any peer can claim any robot id",
+            )
         if self.signer is None:
-            self._insecure("unsigned", "no private key (--key): this robot's messages are unsigned, so agents "
-                           "with a trust list refuse them")
+            self._insecure(
+                "unsigned",
+                "no private key (--key): this robot's messages are unsigned, so agents with a trust list refuse them",
+            )
         log.info("agent %s up (zenoh id %s), endpoints %s", self.robot, self.session.zid(), endpoints)
 
     def _insecure(self, event: str, reason: str) -> None:
@@ -284,19 +305,27 @@ class Agent:
     # --- zenoh callbacks (zenoh threads: only queue work for the main loop) ---------------------------
     def _guard(self, name: str, callback):
         """``callback`` that logs, never raises: an exception escaping into Zenoh would kill its thread."""
+
         def guarded(argument) -> None:
             try:
                 callback(argument)
             except Exception as exc:  # whatever went wrong, the Zenoh thread must survive
                 log.error("%s callback failed: %r", name, exc)
                 self.events("callback_error", callback=name, error=repr(exc))
+
         return guarded
 
     def _incoming(self, via: str, sample) -> None:
         size = len(sample.payload)
         if size > wire.MAX_MESSAGE_BYTES:  # dropped before it is even copied out of Zenoh
-            self._inbox.put(("reject", str(sample.key_expr), size, f"oversized message: {size} bytes > limit "
-                             f"{wire.MAX_MESSAGE_BYTES}"))
+            self._inbox.put(
+                (
+                    "reject",
+                    str(sample.key_expr),
+                    size,
+                    f"oversized message: {size} bytes > limit {wire.MAX_MESSAGE_BYTES}",
+                )
+            )
             return
         self._inbox.put(("keyframe", via, str(sample.key_expr), sample.payload.to_bytes(), _attachment(sample)))
 
@@ -307,8 +336,14 @@ class Agent:
     def _serve_keyframes(self, query) -> None:
         wanted = query.parameters.get("ids")
         if wanted is not None and not IDS_SELECTOR.fullmatch(wanted):
-            self._inbox.put(("reject", str(query.selector)[:200], len(wanted), "catch-up query: ids must be 1 to "
-                             f"{MAX_CATCH_UP_IDS} comma-separated decimal keyframe ids"))
+            self._inbox.put(
+                (
+                    "reject",
+                    str(query.selector)[:200],
+                    len(wanted),
+                    f"catch-up query: ids must be 1 to {MAX_CATCH_UP_IDS} comma-separated decimal keyframe ids",
+                )
+            )
             return
         with self._lock:
             ids = self._own.keys() if wanted is None else {int(i) for i in wanted.split(",")} & self._own.keys()
@@ -339,8 +374,10 @@ class Agent:
             return []
         self.sequence = Sequence.open(self.options.sequence)
         if self.options.submap.scans > 1 and self.sequence.poses is None:
-            raise AgentError(f"{self.options.sequence}: --submap-scans {self.options.submap.scans} needs the "
-                             "robot's poses (poses.txt) to merge its scans")
+            raise AgentError(
+                f"{self.options.sequence}: --submap-scans {self.options.submap.scans} needs the "
+                "robot's poses (poses.txt) to merge its scans"
+            )
         known = self.detector.known(self.robot)
         indices = range(0, len(self.sequence), max(1, self.options.every))
         return [k for k in indices if int(self.sequence.frame_ids[k]) not in known]
@@ -406,9 +443,12 @@ class Agent:
         frame_id = int(self.sequence.frame_ids[index])
         poses, times = self.sequence.poses, self.sequence.times
         try:
-            keyframe = self.detector.make_keyframe(submap_scan(self.sequence, index, self.options.submap), frame_id,
-                                                   None if poses is None else poses[index],
-                                                   float(times[index]) if times is not None else float(frame_id))
+            keyframe = self.detector.make_keyframe(
+                submap_scan(self.sequence, index, self.options.submap),
+                frame_id,
+                None if poses is None else poses[index],
+                float(times[index]) if times is not None else float(frame_id),
+            )
         except Exception as exc:  # a scan the front-end cannot use is skipped, the agent keeps running
             log.warning("%s: scan %d skipped: %s", self.robot, frame_id, exc)
             self.events("skipped", robot=self.robot, keyframe=frame_id, reason=str(exc))
@@ -450,20 +490,25 @@ class Agent:
             self._reject(key, len(message), str(exc))
             return
         if (keyframe.robot, keyframe.keyframe_id) != (robot, keyframe_id):
-            self._reject(key, len(message), f"message is keyframe {keyframe.robot}/{keyframe.keyframe_id}, "
-                                            f"published under {key}")
+            self._reject(
+                key, len(message), f"message is keyframe {keyframe.robot}/{keyframe.keyframe_id}, published under {key}"
+            )
             return
         held = batch[robot, keyframe_id][0] if (robot, keyframe_id) in batch else self.detector.get(robot, keyframe_id)
         if held is not None:
             self._conflict(key, via, wire.differences(held, keyframe))
             return
         if keyframe.model_tag != self.model_tag:
-            self._reject(key, len(message), f"latent from another model (tag {keyframe.model_tag:08x}, this "
-                                            f"robot runs {self.model_tag:08x})")
+            self._reject(
+                key,
+                len(message),
+                f"latent from another model (tag {keyframe.model_tag:08x}, this robot runs {self.model_tag:08x})",
+            )
             return
         if keyframe.latent.shape != self._latent_shape:
-            self._reject(key, len(message), f"latent shape {keyframe.latent.shape}, this robot's model uses "
-                                            f"{self._latent_shape}")
+            self._reject(
+                key, len(message), f"latent shape {keyframe.latent.shape}, this robot's model uses {self._latent_shape}"
+            )
             return
         batch[robot, keyframe_id] = (keyframe, via, len(message))
 
@@ -484,8 +529,11 @@ class Agent:
                         self.detector.store([keyframe])
                     stored.append(entry)
                 except FinderNetError as exc:  # a keyframe the pipeline cannot use must not stop the agent
-                    self._reject(keyframe_key(keyframe.robot, keyframe.keyframe_id), size,
-                                 f"keyframe could not be processed: {exc}")
+                    self._reject(
+                        keyframe_key(keyframe.robot, keyframe.keyframe_id),
+                        size,
+                        f"keyframe could not be processed: {exc}",
+                    )
         for keyframe, via, size in stored:
             self.events("keyframe", robot=keyframe.robot, keyframe=keyframe.keyframe_id, via=via, bytes=size)
         log.debug("stored %d keyframes; %d to match", len(stored), self.detector.backlog)
@@ -496,8 +544,9 @@ class Agent:
         if not fields:
             return
         self.conflicts += 1
-        log.warning("conflicting copy of %s via %s (differs in %s): the first copy is kept", key, via,
-                    ", ".join(fields))
+        log.warning(
+            "conflicting copy of %s via %s (differs in %s): the first copy is kept", key, via, ", ".join(fields)
+        )
         self.events("conflict", key=key, via=via, fields=fields)
 
     def _reject(self, key: str, size: int, reason: str) -> None:
@@ -514,9 +563,15 @@ class Agent:
             payload = json.dumps(record).encode()
             self.session.put(key, payload, attachment=self._sign(key, payload))
             self.events("loop", **record)
-            log.info("loop: %s/%d <-> %s/%d, distance %.3f, t = %s m", record["query_robot"],
-                     record["query_keyframe"], record["match_robot"], record["match_keyframe"], loop.distance,
-                     np.round(loop.closure.T[:3, 3], 2).tolist())
+            log.info(
+                "loop: %s/%d <-> %s/%d, distance %.3f, t = %s m",
+                record["query_robot"],
+                record["query_keyframe"],
+                record["match_robot"],
+                record["match_keyframe"],
+                loop.distance,
+                np.round(loop.closure.T[:3, 3], 2).tolist(),
+            )
 
     # --- catch-up and duplicate ids ---------------------------------------------------------------------
     def _alive(self, kind, key: str) -> None:
@@ -545,14 +600,20 @@ class Agent:
         With one, a liveliness token proves nothing (any peer may declare one), so it is only logged."""
         mine, theirs = self.token.split("_"), other.split("_")
         if self.trust is not None:
-            log.warning("a peer (zenoh id %s) declares robot id %r too; not stopping: with a trust list only "
-                        "signed messages count", theirs[1], self.robot)
+            log.warning(
+                "a peer (zenoh id %s) declares robot id %r too; not stopping: with a trust list only "
+                "signed messages count",
+                theirs[1],
+                self.robot,
+            )
             self.events("duplicate_robot", robot=self.robot, other=other, advisory=True)
             return
         if (int(theirs[0]), theirs[1]) < (int(mine[0]), mine[1]):
             self.events("duplicate_robot", robot=self.robot, other=other)
-            raise AgentError(f"robot id {self.robot!r} is already used by another agent on this Zenoh network "
-                             f"(zenoh id {theirs[1]}); give every robot a unique --robot")
+            raise AgentError(
+                f"robot id {self.robot!r} is already used by another agent on this Zenoh network "
+                f"(zenoh id {theirs[1]}); give every robot a unique --robot"
+            )
         log.error("another agent (zenoh id %s) started later with robot id %r; it will stop", theirs[1], self.robot)
 
     def _sync(self) -> None:
@@ -568,10 +629,17 @@ class Agent:
                 return
             sample, size = reply.ok, len(reply.ok.payload)
             if size > MAX_MANIFEST_BYTES:
-                self._inbox.put(("reject", str(sample.key_expr), size, f"oversized manifest: {size} bytes > limit "
-                                 f"{MAX_MANIFEST_BYTES}"))
+                self._inbox.put(
+                    (
+                        "reject",
+                        str(sample.key_expr),
+                        size,
+                        f"oversized manifest: {size} bytes > limit {MAX_MANIFEST_BYTES}",
+                    )
+                )
                 return
             self._inbox.put(("manifest", robot, str(sample.key_expr), sample.payload.to_bytes(), _attachment(sample)))
+
         self.session.get(f"{PREFIX}/{robot}/manifest", self._guard("manifest reply", on_reply), timeout=5.0)
 
     def _manifest(self, robot: str, key: str, payload: bytes, signature: bytes | None) -> None:
@@ -581,8 +649,12 @@ class Agent:
         try:
             manifest = json.loads(payload)
             ids = manifest["ids"]
-            if (manifest["robot"] != robot or not isinstance(ids, list) or len(ids) > MAX_MANIFEST_IDS
-                    or not all(type(i) is int and 0 <= i < 2**32 for i in ids)):
+            if (
+                manifest["robot"] != robot
+                or not isinstance(ids, list)
+                or len(ids) > MAX_MANIFEST_IDS
+                or not all(type(i) is int and 0 <= i < 2**32 for i in ids)
+            ):
                 raise ValueError(f"not robot {robot!r}'s list of at most {MAX_MANIFEST_IDS} 32-bit ids")
         except (ValueError, KeyError, TypeError) as exc:
             reason = reason or f"malformed manifest: {exc}"
@@ -612,10 +684,13 @@ class Agent:
         self._next_request[robot] = now + len(ids) / self.options.catch_up_rate
         self.events("catch_up", robot=robot, missing=ids)
         log.debug("catching up on %d keyframes of robot %s", len(ids), robot)
-        self.session.get(f"{PREFIX}/{robot}/keyframes/*?ids={','.join(map(str, ids))}",
-                         zenoh.handlers.Callback(self._guard("keyframe reply", self._reply),
-                                                 lambda: self._inbox.put(("fetched", robot))),
-                         timeout=CATCH_UP_TIMEOUT_S)
+        self.session.get(
+            f"{PREFIX}/{robot}/keyframes/*?ids={','.join(map(str, ids))}",
+            zenoh.handlers.Callback(
+                self._guard("keyframe reply", self._reply), lambda: self._inbox.put(("fetched", robot))
+            ),
+            timeout=CATCH_UP_TIMEOUT_S,
+        )
 
 
 def _attachment(sample) -> bytes | None:

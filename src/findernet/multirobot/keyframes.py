@@ -54,8 +54,12 @@ DETECTED_META = "inter_robot_matched"  # meta of another robot's store: how many
 def get_model(name: str = "cpu", weights=None, device: str = "cpu", seed: int = 0) -> FinderNet:
     """The shipped model ``name`` (or ``weights``); while no weights ship, a seeded random model, with a warning."""
     if weights is None and not weights_path(name).is_file():
-        log.warning("no shipped weights for the %r model (%s): using a randomly initialized model (seed %d)",
-                    name, weights_path(name), seed)
+        log.warning(
+            "no shipped weights for the %r model (%s): using a randomly initialized model (seed %d)",
+            name,
+            weights_path(name),
+            seed,
+        )
         torch.manual_seed(seed)
         return FinderNet(ModelConfig.named(name)).to(device).eval()
     return load_model(name, device=device, weights=weights)
@@ -73,11 +77,18 @@ def model_fingerprint(model: FinderNet) -> int:
 def to_wire(keyframe: PlaceRecord, robot: str, model_tag: int, covariance=None) -> wire.KeyframeMessage:
     """A database keyframe (from ``LoopDetector.make_keyframe``) as the message another robot receives."""
     return wire.KeyframeMessage(
-        robot=robot, keyframe_id=int(keyframe.id), timestamp=float(keyframe.timestamp or 0.0),
-        latent=np.asarray(keyframe.latent, np.float32), roll_deg=keyframe.roll_deg, pitch_deg=keyframe.pitch_deg,
+        robot=robot,
+        keyframe_id=int(keyframe.id),
+        timestamp=float(keyframe.timestamp or 0.0),
+        latent=np.asarray(keyframe.latent, np.float32),
+        roll_deg=keyframe.roll_deg,
+        pitch_deg=keyframe.pitch_deg,
         plane=np.zeros(4, np.float32) if keyframe.plane is None else np.asarray(keyframe.plane, np.float32),
-        sensor_height=keyframe.sensor_height, pose=keyframe.pose_prior,
-        covariance=None if keyframe.pose_prior is None else covariance, model_tag=model_tag)
+        sensor_height=keyframe.sensor_height,
+        pose=keyframe.pose_prior,
+        covariance=None if keyframe.pose_prior is None else covariance,
+        model_tag=model_tag,
+    )
 
 
 def to_database(model: FinderNet, keyframe: wire.KeyframeMessage) -> PlaceRecord:
@@ -85,15 +96,29 @@ def to_database(model: FinderNet, keyframe: wire.KeyframeMessage) -> PlaceRecord
     with torch.inference_mode():
         latent = torch.from_numpy(keyframe.latent)[None].to(model.device)
         descriptor = model.global_descriptor(latent)[0].cpu().numpy()
-    return PlaceRecord(id=keyframe.keyframe_id, latent=keyframe.latent, descriptor=descriptor,
-                       roll_deg=keyframe.roll_deg, pitch_deg=keyframe.pitch_deg, plane=keyframe.plane,
-                       sensor_height=keyframe.sensor_height, timestamp=keyframe.timestamp, pose_prior=keyframe.pose,
-                       source=keyframe.robot)
+    return PlaceRecord(
+        id=keyframe.keyframe_id,
+        latent=keyframe.latent,
+        descriptor=descriptor,
+        roll_deg=keyframe.roll_deg,
+        pitch_deg=keyframe.pitch_deg,
+        plane=keyframe.plane,
+        sensor_height=keyframe.sensor_height,
+        timestamp=keyframe.timestamp,
+        pose_prior=keyframe.pose,
+        source=keyframe.robot,
+    )
 
 
-def make_wire_keyframes(model: FinderNet, sequence, indices, robot: str, bits: int = wire.DEFAULT_BITS,
-                        progress: bool = True, submap: SubmapConfig = SubmapConfig()
-                        ) -> tuple[list[wire.KeyframeMessage], list[int]]:
+def make_wire_keyframes(
+    model: FinderNet,
+    sequence,
+    indices,
+    robot: str,
+    bits: int = wire.DEFAULT_BITS,
+    progress: bool = True,
+    submap: SubmapConfig = SubmapConfig(),
+) -> tuple[list[wire.KeyframeMessage], list[int]]:
     """A robot's scans (or submaps, ``findernet.submap``) as the other robots decode them (front-end, then
     the wire round trip). Scans without a usable ground plane are skipped; returns (keyframes, indices kept)."""
     from tqdm import tqdm
@@ -108,11 +133,17 @@ def make_wire_keyframes(model: FinderNet, sequence, indices, robot: str, bits: i
             log.warning("robot %s, scan %d skipped: %s", robot, k, exc)
             continue
         latent = encode_dems(model, [dem])[0]
-        keyframe = wire.KeyframeMessage(robot, int(sequence.frame_ids[k]),
-                                        float(times[k]) if times is not None else 0.0,
-                                        latent, canonical.roll_deg, canonical.pitch_deg,
-                                        np.asarray(canonical.plane, np.float32), canonical.sensor_height,
-                                        model_tag=tag)
+        keyframe = wire.KeyframeMessage(
+            robot,
+            int(sequence.frame_ids[k]),
+            float(times[k]) if times is not None else 0.0,
+            latent,
+            canonical.roll_deg,
+            canonical.pitch_deg,
+            np.asarray(canonical.plane, np.float32),
+            canonical.sensor_height,
+            model_tag=tag,
+        )
         keyframes.append(wire.decode(wire.encode(keyframe, bits)))  # what the other robots see
         kept.append(k)
     return keyframes, kept
@@ -128,10 +159,15 @@ class InterRobotLoop:
     closure: LoopClosure
 
     def to_dict(self) -> dict:
-        return {"query_robot": self.query.robot, "query_keyframe": self.query.keyframe_id,
-                "match_robot": self.match.robot, "match_keyframe": self.match.keyframe_id,
-                "distance": self.distance, "T": np.round(self.closure.T, 9).tolist(),
-                "closure": self.closure.to_dict()}
+        return {
+            "query_robot": self.query.robot,
+            "query_keyframe": self.query.keyframe_id,
+            "match_robot": self.match.robot,
+            "match_keyframe": self.match.keyframe_id,
+            "distance": self.distance,
+            "T": np.round(self.closure.T, 9).tolist(),
+            "closure": self.closure.to_dict(),
+        }
 
 
 class InterRobotDetector:
@@ -145,8 +181,16 @@ class InterRobotDetector:
     then, and each robot's store records how many of its keyframes were matched (``DETECTED_META``).
     """
 
-    def __init__(self, model: FinderNet, robot: str, state_dir, detection: DetectionConfig | None = None,
-                 closure: ClosureConfig | None = None, dyt_prior: bool = True, max_closures: int = 3):
+    def __init__(
+        self,
+        model: FinderNet,
+        robot: str,
+        state_dir,
+        detection: DetectionConfig | None = None,
+        closure: ClosureConfig | None = None,
+        dyt_prior: bool = True,
+        max_closures: int = 3,
+    ):
         self.model = model
         self.model_tag = model_fingerprint(model)
         self.robot = wire.check_robot_id(robot)
@@ -222,8 +266,9 @@ class InterRobotDetector:
     def add(self, keyframe: wire.KeyframeMessage) -> list[InterRobotLoop]:
         """Store one of this robot's keyframes and return the loops it closes with every other robot's."""
         if keyframe.robot != self.robot:
-            raise AgentError(f"add takes robot {self.robot!r}'s keyframes, got robot {keyframe.robot!r}'s (store "
-                             "takes the others')")
+            raise AgentError(
+                f"add takes robot {self.robot!r}'s keyframes, got robot {keyframe.robot!r}'s (store takes the others')"
+            )
         if self.holds(self.robot, keyframe.keyframe_id):
             return []
         database_keyframe = to_database(self.model, keyframe)
@@ -242,9 +287,10 @@ class InterRobotDetector:
         if any(k.robot == self.robot for k in keyframes):
             raise AgentError(f"store takes the other robots' keyframes, not robot {self.robot!r}'s (add takes those)")
         own = len(self._detector(self.robot).database)
-        chunks = [keyframes[i:i + STORE_CHUNK] for i in range(0, len(keyframes), STORE_CHUNK)]
-        futures = [self._descriptors.submit(lambda c=chunk: [to_database(self.model, k) for k in c])
-                   for chunk in chunks]
+        chunks = [keyframes[i : i + STORE_CHUNK] for i in range(0, len(keyframes), STORE_CHUNK)]
+        futures = [
+            self._descriptors.submit(lambda c=chunk: [to_database(self.model, k) for k in c]) for chunk in chunks
+        ]
         for chunk, future in zip(chunks, futures, strict=True):
             rows = future.result()
             for robot in dict.fromkeys(k.robot for k in chunk):
@@ -287,21 +333,28 @@ class InterRobotDetector:
 
     def close(self, query: wire.KeyframeMessage, match: wire.KeyframeMessage, yaw: float | None) -> LoopClosure:
         """T mapping the match's points into the query's frame, from the decoded DEMs (seed 7.5.3)."""
-        return close(query, match, self.decoded_dem(query), self.decoded_dem(match),
-                     yaw_prior=yaw if self.dyt_prior else None, config=self.closure_config,
-                     resolution=self.model.config.dem.resolution, decoded=True,
-                     decoder_offset=self.model.config.decoder_offset)
+        return close(
+            query,
+            match,
+            self.decoded_dem(query),
+            self.decoded_dem(match),
+            yaw_prior=yaw if self.dyt_prior else None,
+            config=self.closure_config,
+            resolution=self.model.config.dem.resolution,
+            decoded=True,
+            decoder_offset=self.model.config.decoder_offset,
+        )
 
-    def _verify(self, query: wire.KeyframeMessage, robot: str, matches: list[Match]
-                ) -> list[InterRobotLoop]:
+    def _verify(self, query: wire.KeyframeMessage, robot: str, matches: list[Match]) -> list[InterRobotLoop]:
         loops = []
         for match in [m for m in matches if m.is_loop][: self.max_closures]:
             candidate = self.get(robot, match.candidate_id)
             try:
                 closure = self.close(query, candidate, match.yaw)
             except ClosureError as exc:
-                log.info("%s/%d vs %s/%d: no closure (%s)", query.robot, query.keyframe_id, robot,
-                         match.candidate_id, exc)
+                log.info(
+                    "%s/%d vs %s/%d: no closure (%s)", query.robot, query.keyframe_id, robot, match.candidate_id, exc
+                )
                 continue
             if closure.accepted:
                 loops.append(InterRobotLoop(query, candidate, match.distance, closure))
@@ -311,4 +364,3 @@ class InterRobotDetector:
         self._descriptors.shutdown()
         for detector in self._detectors.values():
             detector.database.close()
-

@@ -101,8 +101,7 @@ def _read(path, what: str) -> bytes:
 def generate_key(path) -> Ed25519PrivateKey:
     """Write a new private key to ``path`` (created with mode 0600; an existing file is never overwritten)."""
     key = Ed25519PrivateKey.generate()
-    pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                            serialization.NoEncryption())
+    pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
     try:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     except OSError as exc:
@@ -153,8 +152,9 @@ def load_trust(path) -> TrustList:
             raw = base64.b64decode(text, validate=True)
             keys[check_robot_id(robot)] = Ed25519PublicKey.from_public_bytes(raw)
         except (binascii.Error, ValueError, WireFormatError) as exc:
-            raise KeyFileError(f"{path}: robot {robot!r}: not a base64 32-byte Ed25519 public key or a "
-                               f"valid robot id ({exc})") from None
+            raise KeyFileError(
+                f"{path}: robot {robot!r}: not a base64 32-byte Ed25519 public key or a valid robot id ({exc})"
+            ) from None
     return TrustList(MappingProxyType(keys))
 
 

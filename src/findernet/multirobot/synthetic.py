@@ -29,10 +29,10 @@ def synthetic_latents(shape: tuple[int, int, int], count: int, seed: int) -> np.
     for _ in range(int(BOXES_PER_CELL * size * size)):
         x, y = rng.integers(0, size, 2)
         dx, dy = rng.integers(1, 7, 2)
-        box = world[:, x:x + dx, y:y + dy]
+        box = world[:, x : x + dx, y : y + dy]
         box[:] = np.maximum(box, np.round(rng.uniform(0.5, 7.0, (channels, 1, 1)) * 4) / 4)
     corners = rng.integers(0, size - max(height, width), (count, 2))
-    return np.stack([world[:, x:x + height, y:y + width] for x, y in corners])
+    return np.stack([world[:, x : x + height, y : y + width] for x, y in corners])
 
 
 def fill_state(model: FinderNet, state_dir, robot: str, count: int, seed: int = 0) -> Path:
@@ -44,6 +44,10 @@ def fill_state(model: FinderNet, state_dir, robot: str, count: int, seed: int = 
     path = Path(state_dir) / f"{wire.check_robot_id(robot)}.sqlite"
     path.parent.mkdir(parents=True, exist_ok=True)
     with PlaceDatabase(path) as database:
-        database.add_many([to_database(model, wire.KeyframeMessage(robot, k, float(k), latent, model_tag=tag))
-                           for k, latent in enumerate(latents)])
+        database.add_many(
+            [
+                to_database(model, wire.KeyframeMessage(robot, k, float(k), latent, model_tag=tag))
+                for k, latent in enumerate(latents)
+            ]
+        )
     return path

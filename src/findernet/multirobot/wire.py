@@ -117,8 +117,9 @@ def encode(keyframe: KeyframeMessage, bits: int = DEFAULT_BITS, level: int = ZST
         _HEAD.pack(MAGIC, VERSION, FLAG_POSE_PRIOR if has_pose else 0, bits, 0),
         bytes([len(robot)]) + robot,
         _IDENT.pack(int(keyframe.keyframe_id), float(keyframe.timestamp), int(keyframe.model_tag) & 0xFFFFFFFF),
-        _CANON.pack(keyframe.roll_deg, keyframe.pitch_deg, *np.asarray(keyframe.plane, float).reshape(4),
-                    keyframe.sensor_height),
+        _CANON.pack(
+            keyframe.roll_deg, keyframe.pitch_deg, *np.asarray(keyframe.plane, float).reshape(4), keyframe.sensor_height
+        ),
     ]
     if has_pose:
         pose = np.asarray(keyframe.pose, float).reshape(4, 4)[:3]
@@ -127,8 +128,13 @@ def encode(keyframe: KeyframeMessage, bits: int = DEFAULT_BITS, level: int = ZST
         _check_pose_prior(values)
         parts.append(_POSE.pack(*values))
     payload = zstandard.ZstdCompressor(level=level, write_content_size=True).compress(codes.tobytes())
-    parts += [_SHAPE.pack(channels, height, width), offset.astype("<f4").tobytes(),
-              scale.astype("<f4").tobytes(), _U32.pack(len(payload)), payload]
+    parts += [
+        _SHAPE.pack(channels, height, width),
+        offset.astype("<f4").tobytes(),
+        scale.astype("<f4").tobytes(),
+        _U32.pack(len(payload)),
+        payload,
+    ]
     body = b"".join(parts)
     message = body + _U32.pack(zlib.crc32(body))
     if len(message) > MAX_MESSAGE_BYTES:
@@ -136,16 +142,19 @@ def encode(keyframe: KeyframeMessage, bits: int = DEFAULT_BITS, level: int = ZST
     return message
 
 
-def encode_within(keyframe: KeyframeMessage, max_bytes: int, max_bits: int = 8, min_bits: int = 1,
-                  level: int = ZSTD_LEVEL) -> tuple[bytes, int]:
+def encode_within(
+    keyframe: KeyframeMessage, max_bytes: int, max_bits: int = 8, min_bits: int = 1, level: int = ZSTD_LEVEL
+) -> tuple[bytes, int]:
     """(message, bits): the finest quantization from ``max_bits`` down whose message fits ``max_bytes``
     (rate control for a radio budget); WireFormatError when even ``min_bits`` does not fit."""
     for bits in range(max_bits, min_bits - 1, -1):
         message = encode(keyframe, bits, level)
         if len(message) <= max_bytes:
             return message, bits
-    raise WireFormatError(f"keyframe {keyframe.robot}/{keyframe.keyframe_id} needs {len(message)} bytes at "
-                          f"{min_bits} bit(s), above the {max_bytes}-byte budget")
+    raise WireFormatError(
+        f"keyframe {keyframe.robot}/{keyframe.keyframe_id} needs {len(message)} bytes at "
+        f"{min_bits} bit(s), above the {max_bytes}-byte budget"
+    )
 
 
 class _Reader:
@@ -157,9 +166,10 @@ class _Reader:
 
     def take(self, n: int, what: str) -> bytes:
         if self.pos + n > len(self.data):
-            raise WireFormatError(f"truncated message: {what} needs {n} bytes at offset {self.pos}, "
-                                  f"{len(self.data) - self.pos} left")
-        chunk = self.data[self.pos:self.pos + n]
+            raise WireFormatError(
+                f"truncated message: {what} needs {n} bytes at offset {self.pos}, {len(self.data) - self.pos} left"
+            )
+        chunk = self.data[self.pos : self.pos + n]
         self.pos += n
         return chunk
 
@@ -182,8 +192,10 @@ def _check_pose_prior(values) -> None:
     _finite(values, "pose prior")
     pose, covariance = np.abs(values[:12]), np.abs(values[12:])
     if pose.max() > MAX_POSE_ABS or covariance.max() > MAX_COVARIANCE_ABS:
-        raise WireFormatError(f"pose prior out of bounds: |pose| {pose.max():.3g} (limit {MAX_POSE_ABS:g} m), "
-                              f"|covariance| {covariance.max():.3g} (limit {MAX_COVARIANCE_ABS:g})")
+        raise WireFormatError(
+            f"pose prior out of bounds: |pose| {pose.max():.3g} (limit {MAX_POSE_ABS:g} m), "
+            f"|covariance| {covariance.max():.3g} (limit {MAX_COVARIANCE_ABS:g})"
+        )
 
 
 def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> KeyframeMessage:
@@ -227,8 +239,10 @@ def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> KeyframeMessag
     channels, lat_h, lat_w = reader.unpack(_SHAPE, "latent shape")
     n_values = channels * lat_h * lat_w
     if not 0 < channels <= MAX_CHANNELS or not 0 < n_values <= MAX_LATENT_VALUES:
-        raise WireFormatError(f"oversized or empty latent shape {channels} x {lat_h} x {lat_w} "
-                              f"(limit {MAX_CHANNELS} channels, {MAX_LATENT_VALUES} values)")
+        raise WireFormatError(
+            f"oversized or empty latent shape {channels} x {lat_h} x {lat_w} "
+            f"(limit {MAX_CHANNELS} channels, {MAX_LATENT_VALUES} values)"
+        )
     offset = np.frombuffer(reader.take(4 * channels, "offsets"), "<f4").astype(np.float32)
     scale = np.frombuffer(reader.take(4 * channels, "scales"), "<f4").astype(np.float32)
     _finite(offset, "offsets")
@@ -237,16 +251,19 @@ def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> KeyframeMessag
         raise WireFormatError("non-positive quantization scale")
     (payload_len,) = reader.unpack(_U32, "payload length")
     if payload_len != len(body) - reader.pos:
-        raise WireFormatError(f"payload length {payload_len} does not match the {len(body) - reader.pos} "
-                              "bytes that follow")
+        raise WireFormatError(
+            f"payload length {payload_len} does not match the {len(body) - reader.pos} bytes that follow"
+        )
     payload = reader.take(payload_len, "payload")
     try:
         frame = zstandard.get_frame_parameters(payload)
     except zstandard.ZstdError as exc:
         raise WireFormatError(f"payload is not a zstd frame: {exc}") from exc
     if frame.content_size != n_values:
-        raise WireFormatError(f"zstd frame declares {frame.content_size} bytes, the latent shape needs "
-                              f"{n_values}: dropped before decompression")
+        raise WireFormatError(
+            f"zstd frame declares {frame.content_size} bytes, the latent shape needs "
+            f"{n_values}: dropped before decompression"
+        )
     try:
         raw = _decompress(payload, n_values)
     except zstandard.ZstdError as exc:
@@ -258,9 +275,19 @@ def decode(message: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> KeyframeMessag
         raise WireFormatError(f"code {int(codes.max())} does not fit in {bits} bits")
     latent = dequantize_latent(codes, scale, offset)
     _finite(latent, "latent")
-    return KeyframeMessage(robot=robot, keyframe_id=keyframe_id, timestamp=timestamp, latent=latent,
-                    roll_deg=roll, pitch_deg=pitch, plane=np.array([a, b, c, d], np.float32),
-                    sensor_height=height, pose=pose, covariance=covariance, model_tag=model_tag)
+    return KeyframeMessage(
+        robot=robot,
+        keyframe_id=keyframe_id,
+        timestamp=timestamp,
+        latent=latent,
+        roll_deg=roll,
+        pitch_deg=pitch,
+        plane=np.array([a, b, c, d], np.float32),
+        sensor_height=height,
+        pose=pose,
+        covariance=covariance,
+        model_tag=model_tag,
+    )
 
 
 def differences(a: KeyframeMessage, b: KeyframeMessage) -> list[str]:
@@ -269,9 +296,16 @@ def differences(a: KeyframeMessage, b: KeyframeMessage) -> list[str]:
     A genuine copy re-encoded at any 1..8 bits (e.g. after its robot restarted) differs from the first
     by at most half its channel's span per latent value, so a latent counts as different beyond 0.6 span.
     """
-    out = [name for name, x, y in (("robot", a.robot, b.robot), ("keyframe id", a.keyframe_id, b.keyframe_id),
-                                   ("timestamp", a.timestamp, b.timestamp), ("model tag", a.model_tag, b.model_tag))
-           if x != y]
+    out = [
+        name
+        for name, x, y in (
+            ("robot", a.robot, b.robot),
+            ("keyframe id", a.keyframe_id, b.keyframe_id),
+            ("timestamp", a.timestamp, b.timestamp),
+            ("model tag", a.model_tag, b.model_tag),
+        )
+        if x != y
+    ]
     canon = [a.roll_deg, a.pitch_deg, a.sensor_height, *np.asarray(a.plane).reshape(-1)]
     other = [b.roll_deg, b.pitch_deg, b.sensor_height, *np.asarray(b.plane).reshape(-1)]
     if not np.array_equal(np.float32(canon), np.float32(other)):

@@ -13,6 +13,26 @@ from findernet.sim.terrain import TERRAINS, Terrain
 from findernet.sim.trajectories import Trajectory, car_loop, car_on_path, drone_flight, read_kitti_path
 from findernet.sim.worlds import WORLD_STYLES, World, WorldConfig, build_world
 
-__all__ = ["PRESETS", "SENSORS", "TERRAINS", "TRAJECTORIES", "WORLD_STYLES", "Raycaster", "Sensor", "Terrain",
-           "Trajectory", "World", "WorldConfig", "build_world", "car_loop", "car_on_path", "drone_flight", "get_sensor",
-           "plan_trajectories", "read_kitti_path", "sequence_parameters", "simulate_sequence", "voxel_downsample"]
+__all__ = [
+    "PRESETS",
+    "SENSORS",
+    "TERRAINS",
+    "TRAJECTORIES",
+    "WORLD_STYLES",
+    "Raycaster",
+    "Sensor",
+    "Terrain",
+    "Trajectory",
+    "World",
+    "WorldConfig",
+    "build_world",
+    "car_loop",
+    "car_on_path",
+    "drone_flight",
+    "get_sensor",
+    "plan_trajectories",
+    "read_kitti_path",
+    "sequence_parameters",
+    "simulate_sequence",
+    "voxel_downsample",
+]

@@ -80,14 +80,22 @@ class MeshBuilder:
         placed += (center_xy[0], center_xy[1], base_z)
         self.add(placed, faces, material)
 
-    def cylinder(self, center_xy, base_z: float, radius: float, height: float, material: str,
-                 sections: int = 6) -> None:
+    def cylinder(
+        self, center_xy, base_z: float, radius: float, height: float, material: str, sections: int = 6
+    ) -> None:
         vertices, faces = _unit_cylinder(sections)
         placed = vertices * (radius, radius, height) + (center_xy[0], center_xy[1], base_z)
         self.add(placed, faces, material)
 
-    def blob(self, center, radii, rng: np.random.Generator, material: str = "foliage",
-             roughness: float = 0.25, subdivisions: int = 2) -> None:
+    def blob(
+        self,
+        center,
+        radii,
+        rng: np.random.Generator,
+        material: str = "foliage",
+        roughness: float = 0.25,
+        subdivisions: int = 2,
+    ) -> None:
         """Irregular ellipsoid (tree crowns, bushes): an icosphere with random radial displacement."""
         vertices, faces = _unit_sphere(subdivisions)
         bumps = 1.0 + roughness * rng.uniform(-1.0, 1.0, size=(len(vertices), 1))
@@ -104,6 +112,8 @@ def concat_meshes(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tup
     if not parts:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int8)
     offsets = np.cumsum([0] + [len(v) for v, _, _ in parts[:-1]])
-    return (np.concatenate([v for v, _, _ in parts]),
-            np.concatenate([f + o for (_, f, _), o in zip(parts, offsets, strict=True)]),
-            np.concatenate([m for _, _, m in parts]))
+    return (
+        np.concatenate([v for v, _, _ in parts]),
+        np.concatenate([f + o for (_, f, _), o in zip(parts, offsets, strict=True)]),
+        np.concatenate([m for _, _, m in parts]),
+    )

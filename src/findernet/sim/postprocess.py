@@ -40,8 +40,9 @@ def voxel_downsample(points: np.ndarray, size: float, keep: str = "centroid") ->
     counts = np.bincount(inverse, minlength=len(first)).astype(np.float64)
     out = np.empty((len(first), points.shape[1]), dtype=points.dtype)
     for c in range(points.shape[1]):
-        out[:, c] = (np.bincount(inverse, weights=points[:, c].astype(np.float64), minlength=len(first))
-                     / counts)[order]
+        out[:, c] = (np.bincount(inverse, weights=points[:, c].astype(np.float64), minlength=len(first)) / counts)[
+            order
+        ]
     if points.shape[1] >= 4:
         out[:, 3] = np.round(out[:, 3], 2)  # intensities stay on the 0.01 grid of the raw scans
     return out

@@ -26,8 +26,11 @@ class Raycaster:
         # Embree works in float32: cast relative to the mesh centre to keep millimetre precision.
         self.origin = (vertices.min(axis=0) + vertices.max(axis=0)) / 2
         self.scene = rtcore_scene.EmbreeScene()
-        TriangleMesh(scene=self.scene, vertices=(vertices - self.origin).astype(np.float32),
-                     indices=np.asarray(faces, dtype=np.int32))
+        TriangleMesh(
+            scene=self.scene,
+            vertices=(vertices - self.origin).astype(np.float32),
+            indices=np.asarray(faces, dtype=np.int32),
+        )
         tri = vertices[np.asarray(faces)]
         normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         self.face_normals = (normals / (np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12)).astype(np.float32)
@@ -44,8 +47,14 @@ class Raycaster:
         face = out["primID"]
         return np.where(face >= 0, out["tfar"], np.float32(np.inf)), face
 
-    def scan(self, sensor: Sensor, pose: np.ndarray, rng: np.random.Generator,
-             previous_pose: np.ndarray | None = None, frame: int = 0) -> np.ndarray:
+    def scan(
+        self,
+        sensor: Sensor,
+        pose: np.ndarray,
+        rng: np.random.Generator,
+        previous_pose: np.ndarray | None = None,
+        frame: int = 0,
+    ) -> np.ndarray:
         """One sweep from ``pose`` (4 x 4 sensor -> world): N x 4 float32 (x, y, z, intensity).
 
         The rays are ``sensor.rays(frame)``: the same every sweep for a spinning LiDAR, the frame's part
@@ -73,8 +82,9 @@ class Raycaster:
         np.clip(cos_inc, 1e-3, 1.0, out=cos_inc)
         albedo = self.albedo[face]
         # soft detection threshold on log received power, relative to a white target at power_range
-        log_power = np.log(albedo * cos_inc ** np.float32(sensor.incidence_exponent) *
-                           (np.float32(sensor.power_range) / ranges) ** 2)
+        log_power = np.log(
+            albedo * cos_inc ** np.float32(sensor.incidence_exponent) * (np.float32(sensor.power_range) / ranges) ** 2
+        )
         p_detect = np.float32(1.0 - sensor.dropout) / (1.0 + np.exp(-log_power / np.float32(sensor.power_softness)))
         n = len(ranges)
         detected = np.flatnonzero(rng.random(n, dtype=np.float32) < p_detect)

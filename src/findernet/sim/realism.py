@@ -29,10 +29,16 @@ def scan_statistics(points: np.ndarray, dem_config: DEMConfig = DEMConfig()) -> 
     histogram, _ = np.histogram(ranges, bins=RANGE_BINS)
     canonical, dem = dem_from_points(points, dem_config)
     ground = np.abs(canonical.points[:, 2]) < 0.25
-    return {"points": int(len(points)), "range_median_m": float(np.median(ranges)),
-            "range_histogram": (histogram / max(len(points), 1)).tolist(), "ground_fraction": float(ground.mean()),
-            "dem_occupancy": dem.occupancy, "dem_zstd_bytes": dem_compressed_bytes(dem.heights),
-            "intensity_median": float(np.median(points[:, 3])), "heights": dem.heights}
+    return {
+        "points": int(len(points)),
+        "range_median_m": float(np.median(ranges)),
+        "range_histogram": (histogram / max(len(points), 1)).tolist(),
+        "ground_fraction": float(ground.mean()),
+        "dem_occupancy": dem.occupancy,
+        "dem_zstd_bytes": dem_compressed_bytes(dem.heights),
+        "intensity_median": float(np.median(points[:, 3])),
+        "heights": dem.heights,
+    }
 
 
 def summarize(stats: list[dict]) -> dict:

@@ -95,8 +95,9 @@ class Sensor(Config):
 
     def __post_init__(self):
         if self.pattern not in PATTERNS:
-            raise ConfigError(f"sensor {self.name}: unknown pattern {self.pattern!r}; choose one of "
-                              f"{', '.join(PATTERNS)}")
+            raise ConfigError(
+                f"sensor {self.name}: unknown pattern {self.pattern!r}; choose one of {', '.join(PATTERNS)}"
+            )
         if not self.elevations_deg:
             raise ConfigError(f"sensor {self.name}: needs beams")
         if self.pattern == "spin" and self.azimuth_step_deg <= 0:
@@ -174,8 +175,7 @@ class Sensor(Config):
     @cached_property
     def _spin_rays(self) -> Rays:
         fired = self.fired
-        return Rays(self.directions[fired], self.column_of_ray[fired] / self.columns, self.range_offsets[fired],
-                    fired)
+        return Rays(self.directions[fired], self.column_of_ray[fired] / self.columns, self.range_offsets[fired], fired)
 
     @cached_property
     def range_offsets(self) -> np.ndarray:
@@ -220,27 +220,108 @@ FRONT_MOUNT_BOXES = {"car": (-3.4, 1.2, -1.0, 1.0, -1.8, -0.75)}
 _CAR_BOX = PLATFORM_BOXES["car"]
 
 SENSORS = {
-    "hdl64": Sensor("hdl64", tuple(_hdl64_elevations()), 0.2, 0.9, 120.0, 0.03, 0.01, 110.0, 0.6, 0.5, 0.04,
-                    _CAR_BOX, beam_bias=0.03),
-    "vlp16": Sensor("vlp16", tuple(np.linspace(-15.0, 15.0, 16)), 0.2, 0.5, 100.0, 0.03, 0.01, 95.0, 0.6, 0.5,
-                    0.05, _CAR_BOX, beam_bias=0.02),
-    "os0-128": Sensor("os0-128", tuple(np.linspace(-45.0, 45.0, 128)), 0.35, 0.3, 100.0, 0.03, 0.01, 115.0, 0.6,
-                      0.5, 0.05, _CAR_BOX, beam_bias=0.015),
+    "hdl64": Sensor(
+        "hdl64",
+        tuple(_hdl64_elevations()),
+        0.2,
+        0.9,
+        120.0,
+        0.03,
+        0.01,
+        110.0,
+        0.6,
+        0.5,
+        0.04,
+        _CAR_BOX,
+        beam_bias=0.03,
+    ),
+    "vlp16": Sensor(
+        "vlp16",
+        tuple(np.linspace(-15.0, 15.0, 16)),
+        0.2,
+        0.5,
+        100.0,
+        0.03,
+        0.01,
+        95.0,
+        0.6,
+        0.5,
+        0.05,
+        _CAR_BOX,
+        beam_bias=0.02,
+    ),
+    "os0-128": Sensor(
+        "os0-128",
+        tuple(np.linspace(-45.0, 45.0, 128)),
+        0.35,
+        0.3,
+        100.0,
+        0.03,
+        0.01,
+        115.0,
+        0.6,
+        0.5,
+        0.05,
+        _CAR_BOX,
+        beam_bias=0.015,
+    ),
     # Velodyne HDL-32E: 32 beams +10.67 .. -30.67 deg (1.33 deg apart), 0.16 deg at 10 Hz (2250 columns),
     # 100 m, +-2 cm; minimum range ~1 m.
-    "hdl32": Sensor("hdl32", tuple(_hdl32_elevations()), 0.16, 1.0, 100.0, 0.02, 0.01, 95.0, 0.6, 0.5, 0.05,
-                    _CAR_BOX, beam_bias=0.025),
+    "hdl32": Sensor(
+        "hdl32",
+        tuple(_hdl32_elevations()),
+        0.16,
+        1.0,
+        100.0,
+        0.02,
+        0.01,
+        95.0,
+        0.6,
+        0.5,
+        0.05,
+        _CAR_BOX,
+        beam_bias=0.025,
+    ),
     # Ouster OS1-64: 64 beams evenly over 45 deg (+-22.5), 1024 columns (0.35 deg), 120 m; minimum range 0.3 m.
-    "os1-64": Sensor("os1-64", tuple(np.linspace(-22.5, 22.5, 64)), 360.0 / 1024, 0.3, 120.0, 0.03, 0.01, 110.0,
-                     0.6, 0.5, 0.05, _CAR_BOX, beam_bias=0.015),
+    "os1-64": Sensor(
+        "os1-64",
+        tuple(np.linspace(-22.5, 22.5, 64)),
+        360.0 / 1024,
+        0.3,
+        120.0,
+        0.03,
+        0.01,
+        110.0,
+        0.6,
+        0.5,
+        0.05,
+        _CAR_BOX,
+        beam_bias=0.015,
+    ),
     # Livox Avia / Mid-70-like solid state (datasheets): a 70.4 deg circular field of view straight ahead,
     # non-repetitive scanning, 6 lasers (Avia), 240k points/s -> 24000 rays per 10 Hz frame, 190 m at 80 %
     # reflectivity (~70 m at 10 %), +-2 cm, minimum range 1 m. Approximations (not from a datasheet): the
     # prism rates (7294 rpm and -1/golden ratio of it: ~20 petal passes per frame, a pattern that never
     # repeats) and the lasers' vertical spread (6 offsets 0.6 deg apart).
-    "livox": Sensor("livox", tuple(np.linspace(-1.5, 1.5, 6)), 0.0, 1.0, 190.0, 0.02, 0.01, 215.0, 0.6, 0.5,
-                    0.05, FRONT_MOUNT_BOXES["car"], beam_bias=0.02, pattern="rosette", fov_deg=70.4,
-                    rays_per_frame=24000, prism_hz=(7294.0 / 60, -7294.0 / 60 * (np.sqrt(5.0) - 1) / 2)),
+    "livox": Sensor(
+        "livox",
+        tuple(np.linspace(-1.5, 1.5, 6)),
+        0.0,
+        1.0,
+        190.0,
+        0.02,
+        0.01,
+        215.0,
+        0.6,
+        0.5,
+        0.05,
+        FRONT_MOUNT_BOXES["car"],
+        beam_bias=0.02,
+        pattern="rosette",
+        fov_deg=70.4,
+        rays_per_frame=24000,
+        prism_hz=(7294.0 / 60, -7294.0 / 60 * (np.sqrt(5.0) - 1) / 2),
+    ),
 }
 
 

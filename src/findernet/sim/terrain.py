@@ -29,8 +29,14 @@ class Terrain:
     phases: np.ndarray  # K
 
     @classmethod
-    def random(cls, rng: np.random.Generator, relief: float = 1.5, max_slope: float = 0.02,
-               modes: int = 6, wavelength: tuple[float, float] = (60.0, 300.0)) -> Terrain:
+    def random(
+        cls,
+        rng: np.random.Generator,
+        relief: float = 1.5,
+        max_slope: float = 0.02,
+        modes: int = 6,
+        wavelength: tuple[float, float] = (60.0, 300.0),
+    ) -> Terrain:
         """relief: total amplitude of the undulation (m); max_slope: steepest global tilt (m per m);
         wavelength: range of the undulation's wavelengths (m) - short ones with a large relief make hills."""
         slope = rng.uniform(0.0, max_slope)
@@ -40,8 +46,12 @@ class Terrain:
         frequencies = np.stack([np.cos(angles), np.sin(angles)], axis=1) / wavelengths[:, None]
         weights = rng.uniform(0.5, 1.0, modes)
         amplitudes = relief * weights / weights.sum()
-        return cls((slope * np.cos(heading), slope * np.sin(heading)), frequencies, amplitudes,
-                   rng.uniform(0.0, 2 * np.pi, modes))
+        return cls(
+            (slope * np.cos(heading), slope * np.sin(heading)),
+            frequencies,
+            amplitudes,
+            rng.uniform(0.0, 2 * np.pi, modes),
+        )
 
     @classmethod
     def flat(cls) -> Terrain:
@@ -68,11 +78,20 @@ class Terrain:
         return gx, gy
 
     def to_dict(self) -> dict:
-        return {"tilt": list(self.tilt), "frequencies": self.frequencies.tolist(),
-                "amplitudes": self.amplitudes.tolist(), "phases": self.phases.tolist()}
+        return {
+            "tilt": list(self.tilt),
+            "frequencies": self.frequencies.tolist(),
+            "amplitudes": self.amplitudes.tolist(),
+            "phases": self.phases.tolist(),
+        }
 
-    def mesh(self, bounds: tuple[float, float, float, float], cell: float = 1.0,
-             roughness: float = 0.0, rng: np.random.Generator | None = None):
+    def mesh(
+        self,
+        bounds: tuple[float, float, float, float],
+        cell: float = 1.0,
+        roughness: float = 0.0,
+        rng: np.random.Generator | None = None,
+    ):
         """Grid mesh over (xmin, ymin, xmax, ymax): vertices V x 3, faces F x 3.
 
         roughness adds uniform per-vertex jitter (m), e.g. for grass and soil off the road.

@@ -75,15 +75,21 @@ def _epochs(count: int, scene_change: bool) -> np.ndarray:
     """World state per frame: with scene change the second half of the drive sees the changed world."""
     epochs = np.zeros(count, dtype=np.int64)
     if scene_change:
-        epochs[count // 2:] = 1
+        epochs[count // 2 :] = 1
     return epochs
 
 
 OPENINGS = ("loops", "reverse")
 
 
-def grid_route(grid: StreetGrid, length: float, rng: np.random.Generator, start_block=None,
-               prefix: list[tuple] | None = None, opening: str = "loops") -> list[tuple]:
+def grid_route(
+    grid: StreetGrid,
+    length: float,
+    rng: np.random.Generator,
+    start_block=None,
+    prefix: list[tuple] | None = None,
+    opening: str = "loops",
+) -> list[tuple]:
     """Node sequence of a drive over the street grid, at least ``length`` metres long.
 
     It opens with the revisits that matter (``opening="loops"``): a loop around one block, its first
@@ -127,8 +133,9 @@ def grid_route(grid: StreetGrid, length: float, rng: np.random.Generator, start_
     return route
 
 
-def _lane_polyline(grid: StreetGrid, route: list[tuple], lane: tuple[float, float], rng: np.random.Generator,
-                   smoothing: float) -> np.ndarray:
+def _lane_polyline(
+    grid: StreetGrid, route: list[tuple], lane: tuple[float, float], rng: np.random.Generator, smoothing: float
+) -> np.ndarray:
     """Dense centre-of-lane path: each street pass keeps to the right at its own offset, corners rounded."""
     parts = []
     for a, b in zip(route[:-1], route[1:], strict=True):
@@ -141,14 +148,27 @@ def _lane_polyline(grid: StreetGrid, route: list[tuple], lane: tuple[float, floa
         parts.append(pa + t * (pb - pa) + right * offset)
     dense = np.concatenate(parts + [grid.node(*route[-1])[None]])
     sigma = smoothing / 0.5
-    return np.stack([gaussian_filter1d(dense[:, 0], sigma, mode="nearest"),
-                     gaussian_filter1d(dense[:, 1], sigma, mode="nearest")], axis=1)
+    return np.stack(
+        [gaussian_filter1d(dense[:, 0], sigma, mode="nearest"), gaussian_filter1d(dense[:, 1], sigma, mode="nearest")],
+        axis=1,
+    )
 
 
-def car_loop(grid: StreetGrid, terrain: Terrain, frames: int, rng: np.random.Generator, step: float = 0.9,
-             sensor_height: float = 1.73, lane: tuple[float, float] = (0.5, 2.0), rate_hz: float = 10.0,
-             scene_change: bool = False, start_block=None, prefix=None,
-                 altitude_field: Terrain | None = None, opening: str = "loops") -> Trajectory:
+def car_loop(
+    grid: StreetGrid,
+    terrain: Terrain,
+    frames: int,
+    rng: np.random.Generator,
+    step: float = 0.9,
+    sensor_height: float = 1.73,
+    lane: tuple[float, float] = (0.5, 2.0),
+    rate_hz: float = 10.0,
+    scene_change: bool = False,
+    start_block=None,
+    prefix=None,
+    altitude_field: Terrain | None = None,
+    opening: str = "loops",
+) -> Trajectory:
     """A car driving the street grid (``grid_route`` with its ``opening``, or opening with ``prefix``) at
     ``step`` m/frame.
 
@@ -166,8 +186,14 @@ def car_loop(grid: StreetGrid, terrain: Terrain, frames: int, rng: np.random.Gen
     path = _lane_polyline(grid, route, lane, rng, smoothing=3.0)
     xy = _resample_by_arc(path, step, frames)
     poses = ground_poses(xy, _headings(xy), terrain, sensor_height)
-    params = {"kind": "loop", "step": step, "sensor_height": sensor_height, "lane": list(lane),
-              "route": [list(map(int, n)) for n in route], "rate_hz": rate_hz}
+    params = {
+        "kind": "loop",
+        "step": step,
+        "sensor_height": sensor_height,
+        "lane": list(lane),
+        "route": [list(map(int, n)) for n in route],
+        "rate_hz": rate_hz,
+    }
     if opening != "loops":
         params["opening"] = opening
     return Trajectory(poses, np.arange(frames) / rate_hz, _epochs(frames, scene_change), params)
@@ -195,8 +221,10 @@ def find_kitti_poses(spec: str, poses_dir=None) -> Path:
     for folder in candidates:
         if (folder / name).is_file():
             return folder / name
-    raise ConfigError(f"KITTI pose file {name} not found (looked in {', '.join(map(str, candidates[:3]))} ...); "
-                      "pass kitti:PATH, --kitti-poses DIR or set FINDERNET_KITTI_POSES")
+    raise ConfigError(
+        f"KITTI pose file {name} not found (looked in {', '.join(map(str, candidates[:3]))} ...); "
+        "pass kitti:PATH, --kitti-poses DIR or set FINDERNET_KITTI_POSES"
+    )
 
 
 def read_kitti_path(path: Path, frames: int | None = None, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -219,12 +247,23 @@ def read_kitti_path(path: Path, frames: int | None = None, stride: int = 1) -> t
     return position[:, :2], np.unwrap(np.arctan2(forward[:, 1], forward[:, 0]))
 
 
-def car_on_path(xy: np.ndarray, yaw: np.ndarray, terrain: Terrain, sensor_height: float = 1.73,
-                rate_hz: float = 10.0, scene_change: bool = False, params: dict | None = None) -> Trajectory:
+def car_on_path(
+    xy: np.ndarray,
+    yaw: np.ndarray,
+    terrain: Terrain,
+    sensor_height: float = 1.73,
+    rate_hz: float = 10.0,
+    scene_change: bool = False,
+    params: dict | None = None,
+) -> Trajectory:
     """A car following given positions and headings (a KITTI drive) on this world's terrain."""
     poses = ground_poses(xy, yaw, terrain, sensor_height)
-    return Trajectory(poses, np.arange(len(xy)) / rate_hz, _epochs(len(xy), scene_change),
-                      {"kind": "path", "sensor_height": sensor_height, "rate_hz": rate_hz, **(params or {})})
+    return Trajectory(
+        poses,
+        np.arange(len(xy)) / rate_hz,
+        _epochs(len(xy), scene_change),
+        {"kind": "path", "sensor_height": sensor_height, "rate_hz": rate_hz, **(params or {})},
+    )
 
 
 def _smooth_noise(count: int, rng: np.random.Generator, periods: tuple[float, float], modes: int = 4) -> np.ndarray:
@@ -241,10 +280,20 @@ def altitude_field_for(rng: np.random.Generator) -> Terrain:
     return Terrain.random(rng, relief=1.0, max_slope=0.0, modes=3)
 
 
-def drone_flight(grid: StreetGrid, terrain: Terrain, frames: int, rng: np.random.Generator, step: float = 1.0,
-                 altitude: tuple[float, float] = (2.0, 30.0), max_tilt_deg: float = 60.0,
-                 rate_hz: float = 10.0, scene_change: bool = False, start_block=None, prefix=None,
-                 altitude_field: Terrain | None = None) -> Trajectory:
+def drone_flight(
+    grid: StreetGrid,
+    terrain: Terrain,
+    frames: int,
+    rng: np.random.Generator,
+    step: float = 1.0,
+    altitude: tuple[float, float] = (2.0, 30.0),
+    max_tilt_deg: float = 60.0,
+    rate_hz: float = 10.0,
+    scene_change: bool = False,
+    start_block=None,
+    prefix=None,
+    altitude_field: Terrain | None = None,
+) -> Trajectory:
     """A 6-DOF flight over the streets: altitude 2-30 m, roll/pitch up to +-max_tilt, any yaw.
 
     Altitude is a smooth function of the place (plus +-1 m over time), so revisits of a place come
@@ -275,6 +324,12 @@ def drone_flight(grid: StreetGrid, terrain: Terrain, frames: int, rng: np.random
     for k in range(frames):
         poses[k, :3, :3] = rpy_matrix(roll[k], pitch[k], yaw[k])
     poses[:, :3, 3] = np.stack([xy[:, 0], xy[:, 1], terrain.height(xy[:, 0], xy[:, 1]) + alt], axis=1)
-    params = {"kind": "drone", "step": step, "altitude": list(altitude), "max_tilt_deg": max_tilt_deg,
-              "route": [list(map(int, n)) for n in route], "rate_hz": rate_hz}
+    params = {
+        "kind": "drone",
+        "step": step,
+        "altitude": list(altitude),
+        "max_tilt_deg": max_tilt_deg,
+        "route": [list(map(int, n)) for n in route],
+        "rate_hz": rate_hz,
+    }
     return Trajectory(poses, np.arange(frames) / rate_hz, _epochs(frames, scene_change), params)

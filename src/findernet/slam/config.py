@@ -58,19 +58,34 @@ class SlamConfig(Config):
     def __post_init__(self):
         if self.kernel not in KERNELS:
             raise ConfigError(f"SlamConfig: kernel must be one of {KERNELS}, got {self.kernel!r}")
-        positive = ("keyframe_distance", "loop_radius", "loop_radius_max", "loop_sigma_m", "loop_sigma_deg",
-                    "kernel_scale", "gate_chi2", "inlier_chi2", "odometry_sigma_floor_m", "odometry_sigma_floor_deg")
+        positive = (
+            "keyframe_distance",
+            "loop_radius",
+            "loop_radius_max",
+            "loop_sigma_m",
+            "loop_sigma_deg",
+            "kernel_scale",
+            "gate_chi2",
+            "inlier_chi2",
+            "odometry_sigma_floor_m",
+            "odometry_sigma_floor_deg",
+        )
         bad = [name for name in positive if not getattr(self, name) > 0]
         if bad:
             raise ConfigError(f"SlamConfig: {bad} must be positive")
         if self.max_closures < 1 or self.max_candidates < 1 or self.loop_iterations < 0:
             raise ConfigError("SlamConfig: max_closures >= 1, max_candidates >= 1 and loop_iterations >= 0 required")
-        negative = [name for name in ("loop_radius_growth", "loop_rotation_growth_deg", "descriptor_candidates")
-                    if not getattr(self, name) >= 0]
+        negative = [
+            name
+            for name in ("loop_radius_growth", "loop_rotation_growth_deg", "descriptor_candidates")
+            if not getattr(self, name) >= 0
+        ]
         if negative or self.loop_radius_max < self.loop_radius:
-            raise ConfigError(f"SlamConfig: {negative or 'loop_radius_max'} must be >= 0 (loop_radius_max >= "
-                              f"loop_radius), got {self.loop_radius_growth}, {self.loop_rotation_growth_deg}, "
-                              f"{self.descriptor_candidates}, {self.loop_radius_max}")
+            raise ConfigError(
+                f"SlamConfig: {negative or 'loop_radius_max'} must be >= 0 (loop_radius_max >= "
+                f"loop_radius), got {self.loop_radius_growth}, {self.loop_rotation_growth_deg}, "
+                f"{self.descriptor_candidates}, {self.loop_radius_max}"
+            )
 
 
 @dataclass

@@ -41,8 +41,9 @@ class GroundTruthCloser:
 
     def __call__(self, a: GraphKeyframe, b: GraphKeyframe, guess: np.ndarray) -> Closure:
         truth = relative_pose(self.poses[a.frame], self.poses[b.frame])
-        noise = se3(rpy_matrix(*np.radians(self._rng.normal(0, self.noise_deg, 3))),
-                    self._rng.normal(0, self.noise_m, 3))
+        noise = se3(
+            rpy_matrix(*np.radians(self._rng.normal(0, self.noise_deg, 3))), self._rng.normal(0, self.noise_m, 3)
+        )
         return Closure(truth @ noise, 1.0, "ground_truth")
 
 
@@ -58,8 +59,16 @@ class FinderNetLoops:
     unit norm, the detector's FAISS key); a scan without a ground plane is never a candidate.
     """
 
-    def __init__(self, model, threshold: float | None = None, closure_config=None, canonical_config=None,
-                 closure_dem: str = "raw", dyt_yaw: bool = True, batch_size: int = 16):
+    def __init__(
+        self,
+        model,
+        threshold: float | None = None,
+        closure_config=None,
+        canonical_config=None,
+        closure_dem: str = "raw",
+        dyt_yaw: bool = True,
+        batch_size: int = 16,
+    ):
         from findernet.closure import ClosureConfig
         from findernet.config import CanonicalConfig
         from findernet.detect import DetectionConfig
@@ -86,8 +95,14 @@ class FinderNetLoops:
 
         decoded = self.closure_dem == "decoded"
         try:
-            place = prepare_scan(keyframe.points, self.model if decoded else None, self.closure_config,
-                                 self.model.config.dem, self.canonical_config, name=f"keyframe {keyframe.id}")
+            place = prepare_scan(
+                keyframe.points,
+                self.model if decoded else None,
+                self.closure_config,
+                self.model.config.dem,
+                self.canonical_config,
+                name=f"keyframe {keyframe.id}",
+            )
         except (NoGroundPlaneError, InvalidScanError):
             return
         latent = place.latent
@@ -111,7 +126,7 @@ class FinderNetLoops:
         query_latent = self._places[query.id].latent
         with torch.inference_mode():
             for start in range(0, len(known), self.batch_size):
-                chunk = known[start:start + self.batch_size]
+                chunk = known[start : start + self.batch_size]
                 batch = torch.cat([self._places[candidates[i].id].latent for i in chunk])
                 _, rotated = self.model.align(query_latent, batch)
                 distances[chunk] = self.model.distance_aligned(rotated, batch).float().cpu().numpy()
@@ -131,16 +146,25 @@ class FinderNetLoops:
         from findernet.errors import ClosureError, InvalidScanError
 
         try:
-            closure = close_inputs(self._places[a.id], self._places[b.id], self.model if self.dyt_yaw else None,
-                                   self.closure_config)
+            closure = close_inputs(
+                self._places[a.id], self._places[b.id], self.model if self.dyt_yaw else None, self.closure_config
+            )
         except (ClosureError, InvalidScanError):
             return None
-        return Closure(np.asarray(closure.T, dtype=np.float64), float(closure.fitness), closure.stage,
-                       bool(closure.accepted))
+        return Closure(
+            np.asarray(closure.T, dtype=np.float64), float(closure.fitness), closure.stage, bool(closure.accepted)
+        )
 
 
-def make_loops(kind: str, source: SlamSource, model=None, seed: int = 0, closure_dem: str = "raw",
-               dyt_yaw: bool = True, threshold: float | None = None):
+def make_loops(
+    kind: str,
+    source: SlamSource,
+    model=None,
+    seed: int = 0,
+    closure_dem: str = "raw",
+    dyt_yaw: bool = True,
+    threshold: float | None = None,
+):
     """(proposer, closer): ``findernet`` (the loaded FinderNet ``model``), ``ground-truth`` (oracle), or ``none``."""
     if kind == "none":
         return None, None

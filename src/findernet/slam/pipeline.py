@@ -32,8 +32,14 @@ from findernet.slam.health import OdometryHealth
 class SlamPipeline:
     """KISS-ICP-style top-level object: feed scans to ``step``; read ``trajectory()`` and ``loops``."""
 
-    def __init__(self, odometry, proposer: LoopProposer | None = None, closer: PairCloser | None = None,
-                 config: SlamConfig = SlamConfig(), health: OdometryHealthConfig = OdometryHealthConfig()):
+    def __init__(
+        self,
+        odometry,
+        proposer: LoopProposer | None = None,
+        closer: PairCloser | None = None,
+        config: SlamConfig = SlamConfig(),
+        health: OdometryHealthConfig = OdometryHealthConfig(),
+    ):
         import gtsam
 
         if (proposer is None) != (closer is None):
@@ -42,8 +48,11 @@ class SlamPipeline:
         self.proposer = proposer
         self.closer = closer
         self.config = config
-        self.threshold = config.distance_threshold if config.distance_threshold is not None else (
-            proposer.threshold if proposer is not None else float("inf"))
+        self.threshold = (
+            config.distance_threshold
+            if config.distance_threshold is not None
+            else (proposer.threshold if proposer is not None else float("inf"))
+        )
         self.keyframes: list[GraphKeyframe] = []
         self.loops: list[LoopRecord] = []
         self.backend_ms: list[float] = []  # graph work (gating, iSAM2 updates) per keyframe
@@ -72,8 +81,13 @@ class SlamPipeline:
         pose = check_pose(self.odometry.step(points, timestamp), f"odometry at frame {frame} (t={timestamp})")
         path_before = self._path_length
         if self.odometry_poses:
-            self.health.check(frame, self.odometry_poses[-1], pose, float(timestamp) - self._last_timestamp,
-                              getattr(self.odometry, "residual_m", None))
+            self.health.check(
+                frame,
+                self.odometry_poses[-1],
+                pose,
+                float(timestamp) - self._last_timestamp,
+                getattr(self.odometry, "residual_m", None),
+            )
             self._path_length += float(np.linalg.norm(pose[:3, 3] - self.odometry_poses[-1][:3, 3]))
         self.odometry_poses.append(pose)
         self._last_timestamp = float(timestamp)
@@ -82,8 +96,14 @@ class SlamPipeline:
         if points is None or not self._is_keyframe(pose):
             self._frame_keyframe.append(self.keyframes[-1].id)
             return self._map_pose(len(self.odometry_poses) - 1)
-        keyframe = GraphKeyframe(len(self.keyframes), len(self.odometry_poses) - 1, float(timestamp),
-                            np.asarray(points), pose, self._path_length)
+        keyframe = GraphKeyframe(
+            len(self.keyframes),
+            len(self.odometry_poses) - 1,
+            float(timestamp),
+            np.asarray(points),
+            pose,
+            self._path_length,
+        )
         started = time.perf_counter()
         try:
             self._add_keyframe(keyframe)
@@ -109,8 +129,11 @@ class SlamPipeline:
             if candidates:
                 distances = np.asarray(self.proposer.distances(keyframe, candidates), dtype=np.float64)
                 order = np.argsort(distances, kind="stable")
-                proposals = [(candidates[i], float(distances[i]), search.sources[i]) for i in order
-                             if np.isfinite(distances[i]) and distances[i] <= self.threshold]
+                proposals = [
+                    (candidates[i], float(distances[i]), search.sources[i])
+                    for i in order
+                    if np.isfinite(distances[i]) and distances[i] <= self.threshold
+                ]
             # 5. Closure: relative pose from the two scans, seeded with the current estimate.
             closures = []
             for candidate, place_distance, source in proposals[: self.config.max_closures]:
@@ -123,8 +146,15 @@ class SlamPipeline:
             started = time.perf_counter()
             records = []
             for candidate, place_distance, source, closure in closures:
-                record = self.add_loop(candidate.id, keyframe.id, closure.transform, closure.fitness, place_distance,
-                                       verified=closure.accepted, optimize=False)
+                record = self.add_loop(
+                    candidate.id,
+                    keyframe.id,
+                    closure.transform,
+                    closure.fitness,
+                    place_distance,
+                    verified=closure.accepted,
+                    optimize=False,
+                )
                 record.search_radius, record.source = search.radius, source
                 records.append(record)
             if any(r.status == "accepted" for r in records):
@@ -142,8 +172,9 @@ class SlamPipeline:
             return True
         motion = relative_pose(self.keyframes[-1].odometry_pose, pose)
         yaw = np.degrees(abs(np.arctan2(motion[1, 0], motion[0, 0])))
-        return bool(np.linalg.norm(motion[:3, 3]) >= self.config.keyframe_distance
-                    or yaw >= self.config.keyframe_yaw_deg)
+        return bool(
+            np.linalg.norm(motion[:3, 3]) >= self.config.keyframe_distance or yaw >= self.config.keyframe_yaw_deg
+        )
 
     def _add_keyframe(self, keyframe: GraphKeyframe) -> None:
         """A new node: a prior on the first, an odometry BetweenFactorPose3 from the previous one after."""
@@ -151,8 +182,11 @@ class SlamPipeline:
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         previous = self.keyframes[-1] if self.keyframes else None
         self._add_odometry_factor(graph, previous, keyframe)
-        initial = keyframe.odometry_pose if previous is None else (
-            self._estimate[previous.id] @ relative_pose(previous.odometry_pose, keyframe.odometry_pose))
+        initial = (
+            keyframe.odometry_pose
+            if previous is None
+            else (self._estimate[previous.id] @ relative_pose(previous.odometry_pose, keyframe.odometry_pose))
+        )
         values.insert(gtsam.symbol("x", keyframe.id), gtsam.Pose3(initial))
         self.keyframes.append(keyframe)
         try:
@@ -174,14 +208,21 @@ class SlamPipeline:
             graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(keyframe.odometry_pose), prior))
             return
         increment = relative_pose(previous.odometry_pose, keyframe.odometry_pose)
-        graph.add(gtsam.BetweenFactorPose3(gtsam.symbol("x", previous.id), key, gtsam.Pose3(increment),
-                                           self._odometry_noise(keyframe.path_length - previous.path_length)))
+        graph.add(
+            gtsam.BetweenFactorPose3(
+                gtsam.symbol("x", previous.id),
+                key,
+                gtsam.Pose3(increment),
+                self._odometry_noise(keyframe.path_length - previous.path_length),
+            )
+        )
 
     def _loop_factor(self, record: LoopRecord):
         gtsam = self._gtsam
         noise = self._loop_noise() if record.robust else gtsam.noiseModel.Diagonal.Sigmas(self._loop_sigmas())
-        return gtsam.BetweenFactorPose3(gtsam.symbol("x", record.a), gtsam.symbol("x", record.b),
-                                        gtsam.Pose3(record.transform), noise)
+        return gtsam.BetweenFactorPose3(
+            gtsam.symbol("x", record.a), gtsam.symbol("x", record.b), gtsam.Pose3(record.transform), noise
+        )
 
     def _rebuild(self, initial: np.ndarray) -> None:
         """A fresh iSAM2 holding every keyframe's factor and the accepted loops, started at ``initial``
@@ -201,9 +242,11 @@ class SlamPipeline:
                 self._isam.update()
             self._refresh_estimate()
         except RuntimeError as exc:
-            raise SlamError(f"the pose graph cannot be solved at keyframe {self.keyframes[-1].id} "
-                            f"(frame {self.keyframes[-1].frame}): {exc}") from exc
-        for record, index in zip(loops, list(indices)[len(self.keyframes):], strict=True):
+            raise SlamError(
+                f"the pose graph cannot be solved at keyframe {self.keyframes[-1].id} "
+                f"(frame {self.keyframes[-1].frame}): {exc}"
+            ) from exc
+        for record, index in zip(loops, list(indices)[len(self.keyframes) :], strict=True):
             record.factor_index = int(index)
 
     def _odometry_noise(self, length: float):
@@ -241,15 +284,26 @@ class SlamPipeline:
         if radius > c.loop_radius and c.descriptor_candidates:
             pool, source = (inside, "descriptor") if len(inside) else (np.arange(len(old)), "fallback")
             similarity = np.asarray(self.proposer.similarities(query, [old[i] for i in pool]), dtype=np.float64)
-            best = [int(pool[i]) for i in np.argsort(-similarity, kind="stable")[: c.descriptor_candidates]
-                    if np.isfinite(similarity[i])]
+            best = [
+                int(pool[i])
+                for i in np.argsort(-similarity, kind="stable")[: c.descriptor_candidates]
+                if np.isfinite(similarity[i])
+            ]
             new = [i for i in best if i not in picked]
             picked += new
             sources += [source] * len(new)
         return CandidateSearch(radius, [old[i] for i in picked], sources)
 
-    def add_loop(self, a: int, b: int, transform: np.ndarray, fitness: float = 1.0,
-                 place_distance: float = float("nan"), verified: bool = True, optimize: bool = True) -> LoopRecord:
+    def add_loop(
+        self,
+        a: int,
+        b: int,
+        transform: np.ndarray,
+        fitness: float = 1.0,
+        place_distance: float = float("nan"),
+        verified: bool = True,
+        optimize: bool = True,
+    ) -> LoopRecord:
         """Verify a loop measurement T_ab between keyframes a and b and add it as a robust factor.
 
         Verification: the closer's own check (``verified``) and fitness, then a chi-square gate of the
@@ -261,8 +315,7 @@ class SlamPipeline:
         would all but ignore it, and hold it short of the optimum against the odometry's unmodelled bias.
         """
         gtsam = self._gtsam
-        record = LoopRecord(a, b, np.asarray(transform, dtype=np.float64), float(fitness), place_distance,
-                            "accepted")
+        record = LoopRecord(a, b, np.asarray(transform, dtype=np.float64), float(fitness), place_distance, "accepted")
         self.loops.append(record)
         if not verified or fitness < self.config.min_fitness:
             record.status = "rejected_closure"
@@ -294,8 +347,11 @@ class SlamPipeline:
         base = gtsam.noiseModel.Diagonal.Sigmas(self._loop_sigmas())
         if c.kernel == "none":
             return base
-        estimator = (gtsam.noiseModel.mEstimator.Cauchy.Create(c.kernel_scale) if c.kernel == "cauchy"
-                     else gtsam.noiseModel.mEstimator.DCS.Create(c.kernel_scale))
+        estimator = (
+            gtsam.noiseModel.mEstimator.Cauchy.Create(c.kernel_scale)
+            if c.kernel == "cauchy"
+            else gtsam.noiseModel.mEstimator.DCS.Create(c.kernel_scale)
+        )
         return gtsam.noiseModel.Robust.Create(estimator, base)
 
     def _loop_sigmas(self) -> np.ndarray:
@@ -321,11 +377,13 @@ class SlamPipeline:
         joint = self._isam.jointMarginalCovariance([key_a, key_b])
         adjoint = gtsam.Pose3(se3_inverse(estimate_ab)).AdjointMap()
         jacobian_a, jacobian_b = -adjoint, np.eye(6)
-        covariance = (jacobian_a @ joint.at(key_a, key_a) @ jacobian_a.T
-                      + jacobian_a @ joint.at(key_a, key_b) @ jacobian_b.T
-                      + jacobian_b @ joint.at(key_b, key_a) @ jacobian_a.T
-                      + joint.at(key_b, key_b)
-                      + np.diag(self._loop_sigmas() ** 2 + self._drift_sigmas(b) ** 2))
+        covariance = (
+            jacobian_a @ joint.at(key_a, key_a) @ jacobian_a.T
+            + jacobian_a @ joint.at(key_a, key_b) @ jacobian_b.T
+            + jacobian_b @ joint.at(key_b, key_a) @ jacobian_a.T
+            + joint.at(key_b, key_b)
+            + np.diag(self._loop_sigmas() ** 2 + self._drift_sigmas(b) ** 2)
+        )
         return float(innovation @ np.linalg.solve(covariance, innovation))
 
     def _optimize_loops(self, new: list[LoopRecord]) -> None:
@@ -340,8 +398,9 @@ class SlamPipeline:
             if outliers:
                 for record in outliers:
                     record.status = "rejected_residual"
-                self._isam.update(self._gtsam.NonlinearFactorGraph(), self._gtsam.Values(),
-                                  [r.factor_index for r in outliers])
+                self._isam.update(
+                    self._gtsam.NonlinearFactorGraph(), self._gtsam.Values(), [r.factor_index for r in outliers]
+                )
                 for _ in range(self.config.loop_iterations):
                     self._isam.update()
                 self._refresh_estimate()
@@ -379,8 +438,12 @@ class SlamPipeline:
         """(i, j, T_ij, information 6 x 6 in g2o's translation-first order) of odometry and accepted loops."""
         for previous, keyframe in zip(self.keyframes, self.keyframes[1:], strict=False):
             sigmas = self._odometry_noise(keyframe.path_length - previous.path_length).sigmas()
-            yield (previous.id, keyframe.id, relative_pose(previous.odometry_pose, keyframe.odometry_pose),
-                   _g2o_information(sigmas))
+            yield (
+                previous.id,
+                keyframe.id,
+                relative_pose(previous.odometry_pose, keyframe.odometry_pose),
+                _g2o_information(sigmas),
+            )
         for record in self.accepted_loops():
             yield record.a, record.b, record.transform, _g2o_information(self._loop_sigmas())
 

@@ -46,17 +46,27 @@ def open_source(sequence=None, bag=None, topic: str = "/points", max_frames: int
 
         total = count_bag_scans(bag, topic)
         scans_in_source, total = total, total if max_frames is None else min(total, max_frames)
-        return SlamSource(f"{Path(bag).name}:{topic}",
-                          lambda: islice(read_bag_scans(bag, topic, yield_errors=True), total), total,
-                          scans_in_source=scans_in_source, bag=str(bag))
+        return SlamSource(
+            f"{Path(bag).name}:{topic}",
+            lambda: islice(read_bag_scans(bag, topic, yield_errors=True), total),
+            total,
+            scans_in_source=scans_in_source,
+            bag=str(bag),
+        )
     from findernet.io import Sequence
 
     seq = Sequence.open(sequence)
     total = len(seq) if max_frames is None else min(len(seq), max_frames)
     times = seq.times if seq.times is not None else np.arange(len(seq), dtype=np.float64) * 0.1
     truth = None if seq.poses is None else seq.poses[:total]
-    return SlamSource(str(sequence), lambda: ((float(times[k]), _read_or_error(seq, k)) for k in range(total)),
-                      total, truth, seq.times, len(seq))
+    return SlamSource(
+        str(sequence),
+        lambda: ((float(times[k]), _read_or_error(seq, k)) for k in range(total)),
+        total,
+        truth,
+        seq.times,
+        len(seq),
+    )
 
 
 def _read_or_error(sequence, k: int):
@@ -70,8 +80,14 @@ def _read_or_error(sequence, k: int):
 ODOMETRY_KINDS = ("kiss", "poses")  # besides these, --odometry takes a trajectory file
 
 
-def make_odometry(kind, source: SlamSource, drift: float = 0.01, seed: int = 0,
-                  kiss_config: KissOdometryConfig | None = None, odometry_topic: str | None = None):
+def make_odometry(
+    kind,
+    source: SlamSource,
+    drift: float = 0.01,
+    seed: int = 0,
+    kiss_config: KissOdometryConfig | None = None,
+    odometry_topic: str | None = None,
+):
     """``kiss``: KISS-ICP on the scans; ``poses``: the ground truth with ``drift`` injected; any other value:
     a KITTI or TUM trajectory file of the user's odometry (``odometry_from_file``). ``odometry_topic``: the
     user's odometry from that Odometry / PoseStamped topic of the source's bag instead (``kind`` left at kiss),
@@ -84,9 +100,19 @@ def make_odometry(kind, source: SlamSource, drift: float = 0.01, seed: int = 0,
         from findernet.io.rosbag import read_bag_poses
 
         msgtype, times, poses = read_bag_poses(source.bag, odometry_topic)
-        return StampedOdometry(Trajectory(Path(source.bag), "tum", poses, times), f"{source.bag}: {odometry_topic}", {
-            "path": source.bag, "topic": odometry_topic, "message_type": msgtype, "format": "bag",
-            "matching": "by-timestamp", "poses_in_file": len(poses), "optimized": "optimized_tum.txt"})
+        return StampedOdometry(
+            Trajectory(Path(source.bag), "tum", poses, times),
+            f"{source.bag}: {odometry_topic}",
+            {
+                "path": source.bag,
+                "topic": odometry_topic,
+                "message_type": msgtype,
+                "format": "bag",
+                "matching": "by-timestamp",
+                "poses_in_file": len(poses),
+                "optimized": "optimized_tum.txt",
+            },
+        )
     if kind == "kiss":
         return KissOdometry(kiss_config or KissOdometryConfig())
     if kind == "poses":
@@ -109,8 +135,13 @@ def odometry_from_file(path, source: SlamSource):
     """
     trajectory = read_trajectory(path)
     count = source.scans_in_source or source.total
-    file = {"path": str(trajectory.path), "format": trajectory.format, "matching": "by-timestamp",
-            "poses_in_file": len(trajectory.poses), "optimized": f"optimized_{trajectory.format}.txt"}
+    file = {
+        "path": str(trajectory.path),
+        "format": trajectory.format,
+        "matching": "by-timestamp",
+        "poses_in_file": len(trajectory.poses),
+        "optimized": f"optimized_{trajectory.format}.txt",
+    }
     if len(trajectory.poses) == count:
         poses, file["matching"] = trajectory.poses[: source.total], "per-scan"
     elif trajectory.times is not None and source.bag is not None:
@@ -118,8 +149,13 @@ def odometry_from_file(path, source: SlamSource):
     elif trajectory.times is not None and source.times is not None:
         poses = interpolate_poses(trajectory, source.times[: source.total])
     else:
-        need = ("times.txt beside the scans to match a TUM file's stamps" if trajectory.times is not None
-                else "a TUM file (with timestamps) to interpolate at the scans' times")
-        raise SequenceError(f"{trajectory.path}: {len(trajectory.poses)} poses for {count} scans of {source.name}; "
-                            f"give one pose per scan, or {need}")
+        need = (
+            "times.txt beside the scans to match a TUM file's stamps"
+            if trajectory.times is not None
+            else "a TUM file (with timestamps) to interpolate at the scans' times"
+        )
+        raise SequenceError(
+            f"{trajectory.path}: {len(trajectory.poses)} poses for {count} scans of {source.name}; "
+            f"give one pose per scan, or {need}"
+        )
     return TrajectoryOdometry(poses, name=str(trajectory.path), file=file)

@@ -28,7 +28,23 @@ from findernet.train.recipe import (
     recipe_data,
 )
 
-__all__ = ["TrainConfig", "TrainingSequence", "TripletMiner", "load_sequence", "train", "validation_ap",
-           "STATE_FORMAT", "WEIGHTS_FILE", "OPTIMIZER_FILE", "STATE_FILE", "RECIPE_SEQUENCES", "RECIPE_TRAINING",
-           "RECIPE_HALF", "RECIPE_NOTES", "recipe_data", "model_card", "measure_decoder_offset",
-           "calibrate_decoder"]
+__all__ = [
+    "TrainConfig",
+    "TrainingSequence",
+    "TripletMiner",
+    "load_sequence",
+    "train",
+    "validation_ap",
+    "STATE_FORMAT",
+    "WEIGHTS_FILE",
+    "OPTIMIZER_FILE",
+    "STATE_FILE",
+    "RECIPE_SEQUENCES",
+    "RECIPE_TRAINING",
+    "RECIPE_HALF",
+    "RECIPE_NOTES",
+    "recipe_data",
+    "model_card",
+    "measure_decoder_offset",
+    "calibrate_decoder",
+]

@@ -35,8 +35,11 @@ class TrainConfig(Config):
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.triplets_per_epoch < self.batch_size or self.val_every < 1:
-            raise ConfigError("TrainConfig: epochs >= 1, batch_size >= 1, val_every >= 1 and "
-                              "triplets_per_epoch >= batch_size required")
+            raise ConfigError(
+                "TrainConfig: epochs >= 1, batch_size >= 1, val_every >= 1 and "
+                "triplets_per_epoch >= batch_size required"
+            )
         if not 0 < self.positive_m < self.negative_m:
-            raise ConfigError(f"TrainConfig: need 0 < positive_m < negative_m, got {self.positive_m}, "
-                              f"{self.negative_m}")
+            raise ConfigError(
+                f"TrainConfig: need 0 < positive_m < negative_m, got {self.positive_m}, {self.negative_m}"
+            )

@@ -29,8 +29,10 @@ def _cache_key(root: Path, dem_config) -> str:
     """Hash of what determines the cached DEMs: the folder, the DEM and the canonicalization settings."""
     from findernet.config import CanonicalConfig
 
-    text = json.dumps({"root": str(root.resolve()), "dem": dem_config.to_dict(),
-                       "canonical": CanonicalConfig().to_dict()}, sort_keys=True)
+    text = json.dumps(
+        {"root": str(root.resolve()), "dem": dem_config.to_dict(), "canonical": CanonicalConfig().to_dict()},
+        sort_keys=True,
+    )
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
@@ -86,19 +88,34 @@ class TripletMiner:
             tree = cKDTree(seq.positions)
             near = tree.query_ball_point(seq.positions, config.positive_m)
             gap = np.abs(seq.frame_ids[:, None] - seq.frame_ids[None, :])
-            pos = [np.array([j for j in js if gap[i, j] >= config.positive_gap
-                             and np.linalg.norm(seq.positions[i] - seq.positions[j]) < config.positive_m],
-                            dtype=np.int64) for i, js in enumerate(near)]
+            pos = [
+                np.array(
+                    [
+                        j
+                        for j in js
+                        if gap[i, j] >= config.positive_gap
+                        and np.linalg.norm(seq.positions[i] - seq.positions[j]) < config.positive_m
+                    ],
+                    dtype=np.int64,
+                )
+                for i, js in enumerate(near)
+            ]
             self.positives.append(pos)
             self.revisits.append([p[gap[i, p] > config.revisit_gap] for i, p in enumerate(pos)])
             distances = np.linalg.norm(seq.positions[:, None, :2] - seq.positions[None, :, :2], axis=-1)
             self.far.append(distances > config.negative_m)
-        self.anchors = [(s, i) for s, pos in enumerate(self.positives) for i in range(len(pos))
-                        if len(pos[i]) and self.far[s][i].any()]
+        self.anchors = [
+            (s, i)
+            for s, pos in enumerate(self.positives)
+            for i in range(len(pos))
+            if len(pos[i]) and self.far[s][i].any()
+        ]
         self.revisit_anchors = [(s, i) for s, i in self.anchors if len(self.revisits[s][i])]
         if not self.anchors:
-            raise SequenceError("no triplet found: no scan has a positive (< positive_m, >= positive_gap frames "
-                                "away) and a negative (> negative_m); use longer sequences")
+            raise SequenceError(
+                "no triplet found: no scan has a positive (< positive_m, >= positive_gap frames "
+                "away) and a negative (> negative_m); use longer sequences"
+            )
 
     def sample(self, count: int, rng: np.random.Generator, candidates: int = 1) -> list[tuple]:
         """``count`` tuples (sequence, anchor, positive, negative candidate indices)."""

@@ -39,8 +39,12 @@ def validation_ap(model, sequence: TrainingSequence, config: TrainConfig, device
         index = np.linspace(0, len(index) - 1, config.val_max_frames).round().astype(np.int64)
     model.eval()
     with torch.no_grad():
-        latents = torch.cat([model.encode(torch.from_numpy(sequence.dems[index[k:k + 16]].astype(np.float32))
-                                          .to(device)[:, None]) for k in range(0, len(index), 16)])
+        latents = torch.cat(
+            [
+                model.encode(torch.from_numpy(sequence.dems[index[k : k + 16]].astype(np.float32)).to(device)[:, None])
+                for k in range(0, len(index), 16)
+            ]
+        )
         descriptors = model.global_descriptor(latents) if config.val_candidates else None
         features = model.features(latents)
         allowed = Exclusion(frames=config.val_exclusion).allowed(sequence.frame_ids[index])
@@ -82,8 +86,9 @@ def _save_optimizer(optimizer: torch.optim.Optimizer, path: Path) -> None:
                 tensors[f"{index}.{name}"] = value.detach().cpu().contiguous()
             else:
                 scalars[f"{index}.{name}"] = value
-    save_file(tensors, str(path), metadata={"param_groups": json.dumps(state["param_groups"]),
-                                            "scalars": json.dumps(scalars)})
+    save_file(
+        tensors, str(path), metadata={"param_groups": json.dumps(state["param_groups"]), "scalars": json.dumps(scalars)}
+    )
 
 
 def _load_optimizer(optimizer: torch.optim.Optimizer, path: Path) -> None:
@@ -123,8 +128,10 @@ def _resume(out_dir: Path, model, optimizer, config: TrainConfig, mconfig) -> tu
     state = json.loads(state_path.read_text())
     saved, wanted = _training_settings(state.get("train_config", {})), _training_settings(config.to_dict())
     if state.get("format") != STATE_FORMAT or saved != wanted or state.get("model_config") != mconfig.to_dict():
-        raise ConfigError(f"{state_path}: the checkpoint was made with other settings (only --epochs and "
-                          "--val-* may change on --resume); use another --out")
+        raise ConfigError(
+            f"{state_path}: the checkpoint was made with other settings (only --epochs and "
+            "--val-* may change on --resume); use another --out"
+        )
     load_weights(model, out_dir / WEIGHTS_FILE)
     _load_optimizer(optimizer, out_dir / OPTIMIZER_FILE)
     return state["metrics"], state["epoch"], state["wall_s"]
@@ -137,9 +144,19 @@ def _write_epoch(out_dir: Path, model, optimizer, config: TrainConfig, mconfig, 
     row = rows[-1]
     save_weights(model, out_dir / WEIGHTS_FILE, extra={"epoch": row["epoch"]})
     _save_optimizer(optimizer, out_dir / OPTIMIZER_FILE)
-    (out_dir / STATE_FILE).write_text(json.dumps({"format": STATE_FORMAT, "epoch": row["epoch"],
-                                                    "wall_s": row["wall_s"], "train_config": config.to_dict(),
-                                                    "model_config": mconfig.to_dict(), "metrics": rows}, indent=1))
+    (out_dir / STATE_FILE).write_text(
+        json.dumps(
+            {
+                "format": STATE_FORMAT,
+                "epoch": row["epoch"],
+                "wall_s": row["wall_s"],
+                "train_config": config.to_dict(),
+                "model_config": mconfig.to_dict(),
+                "metrics": rows,
+            },
+            indent=1,
+        )
+    )
     with open(out_dir / "metrics.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
@@ -155,9 +172,18 @@ def _batch(sequences, items) -> torch.Tensor:
     return torch.from_numpy(np.stack([sequences[s].dems[k] for s, k in items]).astype(np.float32))[:, None]
 
 
-def train(sequences, val, out_dir, model_config="cpu", config: TrainConfig = TrainConfig(), device="cpu",
-          resume: bool = False, progress: bool = True, init_weights=None,
-          on_epoch: Callable[[list[dict]], None] | None = None) -> dict:
+def train(
+    sequences,
+    val,
+    out_dir,
+    model_config="cpu",
+    config: TrainConfig = TrainConfig(),
+    device="cpu",
+    resume: bool = False,
+    progress: bool = True,
+    init_weights=None,
+    on_epoch: Callable[[list[dict]], None] | None = None,
+) -> dict:
     """Train (or resume) and return the summary the runner writes as DIR/report.json.
 
     ``on_epoch(rows)`` runs in rank 0 after each epoch's checkpoint, with the metrics rows so far.
@@ -168,12 +194,24 @@ def train(sequences, val, out_dir, model_config="cpu", config: TrainConfig = Tra
     from findernet.distributed import process_group
 
     with process_group(device) as (ranks, device):
-        return _train(sequences, val, Path(out_dir), model_config, config, device, resume, progress, init_weights,
-                      ranks, on_epoch)
+        return _train(
+            sequences, val, Path(out_dir), model_config, config, device, resume, progress, init_weights, ranks, on_epoch
+        )
 
 
-def _train(sequences, val, out_dir: Path, model_config, config: TrainConfig, device, resume: bool, progress: bool,
-           init_weights, ranks, on_epoch) -> dict:
+def _train(
+    sequences,
+    val,
+    out_dir: Path,
+    model_config,
+    config: TrainConfig,
+    device,
+    resume: bool,
+    progress: bool,
+    init_weights,
+    ranks,
+    on_epoch,
+) -> dict:
     import torch
     from tqdm import tqdm
 
@@ -212,7 +250,7 @@ def _train(sequences, val, out_dir: Path, model_config, config: TrainConfig, dev
         totals = np.zeros(3)
         bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch", disable=not progress)
         for step in bar:
-            chunk = triplets[step * config.batch_size:(step + 1) * config.batch_size][share]
+            chunk = triplets[step * config.batch_size : (step + 1) * config.batch_size][share]
             anchors = _batch(train_data, [(s, a) for s, a, _, _ in chunk]).to(device)
             positives = _batch(train_data, [(s, p) for s, _, p, _ in chunk]).to(device)
             if hard:
@@ -242,22 +280,40 @@ def _train(sequences, val, out_dir: Path, model_config, config: TrainConfig, dev
         totals = mean_over_ranks(totals, ranks)
         validate = val_data is not None and ((epoch + 1) % config.val_every == 0 or epoch + 1 == config.epochs)
         val_metrics = validation_ap(model, val_data, config, device) if validate else {}
-        rows.append({"epoch": epoch + 1, "loss": totals[0] / steps, "triplet_loss": totals[1] / steps,
-                     "recon_loss": totals[2] / steps, "val_ap_p1": val_metrics.get("ap_p1", float("nan")),
-                     "val_max_f1_p1": val_metrics.get("max_f1_p1", float("nan")),
-                     "val_recall_at_1": val_metrics.get("recall_at_1", float("nan")),
-                     "hard_negatives": hard, "wall_s": wall_before + time.perf_counter() - started})
+        rows.append(
+            {
+                "epoch": epoch + 1,
+                "loss": totals[0] / steps,
+                "triplet_loss": totals[1] / steps,
+                "recon_loss": totals[2] / steps,
+                "val_ap_p1": val_metrics.get("ap_p1", float("nan")),
+                "val_max_f1_p1": val_metrics.get("max_f1_p1", float("nan")),
+                "val_recall_at_1": val_metrics.get("recall_at_1", float("nan")),
+                "hard_negatives": hard,
+                "wall_s": wall_before + time.perf_counter() - started,
+            }
+        )
         if ranks.main:
             _write_epoch(out_dir, model, optimizer, config, mconfig, rows)
             if on_epoch is not None:
                 on_epoch(rows)
         barrier(ranks)  # every checkpoint is complete before any process goes on
     final = rows[-1] if rows else {}
-    return {"sequence": [str(s) for s in sequences], "validation_sequence": str(val) if val else None,
-            "config": mconfig.name, "model_config": mconfig.to_dict(),
-            "train_config": config.to_dict(), "processes": ranks.world_size, "epochs": len(rows),
-            "wall_s": final.get("wall_s", 0.0),
-            "triplet_anchors": len(miner.anchors), "revisit_anchors": len(miner.revisit_anchors),
-            "train_frames": {d.name: len(d.dems) for d in train_data},
-            "val_ap_p1": final.get("val_ap_p1"), "val_recall_at_1": final.get("val_recall_at_1"),
-            "final_loss": final.get("loss"), "weights": str(out_dir / WEIGHTS_FILE), "metrics": rows}
+    return {
+        "sequence": [str(s) for s in sequences],
+        "validation_sequence": str(val) if val else None,
+        "config": mconfig.name,
+        "model_config": mconfig.to_dict(),
+        "train_config": config.to_dict(),
+        "processes": ranks.world_size,
+        "epochs": len(rows),
+        "wall_s": final.get("wall_s", 0.0),
+        "triplet_anchors": len(miner.anchors),
+        "revisit_anchors": len(miner.revisit_anchors),
+        "train_frames": {d.name: len(d.dems) for d in train_data},
+        "val_ap_p1": final.get("val_ap_p1"),
+        "val_recall_at_1": final.get("val_recall_at_1"),
+        "final_loss": final.get("loss"),
+        "weights": str(out_dir / WEIGHTS_FILE),
+        "metrics": rows,
+    }

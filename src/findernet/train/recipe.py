@@ -20,18 +20,26 @@ RECIPE_SEQUENCES = [
     ("val_town_hdl64_loop", dict(world="town", sensor="hdl64", trajectory="loop", frames=500, seed=14)),
 ]
 RECIPE_TRAINING = {
-    "cpu": TrainConfig(epochs=8, batch_size=8, triplets_per_epoch=384, val_max_frames=150, val_candidates=10,
-                       seed=0),
-    "paper": TrainConfig(epochs=10, batch_size=2, triplets_per_epoch=32, lr=3e-4, hard_after=99,
-                         val_max_frames=150, val_candidates=3, val_every=10, seed=0),
+    "cpu": TrainConfig(epochs=8, batch_size=8, triplets_per_epoch=384, val_max_frames=150, val_candidates=10, seed=0),
+    "paper": TrainConfig(
+        epochs=10,
+        batch_size=2,
+        triplets_per_epoch=32,
+        lr=3e-4,
+        hard_after=99,
+        val_max_frames=150,
+        val_candidates=3,
+        val_every=10,
+        seed=0,
+    ),
 }
 RECIPE_HALF = {"cpu": False, "paper": True}  # paper: the 64516 x 100 Linear alone is 26 MB in fp32
 RECIPE_NOTES = {
     "cpu": "Trained to convergence on this data within a 35-minute CPU budget; the recommended model.",
     "paper": "A deliberately short CPU run (10 epochs x 32 triplets, batch 2: ~320 triplets, no hard negatives): "
-             "the seed's shapes cost ~6 s per training step on one core. The distance head is far from "
-             "converged; use it for the paper's shapes and timings, the cpu model for results. Stored as "
-             "float16 (loaded as float32).",
+    "the seed's shapes cost ~6 s per training step on one core. The distance head is far from "
+    "converged; use it for the paper's shapes and timings, the cpu model for results. Stored as "
+    "float16 (loaded as float32).",
 }
 
 
@@ -56,20 +64,34 @@ def model_card(name: str, report: dict, half: bool, command: str, config: dict) 
 
     final = report["metrics"][-1]
     return {
-        "name": name, "format": "safetensors", "dtype": "float16" if half else "float32",
-        "findernet_version": __version__, "config": config,
-        "training": {"command": command, "train_config": report["train_config"], "epochs": report["epochs"],
-                     "wall_s": round(report["wall_s"], 1), "threads": torch.get_num_threads(),
-                     "triplet_anchors": report["triplet_anchors"], "revisit_anchors": report["revisit_anchors"],
-                     "frames": report["train_frames"]},
-        "data": {"generator": "findernet.sim.simulate_sequence",
-                 "train": [dict(name=n, **spec) for n, spec in RECIPE_SEQUENCES[:-1]],
-                 "validation": dict(name=RECIPE_SEQUENCES[-1][0], **RECIPE_SEQUENCES[-1][1])},
-        "validation": {"protocol": "P1 top-1, positive < 4 m, exclusion 50 frames (docs/evaluation.md); "
-                       f"{report['train_config']['val_max_frames']} evenly spaced frames, top-"
-                       f"{report['train_config']['val_candidates'] or 'all'} descriptor candidates re-ranked",
-                       "ap_p1": final["val_ap_p1"], "max_f1_p1": final["val_max_f1_p1"],
-                       "recall_at_1": final["val_recall_at_1"]},
+        "name": name,
+        "format": "safetensors",
+        "dtype": "float16" if half else "float32",
+        "findernet_version": __version__,
+        "config": config,
+        "training": {
+            "command": command,
+            "train_config": report["train_config"],
+            "epochs": report["epochs"],
+            "wall_s": round(report["wall_s"], 1),
+            "threads": torch.get_num_threads(),
+            "triplet_anchors": report["triplet_anchors"],
+            "revisit_anchors": report["revisit_anchors"],
+            "frames": report["train_frames"],
+        },
+        "data": {
+            "generator": "findernet.sim.simulate_sequence",
+            "train": [dict(name=n, **spec) for n, spec in RECIPE_SEQUENCES[:-1]],
+            "validation": dict(name=RECIPE_SEQUENCES[-1][0], **RECIPE_SEQUENCES[-1][1]),
+        },
+        "validation": {
+            "protocol": "P1 top-1, positive < 4 m, exclusion 50 frames (docs/evaluation.md); "
+            f"{report['train_config']['val_max_frames']} evenly spaced frames, top-"
+            f"{report['train_config']['val_candidates'] or 'all'} descriptor candidates re-ranked",
+            "ap_p1": final["val_ap_p1"],
+            "max_f1_p1": final["val_max_f1_p1"],
+            "recall_at_1": final["val_recall_at_1"],
+        },
         "loss": {"first_epoch": report["metrics"][0]["loss"], "last_epoch": final["loss"]},
         "notes": RECIPE_NOTES[name],
     }

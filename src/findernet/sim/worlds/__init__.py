@@ -15,5 +15,14 @@ from findernet.sim.worlds.builder import World, build_world, world_layout
 from findernet.sim.worlds.config import STYLES, WORLD_STYLES, WorldConfig, WorldStyle
 from findernet.sim.worlds.roads import StreetGrid, new_road_runs
 
-__all__ = ["STYLES", "WORLD_STYLES", "StreetGrid", "World", "WorldConfig", "WorldStyle", "build_world",
-           "new_road_runs", "world_layout"]
+__all__ = [
+    "STYLES",
+    "WORLD_STYLES",
+    "StreetGrid",
+    "World",
+    "WorldConfig",
+    "WorldStyle",
+    "build_world",
+    "new_road_runs",
+    "world_layout",
+]

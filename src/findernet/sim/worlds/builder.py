@@ -42,10 +42,15 @@ class World:
         return concat_meshes(parts)
 
     def summary(self) -> dict:
-        return {"config": self.config.to_dict(), "bounds": list(self.bounds), "terrain": self.terrain.to_dict(),
-                "grid": self.grid.to_dict() if self.grid else None, "static_faces": int(len(self.static[1])),
-                "car_faces_per_epoch": [int(len(c[1])) for c in self.cars],
-                "plant_faces_per_epoch": [int(len(p[1])) for p in self.plants]}
+        return {
+            "config": self.config.to_dict(),
+            "bounds": list(self.bounds),
+            "terrain": self.terrain.to_dict(),
+            "grid": self.grid.to_dict() if self.grid else None,
+            "static_faces": int(len(self.static[1])),
+            "car_faces_per_epoch": [int(len(c[1])) for c in self.cars],
+            "plant_faces_per_epoch": [int(len(p[1])) for p in self.plants],
+        }
 
 
 class _Occupancy:
@@ -54,8 +59,9 @@ class _Occupancy:
     def __init__(self, bounds, cell: float = 0.5):
         self.x0, self.y0 = bounds[0], bounds[1]
         self.cell = cell
-        self.grid = np.zeros((int((bounds[2] - bounds[0]) / cell) + 1, int((bounds[3] - bounds[1]) / cell) + 1),
-                             dtype=bool)
+        self.grid = np.zeros(
+            (int((bounds[2] - bounds[0]) / cell) + 1, int((bounds[3] - bounds[1]) / cell) + 1), dtype=bool
+        )
 
     def _cells(self, center, length, width, yaw):
         u = np.arange(-length / 2, length / 2 + 1e-9, self.cell * 0.8)
@@ -80,8 +86,9 @@ class _Occupancy:
 class _Builder(ObjectMaker):
     """Lays out one world; every random draw comes from one seeded generator, in a fixed order."""
 
-    def __init__(self, config: WorldConfig, roads: list[np.ndarray], bounds, rng: np.random.Generator,
-                 terrain: Terrain):
+    def __init__(
+        self, config: WorldConfig, roads: list[np.ndarray], bounds, rng: np.random.Generator, terrain: Terrain
+    ):
         self.roads = [resample(r, 0.5) for r in roads]
         super().__init__(config, rng, terrain, RoadIndex(self.roads))
         self.bounds = bounds
@@ -120,11 +127,12 @@ class _Builder(ObjectMaker):
                     if self._on_own_road(xy, self.half + 0.15):
                         top = float(self.terrain.height(xy[0], xy[1])) + rng.uniform(0.12, 0.16) - 0.015 * self.half
                         self.static.box(xy, top - 0.45, (3.05, 0.3, 0.45), yaw[k], "concrete")
-            for spacing, offset, kind in ((style.lamp_spacing / max(cfg.clutter, 1e-6), self.half + 0.7, "lamp"),
-                                          (style.street_tree_spacing / max(cfg.vegetation, 1e-6),
-                                           self.half + 1.6, "tree"),
-                                          (5.0 / max(cfg.clutter, 1e-6), self.half + 1.0, "clutter"),
-                                          (style.car_spacing / max(cfg.parked_cars, 1e-6), self.half - 1.2, "car")):
+            for spacing, offset, kind in (
+                (style.lamp_spacing / max(cfg.clutter, 1e-6), self.half + 0.7, "lamp"),
+                (style.street_tree_spacing / max(cfg.vegetation, 1e-6), self.half + 1.6, "tree"),
+                (5.0 / max(cfg.clutter, 1e-6), self.half + 1.0, "clutter"),
+                (style.car_spacing / max(cfg.parked_cars, 1e-6), self.half - 1.2, "car"),
+            ):
                 if spacing <= 0 or not np.isfinite(spacing) or (kind == "clutter" and style.sidewalk == 0):
                     continue
                 s = rng.uniform(0, spacing)
@@ -188,8 +196,9 @@ class _Builder(ObjectMaker):
             for shrink in (1.0,) if self.catalogue else (1.0, 0.7, 0.5):
                 depth = spec["depth"] * shrink
                 xy = road[k] + side * normal[k] * (self.half + spec["setback"] + depth / 2)
-                if (self._free_of_roads(xy, length, depth, yaw, self.half + 1.5)
-                        and self.occupancy.try_claim(xy, length + 0.5, depth + 0.5, yaw)):
+                if self._free_of_roads(xy, length, depth, yaw, self.half + 1.5) and self.occupancy.try_claim(
+                    xy, length + 0.5, depth + 0.5, yaw
+                ):
                     placed = True
                     break
             if placed:
@@ -227,8 +236,11 @@ class _Builder(ObjectMaker):
         rng, style, cfg = self.rng, self.style, self.config
         xmin, ymin, xmax, ymax = self.bounds
         area = (xmax - xmin) * (ymax - ymin)
-        for kind, density in (("tree", style.scatter_trees), ("bush", style.scatter_bushes),
-                              ("tuft", style.scatter_tufts)):
+        for kind, density in (
+            ("tree", style.scatter_trees),
+            ("bush", style.scatter_bushes),
+            ("tuft", style.scatter_tufts),
+        ):
             count = rng.poisson(density * cfg.vegetation * area / 100.0)
             xy = np.stack([rng.uniform(xmin + 2, xmax - 2, count), rng.uniform(ymin + 2, ymax - 2, count)], 1)
             clear = self.road_index.distance(xy) > self.half + style.sidewalk + 0.5
@@ -242,10 +254,16 @@ class _Builder(ObjectMaker):
                 p = np.array([rng.uniform(xmin, xmax), rng.uniform(ymin, ymax)])
                 yaw = rng.uniform(0, np.pi)
                 size = rng.uniform(3.0, 8.0, 2)
-                if (self.road_index.distance(p)[0] > self.half + size.max()
-                        and self.occupancy.try_claim(p, size[0] + 1, size[1] + 1, yaw)):
-                    self.static.box(p, self.base_height(p[0], p[1], size.max()),
-                                    (size[0], size[1], rng.uniform(2.5, 4.0)), yaw, "facade")
+                if self.road_index.distance(p)[0] > self.half + size.max() and self.occupancy.try_claim(
+                    p, size[0] + 1, size[1] + 1, yaw
+                ):
+                    self.static.box(
+                        p,
+                        self.base_height(p[0], p[1], size.max()),
+                        (size[0], size[1], rng.uniform(2.5, 4.0)),
+                        yaw,
+                        "facade",
+                    )
 
     def ground(self):
         """Terrain mesh: asphalt on the roads, concrete sidewalks, rough grass elsewhere."""
@@ -258,9 +276,11 @@ class _Builder(ObjectMaker):
         paved = ~off_road  # patches and wear: a few centimetres
         vertices[paved, 2] += self.rng.uniform(-0.02, 0.02, paved.sum())
         face_dist = dist[faces].mean(axis=1)
-        for material, mask in (("asphalt", face_dist <= self.half),
-                               ("concrete", (face_dist > self.half) & (face_dist <= self.half + self.style.sidewalk)),
-                               ("grass", face_dist > self.half + self.style.sidewalk)):
+        for material, mask in (
+            ("asphalt", face_dist <= self.half),
+            ("concrete", (face_dist > self.half) & (face_dist <= self.half + self.style.sidewalk)),
+            ("grass", face_dist > self.half + self.style.sidewalk),
+        ):
             if mask.any():
                 self.static.add(vertices, faces[mask], material)
 
@@ -274,8 +294,9 @@ class _Builder(ObjectMaker):
         share = self.config.vegetation_change
         before = [plant.build() for plant in self.plants]
         after = []
-        for (v, f, m), u, scale in zip(before, rng.random(len(before)), rng.uniform(0.5, 1.5, len(before)),
-                                       strict=True):
+        for (v, f, m), u, scale in zip(
+            before, rng.random(len(before)), rng.uniform(0.5, 1.5, len(before)), strict=True
+        ):
             if u < share / 2:
                 continue  # cut down
             if u < share:
@@ -340,8 +361,12 @@ def build_world(config: WorldConfig, path_xy: np.ndarray | None = None) -> World
         layout_roads = new_road_runs(path_xy, radius=config.half_width + 2.0) or [path_xy]
     all_pts = np.concatenate(roads)
     m = config.margin
-    bounds = (float(np.floor(all_pts[:, 0].min() - m)), float(np.floor(all_pts[:, 1].min() - m)),
-              float(np.ceil(all_pts[:, 0].max() + m)), float(np.ceil(all_pts[:, 1].max() + m)))
+    bounds = (
+        float(np.floor(all_pts[:, 0].min() - m)),
+        float(np.floor(all_pts[:, 1].min() - m)),
+        float(np.ceil(all_pts[:, 0].max() + m)),
+        float(np.ceil(all_pts[:, 1].max() + m)),
+    )
     builder = _Builder(config, roads, bounds, rng, terrain)
     layout_roads = [resample(road, 0.5) for road in layout_roads]
     for road in layout_roads:
@@ -351,5 +376,13 @@ def build_world(config: WorldConfig, path_xy: np.ndarray | None = None) -> World
         builder.road_side(road)
     builder.scatter()
     builder.ground()
-    return World(config, terrain, bounds, builder.roads, grid, builder.static.build(), builder.parked_cars(),
-                 builder.plant_epochs())
+    return World(
+        config,
+        terrain,
+        bounds,
+        builder.roads,
+        grid,
+        builder.static.build(),
+        builder.parked_cars(),
+        builder.plant_epochs(),
+    )

@@ -61,8 +61,9 @@ class ObjectMaker:
         if conifer:
             crown_r = rng.uniform(1.2, 2.5) * scale
             self.static.cylinder(xy, base, trunk_r, height * 0.5, "bark")
-            self._foliage().blob((xy[0], xy[1], base + height * 0.55), (crown_r, crown_r, height * 0.45), rng,
-                                 roughness=0.35)
+            self._foliage().blob(
+                (xy[0], xy[1], base + height * 0.55), (crown_r, crown_r, height * 0.45), rng, roughness=0.35
+            )
             return
         trunk_h = height * rng.uniform(0.3, 0.5)
         crown_r = rng.uniform(1.5, 4.0) * scale
@@ -71,23 +72,29 @@ class ObjectMaker:
         for _ in range(rng.integers(1, 4)):
             offset = rng.normal(0.0, crown_r * 0.3, 3)
             radii = crown_r * rng.uniform(0.6, 1.0, 3) * (1.0, 1.0, 0.9)
-            crown.blob((xy[0] + offset[0], xy[1] + offset[1], base + trunk_h + crown_r * 0.8 + offset[2]),
-                             radii, rng, roughness=0.3)
+            crown.blob(
+                (xy[0] + offset[0], xy[1] + offset[1], base + trunk_h + crown_r * 0.8 + offset[2]),
+                radii,
+                rng,
+                roughness=0.3,
+            )
 
     def bush(self, xy):
         rng = self.rng
         r = rng.uniform(0.4, 1.4)
         base = self.base_height(xy[0], xy[1], r)
-        self._foliage().blob((xy[0], xy[1], base + r * 0.6), (r, r * rng.uniform(0.7, 1.3), r * 0.8), rng,
-                             roughness=0.35, subdivisions=1)
+        self._foliage().blob(
+            (xy[0], xy[1], base + r * 0.6), (r, r * rng.uniform(0.7, 1.3), r * 0.8), rng, roughness=0.35, subdivisions=1
+        )
 
     def tuft(self, xy):
         """Low vegetation: a coarse, flattened blob 0.1-0.6 m high."""
         rng = self.rng
         r = rng.uniform(0.2, 0.7)
         height = rng.uniform(0.1, 0.6)
-        self._foliage().blob((xy[0], xy[1], self.ground_z(xy[0], xy[1]) - 0.05), (r, r, height), rng,
-                             roughness=0.4, subdivisions=0)
+        self._foliage().blob(
+            (xy[0], xy[1], self.ground_z(xy[0], xy[1]) - 0.05), (r, r, height), rng, roughness=0.4, subdivisions=0
+        )
 
     def hedge(self, start, direction, length: float):
         """A hedge of short segments with varying height and width (irregular top)."""
@@ -99,8 +106,9 @@ class ObjectMaker:
             seg = min(rng.uniform(0.8, 1.6), length - s)
             xy = start + direction * (s + seg / 2)
             base = self.base_height(xy[0], xy[1], seg)
-            self.static.box(xy, base, (seg, rng.uniform(0.7, 1.1), height + 0.2 + rng.uniform(-0.15, 0.15)),
-                            yaw, "foliage")
+            self.static.box(
+                xy, base, (seg, rng.uniform(0.7, 1.1), height + 0.2 + rng.uniform(-0.15, 0.15)), yaw, "foliage"
+            )
             s += seg
 
     def fence(self, start, direction, length: float):
@@ -127,8 +135,13 @@ class ObjectMaker:
         builder.box(xy, base + 0.25, (length, width, body_h), yaw, "car_paint")
         cabin_shift = rng.uniform(-0.4, 0.1) * length * 0.3
         cabin_xy = (xy[0] + np.cos(yaw) * cabin_shift, xy[1] + np.sin(yaw) * cabin_shift)
-        builder.box(cabin_xy, base + 0.25 + body_h, (length * rng.uniform(0.45, 0.6), width * 0.92,
-                                                     rng.uniform(0.45, 0.65)), yaw, "glass")
+        builder.box(
+            cabin_xy,
+            base + 0.25 + body_h,
+            (length * rng.uniform(0.45, 0.6), width * 0.92, rng.uniform(0.45, 0.65)),
+            yaw,
+            "glass",
+        )
 
     def building_types(self) -> list[dict]:
         """Look-alike building types: the same footprint, height and details repeated along streets."""
@@ -137,13 +150,29 @@ class ObjectMaker:
     def building_spec(self) -> dict:
         rng = self.rng
         if self.style.building == "house":
-            spec = {"length": rng.uniform(8.0, 14.0), "depth": rng.uniform(8.0, 12.0), "height": rng.uniform(3.0, 6.5),
-                    "roof": rng.uniform(1.5, 3.5)}
+            spec = {
+                "length": rng.uniform(8.0, 14.0),
+                "depth": rng.uniform(8.0, 12.0),
+                "height": rng.uniform(3.0, 6.5),
+                "roof": rng.uniform(1.5, 3.5),
+            }
         else:
-            spec = {"length": rng.uniform(10.0, 30.0), "depth": rng.uniform(10.0, 20.0),
-                    "height": rng.uniform(6.0, 22.0), "roof": 0.0}
-        spec["details"] = [(rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), rng.uniform(0.8, 3.0),
-                            rng.uniform(0.8, 3.0), rng.uniform(0.4, 2.0)) for _ in range(rng.integers(0, 5))]
+            spec = {
+                "length": rng.uniform(10.0, 30.0),
+                "depth": rng.uniform(10.0, 20.0),
+                "height": rng.uniform(6.0, 22.0),
+                "roof": 0.0,
+            }
+        spec["details"] = [
+            (
+                rng.uniform(-0.4, 0.4),
+                rng.uniform(-0.4, 0.4),
+                rng.uniform(0.8, 3.0),
+                rng.uniform(0.8, 3.0),
+                rng.uniform(0.4, 2.0),
+            )
+            for _ in range(rng.integers(0, 5))
+        ]
         wing = (rng.uniform(0.3, 0.8), rng.uniform(0.3, 0.7), rng.uniform(0.4, 1.0))
         spec["wing"] = wing if rng.random() < 0.5 else None
         spec["balconies"] = rng.random() < 0.5
@@ -162,8 +191,13 @@ class ObjectMaker:
         along, across = np.array([c, s]), np.array([-s, c])  # across points away from the road
         if spec["roof"] > 0:
             for frac in (0.25, 0.5, 0.75):  # a stepped gable: half height at the eaves, full at the ridge
-                self.static.box(xy + across * depth * (frac - 0.5) * 0.8, top,
-                                (length, depth * 0.3, spec["roof"] * (1 - 2 * abs(frac - 0.5))), yaw, "roof")
+                self.static.box(
+                    xy + across * depth * (frac - 0.5) * 0.8,
+                    top,
+                    (length, depth * 0.3, spec["roof"] * (1 - 2 * abs(frac - 0.5))),
+                    yaw,
+                    "roof",
+                )
         for du, dv, lu, lv, h in spec["details"]:
             self.static.box(xy + along * du * length + across * dv * depth, top, (lu, lv, h), yaw, "roof")
         if spec["wing"] is not None:
