@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
@@ -28,161 +28,21 @@ import numpy as np
 import torch
 
 from findernet.canonical import canonicalize
-from findernet.closure import ClosureConfig, decoded_config, register_dems, registration_verified
-from findernet.config import CanonicalConfig, Config
+from findernet.closure import ClosureConfig, decoded_config
+from findernet.config import CanonicalConfig
 from findernet.database import PlaceDatabase, PlaceRecord
 from findernet.dem import rasterize
-from findernet.detect.index import INDEX_FILE, IndexConfig, unit_rows, write_index
+from findernet.detect.config import DetectionConfig, Match, QueryTimings
+from findernet.detect.index import INDEX_FILE, unit_rows, write_index
+from findernet.detect.verification import verify_candidates
 from findernet.errors import (
-    ClosureError,
     ConfigError,
     DatabaseError,
     NoGroundPlaneError,
 )
 from findernet.io import as_xyzi, read_scan
 
-FRONT_END = ("canonicalise", "dem", "encode")
-STAGES = (*FRONT_END, "candidates", "rerank", "verify", "total")
-
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class DetectionConfig(Config):
-    """Candidate search and re-ranking settings of ``LoopDetector``."""
-
-    radius: float = 15.0  # m, pose-prior search radius (seed 7.3)
-    top_k: int = 10  # FAISS candidates re-ranked when there is no pose prior
-    max_radius_candidates: int = 32  # the closest this many keyframes inside the radius are re-ranked
-    # learned distance at or below which a match is a loop: shipped cpu weights, held-out simulated town
-    # (seed 0, every 4th of 1000 scans): P1 precision 0.99 / recall 0.68 here, max F1 0.90 at 4.38
-    threshold: float = 3.5
-    batch_size: int = 16  # candidate pairs per network pass
-    verify: int = 3  # best re-ranked candidates verified by DEM registration (0: the network's order only)
-    # verification score per metre of registered offset: 20 m weighs as much as all the structure agreement
-    offset_weight: float = 0.05
-    # with verification, a loop is a match the closure's check accepts and whose Verification.score is at or
-    # below this, whatever its learned distance; None: the learned distance's threshold decides as well
-    verified_threshold: float | None = None
-    index: IndexConfig = IndexConfig()  # FAISS index policy (flat, then inverted file)
-
-    def __post_init__(self):
-        if self.radius <= 0 or self.top_k < 1 or self.max_radius_candidates < 1 or self.batch_size < 1:
-            raise ConfigError(
-                "DetectionConfig: radius > 0, top_k >= 1, max_radius_candidates >= 1 and batch_size >= 1 required"
-            )
-        if self.verify < 0 or self.offset_weight < 0:
-            raise ConfigError(
-                f"DetectionConfig: verify and offset_weight must be >= 0, got {self.verify} and {self.offset_weight}"
-            )
-        if self.verified_threshold is not None and not math.isfinite(self.verified_threshold):
-            raise ConfigError(
-                f"DetectionConfig: verified_threshold must be finite or None, got {self.verified_threshold}"
-            )
-
-
-@dataclass(frozen=True)
-class Match:
-    """A re-ranked candidate: ``yaw`` (radians) is the yaw of relative_pose(pose_query, pose_candidate),
-    i.e. of the transform mapping the candidate's canonical frame into the query's."""
-
-    query_id: int | None
-    candidate_id: int
-    distance: float
-    yaw: float
-    is_loop: bool
-    similarity: float = math.nan  # descriptor cosine similarity (FAISS stage), NaN when not computed
-    prior_distance: float = math.nan  # m between the pose priors, NaN without priors
-    fitness: float = math.nan  # DEM structure agreement of the verification stage, NaN when not verified
-    psr: float = math.nan  # its correlation peak-to-sidelobe ratio
-    offset: float = math.nan  # m, the registered planar offset between the two canonical frames
-    verification: float = math.nan  # Verification.score, NaN when not verified
-
-    @property
-    def yaw_deg(self) -> float:
-        return math.degrees(self.yaw)
-
-    @property
-    def score(self) -> float:
-        """What matches are ranked by, small = confident: the verification score when verified, else the
-        distance."""
-        return self.verification if math.isfinite(self.verification) else self.distance
-
-
-@dataclass(frozen=True)
-class Verification:
-    """Stage (c) for one candidate: its decoded DEM's registration to the query's."""
-
-    fitness: float  # structure agreement, 0 when the registration failed
-    psr: float
-    offset: float  # m, registered planar offset of the candidate's canonical frame, 0 when it failed
-    accepted: bool  # the closure's DEM check passed
-
-    def score(self, offset_weight: float) -> float:
-        """Small = confident: 1 - fitness, plus ``offset_weight`` per metre of offset, plus 1 when the
-        closure's check rejects the registration (so accepted ones come first)."""
-        return 1.0 - self.fitness + offset_weight * self.offset + (0.0 if self.accepted else 1.0)
-
-
-def verify_candidates(model, query_latent, candidate_latents, yaws, config: ClosureConfig) -> list[Verification]:
-    """Decode the query's and the candidates' latents (C x h x w, B x C x h x w) and register each
-    candidate DEM to the query's with its DYT yaw (of T_query,candidate) as prior; ``config`` should
-    come from ``closure.decoded_config``."""
-    from findernet.models import decode_latents
-
-    dems = decode_latents(
-        model,
-        np.concatenate(
-            [np.asarray(query_latent, dtype=np.float32)[None], np.asarray(candidate_latents, dtype=np.float32)]
-        ),
-    )
-    results = []
-    for dem, yaw in zip(dems[1:], yaws, strict=True):
-        try:
-            registration = register_dems(dems[0], dem, model.config.dem.resolution, float(yaw), config)
-        except ClosureError:
-            results.append(Verification(0.0, 0.0, 0.0, False))
-            continue
-        results.append(
-            Verification(
-                float(registration.fitness),
-                float(registration.psr),
-                float(np.hypot(*registration.translation)),
-                registration_verified(registration, config),
-            )
-        )
-    return results
-
-
-def pick_verified(
-    model,
-    query_latent,
-    candidate_latents,
-    yaws,
-    distances,
-    verify: int,
-    config: ClosureConfig,
-    offset_weight: float = DetectionConfig.offset_weight,
-) -> tuple[int, float]:
-    """Stage (c) for a query of the evaluation code: of the ``verify`` candidates nearest by learned
-    distance, the one whose decoded DEM verifies best; returns (its position, its Verification.score)."""
-    head = np.argsort(distances, kind="stable")[:verify]
-    checks = verify_candidates(model, query_latent, np.asarray(candidate_latents)[head], np.asarray(yaws)[head], config)
-    scores = [c.score(offset_weight) for c in checks]
-    best = int(np.argmin(scores))
-    return int(head[best]), scores[best]
-
-
-@dataclass
-class QueryTimings:
-    """Seconds spent per stage by the last query (or add_scan) of a LoopDetector."""
-
-    seconds: dict = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
-
-    def add(self, stage: str, started: float) -> float:
-        now = time.perf_counter()
-        self.seconds[stage] += now - started
-        return now
 
 
 class LoopDetector:

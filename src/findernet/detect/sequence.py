@@ -15,7 +15,8 @@ import math
 from dataclasses import asdict, dataclass, field
 
 from findernet.database import PlaceDatabase
-from findernet.detect.detector import FRONT_END, LoopDetector, Match
+from findernet.detect.config import FRONT_END, Match
+from findernet.detect.detector import LoopDetector
 from findernet.errors import (
     DatabaseError,
     InvalidScanError,

@@ -1,0 +1,90 @@
+"""What a LoopDetector is set up with and what one query gives back: its configuration, matches and timings."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+from findernet.config import Config
+from findernet.detect.index import IndexConfig
+from findernet.errors import (
+    ConfigError,
+)
+
+FRONT_END = ("canonicalise", "dem", "encode")
+STAGES = (*FRONT_END, "candidates", "rerank", "verify", "total")
+
+
+@dataclass(frozen=True)
+class DetectionConfig(Config):
+    """Candidate search and re-ranking settings of ``LoopDetector``."""
+
+    radius: float = 15.0  # m, pose-prior search radius (seed 7.3)
+    top_k: int = 10  # FAISS candidates re-ranked when there is no pose prior
+    max_radius_candidates: int = 32  # the closest this many keyframes inside the radius are re-ranked
+    # learned distance at or below which a match is a loop: shipped cpu weights, held-out simulated town
+    # (seed 0, every 4th of 1000 scans): P1 precision 0.99 / recall 0.68 here, max F1 0.90 at 4.38
+    threshold: float = 3.5
+    batch_size: int = 16  # candidate pairs per network pass
+    verify: int = 3  # best re-ranked candidates verified by DEM registration (0: the network's order only)
+    # verification score per metre of registered offset: 20 m weighs as much as all the structure agreement
+    offset_weight: float = 0.05
+    # with verification, a loop is a match the closure's check accepts and whose Verification.score is at or
+    # below this, whatever its learned distance; None: the learned distance's threshold decides as well
+    verified_threshold: float | None = None
+    index: IndexConfig = IndexConfig()  # FAISS index policy (flat, then inverted file)
+
+    def __post_init__(self):
+        if self.radius <= 0 or self.top_k < 1 or self.max_radius_candidates < 1 or self.batch_size < 1:
+            raise ConfigError(
+                "DetectionConfig: radius > 0, top_k >= 1, max_radius_candidates >= 1 and batch_size >= 1 required"
+            )
+        if self.verify < 0 or self.offset_weight < 0:
+            raise ConfigError(
+                f"DetectionConfig: verify and offset_weight must be >= 0, got {self.verify} and {self.offset_weight}"
+            )
+        if self.verified_threshold is not None and not math.isfinite(self.verified_threshold):
+            raise ConfigError(
+                f"DetectionConfig: verified_threshold must be finite or None, got {self.verified_threshold}"
+            )
+
+
+@dataclass(frozen=True)
+class Match:
+    """A re-ranked candidate: ``yaw`` (radians) is the yaw of relative_pose(pose_query, pose_candidate),
+    i.e. of the transform mapping the candidate's canonical frame into the query's."""
+
+    query_id: int | None
+    candidate_id: int
+    distance: float
+    yaw: float
+    is_loop: bool
+    similarity: float = math.nan  # descriptor cosine similarity (FAISS stage), NaN when not computed
+    prior_distance: float = math.nan  # m between the pose priors, NaN without priors
+    fitness: float = math.nan  # DEM structure agreement of the verification stage, NaN when not verified
+    psr: float = math.nan  # its correlation peak-to-sidelobe ratio
+    offset: float = math.nan  # m, the registered planar offset between the two canonical frames
+    verification: float = math.nan  # Verification.score, NaN when not verified
+
+    @property
+    def yaw_deg(self) -> float:
+        return math.degrees(self.yaw)
+
+    @property
+    def score(self) -> float:
+        """What matches are ranked by, small = confident: the verification score when verified, else the
+        distance."""
+        return self.verification if math.isfinite(self.verification) else self.distance
+
+
+@dataclass
+class QueryTimings:
+    """Seconds spent per stage by the last query (or add_scan) of a LoopDetector."""
+
+    seconds: dict = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
+
+    def add(self, stage: str, started: float) -> float:
+        now = time.perf_counter()
+        self.seconds[stage] += now - started
+        return now
