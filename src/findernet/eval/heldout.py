@@ -200,8 +200,8 @@ def get_set(name: str) -> HeldOutSet:
 # --- disjointness from the training recipe -------------------------------------------------------------------
 def _spec_key(name: str, spec: dict) -> dict:
     """(name, world, sensor, seed, trajectory) of a simulate_sequence spec, the default sensor resolved."""
+    from findernet.sim.plan import DRONE_SENSOR, PRESETS
     from findernet.sim.sensors import get_sensor
-    from findernet.sim.sequence import DRONE_SENSOR, PRESETS
 
     trajectory = spec.get("trajectory", "loop")
     sensor = spec.get("sensor") or (

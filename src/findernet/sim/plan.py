@@ -1,0 +1,308 @@
+"""What a ``simulate`` call resolves to: the world, sensors and trajectories of every robot, and the parameters
+that fix its output (saved in world.json), so that a folder can be checked against a request without
+generating it again."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+
+from findernet.errors import ConfigError
+from findernet.sim.sensors import PLATFORM_BOXES, get_sensor
+from findernet.sim.terrain import TERRAINS
+from findernet.sim.trajectories import (
+    OPENINGS,
+    Trajectory,
+    altitude_field_for,
+    car_loop,
+    car_on_path,
+    drone_flight,
+    find_kitti_poses,
+    read_kitti_path,
+)
+from findernet.sim.worlds import WORLD_STYLES, WorldConfig, world_layout
+
+TRAJECTORIES = ("loop", "kitti:NN", "drone", "multi")
+
+# Presets: world options, default sensor and trajectory options. "hard" = look-alike streets of repeated
+# house types, dense vegetation, parked cars changing between passes, other-lane revisits, sparse VLP-16.
+PRESETS: dict[str, dict] = {
+    "default": {"sensor": "hdl64", "world": {}, "trajectory": {}},
+    "hard": {
+        "sensor": "vlp16",
+        "world": {"repeat_types": 3, "vegetation": 2.0, "scene_change": 0.4, "parked_cars": 1.3},
+        "trajectory": {"lane": (0.0, 2.0)},
+    },
+}
+
+ROBOT_NAMES = ("robot_a", "robot_b", "robot_c")
+PLATFORMS = tuple(PLATFORM_BOXES)
+DEFAULT_PLATFORMS = ("car", "car", "drone")
+DRONE_SENSOR = "os0-128"  # +-45 deg vertical field of view: a drone sees the ground below it
+
+
+def _shared_part(trajectory: Trajectory, rng: np.random.Generator) -> list[tuple]:
+    """Robot B opens with the middle of robot A's route (either way round), then goes its own way:
+    the two paths overlap for about half of B's drive, in the same or the opposite direction."""
+    route = [tuple(n) for n in trajectory.params["route"]]
+    middle = len(route) // 3
+    part = route[middle : middle + max(2, (len(route) - middle) // 2)]
+    return part[::-1] if rng.random() < 0.5 else part
+
+
+def _multi_trajectories(
+    platforms: tuple[str, ...], grid, terrain, frames: int, rng: np.random.Generator, car: dict, drone: dict
+) -> list[Trajectory]:
+    """One trajectory per platform; those of robot_a's kind open with part of its route."""
+    drone = {**drone, "altitude_field": altitude_field_for(rng)}
+    fly = {
+        "car": lambda **extra: car_loop(grid, terrain, frames, rng, **car, **extra),
+        "drone": lambda **extra: drone_flight(grid, terrain, frames, rng, **drone, **extra),
+    }
+    first = fly[platforms[0]]()
+    return [first] + [
+        fly[kind](prefix=_shared_part(first, rng)) if kind == platforms[0] else fly[kind]() for kind in platforms[1:]
+    ]
+
+
+def _parse_trajectory(trajectory: str) -> tuple[str, str | None]:
+    if trajectory in ("loop", "drone", "multi"):
+        return trajectory, None
+    if trajectory.startswith("kitti:") and len(trajectory) > 6:
+        return "kitti", trajectory[6:]
+    raise ConfigError(f"unknown trajectory {trajectory!r}; choose loop, drone, multi or kitti:NN (kitti:PATH)")
+
+
+def resolve_request(
+    world: str,
+    sensor: str | None,
+    trajectory: str,
+    frames: int,
+    seed: int,
+    preset: str,
+    world_options: dict | None,
+    sensor_options: dict | None,
+    trajectory_options: dict | None,
+    kitti_poses,
+    stride: int,
+    robots: int,
+    platforms: tuple[str, ...] | None,
+    voxel: float,
+    terrain: str | None,
+) -> SimpleNamespace:
+    """Check every argument and resolve it into the models simulate_sequence uses; ConfigError if bad."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    if world not in WORLD_STYLES:
+        raise ConfigError(f"unknown world {world!r}; choose one of {', '.join(WORLD_STYLES)}")
+    if not isinstance(frames, (int, np.integer)) or frames < 1:
+        raise ConfigError(f"frames must be a positive integer, got {frames!r}")
+    if terrain is not None and terrain not in TERRAINS:
+        raise ConfigError(f"unknown terrain {terrain!r}; choose one of {', '.join(TERRAINS)}")
+    if not voxel >= 0:
+        raise ConfigError(f"voxel must be >= 0 (m; 0 = keep every point), got {voxel}")
+    kind, kitti_spec = _parse_trajectory(trajectory)
+    if kind == "multi" and robots not in (2, 3):
+        raise ConfigError(f"multi needs 2 or 3 robots, got {robots}")
+    platforms = tuple(platforms or DEFAULT_PLATFORMS[:robots])
+    if kind == "multi" and (len(platforms) != robots or not set(platforms) <= set(PLATFORMS)):
+        raise ConfigError(
+            f"multi needs one platform per robot from {PLATFORMS}, got {list(platforms)} for {robots} robots"
+        )
+    mounts = platforms if kind == "multi" else ("drone",) if kind == "drone" else ("car",)  # one per robot
+    settings = PRESETS[preset]
+    flying = set(mounts) == {"drone"}
+    sensor_model = get_sensor(sensor or (DRONE_SENSOR if flying else settings["sensor"]), **(sensor_options or {}))
+    world_config = WorldConfig.from_dict(
+        {
+            **settings["world"],
+            **TERRAINS[terrain or "rolling"],
+            **(world_options or {}),
+            "style": world,
+            "seed": int(seed),
+        }
+    )
+    traj_options = {**settings["trajectory"], **(trajectory_options or {})}
+    unknown = sorted(set(traj_options) - {"lane", "step", "altitude", "max_tilt_deg", "opening"})
+    if unknown:
+        raise ConfigError(
+            f"unknown trajectory options {unknown}; known: lane (car lane offsets, m), step (m/frame), "
+            "altitude (drone min, max m), max_tilt_deg (drone roll/pitch), opening (car routes: "
+            f"{' | '.join(OPENINGS)})"
+        )
+    if traj_options.get("opening", "loops") not in OPENINGS:
+        raise ConfigError(f"unknown route opening {traj_options['opening']!r}; choose one of {', '.join(OPENINGS)}")
+    pose_file = find_kitti_poses(kitti_spec, kitti_poses) if kind == "kitti" else None
+    return SimpleNamespace(
+        kind=kind,
+        platforms=platforms,
+        mounts=mounts,
+        sensor=sensor_model,
+        world_config=world_config,
+        trajectory_options=traj_options,
+        pose_file=pose_file,
+    )
+
+
+def request_parameters(
+    r: SimpleNamespace,
+    world: str,
+    trajectory: str,
+    frames: int,
+    seed: int,
+    preset: str,
+    stride: int,
+    robots: int,
+    voxel: float,
+    terrain: str | None,
+) -> dict:
+    out = {
+        "world": world,
+        "trajectory": trajectory,
+        "frames": int(frames),
+        "seed": int(seed),
+        "preset": preset,
+        "terrain": terrain or "rolling",
+        "voxel": float(voxel),
+        "world_config": r.world_config.to_dict(),
+        "sensor": r.sensor.to_dict(),
+        "trajectory_options": r.trajectory_options,
+    }
+    if r.kind == "kitti":
+        out.update(pose_file=str(r.pose_file), stride=int(stride))
+    if r.kind == "multi":
+        out.update(robots=int(robots), platforms=list(r.platforms))
+    return json.loads(json.dumps(out))  # as world.json holds it: tuples become lists
+
+
+def robot_trajectories(
+    r: SimpleNamespace, grid, terrain, frames: int, seed: int, stride: int, robots: int
+) -> list[Trajectory]:
+    """The robots' trajectories in a world of this street grid (None on KITTI paths) and terrain."""
+    world_config, traj_options, platforms = r.world_config, r.trajectory_options, r.platforms
+    scene_change = world_config.scene_change > 0 or world_config.vegetation_change > 0
+    rng = np.random.default_rng([int(seed), 0x7EA1])
+    if r.kind == "kitti":
+        xy, yaw = read_kitti_path(r.pose_file, frames, stride)
+        return [
+            car_on_path(
+                xy,
+                yaw,
+                terrain,
+                rate_hz=10.0 / stride,
+                scene_change=scene_change,
+                params={"pose_file": str(r.pose_file), "stride": stride},
+            )
+        ]
+    car = {
+        "lane": tuple(traj_options.get("lane", (0.5, 2.0))),
+        "step": traj_options.get("step", 0.9),
+        "scene_change": scene_change,
+        **({"opening": traj_options["opening"]} if "opening" in traj_options else {}),
+    }
+    drone = {
+        "step": traj_options.get("step", 1.0),
+        "scene_change": scene_change,
+        **{k: traj_options[k] for k in ("altitude", "max_tilt_deg") if k in traj_options},
+    }
+    if r.kind == "loop":
+        return [car_loop(grid, terrain, frames, rng, **car)]
+    if r.kind == "drone":
+        return [drone_flight(grid, terrain, frames, rng, **drone)]
+    if platforms == DEFAULT_PLATFORMS[:robots]:
+        first = car_loop(grid, terrain, frames, rng, **car)
+        return [
+            first,
+            car_loop(grid, terrain, frames, rng, prefix=_shared_part(first, rng), **car),
+            drone_flight(grid, terrain, frames, rng, **drone),
+        ][:robots]
+    return _multi_trajectories(platforms, grid, terrain, frames, rng, car, drone)
+
+
+def plan_trajectories(
+    world: str = "town",
+    sensor: str | None = None,
+    trajectory: str = "loop",
+    frames: int = 1000,
+    seed: int = 0,
+    preset: str = "default",
+    world_options: dict | None = None,
+    sensor_options: dict | None = None,
+    trajectory_options: dict | None = None,
+    kitti_poses=None,
+    stride: int = 1,
+    robots: int = 3,
+    platforms: tuple[str, ...] | None = None,
+    voxel: float = 0.0,
+    terrain: str | None = None,
+    workers: int = 1,
+    progress: bool = False,
+) -> list[Trajectory]:
+    """The trajectories (one per robot) ``simulate_sequence`` with these arguments drives, without building
+    the world's objects or ray-casting (milliseconds): poses, times and epochs, to check revisits.
+    workers / progress are accepted (and ignored) so that the same keyword arguments fit both."""
+    r = resolve_request(
+        world,
+        sensor,
+        trajectory,
+        frames,
+        seed,
+        preset,
+        world_options,
+        sensor_options,
+        trajectory_options,
+        kitti_poses,
+        stride,
+        robots,
+        platforms,
+        voxel,
+        terrain,
+    )
+    xy = read_kitti_path(r.pose_file, frames, stride)[0] if r.kind == "kitti" else None
+    ground, grid = world_layout(r.world_config, xy)
+    return robot_trajectories(r, grid, ground, frames, seed, stride, robots)
+
+
+def sequence_parameters(
+    world: str = "town",
+    sensor: str | None = None,
+    trajectory: str = "loop",
+    frames: int = 1000,
+    seed: int = 0,
+    preset: str = "default",
+    world_options: dict | None = None,
+    sensor_options: dict | None = None,
+    trajectory_options: dict | None = None,
+    kitti_poses=None,
+    stride: int = 1,
+    robots: int = 3,
+    platforms: tuple[str, ...] | None = None,
+    voxel: float = 0.0,
+    terrain: str | None = None,
+    workers: int = 1,
+    progress: bool = False,
+) -> dict:
+    """Everything that fixes what ``simulate_sequence`` (same arguments) writes, as world.json's
+    "parameters" holds it: a folder whose world.json has equal parameters need not be generated again
+    (same findernet version). Arguments that do not change the output (workers, progress) are ignored.
+    """
+    r = resolve_request(
+        world,
+        sensor,
+        trajectory,
+        frames,
+        seed,
+        preset,
+        world_options,
+        sensor_options,
+        trajectory_options,
+        kitti_poses,
+        stride,
+        robots,
+        platforms,
+        voxel,
+        terrain,
+    )
+    return request_parameters(r, world, trajectory, frames, seed, preset, stride, robots, voxel, terrain)
