@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from findernet.apps.slam import run_slam, write_slam_outputs
+from findernet.apps.slam import run_slam
+from findernet.apps.slam_outputs import write_slam_outputs
 from findernet.errors import ConfigError
 from findernet.eval.trajectory import align_trajectory, ate_rmse, umeyama_alignment, write_g2o
 from findernet.geometry import pose_error, relative_pose, rpy_matrix, se3, se3_inverse, transform_points

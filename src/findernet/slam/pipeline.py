@@ -6,6 +6,9 @@ Frames: every pose is a sensor pose in the odometry / map frame; a loop measurem
 keyframe b into keyframe a (``geometry.relative_pose`` convention), the ``BetweenFactorPose3(a, b, T_ab)``
 measurement. A GTSAM failure (RuntimeError from iSAM2) never escapes: the loop that caused it is dropped and the
 graph rebuilt from its factors, or, when even that fails, a ``SlamError`` stops the run.
+
+One module over 400 lines: ``SlamPipeline`` is one class over one iSAM2 graph, whose keyframing, loop gating
+and rebuilds share the graph, its estimate and its noise models.
 """
 
 from __future__ import annotations
