@@ -10,8 +10,6 @@ from pathlib import Path
 import numpy as np
 
 from findernet.apps.output import RunResult, figure, write_report
-from findernet.closure import ClosureConfig
-from findernet.config import DEMConfig
 from findernet.eval.closure import STAGES, SUCCESS_DEG, SUCCESS_M, evaluate_closure
 from findernet.eval.detection import MethodResult, evaluate_detection
 from findernet.eval.methods import MethodOptions
@@ -48,21 +46,10 @@ def run_detection(
     return RunResult(report, lines, files)
 
 
-def run_six_dof(
-    *,
-    sequence,
-    out,
-    levels="0,10,20,30,40,50,60",
-    methods: str = DEFAULT_METHODS,
-    exclusion: Exclusion = Exclusion(),
-    stride: int = 1,
-    max_frames: int | None = None,
-    seed: int = 0,
-    options: MethodOptions = MethodOptions(),
-    progress: bool = True,
-) -> RunResult:
-    """Every method at every roll / pitch level: OUT/report.json and Fig 11 in OUT/six_dof.png."""
-    report = evaluate_six_dof(sequence, levels, methods, exclusion, stride, max_frames, seed, options, progress)
+def run_six_dof(*, out, **options) -> RunResult:
+    """Every method at every roll / pitch level (``options``: those of ``eval.six_dof.evaluate_six_dof``):
+    OUT/report.json and Fig 11 in OUT/six_dof.png."""
+    report = evaluate_six_dof(**options)
     out = Path(out)
     files = [write_report(out, report), plot_levels(report, out / "six_dof.png")]
     lines = [
@@ -73,38 +60,12 @@ def run_six_dof(
     return RunResult(report, lines, files)
 
 
-def run_closure(
-    *,
-    sequence,
-    out,
-    model,
-    grid: DEMConfig,
-    model_name: str = "none",
-    weights=None,
-    config: ClosureConfig = ClosureConfig(),
-    exclusion: Exclusion = Exclusion(),
-    max_distance: float = 4.0,
-    max_pairs: int | None = None,
-    seed: int = 0,
-    negatives: int = 0,
-    progress: bool = True,
-) -> RunResult:
-    """Closure on the loop pairs of ``sequence`` (``model`` None: raw DEMs on ``grid``): OUT/report.json,
-    pairs.json, negatives.json (when any negative pair closed) and the error histograms in closure_errors.png."""
-    evaluation = evaluate_closure(
-        sequence,
-        model,
-        grid,
-        model_name,
-        weights,
-        config,
-        exclusion,
-        max_distance,
-        max_pairs,
-        seed,
-        negatives,
-        progress,
-    )
+def run_closure(*, out, **options) -> RunResult:
+    """Closure on the loop pairs of a sequence (``options``: those of ``eval.closure.evaluate_closure``):
+    OUT/report.json, pairs.json, negatives.json (when any negative pair closed) and the error histograms in
+    closure_errors.png."""
+    evaluation = evaluate_closure(**options)
+    max_distance = evaluation.report["config"]["max_distance_m"]
     report, out = evaluation.report, Path(out)
     files = [write_report(out, report), _write_rows(out / "pairs.json", evaluation.pairs)]
     if evaluation.negatives:
@@ -118,7 +79,7 @@ def run_closure(
     )
     return RunResult(
         report,
-        [*closure_lines(report, sequence, max_distance), f"wrote {out}/report.json and closure_errors.png"],
+        [*closure_lines(report, options["sequence"], max_distance), f"wrote {out}/report.json and closure_errors.png"],
         files,
     )
 

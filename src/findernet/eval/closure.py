@@ -205,7 +205,7 @@ def _false_accepts(sequence, cache, model, config: ClosureConfig, negatives: int
 
 
 def evaluate_closure(
-    sequence_path,
+    sequence,
     model,
     grid: DEMConfig,
     model_name: str = "none",
@@ -226,7 +226,7 @@ def evaluate_closure(
     """
     from tqdm import tqdm
 
-    sequence = Sequence.open(sequence_path)
+    sequence = Sequence.open(sequence)
     poses = sequence.require_poses()
     dem_only = replace(config, icp=False)
     all_pairs = loop_pairs(sequence.positions, sequence.frame_ids, sequence.times, exclusion, max_distance)

@@ -41,7 +41,7 @@ def level_rotations(n: int, level_deg: float, seed: int = 0) -> np.ndarray:
 
 
 def evaluate_six_dof(
-    sequence_path,
+    sequence,
     levels=(0, 10, 20, 30, 40, 50, 60),
     methods="findernet,scancontext,scancontext-levelled,m2dp",
     exclusion: Exclusion = Exclusion(),
@@ -54,7 +54,7 @@ def evaluate_six_dof(
     """Every method at every level; report with ``levels`` and one list per metric (docs/reports.md)."""
     levels = parse_levels(levels)
     sequence, indices, detectors, allowed, positions = prepare_run(
-        sequence_path, methods, exclusion, stride, max_frames, options
+        sequence, methods, exclusion, stride, max_frames, options
     )
     per_method = {m.name: {key: [] for key in METRICS} for m in detectors}
     failures = {m.name: [] for m in detectors}
@@ -69,7 +69,7 @@ def evaluate_six_dof(
     reference = evaluate_top1(np.full(len(indices), -1), np.full(len(indices), np.inf), positions, allowed)
     return json_safe(
         {
-            "sequence": str(sequence_path),
+            "sequence": str(sequence),
             "config": options.model,
             "levels": levels,
             "seed": seed,

@@ -5,10 +5,13 @@ generating it again."""
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
+from findernet.config import Config
 from findernet.errors import ConfigError
 from findernet.sim.sensors import PLATFORM_BOXES, get_sensor
 from findernet.sim.terrain import TERRAINS
@@ -75,24 +78,38 @@ def _parse_trajectory(trajectory: str) -> tuple[str, str | None]:
     raise ConfigError(f"unknown trajectory {trajectory!r}; choose loop, drone, multi or kitti:NN (kitti:PATH)")
 
 
-def resolve_request(
-    world: str,
-    sensor: str | None,
-    trajectory: str,
-    frames: int,
-    seed: int,
-    preset: str,
-    world_options: dict | None,
-    sensor_options: dict | None,
-    trajectory_options: dict | None,
-    kitti_poses,
-    stride: int,
-    robots: int,
-    platforms: tuple[str, ...] | None,
-    voxel: float,
-    terrain: str | None,
-) -> SimpleNamespace:
+@dataclass(frozen=True)
+class SimulationRequest(Config):
+    """What a simulate call asks for: every argument of ``simulate_sequence`` (which says what each means) but
+    the folder, the worker count and the progress bar, none of which changes what is written."""
+
+    world: str = "town"
+    sensor: str | None = None
+    trajectory: str = "loop"
+    frames: int = 1000
+    seed: int = 0
+    preset: str = "default"
+    world_options: dict | None = None
+    sensor_options: dict | None = None
+    trajectory_options: dict | None = None
+    kitti_poses: Path | str | None = None
+    stride: int = 1
+    robots: int = 3
+    platforms: tuple[str, ...] | None = None
+    voxel: float = 0.0
+    terrain: str | None = None
+
+
+def resolve_request(request: SimulationRequest) -> SimpleNamespace:
     """Check every argument and resolve it into the models simulate_sequence uses; ConfigError if bad."""
+    world, frames, preset, terrain, voxel, robots = (
+        request.world,
+        request.frames,
+        request.preset,
+        request.terrain,
+        request.voxel,
+        request.robots,
+    )
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     if world not in WORLD_STYLES:
@@ -103,10 +120,10 @@ def resolve_request(
         raise ConfigError(f"unknown terrain {terrain!r}; choose one of {', '.join(TERRAINS)}")
     if not voxel >= 0:
         raise ConfigError(f"voxel must be >= 0 (m; 0 = keep every point), got {voxel}")
-    kind, kitti_spec = _parse_trajectory(trajectory)
+    kind, kitti_spec = _parse_trajectory(request.trajectory)
     if kind == "multi" and robots not in (2, 3):
         raise ConfigError(f"multi needs 2 or 3 robots, got {robots}")
-    platforms = tuple(platforms or DEFAULT_PLATFORMS[:robots])
+    platforms = tuple(request.platforms or DEFAULT_PLATFORMS[:robots])
     if kind == "multi" and (len(platforms) != robots or not set(platforms) <= set(PLATFORMS)):
         raise ConfigError(
             f"multi needs one platform per robot from {PLATFORMS}, got {list(platforms)} for {robots} robots"
@@ -114,17 +131,19 @@ def resolve_request(
     mounts = platforms if kind == "multi" else ("drone",) if kind == "drone" else ("car",)  # one per robot
     settings = PRESETS[preset]
     flying = set(mounts) == {"drone"}
-    sensor_model = get_sensor(sensor or (DRONE_SENSOR if flying else settings["sensor"]), **(sensor_options or {}))
+    sensor_model = get_sensor(
+        request.sensor or (DRONE_SENSOR if flying else settings["sensor"]), **(request.sensor_options or {})
+    )
     world_config = WorldConfig.from_dict(
         {
             **settings["world"],
             **TERRAINS[terrain or "rolling"],
-            **(world_options or {}),
+            **(request.world_options or {}),
             "style": world,
-            "seed": int(seed),
+            "seed": int(request.seed),
         }
     )
-    traj_options = {**settings["trajectory"], **(trajectory_options or {})}
+    traj_options = {**settings["trajectory"], **(request.trajectory_options or {})}
     unknown = sorted(set(traj_options) - {"lane", "step", "altitude", "max_tilt_deg", "opening"})
     if unknown:
         raise ConfigError(
@@ -134,7 +153,7 @@ def resolve_request(
         )
     if traj_options.get("opening", "loops") not in OPENINGS:
         raise ConfigError(f"unknown route opening {traj_options['opening']!r}; choose one of {', '.join(OPENINGS)}")
-    pose_file = find_kitti_poses(kitti_spec, kitti_poses) if kind == "kitti" else None
+    pose_file = find_kitti_poses(kitti_spec, request.kitti_poses) if kind == "kitti" else None
     return SimpleNamespace(
         kind=kind,
         platforms=platforms,
@@ -146,41 +165,30 @@ def resolve_request(
     )
 
 
-def request_parameters(
-    r: SimpleNamespace,
-    world: str,
-    trajectory: str,
-    frames: int,
-    seed: int,
-    preset: str,
-    stride: int,
-    robots: int,
-    voxel: float,
-    terrain: str | None,
-) -> dict:
+def request_parameters(r: SimpleNamespace, request: SimulationRequest) -> dict:
+    """What world.json's "parameters" holds for a request (resolved into ``r``)."""
     out = {
-        "world": world,
-        "trajectory": trajectory,
-        "frames": int(frames),
-        "seed": int(seed),
-        "preset": preset,
-        "terrain": terrain or "rolling",
-        "voxel": float(voxel),
+        "world": request.world,
+        "trajectory": request.trajectory,
+        "frames": int(request.frames),
+        "seed": int(request.seed),
+        "preset": request.preset,
+        "terrain": request.terrain or "rolling",
+        "voxel": float(request.voxel),
         "world_config": r.world_config.to_dict(),
         "sensor": r.sensor.to_dict(),
         "trajectory_options": r.trajectory_options,
     }
     if r.kind == "kitti":
-        out.update(pose_file=str(r.pose_file), stride=int(stride))
+        out.update(pose_file=str(r.pose_file), stride=int(request.stride))
     if r.kind == "multi":
-        out.update(robots=int(robots), platforms=list(r.platforms))
+        out.update(robots=int(request.robots), platforms=list(r.platforms))
     return json.loads(json.dumps(out))  # as world.json holds it: tuples become lists
 
 
-def robot_trajectories(
-    r: SimpleNamespace, grid, terrain, frames: int, seed: int, stride: int, robots: int
-) -> list[Trajectory]:
+def robot_trajectories(r: SimpleNamespace, request: SimulationRequest, grid, terrain) -> list[Trajectory]:
     """The robots' trajectories in a world of this street grid (None on KITTI paths) and terrain."""
+    frames, seed, stride, robots = request.frames, request.seed, request.stride, request.robots
     world_config, traj_options, platforms = r.world_config, r.trajectory_options, r.platforms
     scene_change = world_config.scene_change > 0 or world_config.vegetation_change > 0
     rng = np.random.default_rng([int(seed), 0x7EA1])
@@ -221,88 +229,21 @@ def robot_trajectories(
     return _multi_trajectories(platforms, grid, terrain, frames, rng, car, drone)
 
 
-def plan_trajectories(
-    world: str = "town",
-    sensor: str | None = None,
-    trajectory: str = "loop",
-    frames: int = 1000,
-    seed: int = 0,
-    preset: str = "default",
-    world_options: dict | None = None,
-    sensor_options: dict | None = None,
-    trajectory_options: dict | None = None,
-    kitti_poses=None,
-    stride: int = 1,
-    robots: int = 3,
-    platforms: tuple[str, ...] | None = None,
-    voxel: float = 0.0,
-    terrain: str | None = None,
-    workers: int = 1,
-    progress: bool = False,
-) -> list[Trajectory]:
-    """The trajectories (one per robot) ``simulate_sequence`` with these arguments drives, without building
-    the world's objects or ray-casting (milliseconds): poses, times and epochs, to check revisits.
+def plan_trajectories(workers: int = 1, progress: bool = False, **request) -> list[Trajectory]:
+    """The trajectories (one per robot) ``simulate_sequence`` with these keyword arguments drives, without
+    building the world's objects or ray-casting (milliseconds): poses, times and epochs, to check revisits.
     workers / progress are accepted (and ignored) so that the same keyword arguments fit both."""
-    r = resolve_request(
-        world,
-        sensor,
-        trajectory,
-        frames,
-        seed,
-        preset,
-        world_options,
-        sensor_options,
-        trajectory_options,
-        kitti_poses,
-        stride,
-        robots,
-        platforms,
-        voxel,
-        terrain,
-    )
-    xy = read_kitti_path(r.pose_file, frames, stride)[0] if r.kind == "kitti" else None
+    request = SimulationRequest(**request)
+    r = resolve_request(request)
+    xy = read_kitti_path(r.pose_file, request.frames, request.stride)[0] if r.kind == "kitti" else None
     ground, grid = world_layout(r.world_config, xy)
-    return robot_trajectories(r, grid, ground, frames, seed, stride, robots)
+    return robot_trajectories(r, request, grid, ground)
 
 
-def sequence_parameters(
-    world: str = "town",
-    sensor: str | None = None,
-    trajectory: str = "loop",
-    frames: int = 1000,
-    seed: int = 0,
-    preset: str = "default",
-    world_options: dict | None = None,
-    sensor_options: dict | None = None,
-    trajectory_options: dict | None = None,
-    kitti_poses=None,
-    stride: int = 1,
-    robots: int = 3,
-    platforms: tuple[str, ...] | None = None,
-    voxel: float = 0.0,
-    terrain: str | None = None,
-    workers: int = 1,
-    progress: bool = False,
-) -> dict:
-    """Everything that fixes what ``simulate_sequence`` (same arguments) writes, as world.json's
+def sequence_parameters(workers: int = 1, progress: bool = False, **request) -> dict:
+    """Everything that fixes what ``simulate_sequence`` (same keyword arguments) writes, as world.json's
     "parameters" holds it: a folder whose world.json has equal parameters need not be generated again
     (same findernet version). Arguments that do not change the output (workers, progress) are ignored.
     """
-    r = resolve_request(
-        world,
-        sensor,
-        trajectory,
-        frames,
-        seed,
-        preset,
-        world_options,
-        sensor_options,
-        trajectory_options,
-        kitti_poses,
-        stride,
-        robots,
-        platforms,
-        voxel,
-        terrain,
-    )
-    return request_parameters(r, world, trajectory, frames, seed, preset, stride, robots, voxel, terrain)
+    request = SimulationRequest(**request)
+    return request_parameters(resolve_request(request), request)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from findernet.errors import ConfigError
 from findernet.runtime import __version__
-from findernet.sim.plan import ROBOT_NAMES, request_parameters, resolve_request, robot_trajectories
+from findernet.sim.plan import ROBOT_NAMES, SimulationRequest, request_parameters, resolve_request, robot_trajectories
 from findernet.sim.render import RenderJob, check_out_dir, init_worker, write_folder
 from findernet.sim.sensors import on_platform
 from findernet.sim.trajectories import (
@@ -26,27 +26,10 @@ from findernet.sim.trajectories import (
 from findernet.sim.worlds import build_world
 
 
-def simulate_sequence(
-    out_dir,
-    world: str = "town",
-    sensor: str | None = None,
-    trajectory: str = "loop",
-    frames: int = 1000,
-    seed: int = 0,
-    workers: int = 2,
-    preset: str = "default",
-    world_options: dict | None = None,
-    sensor_options: dict | None = None,
-    trajectory_options: dict | None = None,
-    kitti_poses=None,
-    stride: int = 1,
-    robots: int = 3,
-    platforms: tuple[str, ...] | None = None,
-    progress: bool = False,
-    voxel: float = 0.0,
-    terrain: str | None = None,
-) -> Path:
+def simulate_sequence(out_dir, workers: int = 2, progress: bool = False, **request) -> Path:
     """Simulate ``frames`` scans and write the KITTI-layout folder(s) under ``out_dir``; returns out_dir.
+
+    ``request``: the keyword arguments of ``SimulationRequest`` (findernet.sim.plan), all optional:
 
     world: town | suburb | park | forest; sensor: hdl64 | hdl32 | vlp16 | os0-128 | os1-64 | livox
     (default: the preset's; os0-128 when only drones fly);
@@ -63,36 +46,28 @@ def simulate_sequence(
     """
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
-    r = resolve_request(
-        world,
-        sensor,
-        trajectory,
-        frames,
-        seed,
-        preset,
-        world_options,
-        sensor_options,
-        trajectory_options,
-        kitti_poses,
-        stride,
-        robots,
-        platforms,
-        voxel,
-        terrain,
+    request = SimulationRequest(**request)
+    r = resolve_request(request)
+    parameters = request_parameters(r, request)
+    world, trajectory, frames, seed, voxel = (
+        request.world,
+        request.trajectory,
+        request.frames,
+        request.seed,
+        request.voxel,
     )
-    parameters = request_parameters(r, world, trajectory, frames, seed, preset, stride, robots, voxel, terrain)
     kind, mounts, sensor_model = r.kind, r.mounts, r.sensor
-    xy = read_kitti_path(r.pose_file, frames, stride)[0] if kind == "kitti" else None
+    xy = read_kitti_path(r.pose_file, frames, request.stride)[0] if kind == "kitti" else None
     out_dir = Path(out_dir)
     check_out_dir(out_dir)
 
     world_model = build_world(r.world_config, xy)
-    trajectories = robot_trajectories(r, world_model.grid, world_model.terrain, frames, seed, stride, robots)
+    trajectories = robot_trajectories(r, request, world_model.grid, world_model.terrain)
     meta = {
         "findernet_version": __version__,
         "generator": "findernet.sim",
         "seed": int(seed),
-        "preset": preset,
+        "preset": request.preset,
         "world_name": world,
         "trajectory_spec": trajectory,
         "voxel": float(voxel),
