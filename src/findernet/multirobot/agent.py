@@ -318,16 +318,15 @@ class Agent:
     def _incoming(self, via: str, sample) -> None:
         size = len(sample.payload)
         if size > wire.MAX_MESSAGE_BYTES:  # dropped before it is even copied out of Zenoh
-            self._inbox.put(
-                (
-                    "reject",
-                    str(sample.key_expr),
-                    size,
-                    f"oversized message: {size} bytes > limit {wire.MAX_MESSAGE_BYTES}",
-                )
+            self._put_reject(
+                str(sample.key_expr), size, f"oversized message: {size} bytes > limit {wire.MAX_MESSAGE_BYTES}"
             )
             return
         self._inbox.put(("keyframe", via, str(sample.key_expr), sample.payload.to_bytes(), _attachment(sample)))
+
+    def _put_reject(self, source: str, size: int, reason: str) -> None:
+        """Refuse a message from a Zenoh callback: the reason is logged and counted on the agent's own thread."""
+        self._inbox.put(("reject", source, size, reason))
 
     def _reply(self, reply) -> None:
         if reply.ok is not None:
@@ -336,13 +335,10 @@ class Agent:
     def _serve_keyframes(self, query) -> None:
         wanted = query.parameters.get("ids")
         if wanted is not None and not IDS_SELECTOR.fullmatch(wanted):
-            self._inbox.put(
-                (
-                    "reject",
-                    str(query.selector)[:200],
-                    len(wanted),
-                    f"catch-up query: ids must be 1 to {MAX_CATCH_UP_IDS} comma-separated decimal keyframe ids",
-                )
+            self._put_reject(
+                str(query.selector)[:200],
+                len(wanted),
+                f"catch-up query: ids must be 1 to {MAX_CATCH_UP_IDS} comma-separated decimal keyframe ids",
             )
             return
         with self._lock:
@@ -629,13 +625,8 @@ class Agent:
                 return
             sample, size = reply.ok, len(reply.ok.payload)
             if size > MAX_MANIFEST_BYTES:
-                self._inbox.put(
-                    (
-                        "reject",
-                        str(sample.key_expr),
-                        size,
-                        f"oversized manifest: {size} bytes > limit {MAX_MANIFEST_BYTES}",
-                    )
+                self._put_reject(
+                    str(sample.key_expr), size, f"oversized manifest: {size} bytes > limit {MAX_MANIFEST_BYTES}"
                 )
                 return
             self._inbox.put(("manifest", robot, str(sample.key_expr), sample.payload.to_bytes(), _attachment(sample)))
