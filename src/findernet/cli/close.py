@@ -29,10 +29,10 @@ def register(commands, experiment, evaluate):
     )
     add_closure_model(p)
     add_rerun(p)
-    p.set_defaults(func=run_close)
+    p.set_defaults(func=_run_close)
 
 
-def run_close(args):
+def _run_close(args):
     from findernet.apps import close
     from findernet.closure import ClosureConfig
 

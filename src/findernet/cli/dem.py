@@ -31,10 +31,10 @@ def register(commands, experiment, evaluate):
         default="local",
         help="heights above a local ground grid (robust to slopes) or above the fitted plane",
     )
-    p.set_defaults(func=run_dem, out_kind="any")
+    p.set_defaults(func=_run_dem, out_kind="any")
 
 
-def run_dem(args):
+def _run_dem(args):
     from findernet.apps import dem
     from findernet.config import DEMConfig
 

@@ -14,10 +14,10 @@ def register(commands, experiment, evaluate):
     p.add_argument("--seed", type=int, default=3, help="seed of the simulated world and drive (default 3)")
     p.add_argument("--frontend-only", action="store_true", help="only canonicalize and rasterize the KITTI frames")
     add_rerun(p)
-    p.set_defaults(func=run_demo)
+    p.set_defaults(func=_run_demo)
 
 
-def run_demo(args):
+def _run_demo(args):
     from findernet.apps import demo
 
     result = demo.run(out=args.out, frames=args.frames, seed=args.seed, full=not args.frontend_only, rerun=args.rerun)

@@ -83,10 +83,10 @@ def register(commands, experiment, evaluate):
     )
     add_device(p)
     add_rerun(p)
-    p.set_defaults(func=run_detect)
+    p.set_defaults(func=_run_detect)
 
 
-def run_detect(args):
+def _run_detect(args):
     from findernet.apps import detect
     from findernet.models import load_model
 

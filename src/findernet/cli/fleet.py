@@ -153,10 +153,10 @@ def _register_agent(commands):
     )
     p.add_argument("--events", type=Path, default=None, help="append machine-readable events (JSON lines) here")
     p.add_argument("-v", "--verbose", action="store_true", help="also log every keyframe received and catch-up")
-    p.set_defaults(func=run_agent)
+    p.set_defaults(func=_run_agent)
 
 
-def run_agent(args):
+def _run_agent(args):
     import logging
 
     from findernet.errors import ConfigError
@@ -233,10 +233,10 @@ def _register_keys(commands):
     p.add_argument("--robot", required=True, help="the robot's id (1-32 of A-Z a-z 0-9 _ -)")
     p.add_argument("--key", type=Path, required=True, metavar="FILE", help="private key file to create")
     p.add_argument("--trust", type=Path, default=None, metavar="FILE", help="trust file to add the public key to")
-    p.set_defaults(func=run_keys)
+    p.set_defaults(func=_run_keys)
 
 
-def run_keys(args):
+def _run_keys(args):
     from findernet.multirobot.signing import add_to_trust, generate_key, load_trust, public_key_text
     from findernet.multirobot.wire import check_robot_id
 

@@ -84,10 +84,10 @@ def register(commands, experiment, evaluate):
         help="write every scan voxel-downsampled to one point per M-metre voxel (sparse keyframe-like "
         "clouds; default 0 = every point)",
     )
-    p.set_defaults(func=run_simulate)
+    p.set_defaults(func=_run_simulate)
 
 
-def run_simulate(args):
+def _run_simulate(args):
     from findernet.sim import simulate_sequence
 
     trajectory_options = {}

@@ -159,10 +159,10 @@ def register(commands, experiment, evaluate):
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_rerun(p)
-    p.set_defaults(func=run_slam)
+    p.set_defaults(func=_run_slam)
 
 
-def run_slam(args):
+def _run_slam(args):
     from findernet.apps import slam
     from findernet.errors import ConfigError
     from findernet.models import load_model
