@@ -75,3 +75,10 @@ def test_required_options_may_come_from_the_file(tmp_path, capsys):
     config.write_text(f"sequence: {tmp_path / 'missing'}\nout: {tmp_path / 'o'}\n")
     assert main(["detect", "--config", str(config)]) == 2
     assert "missing" in _last_error(capsys)  # got past argparse's required check to the missing folder
+
+
+def test_threads_before_or_after_the_command(tmp_path):
+    for argv, expected in ((["--threads", "2", "close"], 2), (["--threads", "2", "close", "--threads", "1"], 1)):
+        out = tmp_path / f"t{expected}"
+        assert main([*argv, *SCANS, "--out", str(out), "--no-icp"]) == 0
+        assert yaml.safe_load((out / "config.yaml").read_text())["options"]["threads"] == expected
