@@ -6,25 +6,9 @@ from pathlib import Path
 import pytest
 
 from findernet.cli import OUTPUT_OPTIONS, build_parser, main
+from findernet.cli.settings import runnable_commands
 
-
-def _commands():
-    """(words, parser) of every runnable sub-command, e.g. (["eval", "closure"], its parser)."""
-    found = []
-
-    def walk(parser, words):
-        subparsers = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-        if not subparsers:
-            found.append((words, parser))
-            return
-        for name, child in subparsers[0].choices.items():
-            walk(child, [*words, name])
-
-    walk(build_parser(), [])
-    return found
-
-
-COMMANDS = _commands()
+COMMANDS = runnable_commands(build_parser())
 IDS = [" ".join(words) for words, _ in COMMANDS]
 
 

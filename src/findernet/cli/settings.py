@@ -25,8 +25,7 @@ def runnable_commands(parser) -> list[tuple[list[str], argparse.ArgumentParser]]
         for name, child in subparsers[0].choices.items():
             walk(child, [*words, name])
 
-    for name, child in next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices.items():
-        walk(child, [name])
+    walk(parser, [])
     return found
 
 
