@@ -161,7 +161,7 @@ def add_config_options(parser, config_class, helps: dict[str, str], types: dict 
     defaults = config_class()
     for name, help in helps.items():
         default = getattr(defaults, name)
-        kind = (types or {}).get(name) or {bool: None, int: integer(), float: number()}.get(type(default), str)
+        kind = (types or {}).get(name) or {int: integer(), float: number()}.get(type(default), str)
         flag = "--" + name.replace("_", "-")
         if isinstance(default, bool):
             parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=default, help=help)
