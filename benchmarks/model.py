@@ -1,6 +1,6 @@
 """Runtime of every FinderNet stage (seed 7.4) for the cpu and paper configurations, batch 1 and batched.
 
-    python benchmarks/model.py [--threads 2] [--repeat 5] [--batch 16] [--configs cpu paper] [--reduced-precision]
+    python benchmarks/model.py [--threads 2] [--repeat 5] [--batch 16] [--models cpu paper] [--reduced-precision]
                                [--out model.json]
 
 Milliseconds per call and per item, median of --repeat runs after one warm-up, random latents/DEMs
@@ -76,7 +76,7 @@ def stage_functions(model: FinderNet, batch: int, reduced: bool = False) -> dict
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--configs", nargs="+", default=["cpu", "paper"], choices=["cpu", "paper"])
+    parser.add_argument("--models", nargs="+", default=["cpu", "paper"], choices=["cpu", "paper"])
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--batch", type=int, default=16, help="batched size for cpu (paper uses batch // 8)")
@@ -98,7 +98,7 @@ def main(argv=None) -> int:
         "configs": {},
     }
     print(f"threads {args.threads}, baseline 512x512 matmul {results['baseline_ms']:.3f} ms")
-    for name in args.configs:
+    for name in args.models:
         model = FinderNet(ModelConfig.named(name)).eval()
         batched = args.batch if name == "cpu" else max(2, args.batch // 8)
         results["configs"][name] = {}

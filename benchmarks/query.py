@@ -1,6 +1,6 @@
 """Query latency and index-stage recall of the loop detector versus database size, against the exact index.
 
-    python benchmarks/query.py [--config cpu|paper] [--weights W] [--sizes 100,10000,100000] [--queries 20]
+    python benchmarks/query.py [--model cpu|paper] [--weights W] [--sizes 100,10000,100000] [--queries 20]
                                [--recall-queries 500] [--scans SEQ] [--sequence SEQ --stride 3] [--threads 1]
                                [--seed 0] [--store-dir DIR] [--out result.json]
 
@@ -65,13 +65,13 @@ DEFAULT_SCANS = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti
 def build_model(args) -> tuple[FinderNet, str]:
     """The shipped (or given) weights; a seeded random model when none ship yet (said in the output)."""
     try:
-        return load_model(args.config, weights=args.weights), str(args.weights or "shipped")
+        return load_model(args.model, weights=args.weights), str(args.weights or "shipped")
     except CheckpointError as exc:
         if args.weights is not None:
             raise
         torch.manual_seed(0)
         print(f"note: no shipped weights ({exc}); timing a randomly initialized model (seed 0)")
-        return FinderNet(ModelConfig.named(args.config)).eval(), "random-init"
+        return FinderNet(ModelConfig.named(args.model)).eval(), "random-init"
 
 
 def perturbed_scan(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -169,8 +169,8 @@ def measure_serving(args, path: Path) -> dict:
         __file__,
         "--serve",
         str(path),
-        "--config",
-        args.config,
+        "--model",
+        args.model,
         "--scans",
         str(args.scans),
         "--top-k",
@@ -238,7 +238,7 @@ def build_stores(
 def prepared_stores(args, model, real: list[PlaceRecord], store_dir: Path) -> tuple[list[Path], np.ndarray]:
     """``build_stores`` for this run's seed, sizes, scans and model (their own random stream, so that reused
     stores meet the same queries)."""
-    key = {"seed": args.seed, "scans": str(args.scans), "config": args.config, "weights": str(args.weights)}
+    key = {"seed": args.seed, "scans": str(args.scans), "config": args.model, "weights": str(args.weights)}
     return build_stores(model, real, sorted(args.sizes), store_dir, np.random.default_rng([args.seed, 0]), key)
 
 
@@ -422,7 +422,7 @@ def sequence_ap(args, model, workdir: Path) -> dict:
 def main(argv=None) -> int:
     limit_threads()  # single-threaded BLAS/OpenMP: numpy was imported before findernet
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", choices=["cpu", "paper"], default="cpu")
+    parser.add_argument("--model", choices=["cpu", "paper"], default="cpu")
     parser.add_argument("--weights", type=Path, default=None)
     parser.add_argument("--scans", type=Path, default=DEFAULT_SCANS, help="KITTI-layout folder of real scans")
     parser.add_argument("--sizes", type=lambda s: [int(v) for v in s.split(",")], default=[100, 10000, 100000])
@@ -479,7 +479,7 @@ def main(argv=None) -> int:
             print(json.dumps(serve_memory(args, model)))
             return 0
         print(
-            f"findernet {__version__}, config {args.config}, weights {weights}, torch threads "
+            f"findernet {__version__}, config {args.model}, weights {weights}, torch threads "
             f"{torch.get_num_threads()}, top-k {args.top_k}"
         )
         with tempfile.TemporaryDirectory() as workdir:
@@ -578,7 +578,7 @@ def main(argv=None) -> int:
     if args.out:
         result.update(
             {
-                "config": args.config,
+                "config": args.model,
                 "weights": weights,
                 "findernet_version": __version__,
                 "queries": args.queries,
