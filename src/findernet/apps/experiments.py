@@ -65,7 +65,6 @@ def run_dyt(
 ) -> RunResult:
     """Yaw error of both DYT variants: ``out``/report.json and, with an example to draw, fig9_dyt.png."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     result = dyt.run_dyt_experiment(
         sequence,
         pairs,
