@@ -17,14 +17,13 @@ except PackageNotFoundError:  # running from a source tree without installation
 
 
 def limit_threads(threads: int | None = None) -> int:
-    """Cap BLAS/OpenMP, torch intra-op and FAISS threads (default: $FINDERNET_THREADS or 1); returns the cap."""
+    """Cap BLAS/OpenMP and torch intra-op threads (default: $FINDERNET_THREADS or 1); returns the cap. FAISS,
+    imported later, runs on the OpenMP runtime torch loaded, so the cap holds for it too."""
     from threadpoolctl import threadpool_limits
 
     threads = int(threads or os.environ.get("FINDERNET_THREADS", "1"))
     threadpool_limits(limits=threads)
-    import faiss
     import torch
 
     torch.set_num_threads(threads)
-    faiss.omp_set_num_threads(threads)
     return threads
