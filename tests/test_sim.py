@@ -219,6 +219,7 @@ def test_hard_preset_uses_sparse_lidar_and_changing_look_alike_world(tmp_path):
         ({"trajectory": "kitti:/no/such/poses.txt"}, "does not exist"),
         ({"trajectory_options": {"speed": 2}}, "unknown trajectory options ['speed']"),
         ({"trajectory_options": {"step": 0}, "world_options": TINY}, "step must be positive"),
+        ({"trajectory_options": {"sensor_height": 0.1}, "world_options": TINY}, "sensor_height must be 0.2-5 m"),
         ({"trajectory": "multi", "robots": 4}, "multi needs 2 or 3 robots"),
         ({"trajectory": "multi", "robots": 2, "platforms": ("drone", "boat")}, "one platform per robot"),
         ({"trajectory": "multi", "robots": 2, "platforms": ("drone",)}, "one platform per robot"),
@@ -228,6 +229,19 @@ def test_bad_parameters_raise_clear_config_errors(tmp_path, kwargs, message):
     with pytest.raises(ConfigError) as info:
         simulate_sequence(tmp_path / "x", **{"frames": 2, "workers": 1, **kwargs})
     assert message in str(info.value)
+
+
+def test_car_sensor_height_sets_the_mount_above_the_ground():
+    from findernet.sim.plan import plan_trajectories
+
+    low, high = (
+        plan_trajectories(world="town", frames=20, seed=2, world_options=TINY, trajectory_options={"sensor_height": h})[
+            0
+        ]
+        for h in (0.8, 2.2)
+    )
+    np.testing.assert_allclose(high.poses[:, 2, 3] - low.poses[:, 2, 3], 1.4 * high.poses[:, 2, 2], atol=1e-9)
+    assert low.params["sensor_height"] == 0.8
 
 
 def test_unwritable_output_is_a_config_error(tmp_path):

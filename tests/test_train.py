@@ -123,3 +123,36 @@ def test_tiny_training_lowers_loss_and_resumes(sequence, tmp_path):
             resume=True,
             progress=False,
         )
+
+
+def test_visibility_masks_hide_a_sector_and_thin_cells():
+    from findernet.train.augment import sector_azimuths, visibility_masks
+
+    torch.manual_seed(0)
+    assert torch.equal(visibility_masks(3, 40, 0.0, 0.0), torch.ones(3, 1, 40, 40))
+    sectors = visibility_masks(200, 40, 1.0, 0.0)
+    hidden = 1 - sectors.mean(dim=(1, 2, 3))  # a 30-120 deg sector: 1/12-1/3 of the cells
+    assert hidden.min() > 0.06 and hidden.max() < 0.40  # a square grid: diagonal sectors hold more cells
+    azimuth = sector_azimuths(40)
+    for mask in sectors[:5, 0]:  # what is hidden is one contiguous arc of azimuths
+        angles = torch.sort(azimuth[mask == 0]).values
+        gaps = torch.diff(torch.cat([angles, angles[:1] + 2 * np.pi]))
+        assert (gaps > np.radians(10)).sum() == 1
+    thinned = visibility_masks(400, 40, 0.0, 0.5)
+    share = 1 - thinned.mean(dim=(1, 2, 3))
+    assert share.max() < 0.55 and 0.2 < share.mean() < 0.3  # uniform in [0, 0.5): mean 0.25
+    torch.manual_seed(3)
+    first = visibility_masks(4, 40, 0.5, 0.3)
+    torch.manual_seed(3)
+    assert torch.equal(first, visibility_masks(4, 40, 0.5, 0.3))
+
+
+def test_augmented_training_runs_and_checks_its_rates(sequence, tmp_path):
+    config = TrainConfig(**{**TINY.__dict__, "epochs": 1, "augment_occlusion": 0.5, "augment_sparsity": 0.4})
+    plain = TrainConfig(**{**TINY.__dict__, "epochs": 1})
+    augmented = train([sequence], None, tmp_path / "a", "cpu", config, progress=False)
+    baseline = train([sequence], None, tmp_path / "b", "cpu", plain, progress=False)
+    assert augmented["metrics"][0]["loss"] != baseline["metrics"][0]["loss"]  # the DEMs it saw differ
+    for bad in ({"augment_occlusion": 1.5}, {"augment_sparsity": 1.0}, {"augment_sparsity": -0.1}):
+        with pytest.raises(ConfigError, match="augment_"):
+            TrainConfig(**bad)

@@ -144,12 +144,12 @@ def resolve_request(request: SimulationRequest) -> SimpleNamespace:
         }
     )
     traj_options = {**settings["trajectory"], **(request.trajectory_options or {})}
-    unknown = sorted(set(traj_options) - {"lane", "step", "altitude", "max_tilt_deg", "opening"})
+    unknown = sorted(set(traj_options) - {"lane", "step", "sensor_height", "altitude", "max_tilt_deg", "opening"})
     if unknown:
         raise ConfigError(
             f"unknown trajectory options {unknown}; known: lane (car lane offsets, m), step (m/frame), "
-            "altitude (drone min, max m), max_tilt_deg (drone roll/pitch), opening (car routes: "
-            f"{' | '.join(OPENINGS)})"
+            "sensor_height (car mount above the ground, m), altitude (drone min, max m), max_tilt_deg (drone "
+            f"roll/pitch), opening (car routes: {' | '.join(OPENINGS)})"
         )
     if traj_options.get("opening", "loops") not in OPENINGS:
         raise ConfigError(f"unknown route opening {traj_options['opening']!r}; choose one of {', '.join(OPENINGS)}")
@@ -208,6 +208,7 @@ def robot_trajectories(r: SimpleNamespace, request: SimulationRequest, grid, ter
         "lane": tuple(traj_options.get("lane", (0.5, 2.0))),
         "step": traj_options.get("step", 0.9),
         "scene_change": scene_change,
+        **({"sensor_height": traj_options["sensor_height"]} if "sensor_height" in traj_options else {}),
         **({"opening": traj_options["opening"]} if "opening" in traj_options else {}),
     }
     drone = {

@@ -180,6 +180,8 @@ def car_loop(
         raise ConfigError(f"frames must be >= 1, got {frames}")
     if step <= 0:
         raise ConfigError(f"step must be positive (m per frame), got {step}")
+    if not 0.2 <= sensor_height <= 5.0:
+        raise ConfigError(f"sensor_height must be 0.2-5 m above the ground, got {sensor_height}")
     if not 0 <= lane[0] <= lane[1]:
         raise ConfigError(f"lane offsets must satisfy 0 <= min <= max, got {lane}")
     route = grid_route(grid, frames * step + 50.0, rng, start_block, prefix, opening)

@@ -27,6 +27,8 @@ class TrainConfig(Config):
     hard_after: int = 2  # epochs of random negatives before hard-negative mining
     hard_candidates: int = 8
     augment_rotation: bool = False
+    augment_occlusion: float = 0.0  # probability that a training DEM loses a random 30-120 deg sector
+    augment_sparsity: float = 0.0  # each training DEM loses a uniform random share below this of its cells
     val_exclusion: int = 50
     val_max_frames: int = 200
     val_candidates: int = 0  # 0: score every allowed pair; k > 0: re-rank the descriptor's top k
@@ -34,6 +36,11 @@ class TrainConfig(Config):
     seed: int = 0
 
     def __post_init__(self):
+        if not (0 <= self.augment_occlusion <= 1 and 0 <= self.augment_sparsity < 1):
+            raise ConfigError(
+                "TrainConfig: augment_occlusion must be in [0, 1] and augment_sparsity in [0, 1), got "
+                f"{self.augment_occlusion}, {self.augment_sparsity}"
+            )
         if self.epochs < 1 or self.batch_size < 1 or self.triplets_per_epoch < self.batch_size or self.val_every < 1:
             raise ConfigError(
                 "TrainConfig: epochs >= 1, batch_size >= 1, val_every >= 1 and "

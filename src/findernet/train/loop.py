@@ -218,6 +218,7 @@ def _train(
     from findernet.distributed import TrainingObjective, barrier, main_first, mean_over_ranks, parallel
     from findernet.models import FinderNet, ModelConfig, load_weights
     from findernet.models.dyt import rotate
+    from findernet.train.augment import visibility_masks
 
     share = ranks.share(config.batch_size)
     progress = progress and ranks.main
@@ -266,6 +267,14 @@ def _train(
             else:
                 negatives_idx = [(s, int(ns[0])) for s, _, _, ns in chunk]
             negatives = _batch(train_data, negatives_idx).to(device)
+            if config.augment_occlusion or config.augment_sparsity:  # drawn for the global batch, like the yaw
+                anchors, positives, negatives = (
+                    dems
+                    * visibility_masks(
+                        config.batch_size, dems.shape[-1], config.augment_occlusion, config.augment_sparsity
+                    )[share].to(device)
+                    for dems in (anchors, positives, negatives)
+                )
             if config.augment_rotation:  # drawn for the global batch, so every process count turns alike
                 yaw = torch.rand(config.batch_size, device=device)[share] * (2 * math.pi) - math.pi
                 anchors = rotate(anchors, yaw)
