@@ -156,3 +156,65 @@ def test_augmented_training_runs_and_checks_its_rates(sequence, tmp_path):
     for bad in ({"augment_occlusion": 1.5}, {"augment_sparsity": 1.0}, {"augment_sparsity": -0.1}):
         with pytest.raises(ConfigError, match="augment_"):
             TrainConfig(**bad)
+
+
+def test_descriptor_term_adds_a_hinge_on_the_global_descriptors(sequence):
+    from findernet.distributed import TrainingObjective
+    from findernet.models import FinderNet, ModelConfig
+
+    torch.manual_seed(0)
+    model = FinderNet(ModelConfig.cpu())
+    data = load_sequence(sequence, model.config.dem, progress=False)
+    dems = torch.from_numpy(data.dems[[0, 2, 20]].astype(np.float32))[:, None]
+    anchors, positives, negatives = dems[[0]], dems[[1]], dems[[2]]
+    plain = TrainingObjective(model, 1.0, 1.0)(anchors, positives, negatives)
+    objective = TrainingObjective(model, 1.0, 1.0, descriptor_weight=2.0, descriptor_margin=0.05)
+    loss, triplet, recon = objective(anchors, positives, negatives)
+    assert torch.equal(triplet, plain[1]) and torch.equal(recon, plain[2])
+    da, dp, dn = model.global_descriptor(model.encode(dems))
+    hinge = torch.relu(((da - dp) ** 2).sum() - ((da - dn) ** 2).sum() + 0.05) / 0.05
+    torch.testing.assert_close(loss, plain[0] + 2.0 * hinge)
+    swapped = objective(anchors, negatives, positives)[0]  # the far scan as the positive: a larger hinge
+    assert swapped > loss
+    with pytest.raises(ConfigError, match="descriptor_margin"):
+        TrainConfig(descriptor_margin=0.0)
+
+
+def test_threshold_at_precision_takes_the_largest_precise_threshold():
+    from findernet.eval.metrics import PRCurve
+    from findernet.train import recipe
+
+    curve = PRCurve(
+        thresholds=np.array([1.0, 2.0, 3.0, 4.0, 5.0]),
+        precision=np.array([1.0, 0.98, 0.995, 0.9, 0.8]),  # not monotone: a precise stretch after a dip
+        recall=np.array([0.1, 0.3, 0.5, 0.7, 0.9]),
+    )
+    assert recipe.threshold_at_precision(curve, 0.99) == 3.0
+    assert recipe.threshold_at_precision(curve, 0.9) == 4.0
+    with pytest.raises(ConfigError, match="no threshold reaches precision 0.999 on dev"):
+        recipe.threshold_at_precision(PRCurve(curve.thresholds, curve.precision * 0.99, curve.recall), 0.999, "dev")
+
+
+def test_a_checkpoint_from_before_a_new_setting_resumes_with_its_default(sequence, tmp_path):
+    import json
+
+    one = TrainConfig(**{**TINY.__dict__, "epochs": 1, "hard_after": 5})
+    train([sequence], None, tmp_path, "cpu", one, progress=False)
+    state = json.loads((tmp_path / "state.json").read_text())
+    for newer in ("augment_occlusion", "augment_sparsity", "descriptor_weight", "descriptor_margin"):
+        del state["train_config"][newer]  # as an older findernet wrote it
+    (tmp_path / "state.json").write_text(json.dumps(state))
+    two = TrainConfig(**{**one.__dict__, "epochs": 2})
+    assert [
+        r["epoch"] for r in train([sequence], None, tmp_path, "cpu", two, resume=True, progress=False)["metrics"]
+    ] == [1, 2]
+    with pytest.raises(ConfigError, match="other settings"):  # a non-default value of the new field still differs
+        train(
+            [sequence],
+            None,
+            tmp_path,
+            "cpu",
+            TrainConfig(**{**two.__dict__, "augment_sparsity": 0.3}),
+            resume=True,
+            progress=False,
+        )

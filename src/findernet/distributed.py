@@ -128,18 +128,28 @@ def mean_over_ranks(values: np.ndarray, ranks: Ranks) -> np.ndarray:
 
 
 class TrainingObjective(nn.Module):
-    """Triplet margin + weighted reconstruction loss of a batch, the step DistributedDataParallel wraps.
+    """Triplet margin + weighted reconstruction loss of a batch, the step DistributedDataParallel wraps; with
+    ``descriptor_weight`` > 0 also a triplet term on the global descriptors (squared L2 of the unit vectors,
+    margin ``descriptor_margin``, divided by it), so that the candidate stage learns to rank places too.
 
-    Both terms are means over the batch, so averaging the ranks' gradients of their equal shares gives the
+    Every term is a mean over the batch, so averaging the ranks' gradients of their equal shares gives the
     gradient of the global batch's loss, the same as one process (the model has GroupNorm, no BatchNorm).
     """
 
-    def __init__(self, model: nn.Module, margin: float, recon_weight: float):
+    def __init__(
+        self,
+        model: nn.Module,
+        margin: float,
+        recon_weight: float,
+        descriptor_weight: float = 0.0,
+        descriptor_margin: float = 0.02,
+    ):
         super().__init__()
         self.model, self.margin, self.recon_weight = model, margin, recon_weight
+        self.descriptor_weight, self.descriptor_margin = descriptor_weight, descriptor_margin
 
     def forward(self, anchors: torch.Tensor, positives: torch.Tensor, negatives: torch.Tensor):
-        """(loss, triplet loss, reconstruction loss) of the batch."""
+        """(loss, triplet loss, reconstruction loss) of the batch; the loss includes the descriptor term."""
         model = self.model
         dems = torch.cat([anchors, positives, negatives])
         latents = model.encode(dems)
@@ -147,7 +157,14 @@ class TrainingObjective(nn.Module):
         la, lp, ln = latents.split(len(anchors))
         d_ap, d_an = model.distance(torch.cat([la, la]), torch.cat([lp, ln])).split(len(anchors))
         triplet = F.relu(d_ap - d_an + self.margin).mean()
-        return triplet + self.recon_weight * recon, triplet, recon
+        loss = triplet + self.recon_weight * recon
+        if self.descriptor_weight > 0:
+            da, dp, dn = model.global_descriptor(latents).split(len(anchors))
+            gap = ((da - dp) ** 2).sum(1) - ((da - dn) ** 2).sum(1)
+            loss = (
+                loss + self.descriptor_weight * (F.relu(gap + self.descriptor_margin) / self.descriptor_margin).mean()
+            )
+        return loss, triplet, recon
 
 
 def parallel(objective: TrainingObjective, ranks: Ranks, device: torch.device) -> nn.Module:

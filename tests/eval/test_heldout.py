@@ -24,14 +24,17 @@ from findernet.eval.heldout import (
 )
 from findernet.io import Sequence
 from findernet.sim import plan_trajectories
-from findernet.train import RECIPE_SEQUENCES
+from findernet.train import RECIPE_CALIBRATION, RECIPE_SEQUENCES
 
 
 def test_held_out_sets_are_disjoint_from_the_training_recipe():
-    assert_disjoint()  # defaults: every set against train.RECIPE_SEQUENCES
+    assert_disjoint()  # defaults: every set against the recipe's training, validation and calibration sequences
     assert_disjoint(HELD_OUT_SETS, RECIPE_SEQUENCES)
-    assert {t["seed"] for t in training_specs()} == {spec["seed"] for _, spec in RECIPE_SEQUENCES}
-    assert all(s.seed >= 100 for s in all_sets())
+    recipe = RECIPE_SEQUENCES + RECIPE_CALIBRATION
+    assert {t["seed"] for t in training_specs()} == {spec["seed"] for _, spec in recipe}
+    assert len({spec["seed"] for _, spec in recipe}) == len(recipe)  # no two recipe sequences share a world
+    assert all(100 <= s.seed < 300 for s in all_sets())
+    assert all(spec["seed"] >= 300 for _, spec in recipe)
     assert len({s.name for s in all_sets()}) == len({s.seed for s in all_sets()}) == len(all_sets())
 
 
@@ -45,9 +48,14 @@ def test_adding_a_held_out_spec_to_the_recipe_is_caught():
     with pytest.raises(HeldOutOverlapError, match="same seed 101"):
         assert_disjoint(recipe=[*RECIPE_SEQUENCES, ("train_park", dict(world="park", sensor="vlp16", seed=101))])
     # and a held-out set reusing a training seed is caught the other way round
-    town11 = HeldOutSet("heldout_town11", dict(world="suburb", sensor="hdl32", trajectory="loop", frames=50, seed=11))
-    with pytest.raises(HeldOutOverlapError, match="train_town_hdl64_loop"):
-        assert_disjoint([town11])
+    town301 = HeldOutSet(
+        "heldout_town301", dict(world="suburb", sensor="hdl32", trajectory="loop", frames=50, seed=301)
+    )
+    with pytest.raises(HeldOutOverlapError, match="corpus_town_hdl64"):
+        assert_disjoint([town301])
+    park322 = HeldOutSet("heldout_park322", dict(world="park", sensor="hdl32", trajectory="loop", frames=50, seed=322))
+    with pytest.raises(HeldOutOverlapError, match="dev_park_vlp16_change"):  # calibration sets count too
+        assert_disjoint([park322])
     with pytest.raises(ConfigError, match="unknown post-processing"):
         HeldOutSet("bad", dict(seed=200), post={"blur": 1})
 

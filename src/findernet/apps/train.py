@@ -11,10 +11,12 @@ from pathlib import Path
 from findernet.apps.output import RunResult, figure, write_report
 from findernet.train import (
     RECIPE_HALF,
+    RECIPE_SEQUENCES,
     RECIPE_TRAINING,
     WEIGHTS_FILE,
     TrainConfig,
     calibrate_decoder,
+    calibrate_threshold,
     model_card,
     recipe_data,
     train,
@@ -109,7 +111,8 @@ def run_recipe(
 
     out = Path(out)
     folders = recipe_data(Path(data) if data else out / "data")
-    train_folders, val_folder = folders[:-1], folders[-1]
+    count = len(RECIPE_SEQUENCES)
+    train_folders, val_folder, calibration = folders[: count - 1], folders[count - 1], folders[count:]
     install = Path(install) if install else WEIGHTS_DIR
     cards, lines, files = {}, [], []
     for name in models:
@@ -131,6 +134,11 @@ def run_recipe(
         weights.chmod(0o644)  # safetensors writes owner-only files; the package's data must be readable
         command = f"findernet recipe --out {out} --threads {torch.get_num_threads()}"
         cards[name] = model_card(name, report, RECIPE_HALF[name], command, model.config.to_dict())
+        cards[name]["detection_threshold"] = {
+            **calibrate_threshold(weights, [val_folder, *calibration], model=name),
+            "measured_on": "the validation sequence and RECIPE_CALIBRATION (simulated, never trained on)",
+            "command": "findernet.train.calibrate_threshold (run by the recipe after training)",
+        }
         card = install / f"{name}.json"
         card.write_text(json.dumps(cards[name], indent=1))
         curves = shutil.copy(out / name / CURVES_FILE, out / f"{name}_curves.png")

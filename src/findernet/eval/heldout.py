@@ -1,12 +1,13 @@
 """Held-out simulated evaluation sets: a fixed, code-listed registry the training recipe never uses (issue #14).
 
-Each ``HeldOutSet`` names one ``simulate_sequence`` call and holds out one thing the training recipe
-(``findernet.train.RECIPE_SEQUENCES``: town / HDL-64 and suburb / VLP-16 loops, an OS0-128 drone,
-seeds 11-14) never shows: a new sensor, sparse keyframe-like clouds, lane-change revisits, a world
-changed between visits, hilly ground, a limited-field-of-view solid-state sensor. Every set has its own
-seed >= 100; ``assert_disjoint`` raises when a set shares a seed (hence a street grid, terrain and
-route) or a name with the recipe. The sets are small (300 frames in a 2 x 2-block world: about a minute
-on one core) but drive real revisits (>= 20 queries closer than 4 m to a scan > 50 frames earlier).
+Each ``HeldOutSet`` names one ``simulate_sequence`` call on a world and route the training recipe
+(``findernet.train.RECIPE_SEQUENCES``: town, suburb, park and forest drives with HDL-64E, VLP-16 and
+OS0-128 sensors, 0.3-0.8 m voxels, scene change, drones; seeds 301-320) never saw, and most hold out a
+factor it never shows (``holds_out``): a new sensor, 1 m keyframes, 3-4 m lane changes, hilly ground, a
+limited-field-of-view solid-state sensor. Every set has its own seed (100-299); ``assert_disjoint`` raises
+when a set shares a seed (hence a street grid, terrain and route) or a name with the recipe. The sets are
+small (300 frames in a 2 x 2-block world: about a minute on one core) but drive real revisits (>= 20
+queries closer than 4 m to a scan > 50 frames earlier).
 ``SMALL_SETS`` are two 60-frame sets for the default test suite (seconds).
 
     from findernet.eval.heldout import HELD_OUT_SETS, materialise
@@ -102,7 +103,7 @@ HELD_OUT_SETS: tuple[HeldOutSet, ...] = (
         post={"voxel": 1.0},
         description="HDL-64E scans voxel-downsampled to one centroid per 1 m voxel (~2.5-4.5k points), one keyframe "
         "every 1.5 m: same- and opposite-direction revisits.",
-        holds_out="sparse keyframe-like clouds (training: raw ~100k-point sweeps every 0.9 m)",
+        holds_out="1 m voxels, a keyframe every 1.5 m (training: 0.3-0.8 m voxels, at most 1.2 m apart)",
     ),
     HeldOutSet(
         "heldout_lane_change_town",
@@ -117,7 +118,7 @@ HELD_OUT_SETS: tuple[HeldOutSet, ...] = (
         ),
         description="HDL-64E: a block loop, a U-turn and the loop driven backwards in the other lane; every "
         "revisit is opposite-direction and 3-3.8 m sideways.",
-        holds_out="lane-change revisits: opposite direction, 3-4 m sideways (training: mostly same lane)",
+        holds_out="lane-change revisits: opposite direction, 3-4 m sideways (training: 0.5-2 m lane offsets)",
     ),
     HeldOutSet(
         "heldout_scene_change_suburb",
@@ -132,7 +133,7 @@ HELD_OUT_SETS: tuple[HeldOutSet, ...] = (
         description="HDL-64E in a suburb whose second half (frames 150+) sees 60 % of parked cars removed / moved "
         "/ added and 50 % of bushes and tree crowns cut down, pruned or grown: every revisit crosses "
         "the change.",
-        holds_out="scene change between visits: parked cars and vegetation (training: a static world)",
+        holds_out="its world and route only: scene and vegetation change are in the training recipe",
     ),
     HeldOutSet(
         "heldout_hilly_suburb",
@@ -180,7 +181,7 @@ SMALL_SETS: tuple[HeldOutSet, ...] = (
         post={"voxel": 0.8},
         description="60 frames round one 12 m suburb block, OS1-64 scans voxel-downsampled (0.8 m), hilly ground, "
         "vegetation changed in the second half.",
-        holds_out="sensor + sparse clouds + hills + vegetation change (tiny test set)",
+        holds_out="sensor + hills; sparse clouds and vegetation change are in training (tiny test set)",
         small=True,
     ),
 )
@@ -217,9 +218,12 @@ def _spec_key(name: str, spec: dict) -> dict:
 
 
 def training_specs(recipe=None) -> list[dict]:
-    """The recipe's sequences as dicts (name, world, sensor, seed, trajectory); default: train.RECIPE_SEQUENCES."""
+    """The recipe's sequences as dicts (name, world, sensor, seed, trajectory); default: the training, validation
+    and calibration sequences (train.RECIPE_SEQUENCES + train.RECIPE_CALIBRATION)."""
     if recipe is None:
-        from findernet.train import RECIPE_SEQUENCES as recipe
+        from findernet.train import RECIPE_CALIBRATION, RECIPE_SEQUENCES
+
+        recipe = RECIPE_SEQUENCES + RECIPE_CALIBRATION
     return [_spec_key(name, spec) for name, spec in recipe]
 
 
@@ -234,10 +238,11 @@ def assert_disjoint(held_out=None, recipe=None) -> None:
     """Raise HeldOutOverlapError if any held-out set overlaps a training sequence.
 
     held_out: HeldOutSets or (name, simulate kwargs) pairs (default: HELD_OUT_SETS + SMALL_SETS); recipe:
-    (name, kwargs) pairs (default: ``findernet.train.RECIPE_SEQUENCES``). Overlap = the same name, the same
-    (world, sensor, seed), or the same world family and seed. Every grid world (town, suburb, park,
-    forest) is one family: the street grid, the terrain and the route are drawn from the seed alone, so a
-    suburb and a town of one seed share their streets and drive; any shared seed is therefore an overlap.
+    (name, kwargs) pairs (default: ``findernet.train.RECIPE_SEQUENCES`` + ``RECIPE_CALIBRATION``). Overlap =
+    the same name, the same (world, sensor, seed), or the same world family and seed. Every grid world (town,
+    suburb, park, forest) is one family: the street grid, the terrain and the route are drawn from the seed
+    alone, so a suburb and a town of one seed share their streets and drive; any shared seed is therefore an
+    overlap.
     """
     sets = [_as_pair(item) for item in (all_sets() if held_out is None else held_out)]
     training = training_specs(recipe)

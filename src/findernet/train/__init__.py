@@ -18,11 +18,13 @@ from findernet.train.config import TrainConfig
 from findernet.train.data import TrainingSequence, TripletMiner, load_sequence
 from findernet.train.loop import OPTIMIZER_FILE, STATE_FILE, STATE_FORMAT, WEIGHTS_FILE, train, validation_ap
 from findernet.train.recipe import (
+    RECIPE_CALIBRATION,
     RECIPE_HALF,
     RECIPE_NOTES,
     RECIPE_SEQUENCES,
     RECIPE_TRAINING,
     calibrate_decoder,
+    calibrate_threshold,
     measure_decoder_offset,
     model_card,
     recipe_data,
@@ -40,6 +42,7 @@ __all__ = [
     "OPTIMIZER_FILE",
     "STATE_FILE",
     "RECIPE_SEQUENCES",
+    "RECIPE_CALIBRATION",
     "RECIPE_TRAINING",
     "RECIPE_HALF",
     "RECIPE_NOTES",
@@ -47,4 +50,5 @@ __all__ = [
     "model_card",
     "measure_decoder_offset",
     "calibrate_decoder",
+    "calibrate_threshold",
 ]

@@ -19,6 +19,8 @@ class TrainConfig(Config):
     weight_decay: float = 1e-4
     margin: float = 1.0
     recon_weight: float = 1.0
+    descriptor_weight: float = 0.0  # weight of the global descriptor's triplet term (0: not trained directly)
+    descriptor_margin: float = 0.02  # its margin, on squared distances of unit descriptors (0-4)
     positive_m: float = 3.0
     negative_m: float = 20.0
     positive_gap: int = 2  # frames: a positive is never the anchor's immediate neighbour
@@ -36,6 +38,11 @@ class TrainConfig(Config):
     seed: int = 0
 
     def __post_init__(self):
+        if self.descriptor_weight < 0 or self.descriptor_margin <= 0:
+            raise ConfigError(
+                "TrainConfig: descriptor_weight >= 0 and descriptor_margin > 0 required, got "
+                f"{self.descriptor_weight}, {self.descriptor_margin}"
+            )
         if not (0 <= self.augment_occlusion <= 1 and 0 <= self.augment_sparsity < 1):
             raise ConfigError(
                 "TrainConfig: augment_occlusion must be in [0, 1] and augment_sparsity in [0, 1), got "

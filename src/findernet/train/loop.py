@@ -126,7 +126,9 @@ def _resume(out_dir: Path, model, optimizer, config: TrainConfig, mconfig) -> tu
 
     state_path = out_dir / STATE_FILE
     state = json.loads(state_path.read_text())
-    saved, wanted = _training_settings(state.get("train_config", {})), _training_settings(config.to_dict())
+    # a field the checkpoint lacks came later, and its default is how that checkpoint was trained
+    saved = _training_settings({**TrainConfig().to_dict(), **state.get("train_config", {})})
+    wanted = _training_settings(config.to_dict())
     if state.get("format") != STATE_FORMAT or saved != wanted or state.get("model_config") != mconfig.to_dict():
         raise ConfigError(
             f"{state_path}: the checkpoint was made with other settings (only --epochs and "
@@ -239,7 +241,10 @@ def _train(
         rows, start_epoch, wall_before = _resume(out_dir, model, optimizer, config, mconfig)
     elif init_weights is not None:
         load_weights(model, init_weights)
-    objective = parallel(TrainingObjective(model, config.margin, config.recon_weight), ranks, device)
+    objective = TrainingObjective(
+        model, config.margin, config.recon_weight, config.descriptor_weight, config.descriptor_margin
+    )
+    objective = parallel(objective, ranks, device)
 
     started = time.perf_counter()
     for epoch in range(start_epoch, config.epochs):

@@ -3,6 +3,7 @@ offset measured on the validation sequence after training (``findernet recipe``,
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -12,15 +13,158 @@ from findernet.errors import ConfigError
 from findernet.train.config import TrainConfig
 from findernet.train.data import load_sequence
 
-# The shipped weights' data: simulator sequences (name, simulate_sequence arguments); the last is validation.
+# The shipped weights' data (issue #15): simulated sequences randomized across world styles, sensors, mounting
+# heights, voxel sizes, ray dropout, range noise, scene and vegetation change, route openings and drones; the last
+# is validation. Kept out on purpose, so that the held-out sets (findernet.eval.heldout) still test them: the
+# HDL-32E, OS1-64 and Livox-like sensors, 1 m voxels, 3-4 m lane changes and hilly ground; every seed (301-320)
+# differs from theirs (a test).
+_BLOCKS = {"blocks": 3, "block_size": (40.0, 70.0)}
+_DRONE_BLOCKS = {"blocks": 3, "block_size": (45.0, 60.0)}
 RECIPE_SEQUENCES = [
-    ("train_town_hdl64_loop", dict(world="town", sensor="hdl64", trajectory="loop", frames=500, seed=11)),
-    ("train_suburb_vlp16_loop", dict(world="suburb", sensor="vlp16", trajectory="loop", frames=500, seed=12)),
-    ("train_town_os0_drone", dict(world="town", sensor="os0-128", trajectory="drone", frames=200, seed=13)),
-    ("val_town_hdl64_loop", dict(world="town", sensor="hdl64", trajectory="loop", frames=500, seed=14)),
+    ("corpus_town_hdl64", dict(world="town", sensor="hdl64", frames=400, seed=301, world_options=_BLOCKS)),
+    (
+        "corpus_suburb_vlp16_change",
+        dict(
+            world="suburb",
+            sensor="vlp16",
+            frames=400,
+            seed=302,
+            world_options={**_BLOCKS, "scene_change": 0.4, "vegetation_change": 0.3},
+        ),
+    ),
+    (
+        "corpus_park_vlp16_voxel",
+        dict(world="park", sensor="vlp16", frames=400, seed=303, voxel=0.5, world_options=_BLOCKS),
+    ),
+    (
+        "corpus_forest_hdl64_voxel",
+        dict(world="forest", sensor="hdl64", frames=400, seed=304, voxel=0.3, world_options=_BLOCKS),
+    ),
+    (
+        "corpus_town_os0_low_reverse",
+        dict(
+            world="town",
+            sensor="os0-128",
+            frames=400,
+            seed=305,
+            voxel=0.6,
+            world_options=_BLOCKS,
+            trajectory_options={"sensor_height": 1.0, "opening": "reverse"},
+        ),
+    ),
+    (
+        "corpus_suburb_hard_voxel",
+        dict(world="suburb", sensor="hdl64", preset="hard", frames=400, seed=306, voxel=0.4, world_options=_BLOCKS),
+    ),
+    (
+        "corpus_town_vlp16_noisy_low",
+        dict(
+            world="town",
+            sensor="vlp16",
+            frames=400,
+            seed=307,
+            world_options=_BLOCKS,
+            sensor_options={"dropout": 0.15, "range_noise": 0.05},
+            trajectory_options={"sensor_height": 0.8},
+        ),
+    ),
+    (
+        "corpus_suburb_os0_keyframes",
+        dict(
+            world="suburb",
+            sensor="os0-128",
+            frames=400,
+            seed=308,
+            voxel=0.8,
+            world_options=_BLOCKS,
+            trajectory_options={"step": 1.2},
+        ),
+    ),
+    (
+        "corpus_park_hdl64_high_reverse",
+        dict(
+            world="park",
+            sensor="hdl64",
+            frames=400,
+            seed=309,
+            world_options={**_BLOCKS, "vegetation_change": 0.5},
+            trajectory_options={"sensor_height": 2.2, "opening": "reverse"},
+        ),
+    ),
+    (
+        "corpus_town_hdl64_parked_voxel",
+        dict(
+            world="town",
+            sensor="hdl64",
+            frames=400,
+            seed=310,
+            voxel=0.5,
+            world_options={**_BLOCKS, "parked_cars": 1.5, "scene_change": 0.6},
+        ),
+    ),
+    ("corpus_town_drone", dict(world="town", trajectory="drone", frames=250, seed=311, world_options=_DRONE_BLOCKS)),
+    (
+        "corpus_suburb_drone_low",
+        dict(
+            world="suburb",
+            trajectory="drone",
+            frames=250,
+            seed=312,
+            world_options=_DRONE_BLOCKS,
+            trajectory_options={"altitude": (3.0, 12.0), "max_tilt_deg": 35.0},
+        ),
+    ),
+    (
+        "val_suburb_vlp16_voxel_reverse",
+        dict(
+            world="suburb",
+            sensor="vlp16",
+            frames=400,
+            seed=320,
+            voxel=0.6,
+            world_options=_BLOCKS,
+            trajectory_options={"sensor_height": 1.2, "opening": "reverse"},
+        ),
+    ),
+]
+# Development sets beside the validation sequence: the detector's threshold is calibrated on the three (and
+# training variants were compared on them), never on real scans or the held-out sets.
+RECIPE_CALIBRATION = [
+    (
+        "dev_town_os0_keyframes_low",
+        dict(
+            world="town",
+            sensor="os0-128",
+            frames=400,
+            seed=321,
+            voxel=0.7,
+            world_options=_BLOCKS,
+            trajectory_options={"sensor_height": 0.9, "opening": "reverse"},
+        ),
+    ),
+    (
+        "dev_park_vlp16_change",
+        dict(
+            world="park",
+            sensor="vlp16",
+            frames=400,
+            seed=322,
+            voxel=0.4,
+            world_options={**_BLOCKS, "vegetation_change": 0.4, "scene_change": 0.4},
+        ),
+    ),
 ]
 RECIPE_TRAINING = {
-    "cpu": TrainConfig(epochs=8, batch_size=8, triplets_per_epoch=384, val_max_frames=150, val_candidates=10, seed=0),
+    "cpu": TrainConfig(
+        epochs=12,
+        batch_size=8,
+        triplets_per_epoch=512,
+        augment_occlusion=0.5,
+        augment_sparsity=0.5,
+        val_max_frames=150,
+        val_candidates=10,
+        seed=0,
+    ),
     "paper": TrainConfig(
         epochs=10,
         batch_size=2,
@@ -44,11 +188,12 @@ RECIPE_NOTES = {
 
 
 def recipe_data(data_dir: Path, progress: bool = True) -> list[Path]:
-    """Simulate the recipe's sequences into data_dir (skipping those already there)."""
+    """Simulate the recipe's sequences and its calibration sets into data_dir (skipping those already there);
+    returns the folders in RECIPE_SEQUENCES + RECIPE_CALIBRATION order."""
     from findernet.sim import simulate_sequence
 
     folders = []
-    for name, spec in RECIPE_SEQUENCES:
+    for name, spec in RECIPE_SEQUENCES + RECIPE_CALIBRATION:
         folder = data_dir / name
         if not (folder / "poses.txt").is_file():
             simulate_sequence(folder, workers=2, progress=progress, **spec)
@@ -83,6 +228,10 @@ def model_card(name: str, report: dict, half: bool, command: str, config: dict) 
             "generator": "findernet.sim.simulate_sequence",
             "train": [dict(name=n, **spec) for n, spec in RECIPE_SEQUENCES[:-1]],
             "validation": dict(name=RECIPE_SEQUENCES[-1][0], **RECIPE_SEQUENCES[-1][1]),
+            "calibration": [dict(name=n, **spec) for n, spec in RECIPE_CALIBRATION],
+            "augmentation": {
+                k: v for k, v in report["train_config"].items() if k.startswith("augment_") and v not in (0, 0.0, False)
+            },
         },
         "validation": {
             "protocol": "P1 top-1, positive < 4 m, exclusion 50 frames (docs/evaluation.md); "
@@ -119,3 +268,35 @@ def calibrate_decoder(model, sequence_root: Path, cache_dir: Path | None = None,
     picks = np.linspace(0, len(sequence.dems) - 1, min(frames, len(sequence.dems))).round().astype(int)
     offset = measure_decoder_offset(model, sequence.dems[picks].astype(np.float32))
     return replace(model.config, decoder_offset=offset)
+
+
+def calibrate_threshold(weights: Path, sequences, model: str = "cpu", precision: float = 0.99) -> dict:
+    """The learned distance at or below which the detector calls a match a loop: on each sequence (simulated,
+    never trained on), the largest top-1 distance of the network alone at which P1 precision (past-only,
+    50-frame exclusion) is still >= ``precision``; the smallest of those, and each sequence's recall there."""
+    from findernet.eval.detection import evaluate_detection
+    from findernet.eval.methods import MethodOptions
+    from findernet.eval.metrics import Exclusion
+
+    options = MethodOptions(model=model, weights=Path(weights))
+    curves = {}
+    for sequence in sequences:
+        evaluation = evaluate_detection(
+            sequence, "findernet-network", Exclusion(past_only=True), options=options, progress=False
+        )
+        curves[Path(sequence).name] = evaluation.results[0].p1
+    limits = {name: threshold_at_precision(curve, precision, name) for name, curve in curves.items()}
+    threshold = min(limits.values())
+    recall = {
+        name: float(curve.recall[curve.thresholds <= threshold].max(initial=0.0)) for name, curve in curves.items()
+    }
+    threshold = math.floor(threshold * 1000) / 1000  # rounded down: precision still holds there
+    return {"threshold": threshold, "precision": precision, "per_sequence": limits, "recall": recall}
+
+
+def threshold_at_precision(curve, precision: float, source: str = "the curve") -> float:
+    """The largest threshold of a PR curve at which precision is still >= ``precision`` (ConfigError if none)."""
+    precise = np.flatnonzero(np.asarray(curve.precision) >= precision)
+    if not len(precise):
+        raise ConfigError(f"no threshold reaches precision {precision} on {source}")
+    return float(np.asarray(curve.thresholds)[precise[-1]])
