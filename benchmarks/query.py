@@ -28,6 +28,7 @@ What it measures, all in one run so that the ratios are meaningful on a noisy ma
 from __future__ import annotations
 
 import argparse
+import hashlib
 import itertools
 import json
 import math
@@ -55,7 +56,7 @@ from findernet.errors import CheckpointError, FinderNetError
 from findernet.eval.metrics import p1_summary
 from findernet.geometry import rpy_matrix, se3, transform_points
 from findernet.io import Sequence
-from findernet.models import FinderNet, ModelConfig, load_model
+from findernet.models import FinderNet, ModelConfig, load_model, weights_path
 from findernet.models.dyt import rotate
 from findernet.runtime import __version__, limit_threads
 
@@ -238,7 +239,9 @@ def build_stores(
 def prepared_stores(args, model, real: list[PlaceRecord], store_dir: Path) -> tuple[list[Path], np.ndarray]:
     """``build_stores`` for this run's seed, sizes, scans and model (their own random stream, so that reused
     stores meet the same queries)."""
-    key = {"seed": args.seed, "scans": str(args.scans), "config": args.model, "weights": str(args.weights)}
+    weights = Path(args.weights) if args.weights else weights_path(args.model)
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]  # new weights, new latents: rebuild the stores
+    key = {"seed": args.seed, "scans": str(args.scans), "config": args.model, "weights": digest}
     return build_stores(model, real, sorted(args.sizes), store_dir, np.random.default_rng([args.seed, 0]), key)
 
 

@@ -218,3 +218,50 @@ def test_a_checkpoint_from_before_a_new_setting_resumes_with_its_default(sequenc
             resume=True,
             progress=False,
         )
+
+
+def test_recipe_trains_calibrates_and_installs_weights_with_their_card(tmp_path, monkeypatch):
+    import json
+
+    from findernet.apps import train as app
+    from findernet.models import load_model
+    from findernet.train import recipe
+
+    block = {"blocks": 1, "block_size": (12.0, 12.0), "margin": 20.0, "terrain_cell": 2.0}
+
+    def drive(seed):  # 60 frames round one block: the loop closes once
+        return dict(world="suburb", sensor="vlp16", frames=60, seed=seed, voxel=0.5, world_options=block)
+
+    monkeypatch.setattr(recipe, "RECIPE_SEQUENCES", [("tiny_train", drive(401)), ("tiny_val", drive(402))])
+    monkeypatch.setattr(recipe, "RECIPE_CALIBRATION", [("tiny_calibration", drive(403))])
+    augment = {"augment_occlusion": 0.5, "augment_sparsity": 0.3}
+    config = TrainConfig(**{**TINY.__dict__, "epochs": 1, "negative_m": 8.0, **augment})  # a 12 m block
+    monkeypatch.setattr(app, "RECIPE_TRAINING", {"cpu": config})
+    result = app.run_recipe(out=tmp_path / "work", models=["cpu"], install=tmp_path / "weights")
+    card = json.loads((tmp_path / "weights" / "cpu.json").read_text())
+    assert json.loads(json.dumps(result.report["cpu"])) == card
+    assert [d["name"] for d in card["data"]["train"]] == ["tiny_train"]
+    assert card["data"]["validation"]["name"] == "tiny_val"
+    assert [d["name"] for d in card["data"]["calibration"]] == ["tiny_calibration"]
+    assert card["data"]["augmentation"] == augment
+    assert card["decoder_offset"]["cells"] == card["config"]["decoder_offset"]
+    calibrated = card["detection_threshold"]
+    assert calibrated["precision"] == 0.99
+    if calibrated["threshold"] is None:  # one epoch on 60 scans may never reach 0.99: then the card says why
+        assert "no threshold reaches precision" in calibrated["error"]
+    else:
+        assert set(calibrated["recall"]) == {"tiny_val", "tiny_calibration"}
+        assert all(0 <= r <= 1 for r in calibrated["recall"].values())
+    model = load_model("cpu", weights=tmp_path / "weights" / "cpu.safetensors")
+    assert model.config.decoder_offset == tuple(card["config"]["decoder_offset"])
+
+
+def test_the_detector_threshold_is_the_one_the_shipped_card_calibrated():
+    import json
+
+    from findernet.detect import DetectionConfig
+    from findernet.models import WEIGHTS_DIR
+
+    card = json.loads((WEIGHTS_DIR / "cpu.json").read_text())
+    assert DetectionConfig().threshold == card["detection_threshold"]["threshold"]
+    assert card["detection_threshold"]["precision"] == 0.99

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -154,7 +156,11 @@ def test_measure_decoder_offset_finds_a_known_displacement():
 
 
 def test_shipped_cpu_weights_carry_their_decoder_offset():
-    from findernet.models import load_model
+    import json
 
-    row, col = load_model("cpu").config.decoder_offset
-    assert abs(col) > 0.5 and abs(row) < 0.5  # measured: the decoder moves content about one cell along columns
+    from findernet.models import WEIGHTS_DIR, load_model
+
+    offset = load_model("cpu").config.decoder_offset
+    card = json.loads((WEIGHTS_DIR / "cpu.json").read_text())
+    assert list(offset) == card["decoder_offset"]["cells"] == card["config"]["decoder_offset"]
+    assert math.hypot(*offset) > 0.5  # measured: max-pooling leaves the decoder's output about a cell off

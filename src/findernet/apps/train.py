@@ -11,7 +11,6 @@ from pathlib import Path
 from findernet.apps.output import RunResult, figure, write_report
 from findernet.train import (
     RECIPE_HALF,
-    RECIPE_SEQUENCES,
     RECIPE_TRAINING,
     WEIGHTS_FILE,
     TrainConfig,
@@ -110,9 +109,7 @@ def run_recipe(
     from findernet.models import WEIGHTS_DIR, FinderNet, ModelConfig, load_weights, save_weights
 
     out = Path(out)
-    folders = recipe_data(Path(data) if data else out / "data")
-    count = len(RECIPE_SEQUENCES)
-    train_folders, val_folder, calibration = folders[: count - 1], folders[count - 1], folders[count:]
+    train_folders, val_folder, calibration = recipe_data(Path(data) if data else out / "data")
     install = Path(install) if install else WEIGHTS_DIR
     cards, lines, files = {}, [], []
     for name in models:
@@ -134,6 +131,11 @@ def run_recipe(
         weights.chmod(0o644)  # safetensors writes owner-only files; the package's data must be readable
         command = f"findernet recipe --out {out} --threads {torch.get_num_threads()}"
         cards[name] = model_card(name, report, RECIPE_HALF[name], command, model.config.to_dict())
+        cards[name]["decoder_offset"] = {
+            "cells": list(model.config.decoder_offset),
+            "measured_on": f"{val_folder.name} (the recipe's validation sequence), 100 evenly spaced DEMs",
+            "command": "findernet.train.calibrate_decoder (run by the recipe after training)",
+        }
         cards[name]["detection_threshold"] = {
             **calibrate_threshold(weights, [val_folder, *calibration], model=name),
             "measured_on": "the validation sequence and RECIPE_CALIBRATION (simulated, never trained on)",

@@ -23,9 +23,9 @@ class DetectionConfig(Config):
     radius: float = 15.0  # m, pose-prior search radius (seed 7.3)
     top_k: int = 10  # FAISS candidates re-ranked when there is no pose prior
     max_radius_candidates: int = 32  # the closest this many keyframes inside the radius are re-ranked
-    # learned distance at or below which a match is a loop: shipped cpu weights, held-out simulated town
-    # (seed 0, every 4th of 1000 scans): P1 precision 0.99 / recall 0.68 here, max F1 0.90 at 4.38
-    threshold: float = 3.5
+    # learned distance at or below which a match is a loop: the shipped cpu weights' P1 precision 0.99 on
+    # their recipe's validation and calibration sets (simulated, never trained on), as their model card says
+    threshold: float = 2.035
     batch_size: int = 16  # candidate pairs per network pass
     verify: int = 3  # best re-ranked candidates verified by DEM registration (0: the network's order only)
     # verification score per metre of registered offset: 20 m weighs as much as all the structure agreement

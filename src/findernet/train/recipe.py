@@ -156,7 +156,7 @@ RECIPE_CALIBRATION = [
 ]
 RECIPE_TRAINING = {
     "cpu": TrainConfig(
-        epochs=12,
+        epochs=24,
         batch_size=8,
         triplets_per_epoch=512,
         augment_occlusion=0.5,
@@ -179,17 +179,22 @@ RECIPE_TRAINING = {
 }
 RECIPE_HALF = {"cpu": False, "paper": True}  # paper: the 64516 x 100 Linear alone is 26 MB in fp32
 RECIPE_NOTES = {
-    "cpu": "Trained to convergence on this data within a 35-minute CPU budget; the recommended model.",
+    "cpu": "The recommended model. Trained from scratch on the domain-randomized corpus with occlusion and "
+    "sparsity augmentation, as 2 torchrun processes x 1 thread (the same settings as one process, up to float "
+    "rounding; docs/models.md), 12 epochs and then resumed to 24: the 24-epoch weights were chosen over the "
+    "12-epoch ones, over rotation augmentation and over a descriptor loss term by P1 AP on the validation and "
+    "calibration sets (simulated, never trained on), not on real scans or the held-out sets.",
     "paper": "A deliberately short CPU run (10 epochs x 32 triplets, batch 2: ~320 triplets, no hard negatives): "
     "the seed's shapes cost ~6 s per training step on one core. The distance head is far from "
     "converged; use it for the paper's shapes and timings, the cpu model for results. Stored as "
-    "float16 (loaded as float32).",
+    "float16 (loaded as float32). Trained on the recipe's earlier data (the three sequences this card lists); "
+    "rerunning the recipe now trains it on the domain-randomized corpus.",
 }
 
 
-def recipe_data(data_dir: Path, progress: bool = True) -> list[Path]:
-    """Simulate the recipe's sequences and its calibration sets into data_dir (skipping those already there);
-    returns the folders in RECIPE_SEQUENCES + RECIPE_CALIBRATION order."""
+def recipe_data(data_dir: Path, progress: bool = True) -> tuple[list[Path], Path, list[Path]]:
+    """Simulate the recipe's sequences and calibration sets into data_dir (skipping those already there):
+    (training folders, validation folder, calibration folders)."""
     from findernet.sim import simulate_sequence
 
     folders = []
@@ -198,7 +203,8 @@ def recipe_data(data_dir: Path, progress: bool = True) -> list[Path]:
         if not (folder / "poses.txt").is_file():
             simulate_sequence(folder, workers=2, progress=progress, **spec)
         folders.append(folder)
-    return folders
+    count = len(RECIPE_SEQUENCES)
+    return folders[: count - 1], folders[count - 1], folders[count:]
 
 
 def model_card(name: str, report: dict, half: bool, command: str, config: dict) -> dict:
@@ -271,27 +277,45 @@ def calibrate_decoder(model, sequence_root: Path, cache_dir: Path | None = None,
 
 
 def calibrate_threshold(weights: Path, sequences, model: str = "cpu", precision: float = 0.99) -> dict:
-    """The learned distance at or below which the detector calls a match a loop: on each sequence (simulated,
-    never trained on), the largest top-1 distance of the network alone at which P1 precision (past-only,
-    50-frame exclusion) is still >= ``precision``; the smallest of those, and each sequence's recall there."""
-    from findernet.eval.detection import evaluate_detection
+    """The learned distance at or below which the detector calls a match a loop: the largest top-1 distance of
+    the network alone at which P1 precision (past-only, 50-frame exclusion) over the queries of all
+    ``sequences`` (simulated, never trained on) pooled is still >= ``precision``, and each sequence's recall
+    there (threshold None, with the reason, when the pooled queries never reach that precision)."""
+    from scipy.linalg import block_diag
+
+    from findernet.eval.detection import describe_frames, prepare_run, top1_matches
     from findernet.eval.methods import MethodOptions
-    from findernet.eval.metrics import Exclusion
+    from findernet.eval.metrics import Exclusion, evaluate_top1
 
     options = MethodOptions(model=model, weights=Path(weights))
-    curves = {}
+    runs = []  # per sequence: (name, best index, best distance, positions, allowed)
     for sequence in sequences:
-        evaluation = evaluate_detection(
-            sequence, "findernet-network", Exclusion(past_only=True), options=options, progress=False
+        frames, indices, methods, allowed, positions = prepare_run(
+            sequence, "findernet-network", Exclusion(past_only=True), 1, None, options
         )
-        curves[Path(sequence).name] = evaluation.results[0].p1
-    limits = {name: threshold_at_precision(curve, precision, name) for name, curve in curves.items()}
-    threshold = min(limits.values())
-    recall = {
-        name: float(curve.recall[curve.thresholds <= threshold].max(initial=0.0)) for name, curve in curves.items()
-    }
-    threshold = math.floor(threshold * 1000) / 1000  # rounded down: precision still holds there
-    return {"threshold": threshold, "precision": precision, "per_sequence": limits, "recall": recall}
+        described = describe_frames(frames, indices, methods, progress=False)[0]
+        best, distance, _ = top1_matches(described, allowed, positions, progress=False)
+        runs.append((Path(sequence).name, best, distance, np.asarray(positions, dtype=np.float64), allowed))
+    # one block-diagonal problem: every sequence's queries pooled, none matching into another sequence
+    starts = np.cumsum([0] + [len(r[1]) for r in runs[:-1]])
+    pooled = evaluate_top1(
+        np.concatenate(
+            [np.where(best >= 0, best + start, -1) for (_, best, *_), start in zip(runs, starts, strict=True)]
+        ),
+        np.concatenate([r[2] for r in runs]),
+        np.concatenate([r[3] + [1e6 * k, 0.0, 0.0] for k, r in enumerate(runs)]),
+        block_diag(*[r[4] for r in runs]).astype(bool),
+    ).p1
+    try:
+        threshold = threshold_at_precision(pooled, precision, "the calibration sequences")
+    except ConfigError as exc:  # the weights are kept: the card says why they have no calibrated threshold
+        return {"threshold": None, "precision": precision, "error": str(exc)}
+    threshold = math.floor(threshold * 1000) / 1000  # rounded down: the precision still holds there
+    recall = {}
+    for name, best, distance, positions, allowed in runs:
+        curve = evaluate_top1(best, distance, positions, allowed).p1
+        recall[name] = float(curve.recall[curve.thresholds <= threshold].max(initial=0.0))
+    return {"threshold": threshold, "precision": precision, "recall": recall}
 
 
 def threshold_at_precision(curve, precision: float, source: str = "the curve") -> float:
