@@ -161,9 +161,8 @@ class TrainingObjective(nn.Module):
         if self.descriptor_weight > 0:
             da, dp, dn = model.global_descriptor(latents).split(len(anchors))
             gap = ((da - dp) ** 2).sum(1) - ((da - dn) ** 2).sum(1)
-            loss = (
-                loss + self.descriptor_weight * (F.relu(gap + self.descriptor_margin) / self.descriptor_margin).mean()
-            )
+            hinge = F.relu(gap + self.descriptor_margin) / self.descriptor_margin
+            loss = loss + self.descriptor_weight * hinge.mean()
         return loss, triplet, recon
 
 

@@ -273,11 +273,9 @@ def _train(
                 negatives_idx = [(s, int(ns[0])) for s, _, _, ns in chunk]
             negatives = _batch(train_data, negatives_idx).to(device)
             if config.augment_occlusion or config.augment_sparsity:  # drawn for the global batch, like the yaw
+                size, occlusion, sparsity = anchors.shape[-1], config.augment_occlusion, config.augment_sparsity
                 anchors, positives, negatives = (
-                    dems
-                    * visibility_masks(
-                        config.batch_size, dems.shape[-1], config.augment_occlusion, config.augment_sparsity
-                    )[share].to(device)
+                    dems * visibility_masks(config.batch_size, size, occlusion, sparsity)[share].to(device)
                     for dems in (anchors, positives, negatives)
                 )
             if config.augment_rotation:  # drawn for the global batch, so every process count turns alike
