@@ -2,7 +2,7 @@
 
 Each ``HeldOutSet`` names one ``simulate_sequence`` call on a world and route the training recipe
 (``findernet.train.RECIPE_SEQUENCES``: town, suburb, park and forest drives with HDL-64E, VLP-16 and
-OS0-128 sensors, 0.3-0.8 m voxels, scene change, drones; seeds 301-320) never saw, and most hold out a
+OS0-128 sensors, 0.3-0.8 m voxels, scene change, drones; seeds 301-322) never saw, and most hold out a
 factor it never shows (``holds_out``): a new sensor, 1 m keyframes, 3-4 m lane changes, hilly ground, a
 limited-field-of-view solid-state sensor. Every set has its own seed (100-299); ``assert_disjoint`` raises
 when a set shares a seed (hence a street grid, terrain and route) or a name with the recipe. The sets are

@@ -16,8 +16,8 @@ from findernet.train.data import load_sequence
 # The shipped weights' data (issue #15): simulated sequences randomized across world styles, sensors, mounting
 # heights, voxel sizes, ray dropout, range noise, scene and vegetation change, route openings and drones; the last
 # is validation. Kept out on purpose, so that the held-out sets (findernet.eval.heldout) still test them: the
-# HDL-32E, OS1-64 and Livox-like sensors, 1 m voxels, 3-4 m lane changes and hilly ground; every seed (301-320)
-# differs from theirs (a test).
+# HDL-32E, OS1-64 and Livox-like sensors, 1 m voxels, 3-4 m lane changes and hilly ground; every seed (301-322,
+# with the calibration sets below) differs from theirs (a test).
 _BLOCKS = {"blocks": 3, "block_size": (40.0, 70.0)}
 _DRONE_BLOCKS = {"blocks": 3, "block_size": (45.0, 60.0)}
 RECIPE_SEQUENCES = [
