@@ -130,17 +130,8 @@ def run_recipe(
         weights = save_weights(model, install / f"{name}.safetensors", half=RECIPE_HALF[name])
         weights.chmod(0o644)  # safetensors writes owner-only files; the package's data must be readable
         command = f"findernet recipe --out {out} --threads {torch.get_num_threads()}"
-        cards[name] = model_card(name, report, RECIPE_HALF[name], command, model.config.to_dict())
-        cards[name]["decoder_offset"] = {
-            "cells": list(model.config.decoder_offset),
-            "measured_on": f"{val_folder.name} (the recipe's validation sequence), 100 evenly spaced DEMs",
-            "command": "findernet.train.calibrate_decoder (run by the recipe after training)",
-        }
-        cards[name]["detection_threshold"] = {
-            **calibrate_threshold(weights, [val_folder, *calibration], model=name),
-            "measured_on": "the validation sequence and RECIPE_CALIBRATION (simulated, never trained on)",
-            "command": "findernet.train.calibrate_threshold (run by the recipe after training)",
-        }
+        threshold = calibrate_threshold(weights, [val_folder, *calibration], model=name)
+        cards[name] = model_card(name, report, RECIPE_HALF[name], command, model.config.to_dict(), threshold)
         card = install / f"{name}.json"
         card.write_text(json.dumps(cards[name], indent=1))
         curves = shutil.copy(out / name / CURVES_FILE, out / f"{name}_curves.png")

@@ -207,8 +207,9 @@ def recipe_data(data_dir: Path, progress: bool = True) -> tuple[list[Path], Path
     return folders[: count - 1], folders[count - 1], folders[count:]
 
 
-def model_card(name: str, report: dict, half: bool, command: str, config: dict) -> dict:
-    """The JSON card installed beside a configuration's weights: config, data recipe, training and validation."""
+def model_card(name: str, report: dict, half: bool, command: str, config: dict, threshold: dict) -> dict:
+    """The JSON card installed beside a configuration's weights: config, data recipe, training, validation, the
+    decoder offset (in ``config``) and the detector threshold ``calibrate_threshold`` measured."""
     import torch
 
     from findernet.runtime import __version__
@@ -235,9 +236,7 @@ def model_card(name: str, report: dict, half: bool, command: str, config: dict) 
             "train": [dict(name=n, **spec) for n, spec in RECIPE_SEQUENCES[:-1]],
             "validation": dict(name=RECIPE_SEQUENCES[-1][0], **RECIPE_SEQUENCES[-1][1]),
             "calibration": [dict(name=n, **spec) for n, spec in RECIPE_CALIBRATION],
-            "augmentation": {
-                k: v for k, v in report["train_config"].items() if k.startswith("augment_") and v not in (0, 0.0, False)
-            },
+            "augmentation": {k: v for k, v in report["train_config"].items() if k.startswith("augment_") and v},
         },
         "validation": {
             "protocol": "P1 top-1, positive < 4 m, exclusion 50 frames (docs/evaluation.md); "
@@ -249,6 +248,16 @@ def model_card(name: str, report: dict, half: bool, command: str, config: dict) 
         },
         "loss": {"first_epoch": report["metrics"][0]["loss"], "last_epoch": final["loss"]},
         "notes": RECIPE_NOTES[name],
+        "decoder_offset": {
+            "cells": list(config["decoder_offset"]),
+            "measured_on": f"{RECIPE_SEQUENCES[-1][0]} (the recipe's validation sequence), 100 evenly spaced DEMs",
+            "command": "findernet.train.calibrate_decoder (run by the recipe after training)",
+        },
+        "detection_threshold": {
+            **threshold,
+            "measured_on": "the validation sequence and RECIPE_CALIBRATION (simulated, never trained on)",
+            "command": "findernet.train.calibrate_threshold (run by the recipe after training)",
+        },
     }
 
 
