@@ -13,7 +13,7 @@ from findernet.errors import ConfigError
 from findernet.geometry import rpy_matrix, se3
 from findernet.io.kitti import write_kitti_bin
 from findernet.io.sequence import write_poses
-from findernet.train import TrainConfig, TripletMiner, load_sequence, train
+from findernet.train import DescriptorTrainConfig, TrainConfig, TripletMiner, load_sequence, train
 
 
 def _world(seed: int = 5) -> np.ndarray:
@@ -203,6 +203,8 @@ def test_a_checkpoint_from_before_a_new_setting_resumes_with_its_default(sequenc
     state = json.loads((tmp_path / "state.json").read_text())
     for newer in ("augment_occlusion", "augment_sparsity", "descriptor_weight", "descriptor_margin"):
         del state["train_config"][newer]  # as an older findernet wrote it
+    for newer in ("descriptor", "descriptor_sectors", "descriptor_width", "descriptor_dim"):
+        del state["model_config"][newer]
     (tmp_path / "state.json").write_text(json.dumps(state))
     two = TrainConfig(**{**one.__dict__, "epochs": 2})
     assert [
@@ -237,6 +239,10 @@ def test_recipe_trains_calibrates_and_installs_weights_with_their_card(tmp_path,
     augment = {"augment_occlusion": 0.5, "augment_sparsity": 0.3}
     config = TrainConfig(**{**TINY.__dict__, "epochs": 1, "negative_m": 8.0, **augment})  # a 12 m block
     monkeypatch.setattr(app, "RECIPE_TRAINING", {"cpu": config})
+    descriptor = DescriptorTrainConfig(
+        steps=2, batch_size=4, negatives=2, val_every=2, val_exclusion=10, negative_m=8.0
+    )
+    monkeypatch.setattr(app, "RECIPE_DESCRIPTOR", {"cpu": descriptor})
     result = app.run_recipe(out=tmp_path / "work", models=["cpu"], install=tmp_path / "weights")
     card = json.loads((tmp_path / "weights" / "cpu.json").read_text())
     assert json.loads(json.dumps(result.report["cpu"])) == card
@@ -254,6 +260,10 @@ def test_recipe_trains_calibrates_and_installs_weights_with_their_card(tmp_path,
         assert all(0 <= r <= 1 for r in calibrated["recall"].values())
     model = load_model("cpu", weights=tmp_path / "weights" / "cpu.safetensors")
     assert model.config.decoder_offset == tuple(card["config"]["decoder_offset"])
+    learned = card["global_descriptor"]
+    assert model.config.descriptor == learned["kind"] == "learned"
+    assert learned["descriptor_config"] == descriptor.to_dict()
+    assert set(learned["validation"]["learned"]) == {"n_revisits", "recall_at_1", "recall_at_10", "recall_at_50"}
 
 
 def test_the_detector_threshold_is_the_one_the_shipped_card_calibrated():

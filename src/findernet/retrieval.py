@@ -10,6 +10,8 @@ a protocol on latents held in memory shares this one search.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -37,11 +39,13 @@ def best_matches(
     desc: str = "P1",
     verify: int = 0,
     offset_weight: float = DetectionConfig.offset_weight,
+    seconds: list | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Each query's top-1 among its allowed scans (``allowed[i, j]``: query i may match scan j): top-k by
     descriptor, re-ranked by the learned distance and, with ``verify``, the best ``verify`` of those re-ordered
     by their decoded DEMs' registration (``detect.pick_verified``).
-    Returns (index, score), -1 / inf where a query has no allowed scan."""
+    Returns (index, score), -1 / inf where a query has no allowed scan; ``seconds``, when a list, receives each
+    query's search time (candidates, re-ranking, verification) that has an allowed scan."""
     unit = descriptors(model, latents)
     registration = decoded_config(ClosureConfig(icp=False))
     similarity = np.where(allowed, unit @ unit.T, -np.inf)
@@ -49,6 +53,7 @@ def best_matches(
     best_index, best_distance = np.full(n, -1), np.full(n, np.inf)
     with torch.inference_mode():
         for i in tqdm(range(n), desc=desc, unit="query", disable=not progress):
+            started = time.perf_counter()
             candidates = np.argsort(-similarity[i], kind="stable")[:top_k]
             candidates = candidates[np.isfinite(similarity[i, candidates])]
             if not len(candidates):
@@ -62,4 +67,6 @@ def best_matches(
             else:
                 best, score = int(np.argmin(distance)), distance[int(np.argmin(distance))]
             best_index[i], best_distance[i] = candidates[best], score
+            if seconds is not None:
+                seconds.append(time.perf_counter() - started)
     return best_index, best_distance

@@ -38,6 +38,8 @@ def test_small_suite_writes_one_row_per_set_with_every_column(small_suite):
             assert key in row, key
         assert 0.0 <= row["p1_ap/findernet"] <= 1.0 and 0.0 <= row["p1_ap/scancontext"] <= 1.0
         assert 0.0 <= row["candidate_recall/findernet"] <= 1.0
+        assert row["descriptor_recall@1/findernet"] <= row["candidate_recall/findernet"]
+        assert row["candidate_recall/findernet"] <= row["descriptor_recall@50/findernet"] <= 1.0
         assert row["canonicalizer_fine_roll_deg"] < 1.0  # simulated ground, +-60 deg tilts
         assert row["kind"] == "held-out simulated"
     markdown = (out / "suite.md").read_text()

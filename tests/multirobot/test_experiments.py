@@ -166,3 +166,19 @@ def test_multi_robot_command_builds_submap_keyframes_when_asked(tmp_path, robot_
             ]
         )
     assert exit_.value.code == 2
+
+
+def test_distractor_maps_grow_the_database_without_a_false_ground_truth(tmp_path, robot_sequences, model_weights):
+    """B's queries searched against A plus a copy of B itself moved 10 km away: the copy is the most similar
+    place for every query, and never a true one, so the database grows by its keyframes and no revisit is added."""
+    out = tmp_path / "out"
+    arguments = ["experiment", "multi-robot", "--database", str(robot_sequences["A"])]
+    arguments += ["--queries", str(robot_sequences["B"]), "--weights", str(model_weights), "--out", str(out)]
+    assert main([*arguments, "--distractors", str(robot_sequences["B"])]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["n_database"] == report["n_database_own"] + report["n_queries"]
+    assert report["n_revisits"] == 1 and report["config"]["distractors"] == [str(robot_sequences["B"])]
+    assert report["descriptor_recall"]["n_revisits"] == 1
+    assert report["descriptor_recall"]["recall_at_1"] == 0.0  # its own copy ranks first
+    assert report["query_ms"]["median"] > 0
+    assert "search per query" in (out / "summary.md").read_text()

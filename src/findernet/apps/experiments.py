@@ -160,6 +160,7 @@ def run_multi_robot(
     max_frames: int | None = None,
     dyt_prior: bool = True,
     submap: SubmapConfig = SubmapConfig(),
+    distractors: tuple = (),
 ) -> RunResult:
     """Robot B's queries against robot A's database through the wire: ``out``/report.json and summary.md."""
     report = multi_robot.run_multi_robot(
@@ -174,6 +175,7 @@ def run_multi_robot(
         weights=weights,
         verify=verify,
         submap=submap,
+        distractors=distractors,
     )
     return _with_markdown(report, multi_robot.markdown_summary(report), Path(out), "summary.md")
 

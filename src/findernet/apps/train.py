@@ -9,16 +9,20 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from findernet.apps.output import RunResult, figure, write_report
+from findernet.eval.metrics import RECALL_AT
 from findernet.train import (
+    RECIPE_DESCRIPTOR,
     RECIPE_HALF,
     RECIPE_TRAINING,
     WEIGHTS_FILE,
+    DescriptorTrainConfig,
     TrainConfig,
     calibrate_decoder,
     calibrate_threshold,
     model_card,
     recipe_data,
     train,
+    train_descriptor,
 )
 
 CURVES_FILE = "curves.png"
@@ -93,6 +97,32 @@ def run_train(
     return RunResult(report, [line], [out / WEIGHTS_FILE, out / "metrics.csv", out / CURVES_FILE, path])
 
 
+def run_train_descriptor(
+    *,
+    weights: Path,
+    sequences: Sequence[Path],
+    val: Path,
+    out: Path,
+    model: str = "cpu",
+    config: DescriptorTrainConfig = DescriptorTrainConfig(),
+    resume: bool = False,
+    progress: bool = True,
+) -> RunResult:
+    """Train the descriptor head on ``weights`` into ``out`` (resumable) and write its report.json."""
+    out = Path(out)
+    report = train_descriptor(weights, sequences, val, out, model, config, resume=resume, progress=progress)
+    path = write_report(out, report, indent=1)
+    final, spectrum = report["metrics"][-1], report["val_spectrum_descriptor"]
+    line = (
+        f"wrote {report['weights']} and report.json; val candidate recall@1/10/50 "
+        + " / ".join(f"{final[f'recall_at_{k}']:.3f}" for k in RECALL_AT)
+        + " (hand-made descriptor, same run: "
+        + " / ".join(f"{spectrum[f'recall_at_{k}']:.3f}" for k in RECALL_AT)
+        + ")"
+    )
+    return RunResult(report, [line], [Path(report["weights"]), path])
+
+
 def run_recipe(
     *,
     out: Path,
@@ -106,7 +136,7 @@ def run_recipe(
     (default: the package's findernet/weights); the report holds the cards by configuration."""
     import torch
 
-    from findernet.models import WEIGHTS_DIR, FinderNet, ModelConfig, load_weights, save_weights
+    from findernet.models import WEIGHTS_DIR, FinderNet, ModelConfig, load_model, load_weights, save_weights
 
     out = Path(out)
     train_folders, val_folder, calibration = recipe_data(Path(data) if data else out / "data")
@@ -127,11 +157,26 @@ def run_recipe(
         ).report
         model = load_weights(FinderNet(ModelConfig.named(name)), out / name / WEIGHTS_FILE)
         model.config = calibrate_decoder(model, val_folder, out / name / "cache")
+        descriptor = None
+        if name in RECIPE_DESCRIPTOR:
+            backbone = save_weights(model, out / name / "backbone.safetensors")
+            descriptor = train_descriptor(
+                backbone,
+                train_folders,
+                val_folder,
+                out / name / "descriptor",
+                name,
+                RECIPE_DESCRIPTOR[name],
+                cache_dir=out / name / "cache",
+                resume=True,
+            )
+            model = load_model(name, weights=descriptor["weights"])
         weights = save_weights(model, install / f"{name}.safetensors", half=RECIPE_HALF[name])
         weights.chmod(0o644)  # safetensors writes owner-only files; the package's data must be readable
         command = f"findernet recipe --out {out} --threads {torch.get_num_threads()}"
         threshold = calibrate_threshold(weights, [val_folder, *calibration], model=name)
-        cards[name] = model_card(name, report, RECIPE_HALF[name], command, model.config.to_dict(), threshold)
+        card_config = model.config.to_dict()
+        cards[name] = model_card(name, report, RECIPE_HALF[name], command, card_config, threshold, descriptor)
         card = install / f"{name}.json"
         card.write_text(json.dumps(cards[name], indent=1))
         curves = shutil.copy(out / name / CURVES_FILE, out / f"{name}_curves.png")

@@ -139,6 +139,13 @@ def _add_multi_robot(experiment):
     p.add_argument("--stride", type=COUNT, default=1, help="use every K-th scan of both robots (default 1)")
     p.add_argument("--max-frames", type=COUNT, default=None, help="at most N scans per robot (after --stride)")
     p.add_argument("--no-dyt-prior", action="store_true", help="closure yaw searched over the full circle")
+    p.add_argument(
+        "--distractors",
+        nargs="+",
+        type=Path,
+        default=(),
+        help="more sequence folders added to A's database as places B never visits (a larger map to search)",
+    )
     add_submap(p)
     p.set_defaults(func=_run_multi_robot)
 
@@ -170,6 +177,7 @@ def _run_multi_robot(args):
         max_frames=args.max_frames,
         dyt_prior=not args.no_dyt_prior,
         submap=submap_config(args),
+        distractors=tuple(args.distractors),
     )
     print(result.summary())
 

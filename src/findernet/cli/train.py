@@ -5,8 +5,29 @@ from __future__ import annotations
 from dataclasses import fields
 from pathlib import Path
 
-from findernet.cli.options import MODELS, add_device, add_out, number
-from findernet.train import TrainConfig
+from findernet.cli.options import MODELS, add_config_options, add_device, add_out, config_from_options, number
+from findernet.train import DescriptorTrainConfig, TrainConfig
+
+_DESCRIPTOR_HELP = {
+    "steps": "training steps (default %(default)s)",
+    "batch_size": "anchors per step, each with a positive (default %(default)s)",
+    "negatives": "far scans of the anchor's own sequence per anchor (default %(default)s)",
+    "temperature": "InfoNCE temperature (default %(default)s)",
+    "lr": "peak learning rate of the one-cycle schedule (default %(default)s)",
+    "weight_decay": "AdamW weight decay (default %(default)s)",
+    "sectors": "angle bins of the head's polar images (default %(default)s)",
+    "rings": "ring bins of the head's polar images (default %(default)s)",
+    "width": "channels of the head's first convolution (default %(default)s)",
+    "dim": "descriptor size (default %(default)s)",
+    "augmented_copies": "occluded / sparsified copies of each training DEM (default %(default)s)",
+    "augment_occlusion": "probability that a copy loses a random 30-120 deg sector (default %(default)s)",
+    "augment_sparsity": "a copy loses a uniform random share below this of its cells (default %(default)s)",
+    "val_every": "steps between validations and checkpoints (default %(default)s)",
+    "val_exclusion": "frames excluded before a validation query (default %(default)s)",
+    "positive_m": "m: a positive lies closer to its anchor than this (default %(default)s)",
+    "negative_m": "m: a negative lies farther from its anchor than this (default %(default)s)",
+    "seed": "random seed of the head and of every draw (default %(default)s)",
+}
 
 
 def register(commands, experiment, evaluate):
@@ -18,6 +39,22 @@ def register(commands, experiment, evaluate):
     )
     add_train_arguments(p)
     p.set_defaults(func=_run_train)
+
+    p = commands.add_parser(
+        "train-descriptor",
+        help="train the learned global descriptor on trained weights (backbone frozen)",
+        description="A yaw-invariant descriptor head on the latents of --weights (docs/models.md): InfoNCE over "
+        "positives < 3 m and negatives > 20 m of the training sequences, candidate recall@1/10/50 on --val every "
+        "--val-every steps, resumable; writes OUT/weights.safetensors (the same backbone with the head).",
+    )
+    p.add_argument("--weights", type=Path, required=True, help="trained weights (safetensors) to add the head to")
+    p.add_argument("--sequences", nargs="+", type=Path, required=True, help="training sequence folders")
+    p.add_argument("--val", type=Path, required=True, help="held-out sequence for the candidate recall")
+    p.add_argument("--model", choices=MODELS, default="cpu", help="model configuration of --weights")
+    add_out(p, help="output folder (weights, checkpoints, DEM cache, report)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/descriptor_state.json")
+    add_config_options(p, DescriptorTrainConfig, _DESCRIPTOR_HELP)
+    p.set_defaults(func=_run_train_descriptor)
 
     p = commands.add_parser(
         "recipe",
@@ -93,6 +130,21 @@ def _run_train(args):
     )
     if result.lines:  # rank 0 of a torchrun launch reports, the other processes stay quiet
         print(result.summary())
+
+
+def _run_train_descriptor(args):
+    from findernet.apps.train import run_train_descriptor
+
+    result = run_train_descriptor(
+        weights=args.weights,
+        sequences=args.sequences,
+        val=args.val,
+        out=args.out,
+        model=args.model,
+        config=config_from_options(DescriptorTrainConfig, args, _DESCRIPTOR_HELP),
+        resume=args.resume,
+    )
+    print(result.summary())
 
 
 def _run_recipe(args):

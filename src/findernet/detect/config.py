@@ -25,7 +25,7 @@ class DetectionConfig(Config):
     max_radius_candidates: int = 32  # the closest this many keyframes inside the radius are re-ranked
     # learned distance at or below which a match is a loop: the shipped cpu weights' P1 precision 0.99 on
     # their recipe's validation and calibration sets (simulated, never trained on), as their model card says
-    threshold: float = 2.035
+    threshold: float = 1.417
     batch_size: int = 16  # candidate pairs per network pass
     verify: int = 3  # best re-ranked candidates verified by DEM registration (0: the network's order only)
     # verification score per metre of registered offset: 20 m weighs as much as all the structure agreement

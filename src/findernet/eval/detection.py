@@ -23,6 +23,7 @@ from findernet.eval.metrics import (
     POSITIVE_M,
     Exclusion,
     PRCurve,
+    descriptor_recall,
     evaluate_pairs,
     evaluate_top1,
     ground_truth_distances,
@@ -166,6 +167,7 @@ def score_method(described: Described, positions, allowed, progress: bool = True
         "ap_p2": p2.average_precision if p2 else None,
         "max_f1_p2": p2.max_f1 if p2 else None,
         "candidate_recall": candidate_recall(nearest_candidate, positions, allowed),
+        "descriptor_recall": ranked_recall(described, positions, allowed),
     }
     n_valid = int(described.valid.sum())
     details = {
@@ -179,6 +181,16 @@ def score_method(described: Described, positions, allowed, progress: bool = True
         **method.summary(),
     }
     return MethodResult(method.name, metrics, top1.p1, p2, details)
+
+
+def ranked_recall(described: Described, positions, allowed) -> dict | None:
+    """Candidate recall@1/10/50 of the method's pre-selecting descriptor over its valid frames (None for a method
+    without one): how deep the candidate stage must look (issue #20)."""
+    descriptors = described.method.ranking_descriptors(described.bank) if described.bank is not None else None
+    if descriptors is None:
+        return None
+    frames = np.nonzero(described.valid)[0]
+    return descriptor_recall(descriptors, np.asarray(positions)[frames], np.asarray(allowed)[np.ix_(frames, frames)])
 
 
 def candidate_recall(nearest_candidate: np.ndarray, positions, allowed) -> float | None:

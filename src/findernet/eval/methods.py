@@ -79,6 +79,10 @@ class DetectionMethod(ABC):
         """How the method searches, for the report."""
         return {"preselection": "none (exhaustive)"}
 
+    def ranking_descriptors(self, bank) -> np.ndarray | None:
+        """The unit vectors whose cosine similarity pre-selects candidates, or None (another pre-selection)."""
+        return None
+
 
 class ScanContextMethod(DetectionMethod):
     """Scan Context on the raw cloud as the authors' released C++ code does it: ring key = row mean height,
@@ -262,6 +266,9 @@ class FinderNetMethod(DetectionMethod):
             self.offset_weight,
         )
         return int(head[best]), score
+
+    def ranking_descriptors(self, bank) -> np.ndarray:
+        return bank[1]
 
     def candidates(self, bank, query, allowed):
         allowed_idx = np.nonzero(allowed)[0]

@@ -111,6 +111,24 @@ def sweep(distances, tp, fp, fn_if_detected, fn_if_missed) -> PRCurve:
     return PRCurve(sorted_distances[last], precision, recall)
 
 
+RECALL_AT = (1, 10, 50)
+
+
+def descriptor_recall(descriptors: np.ndarray, positions, allowed) -> dict:
+    """Candidate recall@k (k in RECALL_AT) of unit descriptors ranked by cosine similarity: the share of revisit
+    queries (a true place < POSITIVE_M among their ``allowed`` scans) with one among their k most similar allowed
+    scans; ``n_revisits`` beside it, and None recalls without revisits."""
+    allowed = np.asarray(allowed, dtype=bool)
+    truth = np.where(allowed, ground_truth_distances(positions), np.inf)
+    revisit = truth.min(axis=1) < POSITIVE_M
+    if not revisit.any():
+        return {"n_revisits": 0, **{f"recall_at_{k}": None for k in RECALL_AT}}
+    descriptors = np.asarray(descriptors, dtype=np.float64)
+    similarity = np.where(allowed, descriptors @ descriptors.T, -np.inf)[revisit]
+    hits = np.take_along_axis(truth[revisit], np.argsort(-similarity, axis=1), axis=1) < POSITIVE_M
+    return {"n_revisits": int(revisit.sum()), **{f"recall_at_{k}": float(hits[:, :k].any(1).mean()) for k in RECALL_AT}}
+
+
 def ground_truth_distances(positions: np.ndarray, rows=None, cols=None) -> np.ndarray:
     """Euclidean distances between sensor positions (rows x cols; all x all by default)."""
     positions = np.asarray(positions, dtype=np.float64)

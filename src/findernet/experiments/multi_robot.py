@@ -23,15 +23,16 @@ from tqdm import tqdm
 from findernet.closure import ClosureConfig, close
 from findernet.config import SubmapConfig
 from findernet.errors import ClosureError, SequenceError
-from findernet.eval.metrics import POSITIVE_M, evaluate_top1
+from findernet.eval.metrics import POSITIVE_M, descriptor_recall, evaluate_top1
 from findernet.geometry import pose_error, relative_pose
 from findernet.io import Sequence
 from findernet.models import FinderNet, decode_latents
 from findernet.multirobot import wire
 from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, make_wire_keyframes
-from findernet.retrieval import best_matches
+from findernet.retrieval import best_matches, descriptors
 
 SUCCESS_M, SUCCESS_DEG = 2.0, 5.0  # closure success of docs/evaluation.md
+DISTRACTOR_OFFSET_M = 10_000.0  # between distractor maps, so that none lies within 4 m of another's place
 
 
 def _close_pair(
@@ -105,11 +106,16 @@ def run_multi_robot(
     weights: str = "",
     verify: int = INTER_ROBOT_DETECTION.verify,
     submap: SubmapConfig = SubmapConfig(),
+    distractors: tuple = (),
 ) -> dict:
-    """Inter-robot P1 AP of B's queries against A's database, and closure errors; the report dict."""
+    """Inter-robot P1 AP of B's queries against A's database, and closure errors; the report dict.
+
+    ``distractors``: more sequence folders whose keyframes join A's database as places none of B's queries
+    revisits (their positions moved DISTRACTOR_OFFSET_M apart), to measure the search against a larger map."""
     closure = closure or ClosureConfig(icp=False)
     robots = {}
-    for robot, folder in (("A", database_dir), ("B", queries_dir)):
+    folders = [("A", database_dir), ("B", queries_dir)] + [(f"D{k}", d) for k, d in enumerate(distractors, 1)]
+    for robot, folder in folders:
         sequence = Sequence.open(folder)
         poses = sequence.require_poses()
         indices = list(range(0, len(sequence), max(1, stride)))[:max_frames]
@@ -118,11 +124,18 @@ def run_multi_robot(
             raise SequenceError(f"{folder}: no usable scan (every one failed canonicalization)")
         robots[robot] = (keyframes, poses[kept], sum(len(wire.encode(k, bits)) for k in keyframes) / len(keyframes))
     (db, db_poses, db_bytes), (queries, query_poses, query_bytes) = robots["A"], robots["B"]
+    n_own = len(db)
+    for k in range(1, len(distractors) + 1):
+        extra, extra_poses, _ = robots[f"D{k}"]
+        extra_poses = extra_poses.copy()
+        extra_poses[:, 0, 3] += k * DISTRACTOR_OFFSET_M
+        db, db_poses = [*db, *extra], np.concatenate([db_poses, extra_poses])
     n_db, n_query = len(db), len(queries)
     latents = np.stack([k.latent for k in (*db, *queries)])
     positions = np.concatenate([db_poses[:, :3, 3], query_poses[:, :3, 3]])
     allowed = np.zeros((n_db + n_query, n_db + n_query), bool)
     allowed[n_db:, :n_db] = True
+    seconds = []
     best_index, best_distance = best_matches(
         model,
         latents,
@@ -132,8 +145,10 @@ def run_multi_robot(
         desc="inter-robot P1",
         verify=verify,
         offset_weight=INTER_ROBOT_DETECTION.offset_weight,
+        seconds=seconds,
     )
     result = evaluate_top1(best_index, best_distance, positions, allowed)
+    ranked = descriptor_recall(descriptors(model, latents), positions, allowed)
 
     gt = cdist(query_poses[:, :3, 3], db_poses[:, :3, 3])
     revisits = np.nonzero(gt.min(axis=1) < POSITIVE_M)[0]
@@ -163,6 +178,7 @@ def run_multi_robot(
             "submap": submap.to_dict(),
             "stride": stride,
             "max_frames": max_frames,
+            "distractors": [str(d) for d in distractors],
             "dyt_prior": dyt_prior,
             "closure": closure.to_dict(),
             "protocol": "P1: each query of B against every keyframe of A, no exclusion; TP < 4 m",
@@ -170,6 +186,12 @@ def run_multi_robot(
         "ap_p1": float(result.p1.average_precision),
         "max_f1_p1": float(result.p1.max_f1),
         "recall_at_1": float(result.recall_at_1),
+        "descriptor_recall": ranked,
+        "query_ms": {
+            "median": 1000 * float(np.median(seconds)) if seconds else None,
+            "p95": 1000 * float(np.percentile(seconds, 95)) if seconds else None,
+            "what": "per query of B: descriptor candidates, learned re-ranking and DEM verification, one process",
+        },
         "rte_m": on_gt["rte_m"],
         "rre_deg": on_gt["rre_deg"],
         "rte_all_m": on_gt["rte_all_m"],
@@ -177,6 +199,7 @@ def run_multi_robot(
         "closure_success_rate": on_gt["success_rate"],
         "n_queries": n_query,
         "n_database": n_db,
+        "n_database_own": n_own,
         "n_revisits": int(len(revisits)),
         "closure_ground_truth_pairs": on_gt,
         "closure_detected_loops": _summary(detected_errors),
@@ -209,6 +232,11 @@ def markdown_summary(report: dict) -> str:
                 f"| P1 AP | {num(report['ap_p1'])} |",
                 f"| max F1 (P1) | {num(report['max_f1_p1'])} |",
                 f"| Recall@1 | {num(report['recall_at_1'])} |",
+                "| descriptor candidate recall@1 / @10 / @50 | "
+                + " / ".join(num(report["descriptor_recall"][f"recall_at_{k}"]) for k in (1, 10, 50))
+                + " |",
+                f"| search per query, median / p95 | {num(report['query_ms']['median'], '.1f')} / "
+                f"{num(report['query_ms']['p95'], '.1f')} ms |",
                 f"| closure, ground-truth pairs: mean error (all) | {num(gt['rte_all_m'], '.2f')} m / "
                 f"{num(gt['rre_all_deg'], '.2f')} deg |",
                 f"| closure, ground-truth pairs: success rate (< 2 m, < 5 deg) | {num(gt['success_rate'])} |",

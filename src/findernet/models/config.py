@@ -13,6 +13,7 @@ from findernet.errors import ConfigError
 from findernet.models.dyt import VARIANTS
 
 FORMAT = "findernet-model-1"
+DESCRIPTORS = ("spectrum", "learned")
 
 
 @dataclass(frozen=True)
@@ -34,8 +35,15 @@ class ModelConfig(Config):
     feature_grid: int = 32
     cnn_channels: tuple = (64, 32, 4)
     hidden: tuple = (100, 10)
+    # global descriptor (findernet.models.descriptor): "spectrum" (hand-made: rings x harmonics per channel) or
+    # "learned" (DescriptorHead: sectors x rings polar images, CNNs of width, a dim-vector), which the
+    # descriptor training stage writes into the config of the weights it trains
+    descriptor: str = "spectrum"
     descriptor_rings: int = 16
     descriptor_harmonics: int = 8
+    descriptor_sectors: int = 60
+    descriptor_width: int = 16
+    descriptor_dim: int = 256
     # DEM cells (row, col) by which the trained decoder displaces what it reconstructs; measured after
     # training (train.measure_decoder_offset) and compensated by closure on decoded DEMs.
     decoder_offset: tuple = (0.0, 0.0)
@@ -43,6 +51,12 @@ class ModelConfig(Config):
     def __post_init__(self):
         if self.dyt not in VARIANTS:
             raise ConfigError(f"ModelConfig: dyt must be one of {VARIANTS}, got {self.dyt!r}")
+        if self.descriptor not in DESCRIPTORS:
+            raise ConfigError(f"ModelConfig: descriptor must be one of {DESCRIPTORS}, got {self.descriptor!r}")
+        if min(self.descriptor_rings, self.descriptor_harmonics, self.descriptor_width, self.descriptor_dim) < 1:
+            raise ConfigError("ModelConfig: descriptor rings, harmonics, width and dim must be >= 1")
+        if self.descriptor_sectors < 8 or self.descriptor_sectors % 2:
+            raise ConfigError(f"ModelConfig: descriptor_sectors must be even and >= 8, got {self.descriptor_sectors}")
         if self.yaw_bins < 8 or self.dyt_window < 1 or self.polar_radii < 2:
             raise ConfigError("ModelConfig: yaw_bins >= 8, dyt_window >= 1 and polar_radii >= 2 required")
         object.__setattr__(self, "cnn_channels", tuple(self.cnn_channels))

@@ -8,6 +8,7 @@ from torch import nn
 from findernet.errors import ShapeMismatchError
 from findernet.models.autoencoder import Autoencoder
 from findernet.models.config import ModelConfig
+from findernet.models.descriptor import DescriptorHead, spectrum_descriptor
 from findernet.models.difference import DifferenceLayer, DistanceCNN, FeatureNet
 from findernet.models.dyt import YawTransformer, magnitude_spectrum, to_polar
 
@@ -33,6 +34,16 @@ class FinderNet(nn.Module):
         self.distance_cnn = DistanceCNN(
             config.feature_channels, config.feature_grid**2, config.cnn_channels, config.hidden
         )
+        if config.descriptor == "learned":
+            self.descriptor_head = DescriptorHead(
+                config.latent_channels,
+                config.latent_size,
+                config.descriptor_sectors,
+                config.descriptor_rings,
+                config.descriptor_width,
+                config.descriptor_dim,
+                self.yaw_transformer.window_2d,
+            )
 
     @property
     def device(self) -> torch.device:
@@ -106,25 +117,15 @@ class FinderNet(nn.Module):
         return self.distance_aligned(rotated, latent_b)
 
     def global_descriptor(self, latents: torch.Tensor) -> torch.Tensor:
-        """Yaw- and translation-invariant descriptor (B x D, unit L2 norm) for FAISS candidate search.
-
-        Polar-resampled log magnitude spectrum of the latent (translation invariant), averaged into
-        rings, then the magnitude of its low angular harmonics (rotation invariant).
-        """
+        """Yaw-invariant descriptor (B x D, unit L2 norm) for FAISS candidate search: the learned head's when
+        the weights have one (``config.descriptor``), else the hand-made spectrum descriptor (translation invariant
+        too); findernet.models.descriptor."""
         self._check_latents(latents)
+        if self.config.descriptor == "learned":
+            return self.descriptor_head(latents)
         dyt = self.yaw_transformer
         polar = to_polar(magnitude_spectrum(latents, dyt.window_2d, log=True), dyt.spectral_grid)
-        batch, channels, angles, radii = polar.shape
-        rings = self.config.descriptor_rings
-        if radii % rings == 0:
-            polar = polar.reshape(batch, channels, angles, rings, radii // rings).mean(-1)
-        else:
-            polar = nn.functional.adaptive_avg_pool2d(polar, (angles, rings))
-        harmonics = torch.fft.rfft(polar, dim=2).abs()[:, :, : self.config.descriptor_harmonics]
-        harmonics[:, :, 0] = harmonics[:, :, 0] / angles
-        harmonics[:, :, 1:] = harmonics[:, :, 1:] * (2.0 / angles)
-        flat = harmonics.flatten(1)
-        return flat / flat.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        return spectrum_descriptor(polar, self.config.descriptor_rings, self.config.descriptor_harmonics)
 
     def forward(self, dems_a: torch.Tensor, dems_b: torch.Tensor) -> torch.Tensor:
         """Distance between two DEM batches (encode both, align, compare)."""

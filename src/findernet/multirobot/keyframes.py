@@ -36,10 +36,13 @@ log = logging.getLogger(__name__)
 # Between robots there is no shared pose prior and the viewpoints differ more than along one robot's
 # drive (another platform, another altitude), so the learned stages rank the true place lower: more
 # descriptor candidates go to the network, and more of those to DEM verification, than within one robot.
-# The hand-made global descriptor is the weak stage between drones (true place in its top 100 of 300 for
-# 89 % of one flight's queries) while the network still ranks it among its best 60 for all of them, so
-# up to 300 candidates are re-ranked (a 300-keyframe database whole, about 2 ms each) and 60 verified
-# (about 8 ms each).
+# The global descriptor is the weak stage between drones. The hand-made one found the true place in its top 100
+# of 300 for 89 % of one flight's queries; the shipped learned head (docs/models.md) does better but not enough
+# for single-robot settings: on a development flight (two drones, seed 10, 20-scan submaps) its recall@10 / @50
+# is 0.69 / 0.88 (hand-made 0.36 / 0.75), and P1 AP with 10 / 20 / 50 candidates re-ranked (3 / 5 / 10 verified)
+# 0.69 / 0.76 / 0.83, below the 0.96-1.00 of this setting. So up to 300 candidates are re-ranked (a 300-keyframe
+# database whole, about 2 ms each) and 60 verified (about 8 ms each), while the network still ranks the true
+# place among its best 60.
 # The learned distance is no loop test for drones (it was trained on cars); the verification score is:
 # 0.75 keeps every detected loop correct on a held-out two-drone flight (simulate --trajectory multi
 # --robots 2 --platforms drone,drone --drone-altitude 3,12 --drone-tilt 30 --frames 300 --seed 6).

@@ -16,9 +16,11 @@ DIR``; docs/models.md).
 
 from findernet.train.config import TrainConfig
 from findernet.train.data import TrainingSequence, TripletMiner, load_sequence
+from findernet.train.descriptor import DescriptorTrainConfig, train_descriptor
 from findernet.train.loop import OPTIMIZER_FILE, STATE_FILE, STATE_FORMAT, WEIGHTS_FILE, train, validation_ap
 from findernet.train.recipe import (
     RECIPE_CALIBRATION,
+    RECIPE_DESCRIPTOR,
     RECIPE_HALF,
     RECIPE_NOTES,
     RECIPE_SEQUENCES,
@@ -32,6 +34,8 @@ from findernet.train.recipe import (
 
 __all__ = [
     "TrainConfig",
+    "DescriptorTrainConfig",
+    "train_descriptor",
     "TrainingSequence",
     "TripletMiner",
     "load_sequence",
@@ -43,6 +47,7 @@ __all__ = [
     "STATE_FILE",
     "RECIPE_SEQUENCES",
     "RECIPE_CALIBRATION",
+    "RECIPE_DESCRIPTOR",
     "RECIPE_TRAINING",
     "RECIPE_HALF",
     "RECIPE_NOTES",

@@ -73,7 +73,7 @@ def validation_ap(model, sequence: TrainingSequence, config: TrainConfig, device
 # --------------------------------------------------------------------------------------- checkpoints
 
 
-def _save_optimizer(optimizer: torch.optim.Optimizer, path: Path) -> None:
+def save_optimizer(optimizer: torch.optim.Optimizer, path: Path) -> None:
     """The optimizer's state as safetensors: tensors as tensors, step counts and param groups as JSON metadata."""
     import torch
     from safetensors.torch import save_file
@@ -91,8 +91,8 @@ def _save_optimizer(optimizer: torch.optim.Optimizer, path: Path) -> None:
     )
 
 
-def _load_optimizer(optimizer: torch.optim.Optimizer, path: Path) -> None:
-    """Restore what ``_save_optimizer`` wrote; CheckpointError if it is unreadable or fits another model."""
+def load_optimizer(optimizer: torch.optim.Optimizer, path: Path) -> None:
+    """Restore what ``save_optimizer`` wrote; CheckpointError if it is unreadable or fits another model."""
     from safetensors import safe_open
 
     from findernet.errors import CheckpointError
@@ -129,13 +129,14 @@ def _resume(out_dir: Path, model, optimizer, config: TrainConfig, mconfig) -> tu
     # a field the checkpoint lacks came later, and its default is how that checkpoint was trained
     saved = _training_settings({**TrainConfig().to_dict(), **state.get("train_config", {})})
     wanted = _training_settings(config.to_dict())
-    if state.get("format") != STATE_FORMAT or saved != wanted or state.get("model_config") != mconfig.to_dict():
+    made = {**type(mconfig)().to_dict(), **state.get("model_config", {})}  # likewise a later ModelConfig field
+    if state.get("format") != STATE_FORMAT or saved != wanted or made != mconfig.to_dict():
         raise ConfigError(
             f"{state_path}: the checkpoint was made with other settings (only --epochs and "
             "--val-* may change on --resume); use another --out"
         )
     load_weights(model, out_dir / WEIGHTS_FILE)
-    _load_optimizer(optimizer, out_dir / OPTIMIZER_FILE)
+    load_optimizer(optimizer, out_dir / OPTIMIZER_FILE)
     return state["metrics"], state["epoch"], state["wall_s"]
 
 
@@ -145,7 +146,7 @@ def _write_epoch(out_dir: Path, model, optimizer, config: TrainConfig, mconfig, 
 
     row = rows[-1]
     save_weights(model, out_dir / WEIGHTS_FILE, extra={"epoch": row["epoch"]})
-    _save_optimizer(optimizer, out_dir / OPTIMIZER_FILE)
+    save_optimizer(optimizer, out_dir / OPTIMIZER_FILE)
     (out_dir / STATE_FILE).write_text(
         json.dumps(
             {

@@ -12,6 +12,7 @@ import numpy as np
 from findernet.errors import ConfigError
 from findernet.train.config import TrainConfig
 from findernet.train.data import load_sequence
+from findernet.train.descriptor import DescriptorTrainConfig
 
 # The shipped weights' data (issue #15): simulated sequences randomized across world styles, sensors, mounting
 # heights, voxel sizes, ray dropout, range noise, scene and vegetation change, route openings and drones; the last
@@ -177,6 +178,9 @@ RECIPE_TRAINING = {
         seed=0,
     ),
 }
+# The learned global descriptor's stage, on the trained weights with their backbone frozen (issue #20); its
+# settings were chosen by candidate recall on the validation and calibration sets. paper keeps the hand-made one.
+RECIPE_DESCRIPTOR = {"cpu": DescriptorTrainConfig()}
 RECIPE_HALF = {"cpu": False, "paper": True}  # paper: the 64516 x 100 Linear alone is 26 MB in fp32
 RECIPE_NOTES = {
     "cpu": "The recommended model. Trained from scratch on the domain-randomized corpus with occlusion and "
@@ -207,9 +211,12 @@ def recipe_data(data_dir: Path, progress: bool = True) -> tuple[list[Path], Path
     return folders[: count - 1], folders[count - 1], folders[count:]
 
 
-def model_card(name: str, report: dict, half: bool, command: str, config: dict, threshold: dict) -> dict:
+def model_card(
+    name: str, report: dict, half: bool, command: str, config: dict, threshold: dict, descriptor: dict | None
+) -> dict:
     """The JSON card installed beside a configuration's weights: config, data recipe, training, validation, the
-    decoder offset (in ``config``) and the detector threshold ``calibrate_threshold`` measured."""
+    decoder offset (in ``config``), the descriptor stage's report (``train_descriptor``; None: hand-made) and the
+    detector threshold ``calibrate_threshold`` measured."""
     import torch
 
     from findernet.runtime import __version__
@@ -253,10 +260,31 @@ def model_card(name: str, report: dict, half: bool, command: str, config: dict, 
             "measured_on": f"{RECIPE_SEQUENCES[-1][0]} (the recipe's validation sequence), 100 evenly spaced DEMs",
             "command": "findernet.train.calibrate_decoder (run by the recipe after training)",
         },
+        "global_descriptor": _descriptor_card(descriptor),
         "detection_threshold": {
             **threshold,
             "measured_on": "the validation sequence and RECIPE_CALIBRATION (simulated, never trained on)",
             "command": "findernet.train.calibrate_threshold (run by the recipe after training)",
+        },
+    }
+
+
+def _descriptor_card(report: dict | None) -> dict:
+    if report is None:
+        return {"kind": "spectrum", "trained": False}
+    final = report["metrics"][-1]
+    return {
+        "kind": "learned",
+        "command": "findernet.train.train_descriptor (run by the recipe after the decoder offset; backbone frozen)",
+        "descriptor_config": report["descriptor_config"],
+        "train_frames": report["train_frames"],
+        "wall_s": round(report["wall_s"], 1),
+        "validation": {
+            "sequence": RECIPE_SEQUENCES[-1][0],
+            "protocol": "candidate recall@k: a true place < 4 m among the k most similar earlier scans "
+            f"more than {report['descriptor_config']['val_exclusion']} frames away",
+            "learned": {k: v for k, v in final.items() if k.startswith("recall_at_") or k == "n_revisits"},
+            "spectrum_same_run": report["val_spectrum_descriptor"],
         },
     }
 
