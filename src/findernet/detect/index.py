@@ -34,7 +34,7 @@ def write_index(index, path: Path) -> None:
 
 @dataclass(frozen=True)
 class IndexConfig(Config):
-    """The FAISS index over the (D = 512) descriptors, chosen by size.
+    """The FAISS index over the descriptors (D = 256 learned, 512 hand-made), chosen by size.
 
     Up to ``flat_max`` keyframes an exact flat index (search cost linear in size: ~1 ms at 10^4); above, an
     inverted file (``IndexIVFFlat``): ``nlist`` k-means cells, trained on the descriptors at hand when the flat
