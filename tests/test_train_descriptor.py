@@ -31,9 +31,9 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-def _run(sequence, out, config=TINY, resume=False):
+def _run(sequence, out, config=TINY, resume=False, weights=None):
     return run_train_descriptor(
-        weights=weights_path("cpu"),
+        weights=weights or weights_path("cpu"),
         sequences=[sequence],
         val=sequence,
         out=out,
@@ -50,10 +50,11 @@ def test_the_stage_adds_a_learned_head_to_the_same_backbone(sequence, tmp_path):
     assert report["val_spectrum_descriptor"]["n_revisits"] == report["metrics"][-1]["n_revisits"] > 0
     assert "hand-made descriptor, same run" in result.summary()
     shipped, trained = load_model("cpu"), load_model("cpu", weights=tmp_path / "out" / "weights.safetensors")
-    assert (shipped.config.descriptor, trained.config.descriptor) == ("spectrum", "learned")
+    assert trained.config.descriptor == "learned" and trained.config.descriptor_dim == TINY.dim
     own = {k: v for k, v in trained.state_dict().items() if not k.startswith("descriptor_head.")}
-    assert own.keys() == shipped.state_dict().keys()
-    assert all(torch.equal(v, shipped.state_dict()[k]) for k, v in own.items())  # the backbone is frozen
+    backbone = {k: v for k, v in shipped.state_dict().items() if not k.startswith("descriptor_head.")}
+    assert own.keys() == backbone.keys()
+    assert all(torch.equal(v, backbone[k]) for k, v in own.items())  # the backbone is frozen
     latents = torch.randn(3, 4, 50, 50)
     with torch.no_grad():
         descriptors = trained.global_descriptor(latents)
@@ -81,7 +82,7 @@ def test_a_resumed_run_ends_where_an_uninterrupted_one_does(sequence, tmp_path, 
     assert all(torch.allclose(whole[k], cut[k], atol=1e-6) for k in whole)
 
 
-def test_resuming_with_other_settings_or_a_learned_backbone_is_refused(sequence, tmp_path):
+def test_resuming_with_other_settings_is_refused(sequence, tmp_path):
     _run(sequence, tmp_path / "out")
     state_path = tmp_path / "out" / stage.STATE_FILE
     state = json.loads(state_path.read_text())
@@ -95,15 +96,26 @@ def test_resuming_with_other_settings_or_a_learned_backbone_is_refused(sequence,
             config=DescriptorTrainConfig(**{**TINY.__dict__, "temperature": 0.1}),
             resume=True,
         )
-    with pytest.raises(ConfigError, match="learned descriptor already"):
-        run_train_descriptor(
-            weights=tmp_path / "out" / "weights.safetensors",
-            sequences=[sequence],
-            val=sequence,
-            out=tmp_path / "again",
-            config=TINY,
-            progress=False,
-        )
+
+
+def test_a_learned_head_is_replaced_and_the_backbone_kept(sequence, tmp_path):
+    """The shipped weights carry a head: training again on them starts a new head on the same backbone."""
+    first = tmp_path / "first" / "weights.safetensors"
+    _run(sequence, tmp_path / "first")
+    again = _run(
+        sequence, tmp_path / "again", config=DescriptorTrainConfig(**{**TINY.__dict__, "seed": 4}), weights=first
+    )
+    old, new = (
+        load_model("cpu", weights=first).state_dict(),
+        load_model("cpu", weights=again.report["weights"]).state_dict(),
+    )
+    assert all(torch.equal(v, new[k]) for k, v in old.items() if not k.startswith("descriptor_head."))
+    assert not all(torch.equal(v, new[k]) for k, v in old.items() if k.startswith("descriptor_head."))
+    # the baseline is the hand-made descriptor of that backbone, whatever head the input had
+    assert (
+        again.report["val_spectrum_descriptor"]
+        == json.loads((tmp_path / "first" / "report.json").read_text())["val_spectrum_descriptor"]
+    )
 
 
 @pytest.mark.parametrize(

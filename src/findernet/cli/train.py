@@ -47,7 +47,12 @@ def register(commands, experiment, evaluate):
         "positives < 3 m and negatives > 20 m of the training sequences, candidate recall@1/10/50 on --val every "
         "--val-every steps, resumable; writes OUT/weights.safetensors (the same backbone with the head).",
     )
-    p.add_argument("--weights", type=Path, required=True, help="trained weights (safetensors) to add the head to")
+    p.add_argument(
+        "--weights",
+        type=Path,
+        required=True,
+        help="trained weights (safetensors) whose backbone gets the head (a head they carry is replaced)",
+    )
     p.add_argument("--sequences", nargs="+", type=Path, required=True, help="training sequence folders")
     p.add_argument("--val", type=Path, required=True, help="held-out sequence for the candidate recall")
     p.add_argument("--model", choices=MODELS, default="cpu", help="model configuration of --weights")

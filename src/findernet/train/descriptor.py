@@ -179,16 +179,19 @@ def _checkpoint(out_dir: Path, head, optimizer, schedule, config, digest: str, r
     (out_dir / STATE_FILE).write_text(json.dumps(state, indent=1))
 
 
-def _with_head(frozen, weights, config: DescriptorTrainConfig):
-    """A FinderNet of the frozen weights' backbone with a new head (initialized from the seed)."""
+def _models(weights, model_name: str, config: DescriptorTrainConfig):
+    """(the weights' backbone with the hand-made descriptor, the same backbone with a new head from the seed); a
+    head the weights carry already is dropped, so a learned descriptor can be trained again on other data."""
     import torch
 
-    from findernet.models import FinderNet
+    from findernet.models import FinderNet, load_model
 
-    if frozen.config.descriptor != "spectrum":
-        raise ConfigError(f"{weights}: these weights have a learned descriptor already; train it from the backbone's")
+    source = load_model(model_name, weights=weights)
+    backbone = {k: v for k, v in source.state_dict().items() if not k.startswith("descriptor_head.")}
+    spectrum = FinderNet(replace(source.config, descriptor="spectrum"))
+    spectrum.load_state_dict(backbone)
     learned = replace(
-        frozen.config,
+        source.config,
         descriptor="learned",
         descriptor_sectors=config.sectors,
         descriptor_rings=config.rings,
@@ -197,8 +200,8 @@ def _with_head(frozen, weights, config: DescriptorTrainConfig):
     )
     torch.manual_seed(config.seed)
     model = FinderNet(learned)
-    model.load_state_dict(frozen.state_dict(), strict=False)  # all but the head's tensors
-    return model.eval()
+    model.load_state_dict(backbone, strict=False)  # all but the head's tensors
+    return spectrum.eval(), model.eval()
 
 
 def _resume(out_dir: Path, config: DescriptorTrainConfig, digest: str) -> dict | None:
@@ -224,20 +227,19 @@ def train_descriptor(
     resume: bool = False,
     progress: bool = True,
 ) -> dict:
-    """Train the descriptor head on ``weights`` (a trained model file) and write OUT/weights.safetensors: the same
-    backbone with the head, its config's ``descriptor`` "learned". Returns the report (recall on ``val`` of the
-    hand-made descriptor and of the head at each validation)."""
+    """Train a descriptor head on the backbone of ``weights`` (a trained model file; a head it has is replaced) and
+    write OUT/weights.safetensors: the same backbone with the new head, its config's ``descriptor`` "learned".
+    Returns the report (recall on ``val`` of the hand-made descriptor and of the head at each validation)."""
     import torch
     from safetensors.torch import load_file
     from tqdm import tqdm
 
-    from findernet.models import load_model, save_weights
+    from findernet.models import save_weights
     from findernet.train.loop import load_optimizer
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    frozen = load_model(model_name, weights=weights)
-    model = _with_head(frozen, weights, config)
+    frozen, model = _models(weights, model_name, config)
     head, digest = model.descriptor_head, backbone_digest(weights)
     state = _resume(out_dir, config, digest) if resume else None
     cache_dir = Path(cache_dir) if cache_dir else out_dir / "cache"
