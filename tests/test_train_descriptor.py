@@ -13,7 +13,7 @@ from findernet.errors import ConfigError
 from findernet.models import load_model, weights_path
 from findernet.train import DescriptorTrainConfig
 from findernet.train import descriptor as stage
-from test_train import write_sequence
+from test_train import one_thread, write_sequence  # noqa: F401 (one_thread: an autouse fixture)
 
 TINY = DescriptorTrainConfig(steps=4, batch_size=4, negatives=2, val_every=2, val_exclusion=4, seed=3)
 
@@ -21,14 +21,6 @@ TINY = DescriptorTrainConfig(steps=4, batch_size=4, negatives=2, val_every=2, va
 @pytest.fixture(scope="module")
 def sequence(tmp_path_factory):
     return write_sequence(tmp_path_factory.mktemp("descriptor") / "seq")
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _run(sequence, out, config=TINY, resume=False, weights=None):
