@@ -64,8 +64,8 @@ def register(commands, experiment, evaluate):
     p = commands.add_parser(
         "recipe",
         help="regenerate the shipped weights (simulate, train)",
-        description="Simulate the recipe's sequences, train each model configuration "
-        "(resumable: rerunning continues) and install its weights and model card "
+        description="Simulate the recipe's sequences, train each model configuration (cpu: then its learned "
+        "descriptor head; resumable: rerunning continues) and install its weights and model card "
         "(docs/models.md).",
     )
     p.add_argument("--out", type=Path, required=True, help="work folder (data, checkpoints, metrics)")

@@ -3,7 +3,7 @@ weights, the backbone frozen, so the learned distance and everything downstream 
 
 Every training DEM is encoded once, clean and in ``augmented_copies`` occluded / sparsified copies (train.augment).
 Each step draws ``batch_size`` anchors with a positive (a revisit for half of them, as the triplet training does) and
-``negatives`` far scans of the anchor's own sequence, turns every polar sampling by a random yaw, and minimises an
+``negatives`` far scans of the anchor's own sequence, turns every polar sampling by a random yaw, and minimizes an
 InfoNCE loss: the positive against those negatives and the batch's other positives (those of another sequence or
 farther than ``negative_m``). Every ``val_every`` steps: candidate recall@k on the validation sequence and a resumable
 checkpoint (head, optimizer, schedule, state.json); each step's draws come from (seed, step), so a resumed run
