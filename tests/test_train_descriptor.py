@@ -126,6 +126,13 @@ def test_bad_settings_are_config_errors(bad):
         DescriptorTrainConfig(**bad)
 
 
+def test_a_validation_drive_without_revisits_reports_no_recall(sequence, tmp_path):
+    config = DescriptorTrainConfig(**{**TINY.__dict__, "steps": 2, "val_exclusion": 40})  # 28 frames: no revisit
+    result = _run(sequence, tmp_path / "out", config=config)
+    assert result.report["metrics"][-1]["recall_at_10"] is None
+    assert "recall@1/10/50 n/a / n/a / n/a" in result.summary()
+
+
 def test_descriptor_recall_counts_revisits_with_a_true_place_in_the_top_k():
     from findernet.eval.metrics import Exclusion, descriptor_recall
 

@@ -112,13 +112,14 @@ def run_train_descriptor(
     out = Path(out)
     report = train_descriptor(weights, sequences, val, out, model, config, resume=resume, progress=progress)
     path = write_report(out, report, indent=1)
+
+    def recalls(row: dict) -> str:  # n/a where the validation sequence has no revisit
+        return " / ".join("n/a" if row[f"recall_at_{k}"] is None else f"{row[f'recall_at_{k}']:.3f}" for k in RECALL_AT)
+
     final, spectrum = report["metrics"][-1], report["val_spectrum_descriptor"]
     line = (
-        f"wrote {report['weights']} and report.json; val candidate recall@1/10/50 "
-        + " / ".join(f"{final[f'recall_at_{k}']:.3f}" for k in RECALL_AT)
-        + " (hand-made descriptor, same run: "
-        + " / ".join(f"{spectrum[f'recall_at_{k}']:.3f}" for k in RECALL_AT)
-        + ")"
+        f"wrote {report['weights']} and report.json; val candidate recall@1/10/50 {recalls(final)} "
+        f"(hand-made descriptor, same run: {recalls(spectrum)})"
     )
     return RunResult(report, [line], [Path(report["weights"]), path])
 
