@@ -43,6 +43,8 @@ log = logging.getLogger(__name__)
 # 0.69 / 0.76 / 0.83, below the 0.96-1.00 of this setting. So up to 300 candidates are re-ranked (a 300-keyframe
 # database whole, about 2 ms each) and 60 verified (about 8 ms each), while the network still ranks the true
 # place among its best 60.
+# Against a larger map (that flight's 300 keyframes + 2,998 of ten other flights) the head's ranking is what keeps
+# this setting working: P1 AP 0.906, against 0.447 with the hand-made descriptor on the same latents.
 # The learned distance is no loop test for drones (it was trained on cars); the verification score is:
 # 0.75 keeps every detected loop correct on a held-out two-drone flight (simulate --trajectory multi
 # --robots 2 --platforms drone,drone --drone-altitude 3,12 --drone-tilt 30 --frames 300 --seed 6).
