@@ -23,7 +23,7 @@ from tqdm import tqdm
 from findernet.closure import ClosureConfig, close
 from findernet.config import SubmapConfig
 from findernet.errors import ClosureError, SequenceError
-from findernet.eval.metrics import POSITIVE_M, descriptor_recall, evaluate_top1
+from findernet.eval.metrics import POSITIVE_M, RECALL_AT, descriptor_recall, evaluate_top1
 from findernet.geometry import pose_error, relative_pose
 from findernet.io import Sequence
 from findernet.models import FinderNet, decode_latents
@@ -233,7 +233,7 @@ def markdown_summary(report: dict) -> str:
                 f"| max F1 (P1) | {num(report['max_f1_p1'])} |",
                 f"| Recall@1 | {num(report['recall_at_1'])} |",
                 "| descriptor candidate recall@1 / @10 / @50 | "
-                + " / ".join(num(report["descriptor_recall"][f"recall_at_{k}"]) for k in (1, 10, 50))
+                + " / ".join(num(report["descriptor_recall"][f"recall_at_{k}"]) for k in RECALL_AT)
                 + " |",
                 f"| search per query, median / p95 | {num(report['query_ms']['median'], '.1f')} / "
                 f"{num(report['query_ms']['p95'], '.1f')} ms |",

@@ -14,12 +14,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from findernet.models.dyt import magnitude_spectrum, polar_grid
-
-
-def unit(vectors: torch.Tensor) -> torch.Tensor:
-    """Rows scaled to unit L2 norm (a zero row stays zero)."""
-    return vectors / vectors.norm(dim=1, keepdim=True).clamp_min(1e-12)
+from findernet.models.dyt import magnitude_spectrum, polar_grid, spectral_polar_grid, spectrum_pole, to_polar
 
 
 def spectrum_descriptor(polar: torch.Tensor, rings: int, harmonics: int) -> torch.Tensor:
@@ -32,11 +27,11 @@ def spectrum_descriptor(polar: torch.Tensor, rings: int, harmonics: int) -> torc
     harmonic = torch.fft.rfft(polar, dim=2).abs()[:, :, :harmonics]
     harmonic[:, :, 0] = harmonic[:, :, 0] / angles
     harmonic[:, :, 1:] = harmonic[:, :, 1:] * (2.0 / angles)
-    return unit(harmonic.flatten(1))
+    return F.normalize(harmonic.flatten(1), dim=1, eps=1e-12)
 
 
 def _rotated(grid: torch.Tensor, yaw: torch.Tensor, pole: float) -> torch.Tensor:
-    """A polar sampling grid (B x angles x radii x 2) turned by ``yaw`` (B, radians) about its pole."""
+    """A polar sampling grid (1 x angles x radii x 2) turned by each ``yaw`` (B, radians) about its pole: B x ..."""
     cos, sin = torch.cos(yaw)[:, None, None], torch.sin(yaw)[:, None, None]
     u, v = grid[..., 0] - pole, grid[..., 1] - pole
     return torch.stack([cos * u - sin * v + pole, sin * u + cos * v + pole], dim=-1)
@@ -69,32 +64,22 @@ class DescriptorHead(nn.Module):
 
     def __init__(self, channels: int, latent_size: int, sectors: int, rings: int, width: int, dim: int, window):
         super().__init__()
-        padded = 2 * latent_size
-        self.spectrum_pole = ((padded // 2) + 0.5) / padded * 2 - 1
+        self.spectrum_pole = spectrum_pole(latent_size)
         self.register_buffer("centred_grid", polar_grid(sectors, rings, 0.0, 1.0), persistent=False)
-        self.register_buffer(
-            "spectral_grid",
-            polar_grid(sectors, rings, 2.0 / latent_size, 1.0, (self.spectrum_pole, self.spectrum_pole)),
-            persistent=False,
-        )
+        self.register_buffer("spectral_grid", spectral_polar_grid(latent_size, sectors, rings), persistent=False)
         self.register_buffer("window", window.clone(), persistent=False)
         self.centred, self.spectral = _PolarCNN(channels, width), _PolarCNN(channels, width)
         self.project = nn.Linear(2 * 2 * width * ((rings - 1) // 2 + 1), dim)
 
     def polar_images(self, latents: torch.Tensor, yaw: torch.Tensor | None = None):
         """(centred, spectral) polar images B x C x sectors x rings; ``yaw`` turns the sampling (training)."""
-        images = []
         sources = (
             (latents, self.centred_grid, 0.0),
             (magnitude_spectrum(latents, self.window, log=True), self.spectral_grid, self.spectrum_pole),
         )
-        for source, grid, pole in sources:
-            grid = grid.expand(latents.shape[0], -1, -1, -1)
-            if yaw is not None:
-                grid = _rotated(grid, yaw, pole)
-            images.append(F.grid_sample(source, grid, mode="bilinear", padding_mode="zeros", align_corners=False))
-        return images
+        return [to_polar(source, grid if yaw is None else _rotated(grid, yaw, pole)) for source, grid, pole in sources]
 
     def forward(self, latents: torch.Tensor, yaw: torch.Tensor | None = None) -> torch.Tensor:
         centred, spectral = self.polar_images(latents, yaw)
-        return unit(self.project(torch.cat([self.centred(centred), self.spectral(spectral)], dim=1)))
+        features = torch.cat([self.centred(centred), self.spectral(spectral)], dim=1)
+        return F.normalize(self.project(features), dim=1, eps=1e-12)

@@ -39,6 +39,19 @@ def polar_grid(n_angles: int, n_radii: int, r_min: float, r_max: float, centre=(
     return grid.unsqueeze(0).float()
 
 
+def spectrum_pole(latent_size: int) -> float:
+    """grid_sample coordinate (both axes) of the DC term of ``magnitude_spectrum``'s 2x padded, shifted spectrum."""
+    padded = 2 * latent_size
+    return ((padded // 2) + 0.5) / padded * 2 - 1
+
+
+def spectral_polar_grid(latent_size: int, n_angles: int, n_radii: int) -> torch.Tensor:
+    """``polar_grid`` round the DC term of a latent's magnitude spectrum; radii start one frequency bin out (the DC
+    term only carries the mean height)."""
+    pole = spectrum_pole(latent_size)
+    return polar_grid(n_angles, n_radii, 2.0 / latent_size, 1.0, (pole, pole))
+
+
 def to_polar(images: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     """Bilinear polar resampling: B x C x h x w -> B x C x n_angles x n_radii."""
     grid = grid.to(device=images.device, dtype=images.dtype).expand(images.shape[0], -1, -1, -1)
@@ -152,12 +165,7 @@ class YawTransformer(nn.Module):
         self.window = window
         self.latent_size = latent_size
         self.register_buffer("spatial_grid", polar_grid(n_angles, n_radii, 0.0, 1.0), persistent=False)
-        padded = 2 * latent_size
-        dc = ((padded // 2) + 0.5) / padded * 2 - 1
-        # Spectral radii start one frequency bin out (the DC term only carries the mean height).
-        self.register_buffer(
-            "spectral_grid", polar_grid(n_angles, n_radii, 2.0 / latent_size, 1.0, (dc, dc)), persistent=False
-        )
+        self.register_buffer("spectral_grid", spectral_polar_grid(latent_size, n_angles, n_radii), persistent=False)
         self.register_buffer("window_2d", hann_disc(latent_size), persistent=False)
 
     def correlation(self, latent_a: torch.Tensor, latent_b: torch.Tensor) -> torch.Tensor:

@@ -99,18 +99,6 @@ def encode_sequences(model, sequences, config: DescriptorTrainConfig):
     return out
 
 
-def _describe(head, latents: np.ndarray, batch: int = 256) -> np.ndarray:
-    import torch
-
-    with torch.no_grad():
-        return np.concatenate(
-            [
-                head(torch.from_numpy(latents[k : k + batch].astype(np.float32))).numpy()
-                for k in range(0, len(latents), batch)
-            ]
-        )
-
-
 def _step_loss(head, miner: TripletMiner, latents, config: DescriptorTrainConfig, mining: TrainConfig, step: int):
     """The InfoNCE loss of step ``step`` (its draws from (seed, step))."""
     import torch
@@ -235,6 +223,7 @@ def train_descriptor(
     from tqdm import tqdm
 
     from findernet.models import save_weights
+    from findernet.retrieval import descriptors
     from findernet.train.loop import load_optimizer
 
     out_dir = Path(out_dir)
@@ -248,10 +237,9 @@ def train_descriptor(
     mining = TrainConfig(positive_m=config.positive_m, negative_m=config.negative_m)
     miner = TripletMiner(train_seqs, mining)
     latents = encode_sequences(frozen, train_seqs, config)
-    val_latents = encode_sequences(frozen, [val_seq], replace(config, augmented_copies=0))[0][0]
-    with torch.no_grad():
-        hand = frozen.global_descriptor(torch.from_numpy(val_latents.astype(np.float32))).numpy()
-    baseline = validation_recall(hand, val_seq, config.val_exclusion)
+    # stored like the training latents (float16), so the validation sees what training does
+    val_latents = encode_sequences(frozen, [val_seq], replace(config, augmented_copies=0))[0][0].astype(np.float32)
+    baseline = validation_recall(descriptors(frozen, val_latents), val_seq, config.val_exclusion)
 
     optimizer = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=config.lr, total_steps=config.steps, pct_start=0.1)
@@ -274,7 +262,7 @@ def train_descriptor(
         bar.update(1)
         if step % config.val_every == 0 or step == config.steps:
             head.eval()
-            recall = validation_recall(_describe(head, val_latents), val_seq, config.val_exclusion)
+            recall = validation_recall(descriptors(model, val_latents), val_seq, config.val_exclusion)
             rows.append({"step": step, "loss": loss.item(), "wall_s": time.perf_counter() - started, **recall})
             at1, at10 = recall["recall_at_1"], recall["recall_at_10"]
             bar.write(f"step {step}: loss {loss.item():.4f}, val candidate recall@1 {at1}, @10 {at10}")
