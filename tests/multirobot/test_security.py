@@ -119,7 +119,15 @@ def test_signed_exchange_refuses_forgeries_and_serves_the_genuine_peer(
         session.put(keyframe_key("F", 3), wire.encode(genuine), **BLOCK)
         loop = agents.wait(events_b, lambda ev: loop_between(ev, "B", 2, "A", 3), what="loop B/2 - A/3")
         agents.wait(events_b, lambda ev: len(_ids(ev, "A")) >= 6, what="A's 6 keyframes")
-        time.sleep(1.5)  # a few more sync rounds with the fake manifest
+        agents.wait(  # a sync round (every 2 s) has asked A's manifest and met the fake one
+            events_b,
+            lambda ev: [
+                e
+                for e in ev
+                if e["event"] == "rejected" and e["key"] == "findernet/A/manifest" and "bad signature" in e["reason"]
+            ],
+            what="the fake manifest refused",
+        )
         (reply,) = [r.ok for r in session.get("findernet/B/loops", timeout=5.0) if r.ok is not None]
         load_trust(trust).verify("B", "findernet/B/loops", reply.payload.to_bytes(), reply.attachment.to_bytes())
         manifest.undeclare()
