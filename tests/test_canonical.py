@@ -132,6 +132,47 @@ def test_a_facade_with_more_returns_than_the_ground_is_not_levelled_as_ground(ro
     assert canonical.sensor_height == pytest.approx(1.0, abs=0.05)
 
 
+def _drone_beside_a_facade(pitch_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """A drone 6 m up, 4 m from a tall facade that holds most returns, the street sparse below: the cloud in
+    the sensor frame, pitched towards the facade, and the up direction there (what its IMU gives)."""
+    rng = np.random.default_rng(1)
+    ground = np.column_stack([rng.uniform(-40, 40, (1500, 2)), np.full(1500, -6.0)])
+    facade = np.column_stack([np.full(6000, 4.0), rng.uniform(-30, 30, 6000), rng.uniform(-6, 20, 6000)])
+    scene = np.concatenate([ground, facade]) + rng.normal(0, 0.02, (7500, 3))
+    tilt = rpy_matrix(0.0, np.radians(pitch_deg), 0.0)
+    cloud = transform_points(se3(tilt.T), np.column_stack([scene, np.zeros(len(scene))]).astype(np.float32))
+    return cloud, tilt.T @ np.array([0.0, 0.0, 1.0])
+
+
+def test_an_imu_gravity_keeps_a_drone_from_levelling_on_a_facade():
+    cloud, up = _drone_beside_a_facade(-50.0)
+    blind = canonicalize(cloud)
+    assert blind.plane[:3] @ up < 0.1 and blind.gravity_offset_deg is None  # the facade, 90 deg off, taken for ground
+    canonical = canonicalize(cloud, gravity=9.81 * up)  # an accelerometer's reading: any length
+    assert canonical.gravity_offset_deg < 0.1
+    assert canonical.sensor_height == pytest.approx(6.0, abs=0.05)
+    level = canonicalize(*_drone_beside_a_facade(0.0)[:1])  # untilted, the ground wins without help
+    assert level.sensor_height == pytest.approx(6.0, abs=0.05)
+
+
+def test_a_scan_whose_ground_disagrees_with_its_imu_is_refused():
+    cloud, up = _drone_beside_a_facade(0.0)
+    off = rpy_matrix(np.radians(40.0), 0.0, 0.0) @ up  # an IMU 40 deg off (a bad extrinsic, a stale attitude)
+    for wrong in (off, -up):  # -up: upside down
+        with pytest.raises(NoGroundPlaneError, match="disagrees with the IMU"):
+            canonicalize(cloud, gravity=wrong)
+    slope = rpy_matrix(np.radians(10.0), 0.0, 0.0) @ up  # within the tolerance: a 10 deg slope is still ground
+    assert canonicalize(cloud, gravity=slope).gravity_offset_deg == pytest.approx(10.0, abs=0.2)
+    with pytest.raises(NoGroundPlaneError):
+        canonicalize(cloud, CanonicalConfig(gravity_tolerance_deg=5.0), gravity=slope)
+
+
+@pytest.mark.parametrize("gravity", [[0.0, 0.0, 0.0], [0.0, np.nan, 1.0], [0.0, 1.0], [[0.0, 0.0, 1.0]] * 2])
+def test_a_malformed_gravity_is_a_typed_error(gravity):
+    with pytest.raises(InvalidScanError, match="gravity"):
+        canonicalize(synthetic_scene(), gravity=gravity)
+
+
 def test_a_sparse_cloud_needs_only_a_share_of_its_points_on_the_ground():
     rng = np.random.default_rng(6)
     ground = np.column_stack([rng.uniform(-20, 20, (150, 2)), np.full(150, -1.7)])

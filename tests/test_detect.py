@@ -226,6 +226,23 @@ def test_detect_command_writes_loops_and_report(model, revisit_sequence, tmp_pat
     assert main(argv) == 2  # the database from the first run is not silently reused
 
 
+def test_detect_levels_by_the_sequences_gravity_and_skips_a_scan_its_imu_contradicts(model, revisit_sequence, tmp_path):
+    up = np.tile([0.0, 0.0, 9.81], (7, 1))
+    up[4] = [0.0, 9.81, 0.0]  # scan 4's IMU says up is along y: its ground disagrees
+    np.savetxt(revisit_sequence / "gravity.txt", up)
+    weights = save_weights(model, tmp_path / "random.safetensors")
+    argv = ["detect", "--sequence", str(revisit_sequence), "--weights", str(weights), "--exclusion", "2"]
+    assert main([*argv, "--out", str(tmp_path / "imu"), "--threshold", "1e9", "--verify", "0"]) == 0
+    report = json.loads((tmp_path / "imu" / "report.json").read_text())
+    assert report["config"]["levelling"] == "ground plane within the IMU's gravity (gravity.txt)"
+    (skipped,) = report["skipped"]["scans"]
+    assert skipped["frame"] == 4 and "disagrees with the IMU" in skipped["reason"]
+    assert report["n_keyframes"] == 6
+    assert main([*argv, "--out", str(tmp_path / "blind"), "--no-gravity"]) == 0
+    report = json.loads((tmp_path / "blind" / "report.json").read_text())
+    assert report["config"]["levelling"] == "ground plane" and report["skipped"]["count"] == 0
+
+
 @pytest.fixture(scope="module")
 def trained():
     """The shipped cpu weights (skipped where they are not installed)."""

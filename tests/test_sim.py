@@ -223,6 +223,7 @@ def test_hard_preset_uses_sparse_lidar_and_changing_look_alike_world(tmp_path):
         ({"trajectory": "multi", "robots": 4}, "multi needs 2 or 3 robots"),
         ({"trajectory": "multi", "robots": 2, "platforms": ("drone", "boat")}, "one platform per robot"),
         ({"trajectory": "multi", "robots": 2, "platforms": ("drone",)}, "one platform per robot"),
+        ({"imu_noise_deg": -0.5}, "imu_noise_deg must be in [0, 10]"),
     ],
 )
 def test_bad_parameters_raise_clear_config_errors(tmp_path, kwargs, message):
@@ -353,6 +354,19 @@ def test_drones_default_to_the_wide_field_of_view_sensor(tmp_path):
     car = simulate_sequence(tmp_path / "c", frames=1, workers=1, world_options=TINY)
     assert json.loads((drone / "world.json").read_text())["sensor"]["name"] == "os0-128"
     assert json.loads((car / "world.json").read_text())["sensor"]["name"] == "hdl64"
+
+
+def test_an_imu_gives_each_scan_its_up_direction_within_the_noise_asked(tmp_path):
+    flight = dict(trajectory="drone", frames=40, workers=1, world_options={"blocks": 2})
+    noisy = Sequence.open(simulate_sequence(tmp_path / "imu", imu_noise_deg=1.0, **flight))
+    exact = Sequence.open(simulate_sequence(tmp_path / "exact", imu_noise_deg=0.0, **flight))
+    assert Sequence.open(simulate_sequence(tmp_path / "none", **{**flight, "frames": 2})).gravity is None
+    true_up = noisy.poses[:, :3, :3].transpose(0, 2, 1) @ np.array([0.0, 0.0, 1.0])  # R^T e_z, sensor frame
+    np.testing.assert_allclose(exact.gravity, true_up, atol=1e-8)
+    assert np.degrees(np.arccos(true_up[:, 2])).max() > 20  # the drone tilts: up is far from the sensor's z
+    error = np.degrees(np.arccos(np.clip((noisy.gravity * true_up).sum(axis=1), -1, 1)))
+    assert 0.8 < error.mean() < 1.8 and error.max() < 5  # two N(0, 1 deg) tilts: mean 1.25 deg (Rayleigh)
+    assert json.loads((noisy.root / "world.json").read_text())["parameters"]["imu_noise_deg"] == 1.0
 
 
 def test_a_drone_sees_the_ground_below_it_and_its_body_hides_the_sky_above():

@@ -11,7 +11,7 @@ from findernet.geometry import rpy_matrix, se3, transform_points
 from findernet.io import Sequence
 from findernet.io.kitti import write_kitti_bin
 from findernet.io.sequence import write_poses
-from findernet.submap import submap_indices, submap_scan
+from findernet.submap import merge_poses, submap_indices, submap_scan
 
 LANDMARKS = np.array([[5.0, 2.0, 1.0], [-3.0, 4.0, 0.5], [8.0, -6.0, 2.0]])
 
@@ -56,3 +56,23 @@ def test_submap_without_poses_is_a_clear_error(tmp_path):
     with pytest.raises(SequenceError, match="need the robot's poses"):
         submap_scan(sequence, 3, SubmapConfig(scans=2))
     assert len(submap_scan(sequence, 3)) == 1
+
+
+def test_drifted_submaps_merge_by_a_seeded_odometry_not_by_the_exact_poses(tmp_path):
+    poses = moving_sequence(tmp_path)
+    sequence = Sequence.open(tmp_path)
+    exact = SubmapConfig(scans=3)
+    assert merge_poses(sequence, SubmapConfig()) is None  # single scans merge nothing
+    assert merge_poses(sequence, exact) is sequence.poses
+    drifted = SubmapConfig(scans=3, drift=0.05, yaw_drift_deg_per_m=0.5, drift_seed=3)
+    odometry = merge_poses(sequence, drifted)
+    np.testing.assert_allclose(odometry[0], poses[0])  # odometry starts at the first pose, then drifts
+    assert np.abs(odometry[1:, :3, 3] - np.array(poses)[1:, :3, 3]).max() > 1e-3
+    np.testing.assert_array_equal(odometry, merge_poses(sequence, drifted))  # seeded: the same twice
+    assert not np.array_equal(odometry, merge_poses(sequence, SubmapConfig(scans=3, drift=0.05, drift_seed=4)))
+    merged = submap_scan(sequence, 4, drifted, odometry)
+    np.testing.assert_array_equal(merged, submap_scan(sequence, 4, drifted))
+    assert np.abs(merged[1:, :3] - submap_scan(sequence, 4, exact)[1:, :3]).max() > 1e-3  # the drift shows
+    for bad in (dict(drift=1.0), dict(drift=-0.1), dict(yaw_drift_deg_per_m=-1.0)):
+        with pytest.raises(ConfigError, match="drift"):
+            SubmapConfig(**bad)

@@ -3,6 +3,9 @@
 Coarse stage: seeded, vectorised RANSAC over plane hypotheses that lie below the sensor.
 Fine stage: least-squares refit on the inliers near the sensor's foot, so that on sloped or
 undulating terrain the plane describes the ground where the robot stands, not far away.
+With an IMU's gravity (the up direction in the sensor frame), only planes within
+``gravity_tolerance_deg`` of it can be the ground: a drone cannot level on a wall, and a scan whose
+ground disagrees with its IMU is refused (NoGroundPlaneError) instead of levelled wrong.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ class CanonicalScan:
     fine: PlaneEstimate
     coarse: PlaneEstimate
     dropped: int  # non-finite input rows removed
+    gravity_offset_deg: float | None = None  # angle between the ground's normal and the IMU's up, if one was given
 
     @property
     def rotation(self) -> np.ndarray:
@@ -101,7 +105,23 @@ def _finite_points(points: np.ndarray, config: CanonicalConfig) -> tuple[np.ndar
     return clean, int(len(points) - len(clean))
 
 
-def _ransac(xyz: np.ndarray, config: CanonicalConfig, rng: np.random.Generator) -> np.ndarray | None:
+def levelling_summary(uses_gravity: bool) -> str:
+    """How scans were levelled, in words, for reports."""
+    return "ground plane within the IMU's gravity (gravity.txt)" if uses_gravity else "ground plane"
+
+
+def up_direction(gravity) -> np.ndarray:
+    """The unit up vector of an IMU reading (the specific force at rest: any length, pointing up)."""
+    up = np.asarray(gravity, dtype=np.float64).reshape(-1)
+    norm = float(np.linalg.norm(up)) if up.shape == (3,) else 0.0
+    if not (np.isfinite(up).all() and norm > 1e-9):
+        raise InvalidScanError(f"gravity must be a finite, non-zero 3-vector (the up direction), got {gravity!r}")
+    return up / norm
+
+
+def _ransac(
+    xyz: np.ndarray, config: CanonicalConfig, rng: np.random.Generator, up: np.ndarray | None = None
+) -> np.ndarray | None:
     """The ground among random 3-point plane hypotheses below the sensor, scored on a subsample.
 
     Inliers within 10 m are weighted by range, undoing the LiDAR's density fall-off, so that a car
@@ -110,7 +130,8 @@ def _ransac(xyz: np.ndarray, config: CanonicalConfig, rng: np.random.Generator) 
     seen from a drone has the streets beyond it. Among the well-supported
     hypotheses parallel to the best one (score >= lowest_plane_support x best, within 5 deg) the
     lowest layer is the ground; its best-scored plane wins. A wall across the flattest well-supported
-    hypothesis is never the ground (see ``flat_ratio``).
+    hypothesis is never the ground (see ``flat_ratio``). ``up`` (unit, sensor frame) replaces the
+    sensor's z axis and ``max_tilt_deg`` by itself and ``gravity_tolerance_deg``.
     """
     sample = xyz[rng.choice(len(xyz), size=min(config.ransac_sample, len(xyz)), replace=False)]
     weights = np.clip(np.linalg.norm(sample, axis=1), 1.0, 10.0)
@@ -123,7 +144,8 @@ def _ransac(xyz: np.ndarray, config: CanonicalConfig, rng: np.random.Generator) 
     flip = d < 0  # orient every normal towards the sensor at the origin
     normals[flip] *= -1
     d[flip] *= -1
-    plausible = (normals[:, 2] >= np.cos(np.radians(config.max_tilt_deg))) & (d >= config.min_height)
+    axis, tilt = (np.array([0.0, 0.0, 1.0]), config.max_tilt_deg) if up is None else (up, config.gravity_tolerance_deg)
+    plausible = (normals @ axis >= np.cos(np.radians(tilt))) & (d >= config.min_height)
     if not plausible.any():
         return None
     normals, d = normals[plausible], d[plausible]
@@ -192,9 +214,13 @@ def _refine_near_foot(
     return plane, count
 
 
-def canonicalize(points: np.ndarray, config: CanonicalConfig = CanonicalConfig()) -> CanonicalScan:
-    """Level a scan on its dominant ground plane near the sensor; yaw is left unchanged."""
+def canonicalize(points: np.ndarray, config: CanonicalConfig = CanonicalConfig(), gravity=None) -> CanonicalScan:
+    """Level a scan on its dominant ground plane near the sensor; yaw is left unchanged.
+
+    ``gravity``: the up direction in the sensor frame from an IMU (e.g. the accelerometer at rest), or None.
+    """
     points, dropped = _finite_points(points, config)
+    up = None if gravity is None else up_direction(gravity)
     xyz = points[:, :3]
     rng = np.random.default_rng(config.seed)
     subset = xyz[rng.integers(0, len(xyz), size=min(config.fit_points, len(xyz)))].astype(np.float64)
@@ -202,26 +228,33 @@ def canonicalize(points: np.ndarray, config: CanonicalConfig = CanonicalConfig()
     candidates = subset[(ranges_sq > 1.0) & (ranges_sq < config.max_range**2)]
     if len(candidates) < config.min_points:
         raise NoGroundPlaneError(f"only {len(candidates)} points between 1 m and {config.max_range} m of the sensor")
-    coarse_plane = _ransac(candidates, config, rng)
+    coarse_plane = _ransac(candidates, config, rng, up)
     if coarse_plane is None:
         raise NoGroundPlaneError(
             f"no plane within {config.max_tilt_deg} deg of the sensor's z axis and at least "
             f"{config.min_height} m below it"
+            if up is None
+            else f"no plane within {config.gravity_tolerance_deg} deg of the IMU's gravity and at least "
+            f"{config.min_height} m below the sensor: the ground disagrees with the IMU"
         )
     coarse_inliers = int((np.abs(candidates @ coarse_plane[:3] + coarse_plane[3]) < config.inlier_threshold).sum())
     required = _required_inliers(len(candidates), config)
     if coarse_inliers < required:
+        within = "" if up is None else f" within {config.gravity_tolerance_deg} deg of the IMU's gravity"
         raise NoGroundPlaneError(
-            f"best ground plane has {coarse_inliers} inliers of {len(candidates)} points, fewer than {required} "
-            f"(min_inliers={config.min_inliers}, or min_inlier_share={config.min_inlier_share} of a sparse cloud)"
+            f"best ground plane{within} has {coarse_inliers} inliers of {len(candidates)} points, fewer than "
+            f"{required} (min_inliers={config.min_inliers}, or min_inlier_share={config.min_inlier_share} of a "
+            "sparse cloud)" + ("" if up is None else ": the ground disagrees with the IMU, or too little of it is seen")
         )
     fine_plane, fine_inliers = _refine_near_foot(candidates, coarse_plane, config, required)
-    if fine_inliers < 3 or fine_plane[:3] @ coarse_plane[:3] < np.cos(np.radians(10.0)):
-        fine_plane, fine_inliers = coarse_plane, coarse_inliers  # too few points near the foot to refit
+    off_gravity = up is not None and fine_plane[:3] @ up < np.cos(np.radians(config.gravity_tolerance_deg))
+    if fine_inliers < 3 or off_gravity or fine_plane[:3] @ coarse_plane[:3] < np.cos(np.radians(10.0)):
+        fine_plane, fine_inliers = coarse_plane, coarse_inliers  # the refit had too few points or drifted
     coarse = PlaneEstimate(coarse_plane, levelling_rotation(coarse_plane[:3]), coarse_inliers)
     fine = PlaneEstimate(fine_plane, levelling_rotation(fine_plane[:3]), fine_inliers)
     out = np.empty((len(points), 4), dtype=np.float32)
     out[:, :3] = xyz @ fine.rotation.T.astype(np.float32)
     out[:, 2] += fine.height
     out[:, 3] = points[:, 3] if points.shape[1] > 3 else 0.0
-    return CanonicalScan(out, fine, coarse, dropped)
+    offset = None if up is None else float(np.degrees(np.arccos(np.clip(fine_plane[:3] @ up, -1.0, 1.0))))
+    return CanonicalScan(out, fine, coarse, dropped, offset)

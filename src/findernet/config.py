@@ -57,6 +57,7 @@ class CanonicalConfig(Config):
     fit_radius: float = 15.0  # m, ground candidates around the sensor's foot
     max_range: float = 60.0  # m, points beyond are ignored for the fit
     max_tilt_deg: float = 80.0  # normals further from sensor z are not ground (60 deg roll + 60 deg pitch = 75.5 deg)
+    gravity_tolerance_deg: float = 15.0  # with an IMU's gravity: normals further from it are not ground (slopes pass)
     min_height: float = 0.2  # m, the sensor must be at least this far above the plane
     min_inliers: int = 200
     min_inlier_share: float = 0.03  # ... or this share of the fitted points, whichever is fewer (sparse clouds)
@@ -77,6 +78,9 @@ class CanonicalConfig(Config):
             raise ConfigError("CanonicalConfig: thresholds and fit_radius must be positive")
         if not (0 < self.flat_contender_support <= 1 and self.flat_ratio >= 1 and self.flat_margin >= 0):
             raise ConfigError("CanonicalConfig: 0 < flat_contender_support <= 1, flat_ratio >= 1, flat_margin >= 0")
+        if not 0 < self.gravity_tolerance_deg < 90:
+            tolerance = self.gravity_tolerance_deg
+            raise ConfigError(f"CanonicalConfig: gravity_tolerance_deg must be in (0, 90), got {tolerance}")
         if not 0 <= self.min_inlier_share < 1:
             raise ConfigError(f"CanonicalConfig: min_inlier_share must be in [0, 1), got {self.min_inlier_share}")
 
@@ -84,14 +88,25 @@ class CanonicalConfig(Config):
 @dataclass(frozen=True)
 class SubmapConfig(Config):
     """Keyframes from several scans (``findernet.submap``): the newest scan and ``scans - 1`` earlier ones,
-    ``step`` scans apart, merged in the newest scan's frame by the robot's own poses."""
+    ``step`` scans apart, merged in the newest scan's frame by the robot's own poses. On ground-truth poses
+    (simulated or surveyed), ``drift`` > 0 merges by them with an odometry's error injected instead
+    (``findernet.odometry.DriftedOdometry``, seeded by ``drift_seed``), so that experiments do not merge
+    by exact poses a robot never has."""
 
     scans: int = 1  # scans merged per keyframe, the newest included (1: the scan alone)
     step: int = 1  # scans between two merged scans
+    drift: float = 0.0  # fraction of the distance travelled (0.01 = 1 %); 0: merge by the poses as given
+    yaw_drift_deg_per_m: float | None = None  # heading drift with ``drift``; None: DriftedOdometry's default
+    drift_seed: int = 0
 
     def __post_init__(self):
         if self.scans < 1 or self.step < 1:
             raise ConfigError(f"SubmapConfig: scans and step must be >= 1, got {self.scans} and {self.step}")
+        if not 0 <= self.drift < 1 or not (self.yaw_drift_deg_per_m is None or 0 <= self.yaw_drift_deg_per_m < 1):
+            raise ConfigError(
+                f"SubmapConfig: drift must be in [0, 1) and yaw_drift_deg_per_m in [0, 1) deg/m, got {self.drift} "
+                f"and {self.yaw_drift_deg_per_m}"
+            )
 
 
 # Cells per side of the largest DEM: 4096^2 float32 heights are 64 MiB, a few of them held at once.

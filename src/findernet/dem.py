@@ -91,10 +91,13 @@ def rasterize(canonical: CanonicalScan, config: DEMConfig = DEMConfig()) -> DEM:
 
 
 def dem_from_points(
-    points: np.ndarray, config: DEMConfig = DEMConfig(), canonical_config: CanonicalConfig = CanonicalConfig()
+    points: np.ndarray,
+    config: DEMConfig = DEMConfig(),
+    canonical_config: CanonicalConfig = CanonicalConfig(),
+    gravity=None,
 ) -> tuple[CanonicalScan, DEM]:
-    """Canonicalize a raw scan and rasterize it: the whole front-end in one call."""
-    canonical = canonicalize(points, canonical_config)
+    """Canonicalize a raw scan (with an IMU's up direction, if given) and rasterize it: the whole front-end."""
+    canonical = canonicalize(points, canonical_config, gravity)
     return canonical, rasterize(canonical, config)
 
 

@@ -7,7 +7,9 @@ import pytest
 
 from findernet.cli import main
 from findernet.errors import ConfigError
+from findernet.eval import methods as methods_lib
 from findernet.eval.methods import MethodOptions, build_methods
+from findernet.io import Sequence
 
 REPORT_KEYS = {"ap_p1", "max_f1_p1", "recall_at_1", "ap_p2", "max_f1_logg3d"}
 
@@ -200,3 +202,36 @@ def test_a_failing_scan_never_matches(circuit_sequence):
     # odd frames failed; their revisit partners (k + 16, also odd when k is) are gone too
     assert result.metrics["recall_at_1"] <= 0.5
     assert result.details["n_failed"] == 16
+
+
+class Counter(methods_lib.ScanContextMethod):
+    """Scan Context that keeps the size of every cloud and the up direction it is given."""
+
+    seen: list = []
+
+    def describe(self, points, gravity=None):
+        Counter.seen.append((len(points), None if gravity is None else tuple(gravity)))
+        return super().describe(points)
+
+
+def test_eval_detection_describes_drifted_submaps_and_passes_the_imu_gravity(circuit_sequence, tmp_path, monkeypatch):
+    monkeypatch.setitem(methods_lib.METHODS, "counter", Counter)
+    root = tmp_path / "seq"
+    root.mkdir()
+    for name in ("velodyne", "poses.txt", "times.txt"):
+        (root / name).symlink_to(circuit_sequence / name)
+    np.savetxt(root / "gravity.txt", np.tile([0.0, 0.0, 2.0], (32, 1)))
+    sizes = [len(s) for s in Sequence.open(root)]
+    argv = ["eval", "detection", "--sequence", str(root), "--methods", "counter", "--exclusion", "10"]
+    Counter.seen = []
+    assert main([*argv, "--out", str(tmp_path / "single")]) == 0
+    assert [n for n, _ in Counter.seen] == sizes and {g for _, g in Counter.seen} == {(0.0, 0.0, 1.0)}
+    Counter.seen = []
+    drift = ["--submap-scans", "3", "--submap-step", "2", "--submap-drift", "2%", "--no-gravity"]
+    assert main([*argv, *drift, "--out", str(tmp_path / "submap")]) == 0
+    expected = [sum(sizes[j] for j in (k, k - 2, k - 4) if j >= 0) for k in range(32)]
+    assert [n for n, _ in Counter.seen] == expected and {g for _, g in Counter.seen} == {None}
+    report = json.loads((tmp_path / "submap" / "report.json").read_text())
+    assert report["submap"] == {"scans": 3, "step": 2, "drift": 0.02, "yaw_drift_deg_per_m": None, "drift_seed": 0}
+    assert report["levelling"] == "ground plane"
+    assert json.loads((tmp_path / "single" / "report.json").read_text())["levelling"].endswith("(gravity.txt)")

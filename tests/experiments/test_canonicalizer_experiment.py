@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 from findernet.apps.experiments import run_canonicalizer
-from findernet.errors import ConfigError
+from findernet.errors import ConfigError, NoGroundPlaneError
 from findernet.experiments.canonicalizer import run_canonicalizer_experiment, tilt_errors_deg
 from findernet.geometry import rpy_matrix
+from findernet.io import Sequence
 
 
 def test_tilt_error_is_zero_for_exact_levelling_and_sees_a_wrong_one():
@@ -39,8 +40,32 @@ def test_experiment_on_real_kitti(kitti_head, tmp_path):
     ):
         assert key in saved
     assert (tmp_path / "canonicalizer_errors.png").stat().st_size > 0
-    assert result.lines[0] == "6 pairs, rotations up to +-60 deg: mean |error| roll / pitch"
+    assert (
+        result.lines[0] == "6 pairs, rotations up to +-60 deg, levelled on the ground plane: mean |error| roll / pitch"
+    )
     assert result.lines[-1] == f"wrote {tmp_path}/report.json"
+
+
+def _with_gravity(kitti_head, root, tilt=np.eye(3)):
+    """kitti_head's scans and poses with a gravity.txt: each scan's true up (-y of KITTI's camera world), tilted."""
+    root.mkdir()
+    for name in ("velodyne", "poses", "calib.txt", "times.txt"):
+        (root / name).symlink_to(kitti_head / name)
+    sequence = Sequence.open(root)
+    up = np.tile([0.0, 0.0, 1.0], (sequence.frame_ids.max() + 1, 1))  # lines go by frame number
+    up[sequence.frame_ids] = sequence.poses[:, :3, :3].transpose(0, 2, 1) @ (tilt @ np.array([0.0, -1.0, 0.0]))
+    np.savetxt(root / "gravity.txt", up)
+    return root
+
+
+def test_experiment_levels_with_the_imu_gravity_rotated_with_each_scan(kitti_head, tmp_path):
+    report = run_canonicalizer(_with_gravity(kitti_head, tmp_path / "imu"), out=tmp_path / "a", pairs=6).report
+    assert report["levelling"] == "ground plane within the IMU's gravity (gravity.txt)"
+    assert report["not_levelled"] == 0 and report["fine_roll_deg"] < 0.5 and report["fine_pitch_deg"] < 0.5
+    wrong = _with_gravity(kitti_head, tmp_path / "wrong", rpy_matrix(np.radians(90.0), 0.0, 0.0))  # up: sideways
+    with pytest.raises(NoGroundPlaneError, match="no pair could be levelled"):
+        run_canonicalizer(wrong, out=tmp_path / "b", pairs=6)
+    assert run_canonicalizer(wrong, out=tmp_path / "c", pairs=6, use_gravity=False).report["not_levelled"] == 0
 
 
 def test_bad_parameters(kitti_head):

@@ -274,6 +274,31 @@ def test_times_must_be_finite_and_strictly_increasing(tmp_path, times, message):
         Sequence.open(tmp_path)
 
 
+def test_gravity_lines_go_by_frame_number_and_are_unit_up_directions(tmp_path):
+    _synthetic(tmp_path, [0, 1, 4], n_poses=5)
+    assert Sequence.open(tmp_path).gravity is None
+    (tmp_path / "gravity.txt").write_text("0 0 9.81\n0 1 1\n1 0 0\n0 0 1\n-3 0 4\n")
+    expected = [[0, 0, 1], [0, 2**-0.5, 2**-0.5], [-0.6, 0, 0.8]]  # lines 1, 2 and 5: frames 0, 1 and 4
+    np.testing.assert_allclose(Sequence.open(tmp_path).gravity, expected)
+
+
+@pytest.mark.parametrize(
+    ("lines", "message"),
+    [
+        ("0 0 1\n0 0 0\n", r"gravity.txt line 2: not a finite, non-zero vector"),
+        ("0 0 1\nnan 0 1\n", r"gravity.txt line 2: not a finite, non-zero vector"),
+        ("0 0 1 0\n0 0 1 0\n", r"gravity.txt: expected 3 numbers per line \(gx gy gz\), got 4"),
+        ("0 0 1\n", r"gravity.txt: 1 line but scan 000001.bin is frame 1"),
+        ("up\n", r"gravity.txt: not 3 numbers per line"),
+    ],
+)
+def test_a_bad_gravity_file_is_an_error_naming_its_line(tmp_path, lines, message):
+    _named(tmp_path, ["000000.bin", "000001.bin"], n_poses=2)
+    (tmp_path / "gravity.txt").write_text(lines)
+    with pytest.raises(SequenceError, match=message):
+        Sequence.open(tmp_path)
+
+
 @pytest.mark.parametrize("poses_file", ["poses.txt", "poses_odom.txt"])
 def test_nclt_keyframes_load_with_either_pose_file(poses_file):
     root = SHARED_DATA / "nclt_keyframes"

@@ -141,6 +141,8 @@ def test_multi_robot_command_builds_submap_keyframes_when_asked(tmp_path, robot_
                 str(model_weights),
                 "--submap-scans",
                 "2",
+                "--submap-drift",
+                "1%",
                 "--out",
                 str(out),
             ]
@@ -148,8 +150,9 @@ def test_multi_robot_command_builds_submap_keyframes_when_asked(tmp_path, robot_
         == 0
     )
     report = json.loads((out / "report.json").read_text())
-    assert report["config"]["submap"] == {"scans": 2, "step": 1} and report["n_queries"] == 5
-    assert "keyframes of 2 scans, 1 apart" in (out / "summary.md").read_text()
+    submap = {"scans": 2, "step": 1, "drift": 0.01, "yaw_drift_deg_per_m": None, "drift_seed": 0}
+    assert report["config"]["submap"] == submap and report["n_queries"] == 5
+    assert "keyframes of 2 scans, 1 apart, merged with 1.0% odometry drift" in (out / "summary.md").read_text()
     with pytest.raises(SystemExit) as exit_:
         main(
             [

@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from findernet.apps.output import RunResult, write_report
+from findernet.canonical import levelling_summary
+from findernet.config import SubmapConfig
 from findernet.database import PlaceDatabase
 from findernet.detect import STAGES, DetectionConfig, LoopDetector, SequenceRun, detect_sequence
 from findernet.errors import DatabaseError
@@ -87,6 +89,8 @@ def run(
     skip_invalid: bool = True,
     resume: bool = False,
     rerun: Path | None = None,
+    use_gravity: bool = True,
+    submap: SubmapConfig = SubmapConfig(),
 ) -> RunResult:
     """Process ``sequence`` in order into the place database ``db`` (default OUT/places.db) and OUT's files;
     ``resume`` continues the database an interrupted run left (a fresh one when there is none)."""
@@ -111,6 +115,8 @@ def run(
             exclusion=exclusion,
             use_poses=use_poses,
             database=database,
+            use_gravity=use_gravity,
+            submap=submap,
         )
 
         def on_scan(run: SequenceRun) -> None:
@@ -130,6 +136,8 @@ def run(
                 skip_invalid=skip_invalid,
                 resume=resume,
                 on_scan=on_scan,
+                use_gravity=use_gravity,
+                submap=submap,
             )
         except BaseException as exc:
             error = f"{type(exc).__name__}: {exc}"
@@ -187,6 +195,8 @@ def _write_report(
     database: PlaceDatabase,
     error: str | None,
     completed: bool,
+    use_gravity: bool,
+    submap: SubmapConfig,
 ) -> dict:
     """report.json of a (possibly partial) run; returns it."""
     storage = database.stats()
@@ -200,6 +210,8 @@ def _write_report(
             "detection": detection.to_dict(),
             "exclusion_frames": exclusion,
             "candidates": "pose-prior radius" if use_poses else "faiss top-k global descriptor",
+            "levelling": levelling_summary(use_gravity and sequence.gravity is not None),
+            "submap": submap.to_dict(),
         },
         "completed": completed,
         "error": error,

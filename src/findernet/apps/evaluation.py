@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from findernet.apps.output import RunResult, figure, write_report
+from findernet.config import SubmapConfig
 from findernet.eval.closure import STAGES, SUCCESS_DEG, SUCCESS_M, evaluate_closure
 from findernet.eval.detection import MethodResult, evaluate_detection
 from findernet.eval.methods import MethodOptions
@@ -30,9 +31,13 @@ def run_detection(
     max_frames: int | None = None,
     options: MethodOptions = MethodOptions(),
     progress: bool = True,
+    use_gravity: bool = True,
+    submap: SubmapConfig = SubmapConfig(),
 ) -> RunResult:
     """Every method on ``sequence``: OUT/report.json and the P1 / P2 curves in OUT/pr_curves.png."""
-    evaluation = evaluate_detection(sequence, methods, exclusion, stride, max_frames, options, progress)
+    evaluation = evaluate_detection(
+        sequence, methods, exclusion, stride, max_frames, options, progress, use_gravity, submap
+    )
     report, out = evaluation.report, Path(out)
     files = [
         write_report(out, report),

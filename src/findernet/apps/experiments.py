@@ -16,18 +16,30 @@ from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION
 
 
 def run_canonicalizer(
-    sequence, *, out, pairs: int = 100, max_deg: float = 60.0, seed: int = 0, progress: bool = True
+    sequence,
+    *,
+    out,
+    pairs: int = 100,
+    max_deg: float = 60.0,
+    seed: int = 0,
+    progress: bool = True,
+    use_gravity: bool = True,
 ) -> RunResult:
     """Roll/pitch error of coarse vs fine levelling: ``out``/report.json and canonicalizer_errors.png."""
-    result = canonicalizer.run_canonicalizer_experiment(sequence, pairs, max_deg, seed=seed, progress=progress)
+    result = canonicalizer.run_canonicalizer_experiment(
+        sequence, pairs, max_deg, seed=seed, progress=progress, use_gravity=use_gravity
+    )
     r = result.report
     out = Path(out)
     files = [write_report(out, r), plot_canonicalizer(result.coarse, result.fine, out / "canonicalizer_errors.png")]
     lines = [
-        f"{r['n']} pairs, rotations up to +-{r['max_deg']} deg: mean |error| roll / pitch",
+        f"{r['n']} pairs, rotations up to +-{r['max_deg']} deg, levelled on the {r['levelling']}: "
+        "mean |error| roll / pitch",
         f"  coarse (RANSAC)       {r['coarse_roll_deg']:.3f} / {r['coarse_pitch_deg']:.3f} deg",
         f"  fine (least squares)  {r['fine_roll_deg']:.3f} / {r['fine_pitch_deg']:.3f} deg",
         "  seed paper            coarse 3.249 / 4.158, fine 1.260 / 1.352 deg",
+        f"  fine median {r['fine_median_deg']:.3f} deg; {r['fine_over_30deg']} pairs over 30 deg (a wall taken for "
+        f"ground); {r['not_levelled']} pairs not levelled (a scan refused)",
         f"wrote {out}/report.json",
     ]
     return RunResult(r, lines, files)

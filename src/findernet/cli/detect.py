@@ -11,12 +11,15 @@ from findernet.cli.options import (
     NON_NEGATIVE,
     add_config_options,
     add_device,
+    add_gravity,
     add_model,
     add_out,
     add_rerun,
     add_sequence,
+    add_submap,
     config_from_options,
     number,
+    submap_config,
 )
 from findernet.detect import DetectionConfig
 
@@ -81,6 +84,8 @@ def register(commands, experiment, evaluate):
         help="skip scans that cannot be read or levelled, listed in report.json (default); "
         "--no-skip-invalid stops at the first one",
     )
+    add_gravity(p)
+    add_submap(p)
     add_device(p)
     add_rerun(p)
     p.set_defaults(func=_run_detect)
@@ -103,5 +108,7 @@ def _run_detect(args):
         skip_invalid=args.skip_invalid,
         resume=args.resume,
         rerun=args.rerun,
+        use_gravity=args.gravity,
+        submap=submap_config(args),
     )
     print(result.summary())

@@ -4,7 +4,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from findernet.cli.options import COUNT, METRES, NON_NEGATIVE, SECONDS, add_model
+from findernet.cli.options import (
+    COUNT,
+    METRES,
+    NON_NEGATIVE,
+    SECONDS,
+    add_gravity,
+    add_model,
+    add_submap,
+    submap_config,
+)
 
 
 def register(commands, experiment, evaluate):
@@ -56,6 +65,7 @@ def _add_detection_arguments(p):
         default=20000,
         help="compute FinderNet's P2 (all pairs, one network pass each) only up to this many pairs",
     )
+    add_gravity(p)
     p.add_argument("--out", type=Path, required=True, help="output folder for report.json and the plot")
 
 
@@ -81,19 +91,21 @@ def _detection_setup(args) -> dict:
         "stride": args.stride,
         "max_frames": args.max_frames,
         "options": options,
+        "use_gravity": args.gravity,
     }
 
 
 def _add_eval_detection(evaluate):
     p = evaluate.add_parser("detection", help="loop detection: P1, P2, LoGG3D-Net, Recall@1 (docs/evaluation.md)")
     _add_detection_arguments(p)
+    add_submap(p, drift=True)
     p.set_defaults(func=_run_eval_detection)
 
 
 def _run_eval_detection(args):
     from findernet.apps.evaluation import run_detection
 
-    print(run_detection(**_detection_setup(args)).summary())
+    print(run_detection(**_detection_setup(args), submap=submap_config(args)).summary())
 
 
 def _add_six_dof(experiment):

@@ -11,6 +11,7 @@ from findernet.cli.options import (
     METRES,
     NON_NEGATIVE,
     add_device,
+    add_gravity,
     add_model,
     add_out,
     add_seed,
@@ -37,6 +38,7 @@ def _add_canonicalizer(experiment):
         "--max-deg", type=number(0, 90), default=60.0, help="roll/pitch drawn uniformly in +-this, 0-90 (default 60)"
     )
     add_seed(p)
+    add_gravity(p)
     add_out(p, default=Path("canonicalizer"))
     p.set_defaults(func=_run_canonicalizer)
 
@@ -44,7 +46,9 @@ def _add_canonicalizer(experiment):
 def _run_canonicalizer(args):
     from findernet.apps.experiments import run_canonicalizer
 
-    result = run_canonicalizer(args.sequence, out=args.out, pairs=args.pairs, max_deg=args.max_deg, seed=args.seed)
+    result = run_canonicalizer(
+        args.sequence, out=args.out, pairs=args.pairs, max_deg=args.max_deg, seed=args.seed, use_gravity=args.gravity
+    )
     print(result.summary())
 
 
@@ -146,7 +150,7 @@ def _add_multi_robot(experiment):
         default=(),
         help="more sequence folders added to A's database as places B never visits (a larger map to search)",
     )
-    add_submap(p)
+    add_submap(p, drift=True)
     p.set_defaults(func=_run_multi_robot)
 
 

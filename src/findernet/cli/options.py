@@ -126,8 +126,29 @@ def add_rerun(parser):
     )
 
 
-def add_submap(parser):
-    """--submap-scans and --submap-step: keyframes merged from several of the robot's scans."""
+def add_gravity(parser):
+    """--gravity / --no-gravity: level by the sequence's IMU up directions (gravity.txt) when it has them."""
+    parser.add_argument(
+        "--gravity",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="level each scan on a ground plane within the IMU's gravity when the sequence has gravity.txt "
+        "(one up direction per frame in the sensor frame, docs/sequence-format.md): no levelling on walls, and a "
+        "scan whose ground disagrees is skipped and listed (default); --no-gravity ignores the file",
+    )
+
+
+def parse_drift(text: str) -> float:
+    """A drift fraction: 0.01 or 1%."""
+    value = float(text[:-1]) / 100.0 if text.endswith("%") else float(text)
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"drift must be a fraction in [0, 1) such as 0.01 or 1%, got {text!r}")
+    return value
+
+
+def add_submap(parser, drift: bool = False):
+    """--submap-scans and --submap-step: keyframes merged from several of the robot's scans; with ``drift``,
+    also --submap-drift and --submap-yaw-drift, for experiments on ground-truth poses."""
     parser.add_argument(
         "--submap-scans",
         type=COUNT,
@@ -136,12 +157,34 @@ def add_submap(parser):
         "sequence's poses (default 1: each scan alone; drones at altitude: 20 with --submap-step 2)",
     )
     parser.add_argument("--submap-step", type=COUNT, default=1, help="scans between two merged scans (default 1)")
+    if drift:
+        parser.add_argument(
+            "--submap-drift",
+            type=parse_drift,
+            default=0.0,
+            help="merge submaps by the ground-truth poses with this odometry drift injected (0.01 or 1%%; seeded "
+            "by --submap-drift-seed), as a robot's own odometry would; default 0: by the poses as given",
+        )
+        parser.add_argument(
+            "--submap-yaw-drift",
+            type=number(low=0.0, high=0.99),
+            default=None,
+            metavar="DEG_PER_M",
+            help="heading drift with --submap-drift, degrees per metre travelled (default: 2 %% of --submap-drift "
+            "in radians per metre, e.g. 0.0115 deg/m at 1 %%)",
+        )
+        parser.add_argument("--submap-drift-seed", type=int, default=0, help="seed of the injected drift (default 0)")
 
 
 def submap_config(args):
     from findernet.config import SubmapConfig
 
-    return SubmapConfig(scans=args.submap_scans, step=args.submap_step)
+    drift = {}
+    if hasattr(args, "submap_drift"):
+        drift = dict(
+            drift=args.submap_drift, yaw_drift_deg_per_m=args.submap_yaw_drift, drift_seed=args.submap_drift_seed
+        )
+    return SubmapConfig(scans=args.submap_scans, step=args.submap_step, **drift)
 
 
 def float_list(text: str, flag: str, count: int) -> list[float]:

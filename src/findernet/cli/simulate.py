@@ -84,6 +84,14 @@ def register(commands, experiment, evaluate):
         help="write every scan voxel-downsampled to one point per M-metre voxel (sparse keyframe-like "
         "clouds; default 0 = every point)",
     )
+    p.add_argument(
+        "--imu",
+        type=number(low=0.0, high=10.0),
+        default=None,
+        metavar="DEG",
+        help="also write gravity.txt: each scan's up direction as an IMU would give it, off by N(0, DEG) degrees "
+        "about both tilt axes (e.g. 0.5; default: no gravity.txt)",
+    )
     p.set_defaults(func=_run_simulate)
 
 
@@ -115,5 +123,6 @@ def _run_simulate(args):
         progress=True,
         voxel=args.voxel,
         terrain=args.terrain,
+        imu_noise_deg=args.imu,
     )
     print(f"wrote {out} (world.json holds every parameter)")

@@ -17,6 +17,7 @@ from findernet.cli.options import (
     add_sequence,
     config_from_options,
     number,
+    parse_drift,
 )
 from findernet.odometry import KissOdometryConfig
 from findernet.slam import ODOMETRY_KINDS, SlamConfig
@@ -31,14 +32,6 @@ KISS_OPTIONS = {
     "max_range": "KISS-ICP max range in metres (default 100)",
     "voxel_size": "KISS-ICP voxel size (default max-range / 100)",
 }
-
-
-def parse_drift(text: str) -> float:
-    """A drift fraction: 0.01 or 1%."""
-    value = float(text[:-1]) / 100.0 if text.endswith("%") else float(text)
-    if not 0 <= value < 1:
-        raise argparse.ArgumentTypeError(f"drift must be a fraction in [0, 1) such as 0.01 or 1%, got {text!r}")
-    return value
 
 
 def parse_odometry(text: str):

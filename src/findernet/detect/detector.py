@@ -139,8 +139,11 @@ class LoopDetector:
                 log.warning("%s; the next open rebuilds it", exc)
 
     # --- front-end ---------------------------------------------------------------------------------
-    def make_keyframe(self, points, keyframe_id: int, pose_prior=None, timestamp=None, source: str = "") -> PlaceRecord:
-        """Canonicalize, rasterize and encode one scan (an N x 3/4 array or a point-cloud file)."""
+    def make_keyframe(
+        self, points, keyframe_id: int, pose_prior=None, timestamp=None, source: str = "", gravity=None
+    ) -> PlaceRecord:
+        """Canonicalize (by an IMU's up direction in the sensor frame, if given), rasterize and encode one scan
+        (an N x 3/4 array or a point-cloud file)."""
         timings = self.timings = QueryTimings()
         started = time.perf_counter()
         if isinstance(points, (str, Path)):
@@ -149,7 +152,7 @@ class LoopDetector:
         else:
             points = as_xyzi(points, source or "array")
         try:
-            canonical = canonicalize(points, self.canonical_config)
+            canonical = canonicalize(points, self.canonical_config, gravity)
         except NoGroundPlaneError as exc:
             raise NoGroundPlaneError(f"{source or 'scan'}: {exc}") from exc
         started = timings.add("canonicalise", started)

@@ -14,6 +14,7 @@ import logging
 import math
 from dataclasses import asdict, dataclass, field
 
+from findernet.config import SubmapConfig
 from findernet.database import PlaceDatabase
 from findernet.detect.config import FRONT_END, Match
 from findernet.detect.detector import LoopDetector
@@ -23,6 +24,7 @@ from findernet.errors import (
     NoGroundPlaneError,
     ScanReadError,
 )
+from findernet.submap import merge_poses, submap_scan
 
 SKIPPABLE = (ScanReadError, InvalidScanError, NoGroundPlaneError)  # a scan that cannot be read or levelled
 SETTINGS_KEY = "detect_settings"  # database metadata: what a run's results depend on besides the scans
@@ -81,7 +83,14 @@ def _from_note(frame: int, note: dict) -> dict:
     return {"match": None if note["match"] is None else Match(**note["match"]), "seconds": note["seconds"]}
 
 
-def detection_settings(detector: LoopDetector, exclusion: int, use_poses: bool, exhaustive: bool) -> dict:
+def detection_settings(
+    detector: LoopDetector,
+    exclusion: int,
+    use_poses: bool,
+    exhaustive: bool,
+    use_gravity: bool = False,
+    submap: SubmapConfig = SubmapConfig(),
+) -> dict:
     """Everything a run's matches depend on besides the scans (JSON types): a resumed run must agree."""
     digest = hashlib.sha256()
     for key, value in sorted(detector.model.state_dict().items()):
@@ -97,6 +106,11 @@ def detection_settings(detector: LoopDetector, exclusion: int, use_poses: bool, 
         "use_poses": bool(use_poses),
         "exhaustive": bool(exhaustive),
     }
+    # only when used: a run without them resumes with settings written before they existed
+    if use_gravity:
+        settings["use_gravity"] = True
+    if submap != SubmapConfig():
+        settings["submap"] = submap.to_dict()
     return json.loads(json.dumps(settings))
 
 
@@ -163,6 +177,8 @@ def detect_sequence(
     skip_invalid: bool = False,
     resume: bool = False,
     on_scan=None,
+    use_gravity: bool = True,
+    submap: SubmapConfig = SubmapConfig(),
 ) -> SequenceRun:
     """Process a sequence in order: query each scan against the stored keyframes of scans more than
     ``exclusion`` frames (positions in the sequence) older, then store it with what it found.
@@ -172,14 +188,19 @@ def detect_sequence(
     still a frame of the window, so skips do not shift which scans the others may match) instead of raising.
     ``resume``: continue the run the database holds (its settings must match), so that the result is that of
     an uninterrupted run.  ``on_scan(run)`` is called after each scan is committed, and once at the start.
+    ``use_gravity``: level each scan by the sequence's gravity.txt (IMU up directions) when it has one.
+    ``submap``: each keyframe is the scan merged with earlier ones by the sequence's poses (``findernet.submap``).
     """
     from tqdm import tqdm
 
     database = detector.database
     poses = sequence.require_poses() if use_poses else None
     times = sequence.times
+    gravity = sequence.gravity if use_gravity else None
     frame_ids = [int(f) for f in sequence.frame_ids]
-    _check_settings(database, detection_settings(detector, exclusion, use_poses, exhaustive), resume)
+    settings = detection_settings(detector, exclusion, use_poses, exhaustive, gravity is not None, submap)
+    merged_by = merge_poses(sequence, submap)
+    _check_settings(database, settings, resume)
     run = _resumed_run(database, frame_ids) if resume else SequenceRun()
     position = {frame: k for k, frame in enumerate(frame_ids)}
     # sequence position of each stored keyframe, in insertion order (keyframes from elsewhere come first)
@@ -200,11 +221,12 @@ def detect_sequence(
             path = sequence.scan_paths[k]
             try:
                 keyframe = detector.make_keyframe(
-                    path,
+                    path if merged_by is None else submap_scan(sequence, k, submap, merged_by),
                     frame_id,
                     None if poses is None else poses[k],
                     None if times is None else float(times[k]),
                     str(path),
+                    None if gravity is None else gravity[k],
                 )
             except SKIPPABLE as exc:
                 if not skip_invalid:

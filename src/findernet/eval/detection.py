@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm import tqdm
 
+from findernet.canonical import levelling_summary
+from findernet.config import SubmapConfig
 from findernet.errors import ConfigError, FinderNetError
 from findernet.eval.methods import DetectionMethod, MethodOptions, build_methods
 from findernet.eval.metrics import (
@@ -29,6 +31,7 @@ from findernet.eval.metrics import (
     ground_truth_distances,
 )
 from findernet.io import Sequence
+from findernet.submap import merge_poses, submap_scan
 
 
 @dataclass
@@ -68,22 +71,31 @@ def describe_frames(
     rotations=None,
     progress: bool = True,
     label: str = "describe",
+    use_gravity: bool = True,
+    submap: SubmapConfig = SubmapConfig(),
 ) -> list[Described]:
-    """Read each selected scan once, optionally rotate it (``rotations[k]``, 3 x 3, about the sensor),
-    and describe it with every method: all methods see exactly the same cloud."""
+    """Read each selected scan once (or its submap, ``findernet.submap``), optionally rotate it
+    (``rotations[k]``, 3 x 3, about the sensor), and describe it with every method: all methods see exactly
+    the same cloud (and the same IMU up direction, rotated with it, when ``use_gravity`` and the sequence
+    has gravity.txt)."""
+    gravity = sequence.gravity if use_gravity else None
+    merged_by = merge_poses(sequence, submap)
     descriptors = {m.name: [] for m in methods}
     valid = {m.name: np.zeros(len(indices), bool) for m in methods}
     seconds = dict.fromkeys(descriptors, 0.0)
     failures = {m.name: {} for m in methods}
     for k, index in enumerate(tqdm(indices, desc=label, unit="scan", disable=not progress)):
-        points = sequence.scan(int(index))
+        points = submap_scan(sequence, int(index), submap, merged_by)
+        up = None if gravity is None else gravity[index]
         if rotations is not None:
             points = points.copy()
             points[:, :3] = points[:, :3] @ np.asarray(rotations[k], dtype=np.float32).T
+            up = None if up is None else np.asarray(rotations[k]) @ up
         for method in methods:
             start = time.perf_counter()
             try:
-                descriptors[method.name].append(method.describe(points))
+                described = method.describe(points) if up is None else method.describe(points, gravity=up)
+                descriptors[method.name].append(described)
                 valid[method.name][k] = True
             except FinderNetError as exc:
                 failures[method.name][int(sequence.frame_ids[index])] = str(exc)
@@ -255,12 +267,16 @@ def evaluate_detection(
     max_frames: int | None = None,
     options: MethodOptions = MethodOptions(),
     progress: bool = True,
+    use_gravity: bool = True,
+    submap: SubmapConfig = SubmapConfig(),
 ) -> DetectionEvaluation:
-    """Describe and score every method on the sequence; the report holds the keys of docs/reports.md."""
+    """Describe and score every method on the sequence; the report holds the keys of docs/reports.md.
+    ``use_gravity``: the levelling methods level by the sequence's gravity.txt when it has one; ``submap``:
+    every method describes submaps of several scans instead of single scans."""
     sequence, indices, detectors, allowed, positions = prepare_run(
         sequence_path, methods, exclusion, stride, max_frames, options
     )
-    described = describe_frames(sequence, indices, detectors, progress=progress)
+    described = describe_frames(sequence, indices, detectors, progress=progress, use_gravity=use_gravity, submap=submap)
     results = [score_method(d, positions, allowed, progress) for d in described]
     reference = evaluate_top1(np.full(len(indices), -1), np.full(len(indices), np.inf), positions, allowed)
     report = {
@@ -271,6 +287,8 @@ def evaluate_detection(
         "n_revisits": reference.n_revisits,
         "stride": stride,
         "protocol": protocol_summary(exclusion),
+        "levelling": levelling_summary(use_gravity and sequence.gravity is not None),
+        "submap": submap.to_dict(),
         "methods": {r.name: r.metrics for r in results},
         "method_details": {r.name: r.details for r in results},
     }

@@ -46,8 +46,9 @@ class DetectionMethod(ABC):
     max_p2_pairs: int = 5_000_000
 
     @abstractmethod
-    def describe(self, points: np.ndarray):
-        """Descriptor of one scan; raises a FinderNetError when the scan is unusable for this method."""
+    def describe(self, points: np.ndarray, gravity=None):
+        """Descriptor of one scan (``gravity``: the IMU's up direction in its frame, for methods that level);
+        raises a FinderNetError when the scan is unusable for this method."""
 
     @abstractmethod
     def collate(self, descriptors: list):
@@ -94,7 +95,7 @@ class ScanContextMethod(DetectionMethod):
         self.config = config or sc.ScanContextConfig(candidates=options.candidates)
         self.max_p2_pairs = options.max_p2_pairs
 
-    def describe(self, points):
+    def describe(self, points, gravity=None):
         return sc.scan_context(points, self.config)
 
     def collate(self, descriptors):
@@ -132,10 +133,10 @@ class LevelledScanContextMethod(ScanContextMethod):
     def __init__(self, options: MethodOptions):
         super().__init__(options, sc.ScanContextConfig(candidates=options.candidates, height_offset=0.0))
 
-    def describe(self, points):
+    def describe(self, points, gravity=None):
         from findernet.canonical import canonicalize
 
-        return sc.scan_context(canonicalize(points).points, self.config)
+        return sc.scan_context(canonicalize(points, gravity=gravity).points, self.config)
 
     def summary(self):
         return {**super().summary(), "levelling": "findernet.canonical.canonicalize"}
@@ -150,7 +151,7 @@ class M2DPMethod(DetectionMethod):
         self.config = m2dp_lib.M2DPConfig()
         self.max_p2_pairs = options.max_p2_pairs
 
-    def describe(self, points):
+    def describe(self, points, gravity=None):
         return m2dp_lib.m2dp(points, self.config)
 
     def collate(self, descriptors):
@@ -204,12 +205,12 @@ class FinderNetMethod(DetectionMethod):
         self.offset_weight = DetectionConfig().offset_weight
         self.registration = decoded_config(ClosureConfig(icp=False))
 
-    def describe(self, points):
+    def describe(self, points, gravity=None):
         import torch
 
         from findernet.dem import dem_from_points
 
-        _, dem = dem_from_points(points, self.model.config.dem)
+        _, dem = dem_from_points(points, self.model.config.dem, gravity=gravity)
         with torch.no_grad():
             heights = torch.from_numpy(np.ascontiguousarray(dem.heights, dtype=np.float32))[None, None]
             latent = self.model.encode(heights.to(self.model.device))

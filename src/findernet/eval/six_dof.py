@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from findernet.canonical import levelling_summary
 from findernet.errors import ConfigError
 from findernet.eval.detection import describe_frames, json_safe, prepare_run, protocol_summary, score_method
 from findernet.eval.methods import MethodOptions
@@ -50,6 +51,7 @@ def evaluate_six_dof(
     seed: int = 0,
     options: MethodOptions = MethodOptions(),
     progress: bool = True,
+    use_gravity: bool = True,
 ) -> dict:
     """Every method at every level; report with ``levels`` and one list per metric (docs/reports.md)."""
     levels = parse_levels(levels)
@@ -60,7 +62,9 @@ def evaluate_six_dof(
     failures = {m.name: [] for m in detectors}
     for level in levels:
         rotations = level_rotations(len(indices), level, seed)
-        described = describe_frames(sequence, indices, detectors, rotations, progress, label=f"level {level:g}")
+        described = describe_frames(
+            sequence, indices, detectors, rotations, progress, label=f"level {level:g}", use_gravity=use_gravity
+        )
         for d in described:
             result = score_method(d, positions, allowed, progress)
             for key in METRICS:
@@ -81,6 +85,7 @@ def evaluate_six_dof(
                 "rotations": "per cloud: roll, pitch ~ U(-L, L) deg, yaw ~ U(-180, 180) deg, about the "
                 "sensor, identical for every method",
             },
+            "levelling": levelling_summary(use_gravity and sequence.gravity is not None),
             "methods": per_method,
             "n_failed": failures,
             "method_details": {m.name: m.summary() for m in detectors},

@@ -3,6 +3,8 @@
 Pairs of scans < 4 m apart each get their own known random roll, pitch and yaw. Both are levelled;
 if levelling is right, the rotation between the two levelled frames, built from the known rotations
 and the ground-truth relative pose, is a pure yaw. Its remaining roll and pitch are the errors.
+With the sequence's gravity.txt (and ``use_gravity``), each scan is levelled with its IMU up direction,
+rotated by the same known rotation.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from findernet.canonical import canonicalize
+from findernet.canonical import canonicalize, levelling_summary
 from findernet.config import CanonicalConfig
 from findernet.errors import ConfigError, NoGroundPlaneError, SequenceError
 from findernet.geometry import matrix_rpy, relative_pose, rpy_matrix, se3, transform_points
@@ -55,11 +57,13 @@ def run_canonicalizer_experiment(
     seed: int = 0,
     config: CanonicalConfig = CanonicalConfig(),
     progress: bool = True,
+    use_gravity: bool = True,
 ) -> CanonicalizerResult:
     """Level ``pairs`` randomly tilted pairs of nearby scans with both stages and measure the tilt left."""
     if pairs < 1 or not 0 <= max_deg <= 89:
         raise ConfigError("experiment canonicalizer: --pairs >= 1 and 0 <= --max-deg <= 89 required")
     sequence = Sequence.open(sequence_path)
+    gravity = sequence.gravity if use_gravity else None
     rng = np.random.default_rng(seed)
     chosen = sample_pairs(sequence, pairs, rng)
     errors = {"coarse": [], "fine": []}
@@ -74,7 +78,8 @@ def run_canonicalizer_experiment(
             rotation = rpy_matrix(*np.radians(rng.uniform(-max_deg, max_deg, 2)), rng.uniform(-np.pi, np.pi))
             known.append(rotation)
             try:
-                levelled.append(canonicalize(transform_points(se3(rotation), cache[k]), config))
+                up = None if gravity is None else rotation @ gravity[k]
+                levelled.append(canonicalize(transform_points(se3(rotation), cache[k]), config, up))
             except NoGroundPlaneError:
                 break
         if len(levelled) < 2:  # a scan the canonicalizer declines to level: counted, not scored
@@ -92,6 +97,7 @@ def run_canonicalizer_experiment(
         "n": int(len(fine)),
         "max_deg": max_deg,
         "seed": seed,
+        "levelling": levelling_summary(gravity is not None),
         "coarse_roll_deg": float(coarse[:, 0].mean()),
         "coarse_pitch_deg": float(coarse[:, 1].mean()),
         "fine_roll_deg": float(fine[:, 0].mean()),
@@ -100,6 +106,7 @@ def run_canonicalizer_experiment(
         "fine_p95_deg": float(np.percentile(fine, 95)),
         "fine_median_deg": float(np.median(fine.max(axis=1))),
         "fine_over_5deg": int((fine.max(axis=1) > 5.0).sum()),
+        "fine_over_30deg": int((fine.max(axis=1) > 30.0).sum()),  # a plane this far off: a wall taken for ground
         "not_levelled": failed,
         "seed_paper": {
             "coarse_roll_deg": 3.249,

@@ -209,7 +209,10 @@ def run_multi_robot(
 
 def _submap_words(report: dict) -> str:
     submap = report["config"]["submap"]
-    return "" if submap["scans"] == 1 else f"; keyframes of {submap['scans']} scans, {submap['step']} apart"
+    if submap["scans"] == 1:
+        return ""
+    merged = f", merged with {submap['drift']:.1%} odometry drift" if submap["drift"] else ""
+    return f"; keyframes of {submap['scans']} scans, {submap['step']} apart{merged}"
 
 
 def markdown_summary(report: dict) -> str:

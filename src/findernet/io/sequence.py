@@ -14,6 +14,7 @@ from findernet.errors import SequenceError
 from findernet.io.registry import read_scan, supported_extensions
 
 SCAN_DIRS = ("velodyne",)
+GRAVITY_FILE = "gravity.txt"  # optional: per scan, the IMU's up direction in the sensor frame
 FRAME_NUMBER = re.compile(r"[0-9]{1,18}")  # a scan's file stem: its frame number (fits an int64)
 ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| of a rotation: KITTI's 6-digit poses are within 3e-7, 4 decimals pass
 LISTED = 6  # offending file names quoted in an error
@@ -83,6 +84,18 @@ def _read_times(path: Path) -> np.ndarray:
             f"({float(times[line - 2])!r} s); times must increase strictly"
         )
     return times
+
+
+def _read_gravity(path: Path) -> np.ndarray:
+    """One up direction per line (3 finite numbers, not all zero: e.g. an accelerometer at rest), as unit rows."""
+    rows = _read_numbers(path, ndmin=2, what="3 numbers per line (the up direction in the sensor frame)")
+    if rows.shape[1] != 3:
+        raise SequenceError(f"{path}: expected 3 numbers per line (gx gy gz), got {rows.shape[1]}")
+    norms = np.linalg.norm(rows, axis=1)
+    bad = ~(np.isfinite(rows).all(axis=1) & (norms > 1e-9))
+    if bad.any():
+        raise SequenceError(f"{path} line {np.argmax(bad) + 1}: not a finite, non-zero vector")
+    return rows / norms[:, None]
 
 
 def _lines_for(path: Path, rows: np.ndarray, scan_paths: list[Path], frame_ids: np.ndarray) -> np.ndarray:
@@ -168,7 +181,9 @@ class Sequence:
     Scans are in frame-number order: each is named by its frame number, zero-padded to one width
     (``000123.bin``; unpadded ``0.bin … 119.bin`` too), gaps allowed (see ``scan_files``). Line k + 1
     of poses.txt and times.txt holds frame number k, so those files need a line for the highest
-    frame number; more lines are fine (a part of a longer drive). Poses must be rigid motions: finite,
+    frame number; more lines are fine (a part of a longer drive). The optional gravity.txt goes by the same
+    lines: an IMU's up direction in the scan's sensor frame, which levelling then trusts over walls (see
+    ``findernet.canonical``). Poses must be rigid motions: finite,
     rotation orthonormal within ROTATION_TOLERANCE (max |R^T R - I|) with determinant +1, as must
     calib.txt's Tr; times finite and strictly increasing. Every violation is a SequenceError naming
     the file and its line.
@@ -180,6 +195,7 @@ class Sequence:
     poses: np.ndarray | None  # K x 4 x 4 sensor poses, or None when the folder has no poses
     times: np.ndarray | None
     tr: np.ndarray = field(default_factory=lambda: np.eye(4))
+    gravity: np.ndarray | None = None  # K x 3 unit up directions in each scan's sensor frame (gravity.txt)
 
     @classmethod
     def open(cls, root, poses_file=None) -> Sequence:
@@ -198,7 +214,10 @@ class Sequence:
         times = None
         if (root / "times.txt").is_file():
             times = _lines_for(root / "times.txt", _read_times(root / "times.txt"), scan_paths, frame_ids)
-        return cls(root, frame_ids, scan_paths, poses, times, tr)
+        gravity = None
+        if (root / GRAVITY_FILE).is_file():
+            gravity = _lines_for(root / GRAVITY_FILE, _read_gravity(root / GRAVITY_FILE), scan_paths, frame_ids)
+        return cls(root, frame_ids, scan_paths, poses, times, tr, gravity)
 
     @staticmethod
     def _find_poses(root: Path) -> Path | None:

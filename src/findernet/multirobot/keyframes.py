@@ -29,7 +29,7 @@ from findernet.detect import DetectionConfig, LoopDetector, Match
 from findernet.errors import AgentError, ClosureError, FinderNetError, InvalidScanError, NoGroundPlaneError
 from findernet.models import FinderNet, ModelConfig, decode_latents, encode_dems, load_model, weights_path
 from findernet.multirobot import wire
-from findernet.submap import submap_scan
+from findernet.submap import merge_poses, submap_scan
 
 log = logging.getLogger(__name__)
 
@@ -131,9 +131,10 @@ def make_wire_keyframes(
     tag = model_fingerprint(model)
     keyframes, kept = [], []
     times = sequence.times
+    merged_by = merge_poses(sequence, submap)
     for k in tqdm(indices, desc=f"robot {robot}: front-end + wire", unit="scan", disable=not progress):
         try:
-            canonical, dem = dem_from_points(submap_scan(sequence, k, submap), model.config.dem)
+            canonical, dem = dem_from_points(submap_scan(sequence, k, submap, merged_by), model.config.dem)
         except (NoGroundPlaneError, InvalidScanError) as exc:
             log.warning("robot %s, scan %d skipped: %s", robot, k, exc)
             continue

@@ -98,6 +98,7 @@ class SimulationRequest(Config):
     platforms: tuple[str, ...] | None = None
     voxel: float = 0.0
     terrain: str | None = None
+    imu_noise_deg: float | None = None
 
 
 def resolve_request(request: SimulationRequest) -> SimpleNamespace:
@@ -120,6 +121,8 @@ def resolve_request(request: SimulationRequest) -> SimpleNamespace:
         raise ConfigError(f"unknown terrain {terrain!r}; choose one of {', '.join(TERRAINS)}")
     if not voxel >= 0:
         raise ConfigError(f"voxel must be >= 0 (m; 0 = keep every point), got {voxel}")
+    if request.imu_noise_deg is not None and not 0 <= request.imu_noise_deg <= 10:
+        raise ConfigError(f"imu_noise_deg must be in [0, 10] degrees, got {request.imu_noise_deg}")
     kind, kitti_spec = _parse_trajectory(request.trajectory)
     if kind == "multi" and robots not in (2, 3):
         raise ConfigError(f"multi needs 2 or 3 robots, got {robots}")
@@ -183,6 +186,8 @@ def request_parameters(r: SimpleNamespace, request: SimulationRequest) -> dict:
         out.update(pose_file=str(r.pose_file), stride=int(request.stride))
     if r.kind == "multi":
         out.update(robots=int(request.robots), platforms=list(r.platforms))
+    if request.imu_noise_deg is not None:
+        out.update(imu_noise_deg=float(request.imu_noise_deg))
     return json.loads(json.dumps(out))  # as world.json holds it: tuples become lists
 
 

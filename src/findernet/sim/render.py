@@ -15,7 +15,7 @@ import numpy as np
 
 from findernet.errors import ConfigError
 from findernet.io.kitti import write_kitti_bin
-from findernet.io.sequence import write_poses
+from findernet.io.sequence import GRAVITY_FILE, write_poses
 from findernet.sim.postprocess import voxel_downsample
 from findernet.sim.raycast import Raycaster
 from findernet.sim.sensors import Sensor
@@ -73,6 +73,16 @@ def check_out_dir(out_dir: Path) -> None:
         raise ConfigError(f"output folder {out_dir} is not writable ({exc.strerror or exc})") from exc
 
 
+def imu_up_directions(poses: np.ndarray, noise_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """Each sensor pose's up direction (world +z) in the sensor frame, tilted about the two axes across it by
+    N(0, noise_deg) degrees each: what an IMU's attitude estimate gives (gravity.txt)."""
+    up = poses[:, 2, :3]  # R^T e_z: the world's z axis in the sensor frame
+    across = np.cross(up, rng.normal(size=up.shape))
+    across /= np.linalg.norm(across, axis=1, keepdims=True)
+    angle = np.radians(noise_deg) * np.hypot(*rng.normal(size=(2, len(up))))  # Rayleigh: N(0, sigma) per axis
+    return up * np.cos(angle)[:, None] + across * np.sin(angle)[:, None]
+
+
 def write_folder(
     folder: Path, trajectory: Trajectory, world: World, sensor: Sensor, meta: dict, robot: int, pool, progress
 ) -> dict:
@@ -81,6 +91,10 @@ def write_folder(
     write_poses(folder / "poses.txt", trajectory.poses)
     (folder / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
     np.savetxt(folder / "times.txt", trajectory.times, fmt="%.6f")
+    noise = meta["parameters"].get("imu_noise_deg")
+    if noise is not None:
+        rng = np.random.default_rng([meta["seed"], robot, 0x1A0])
+        np.savetxt(folder / GRAVITY_FILE, imu_up_directions(trajectory.poses, noise, rng), fmt="%.9f")
     tasks = [
         (
             robot,

@@ -42,7 +42,9 @@ def simulate_sequence(out_dir, workers: int = 2, progress: bool = False, **reque
     trajectory function (cars: lane, step, opening; drones: step, altitude, max_tilt_deg). ``terrain``: a
     ``TERRAINS`` name (rolling, flat, hilly) setting the ground's relief (world_options still override
     it). ``voxel`` > 0: every scan is written voxel-downsampled (one centroid per ``voxel``-metre voxel:
-    sparse, keyframe-like clouds). Raises ConfigError on any bad parameter.
+    sparse, keyframe-like clouds). ``imu_noise_deg``: also write gravity.txt, each scan's up direction as an
+    IMU's attitude would give it, both tilt axes off by N(0, imu_noise_deg) degrees (seeded). Raises
+    ConfigError on any bad parameter.
     """
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
