@@ -238,9 +238,14 @@ def test_detect_levels_by_the_sequences_gravity_and_skips_a_scan_its_imu_contrad
     (skipped,) = report["skipped"]["scans"]
     assert skipped["frame"] == 4 and "disagrees with the IMU" in skipped["reason"]
     assert report["n_keyframes"] == 6
-    assert main([*argv, "--out", str(tmp_path / "blind"), "--no-gravity"]) == 0
+    assert main([*argv, "--out", str(tmp_path / "blind"), "--no-gravity", "--submap-scans", "2"]) == 0
     report = json.loads((tmp_path / "blind" / "report.json").read_text())
     assert report["config"]["levelling"] == "ground plane" and report["skipped"]["count"] == 0
+    assert report["config"]["submap"]["scans"] == 2
+    with PlaceDatabase(tmp_path / "blind" / "places.db") as database:  # two scans per keyframe: a resume must agree
+        assert json.loads(database.meta["detect_settings"])["submap"]["scans"] == 2
+    resumed = [*argv, "--out", str(tmp_path / "blind"), "--no-gravity", "--resume"]
+    assert main(resumed) == 2  # a run of single-scan keyframes does not continue a database of submaps
 
 
 @pytest.fixture(scope="module")

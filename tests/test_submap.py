@@ -73,6 +73,8 @@ def test_drifted_submaps_merge_by_a_seeded_odometry_not_by_the_exact_poses(tmp_p
     merged = submap_scan(sequence, 4, drifted, odometry)
     np.testing.assert_array_equal(merged, submap_scan(sequence, 4, drifted))
     assert np.abs(merged[1:, :3] - submap_scan(sequence, 4, exact)[1:, :3]).max() > 1e-3  # the drift shows
-    for bad in (dict(drift=1.0), dict(drift=-0.1), dict(yaw_drift_deg_per_m=-1.0)):
+    scaled = merge_poses(sequence, SubmapConfig(scans=3, scale_drift=0.1))  # a 10 % scale error alone, no noise
+    np.testing.assert_allclose(np.diff(scaled[:, :3, 3], axis=0), 1.1 * np.diff(np.array(poses)[:, :3, 3], axis=0))
+    for bad in (dict(drift=1.0), dict(drift=-0.1), dict(yaw_drift_deg_per_m=-1.0), dict(scale_drift=-0.01)):
         with pytest.raises(ConfigError, match="drift"):
             SubmapConfig(**bad)

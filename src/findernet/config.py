@@ -89,23 +89,25 @@ class CanonicalConfig(Config):
 class SubmapConfig(Config):
     """Keyframes from several scans (``findernet.submap``): the newest scan and ``scans - 1`` earlier ones,
     ``step`` scans apart, merged in the newest scan's frame by the robot's own poses. On ground-truth poses
-    (simulated or surveyed), ``drift`` > 0 merges by them with an odometry's error injected instead
+    (simulated or surveyed), a drift merges by them with an odometry's error injected instead
     (``findernet.odometry.DriftedOdometry``, seeded by ``drift_seed``), so that experiments do not merge
     by exact poses a robot never has."""
 
     scans: int = 1  # scans merged per keyframe, the newest included (1: the scan alone)
     step: int = 1  # scans between two merged scans
-    drift: float = 0.0  # fraction of the distance travelled (0.01 = 1 %); 0: merge by the poses as given
-    yaw_drift_deg_per_m: float | None = None  # heading drift with ``drift``; None: DriftedOdometry's default
+    drift: float = 0.0  # fraction of the distance travelled (0.01 = 1 %); no drift at all: the poses as given
+    yaw_drift_deg_per_m: float | None = None  # heading drift; None: DriftedOdometry's default for ``drift``
+    scale_drift: float = 0.0  # every step this fraction too long (0.01: a 1 % scale error)
     drift_seed: int = 0
 
     def __post_init__(self):
         if self.scans < 1 or self.step < 1:
             raise ConfigError(f"SubmapConfig: scans and step must be >= 1, got {self.scans} and {self.step}")
-        if not 0 <= self.drift < 1 or not (self.yaw_drift_deg_per_m is None or 0 <= self.yaw_drift_deg_per_m < 1):
+        yaw = self.yaw_drift_deg_per_m
+        if not (0 <= self.drift < 1 and (yaw is None or 0 <= yaw < 1) and 0 <= self.scale_drift < 1):
             raise ConfigError(
-                f"SubmapConfig: drift must be in [0, 1) and yaw_drift_deg_per_m in [0, 1) deg/m, got {self.drift} "
-                f"and {self.yaw_drift_deg_per_m}"
+                f"SubmapConfig: drift and scale_drift must be in [0, 1) and yaw_drift_deg_per_m in [0, 1) deg/m, got "
+                f"{self.drift}, {self.scale_drift} and {yaw}"
             )
 
 

@@ -196,14 +196,25 @@ class DriftedOdometry:
     ``yaw_drift`` rad per metre (default ``2 * drift / 100``: a position error of about ``drift`` times
     the distance over a 100 m segment, the KITTI metric's shortest), Gaussian noise of std
     ``drift * d / 10`` on its translation and of std ``drift * d / 100`` rad on roll, pitch and yaw.
-    ``drift = 0.01`` is "1% drift". There is no scale error: a loop closure cannot observe one.
+    ``drift = 0.01`` is "1% drift". No scale error by default (a loop closure cannot observe one); ``scale``
+    lengthens every step's translation by that fraction, for experiments where it matters (submaps).
     """
 
     residual_m = None  # registers nothing
 
-    def __init__(self, poses: np.ndarray, drift: float = 0.01, yaw_drift: float | None = None, seed: int = 0):
-        if drift < 0 or not np.isfinite(drift):
-            raise ConfigError(f"DriftedOdometry: drift must be a non-negative fraction, got {drift}")
+    def __init__(
+        self,
+        poses: np.ndarray,
+        drift: float = 0.01,
+        yaw_drift: float | None = None,
+        seed: int = 0,
+        scale: float = 0.0,
+    ):
+        if drift < 0 or not np.isfinite(drift) or not -1 < scale < 1:
+            raise ConfigError(
+                f"DriftedOdometry: drift must be a non-negative fraction and scale in (-1, 1), got {drift}, {scale}"
+            )
+        self.scale = float(scale)
         self.poses = np.stack([check_pose(p, f"DriftedOdometry: ground-truth pose {k}") for k, p in enumerate(poses)])
         self.drift = float(drift)
         self.yaw_drift = 2.0 * drift / 100.0 if yaw_drift is None else float(yaw_drift)
@@ -226,7 +237,7 @@ class DriftedOdometry:
 
     def _perturb(self, increment: np.ndarray) -> np.ndarray:
         length = float(np.linalg.norm(increment[:3, 3]))
-        translation = increment[:3, 3] + self._rng.normal(0.0, self.drift * length / 10.0, 3)
+        translation = (1.0 + self.scale) * increment[:3, 3] + self._rng.normal(0.0, self.drift * length / 10.0, 3)
         roll, pitch, yaw = self._rng.normal(0.0, self.drift * length / 100.0, 3)
         noise = rpy_matrix(roll, pitch, yaw + self.yaw_drift * length)
         return se3(increment[:3, :3] @ noise, translation)

@@ -24,16 +24,16 @@ def submap_indices(index: int, config: SubmapConfig) -> list[int]:
 
 
 def merge_poses(sequence, config: SubmapConfig) -> np.ndarray | None:
-    """The poses ``sequence``'s submaps are merged by: its own, or with ``config.drift`` injected; None for
+    """The poses ``sequence``'s submaps are merged by: its own, or with ``config``'s drift injected; None for
     single-scan keyframes. SequenceError when submaps need poses the sequence lacks."""
     if config.scans == 1:
         return None
     if sequence.poses is None:
         raise SequenceError(f"{sequence.root}: submap keyframes ({config.scans} scans) need the robot's poses")
-    if config.drift == 0:
+    if not (config.drift or config.yaw_drift_deg_per_m or config.scale_drift):
         return sequence.poses
     yaw = None if config.yaw_drift_deg_per_m is None else np.radians(config.yaw_drift_deg_per_m)
-    odometry = DriftedOdometry(sequence.poses, config.drift, yaw, seed=config.drift_seed)
+    odometry = DriftedOdometry(sequence.poses, config.drift, yaw, seed=config.drift_seed, scale=config.scale_drift)
     return np.stack([odometry.step(None, float(k)) for k in range(len(sequence.poses))])
 
 

@@ -232,6 +232,7 @@ def test_eval_detection_describes_drifted_submaps_and_passes_the_imu_gravity(cir
     expected = [sum(sizes[j] for j in (k, k - 2, k - 4) if j >= 0) for k in range(32)]
     assert [n for n, _ in Counter.seen] == expected and {g for _, g in Counter.seen} == {None}
     report = json.loads((tmp_path / "submap" / "report.json").read_text())
-    assert report["submap"] == {"scans": 3, "step": 2, "drift": 0.02, "yaw_drift_deg_per_m": None, "drift_seed": 0}
+    submap = {"scans": 3, "step": 2, "drift": 0.02, "yaw_drift_deg_per_m": None, "scale_drift": 0.0, "drift_seed": 0}
+    assert report["submap"] == submap
     assert report["levelling"] == "ground plane"
     assert json.loads((tmp_path / "single" / "report.json").read_text())["levelling"].endswith("(gravity.txt)")

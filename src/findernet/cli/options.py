@@ -170,8 +170,14 @@ def add_submap(parser, drift: bool = False):
             type=number(low=0.0, high=0.99),
             default=None,
             metavar="DEG_PER_M",
-            help="heading drift with --submap-drift, degrees per metre travelled (default: 2 %% of --submap-drift "
-            "in radians per metre, e.g. 0.0115 deg/m at 1 %%)",
+            help="heading drift of the injected odometry, degrees per metre travelled (default: 2 %% of "
+            "--submap-drift in radians per metre, e.g. 0.0115 deg/m at 1 %%)",
+        )
+        parser.add_argument(
+            "--submap-scale-drift",
+            type=parse_drift,
+            default=0.0,
+            help="scale error of the injected odometry: every step this much too long (0.01 or 1%%; default 0)",
         )
         parser.add_argument("--submap-drift-seed", type=int, default=0, help="seed of the injected drift (default 0)")
 
@@ -182,7 +188,10 @@ def submap_config(args):
     drift = {}
     if hasattr(args, "submap_drift"):
         drift = dict(
-            drift=args.submap_drift, yaw_drift_deg_per_m=args.submap_yaw_drift, drift_seed=args.submap_drift_seed
+            drift=args.submap_drift,
+            yaw_drift_deg_per_m=args.submap_yaw_drift,
+            scale_drift=args.submap_scale_drift,
+            drift_seed=args.submap_drift_seed,
         )
     return SubmapConfig(scans=args.submap_scans, step=args.submap_step, **drift)
 
