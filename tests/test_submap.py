@@ -11,7 +11,8 @@ from findernet.geometry import rpy_matrix, se3, transform_points
 from findernet.io import Sequence
 from findernet.io.kitti import write_kitti_bin
 from findernet.io.sequence import write_poses
-from findernet.submap import merge_poses, submap_indices, submap_scan
+from findernet.odometry import merge_poses
+from findernet.submap import submap_indices, submap_scan
 
 LANDMARKS = np.array([[5.0, 2.0, 1.0], [-3.0, 4.0, 0.5], [8.0, -6.0, 2.0]])
 
@@ -71,7 +72,8 @@ def test_drifted_submaps_merge_by_a_seeded_odometry_not_by_the_exact_poses(tmp_p
     np.testing.assert_array_equal(odometry, merge_poses(sequence, drifted))  # seeded: the same twice
     assert not np.array_equal(odometry, merge_poses(sequence, SubmapConfig(scans=3, drift=0.05, drift_seed=4)))
     merged = submap_scan(sequence, 4, drifted, odometry)
-    np.testing.assert_array_equal(merged, submap_scan(sequence, 4, drifted))
+    with pytest.raises(ConfigError, match="merge_poses"):
+        submap_scan(sequence, 4, drifted)  # a drift in the config is never silently dropped
     assert np.abs(merged[1:, :3] - submap_scan(sequence, 4, exact)[1:, :3]).max() > 1e-3  # the drift shows
     scaled = merge_poses(sequence, SubmapConfig(scans=3, scale_drift=0.1))  # a 10 % scale error alone, no noise
     np.testing.assert_allclose(np.diff(scaled[:, :3, 3], axis=0), 1.1 * np.diff(np.array(poses)[:, :3, 3], axis=0))

@@ -110,6 +110,11 @@ class SubmapConfig(Config):
                 f"{self.drift}, {self.scale_drift} and {yaw}"
             )
 
+    @property
+    def drifted(self) -> bool:
+        """Whether submaps are merged by poses with an odometry's drift injected (``odometry.merge_poses``)."""
+        return bool(self.drift or self.yaw_drift_deg_per_m or self.scale_drift)
+
 
 # Cells per side of the largest DEM: 4096^2 float32 heights are 64 MiB, a few of them held at once.
 MAX_DEM_SIZE = 4096

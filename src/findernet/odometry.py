@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from findernet.config import Config
-from findernet.errors import ConfigError, InvalidScanError, SlamError
+from findernet.config import Config, SubmapConfig
+from findernet.errors import ConfigError, InvalidScanError, SequenceError, SlamError
 from findernet.geometry import interpolate_poses, relative_pose, rpy_matrix, se3
 
 ROTATION_TOLERANCE = 1e-4  # max |R^T R - I| and |det R - 1| of a pose accepted as a rotation
@@ -241,3 +241,17 @@ class DriftedOdometry:
         roll, pitch, yaw = self._rng.normal(0.0, self.drift * length / 100.0, 3)
         noise = rpy_matrix(roll, pitch, yaw + self.yaw_drift * length)
         return se3(increment[:3, :3] @ noise, translation)
+
+
+def merge_poses(sequence, config: SubmapConfig) -> np.ndarray | None:
+    """The poses ``sequence``'s submaps are merged by: its own, or with ``config``'s drift injected; None for
+    single-scan keyframes. SequenceError when submaps need poses the sequence lacks."""
+    if config.scans == 1:
+        return None
+    if sequence.poses is None:
+        raise SequenceError(f"{sequence.root}: submap keyframes ({config.scans} scans) need the robot's poses")
+    if not config.drifted:
+        return sequence.poses
+    yaw = None if config.yaw_drift_deg_per_m is None else np.radians(config.yaw_drift_deg_per_m)
+    odometry = DriftedOdometry(sequence.poses, config.drift, yaw, seed=config.drift_seed, scale=config.scale_drift)
+    return np.stack([odometry.step(None, float(k)) for k in range(len(sequence.poses))])

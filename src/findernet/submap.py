@@ -4,8 +4,8 @@ One scan from a drone at altitude sees no ground near its foot (a level OS0-128'
 ground as far out as the drone is high) and, tilted, little on one side; the scans taken along the last
 metres of flight fill the DEM in. The merged cloud, in the newest scan's sensor frame, then goes through
 the usual front-end, so a keyframe still costs one latent on the wire. The poses only need to be right
-relative to each other over the few seconds a submap spans, as a robot's odometry is; ``merge_poses``
-gives ground-truth poses an odometry's drift for experiments.
+relative to each other over the few seconds a submap spans, as a robot's odometry is;
+``findernet.odometry.merge_poses`` gives ground-truth poses an odometry's drift for experiments.
 """
 
 from __future__ import annotations
@@ -13,9 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 from findernet.config import SubmapConfig
-from findernet.errors import SequenceError
+from findernet.errors import ConfigError, SequenceError
 from findernet.geometry import relative_pose, transform_points
-from findernet.odometry import DriftedOdometry
 
 
 def submap_indices(index: int, config: SubmapConfig) -> list[int]:
@@ -23,27 +22,18 @@ def submap_indices(index: int, config: SubmapConfig) -> list[int]:
     return [index - j * config.step for j in range(config.scans) if index - j * config.step >= 0]
 
 
-def merge_poses(sequence, config: SubmapConfig) -> np.ndarray | None:
-    """The poses ``sequence``'s submaps are merged by: its own, or with ``config``'s drift injected; None for
-    single-scan keyframes. SequenceError when submaps need poses the sequence lacks."""
-    if config.scans == 1:
-        return None
-    if sequence.poses is None:
-        raise SequenceError(f"{sequence.root}: submap keyframes ({config.scans} scans) need the robot's poses")
-    if not (config.drift or config.yaw_drift_deg_per_m or config.scale_drift):
-        return sequence.poses
-    yaw = None if config.yaw_drift_deg_per_m is None else np.radians(config.yaw_drift_deg_per_m)
-    odometry = DriftedOdometry(sequence.poses, config.drift, yaw, seed=config.drift_seed, scale=config.scale_drift)
-    return np.stack([odometry.step(None, float(k)) for k in range(len(sequence.poses))])
-
-
 def submap_scan(sequence, index: int, config: SubmapConfig = SubmapConfig(), poses=None) -> np.ndarray:
     """Scan ``index`` of a Sequence, with its submap's earlier scans moved into its sensor frame by ``poses``
-    (default ``merge_poses``; pass them to merge many keyframes without recomputing them)."""
+    (default: the sequence's own; ``findernet.odometry.merge_poses`` gives them ``config``'s drift)."""
     scan = sequence.scan(index)
     if config.scans == 1:
         return scan
-    poses = merge_poses(sequence, config) if poses is None else poses
+    if poses is None and config.drifted:
+        raise ConfigError("submap_scan: a drifted merge needs the poses of findernet.odometry.merge_poses")
+    if poses is None:
+        poses = sequence.poses
+    if poses is None:
+        raise SequenceError(f"{sequence.root}: submap keyframes ({config.scans} scans) need the robot's poses")
     parts = [scan] + [
         transform_points(relative_pose(poses[index], poses[k]), sequence.scan(k))
         for k in submap_indices(index, config)[1:]

@@ -24,7 +24,8 @@ from findernet.errors import (
     NoGroundPlaneError,
     ScanReadError,
 )
-from findernet.submap import merge_poses, submap_scan
+from findernet.odometry import merge_poses
+from findernet.submap import submap_scan
 
 SKIPPABLE = (ScanReadError, InvalidScanError, NoGroundPlaneError)  # a scan that cannot be read or levelled
 SETTINGS_KEY = "detect_settings"  # database metadata: what a run's results depend on besides the scans

@@ -31,7 +31,8 @@ from findernet.eval.metrics import (
     ground_truth_distances,
 )
 from findernet.io import Sequence
-from findernet.submap import merge_poses, submap_scan
+from findernet.odometry import merge_poses
+from findernet.submap import submap_scan
 
 
 @dataclass

@@ -437,13 +437,14 @@ class Agent:
 
     def _own_keyframe(self, index: int) -> None:
         frame_id = int(self.sequence.frame_ids[index])
-        poses, times = self.sequence.poses, self.sequence.times
+        poses, times, gravity = self.sequence.poses, self.sequence.times, self.sequence.gravity
         try:
             keyframe = self.detector.make_keyframe(
                 submap_scan(self.sequence, index, self.options.submap),
                 frame_id,
                 None if poses is None else poses[index],
                 float(times[index]) if times is not None else float(frame_id),
+                gravity=None if gravity is None else gravity[index],
             )
         except Exception as exc:  # a scan the front-end cannot use is skipped, the agent keeps running
             log.warning("%s: scan %d skipped: %s", self.robot, frame_id, exc)

@@ -29,7 +29,8 @@ from findernet.detect import DetectionConfig, LoopDetector, Match
 from findernet.errors import AgentError, ClosureError, FinderNetError, InvalidScanError, NoGroundPlaneError
 from findernet.models import FinderNet, ModelConfig, decode_latents, encode_dems, load_model, weights_path
 from findernet.multirobot import wire
-from findernet.submap import merge_poses, submap_scan
+from findernet.odometry import merge_poses
+from findernet.submap import submap_scan
 
 log = logging.getLogger(__name__)
 
@@ -134,7 +135,9 @@ def make_wire_keyframes(
     merged_by = merge_poses(sequence, submap)
     for k in tqdm(indices, desc=f"robot {robot}: front-end + wire", unit="scan", disable=not progress):
         try:
-            canonical, dem = dem_from_points(submap_scan(sequence, k, submap, merged_by), model.config.dem)
+            up = None if sequence.gravity is None else sequence.gravity[k]
+            points = submap_scan(sequence, k, submap, merged_by)
+            canonical, dem = dem_from_points(points, model.config.dem, gravity=up)
         except (NoGroundPlaneError, InvalidScanError) as exc:
             log.warning("robot %s, scan %d skipped: %s", robot, k, exc)
             continue
@@ -237,9 +240,10 @@ class InterRobotDetector:
             notes = database.notes()
             self._backlog.extend((robot, i, int(notes.get(i, {}).get("own", 0))) for i in pending)
 
-    def make_keyframe(self, points, keyframe_id: int, pose=None, timestamp=None) -> PlaceRecord:
-        """This robot's front-end: canonicalize, rasterize and encode one of its own scans."""
-        return self._detector(self.robot).make_keyframe(points, keyframe_id, pose, timestamp)
+    def make_keyframe(self, points, keyframe_id: int, pose=None, timestamp=None, gravity=None) -> PlaceRecord:
+        """This robot's front-end: canonicalize (by its IMU's up direction, if given), rasterize and encode one of
+        its own scans."""
+        return self._detector(self.robot).make_keyframe(points, keyframe_id, pose, timestamp, gravity=gravity)
 
     def known(self, robot: str) -> set[int]:
         """Keyframe ids of ``robot`` already held (received, or restored from the state folder)."""
