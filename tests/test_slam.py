@@ -386,7 +386,12 @@ def test_cli_slam_on_a_sequence_folder(tmp_path, capsys):
     assert report["config"]["drift"] == pytest.approx(0.01)
     assert report["loops_accepted"] > 0 and report["loops_correct"] == report["loops_accepted"]
     assert report["ate_optimized_m"] < report["ate_odometry_m"]
+    assert report["config"]["levelling"] == "ground plane"
     assert "ATE odometry" in capsys.readouterr().out
+    np.savetxt(seq / "gravity.txt", np.tile([0.0, 0.0, 1.0], (len(truth), 1)))
+    argv = ["slam", "--sequence", str(seq), "--odometry", "poses", "--loops", "ground-truth", "--quiet"]
+    assert main([*argv, "--out", str(tmp_path / "imu")]) == 0
+    assert json.loads((tmp_path / "imu" / "report.json").read_text())["config"]["levelling"].endswith("(gravity.txt)")
 
 
 def test_cli_slam_errors_are_clear(tmp_path, capsys):
@@ -420,6 +425,24 @@ def test_findernet_loops_close_a_known_motion_and_skip_scans_without_ground():
     metres, degrees = pose_error(closure.transform, truth)
     assert closure.accepted and closure.stage == "icp"
     assert metres < 0.05 and degrees < 0.5
+
+
+def test_keyframes_are_levelled_by_the_imu_gravity_the_driver_hands_them(drive):
+    torch.manual_seed(0)
+    loops = FinderNetLoops(FinderNet(ModelConfig.cpu()), dyt_yaw=False)
+    scene = synthetic_scene(0)
+    up, sideways = np.array([0.0, 0.0, 9.81]), np.array([0.0, 9.81, 0.0])
+    keyframes = [GraphKeyframe(i, i, 0.0, scene, np.eye(4), 0.0, g) for i, g in enumerate([up, up, sideways])]
+    for keyframe in keyframes:
+        loops.add(keyframe)
+    distances = loops.distances(keyframes[0], keyframes[1:])
+    assert np.isfinite(distances[0]) and distances[1] == np.inf  # the IMU says the ground is a wall: refused
+    gravity = np.random.default_rng(1).normal(size=(len(drive), 3))
+    pipeline = oracle_pipeline(drive)
+    run_slam(empty_scans(len(drive)), pipeline, drive, len(drive), progress=False, gravity=gravity)
+    assert len(pipeline.keyframes) > 10
+    for keyframe in pipeline.keyframes:  # each keyframe carries its own scan's up direction
+        np.testing.assert_array_equal(keyframe.gravity, gravity[keyframe.frame])
 
 
 @pytest.mark.slow

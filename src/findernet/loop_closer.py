@@ -68,13 +68,14 @@ class LoopCloser:
         self._odometry = _GivenPose()
         self.pipeline = SlamPipeline(self._odometry, loops, loops, config=config, health=health)
 
-    def add(self, points: np.ndarray | None, odometry_pose: np.ndarray, stamp: float) -> list[Loop]:
+    def add(self, points: np.ndarray | None, odometry_pose: np.ndarray, stamp: float, gravity=None) -> list[Loop]:
         """Add one scan (N x 4 sensor-frame points; None: a scan that could not be read, posed by the odometry
-        alone) with its odometry pose (4 x 4, any fixed frame) and time in seconds; returns the loops this
+        alone) with its odometry pose (4 x 4, any fixed frame) and time in seconds, and optionally its IMU's up
+        direction in the sensor frame (levelling then never takes a wall for the ground); returns the loops this
         frame closed. SlamError for a pose that is not a finite rigid motion, as ``findernet slam``."""
         self._odometry.pose = odometry_pose
         before = len(self.pipeline.loops)
-        self.pipeline.step(points, stamp)
+        self.pipeline.step(points, stamp, gravity)
         return [self._loop(r) for r in self.pipeline.loops[before:] if r.status == "accepted"]
 
     def optimized_poses(self) -> np.ndarray:

@@ -11,6 +11,7 @@ import numpy as np
 
 from findernet.apps.output import RunResult
 from findernet.apps.slam_outputs import OUTPUT_FILES, SlamResult, loop_is_correct, write_slam_outputs
+from findernet.canonical import levelling_summary
 from findernet.errors import ConfigError, FinderNetError, InvalidScanError, ScanReadError, SlamError
 from findernet.eval.trajectory import (
     ate_rmse,
@@ -35,6 +36,7 @@ def run_slam(
     progress: bool = True,
     partial: bool = False,
     skip_invalid: bool = False,
+    gravity: np.ndarray | None = None,
 ) -> SlamResult:
     """Feed ``(timestamp, points)`` scans through the pipeline with a live progress bar.
 
@@ -42,7 +44,8 @@ def run_slam(
     A scan given as the ScanReadError of reading it, or with too few points, stops the run, or with
     ``skip_invalid`` is posed by the odometry's prediction alone (so trajectories keep one pose per scan)
     and listed in ``skipped``. A findernet error is raised, or with ``partial`` the result of the scans
-    before it is returned with ``stopped`` set (so the caller can write it).
+    before it is returned with ``stopped`` set (so the caller can write it). ``gravity`` (one up direction per
+    scan, in its sensor frame): keyframes are levelled by it.
     """
     from tqdm import tqdm
 
@@ -55,7 +58,7 @@ def run_slam(
             try:
                 if isinstance(points, FinderNetError):
                     raise points
-                pipeline.step(points, timestamp)
+                pipeline.step(points, timestamp, None if gravity is None else gravity[len(times)])
             except (ScanReadError, InvalidScanError) as exc:
                 if not skip_invalid:
                     raise
@@ -115,6 +118,7 @@ def run(
     skip_invalid: bool = True,
     odometry_topic: str | None = None,
     rerun: Path | None = None,
+    use_gravity: bool = True,
 ) -> SlamRun:
     """Run the whole pipeline on a source and write every output to ``out`` (and a Rerun recording to ``rerun``).
 
@@ -122,13 +126,22 @@ def run(
     ``skip_invalid``: a scan that cannot be read is posed by the odometry alone (``run_slam``) instead of stopping
     the run. ``odometry_topic``: the odometry from that topic of the source's bag (``slam.make_odometry``). A run
     the pipeline cannot finish (SlamError) still writes the outputs of the scans before, then raises.
+    ``use_gravity``: level keyframes by the source's gravity.txt when it has one.
     """
     front_end = make_odometry(odometry, source, drift, seed, kiss_config, odometry_topic)
     pipeline = SlamPipeline(
         front_end, *make_loops(loops, source, model, seed, closure_dem, dyt_yaw), config=config, health=health
     )
+    gravity = source.gravity if use_gravity else None
     result = run_slam(
-        source.scans(), pipeline, source.ground_truth, source.total, progress, partial=True, skip_invalid=skip_invalid
+        source.scans(),
+        pipeline,
+        source.ground_truth,
+        source.total,
+        progress,
+        partial=True,
+        skip_invalid=skip_invalid,
+        gravity=gravity,
     )
     kiss = odometry == "kiss" and odometry_topic is None
     findernet = loops == "findernet"
@@ -145,6 +158,7 @@ def run(
         "seed": seed,
         "kiss": (kiss_config.to_dict() if kiss_config else None) if kiss else None,
         "odometry_health": health.to_dict(),
+        "levelling": levelling_summary(gravity is not None),
     }
     report = write_slam_outputs(result, out, source.name, run_config)
     if result.stopped is not None:

@@ -133,8 +133,9 @@ def add_gravity(parser):
         action=argparse.BooleanOptionalAction,
         default=True,
         help="level each scan on a ground plane within the IMU's gravity when the sequence has gravity.txt "
-        "(one up direction per frame in the sensor frame, docs/sequence-format.md): no levelling on walls, and a "
-        "scan whose ground disagrees is skipped and listed (default); --no-gravity ignores the file",
+        "(one up direction per frame in the sensor frame, docs/sequence-format.md): no levelling on walls; a scan "
+        "whose ground disagrees is refused (detect: skipped and listed; slam: no loop candidate; evaluations: "
+        "counted as failed) (default); --no-gravity ignores the file",
     )
 
 

@@ -10,6 +10,7 @@ from findernet.cli.options import (
     METRES,
     add_config_options,
     add_device,
+    add_gravity,
     add_model,
     add_out,
     add_rerun,
@@ -93,6 +94,7 @@ def register(commands, experiment, evaluate):
         "truth, or none (odometry only)",
     )
     add_model(p)
+    add_gravity(p)
     add_device(p)
     p.add_argument(
         "--threshold",
@@ -188,6 +190,7 @@ def _run_slam(args):
         skip_invalid=args.skip_invalid,
         odometry_topic=args.odometry_topic,
         rerun=args.rerun,
+        use_gravity=args.gravity,
     )
     for warning in result.warnings:
         print(warning, file=sys.stderr)

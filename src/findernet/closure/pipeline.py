@@ -110,13 +110,15 @@ def prepare_scan(
     dem_config=None,
     canonical_config=None,
     name: str = "scan",
+    gravity=None,
 ) -> ClosureInput:
-    """Canonicalize and rasterize a raw scan; with a model, encode it and keep the decoded DEM."""
+    """Canonicalize (by the IMU's up direction ``gravity``, if given) and rasterize a raw scan; with a model,
+    encode it and keep the decoded DEM."""
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3 or len(points) == 0:
         raise InvalidScanError(f"{name}: expected a non-empty N x 3 or N x 4 cloud, got shape {points.shape}")
     dem_config = dem_config or default_dem_config(model)
-    canonical, dem = dem_from_points(points, dem_config, canonical_config or CanonicalConfig())
+    canonical, dem = dem_from_points(points, dem_config, canonical_config or CanonicalConfig(), gravity)
     heights, latent = dem.heights, None
     if model is not None:
         import torch

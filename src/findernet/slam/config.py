@@ -98,6 +98,7 @@ class GraphKeyframe:
     points: np.ndarray  # N x 4, sensor frame (emptied once described unless SlamConfig.keep_points)
     odometry_pose: np.ndarray  # 4 x 4 in the odometry frame
     path_length: float  # m travelled (odometry) from the first scan
+    gravity: np.ndarray | None = None  # the IMU's up direction in the sensor frame, when the source has one
 
 
 @dataclass

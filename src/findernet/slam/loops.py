@@ -102,6 +102,7 @@ class FinderNetLoops:
                 self.model.config.dem,
                 self.canonical_config,
                 name=f"keyframe {keyframe.id}",
+                gravity=keyframe.gravity,
             )
         except (NoGroundPlaneError, InvalidScanError):
             return

@@ -74,9 +74,10 @@ class SlamPipeline:
         self._estimate = np.zeros((0, 4, 4))  # optimized keyframe poses
 
     # ------------------------------------------------------------------ the algorithm, one scan
-    def step(self, points: np.ndarray | None, timestamp: float) -> np.ndarray:
+    def step(self, points: np.ndarray | None, timestamp: float, gravity=None) -> np.ndarray:
         """Process one scan; returns its current best pose estimate in the map frame. ``points`` None: a scan
-        that could not be read, posed by the odometry's prediction alone and never a keyframe."""
+        that could not be read, posed by the odometry's prediction alone and never a keyframe. ``gravity``: the
+        IMU's up direction in the sensor frame, which the keyframe is then levelled by."""
         # 1. Odometry: the scan's pose in the odometry frame, its step checked for divergence.
         frame = len(self.odometry_poses)
         if points is None and not self.keyframes:
@@ -106,6 +107,7 @@ class SlamPipeline:
             np.asarray(points),
             pose,
             self._path_length,
+            None if gravity is None else np.asarray(gravity, dtype=np.float64),
         )
         started = time.perf_counter()
         try:

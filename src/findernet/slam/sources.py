@@ -33,6 +33,7 @@ class SlamSource:
     times: np.ndarray | None = None  # the scans' recorded times (s), when the source has them (times.txt)
     scans_in_source: int | None = None  # scans before max_frames: an odometry file has one pose for each
     bag: str | None = None  # the ROS bag the scans come from: their stamps are known only as they are read
+    gravity: np.ndarray | None = None  # per scan, the IMU's up direction in the sensor frame (gravity.txt)
 
 
 def open_source(sequence=None, bag=None, topic: str = "/points", max_frames: int | None = None) -> SlamSource:
@@ -66,6 +67,7 @@ def open_source(sequence=None, bag=None, topic: str = "/points", max_frames: int
         truth,
         seq.times,
         len(seq),
+        gravity=seq.gravity,
     )
 
 
