@@ -40,13 +40,15 @@ def best_matches(
     verify: int = 0,
     offset_weight: float = DetectionConfig.offset_weight,
     seconds: list | None = None,
+    unit: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Each query's top-1 among its allowed scans (``allowed[i, j]``: query i may match scan j): top-k by
     descriptor, re-ranked by the learned distance and, with ``verify``, the best ``verify`` of those re-ordered
     by their decoded DEMs' registration (``detect.pick_verified``).
     Returns (index, score), -1 / inf where a query has no allowed scan; ``seconds``, when a list, receives each
-    query's search time (candidates, re-ranking, verification) that has an allowed scan."""
-    unit = descriptors(model, latents)
+    query's search time (candidates, re-ranking, verification) that has an allowed scan. ``unit``: the latents'
+    ``descriptors``, when the caller has them already."""
+    unit = descriptors(model, latents) if unit is None else unit
     registration = decoded_config(ClosureConfig(icp=False))
     similarity = np.where(allowed, unit @ unit.T, -np.inf)
     n = len(latents)

@@ -136,6 +136,7 @@ def run_multi_robot(
     allowed = np.zeros((n_db + n_query, n_db + n_query), bool)
     allowed[n_db:, :n_db] = True
     seconds = []
+    unit = descriptors(model, latents)
     best_index, best_distance = best_matches(
         model,
         latents,
@@ -146,9 +147,10 @@ def run_multi_robot(
         verify=verify,
         offset_weight=INTER_ROBOT_DETECTION.offset_weight,
         seconds=seconds,
+        unit=unit,
     )
     result = evaluate_top1(best_index, best_distance, positions, allowed)
-    ranked = descriptor_recall(descriptors(model, latents), positions, allowed)
+    ranked = descriptor_recall(unit, positions, allowed)
 
     gt = cdist(query_poses[:, :3, 3], db_poses[:, :3, 3])
     revisits = np.nonzero(gt.min(axis=1) < POSITIVE_M)[0]
