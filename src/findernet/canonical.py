@@ -105,9 +105,9 @@ def _finite_points(points: np.ndarray, config: CanonicalConfig) -> tuple[np.ndar
     return clean, int(len(points) - len(clean))
 
 
-def levelling_summary(uses_gravity: bool) -> str:
-    """How scans were levelled, in words, for reports."""
-    return "ground plane within the IMU's gravity (gravity.txt)" if uses_gravity else "ground plane"
+def levelling_summary(uses_gravity: bool, imu: str = "gravity.txt") -> str:
+    """How scans were levelled, in words, for reports (``imu``: where the gravity came from)."""
+    return f"ground plane within the IMU's gravity ({imu})" if uses_gravity else "ground plane"
 
 
 def up_direction(gravity) -> np.ndarray:

@@ -16,6 +16,7 @@ from findernet.errors import ConfigError, FinderNetError, InvalidScanError, Scan
 from findernet.eval.trajectory import (
     ate_rmse,
 )
+from findernet.io.imu import MAX_GAP_S, StampedGravity
 from findernet.odometry import OdometryHealthConfig
 from findernet.slam import SlamConfig, SlamPipeline, SlamSource, make_loops, make_odometry
 
@@ -36,7 +37,7 @@ def run_slam(
     progress: bool = True,
     partial: bool = False,
     skip_invalid: bool = False,
-    gravity: np.ndarray | None = None,
+    gravity: np.ndarray | StampedGravity | None = None,
 ) -> SlamResult:
     """Feed ``(timestamp, points)`` scans through the pipeline with a live progress bar.
 
@@ -44,8 +45,8 @@ def run_slam(
     A scan given as the ScanReadError of reading it, or with too few points, stops the run, or with
     ``skip_invalid`` is posed by the odometry's prediction alone (so trajectories keep one pose per scan)
     and listed in ``skipped``. A findernet error is raised, or with ``partial`` the result of the scans
-    before it is returned with ``stopped`` set (so the caller can write it). ``gravity`` (one up direction per
-    scan, in its sensor frame): keyframes are levelled by it.
+    before it is returned with ``stopped`` set (so the caller can write it). ``gravity`` (the up direction in the
+    sensor frame, one per scan or stamped): keyframes are levelled by it.
     """
     from tqdm import tqdm
 
@@ -58,7 +59,7 @@ def run_slam(
             try:
                 if isinstance(points, FinderNetError):
                     raise points
-                pipeline.step(points, timestamp, None if gravity is None else gravity[len(times)])
+                pipeline.step(points, timestamp, _up_direction(gravity, len(times), timestamp))
             except (ScanReadError, InvalidScanError) as exc:
                 if not skip_invalid:
                     raise
@@ -97,6 +98,13 @@ def run_slam(
     if ground_truth is not None:
         result.loop_correct = [loop_is_correct(r, keyframe_frames, ground_truth) for r in result.loops]
     return result
+
+
+def _up_direction(gravity, index: int, timestamp: float) -> np.ndarray | None:
+    """Scan ``index``'s IMU up direction: its row of a per-scan array, or a stamped one's at its timestamp."""
+    if gravity is None:
+        return None
+    return gravity.at(timestamp) if isinstance(gravity, StampedGravity) else gravity[index]
 
 
 def run(
@@ -158,7 +166,8 @@ def run(
         "seed": seed,
         "kiss": (kiss_config.to_dict() if kiss_config else None) if kiss else None,
         "odometry_health": health.to_dict(),
-        "levelling": levelling_summary(gravity is not None),
+        "levelling": levelling_summary(gravity is not None, "gravity.txt" if source.imu is None else "imu topic"),
+        "imu": _imu_summary(source, gravity),
     }
     report = write_slam_outputs(result, out, source.name, run_config)
     if result.stopped is not None:
@@ -174,6 +183,13 @@ def run(
         files.append(log_slam(result, rerun, source.scans()))
         lines.append(f"wrote {files[-1]}")
     return SlamRun(report, lines, files, slam=result, warnings=_warnings(report))
+
+
+def _imu_summary(source: SlamSource, gravity) -> dict | None:
+    """A bag's IMU topic as used (topic, source, messages, rotation into the LiDAR frame, scans it did not cover)."""
+    if source.imu is None or gravity is None:
+        return None
+    return {**source.imu, "scans_without_imu": gravity.missed}
 
 
 def _warnings(report: dict) -> list[str]:
@@ -205,6 +221,12 @@ def _summary(report: dict, name: str, out, loop_radius: float) -> list[str]:
             f"odometry {odometry_file['path']} ({odometry_file['format'].upper()}, "
             f"{odometry_file['matching']}); corrected trajectory in its format: "
             f"{out}/{odometry_file['optimized']}"
+        )
+    imu = report["config"]["imu"]
+    if imu is not None:
+        lines.append(
+            f"levelled within the gravity of {imu['topic']} ({imu['source']}, {imu['messages']} messages); "
+            f"{imu['scans_without_imu']} scans without an IMU sample within {MAX_GAP_S} s, levelled without it"
         )
     health = report["odometry_health"]
     lines.append(

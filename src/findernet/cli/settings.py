@@ -104,9 +104,11 @@ def _converted(action: argparse.Action, value, where: str):
         if not isinstance(value, bool):
             raise ConfigError(f"{where}: expected true or false, got {value!r}")
         return value
-    if isinstance(action, argparse._AppendAction) or action.nargs in ("+", "*"):
+    if isinstance(action, argparse._AppendAction) or action.nargs in ("+", "*") or isinstance(action.nargs, int):
         if not isinstance(value, list):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
+        if isinstance(action.nargs, int) and len(value) != action.nargs:
+            raise ConfigError(f"{where}: expected a list of {action.nargs} values, got {value!r}")
         return [_one(action, item, where) for item in value]
     return _one(action, value, where)
 

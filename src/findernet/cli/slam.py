@@ -20,6 +20,7 @@ from findernet.cli.options import (
     number,
     parse_drift,
 )
+from findernet.io.rosbag import GRAVITY_SOURCES
 from findernet.odometry import KissOdometryConfig
 from findernet.slam import ODOMETRY_KINDS, SlamConfig
 
@@ -68,6 +69,30 @@ def register(commands, experiment, evaluate):
         help="needs --bag: your odometry from this nav_msgs/Odometry (pose.pose) or "
         "geometry_msgs/PoseStamped (pose) topic of the same bag, interpolated at each scan's stamp; loops "
         "are closed on it as with --odometry FILE (docs/odometry.md)",
+    )
+    p.add_argument(
+        "--imu-topic",
+        default=None,
+        metavar="TOPIC",
+        help="needs --bag: level each scan on a ground plane within this sensor_msgs/Imu topic's gravity (the "
+        "mean over the scan's sweep), as gravity.txt does for a folder: no levelling on walls",
+    )
+    p.add_argument(
+        "--imu-gravity",
+        choices=GRAVITY_SOURCES,
+        default="auto",
+        help="what of each Imu message gives the up direction: orientation (the IMU's attitude filter, REP-145 "
+        "z-up world; right in flight), acceleration (the accelerometer: right at rest, on cars and walking, wrong "
+        "on a multirotor, which feels its thrust), auto: orientation when the messages carry one (default)",
+    )
+    p.add_argument(
+        "--imu-rotation",
+        type=number(),
+        nargs=4,
+        default=None,
+        metavar=("QX", "QY", "QZ", "QW"),
+        help="the IMU frame's rotation in the LiDAR frame (a static transform lidar -> imu), taking IMU vectors "
+        "into the LiDAR frame (default identity: an IMU built into the LiDAR)",
     )
     add_out(p, default=Path("slam-out"))
     p.add_argument(
@@ -160,6 +185,7 @@ def register(commands, experiment, evaluate):
 def _run_slam(args):
     from findernet.apps import slam
     from findernet.errors import ConfigError
+    from findernet.geometry import poses_from_quaternions
     from findernet.models import load_model
     from findernet.odometry import OdometryHealthConfig
     from findernet.slam import open_source
@@ -168,7 +194,26 @@ def _run_slam(args):
         raise ConfigError("--odometry-topic needs --bag: the odometry is read from the scans' bag")
     if args.odometry_topic is not None and args.odometry is not None:
         raise ConfigError("--odometry-topic and --odometry both give the odometry: choose one")
-    source = open_source(sequence=args.sequence, bag=args.bag, topic=args.topic, max_frames=args.max_frames)
+    if args.imu_topic is not None and args.bag is None:
+        raise ConfigError("--imu-topic needs --bag: the IMU is read from the scans' bag (a folder has gravity.txt)")
+    if args.imu_topic is not None and not args.gravity:
+        raise ConfigError("--imu-topic and --no-gravity: levelling by the IMU is what --imu-topic asks for")
+    imu_to_lidar = None
+    if args.imu_rotation is not None:
+        if args.imu_topic is None:
+            raise ConfigError("--imu-rotation needs --imu-topic")
+        if sum(q * q for q in args.imu_rotation) < 1e-12:
+            raise ConfigError(f"--imu-rotation {args.imu_rotation}: a zero quaternion is no rotation")
+        imu_to_lidar = poses_from_quaternions([[0.0, 0.0, 0.0, *args.imu_rotation]])[0, :3, :3]
+    source = open_source(
+        sequence=args.sequence,
+        bag=args.bag,
+        topic=args.topic,
+        max_frames=args.max_frames,
+        imu_topic=args.imu_topic,
+        imu_source=args.imu_gravity,
+        imu_to_lidar=imu_to_lidar,
+    )
     model = load_model(args.model, device=args.device, weights=args.weights) if args.loops == "findernet" else None
     result = slam.run(
         source=source,

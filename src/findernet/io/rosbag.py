@@ -9,6 +9,9 @@ whose layout does not fit its data are ScanReadErrors naming the bag, the topic 
 
 ``read_bag_poses(path, topic)`` reads a robot's own odometry from the same bag (nav_msgs/Odometry or
 geometry_msgs/PoseStamped), sorted by stamp, so loops can be closed on it with the scans matched by time.
+
+``read_bag_gravity(path, topic)`` reads an IMU's up direction (sensor_msgs/Imu) in the LiDAR frame, to level each
+scan on a ground plane that agrees with it.
 """
 
 from __future__ import annotations
@@ -22,11 +25,14 @@ import numpy as np
 
 from findernet.errors import BagTopicError, FinderNetError, ScanReadError
 from findernet.geometry import poses_from_quaternions
+from findernet.io.imu import StampedGravity
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 ODOMETRY = "nav_msgs/msg/Odometry"  # the pose is message.pose.pose
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"  # the pose is message.pose
 POSE_TYPES = (ODOMETRY, POSE_STAMPED)
+IMU = "sensor_msgs/msg/Imu"
+GRAVITY_SOURCES = ("auto", "orientation", "acceleration")  # what of an Imu message gives the up direction
 MIN_QUATERNION_NORM = 1e-6  # below this an orientation is unset (all zeros), not a rotation to normalize
 # sensor_msgs/PointField datatype codes -> numpy scalar types
 _FIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
@@ -214,6 +220,54 @@ def read_bag_poses(path, topic: str) -> tuple[str, np.ndarray, np.ndarray]:
         )
     keep = np.setdiff1d(np.arange(len(stamps)), repeated + 1)
     return msgtype, stamps[keep], poses[keep]
+
+
+def read_bag_gravity(path, topic: str, source: str = "auto", imu_to_lidar=None) -> tuple[str, StampedGravity]:
+    """``(source used, the up direction over time in the LiDAR frame)`` from a sensor_msgs/Imu topic.
+
+    ``orientation``: the attitude filter's estimate (REP-145: rotation into a world frame with z up), up = R^T e_z;
+    right on any platform. ``acceleration``: the accelerometer (REP-145: +g upward at rest), right at rest, on a
+    car or a walking sensor, wrong in flight (a multirotor's accelerometer feels its thrust, not gravity).
+    ``auto``: orientation when the first message carries one (orientation_covariance[0] != -1, a non-zero
+    quaternion), else acceleration. ``imu_to_lidar``: the 3 x 3 rotation taking IMU-frame vectors into the LiDAR
+    frame (default identity). A message without the chosen quantity, or with NaN / Inf or a zero vector, is a
+    ScanReadError naming the bag, topic and message index; a topic of another type is a BagTopicError.
+    """
+    if source not in GRAVITY_SOURCES:
+        raise ValueError(f"source must be one of {GRAVITY_SOURCES}, got {source!r}")
+    path = Path(path)
+    rotation = np.eye(3) if imu_to_lidar is None else np.asarray(imu_to_lidar, dtype=np.float64)
+    stamps, ups = [], []
+    with _open_bag(path) as reader:
+        connections = _topic_connections(reader, path, topic, (IMU,), _every_topic)
+        for where, connection, bag_time_ns, raw in _numbered_messages(reader, path, topic, connections):
+            with _bag_errors(path, f"{where}: corrupt"):
+                message = reader.deserialize(raw, connection.msgtype)
+                stamp = _stamp_seconds(message, bag_time_ns)
+                q, a = message.orientation, message.linear_acceleration
+                quaternion = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+                acceleration = np.array([a.x, a.y, a.z], dtype=np.float64)
+                has_orientation = float(message.orientation_covariance[0]) != -1.0
+            has_orientation &= bool(np.isfinite(quaternion).all() and np.linalg.norm(quaternion) >= MIN_QUATERNION_NORM)
+            if source == "auto":
+                source = "orientation" if has_orientation else "acceleration"
+            if source == "orientation" and not has_orientation:
+                raise ScanReadError(
+                    path, f"{where}: no orientation (covariance[0] = -1, or a zero or non-finite quaternion)"
+                )
+            if source == "orientation":
+                up = poses_from_quaternions(np.r_[0.0, 0.0, 0.0, quaternion][None])[0, 2, :3]  # R^T e_z
+            else:
+                up = acceleration
+            norm = float(np.linalg.norm(up))
+            if not np.isfinite(up).all() or norm < 1e-6:
+                raise ScanReadError(path, f"{where}: {source} is not a finite, non-zero vector")
+            stamps.append(stamp)
+            ups.append(up / norm)
+    if not ups:
+        raise ScanReadError(path, f"{topic}: no messages")
+    order = np.argsort(stamps, kind="stable")
+    return source, StampedGravity(np.asarray(stamps)[order], (np.stack(ups) @ rotation.T)[order])
 
 
 def _point_fields(message, source: str) -> list[tuple[str, str, int]]:

@@ -12,6 +12,7 @@ import numpy as np
 
 from findernet.errors import ConfigError, ScanReadError, SequenceError
 from findernet.geometry import Trajectory, interpolate_poses
+from findernet.io.imu import StampedGravity
 from findernet.io.trajectory import read_trajectory
 from findernet.odometry import (
     DriftedOdometry,
@@ -33,13 +34,29 @@ class SlamSource:
     times: np.ndarray | None = None  # the scans' recorded times (s), when the source has them (times.txt)
     scans_in_source: int | None = None  # scans before max_frames: an odometry file has one pose for each
     bag: str | None = None  # the ROS bag the scans come from: their stamps are known only as they are read
-    gravity: np.ndarray | None = None  # per scan, the IMU's up direction in the sensor frame (gravity.txt)
+    # the IMU's up direction in the sensor frame: one per scan (gravity.txt), or over time (a bag's Imu topic)
+    gravity: np.ndarray | StampedGravity | None = None
+    imu: dict | None = None  # where a bag's gravity comes from (topic, source, messages, imu_to_lidar)
 
 
-def open_source(sequence=None, bag=None, topic: str = "/points", max_frames: int | None = None) -> SlamSource:
-    """A SlamSource from a sequence folder (docs/sequence-format.md) or a ROS1/ROS2 bag's PointCloud2 topic."""
+def open_source(
+    sequence=None,
+    bag=None,
+    topic: str = "/points",
+    max_frames: int | None = None,
+    imu_topic: str | None = None,
+    imu_source: str = "auto",
+    imu_to_lidar=None,
+) -> SlamSource:
+    """A SlamSource from a sequence folder (docs/sequence-format.md) or a ROS1/ROS2 bag's PointCloud2 topic.
+
+    ``imu_topic``: a bag's sensor_msgs/Imu topic, its up direction (``imu_source``: auto, orientation or
+    acceleration; ``imu_to_lidar`` the 3 x 3 rotation of IMU-frame vectors into the LiDAR frame) looked up at
+    each scan's stamp (``io.rosbag.read_bag_gravity``)."""
     if (sequence is None) == (bag is None):
         raise ConfigError("give exactly one of a sequence folder or a bag")
+    if imu_topic is not None and bag is None:
+        raise ConfigError("an IMU topic is read from the scans' bag; give a bag")
     if max_frames is not None and max_frames < 1:
         raise ConfigError(f"max_frames must be >= 1, got {max_frames}")
     if bag is not None:
@@ -47,12 +64,26 @@ def open_source(sequence=None, bag=None, topic: str = "/points", max_frames: int
 
         total = count_bag_scans(bag, topic)
         scans_in_source, total = total, total if max_frames is None else min(total, max_frames)
+        gravity = imu = None
+        if imu_topic is not None:
+            from findernet.io.rosbag import read_bag_gravity
+
+            used, gravity = read_bag_gravity(bag, imu_topic, imu_source, imu_to_lidar)
+            rotation = np.eye(3) if imu_to_lidar is None else np.asarray(imu_to_lidar, dtype=np.float64)
+            imu = {
+                "topic": imu_topic,
+                "source": used,
+                "messages": len(gravity.stamps),
+                "imu_to_lidar": rotation.tolist(),
+            }
         return SlamSource(
             f"{Path(bag).name}:{topic}",
             lambda: islice(read_bag_scans(bag, topic, yield_errors=True), total),
             total,
             scans_in_source=scans_in_source,
             bag=str(bag),
+            gravity=gravity,
+            imu=imu,
         )
     from findernet.io import Sequence
 
