@@ -177,6 +177,31 @@ def test_drone_flight_is_six_dof_within_its_limits():
     assert 15.0 < tilt.max() <= 85.0
 
 
+@pytest.mark.parametrize(
+    "platform, height, tilt, sensor", [("legged", 0.5, 15.0, "vlp16"), ("handheld", 1.4, 30.0, "os0-128")]
+)
+def test_walkers_carry_their_sensor_at_their_height_tilted_by_their_gait(tmp_path, platform, height, tilt, sensor):
+    from findernet.sim.trajectories import walk
+
+    grid = StreetGrid(np.array([-60.0, 0.0, 60.0]), np.array([-60.0, 0.0, 60.0]))
+    traj = walk(grid, Terrain.flat(), 400, np.random.default_rng(0), platform)
+    assert traj.params["kind"] == platform and traj.params["sensor_height"] == height
+    assert np.abs(traj.positions[:, 2] - height).max() < 0.15 and np.ptp(traj.positions[:, 2]) > 0.02
+    angles = np.degrees(np.arccos(np.clip(traj.poses[:, 2, 2], -1, 1)))
+    assert tilt / 3 < np.percentile(angles, 95) and angles.max() <= tilt * np.sqrt(2)  # the gait tilts, within limits
+    steps = np.linalg.norm(np.diff(traj.positions[:, :2], axis=0), axis=1)
+    assert np.median(steps) == pytest.approx(1.0, abs=0.05)
+    assert len(revisit_pairs(traj.positions, 4.0, 50)) > 0  # the route comes back
+    with pytest.raises(ConfigError, match="sensor_height must be 0.2-5 m"):
+        walk(grid, Terrain.flat(), 4, np.random.default_rng(0), platform, sensor_height=9.0)
+    with pytest.raises(ConfigError, match="unknown walking platform 'boat'"):
+        walk(grid, Terrain.flat(), 4, np.random.default_rng(0), "boat")
+    out = simulate_sequence(tmp_path / platform, trajectory=platform, frames=2, workers=1, world_options={"blocks": 2})
+    info = json.loads((out / "world.json").read_text())
+    assert info["sensor"]["name"] == sensor and info["parameters"]["trajectory"] == platform
+    assert len(Sequence.open(out)) == 2
+
+
 def test_scene_change_moves_parked_cars_between_epochs():
     world = build_world(WorldConfig(seed=3, scene_change=0.5, **TINY))
     assert world.epochs == 2

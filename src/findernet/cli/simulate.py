@@ -19,14 +19,15 @@ def register(commands, experiment, evaluate):
         "--sensor",
         default=None,
         help="hdl64 | hdl32 | vlp16 | os0-128 | os1-64 | livox (70 deg forward cone, non-repetitive "
-        "rosette) (default: hdl64, hard preset: vlp16, drones only: os0-128)",
+        "rosette) (default: hdl64, hard preset: vlp16, drones or handheld only: os0-128, legged only: vlp16)",
     )
     p.add_argument(
         "--trajectory",
         default="loop",
         help="loop (car on the street grid, revisits same/opposite direction and at 90 deg), "
         "kitti:NN or kitti:PATH (a car on a KITTI ground-truth path), drone (6-DOF flight), "
-        "multi (2-3 robots, one folder each)",
+        "legged (a quadruped trotting, sensor 0.5 m up, +-15 deg pitch), handheld (a person walking, sensor "
+        "1.4 m up, tilted up to +-30 deg, looking around), multi (2-3 robots, one folder each)",
     )
     p.add_argument(
         "--frames",
@@ -48,7 +49,7 @@ def register(commands, experiment, evaluate):
     p.add_argument(
         "--platforms",
         default=None,
-        help="multi: one of car | drone per robot, comma-separated "
+        help="multi: one of car | drone | legged | handheld per robot, comma-separated "
         "(default car,car,drone); later robots of robot_a's kind share part of its route",
     )
     p.add_argument(

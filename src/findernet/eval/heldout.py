@@ -201,12 +201,12 @@ def get_set(name: str) -> HeldOutSet:
 # --- disjointness from the training recipe -------------------------------------------------------------------
 def _spec_key(name: str, spec: dict) -> dict:
     """(name, world, sensor, seed, trajectory) of a simulate_sequence spec, the default sensor resolved."""
-    from findernet.sim.plan import DRONE_SENSOR, PRESETS
+    from findernet.sim.plan import PLATFORM_SENSORS, PRESETS
     from findernet.sim.sensors import get_sensor
 
     trajectory = spec.get("trajectory", "loop")
-    sensor = spec.get("sensor") or (
-        DRONE_SENSOR if trajectory == "drone" else PRESETS[spec.get("preset", "default")]["sensor"]
+    sensor = spec.get("sensor") or PLATFORM_SENSORS.get(
+        trajectory, PRESETS[spec.get("preset", "default")]["sensor"]
     )
     return {
         "name": name,

@@ -16,6 +16,7 @@ from findernet.errors import ConfigError
 from findernet.sim.sensors import PLATFORM_BOXES, get_sensor
 from findernet.sim.terrain import TERRAINS
 from findernet.sim.trajectories import (
+    GAITS,
     OPENINGS,
     Trajectory,
     altitude_field_for,
@@ -24,10 +25,12 @@ from findernet.sim.trajectories import (
     drone_flight,
     find_kitti_poses,
     read_kitti_path,
+    walk,
 )
 from findernet.sim.worlds import WORLD_STYLES, WorldConfig, world_layout
 
-TRAJECTORIES = ("loop", "kitti:NN", "drone", "multi")
+TRAJECTORIES = ("loop", "kitti:NN", "drone", "legged", "handheld", "multi")
+SINGLE_PLATFORMS = ("drone", "legged", "handheld")  # trajectories named after the one platform they carry
 
 # Presets: world options, default sensor and trajectory options. "hard" = look-alike streets of repeated
 # house types, dense vegetation, parked cars changing between passes, other-lane revisits, sparse VLP-16.
@@ -43,7 +46,9 @@ PRESETS: dict[str, dict] = {
 ROBOT_NAMES = ("robot_a", "robot_b", "robot_c")
 PLATFORMS = tuple(PLATFORM_BOXES)
 DEFAULT_PLATFORMS = ("car", "car", "drone")
-DRONE_SENSOR = "os0-128"  # +-45 deg vertical field of view: a drone sees the ground below it
+# The default sensor when every robot is one of these: an OS0-128's +-45 deg vertical field of view lets a drone see
+# the ground below it and a tilted handheld sensor keep it in view; a quadruped's is often a VLP-16.
+PLATFORM_SENSORS = {"drone": "os0-128", "legged": "vlp16", "handheld": "os0-128"}
 
 
 def _shared_part(trajectory: Trajectory, rng: np.random.Generator) -> list[tuple]:
@@ -56,13 +61,15 @@ def _shared_part(trajectory: Trajectory, rng: np.random.Generator) -> list[tuple
 
 
 def _multi_trajectories(
-    platforms: tuple[str, ...], grid, terrain, frames: int, rng: np.random.Generator, car: dict, drone: dict
+    platforms: tuple[str, ...], grid, terrain, frames: int, rng: np.random.Generator, car: dict, drone: dict, walker
 ) -> list[Trajectory]:
     """One trajectory per platform; those of robot_a's kind open with part of its route."""
     drone = {**drone, "altitude_field": altitude_field_for(rng)}
     fly = {
         "car": lambda **extra: car_loop(grid, terrain, frames, rng, **car, **extra),
         "drone": lambda **extra: drone_flight(grid, terrain, frames, rng, **drone, **extra),
+        "legged": lambda **extra: walk(grid, terrain, frames, rng, "legged", **walker, **extra),
+        "handheld": lambda **extra: walk(grid, terrain, frames, rng, "handheld", **walker, **extra),
     }
     first = fly[platforms[0]]()
     return [first] + [
@@ -71,11 +78,13 @@ def _multi_trajectories(
 
 
 def _parse_trajectory(trajectory: str) -> tuple[str, str | None]:
-    if trajectory in ("loop", "drone", "multi"):
+    if trajectory in ("loop", "multi", *SINGLE_PLATFORMS):
         return trajectory, None
     if trajectory.startswith("kitti:") and len(trajectory) > 6:
         return "kitti", trajectory[6:]
-    raise ConfigError(f"unknown trajectory {trajectory!r}; choose loop, drone, multi or kitti:NN (kitti:PATH)")
+    raise ConfigError(
+        f"unknown trajectory {trajectory!r}; choose loop, {', '.join(SINGLE_PLATFORMS)}, multi or kitti:NN (kitti:PATH)"
+    )
 
 
 @dataclass(frozen=True)
@@ -131,11 +140,11 @@ def resolve_request(request: SimulationRequest) -> SimpleNamespace:
         raise ConfigError(
             f"multi needs one platform per robot from {PLATFORMS}, got {list(platforms)} for {robots} robots"
         )
-    mounts = platforms if kind == "multi" else ("drone",) if kind == "drone" else ("car",)  # one per robot
+    mounts = platforms if kind == "multi" else (kind,) if kind in SINGLE_PLATFORMS else ("car",)  # one per robot
     settings = PRESETS[preset]
-    flying = set(mounts) == {"drone"}
+    only = set(mounts).pop() if len(set(mounts)) == 1 else None
     sensor_model = get_sensor(
-        request.sensor or (DRONE_SENSOR if flying else settings["sensor"]), **(request.sensor_options or {})
+        request.sensor or PLATFORM_SENSORS.get(only, settings["sensor"]), **(request.sensor_options or {})
     )
     world_config = WorldConfig.from_dict(
         {
@@ -151,8 +160,8 @@ def resolve_request(request: SimulationRequest) -> SimpleNamespace:
     if unknown:
         raise ConfigError(
             f"unknown trajectory options {unknown}; known: lane (car lane offsets, m), step (m/frame), "
-            "sensor_height (car mount above the ground, m), altitude (drone min, max m), max_tilt_deg (drone "
-            f"roll/pitch), opening (car routes: {' | '.join(OPENINGS)})"
+            "sensor_height (car, legged or handheld mount above the ground, m), altitude (drone min, max m), "
+            f"max_tilt_deg (drone, legged, handheld roll/pitch), opening (car routes: {' | '.join(OPENINGS)})"
         )
     if traj_options.get("opening", "loops") not in OPENINGS:
         raise ConfigError(f"unknown route opening {traj_options['opening']!r}; choose one of {', '.join(OPENINGS)}")
@@ -221,10 +230,18 @@ def robot_trajectories(r: SimpleNamespace, request: SimulationRequest, grid, ter
         "scene_change": scene_change,
         **{k: traj_options[k] for k in ("altitude", "max_tilt_deg") if k in traj_options},
     }
+    walker = {
+        "step": traj_options.get("step", 1.0),
+        "scene_change": scene_change,
+        **{k: traj_options[k] for k in ("sensor_height", "max_tilt_deg") if k in traj_options},
+        **({"lane": tuple(traj_options["lane"])} if "lane" in traj_options else {}),
+    }
     if r.kind == "loop":
         return [car_loop(grid, terrain, frames, rng, **car)]
     if r.kind == "drone":
         return [drone_flight(grid, terrain, frames, rng, **drone)]
+    if r.kind in GAITS:
+        return [walk(grid, terrain, frames, rng, r.kind, **walker)]
     if platforms == DEFAULT_PLATFORMS[:robots]:
         first = car_loop(grid, terrain, frames, rng, **car)
         return [
@@ -232,7 +249,7 @@ def robot_trajectories(r: SimpleNamespace, request: SimulationRequest, grid, ter
             car_loop(grid, terrain, frames, rng, prefix=_shared_part(first, rng), **car),
             drone_flight(grid, terrain, frames, rng, **drone),
         ][:robots]
-    return _multi_trajectories(platforms, grid, terrain, frames, rng, car, drone)
+    return _multi_trajectories(platforms, grid, terrain, frames, rng, car, drone, walker)
 
 
 def plan_trajectories(workers: int = 1, progress: bool = False, **request) -> list[Trajectory]:

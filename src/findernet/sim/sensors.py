@@ -212,8 +212,14 @@ class Sensor(Config):
 
 # What the carrying platform hides (sensor frame, m). A car's body below its roof-mounted sensor hides the
 # ground close in front and behind (fitted to the azimuths of the lowest KITTI beams, kitti00_head); a
-# mapping drone carries its LiDAR under its body, which hides the sky straight above.
-PLATFORM_BOXES = {"car": (-2.4, 2.2, -1.0, 1.0, -1.8, -0.78), "drone": (-0.35, 0.35, -0.35, 0.35, 0.05, 0.25)}
+# mapping drone carries its LiDAR under its body, which hides the sky straight above; a quadruped carries it on
+# the front of its back (the body behind and below it); a person holds it in front of the chest.
+PLATFORM_BOXES = {
+    "car": (-2.4, 2.2, -1.0, 1.0, -1.8, -0.78),
+    "drone": (-0.35, 0.35, -0.35, 0.35, 0.05, 0.25),
+    "legged": (-0.9, 0.15, -0.25, 0.25, -0.4, -0.05),
+    "handheld": (-0.6, -0.15, -0.3, 0.3, -1.4, 0.35),
+}
 # A forward-looking (rosette) sensor sits at the front edge of the car's roof: only the bonnet, from ~1.2 m
 # ahead and ~0.75 m below it, shows at the bottom of its cone.
 FRONT_MOUNT_BOXES = {"car": (-3.4, 1.2, -1.0, 1.0, -1.8, -0.75)}

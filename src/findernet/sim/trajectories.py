@@ -1,4 +1,5 @@
-"""Sensor trajectories: cars on the street grid, cars along a KITTI ground-truth path, 6-DOF drones.
+"""Sensor trajectories: cars on the street grid, cars along a KITTI ground-truth path, 6-DOF drones, legged robots
+and handheld sensors.
 
 Every trajectory is a ``Trajectory``: K sensor poses (4 x 4, sensor -> world, z up), timestamps and
 the world epoch each frame sees (scene change between passes). Cars stand on the terrain, so their
@@ -331,6 +332,82 @@ def drone_flight(
         "step": step,
         "altitude": list(altitude),
         "max_tilt_deg": max_tilt_deg,
+        "route": [list(map(int, n)) for n in route],
+        "rate_hz": rate_hz,
+    }
+    return Trajectory(poses, np.arange(frames) / rate_hz, _epochs(frames, scene_change), params)
+
+
+@dataclass(frozen=True)
+class Gait:
+    """How a walking platform carries its sensor: mount height and its bob, tilt amplitudes (the fraction of
+    ``max_tilt_deg`` each axis reaches), yaw sway about the heading, and the periods (frames) of the motion."""
+
+    sensor_height: float
+    bob: float  # m, +- about the mount height
+    max_tilt_deg: float
+    roll_share: float  # roll reaches roll_share * max_tilt_deg, pitch max_tilt_deg
+    yaw_sway_deg: float
+    periods: tuple[float, float]  # frames: short for a trotting body, long for a swaying hand
+
+
+# A quadruped (e.g. Spot) trots with its sensor ~0.5 m up: +-15 deg of pitch bouncing from frame to frame; a
+# person walks holding the sensor ~1.4 m up, tilting it by up to +-30 deg and looking around.
+GAITS = {
+    "legged": Gait(0.5, 0.04, 15.0, 0.5, 10.0, (2.0, 8.0)),
+    "handheld": Gait(1.4, 0.1, 30.0, 0.7, 45.0, (15.0, 80.0)),
+}
+
+
+def walk(
+    grid: StreetGrid,
+    terrain: Terrain,
+    frames: int,
+    rng: np.random.Generator,
+    platform: str = "legged",
+    step: float = 1.0,
+    sensor_height: float | None = None,
+    max_tilt_deg: float | None = None,
+    lane: tuple[float, float] = (-1.5, 1.5),
+    rate_hz: float = 10.0,
+    scene_change: bool = False,
+    start_block=None,
+    prefix=None,
+) -> Trajectory:
+    """A legged robot or a person with a handheld sensor walking the streets (``grid_route``) at ``step`` m a frame,
+    the sensor at ``GAITS[platform]``'s height above the terrain and tilted on top of its slope by the gait
+    (``sensor_height`` / ``max_tilt_deg`` override it). ``lane``: offsets right of the centre line, either side,
+    so opposite-direction revisits are 0-3 m apart."""
+    if platform not in GAITS:
+        raise ConfigError(f"unknown walking platform {platform!r}; choose one of {', '.join(GAITS)}")
+    if frames < 1:
+        raise ConfigError(f"frames must be >= 1, got {frames}")
+    if step <= 0:
+        raise ConfigError(f"step must be positive (m per frame), got {step}")
+    gait = GAITS[platform]
+    height = gait.sensor_height if sensor_height is None else sensor_height
+    tilt_deg = gait.max_tilt_deg if max_tilt_deg is None else max_tilt_deg
+    if not 0.2 <= height <= 5.0:
+        raise ConfigError(f"sensor_height must be 0.2-5 m above the ground, got {height}")
+    if not 0 <= tilt_deg <= 89:
+        raise ConfigError(f"max_tilt_deg must be in [0, 89], got {tilt_deg}")
+    route = grid_route(grid, frames * step + 50.0, rng, start_block, prefix)
+    xy = _resample_by_arc(_lane_polyline(grid, route, lane, rng, smoothing=3.0), step, frames)
+    heights = height + gait.bob * _smooth_noise(frames, rng, gait.periods)
+    poses = ground_poses(xy, _headings(xy), terrain, 0.0)  # on the ground, its up axis along the normal
+    tilt = np.radians(tilt_deg)
+    roll = gait.roll_share * tilt * _smooth_noise(frames, rng, gait.periods)
+    pitch = tilt * _smooth_noise(frames, rng, gait.periods)
+    sway = np.radians(gait.yaw_sway_deg) * _smooth_noise(frames, rng, gait.periods)
+    for k in range(frames):
+        poses[k, :3, 3] += poses[k, :3, 2] * heights[k]  # up the ground normal, then the body's attitude on it
+        poses[k, :3, :3] = poses[k, :3, :3] @ rpy_matrix(roll[k], pitch[k], sway[k])
+    params = {
+        "kind": platform,
+        "step": step,
+        "sensor_height": height,
+        "max_tilt_deg": tilt_deg,
+        "lane": list(lane),
         "route": [list(map(int, n)) for n in route],
         "rate_hz": rate_hz,
     }
