@@ -205,9 +205,7 @@ def _spec_key(name: str, spec: dict) -> dict:
     from findernet.sim.sensors import get_sensor
 
     trajectory = spec.get("trajectory", "loop")
-    sensor = spec.get("sensor") or PLATFORM_SENSORS.get(
-        trajectory, PRESETS[spec.get("preset", "default")]["sensor"]
-    )
+    sensor = spec.get("sensor") or PLATFORM_SENSORS.get(trajectory, PRESETS[spec.get("preset", "default")]["sensor"])
     return {
         "name": name,
         "world": spec.get("world", "town"),

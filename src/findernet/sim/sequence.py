@@ -31,16 +31,15 @@ def simulate_sequence(out_dir, workers: int = 2, progress: bool = False, **reque
 
     ``request``: the keyword arguments of ``SimulationRequest`` (findernet.sim.plan), all optional:
 
-    world: town | suburb | park | forest; sensor: hdl64 | hdl32 | vlp16 | os0-128 | os1-64 | livox
-    (default: the preset's; os0-128 when only drones or handheld sensors move, vlp16 for legged robots);
-    trajectory: ``loop`` (car on the street grid with revisits), ``kitti:NN`` / ``kitti:PATH`` (a car on
-    a KITTI ground-truth path, every ``stride``-th pose, in a world laid out along it), ``drone`` (6-DOF
-    flight), ``legged`` / ``handheld`` (walking, ``trajectories.GAITS``) or ``multi`` (``robots`` = 2-3
-    ``platforms``, default car, car, drone, in one world, one folder each: robot_a/, robot_b/, robot_c/, poses in the shared world frame; every later platform
-    of robot_a's kind opens with part of its route, drones share one altitude field). ``world_options`` /
-    ``sensor_options`` / ``trajectory_options`` override fields of WorldConfig / Sensor / the
-    trajectory function (cars: lane, step, opening; drones: step, altitude, max_tilt_deg; walkers: step,
-    sensor_height, max_tilt_deg, lane). ``terrain``: a
+    world: town | suburb | park | forest; sensor: hdl64 | hdl32 | vlp16 | os0-128 | os1-64 | livox (default: the
+    preset's; os0-128 when only drones or handheld sensors move, vlp16 for legged robots); trajectory: ``loop`` (car
+    on the street grid with revisits), ``kitti:NN`` / ``kitti:PATH`` (a car on a KITTI ground-truth path, every
+    ``stride``-th pose, in a world laid out along it), ``drone`` (6-DOF flight), ``legged`` / ``handheld`` (walking,
+    ``trajectories.GAITS``) or ``multi`` (``robots`` = 2-3 ``platforms``, default car, car, drone, in one world, one
+    folder each: robot_a/, robot_b/, robot_c/, poses in the shared world frame; every later platform of robot_a's
+    kind opens with part of its route, drones share one altitude field). ``world_options`` / ``sensor_options`` /
+    ``trajectory_options`` override fields of WorldConfig / Sensor / the trajectory function (cars: lane, step,
+    opening; drones: step, altitude, max_tilt_deg; walkers: step, sensor_height, max_tilt_deg, lane). ``terrain``: a
     ``TERRAINS`` name (rolling, flat, hilly) setting the ground's relief (world_options still override
     it). ``voxel`` > 0: every scan is written voxel-downsampled (one centroid per ``voxel``-metre voxel:
     sparse, keyframe-like clouds). ``imu_noise_deg``: also write gravity.txt, each scan's up direction as an
