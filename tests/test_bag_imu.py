@@ -112,24 +112,28 @@ def scans():
 @pytest.mark.parametrize("kind", ["ros1", "ros2-mcap"])
 def test_orientation_gives_the_up_direction_in_the_lidar_frame(tmp_path, scans, kind):
     bag = write_imu_bag(_bag(tmp_path, kind), kind, scans)
-    used, gravity = read_bag_gravity(bag, "/imu", imu_to_lidar=LIDAR_FROM_IMU.as_matrix())
-    assert used == "orientation" and len(gravity.stamps) == 221 and np.all(np.diff(gravity.stamps) > 0)
+    gravity, info = read_bag_gravity(bag, "/imu", imu_to_lidar=LIDAR_FROM_IMU.as_matrix())
+    assert (
+        info["source"] == "orientation"
+        and info["messages"] == len(gravity.stamps) == 221
+        and np.all(np.diff(gravity.stamps) > 0)
+    )
     for k in range(len(scans)):
         assert _degrees(gravity.at(1_700_000_000 + 0.1 * k), true_up(k)) < 0.5  # the sweep's mean of a slow tilt
-    _, unrotated = read_bag_gravity(bag, "/imu")  # without the mount's rotation the IMU's own frame is wrong
+    unrotated, _ = read_bag_gravity(bag, "/imu")  # without the mount's rotation the IMU's own frame is wrong
     assert _degrees(unrotated.at(1_700_000_000.0), true_up(0)) > 90.0
 
 
 def test_accelerometer_is_used_when_the_messages_carry_no_orientation(tmp_path, scans):
     bag = write_imu_bag(tmp_path / "run.bag", "ros1", scans, source="acceleration")
-    used, gravity = read_bag_gravity(bag, "/imu", imu_to_lidar=LIDAR_FROM_IMU.as_matrix())
-    assert used == "acceleration"
+    gravity, info = read_bag_gravity(bag, "/imu", imu_to_lidar=LIDAR_FROM_IMU.as_matrix())
+    assert info["source"] == "acceleration"
     errors = [_degrees(gravity.at(1_700_000_000 + 0.1 * k), true_up(k)) for k in range(len(scans))]
     assert max(errors) < 3.5  # at most 0.52 m/s^2 of motion on 9.81: within 3.1 deg
     with pytest.raises(ScanReadError, match=r"/imu message 0: no orientation"):
         read_bag_gravity(bag, "/imu", source="orientation")
     oriented = write_imu_bag(tmp_path / "oriented.bag", "ros1", scans)
-    assert read_bag_gravity(oriented, "/imu", source="acceleration")[0] == "acceleration"
+    assert read_bag_gravity(oriented, "/imu", source="acceleration")[1]["source"] == "acceleration"
 
 
 @pytest.mark.parametrize(

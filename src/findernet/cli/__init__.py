@@ -11,14 +11,14 @@ import os
 import sys
 from pathlib import Path
 
-from findernet.cli import close, dem, demo, detect, evaluate, experiments, fleet, simulate, slam, train
+from findernet.cli import close, convert, dem, demo, detect, evaluate, experiments, fleet, simulate, slam, train
 from findernet.cli.options import COUNT, OUTPUT_OPTIONS, check_output
 from findernet.cli.settings import apply_config_file, effective_options, runnable_commands, write_effective_config
 from findernet.errors import FinderNetError
 from findernet.runtime import __version__, limit_threads
 
 # Modules with ``register(commands, experiment_commands, eval_commands)``, in the order of ``--help``.
-COMMAND_MODULES = [demo, dem, detect, slam, simulate, close, evaluate, experiments, fleet, train]
+COMMAND_MODULES = [demo, dem, detect, slam, convert, simulate, close, evaluate, experiments, fleet, train]
 
 
 def build_parser() -> argparse.ArgumentParser:

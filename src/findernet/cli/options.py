@@ -139,6 +139,49 @@ def add_gravity(parser):
     )
 
 
+def add_imu_options(parser):
+    """--imu-topic, --imu-gravity, --imu-rotation: gravity from a bag's sensor_msgs/Imu topic (io.rosbag)."""
+    from findernet.io.rosbag import GRAVITY_SOURCES
+
+    parser.add_argument(
+        "--imu-topic",
+        default=None,
+        metavar="TOPIC",
+        help="a sensor_msgs/Imu topic of the bag: each scan's up direction (the mean over its sweep), which levels "
+        "it on a ground plane within it as a folder's gravity.txt does (no levelling on walls)",
+    )
+    parser.add_argument(
+        "--imu-gravity",
+        choices=GRAVITY_SOURCES,
+        default="auto",
+        help="what of each Imu message gives the up direction: orientation (the IMU's attitude filter, REP-145 "
+        "z-up world; right in flight), acceleration (the accelerometer: right at rest, on cars and walking, wrong "
+        "on a multirotor, which feels its thrust), auto: orientation when the messages carry one (default)",
+    )
+    parser.add_argument(
+        "--imu-rotation",
+        type=number(),
+        nargs=4,
+        default=None,
+        metavar=("QX", "QY", "QZ", "QW"),
+        help="the IMU frame's rotation in the LiDAR frame (a static transform lidar -> imu), taking IMU vectors "
+        "into the LiDAR frame (default identity: an IMU built into the LiDAR)",
+    )
+
+
+def imu_rotation(args):
+    """--imu-rotation as a 3 x 3 rotation (None without it); it needs --imu-topic and a non-zero quaternion."""
+    if args.imu_rotation is None:
+        return None
+    if args.imu_topic is None:
+        raise ConfigError("--imu-rotation needs --imu-topic")
+    if sum(q * q for q in args.imu_rotation) < 1e-12:
+        raise ConfigError(f"--imu-rotation {args.imu_rotation}: a zero quaternion is no rotation")
+    from findernet.geometry import poses_from_quaternions
+
+    return poses_from_quaternions([[0.0, 0.0, 0.0, *args.imu_rotation]])[0, :3, :3]
+
+
 def parse_drift(text: str) -> float:
     """A drift fraction: 0.01 or 1%."""
     value = float(text[:-1]) / 100.0 if text.endswith("%") else float(text)

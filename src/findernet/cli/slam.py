@@ -11,16 +11,17 @@ from findernet.cli.options import (
     add_config_options,
     add_device,
     add_gravity,
+    add_imu_options,
     add_model,
     add_out,
     add_rerun,
     add_seed,
     add_sequence,
     config_from_options,
+    imu_rotation,
     number,
     parse_drift,
 )
-from findernet.io.rosbag import GRAVITY_SOURCES
 from findernet.odometry import KissOdometryConfig
 from findernet.slam import ODOMETRY_KINDS, SlamConfig
 
@@ -70,30 +71,7 @@ def register(commands, experiment, evaluate):
         "geometry_msgs/PoseStamped (pose) topic of the same bag, interpolated at each scan's stamp; loops "
         "are closed on it as with --odometry FILE (docs/odometry.md)",
     )
-    p.add_argument(
-        "--imu-topic",
-        default=None,
-        metavar="TOPIC",
-        help="needs --bag: level each scan on a ground plane within this sensor_msgs/Imu topic's gravity (the "
-        "mean over the scan's sweep), as gravity.txt does for a folder: no levelling on walls",
-    )
-    p.add_argument(
-        "--imu-gravity",
-        choices=GRAVITY_SOURCES,
-        default="auto",
-        help="what of each Imu message gives the up direction: orientation (the IMU's attitude filter, REP-145 "
-        "z-up world; right in flight), acceleration (the accelerometer: right at rest, on cars and walking, wrong "
-        "on a multirotor, which feels its thrust), auto: orientation when the messages carry one (default)",
-    )
-    p.add_argument(
-        "--imu-rotation",
-        type=number(),
-        nargs=4,
-        default=None,
-        metavar=("QX", "QY", "QZ", "QW"),
-        help="the IMU frame's rotation in the LiDAR frame (a static transform lidar -> imu), taking IMU vectors "
-        "into the LiDAR frame (default identity: an IMU built into the LiDAR)",
-    )
+    add_imu_options(p)
     add_out(p, default=Path("slam-out"))
     p.add_argument(
         "--odometry",
@@ -185,7 +163,6 @@ def register(commands, experiment, evaluate):
 def _run_slam(args):
     from findernet.apps import slam
     from findernet.errors import ConfigError
-    from findernet.geometry import poses_from_quaternions
     from findernet.models import load_model
     from findernet.odometry import OdometryHealthConfig
     from findernet.slam import open_source
@@ -198,13 +175,6 @@ def _run_slam(args):
         raise ConfigError("--imu-topic needs --bag: the IMU is read from the scans' bag (a folder has gravity.txt)")
     if args.imu_topic is not None and not args.gravity:
         raise ConfigError("--imu-topic and --no-gravity: levelling by the IMU is what --imu-topic asks for")
-    imu_to_lidar = None
-    if args.imu_rotation is not None:
-        if args.imu_topic is None:
-            raise ConfigError("--imu-rotation needs --imu-topic")
-        if sum(q * q for q in args.imu_rotation) < 1e-12:
-            raise ConfigError(f"--imu-rotation {args.imu_rotation}: a zero quaternion is no rotation")
-        imu_to_lidar = poses_from_quaternions([[0.0, 0.0, 0.0, *args.imu_rotation]])[0, :3, :3]
     source = open_source(
         sequence=args.sequence,
         bag=args.bag,
@@ -212,7 +182,7 @@ def _run_slam(args):
         max_frames=args.max_frames,
         imu_topic=args.imu_topic,
         imu_source=args.imu_gravity,
-        imu_to_lidar=imu_to_lidar,
+        imu_to_lidar=imu_rotation(args),
     )
     model = load_model(args.model, device=args.device, weights=args.weights) if args.loops == "findernet" else None
     result = slam.run(

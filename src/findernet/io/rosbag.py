@@ -222,8 +222,9 @@ def read_bag_poses(path, topic: str) -> tuple[str, np.ndarray, np.ndarray]:
     return msgtype, stamps[keep], poses[keep]
 
 
-def read_bag_gravity(path, topic: str, source: str = "auto", imu_to_lidar=None) -> tuple[str, StampedGravity]:
-    """``(source used, the up direction over time in the LiDAR frame)`` from a sensor_msgs/Imu topic.
+def read_bag_gravity(path, topic: str, source: str = "auto", imu_to_lidar=None) -> tuple[StampedGravity, dict]:
+    """``(the up direction over time in the LiDAR frame, what was read)`` from a sensor_msgs/Imu topic; the dict
+    holds ``topic``, ``source`` (the one used), ``messages`` and ``imu_to_lidar`` (3 x 3, as lists) for reports.
 
     ``orientation``: the attitude filter's estimate (REP-145: rotation into a world frame with z up), up = R^T e_z;
     right on any platform. ``acceleration``: the accelerometer (REP-145: +g upward at rest), right at rest, on a
@@ -267,7 +268,8 @@ def read_bag_gravity(path, topic: str, source: str = "auto", imu_to_lidar=None) 
     if not ups:
         raise ScanReadError(path, f"{topic}: no messages")
     order = np.argsort(stamps, kind="stable")
-    return source, StampedGravity(np.asarray(stamps)[order], (np.stack(ups) @ rotation.T)[order])
+    info = {"topic": topic, "source": source, "messages": len(ups), "imu_to_lidar": rotation.tolist()}
+    return StampedGravity(np.asarray(stamps)[order], (np.stack(ups) @ rotation.T)[order]), info
 
 
 def _point_fields(message, source: str) -> list[tuple[str, str, int]]:

@@ -60,22 +60,13 @@ def open_source(
     if max_frames is not None and max_frames < 1:
         raise ConfigError(f"max_frames must be >= 1, got {max_frames}")
     if bag is not None:
-        from findernet.io.rosbag import count_bag_scans, read_bag_scans
+        from findernet.io.rosbag import count_bag_scans, read_bag_gravity, read_bag_scans
 
         total = count_bag_scans(bag, topic)
         scans_in_source, total = total, total if max_frames is None else min(total, max_frames)
         gravity = imu = None
         if imu_topic is not None:
-            from findernet.io.rosbag import read_bag_gravity
-
-            used, gravity = read_bag_gravity(bag, imu_topic, imu_source, imu_to_lidar)
-            rotation = np.eye(3) if imu_to_lidar is None else np.asarray(imu_to_lidar, dtype=np.float64)
-            imu = {
-                "topic": imu_topic,
-                "source": used,
-                "messages": len(gravity.stamps),
-                "imu_to_lidar": rotation.tolist(),
-            }
+            gravity, imu = read_bag_gravity(bag, imu_topic, imu_source, imu_to_lidar)
         return SlamSource(
             f"{Path(bag).name}:{topic}",
             lambda: islice(read_bag_scans(bag, topic, yield_errors=True), total),
