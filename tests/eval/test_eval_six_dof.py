@@ -71,7 +71,7 @@ def test_every_method_sees_the_same_rotated_clouds(circuit_sequence, tmp_path, m
     np.testing.assert_array_equal(a, b)
     assert not np.allclose(a[:16], a[16:])  # a new draw at each level
     report = json.loads((tmp_path / "report.json").read_text())
-    assert report["levels"] == [0.0, 40.0]
+    assert report["levels"] == [0.0, 40.0] and report["sequence"] == str(circuit_sequence)  # the folder, no repr
     for name in ("rec-a", "rec-b"):
         assert all(
             len(report["methods"][name][key]) == 2

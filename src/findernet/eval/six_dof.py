@@ -55,8 +55,9 @@ def evaluate_six_dof(
 ) -> dict:
     """Every method at every level; report with ``levels`` and one list per metric (docs/reports.md)."""
     levels = parse_levels(levels)
+    sequence_path = sequence
     sequence, indices, detectors, allowed, positions = prepare_run(
-        sequence, methods, exclusion, stride, max_frames, options
+        sequence_path, methods, exclusion, stride, max_frames, options
     )
     per_method = {m.name: {key: [] for key in METRICS} for m in detectors}
     failures = {m.name: [] for m in detectors}
@@ -73,7 +74,7 @@ def evaluate_six_dof(
     reference = evaluate_top1(np.full(len(indices), -1), np.full(len(indices), np.inf), positions, allowed)
     return json_safe(
         {
-            "sequence": str(sequence),
+            "sequence": str(sequence_path),
             "config": options.model,
             "levels": levels,
             "seed": seed,
