@@ -38,6 +38,26 @@ def test_submap_indices_walk_back_by_step_and_stop_at_the_start():
         SubmapConfig(scans=0)
 
 
+def test_centred_submap_indices_take_half_before_and_half_after_within_the_sequence():
+    centred = SubmapConfig(scans=4, step=2, centred=True)
+    assert submap_indices(10, centred, 20) == [10, 6, 8, 12]  # 2 before, its own, 1 after
+    assert submap_indices(1, centred, 20) == [1, 3] and submap_indices(19, centred, 20) == [19, 15, 17]
+    assert submap_indices(5, SubmapConfig(scans=5, centred=True), 8) == [5, 3, 4, 6, 7]
+    with pytest.raises(ConfigError, match="needs the sequence's length"):
+        submap_indices(5, centred)
+
+
+def test_a_centred_submap_brings_later_scans_into_the_keyframes_frame(tmp_path):
+    poses = moving_sequence(tmp_path)
+    sequence = Sequence.open(tmp_path)
+    merged = submap_scan(sequence, 2, SubmapConfig(scans=3, centred=True))
+    assert np.array_equal(merged[0], sequence.scan(2)[0]) and sorted(np.round(merged[:, 3])) == [1.0, 2.0, 3.0]
+    for row in merged:  # scans 1 and 3, before and after, seen from pose 2
+        k = int(round(row[3]))
+        expected = transform_points(np.linalg.inv(poses[2]), LANDMARKS[k % 3][None])[0]
+        np.testing.assert_allclose(row[:3], expected, atol=1e-4)
+
+
 def test_submap_scan_moves_earlier_scans_into_the_newest_frame(tmp_path):
     poses = moving_sequence(tmp_path)
     sequence = Sequence.open(tmp_path)

@@ -87,14 +87,18 @@ class CanonicalConfig(Config):
 
 @dataclass(frozen=True)
 class SubmapConfig(Config):
-    """Keyframes from several scans (``findernet.submap``): the newest scan and ``scans - 1`` earlier ones,
-    ``step`` scans apart, merged in the newest scan's frame by the robot's own poses. On ground-truth poses
-    (simulated or surveyed), a drift merges by them with an odometry's error injected instead
+    """Keyframes from several scans (``findernet.submap``): the keyframe's scan and ``scans - 1`` earlier ones (or,
+    ``centred``, earlier and later ones), ``step`` scans apart, merged in its frame by the robot's own poses. On
+    ground-truth poses (simulated or surveyed), a drift merges by them with an odometry's error injected instead
     (``findernet.odometry.DriftedOdometry``, seeded by ``drift_seed``), so that experiments do not merge
     by exact poses a robot never has."""
 
     scans: int = 1  # scans merged per keyframe, the newest included (1: the scan alone)
     step: int = 1  # scans between two merged scans
+    # True: scans on both sides of the keyframe's own (half of them later), so that a place is seen from where the
+    # robot came and where it went, whatever the direction of travel; made once the later scans exist (offline, or
+    # scans / 2 x step scans late)
+    centred: bool = False
     drift: float = 0.0  # fraction of the distance travelled (0.01 = 1 %); no drift at all: the poses as given
     yaw_drift_deg_per_m: float | None = None  # heading drift; None: DriftedOdometry's default for ``drift``
     scale_drift: float = 0.0  # every step this fraction too long (0.01: a 1 % scale error)

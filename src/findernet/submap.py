@@ -1,11 +1,14 @@
-"""Submap keyframes: a scan merged with the robot's preceding scans, moved by the robot's own poses.
+"""Submap keyframes: a scan merged with the robot's preceding scans (or those around it), moved by its own poses.
 
 One scan from a drone at altitude sees no ground near its foot (a level OS0-128's lowest beam meets the
 ground as far out as the drone is high) and, tilted, little on one side; the scans taken along the last
 metres of flight fill the DEM in. The merged cloud, in the newest scan's sensor frame, then goes through
 the usual front-end, so a keyframe still costs one latent on the wire. The poses only need to be right
 relative to each other over the few seconds a submap spans, as a robot's odometry is;
-``findernet.odometry.merge_poses`` gives ground-truth poses an odometry's drift for experiments.
+``findernet.odometry.merge_poses`` gives ground-truth poses an odometry's drift for experiments. A centred
+submap takes the scans after the keyframe's as well: where the robot crosses its earlier path at an angle, the
+earlier pass's trailing scans saw the crossing from elsewhere than the later pass's did, the scans on both
+sides of it cover it alike.
 """
 
 from __future__ import annotations
@@ -17,9 +20,16 @@ from findernet.errors import ConfigError, SequenceError
 from findernet.geometry import relative_pose, transform_points
 
 
-def submap_indices(index: int, config: SubmapConfig) -> list[int]:
-    """The scans merged into keyframe ``index``, newest first (fewer at the start of a sequence)."""
-    return [index - j * config.step for j in range(config.scans) if index - j * config.step >= 0]
+def submap_indices(index: int, config: SubmapConfig, count: int | None = None) -> list[int]:
+    """The scans merged into keyframe ``index``, its own first: the ``scans - 1`` before it, or, ``centred``, half
+    before and half after (``scans // 2`` before); fewer at the ends of a sequence of ``count`` scans."""
+    if not config.centred:
+        return [index - j * config.step for j in range(config.scans) if index - j * config.step >= 0]
+    if count is None:
+        raise ConfigError("submap_indices: a centred submap needs the sequence's length")
+    half = config.scans // 2
+    around = [index + j * config.step for j in range(-half, config.scans - half) if j]
+    return [index] + [k for k in around if 0 <= k < count]
 
 
 def submap_scan(sequence, index: int, config: SubmapConfig = SubmapConfig(), poses=None) -> np.ndarray:
@@ -36,6 +46,6 @@ def submap_scan(sequence, index: int, config: SubmapConfig = SubmapConfig(), pos
         raise SequenceError(f"{sequence.root}: submap keyframes ({config.scans} scans) need the robot's poses")
     parts = [scan] + [
         transform_points(relative_pose(poses[index], poses[k]), sequence.scan(k))
-        for k in submap_indices(index, config)[1:]
+        for k in submap_indices(index, config, len(sequence))[1:]
     ]
     return np.concatenate(parts)

@@ -232,7 +232,11 @@ def test_eval_detection_describes_drifted_submaps_and_passes_the_imu_gravity(cir
     expected = [sum(sizes[j] for j in (k, k - 2, k - 4) if j >= 0) for k in range(32)]
     assert [n for n, _ in Counter.seen] == expected and {g for _, g in Counter.seen} == {None}
     report = json.loads((tmp_path / "submap" / "report.json").read_text())
-    submap = {"scans": 3, "step": 2, "drift": 0.02, "yaw_drift_deg_per_m": None, "scale_drift": 0.0, "drift_seed": 0}
-    assert report["submap"] == submap
+    submap = {"scans": 3, "step": 2, "centred": False, "drift": 0.02, "yaw_drift_deg_per_m": None, "scale_drift": 0.0}
+    assert report["submap"] == {**submap, "drift_seed": 0}
     assert report["levelling"] == "ground plane"
     assert json.loads((tmp_path / "single" / "report.json").read_text())["levelling"].endswith("(gravity.txt)")
+    Counter.seen = []  # centred: the scans 2 before and 2 after each one's, within the sequence
+    assert main([*argv, *drift, "--submap-centred", "--out", str(tmp_path / "centred")]) == 0
+    assert [n for n, _ in Counter.seen] == [sum(sizes[j] for j in (k - 2, k, k + 2) if 0 <= j < 32) for k in range(32)]
+    assert json.loads((tmp_path / "centred" / "report.json").read_text())["submap"]["centred"] is True

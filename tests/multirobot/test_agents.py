@@ -13,10 +13,12 @@ import zenoh
 from agent_runner import ENDPOINT, loop_between
 from multirobot_world import free_ports, pooling_model
 
+from findernet.config import SubmapConfig
+from findernet.errors import ConfigError
 from findernet.geometry import pose_error, relative_pose
 from findernet.io import Sequence
 from findernet.multirobot import wire
-from findernet.multirobot.agent import zenoh_config
+from findernet.multirobot.agent import Agent, AgentOptions, zenoh_config
 from findernet.multirobot.keyframes import model_fingerprint
 
 pytestmark = pytest.mark.timeout(240)
@@ -276,3 +278,5 @@ def test_agent_refuses_submap_keyframes_without_poses(tmp_path, robot_sequences,
         == 2
     )
     assert "--submap-scans 2 needs the robot's poses" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="centred submaps need later scans"):
+        Agent(AgentOptions(robot="A", submap=SubmapConfig(scans=3, centred=True)), None)

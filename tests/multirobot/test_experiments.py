@@ -150,7 +150,15 @@ def test_multi_robot_command_builds_submap_keyframes_when_asked(tmp_path, robot_
         == 0
     )
     report = json.loads((out / "report.json").read_text())
-    submap = {"scans": 2, "step": 1, "drift": 0.01, "yaw_drift_deg_per_m": None, "scale_drift": 0.0, "drift_seed": 0}
+    submap = {
+        "scans": 2,
+        "step": 1,
+        "centred": False,
+        "drift": 0.01,
+        "yaw_drift_deg_per_m": None,
+        "scale_drift": 0.0,
+        "drift_seed": 0,
+    }
     assert report["config"]["submap"] == submap and report["n_queries"] == 5
     assert "keyframes of 2 scans, 1 apart, merged with 1.0% odometry drift" in (out / "summary.md").read_text()
     with pytest.raises(SystemExit) as exit_:

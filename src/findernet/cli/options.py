@@ -190,9 +190,10 @@ def parse_drift(text: str) -> float:
     return value
 
 
-def add_submap(parser, drift: bool = False):
-    """--submap-scans and --submap-step: keyframes merged from several of the robot's scans; with ``drift``,
-    also --submap-drift and --submap-yaw-drift, for experiments on ground-truth poses."""
+def add_submap(parser, drift: bool = False, centred: bool = True):
+    """--submap-scans and --submap-step: keyframes merged from several of the robot's scans; with ``centred``,
+    --submap-centred (commands that hold the whole sequence); with ``drift``, also --submap-drift,
+    --submap-yaw-drift and --submap-scale-drift, for experiments on ground-truth poses."""
     parser.add_argument(
         "--submap-scans",
         type=COUNT,
@@ -201,6 +202,14 @@ def add_submap(parser, drift: bool = False):
         "sequence's poses (default 1: each scan alone; drones at altitude: 20 with --submap-step 2)",
     )
     parser.add_argument("--submap-step", type=COUNT, default=1, help="scans between two merged scans (default 1)")
+    if centred:
+        parser.add_argument(
+            "--submap-centred",
+            action="store_true",
+            help="merge the scans around each keyframe's, half of them later, instead of the preceding ones: a "
+            "place crossed at an angle is then seen alike on both passes (drones: 20 with --submap-step 2); online, "
+            "each keyframe would be made scans / 2 x step scans late",
+        )
     if drift:
         parser.add_argument(
             "--submap-drift",
@@ -237,7 +246,8 @@ def submap_config(args):
             scale_drift=args.submap_scale_drift,
             drift_seed=args.submap_drift_seed,
         )
-    return SubmapConfig(scans=args.submap_scans, step=args.submap_step, **drift)
+    centred = getattr(args, "submap_centred", False)
+    return SubmapConfig(scans=args.submap_scans, step=args.submap_step, centred=centred, **drift)
 
 
 def float_list(text: str, flag: str, count: int) -> list[float]:

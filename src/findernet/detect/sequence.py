@@ -111,7 +111,7 @@ def detection_settings(
     if use_gravity:
         settings["use_gravity"] = True
     if submap != SubmapConfig():
-        settings["submap"] = submap.to_dict()
+        settings["submap"] = {k: v for k, v in submap.to_dict().items() if k != "centred" or v}
     return json.loads(json.dumps(settings))
 
 

@@ -52,7 +52,7 @@ import zenoh
 
 from findernet.config import Config, SubmapConfig
 from findernet.detect import DetectionConfig
-from findernet.errors import AgentError, FinderNetError, KeyFileError, SignatureError, WireFormatError
+from findernet.errors import AgentError, ConfigError, FinderNetError, KeyFileError, SignatureError, WireFormatError
 from findernet.io import Sequence
 from findernet.multirobot import wire
 from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, InterRobotDetector, to_wire
@@ -162,6 +162,8 @@ class Agent:
     """One robot on the Zenoh network: publishes its keyframes, serves catch-up queries, detects loops."""
 
     def __init__(self, options: AgentOptions, model):
+        if options.submap.centred:
+            raise ConfigError("an agent makes each keyframe as its scan arrives: centred submaps need later scans")
         self.options = options
         self.robot = wire.check_robot_id(options.robot)
         self.model = model
