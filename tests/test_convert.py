@@ -73,6 +73,25 @@ def test_a_scan_that_does_not_decode_is_left_out_and_the_rest_renumbered(tmp_pat
     np.testing.assert_array_equal(Sequence.open(tmp_path / "seq").scan(1), scans[2])
 
 
+def test_a_scan_stamped_no_later_than_the_frame_before_is_left_out(tmp_path, scans):
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    stamps = [0, 1, 1, 3, 2, 4]  # x 0.1 s: a repeated stamp, then one from the past
+    with Writer(tmp_path / "run.bag") as writer:
+        clouds = writer.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=store)
+        for k, tenth in enumerate(stamps):
+            message = _cloud_message(store.types, scans[k], START_NS + tenth * 100_000_000, True)
+            writer.write(clouds, START_NS + k, store.serialize_ros1(message, "sensor_msgs/msg/PointCloud2"))
+    info = bag_to_sequence(tmp_path / "run.bag", "/points", tmp_path / "seq")
+    assert [f["message"] for f in info["frames"]] == [0, 1, 3, 5]
+    assert [s["message"] for s in info["skipped"]] == [2, 4] and "is not after the previous frame's" in info["skipped"][
+        0
+    ]["reason"]
+    np.testing.assert_allclose(Sequence.open(tmp_path / "seq").times, [0.0, 0.1, 0.3, 0.4], atol=1e-6)
+
+
 def test_cli_convert_then_dem_and_its_errors(tmp_path, scans, capsys):
     from findernet.cli import main
 

@@ -2,9 +2,10 @@
 (detect, eval, dem, experiments) runs on a bag: its PointCloud2 scans as velodyne/*.bin, their stamps as times.txt,
 poses.txt from its odometry topic and gravity.txt from its IMU topic, each interpolated at the scans' stamps.
 
-Frames are numbered in the order they are written. A scan that cannot be decoded, or that lies outside the odometry's
-time span or more than ``io.imu.MAX_GAP_S`` from any IMU sample, is left out and listed in bag.json (with each
-frame's message index and stamp), so every line of the folder's files is a measured one.
+Frames are numbered in the order they are written. A scan that cannot be decoded, is stamped no later than the frame
+before it, or lies outside the odometry's time span or more than ``io.imu.MAX_GAP_S`` from any IMU sample, is left
+out and listed in bag.json (with each frame's message index and stamp), so every line of the folder's files is a
+measured one.
 """
 
 from __future__ import annotations
@@ -49,7 +50,10 @@ def bag_to_sequence(
     if max_frames is not None and max_frames < 1:
         raise ConfigError(f"max_frames must be >= 1, got {max_frames}")
     if (out / "velodyne").is_dir() and any((out / "velodyne").iterdir()):
-        raise ConfigError(f"{out}: already holds scans (velodyne/); convert into a new or empty folder")
+        raise ConfigError(
+            f"{out}: already holds scans (velodyne/); convert into a new or empty folder (one a conversion left "
+            "part-way can be deleted and converted again)"
+        )
     messages = count_bag_scans(bag, topic)  # checks the topic before anything is read or written
     odometry = gravity = None
     info: dict = {"bag": str(bag), "topic": topic, "odometry_topic": odometry_topic, "imu": None}
@@ -64,7 +68,7 @@ def bag_to_sequence(
     bar = tqdm(total=messages, desc="convert", unit="scan", disable=not progress)
     for message, (stamp, points) in enumerate(read_bag_scans(bag, topic, yield_errors=True)):
         bar.update(1)
-        reason, up = _reason_to_skip(points, stamp, odometry), None
+        reason, up = _reason_to_skip(points, stamp, odometry, frames[-1]["stamp"] if frames else None), None
         if reason is None and gravity is not None:
             up = gravity.at(stamp)
             reason = None if up is not None else f"no IMU sample within {gravity.max_gap_s} s"
@@ -91,10 +95,13 @@ def bag_to_sequence(
     return info
 
 
-def _reason_to_skip(points, stamp: float, odometry: Trajectory | None) -> str | None:
-    """Why a scan cannot be a frame: it did not decode, or the odometry does not cover its stamp."""
+def _reason_to_skip(points, stamp: float, odometry: Trajectory | None, previous: float | None) -> str | None:
+    """Why a scan cannot be a frame: it did not decode, its stamp is not after the last frame's (times.txt must
+    increase), or the odometry does not cover it."""
     if isinstance(points, FinderNetError):
         return str(points)
+    if previous is not None and stamp <= previous:
+        return f"stamp {stamp!r} s is not after the previous frame's ({previous!r} s)"
     if odometry is not None and not odometry.times[0] <= stamp <= odometry.times[-1]:
         return f"outside the odometry's time span ({odometry.times[0]!r} .. {odometry.times[-1]!r} s)"
     return None
