@@ -101,6 +101,9 @@ def test_cli_convert_then_dem_and_its_errors(tmp_path, scans, capsys):
     printed = capsys.readouterr().out
     assert f"3 frames written to {out}/ (velodyne/, times.txt, gravity.txt, {BAG_INFO})" in printed
     assert main(["dem", str(out / "velodyne" / "000001.bin"), "--out", str(tmp_path / "dem.png")]) == 0
+    detect = ["detect", "--sequence", str(out), "--exclusion", "1", "--out", str(tmp_path / "det")]
+    assert main(detect) == 0  # levelled by the converted gravity.txt
+    assert json.loads((tmp_path / "det" / "report.json").read_text())["config"]["levelling"].endswith("(gravity.txt)")
     capsys.readouterr()
     for argv, message in [
         (["--out", str(out)], "already holds scans"),
