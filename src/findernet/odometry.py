@@ -15,8 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from findernet.config import Config, SubmapConfig
-from findernet.errors import ConfigError, InvalidScanError, SequenceError, SlamError
+from findernet.errors import ConfigError, InvalidScanError, SlamError
 from findernet.geometry import interpolate_poses, relative_pose, rpy_matrix, se3
+from findernet.submap import own_poses
 
 ROTATION_TOLERANCE = 1e-4  # max |R^T R - I| and |det R - 1| of a pose accepted as a rotation
 
@@ -248,10 +249,9 @@ def merge_poses(sequence, config: SubmapConfig) -> np.ndarray | None:
     single-scan keyframes. SequenceError when submaps need poses the sequence lacks."""
     if config.scans == 1:
         return None
-    if sequence.poses is None:
-        raise SequenceError(f"{sequence.root}: submap keyframes ({config.scans} scans) need the robot's poses")
+    poses = own_poses(sequence, config)
     if not config.drifted:
-        return sequence.poses
+        return poses
     yaw = None if config.yaw_drift_deg_per_m is None else np.radians(config.yaw_drift_deg_per_m)
-    odometry = DriftedOdometry(sequence.poses, config.drift, yaw, seed=config.drift_seed, scale=config.scale_drift)
-    return np.stack([odometry.step(None, float(k)) for k in range(len(sequence.poses))])
+    odometry = DriftedOdometry(poses, config.drift, yaw, seed=config.drift_seed, scale=config.scale_drift)
+    return np.stack([odometry.step(None, float(k)) for k in range(len(poses))])

@@ -32,6 +32,13 @@ def submap_indices(index: int, config: SubmapConfig, count: int | None = None) -
     return [index] + [k for k in around if 0 <= k < count]
 
 
+def own_poses(sequence, config: SubmapConfig) -> np.ndarray:
+    """The sequence's poses, which its submaps of ``config.scans`` scans are merged by; SequenceError without them."""
+    if sequence.poses is None:
+        raise SequenceError(f"{sequence.root}: submap keyframes ({config.scans} scans) need the robot's poses")
+    return sequence.poses
+
+
 def submap_scan(sequence, index: int, config: SubmapConfig = SubmapConfig(), poses=None) -> np.ndarray:
     """Scan ``index`` of a Sequence, with its submap's earlier scans moved into its sensor frame by ``poses``
     (default: the sequence's own; ``findernet.odometry.merge_poses`` gives them ``config``'s drift)."""
@@ -40,10 +47,7 @@ def submap_scan(sequence, index: int, config: SubmapConfig = SubmapConfig(), pos
         return scan
     if poses is None and config.drifted:
         raise ConfigError("submap_scan: a drifted merge needs the poses of findernet.odometry.merge_poses")
-    if poses is None:
-        poses = sequence.poses
-    if poses is None:
-        raise SequenceError(f"{sequence.root}: submap keyframes ({config.scans} scans) need the robot's poses")
+    poses = own_poses(sequence, config) if poses is None else poses
     parts = [scan] + [
         transform_points(relative_pose(poses[index], poses[k]), sequence.scan(k))
         for k in submap_indices(index, config, len(sequence))[1:]
