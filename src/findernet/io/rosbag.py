@@ -238,7 +238,7 @@ def read_bag_gravity(path, topic: str, source: str = "auto", imu_to_lidar=None) 
         raise ValueError(f"source must be one of {GRAVITY_SOURCES}, got {source!r}")
     path = Path(path)
     rotation = np.eye(3) if imu_to_lidar is None else np.asarray(imu_to_lidar, dtype=np.float64)
-    stamps, ups = [], []
+    stamps, vectors = [], []  # per message its quaternion (orientation) or acceleration
     with _open_bag(path) as reader:
         connections = _topic_connections(reader, path, topic, (IMU,), _every_topic)
         for where, connection, bag_time_ns, raw in _numbered_messages(reader, path, topic, connections):
@@ -256,20 +256,22 @@ def read_bag_gravity(path, topic: str, source: str = "auto", imu_to_lidar=None) 
                 raise ScanReadError(
                     path, f"{where}: no orientation (covariance[0] = -1, or a zero or non-finite quaternion)"
                 )
-            if source == "orientation":
-                up = poses_from_quaternions(np.r_[0.0, 0.0, 0.0, quaternion][None])[0, 2, :3]  # R^T e_z
-            else:
-                up = acceleration
-            norm = float(np.linalg.norm(up))
-            if not np.isfinite(up).all() or norm < 1e-6:
-                raise ScanReadError(path, f"{where}: {source} is not a finite, non-zero vector")
+            if source == "acceleration" and not (
+                np.isfinite(acceleration).all() and np.linalg.norm(acceleration) >= 1e-6
+            ):
+                raise ScanReadError(path, f"{where}: acceleration is not a finite, non-zero vector")
             stamps.append(stamp)
-            ups.append(up / norm)
-    if not ups:
+            vectors.append(quaternion if source == "orientation" else acceleration)
+    if not vectors:
         raise ScanReadError(path, f"{topic}: no messages")
+    vectors = np.stack(vectors)
+    if source == "orientation":  # up = R^T e_z, the third row of each rotation: one scipy call for every message
+        ups = poses_from_quaternions(np.c_[np.zeros((len(vectors), 3)), vectors])[:, 2, :3]
+    else:
+        ups = vectors / np.linalg.norm(vectors, axis=1, keepdims=True)
     order = np.argsort(stamps, kind="stable")
     info = {"topic": topic, "source": source, "messages": len(ups), "imu_to_lidar": rotation.tolist()}
-    return StampedGravity(np.asarray(stamps)[order], (np.stack(ups) @ rotation.T)[order]), info
+    return StampedGravity(np.asarray(stamps)[order], (ups @ rotation.T)[order]), info
 
 
 def _point_fields(message, source: str) -> list[tuple[str, str, int]]:
