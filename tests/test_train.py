@@ -275,3 +275,47 @@ def test_the_detector_threshold_is_the_one_the_shipped_card_calibrated():
     card = json.loads((WEIGHTS_DIR / "cpu.json").read_text())
     assert DetectionConfig().threshold == card["detection_threshold"]["threshold"]
     assert card["detection_threshold"]["precision"] == 0.99
+
+
+def test_training_sources_make_submap_and_imu_levelled_dems(tmp_path):
+    """A TrainingSource's submaps merge neighbouring scans (more of the ground filled in), gravity.txt levels the
+    scans as detection would (scans whose ground disagrees with it give no DEM), each cached apart."""
+    import shutil
+
+    from findernet.config import SubmapConfig
+    from findernet.dem import dem_from_points
+    from findernet.io import Sequence
+    from findernet.models import ModelConfig
+    from findernet.submap import submap_scan
+    from findernet.train import TrainingSource
+
+    root = write_sequence(tmp_path / "seq", frames=12)
+    dem, cache = ModelConfig.cpu().dem, tmp_path / "cache"
+    single = load_sequence(root, dem, cache, progress=False)
+    source = TrainingSource(root, SubmapConfig(scans=3, centred=True))
+    merged = load_sequence(source, dem, cache, progress=False)
+    assert merged.dems.shape == single.dems.shape
+    np.testing.assert_array_equal(merged.positions, single.positions)
+    assert np.count_nonzero(merged.dems) > np.count_nonzero(single.dems)
+    submap = submap_scan(Sequence.open(root), 5, source.submap)  # scans 4, 5 and 6 in scan 5's frame
+    np.testing.assert_array_equal(merged.dems[5], dem_from_points(submap, dem)[1].heights.astype(np.float16))
+    assert len(list(cache.glob("*.dems.npy"))) == 2
+    np.testing.assert_array_equal(load_sequence(source, dem, cache, progress=False).dems, merged.dems)  # cached
+
+    level = shutil.copytree(root, tmp_path / "level")
+    np.savetxt(level / "gravity.txt", np.tile([0.0, 0.0, 1.0], (12, 1)))
+    np.testing.assert_allclose(load_sequence(level, dem, cache, progress=False).dems, single.dems, atol=1e-2)
+    sideways = shutil.copytree(root, tmp_path / "sideways")
+    np.savetxt(sideways / "gravity.txt", np.tile([1.0, 1.0, 0.0], (12, 1)))  # 90 deg off the ground
+    assert len(load_sequence(sideways, dem, cache, progress=False).dems) < len(single.dems) / 2  # refused
+    assert len(list(cache.glob("*.dems.npy"))) == 4  # the copies' under their own keys
+
+
+def test_train_cli_reads_submap_sequences(tmp_path, capsys):
+    from findernet.cli import main
+
+    base = ["train", "--sequences", str(tmp_path), "--out", str(tmp_path / "out")]
+    assert main([*base, "--submap-sequences", str(tmp_path)]) == 2
+    assert "--submap-sequences needs --submap-scans of 2 or more" in capsys.readouterr().err
+    assert main([*base, "--submap-scans", "20"]) == 2
+    assert "--submap-scans applies to --submap-sequences" in capsys.readouterr().err

@@ -12,6 +12,7 @@ from findernet.errors import ConfigError
 from findernet.eval.heldout import (
     HELD_OUT_SETS,
     MIN_REVISIT_QUERIES,
+    PLATFORM_SETS,
     SMALL_SETS,
     HeldOutOverlapError,
     HeldOutSet,
@@ -36,6 +37,17 @@ def test_held_out_sets_are_disjoint_from_the_training_recipe():
     assert all(100 <= s.seed < 300 for s in all_sets())
     assert all(spec["seed"] >= 300 for _, spec in recipe)
     assert len({s.name for s in all_sets()}) == len({s.seed for s in all_sets()}) == len(all_sets())
+
+
+def test_the_platform_evaluation_flights_are_kept_out_of_training_too():
+    names = [s.name for s in PLATFORM_SETS[:4]]
+    assert names == ["platform_drone41", "platform_drone42", "platform_drone43", "platform_drone_low44"]
+    assert {s.seed for s in PLATFORM_SETS} == set(range(41, 47))
+    walker = next(s for s in PLATFORM_SETS if s.name == "platform_handheld42")
+    assert walker.simulate_kwargs == dict(trajectory="handheld", frames=400, seed=42, imu_noise_deg=0.5)
+    # a training flight of another world and another platform but an evaluation flight's seed is caught
+    with pytest.raises(HeldOutOverlapError, match="platform_drone42: same seed 42"):
+        assert_disjoint(recipe=[*RECIPE_SEQUENCES, ("train_drone", dict(world="suburb", trajectory="legged", seed=42))])
 
 
 def test_adding_a_held_out_spec_to_the_recipe_is_caught():

@@ -17,6 +17,7 @@ from findernet.train import (
     WEIGHTS_FILE,
     DescriptorTrainConfig,
     TrainConfig,
+    TrainingSource,
     calibrate_decoder,
     calibrate_threshold,
     model_card,
@@ -64,7 +65,7 @@ def _epoch_writer(out: Path, progress: bool):
 
 def run_train(
     *,
-    sequences: Sequence[Path],
+    sequences: Sequence[Path | TrainingSource],
     val: Path | None,
     out: Path,
     model: str = "cpu",
@@ -100,7 +101,7 @@ def run_train(
 def run_train_descriptor(
     *,
     weights: Path,
-    sequences: Sequence[Path],
+    sequences: Sequence[Path | TrainingSource],
     val: Path,
     out: Path,
     model: str = "cpu",

@@ -5,8 +5,18 @@ from __future__ import annotations
 from dataclasses import fields
 from pathlib import Path
 
-from findernet.cli.options import MODELS, add_config_options, add_device, add_out, config_from_options, number
-from findernet.train import DescriptorTrainConfig, TrainConfig
+from findernet.cli.options import (
+    MODELS,
+    add_config_options,
+    add_device,
+    add_out,
+    add_submap,
+    config_from_options,
+    number,
+    submap_config,
+)
+from findernet.errors import ConfigError
+from findernet.train import DescriptorTrainConfig, TrainConfig, TrainingSource
 
 _DESCRIPTOR_HELP = {
     "steps": "training steps (default %(default)s)",
@@ -53,7 +63,7 @@ def register(commands, experiment, evaluate):
         required=True,
         help="trained weights (safetensors) whose backbone gets the head (a head they carry is replaced)",
     )
-    p.add_argument("--sequences", nargs="+", type=Path, required=True, help="training sequence folders")
+    add_sources(p)
     p.add_argument("--val", type=Path, required=True, help="held-out sequence for the candidate recall")
     p.add_argument("--model", choices=MODELS, default="cpu", help="model configuration of --weights")
     add_out(p, help="output folder (weights, checkpoints, DEM cache, report)")
@@ -85,7 +95,7 @@ def register(commands, experiment, evaluate):
 
 def add_train_arguments(parser) -> None:
     """The ``findernet train`` flags: the run's inputs and outputs, then one flag per TrainConfig field."""
-    parser.add_argument("--sequences", nargs="+", type=Path, required=True, help="training sequence folders")
+    add_sources(parser)
     parser.add_argument("--val", type=Path, help="held-out sequence for the per-epoch protocol-1 AP")
     parser.add_argument("--model", choices=MODELS, default="cpu", help="model configuration")
     add_out(parser, help="output folder (checkpoints, metrics, cache)")
@@ -113,6 +123,32 @@ def add_train_arguments(parser) -> None:
         )
 
 
+def add_sources(parser) -> None:
+    """--sequences (a DEM per scan) and --submap-sequences (a DEM per submap keyframe, as drones are detected)."""
+    parser.add_argument(
+        "--sequences", nargs="+", type=Path, required=True, help="training sequence folders (a DEM per scan)"
+    )
+    parser.add_argument(
+        "--submap-sequences",
+        nargs="+",
+        type=Path,
+        default=[],
+        help="more training sequence folders, whose DEMs are submap keyframes made as the --submap-* options say "
+        "(e.g. drone flights: --submap-scans 20 --submap-step 2 --submap-centred)",
+    )
+    add_submap(parser, drift=True)
+
+
+def training_sources(args) -> list[TrainingSource]:
+    """The folders of --sequences as single scans, those of --submap-sequences as the --submap-* keyframes."""
+    submap = submap_config(args)
+    if args.submap_sequences and submap.scans == 1:
+        raise ConfigError("--submap-sequences needs --submap-scans of 2 or more")
+    if submap.scans > 1 and not args.submap_sequences:
+        raise ConfigError("--submap-scans applies to --submap-sequences; give those folders")
+    return [TrainingSource.of(p) for p in args.sequences] + [TrainingSource(p, submap) for p in args.submap_sequences]
+
+
 def train_config(args) -> TrainConfig:
     """The TrainConfig of the flags given (the others keep their defaults)."""
     return TrainConfig.from_dict(
@@ -124,7 +160,7 @@ def _run_train(args):
     from findernet.apps.train import run_train
 
     result = run_train(
-        sequences=args.sequences,
+        sequences=training_sources(args),
         val=args.val,
         out=args.out,
         model=args.model,
@@ -142,7 +178,7 @@ def _run_train_descriptor(args):
 
     result = run_train_descriptor(
         weights=args.weights,
-        sequences=args.sequences,
+        sequences=training_sources(args),
         val=args.val,
         out=args.out,
         model=args.model,

@@ -187,6 +187,28 @@ SMALL_SETS: tuple[HeldOutSet, ...] = (
 )
 
 
+# The platform evaluations of issue #16 (docs/evaluation.md), each ``findernet simulate --trajectory T --frames 400
+# --seed S --imu 0.5``: drone flights at 2-30 m and +-60 deg (41-43) and low ones at 3-12 m and +-35 deg (44-46),
+# walking robots and handheld sensors (41-43), all in the town world. Not in the suite (minutes per submap run), but
+# kept out of training like its sets (``assert_disjoint``).
+_LOW_FLIGHT = {"altitude": (3.0, 12.0), "max_tilt_deg": 35.0}
+PLATFORM_SETS: tuple[HeldOutSet, ...] = tuple(
+    HeldOutSet(
+        f"platform_{name}{seed}",
+        dict(trajectory=trajectory, frames=400, seed=seed, imu_noise_deg=0.5, **extra),
+        description=f"{name} sequence of issue #16's targets",
+        holds_out="the flight or walk itself (training: other seeds and worlds of the platform)",
+    )
+    for name, trajectory, seeds, extra in (
+        ("drone", "drone", (41, 42, 43), {}),
+        ("drone_low", "drone", (44, 45, 46), {"trajectory_options": _LOW_FLIGHT}),
+        ("legged", "legged", (41, 42, 43), {}),
+        ("handheld", "handheld", (41, 42, 43), {}),
+    )
+    for seed in seeds
+)
+
+
 def all_sets() -> tuple[HeldOutSet, ...]:
     return HELD_OUT_SETS + SMALL_SETS
 
@@ -235,14 +257,14 @@ def _as_pair(item) -> tuple[str, dict]:
 def assert_disjoint(held_out=None, recipe=None) -> None:
     """Raise HeldOutOverlapError if any held-out set overlaps a training sequence.
 
-    held_out: HeldOutSets or (name, simulate kwargs) pairs (default: HELD_OUT_SETS + SMALL_SETS); recipe:
-    (name, kwargs) pairs (default: ``findernet.train.RECIPE_SEQUENCES`` + ``RECIPE_CALIBRATION``). Overlap =
+    held_out: HeldOutSets or (name, simulate kwargs) pairs (default: HELD_OUT_SETS + SMALL_SETS + PLATFORM_SETS);
+    recipe: (name, kwargs) pairs (default: ``findernet.train.RECIPE_SEQUENCES`` + ``RECIPE_CALIBRATION``). Overlap =
     the same name, the same (world, sensor, seed), or the same world family and seed. Every grid world (town,
     suburb, park, forest) is one family: the street grid, the terrain and the route are drawn from the seed
     alone, so a suburb and a town of one seed share their streets and drive; any shared seed is therefore an
     overlap.
     """
-    sets = [_as_pair(item) for item in (all_sets() if held_out is None else held_out)]
+    sets = [_as_pair(item) for item in (all_sets() + PLATFORM_SETS if held_out is None else held_out)]
     training = training_specs(recipe)
     problems = []
     for name, spec in sets:

@@ -15,7 +15,7 @@ DIR``; docs/models.md).
 """
 
 from findernet.train.config import TrainConfig
-from findernet.train.data import TrainingSequence, TripletMiner, load_sequence
+from findernet.train.data import TrainingSequence, TrainingSource, TripletMiner, load_sequence
 from findernet.train.descriptor import DescriptorTrainConfig, train_descriptor
 from findernet.train.loop import OPTIMIZER_FILE, STATE_FILE, STATE_FORMAT, WEIGHTS_FILE, train, validation_ap
 from findernet.train.recipe import (
@@ -39,6 +39,7 @@ __all__ = [
     "TrainingSequence",
     "TripletMiner",
     "load_sequence",
+    "TrainingSource",
     "train",
     "validation_ap",
     "STATE_FORMAT",

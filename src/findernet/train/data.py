@@ -10,8 +10,23 @@ from pathlib import Path
 
 import numpy as np
 
+from findernet.config import SubmapConfig
 from findernet.errors import SequenceError
 from findernet.train.config import TrainConfig
+
+
+@dataclass(frozen=True)
+class TrainingSource:
+    """A training sequence's folder and what its DEMs are made of: each scan alone, or ``submap`` keyframes
+    (``findernet.submap``, merged by the poses with the config's drift), as detection describes that platform."""
+
+    root: Path
+    submap: SubmapConfig = SubmapConfig()
+
+    @classmethod
+    def of(cls, item) -> TrainingSource:
+        """A source as given, or a folder's single scans."""
+        return item if isinstance(item, TrainingSource) else cls(Path(item))
 
 
 @dataclass
@@ -25,41 +40,54 @@ class TrainingSequence:
     times: np.ndarray | None
 
 
-def _cache_key(root: Path, dem_config) -> str:
-    """Hash of what determines the cached DEMs: the folder, the DEM and the canonicalization settings."""
+def _cache_key(source: TrainingSource, dem_config, gravity: bool) -> str:
+    """Hash of what determines the cached DEMs: the folder, the DEM and canonicalization settings, and (only when
+    used, so that earlier caches stay valid) the submap and the IMU's up direction."""
     from findernet.config import CanonicalConfig
 
-    text = json.dumps(
-        {"root": str(root.resolve()), "dem": dem_config.to_dict(), "canonical": CanonicalConfig().to_dict()},
-        sort_keys=True,
-    )
-    return hashlib.sha1(text.encode()).hexdigest()[:12]
+    settings = {
+        "root": str(source.root.resolve()),
+        "dem": dem_config.to_dict(),
+        "canonical": CanonicalConfig().to_dict(),
+    }
+    if source.submap.scans > 1:
+        settings["submap"] = source.submap.to_dict()
+    if gravity:
+        settings["gravity"] = True
+    return hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
 
 
-def load_sequence(root, dem_config, cache_dir: Path | None = None, progress: bool = True) -> TrainingSequence:
-    """Rasterize every scan of a sequence (or read the cache); scans without a ground plane are dropped."""
+def load_sequence(source, dem_config, cache_dir: Path | None = None, progress: bool = True) -> TrainingSequence:
+    """Rasterize every keyframe of a sequence (a folder or a TrainingSource; levelled by its gravity.txt when it
+    has one, as detection does) or read the cache; keyframes without a ground plane are dropped."""
     from tqdm import tqdm
 
     from findernet.dem import dem_from_points
     from findernet.errors import InvalidScanError, NoGroundPlaneError
     from findernet.io import Sequence
+    from findernet.odometry import merge_poses
+    from findernet.submap import submap_scan
 
-    root = Path(root)
+    source = TrainingSource.of(source)
+    root = source.root
     sequence = Sequence.open(root)
     poses = sequence.require_poses()
+    gravity = sequence.gravity
     cache = None
     if cache_dir is not None:
-        cache = Path(cache_dir) / f"{root.name}_{_cache_key(root, dem_config)}"
+        cache = Path(cache_dir) / f"{root.name}_{_cache_key(source, dem_config, gravity is not None)}"
     if cache is not None and (cache.with_suffix(".dems.npy")).is_file():
         dems = np.load(cache.with_suffix(".dems.npy"))
         keep = np.load(cache.with_suffix(".keep.npy"))
         if len(keep) != len(sequence):
             raise SequenceError(f"{cache}: cache holds {len(keep)} frames, {root} has {len(sequence)}; delete it")
     else:
+        merged_by = merge_poses(sequence, source.submap)
         heights, keep = [], np.zeros(len(sequence), dtype=bool)
         for k in tqdm(range(len(sequence)), desc=f"DEMs {root.name}", unit="scan", disable=not progress):
+            points = submap_scan(sequence, k, source.submap, merged_by)
             try:
-                _, dem = dem_from_points(sequence.scan(k), dem_config)
+                _, dem = dem_from_points(points, dem_config, gravity=None if gravity is None else gravity[k])
             except (NoGroundPlaneError, InvalidScanError):
                 continue
             heights.append(dem.heights.astype(np.float16))

@@ -9,9 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
+from findernet.config import SubmapConfig
 from findernet.errors import ConfigError
 from findernet.train.config import TrainConfig
-from findernet.train.data import load_sequence
+from findernet.train.data import TrainingSource, load_sequence
 from findernet.train.descriptor import DescriptorTrainConfig
 
 # The shipped weights' data (issue #15): simulated sequences randomized across world styles, sensors, mounting
@@ -21,6 +22,7 @@ from findernet.train.descriptor import DescriptorTrainConfig
 # with the calibration sets below) differs from theirs (a test).
 _BLOCKS = {"blocks": 3, "block_size": (40.0, 70.0)}
 _DRONE_BLOCKS = {"blocks": 3, "block_size": (45.0, 60.0)}
+_DRONE_SUBMAP = dict(scans=20, step=2, centred=True, drift=0.01, yaw_drift_deg_per_m=0.02, scale_drift=0.01)
 RECIPE_SEQUENCES = [
     ("corpus_town_hdl64", dict(world="town", sensor="hdl64", frames=400, seed=301, world_options=_BLOCKS)),
     (
@@ -115,6 +117,35 @@ RECIPE_SEQUENCES = [
             trajectory_options={"altitude": (3.0, 12.0), "max_tilt_deg": 35.0},
         ),
     ),
+    # issue #16: walking platforms, and drones as the centred submap keyframes they are detected by (merged by
+    # odometry with 1 % scale and 0.02 deg/m yaw drift), each with an IMU's up direction (gravity.txt)
+    ("corpus_park_legged", dict(world="park", trajectory="legged", frames=300, seed=313, imu_noise_deg=0.5)),
+    ("corpus_suburb_handheld", dict(world="suburb", trajectory="handheld", frames=300, seed=314, imu_noise_deg=0.5)),
+    (
+        "corpus_town_drone_submaps",
+        dict(
+            world="town",
+            trajectory="drone",
+            frames=250,
+            seed=315,
+            imu_noise_deg=0.5,
+            world_options=_DRONE_BLOCKS,
+            submap=_DRONE_SUBMAP,
+        ),
+    ),
+    (
+        "corpus_suburb_drone_low_submaps",
+        dict(
+            world="suburb",
+            trajectory="drone",
+            frames=250,
+            seed=316,
+            imu_noise_deg=0.5,
+            world_options=_DRONE_BLOCKS,
+            trajectory_options={"altitude": (3.0, 12.0), "max_tilt_deg": 35.0},
+            submap=_DRONE_SUBMAP,
+        ),
+    ),
     (
         "val_suburb_vlp16_voxel_reverse",
         dict(
@@ -196,19 +227,21 @@ RECIPE_NOTES = {
 }
 
 
-def recipe_data(data_dir: Path, progress: bool = True) -> tuple[list[Path], Path, list[Path]]:
+def recipe_data(data_dir: Path, progress: bool = True) -> tuple[list[TrainingSource], Path, list[Path]]:
     """Simulate the recipe's sequences and calibration sets into data_dir (skipping those already there):
-    (training folders, validation folder, calibration folders)."""
+    (training sources, validation folder, calibration folders)."""
     from findernet.sim import simulate_sequence
 
-    folders = []
+    sources = []
     for name, spec in RECIPE_SEQUENCES + RECIPE_CALIBRATION:
+        spec = dict(spec)
+        submap = SubmapConfig.from_dict(spec.pop("submap", {}))
         folder = data_dir / name
         if not (folder / "poses.txt").is_file():
             simulate_sequence(folder, workers=2, progress=progress, **spec)
-        folders.append(folder)
+        sources.append(TrainingSource(folder, submap))
     count = len(RECIPE_SEQUENCES)
-    return folders[: count - 1], folders[count - 1], folders[count:]
+    return sources[: count - 1], sources[count - 1].root, [s.root for s in sources[count:]]
 
 
 def model_card(
