@@ -14,11 +14,10 @@ from agent_runner import ENDPOINT, loop_between
 from multirobot_world import free_ports, pooling_model
 
 from findernet.config import SubmapConfig
-from findernet.errors import ConfigError
 from findernet.geometry import pose_error, relative_pose
 from findernet.io import Sequence
 from findernet.multirobot import wire
-from findernet.multirobot.agent import Agent, AgentOptions, zenoh_config
+from findernet.multirobot.agent import AgentOptions, zenoh_config
 from findernet.multirobot.keyframes import model_fingerprint
 
 pytestmark = pytest.mark.timeout(240)
@@ -64,6 +63,17 @@ def test_two_agents_find_the_planted_loop_and_a_late_agent_catches_up(agents, ro
                 if reply.ok is not None:
                     loops = json.loads(reply.ok.payload.to_bytes())
         assert loop_between([{"event": "loop", **record} for record in loops], "B", 2, "A", 3)
+
+
+def test_an_agent_publishes_centred_submap_keyframes_once_their_later_scans_arrived(agents, robot_sequences):
+    flags = ["--sequence", str(robot_sequences["A"]), "--publish", "--period", "0.4"]
+    _, events = agents.start("A", "A", *flags, "--submap-scans", "5", "--submap-centred")
+    agents.wait(events, lambda ev: [e for e in ev if e["event"] == "own_done"], what="A's keyframes")
+    started, *_ = agents.events(events, "started")
+    assert started["keyframe_lag_s"] == 0.8  # the last of 5 centred scans comes 2 scans (2 x 0.4 s) later
+    published = agents.events(events, "published")
+    assert [e["keyframe"] for e in published] == list(range(6))
+    assert published[0]["time"] - started["time"] >= 0.8
 
 
 def test_three_agents_find_both_planted_loops(agents, robot_sequences):
@@ -278,5 +288,7 @@ def test_agent_refuses_submap_keyframes_without_poses(tmp_path, robot_sequences,
         == 2
     )
     assert "--submap-scans 2 needs the robot's poses" in capsys.readouterr().err
-    with pytest.raises(ConfigError, match="centred submaps need later scans"):
-        Agent(AgentOptions(robot="A", submap=SubmapConfig(scans=3, centred=True)), None)
+    # a centred keyframe waits for its last scan, 9 x 2 scans later, at 2 scans per 0.5 s keyframe period
+    centred = AgentOptions(robot="A", period=0.5, every=2, submap=SubmapConfig(scans=20, step=2, centred=True))
+    assert centred.keyframe_lag == 4.5
+    assert AgentOptions(robot="A", period=0.5, submap=SubmapConfig(scans=20, step=2)).keyframe_lag == 0.0

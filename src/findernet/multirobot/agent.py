@@ -52,7 +52,7 @@ import zenoh
 
 from findernet.config import Config, SubmapConfig
 from findernet.detect import DetectionConfig
-from findernet.errors import AgentError, ConfigError, FinderNetError, KeyFileError, SignatureError, WireFormatError
+from findernet.errors import AgentError, FinderNetError, KeyFileError, SignatureError, WireFormatError
 from findernet.io import Sequence
 from findernet.multirobot import wire
 from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, InterRobotDetector, to_wire
@@ -157,13 +157,21 @@ class AgentOptions(Config):
     dyt_prior: bool = True
     max_closures: int = 3  # closures tried per keyframe, best distances first
 
+    @property
+    def keyframe_lag(self) -> float:
+        """Seconds from a scan's arrival to its keyframe: a centred submap waits for its last scan, ``(scans - 1 -
+        scans // 2) x step`` scans later (``findernet.submap.submap_indices``), ``every`` scans per ``period``; 0
+        for trailing ones."""
+        if not self.submap.centred:
+            return 0.0
+        later = (self.submap.scans - 1 - self.submap.scans // 2) * self.submap.step
+        return later / max(1, self.every) * self.period
+
 
 class Agent:
     """One robot on the Zenoh network: publishes its keyframes, serves catch-up queries, detects loops."""
 
     def __init__(self, options: AgentOptions, model):
-        if options.submap.centred:
-            raise ConfigError("an agent makes each keyframe as its scan arrives: centred submaps need later scans")
         self.options = options
         self.robot = wire.check_robot_id(options.robot)
         self.model = model
@@ -274,6 +282,7 @@ class Agent:
             detect=options.detect,
             signed=self.signer is not None,
             verified=self.trust is not None,
+            keyframe_lag_s=options.keyframe_lag,
             **endpoints,
         )
         if self.trust is None:
@@ -381,10 +390,12 @@ class Agent:
         return [k for k in indices if int(self.sequence.frame_ids[k]) not in known]
 
     def run(self) -> None:
-        """Serve until stopped or ``duration`` elapsed; own scans are processed one per ``period``."""
+        """Serve until stopped or ``duration`` elapsed; own scans are processed one per ``period``, each keyframe
+        ``options.keyframe_lag`` after its scan."""
         started = time.monotonic()
         pending = self._own_scans()
-        next_scan = next_sync = started
+        next_sync = started
+        next_scan = started + self.options.keyframe_lag
         while not self._stop.is_set():
             now = time.monotonic()
             if self.options.duration is not None and now - started >= self.options.duration:
