@@ -235,6 +235,8 @@ def test_recipe_trains_calibrates_and_installs_weights_with_their_card(tmp_path,
         return dict(world="suburb", sensor="vlp16", frames=60, seed=seed, voxel=0.5, world_options=block)
 
     monkeypatch.setattr(recipe, "RECIPE_SEQUENCES", [("tiny_train", drive(401)), ("tiny_val", drive(402))])
+    platform = {**drive(404), "submap": {"scans": 3, "centred": True}}  # the platform stage's data: submaps
+    monkeypatch.setattr(recipe, "RECIPE_PLATFORM_SEQUENCES", [("tiny_platform", platform)])
     monkeypatch.setattr(recipe, "RECIPE_CALIBRATION", [("tiny_calibration", drive(403))])
     augment = {"augment_occlusion": 0.5, "augment_sparsity": 0.3}
     config = TrainConfig(**{**TINY.__dict__, "epochs": 1, "negative_m": 8.0, **augment})  # a 12 m block
@@ -243,10 +245,16 @@ def test_recipe_trains_calibrates_and_installs_weights_with_their_card(tmp_path,
         steps=2, batch_size=4, negatives=2, val_every=2, val_exclusion=10, negative_m=8.0
     )
     monkeypatch.setattr(app, "RECIPE_DESCRIPTOR", {"cpu": descriptor})
-    result = app.run_recipe(out=tmp_path / "work", models=["cpu"], install=tmp_path / "weights")
+    result = app.run_recipe(out=tmp_path / "work", models=["cpu"], install=tmp_path / "weights", platforms=True)
     card = json.loads((tmp_path / "weights" / "cpu.json").read_text())
     assert json.loads(json.dumps(result.report["cpu"])) == card
-    assert [d["name"] for d in card["data"]["train"]] == ["tiny_train"]
+    assert [d["name"] for d in card["data"]["train"]] == ["tiny_train", "tiny_platform"]
+    assert card["data"]["train"][1]["submap"] == {"scans": 3, "centred": True}
+    assert set(card["training"]["frames"]) == {"tiny_train", "tiny_platform"}
+    assert card["global_descriptor"]["train_frames"] == sum(card["training"]["frames"].values())
+    assert card["training"]["command"].endswith(" --platforms")
+    sources, validation, _ = recipe.recipe_data(tmp_path / "work" / "data")  # the shipped recipe: no platforms
+    assert [s.root.name for s in sources] == ["tiny_train"] and validation.name == "tiny_val"
     assert card["data"]["validation"]["name"] == "tiny_val"
     assert [d["name"] for d in card["data"]["calibration"]] == ["tiny_calibration"]
     assert card["data"]["augmentation"] == augment

@@ -25,13 +25,13 @@ from findernet.eval.heldout import (
 )
 from findernet.io import Sequence
 from findernet.sim import plan_trajectories
-from findernet.train import RECIPE_CALIBRATION, RECIPE_SEQUENCES
+from findernet.train import RECIPE_CALIBRATION, RECIPE_PLATFORM_SEQUENCES, RECIPE_SEQUENCES
 
 
 def test_held_out_sets_are_disjoint_from_the_training_recipe():
     assert_disjoint()  # defaults: every set against the recipe's training, validation and calibration sequences
     assert_disjoint(HELD_OUT_SETS, RECIPE_SEQUENCES)
-    recipe = RECIPE_SEQUENCES + RECIPE_CALIBRATION
+    recipe = RECIPE_SEQUENCES + RECIPE_PLATFORM_SEQUENCES + RECIPE_CALIBRATION
     assert {t["seed"] for t in training_specs()} == {spec["seed"] for _, spec in recipe}
     assert len({spec["seed"] for _, spec in recipe}) == len(recipe)  # no two recipe sequences share a world
     assert all(100 <= s.seed < 300 for s in all_sets())

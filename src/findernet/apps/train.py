@@ -133,15 +133,17 @@ def run_recipe(
     epochs: int | None = None,
     device: str = "cpu",
     install: Path | None = None,
+    platforms: bool = False,
 ) -> RunResult:
     """Simulate, train each configuration (resumable), and install weights + model cards into ``install``
-    (default: the package's findernet/weights); the report holds the cards by configuration."""
+    (default: the package's findernet/weights); the report holds the cards by configuration. ``platforms``: the
+    corpus with RECIPE_PLATFORM_SEQUENCES added (issue #16's candidate, not the shipped weights)."""
     import torch
 
     from findernet.models import WEIGHTS_DIR, FinderNet, ModelConfig, load_model, load_weights, save_weights
 
     out = Path(out)
-    train_folders, val_folder, calibration = recipe_data(Path(data) if data else out / "data")
+    train_folders, val_folder, calibration = recipe_data(Path(data) if data else out / "data", platforms)
     install = Path(install) if install else WEIGHTS_DIR
     cards, lines, files = {}, [], []
     for name in models:
@@ -175,10 +177,12 @@ def run_recipe(
             model = load_model(name, weights=descriptor["weights"])
         weights = save_weights(model, install / f"{name}.safetensors", half=RECIPE_HALF[name])
         weights.chmod(0o644)  # safetensors writes owner-only files; the package's data must be readable
-        command = f"findernet recipe --out {out} --threads {torch.get_num_threads()}"
+        command = f"findernet recipe --out {out} --threads {torch.get_num_threads()}" + " --platforms" * platforms
         threshold = calibrate_threshold(weights, [val_folder, *calibration], model=name)
         card_config = model.config.to_dict()
-        cards[name] = model_card(name, report, RECIPE_HALF[name], command, card_config, threshold, descriptor)
+        cards[name] = model_card(
+            name, report, RECIPE_HALF[name], command, card_config, threshold, descriptor, platforms
+        )
         card = install / f"{name}.json"
         card.write_text(json.dumps(cards[name], indent=1))
         curves = shutil.copy(out / name / CURVES_FILE, out / f"{name}_curves.png")

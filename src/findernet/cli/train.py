@@ -90,6 +90,12 @@ def register(commands, experiment, evaluate):
     p.add_argument("--epochs", type=int, help="override the recipe's epochs")
     add_device(p)
     p.add_argument("--install", type=Path, help="where to write the weights (default: the package)")
+    p.add_argument(
+        "--platforms",
+        action="store_true",
+        help="add the walking, handheld and drone-submap sequences (RECIPE_PLATFORM_SEQUENCES, issue #16) to the "
+        "corpus: the candidate docs/models.md measures, not the shipped weights (give --install elsewhere)",
+    )
     p.set_defaults(func=_run_recipe)
 
 
@@ -192,6 +198,12 @@ def _run_recipe(args):
     from findernet.apps.train import run_recipe
 
     result = run_recipe(
-        out=args.out, data=args.data, models=args.models, epochs=args.epochs, device=args.device, install=args.install
+        out=args.out,
+        data=args.data,
+        models=args.models,
+        epochs=args.epochs,
+        device=args.device,
+        install=args.install,
+        platforms=args.platforms,
     )
     print(result.summary())

@@ -238,12 +238,13 @@ def _spec_key(name: str, spec: dict) -> dict:
 
 
 def training_specs(recipe=None) -> list[dict]:
-    """The recipe's sequences as dicts (name, world, sensor, seed, trajectory); default: the training, validation
-    and calibration sequences (train.RECIPE_SEQUENCES + train.RECIPE_CALIBRATION)."""
+    """The recipe's sequences as dicts (name, world, sensor, seed, trajectory); default: the training, platform,
+    validation and calibration sequences (train.RECIPE_SEQUENCES + RECIPE_PLATFORM_SEQUENCES +
+    RECIPE_CALIBRATION)."""
     if recipe is None:
-        from findernet.train import RECIPE_CALIBRATION, RECIPE_SEQUENCES
+        from findernet.train import RECIPE_CALIBRATION, RECIPE_PLATFORM_SEQUENCES, RECIPE_SEQUENCES
 
-        recipe = RECIPE_SEQUENCES + RECIPE_CALIBRATION
+        recipe = RECIPE_SEQUENCES + RECIPE_PLATFORM_SEQUENCES + RECIPE_CALIBRATION
     return [_spec_key(name, spec) for name, spec in recipe]
 
 

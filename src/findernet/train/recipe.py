@@ -117,8 +117,25 @@ RECIPE_SEQUENCES = [
             trajectory_options={"altitude": (3.0, 12.0), "max_tilt_deg": 35.0},
         ),
     ),
-    # issue #16: walking platforms, and drones as the centred submap keyframes they are detected by (merged by
-    # odometry with 1 % scale and 0.02 deg/m yaw drift), each with an IMU's up direction (gravity.txt)
+    (
+        "val_suburb_vlp16_voxel_reverse",
+        dict(
+            world="suburb",
+            sensor="vlp16",
+            frames=400,
+            seed=320,
+            voxel=0.6,
+            world_options=_BLOCKS,
+            trajectory_options={"sensor_height": 1.2, "opening": "reverse"},
+        ),
+    ),
+]
+# Issue #16's platforms, added to the corpus by ``findernet recipe --platforms`` (a candidate measured in
+# docs/models.md, not the shipped weights): walking robots and handheld sensors, and
+# drones as the centred submap keyframes they are detected by (merged by odometry with 1 % scale and 0.02 deg/m
+# yaw drift), each with an IMU's up direction (gravity.txt); seeds 313-316, none of the platform evaluations'
+# (findernet.eval.heldout.PLATFORM_SETS, a test).
+RECIPE_PLATFORM_SEQUENCES = [
     ("corpus_park_legged", dict(world="park", trajectory="legged", frames=300, seed=313, imu_noise_deg=0.5)),
     ("corpus_suburb_handheld", dict(world="suburb", trajectory="handheld", frames=300, seed=314, imu_noise_deg=0.5)),
     (
@@ -144,18 +161,6 @@ RECIPE_SEQUENCES = [
             world_options=_DRONE_BLOCKS,
             trajectory_options={"altitude": (3.0, 12.0), "max_tilt_deg": 35.0},
             submap=_DRONE_SUBMAP,
-        ),
-    ),
-    (
-        "val_suburb_vlp16_voxel_reverse",
-        dict(
-            world="suburb",
-            sensor="vlp16",
-            frames=400,
-            seed=320,
-            voxel=0.6,
-            world_options=_BLOCKS,
-            trajectory_options={"sensor_height": 1.2, "opening": "reverse"},
         ),
     ),
 ]
@@ -227,34 +232,45 @@ RECIPE_NOTES = {
 }
 
 
-def recipe_data(data_dir: Path, progress: bool = True) -> tuple[list[TrainingSource], Path, list[Path]]:
-    """Simulate the recipe's sequences and calibration sets into data_dir (skipping those already there):
-    (training sources, validation folder, calibration folders)."""
+def recipe_data(
+    data_dir: Path, platforms: bool = False, progress: bool = True
+) -> tuple[list[TrainingSource], Path, list[Path]]:
+    """Simulate the recipe's sequences (with ``platforms``, RECIPE_PLATFORM_SEQUENCES too) and calibration sets into
+    data_dir (skipping those already there): (training sources, validation folder, calibration folders)."""
     from findernet.sim import simulate_sequence
 
-    sources = []
-    for name, spec in RECIPE_SEQUENCES + RECIPE_CALIBRATION:
+    def source(name: str, spec: dict) -> TrainingSource:
         spec = dict(spec)
         submap = SubmapConfig.from_dict(spec.pop("submap", {}))
-        folder = data_dir / name
-        if not (folder / "poses.txt").is_file():
-            simulate_sequence(folder, workers=2, progress=progress, **spec)
-        sources.append(TrainingSource(folder, submap))
-    count = len(RECIPE_SEQUENCES)
-    return sources[: count - 1], sources[count - 1].root, [s.root for s in sources[count:]]
+        if not (data_dir / name / "poses.txt").is_file():
+            simulate_sequence(data_dir / name, workers=2, progress=progress, **spec)
+        return TrainingSource(data_dir / name, submap)
+
+    corpus = [source(name, spec) for name, spec in RECIPE_SEQUENCES]
+    added = [source(name, spec) for name, spec in RECIPE_PLATFORM_SEQUENCES] if platforms else []
+    calibration = [source(name, spec).root for name, spec in RECIPE_CALIBRATION]
+    return corpus[:-1] + added, corpus[-1].root, calibration
 
 
 def model_card(
-    name: str, report: dict, half: bool, command: str, config: dict, threshold: dict, descriptor: dict | None
+    name: str,
+    report: dict,
+    half: bool,
+    command: str,
+    config: dict,
+    threshold: dict,
+    descriptor: dict | None,
+    platforms: bool = False,
 ) -> dict:
-    """The JSON card installed beside a configuration's weights: config, data recipe, training, validation, the
-    decoder offset (in ``config``), the descriptor stage's report (``train_descriptor``; None: hand-made) and the
-    detector threshold ``calibrate_threshold`` measured."""
+    """The JSON card installed beside a configuration's weights: config, data recipe (``platforms``: with
+    RECIPE_PLATFORM_SEQUENCES), training, validation, the decoder offset (in ``config``), the descriptor stage's
+    report (``train_descriptor``; None: hand-made) and the detector threshold ``calibrate_threshold`` measured."""
     import torch
 
     from findernet.runtime import __version__
 
     final = report["metrics"][-1]
+    train = RECIPE_SEQUENCES[:-1] + (RECIPE_PLATFORM_SEQUENCES if platforms else [])
     return {
         "name": name,
         "format": "safetensors",
@@ -273,7 +289,7 @@ def model_card(
         },
         "data": {
             "generator": "findernet.sim.simulate_sequence",
-            "train": [dict(name=n, **spec) for n, spec in RECIPE_SEQUENCES[:-1]],
+            "train": [dict(name=n, **spec) for n, spec in train],
             "validation": dict(name=RECIPE_SEQUENCES[-1][0], **RECIPE_SEQUENCES[-1][1]),
             "calibration": [dict(name=n, **spec) for n, spec in RECIPE_CALIBRATION],
             "augmentation": {k: v for k, v in report["train_config"].items() if k.startswith("augment_") and v},
