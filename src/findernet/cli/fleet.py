@@ -124,7 +124,7 @@ def _register_agent(commands):
     p.add_argument(
         "--max-closures", type=COUNT, default=3, help="closures tried per keyframe, best distances first (default 3)"
     )
-    add_submap(p)  # centred: each keyframe is made once the scans after it have arrived (Agent.keyframe_lag)
+    add_submap(p)  # centred: each keyframe is made once the scans after it have arrived (AgentOptions.keyframe_lag)
     p.add_argument(
         "--no-dyt-prior",
         action="store_true",

@@ -259,7 +259,7 @@ def assert_disjoint(held_out=None, recipe=None) -> None:
     """Raise HeldOutOverlapError if any held-out set overlaps a training sequence.
 
     held_out: HeldOutSets or (name, simulate kwargs) pairs (default: HELD_OUT_SETS + SMALL_SETS + PLATFORM_SETS);
-    recipe: (name, kwargs) pairs (default: ``findernet.train.RECIPE_SEQUENCES`` + ``RECIPE_CALIBRATION``). Overlap =
+    recipe: (name, kwargs) pairs (default: ``training_specs``'s, the recipe's platform sequences included). Overlap =
     the same name, the same (world, sensor, seed), or the same world family and seed. Every grid world (town,
     suburb, park, forest) is one family: the street grid, the terrain and the route are drawn from the seed
     alone, so a suburb and a town of one seed share their streets and drive; any shared seed is therefore an
