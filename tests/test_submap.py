@@ -12,7 +12,7 @@ from findernet.io import Sequence
 from findernet.io.kitti import write_kitti_bin
 from findernet.io.sequence import write_poses
 from findernet.odometry import merge_poses
-from findernet.submap import submap_indices, submap_scan
+from findernet.submap import scans_after, submap_indices, submap_scan
 
 LANDMARKS = np.array([[5.0, 2.0, 1.0], [-3.0, 4.0, 0.5], [8.0, -6.0, 2.0]])
 
@@ -45,6 +45,13 @@ def test_centred_submap_indices_take_half_before_and_half_after_within_the_seque
     assert submap_indices(5, SubmapConfig(scans=5, centred=True), 8) == [5, 3, 4, 6, 7]
     with pytest.raises(ConfigError, match="needs the sequence's length"):
         submap_indices(5, centred)
+
+
+@pytest.mark.parametrize("scans, step", [(2, 1), (3, 1), (4, 2), (20, 2), (21, 3)])
+def test_scans_after_is_how_far_ahead_a_submap_reaches(scans, step):
+    centred = SubmapConfig(scans=scans, step=step, centred=True)
+    assert scans_after(centred) == max(submap_indices(100, centred, 1000)) - 100
+    assert scans_after(SubmapConfig(scans=scans, step=step)) == 0
 
 
 def test_a_centred_submap_brings_later_scans_into_the_keyframes_frame(tmp_path):

@@ -97,7 +97,7 @@ class SubmapConfig(Config):
     step: int = 1  # scans between two merged scans
     # True: scans on both sides of the keyframe's own (half of them later), so that a place is seen from where the
     # robot came and where it went, whatever the direction of travel; made once the later scans exist (offline, or
-    # scans / 2 x step scans late)
+    # submap.scans_after scans late)
     centred: bool = False
     drift: float = 0.0  # fraction of the distance travelled (0.01 = 1 %); no drift at all: the poses as given
     yaw_drift_deg_per_m: float | None = None  # heading drift; None: DriftedOdometry's default for ``drift``

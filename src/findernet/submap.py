@@ -32,6 +32,12 @@ def submap_indices(index: int, config: SubmapConfig, count: int | None = None) -
     return [index] + [k for k in around if 0 <= k < count]
 
 
+def scans_after(config: SubmapConfig) -> int:
+    """How many scans after its own a keyframe's submap reaches, hence how late it can be made online: ``(scans - 1
+    - scans // 2) x step`` for a centred one (``submap_indices``), 0 for one of the preceding scans."""
+    return (config.scans - 1 - config.scans // 2) * config.step if config.centred else 0
+
+
 def own_poses(sequence, config: SubmapConfig) -> np.ndarray:
     """The sequence's poses, which its submaps of ``config.scans`` scans are merged by; SequenceError without them."""
     if sequence.poses is None:

@@ -208,7 +208,7 @@ def add_submap(parser, drift: bool = False, centred: bool = True):
             action="store_true",
             help="merge the scans around each keyframe's, half of them later, instead of the preceding ones: a "
             "place crossed at an angle is then seen alike on both passes (drones: 20 with --submap-step 2); online, "
-            "each keyframe would be made scans / 2 x step scans late",
+            "each keyframe is made once its last scan exists ((scans - 1 - scans // 2) x step scans late)",
         )
     if drift:
         parser.add_argument(

@@ -57,7 +57,7 @@ from findernet.io import Sequence
 from findernet.multirobot import wire
 from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION, InterRobotDetector, to_wire
 from findernet.multirobot.signing import load_signer, load_trust
-from findernet.submap import submap_scan
+from findernet.submap import scans_after, submap_scan
 
 log = logging.getLogger(__name__)
 
@@ -159,13 +159,9 @@ class AgentOptions(Config):
 
     @property
     def keyframe_lag(self) -> float:
-        """Seconds from a scan's arrival to its keyframe: a centred submap waits for its last scan, ``(scans - 1 -
-        scans // 2) x step`` scans later (``findernet.submap.submap_indices``), ``every`` scans per ``period``; 0
-        for trailing ones."""
-        if not self.submap.centred:
-            return 0.0
-        later = (self.submap.scans - 1 - self.submap.scans // 2) * self.submap.step
-        return later / max(1, self.every) * self.period
+        """Seconds from a scan's arrival to its keyframe: a centred submap waits for its last scan
+        (``findernet.submap.scans_after``), ``every`` scans per ``period``; 0 for trailing ones."""
+        return scans_after(self.submap) / max(1, self.every) * self.period
 
 
 class Agent:
