@@ -22,6 +22,7 @@ from findernet.train.descriptor import DescriptorTrainConfig
 # with the calibration sets below) differs from theirs (a test).
 _BLOCKS = {"blocks": 3, "block_size": (40.0, 70.0)}
 _DRONE_BLOCKS = {"blocks": 3, "block_size": (45.0, 60.0)}
+_LOW_FLIGHT = {"altitude": (3.0, 12.0), "max_tilt_deg": 35.0}  # 3-12 m at +-35 deg
 _DRONE_SUBMAP = dict(scans=20, step=2, centred=True, drift=0.01, yaw_drift_deg_per_m=0.02, scale_drift=0.01)
 RECIPE_SEQUENCES = [
     ("corpus_town_hdl64", dict(world="town", sensor="hdl64", frames=400, seed=301, world_options=_BLOCKS)),
@@ -114,7 +115,7 @@ RECIPE_SEQUENCES = [
             frames=250,
             seed=312,
             world_options=_DRONE_BLOCKS,
-            trajectory_options={"altitude": (3.0, 12.0), "max_tilt_deg": 35.0},
+            trajectory_options=_LOW_FLIGHT,
         ),
     ),
     (
@@ -159,7 +160,7 @@ RECIPE_PLATFORM_SEQUENCES = [
             seed=316,
             imu_noise_deg=0.5,
             world_options=_DRONE_BLOCKS,
-            trajectory_options={"altitude": (3.0, 12.0), "max_tilt_deg": 35.0},
+            trajectory_options=_LOW_FLIGHT,
             submap=_DRONE_SUBMAP,
         ),
     ),
