@@ -30,10 +30,13 @@ def _session(port: int) -> zenoh.Session:
     return zenoh.open(zenoh_config(listen=(), connect=(ENDPOINT.format(port),)))
 
 
-def _wait_for_answer(session, key: str) -> None:
+def _wait_for_answer(session, key: str) -> list:
+    """The replies to a get on ``key``, asked again until one answers (up to 60 s: a loaded machine can take longer
+    than one get's timeout)."""
     deadline = time.monotonic() + 60
-    while not [r for r in session.get(key, timeout=2.0) if r.ok is not None]:
+    while not (answers := [r.ok for r in session.get(key, timeout=5.0) if r.ok is not None]):
         assert time.monotonic() < deadline, f"nobody answered {key}"
+    return answers
 
 
 def _ids(events, robot: str) -> list[int]:
@@ -103,7 +106,7 @@ def test_signed_exchange_refuses_forgeries_and_serves_the_genuine_peer(
             lambda q: q.reply("findernet/A/manifest", fake, attachment=forger.sign("findernet/A/manifest", fake)),
         )
         _wait_for_answer(session, "findernet/B/manifest")
-        (reply,) = [r.ok for r in session.get("findernet/A/keyframes/*?ids=3", timeout=5.0) if r.ok is not None]
+        (reply,) = _wait_for_answer(session, "findernet/A/keyframes/*?ids=3")
         real_message, real_signature = reply.payload.to_bytes(), reply.attachment.to_bytes()
         forged = {100: None, 101: "F", 102: "replay"}
         for keyframe_id, how in forged.items():
@@ -128,7 +131,7 @@ def test_signed_exchange_refuses_forgeries_and_serves_the_genuine_peer(
             ],
             what="the fake manifest refused",
         )
-        (reply,) = [r.ok for r in session.get("findernet/B/loops", timeout=5.0) if r.ok is not None]
+        (reply,) = _wait_for_answer(session, "findernet/B/loops")
         load_trust(trust).verify("B", "findernet/B/loops", reply.payload.to_bytes(), reply.attachment.to_bytes())
         manifest.undeclare()
         token.undeclare()
