@@ -1,7 +1,7 @@
 """Latency and top-1 of the inter-robot detector settings against the single-robot ones, one database.
 
-    python benchmarks/inter_robot.py --world W [--submap-scans 20 --submap-step 2] [--queries 30]
-                                     [--threads 1] [--out result.json]
+    python benchmarks/inter_robot.py --world W [--submap-scans 20 --submap-step 2 [--submap-centred]]
+                                     [--queries 30] [--threads 1] [--out result.json]
 
 W is a two-robot world (``findernet simulate --trajectory multi --robots 2 ... --out W``). Robot A's
 keyframes go through the wire into a place database, as an agent receives them; every k-th of robot B's
@@ -57,13 +57,16 @@ def main(argv=None) -> int:
     parser.add_argument("--world", type=Path, required=True, help="two-robot world with robot_a/ and robot_b/")
     parser.add_argument("--submap-scans", type=int, default=1, help="scans merged per keyframe (default 1)")
     parser.add_argument("--submap-step", type=int, default=1, help="scans between merged ones (default 1)")
+    parser.add_argument(
+        "--submap-centred", action="store_true", help="merge the scans around each keyframe's (findernet.submap)"
+    )
     parser.add_argument("--queries", type=int, default=30, help="robot B keyframes queried (default 30)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     parser.add_argument("--out", type=Path, default=None, help="also write the results as JSON")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
-        submap = SubmapConfig(args.submap_scans, args.submap_step)
+        submap = SubmapConfig(args.submap_scans, args.submap_step, centred=args.submap_centred)
         model = get_model("cpu")
         database_keyframes, database_positions = robot_keyframes(model, args.world / "robot_a", "A", submap)
         n_b = len(Sequence.open(args.world / "robot_b"))
@@ -87,7 +90,7 @@ def main(argv=None) -> int:
     print(
         f"inter-robot benchmark on {args.world}: database {len(database_keyframes)} keyframes of robot A, "
         f"{len(queries)} queries of robot B ({int(revisit.sum())} with a revisit < {POSITIVE_M:g} m), "
-        f"submap {submap.scans} x {submap.step}, {args.threads} thread(s)"
+        f"submap {submap.scans} x {submap.step}{' centred' * submap.centred}, {args.threads} thread(s)"
     )
     print(
         f"{'setting':<44}{'top_k':>6}{'verified':>9}{'median ms':>10}{'rerank ms':>10}{'verify ms':>10}"
