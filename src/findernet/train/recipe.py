@@ -233,6 +233,12 @@ RECIPE_NOTES = {
 }
 
 
+def recipe_split(platforms: bool = False) -> tuple[list[tuple[str, dict]], tuple[str, dict]]:
+    """(the training sequences, the validation one) as (name, spec) pairs: RECIPE_SEQUENCES without its last, which
+    validates, and with ``platforms`` RECIPE_PLATFORM_SEQUENCES added."""
+    return RECIPE_SEQUENCES[:-1] + (RECIPE_PLATFORM_SEQUENCES if platforms else []), RECIPE_SEQUENCES[-1]
+
+
 def recipe_data(
     data_dir: Path, platforms: bool = False, progress: bool = True
 ) -> tuple[list[TrainingSource], Path, list[Path]]:
@@ -247,10 +253,10 @@ def recipe_data(
             simulate_sequence(data_dir / name, workers=2, progress=progress, **spec)
         return TrainingSource(data_dir / name, submap)
 
-    corpus = [source(name, spec) for name, spec in RECIPE_SEQUENCES]
-    added = [source(name, spec) for name, spec in RECIPE_PLATFORM_SEQUENCES] if platforms else []
+    train, validation = recipe_split(platforms)
+    sources = [source(name, spec) for name, spec in train]
     calibration = [source(name, spec).root for name, spec in RECIPE_CALIBRATION]
-    return corpus[:-1] + added, corpus[-1].root, calibration
+    return sources, source(*validation).root, calibration
 
 
 def model_card(
@@ -271,7 +277,7 @@ def model_card(
     from findernet.runtime import __version__
 
     final = report["metrics"][-1]
-    train = RECIPE_SEQUENCES[:-1] + (RECIPE_PLATFORM_SEQUENCES if platforms else [])
+    train, (validation, validation_spec) = recipe_split(platforms)
     return {
         "name": name,
         "format": "safetensors",
@@ -291,7 +297,7 @@ def model_card(
         "data": {
             "generator": "findernet.sim.simulate_sequence",
             "train": [dict(name=n, **spec) for n, spec in train],
-            "validation": dict(name=RECIPE_SEQUENCES[-1][0], **RECIPE_SEQUENCES[-1][1]),
+            "validation": dict(name=validation, **validation_spec),
             "calibration": [dict(name=n, **spec) for n, spec in RECIPE_CALIBRATION],
             "augmentation": {k: v for k, v in report["train_config"].items() if k.startswith("augment_") and v},
         },
@@ -307,10 +313,10 @@ def model_card(
         "notes": RECIPE_NOTES[name],
         "decoder_offset": {
             "cells": list(config["decoder_offset"]),
-            "measured_on": f"{RECIPE_SEQUENCES[-1][0]} (the recipe's validation sequence), 100 evenly spaced DEMs",
+            "measured_on": f"{validation} (the recipe's validation sequence), 100 evenly spaced DEMs",
             "command": "findernet.train.calibrate_decoder (run by the recipe after training)",
         },
-        "global_descriptor": _descriptor_card(descriptor),
+        "global_descriptor": _descriptor_card(descriptor, validation),
         "detection_threshold": {
             **threshold,
             "measured_on": "the validation sequence and RECIPE_CALIBRATION (simulated, never trained on)",
@@ -319,7 +325,7 @@ def model_card(
     }
 
 
-def _descriptor_card(report: dict | None) -> dict:
+def _descriptor_card(report: dict | None, validation: str) -> dict:
     if report is None:
         return {"kind": "spectrum", "trained": False}
     final = report["metrics"][-1]
@@ -330,7 +336,7 @@ def _descriptor_card(report: dict | None) -> dict:
         "train_frames": report["train_frames"],
         "wall_s": round(report["wall_s"], 1),
         "validation": {
-            "sequence": RECIPE_SEQUENCES[-1][0],
+            "sequence": validation,
             "protocol": "candidate recall@k: a true place < 4 m among the k most similar earlier scans "
             f"more than {report['descriptor_config']['val_exclusion']} frames away",
             "learned": {k: v for k, v in final.items() if k.startswith("recall_at_") or k == "n_revisits"},
