@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 # Against a larger map (that flight's 300 keyframes + 2,998 of ten other flights) the head's ranking is what keeps
 # this setting working: P1 AP 0.906, against 0.447 with the hand-made descriptor on the same latents.
 # Centred submaps help the descriptor on some worlds (that flight: recall@10 1.000) but not on all: at 10 / 3 P1 AP
-# on development pairs 10-16 is 0.25-1.00, 0.250 on pair 13, where this setting gets 0.779 (README).
+# on development pairs 10-16 is 0.25-1.00, the 0.250 of pair 13 against 0.779 with this setting (README).
 # The learned distance is no loop test for drones (it was trained on cars); the verification score is:
 # 0.75 keeps every detected loop correct on a held-out two-drone flight (simulate --trajectory multi
 # --robots 2 --platforms drone,drone --drone-altitude 3,12 --drone-tilt 30 --frames 300 --seed 6).
