@@ -10,6 +10,7 @@ import pytest
 
 from findernet.closure import (
     ClosureConfig,
+    DemReference,
     close,
     close_inputs,
     close_scans,
@@ -197,6 +198,52 @@ def test_fourier_mellin_respects_the_yaw_prior(world):
     assert abs(np.degrees(wrap_angle(2 * (guided - np.radians(70)))) / 2) < 1.0
     wrong = fourier_mellin_yaw(*spectra, config, prior=np.radians(0))
     assert abs(np.degrees(wrap_angle(2 * wrong)) / 2) <= config.yaw_window_deg + 0.5
+
+
+def test_reference_registration_equals_the_reference_formulas(world):
+    """DemReference (detection's query registered to many candidates) shortcuts two steps: the half-turned
+    candidate's spectrum from the conjugate, the log-polar spectrum by a sparse sampler. Both equal the direct
+    computation, and every candidate registers as register_dems registers it."""
+    from scipy import ndimage
+
+    from findernet.closure import registration
+    from findernet.dem import dem_from_points
+
+    _, dem_a = dem_from_points(observe(world, POSE_A, 1), GRID)
+    dems = [dem_from_points(observe(world, sensor_pose(0, 0, yaw, 1.0, -2.0), 2), GRID)[1] for yaw in (20, 160)]
+    heights = dems[0].heights.astype(np.float64)
+    spectrum = registration._spectrum(heights)
+    assert np.allclose(registration._half_turned(spectrum), registration._spectrum(heights[::-1, ::-1]), atol=1e-9)
+    config = ClosureConfig()
+    sampler, shape = registration._polar_sampler(200, config.angle_bins, (0.1, 0.2))
+    bins = shape[1]
+    radii = np.linspace(0.1 * 100, 0.2 * 100, bins)
+    angles = np.arange(config.angle_bins) * np.pi / config.angle_bins
+    coords = np.stack([100 + np.cos(angles)[:, None] * radii, np.sin(angles)[:, None] * radii])
+    magnitude = np.log1p(np.abs(np.fft.fftshift(spectrum, axes=0)))
+    direct = ndimage.map_coordinates(magnitude, coords, order=1)
+    assert np.allclose((sampler @ np.log1p(np.abs(spectrum)).ravel()).reshape(shape), direct, atol=1e-12)
+    reference = DemReference(dem_a, config)
+    for dem in dems:
+        one, many = register_dems(dem_a, dem, yaw_prior=0.3, config=config), reference.register(dem, yaw_prior=0.3)
+        assert np.allclose([one.yaw, *one.translation, one.fitness, one.psr], [many.yaw, *many.translation,
+                           many.fitness, many.psr])  # fmt: skip
+
+
+@pytest.mark.parametrize("yaw, shift", [(0.7, (3.3, -7.1)), (0.0, (2.5, -1.5)), (np.pi / 2, (0.5, 0.0))])
+def test_rotate_dem_equals_scipy_map_coordinates(yaw, shift):
+    """Bilinear and nearest-cell resampling (with exact half-cell ties) as scipy's constant mode does them."""
+    from scipy import ndimage
+
+    from findernet.closure.registration import _rotation_coords
+
+    heights = np.random.default_rng(0).random((200, 200))
+    coords = _rotation_coords(200, yaw, shift)
+    for order, fill in ((0, -1.0), (1, 0.0), (1, -1.0)):
+        expected = ndimage.map_coordinates(heights, coords, order=order, mode="constant", cval=fill)
+        assert np.allclose(rotate_dem(heights, yaw, shift, fill, order), expected, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="order"):
+        rotate_dem(heights, yaw, shift, order=3)
 
 
 def test_partial_overlap_degrades_gracefully(world):

@@ -10,7 +10,8 @@ import torch
 from torch.nn import functional as F
 from town import dem_at, sensor_pose, yaw_of
 
-from findernet.models.dyt import YawTransformer, cyclic_correlation, rotate
+from findernet.models.autoencoder import MaxPool2x2
+from findernet.models.dyt import YawTransformer, cyclic_correlation, hann_disc, magnitude_spectrum, rotate
 
 SIZE, RESOLUTION = 200, 0.25  # the cpu DEM; latents are 4x max-pooled: 50 x 50 at 1 m
 
@@ -77,6 +78,28 @@ def test_rotate_is_a_quarter_turn_permutation():
     # out(p) = in(Rz(90) p): out(x, y) = in(-y, x); with row ~ x, col ~ y: out[r, c] = in[3 - c, r]
     expected = image[0, 0].flip(0).T
     assert torch.allclose(rotate(image, torch.tensor([math.pi / 2]))[0, 0], expected, atol=1e-5)
+
+
+def test_a_half_turn_is_the_grid_reversed():
+    """DYT takes its flipped yaw candidates by reversing the rotated latents, not by resampling them again."""
+    latents, yaw = torch.randn(5, 4, 50, 50), torch.tensor([-3.0, -1.2, 0.0, 0.4, 2.9])
+    turned = rotate(latents, torch.remainder(yaw, 2 * math.pi) - math.pi)
+    assert torch.allclose(turned, rotate(latents, yaw).flip(-2, -1), atol=1e-4)
+
+
+def test_inference_spectrum_and_pooling_equal_the_autograd_ones():
+    """The fast paths taken without autograd (numpy's complex magnitude, strided max-pooling) give the autograd
+    paths' numbers, and the spectrum is the shifted |FFT2| of the zero-padded windowed latent."""
+    latents, window = torch.rand(3, 4, 50, 50), hann_disc(50)
+    reference = torch.fft.fftshift(torch.fft.fft2(latents * window, s=(100, 100)).abs(), dim=(-2, -1))
+    with torch.no_grad():
+        fast = magnitude_spectrum(latents, window, log=True)
+    slow = magnitude_spectrum(latents.requires_grad_(), window, log=True)
+    assert torch.allclose(fast, slow, atol=1e-4) and torch.allclose(fast, torch.log1p(reference), atol=1e-4)
+    for shape in ((2, 16, 200, 200), (1, 4, 51, 49)):  # odd sides drop their last row / column
+        images = torch.randn(shape)
+        with torch.no_grad():
+            assert torch.equal(MaxPool2x2()(images), F.max_pool2d(images, 2))
 
 
 def test_fft_correlation_equals_concatenated_sliding_product():

@@ -29,6 +29,7 @@ from findernet.closure.pipeline import (
     refine_closure,
 )
 from findernet.closure.registration import (
+    DemReference,
     dem_fitness,
     fourier_mellin_yaw,
     phase_correlate,
@@ -41,6 +42,7 @@ from findernet.closure.registration import (
 __all__ = [
     "ClosureConfig",
     "ClosureInput",
+    "DemReference",
     "DemRegistration",
     "IcpCloud",
     "LoopClosure",

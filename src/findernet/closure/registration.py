@@ -11,7 +11,9 @@ from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
-from scipy import fft, ndimage
+import torch
+from scipy import fft, ndimage, sparse
+from torch.nn import functional as F
 
 from findernet.closure.config import ClosureConfig, DemRegistration
 from findernet.errors import ClosureError
@@ -25,16 +27,31 @@ def _hann(size: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=8)
-def _polar_grid(size: int, angle_bins: int, band: tuple[float, float]) -> tuple[np.ndarray, int]:
-    """Sampling coordinates (2 x A x R) on angles [0, pi) and the band's radii of a half (rfft2) spectrum
-    whose rows are fftshift-ed: angles in [0, pi) need only the non-negative column frequencies."""
+def _polar_sampler(size: int, angle_bins: int, band: tuple[float, float]) -> tuple[sparse.csr_matrix, tuple[int, int]]:
+    """Bilinear sampling (a sparse matrix over the flattened half spectrum) on angles [0, pi) and the band's radii
+    of a half (rfft2) spectrum, rows taken as if fftshift-ed: angles in [0, pi) need only the non-negative column
+    frequencies; returns it and the (angles, radii) shape. The same numbers as map_coordinates(order=1) on the
+    shifted spectrum, without its per-call set-up."""
     nyquist = size / 2.0
     radial_bins = max(8, int(round((band[1] - band[0]) * nyquist)))
     radii = np.linspace(band[0] * nyquist, band[1] * nyquist, radial_bins)
     angles = np.arange(angle_bins) * np.pi / angle_bins
-    rows = size // 2 + np.cos(angles)[:, None] * radii[None, :]
-    cols = np.sin(angles)[:, None] * radii[None, :]
-    return np.stack([rows, cols]), radial_bins
+    rows = (size // 2 + np.cos(angles)[:, None] * radii[None, :]).ravel()
+    cols = (np.sin(angles)[:, None] * radii[None, :]).ravel()
+    top, left = np.floor(rows).astype(np.int64), np.floor(cols).astype(np.int64)
+    down, right = rows - top, cols - left
+    width = size // 2 + 1
+    sample, index, weight = [], [], []
+    corners = ((0, 0, (1 - down) * (1 - right)), (1, 0, down * (1 - right)), (0, 1, (1 - down) * right))
+    for dr, dc, w in (*corners, (1, 1, down * right)):
+        r, c = top + dr, left + dc
+        inside = (r >= 0) & (r < size) & (c >= 0) & (c < width)  # outside the grid: zero, as mode="constant"
+        sample.append(np.nonzero(inside)[0])
+        index.append(((r[inside] - size // 2) % size) * width + c[inside])  # the fftshift of the rows
+        weight.append(w[inside])
+    return sparse.csr_matrix(
+        (np.concatenate(weight), (np.concatenate(sample), np.concatenate(index))), shape=(len(rows), size * width)
+    ), (angle_bins, radial_bins)
 
 
 def _rotation_coords(size: int, yaw: float, shift=(0.0, 0.0)) -> np.ndarray:
@@ -48,19 +65,33 @@ def _rotation_coords(size: int, yaw: float, shift=(0.0, 0.0)) -> np.ndarray:
 
 
 def rotate_dem(heights: np.ndarray, yaw: float, shift=(0.0, 0.0), fill: float = 0.0, order: int = 1) -> np.ndarray:
-    """B'(p) = B(Rz(-yaw)(p - shift)) about the grid centre: b's DEM seen in a's canonical frame."""
-    coords = _rotation_coords(heights.shape[0], yaw, shift)
-    return ndimage.map_coordinates(heights, coords, order=order, mode="constant", cval=fill)
+    """B'(p) = B(Rz(-yaw)(p - shift)) about the grid centre: b's DEM seen in a's canonical frame.
+
+    ``order`` 0 (nearest cell) or 1 (bilinear); cells whose source lies beyond the grid's outer cell centres get
+    ``fill``. The numbers of ``scipy.ndimage.map_coordinates(order=order, mode="constant")``, 2-4x faster: its
+    spline machinery is slow for these two orders.
+    """
+    if order not in (0, 1):
+        raise ValueError(f"rotate_dem: order must be 0 or 1, got {order}")
+    size = heights.shape[0]
+    coords = _rotation_coords(size, yaw, shift)
+    inside = ((coords >= 0) & (coords <= size - 1)).all(axis=0)
+    if order == 0:
+        rows, cols = np.clip(np.floor(coords + 0.5).astype(np.intp), 0, size - 1)  # halves round up, as scipy's
+        return np.where(inside, heights[rows, cols], fill)
+    image = torch.tensor(heights, dtype=torch.float64)[None, None]
+    grid = torch.from_numpy(np.moveaxis(coords[::-1], 0, -1) * (2.0 / size) + (1.0 / size - 1.0))[None]  # (col, row)
+    sampled = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return np.where(inside, sampled[0, 0].numpy(), fill)
 
 
 def _log_polar_spectrum(spectrum: np.ndarray, config: ClosureConfig) -> np.ndarray:
     """log(1 + |F|) of a (windowed) DEM spectrum on the polar grid, each ring made zero-mean."""
-    magnitude = np.log1p(np.abs(fft.fftshift(spectrum, axes=0)))
     low, high = config.spectrum_band
     if config.frequency_limit is not None:
         high = min(high, config.frequency_limit)
-    coords, _ = _polar_grid(spectrum.shape[0], config.angle_bins, (low, high))
-    polar = ndimage.map_coordinates(magnitude, coords, order=1)
+    sampler, shape = _polar_sampler(spectrum.shape[0], config.angle_bins, (low, high))
+    polar = (sampler @ np.log1p(np.abs(spectrum)).ravel()).reshape(shape)
     polar -= polar.mean(axis=0, keepdims=True)
     return polar
 
@@ -81,8 +112,11 @@ def fourier_mellin_yaw(
     |F_A|(k) = |F_B|(Rz(-yaw) k) whatever t is, so the yaw is the cyclic lag that best correlates
     the two polar spectra along the angle axis. A prior restricts the lag to yaw_window_deg around it.
     """
-    polar_a = _log_polar_spectrum(spectrum_a, config)
-    polar_b = _log_polar_spectrum(spectrum_b, config)
+    return _polar_yaw(_log_polar_spectrum(spectrum_a, config), _log_polar_spectrum(spectrum_b, config), config, prior)
+
+
+def _polar_yaw(polar_a: np.ndarray, polar_b: np.ndarray, config: ClosureConfig, prior: float | None) -> float:
+    """fourier_mellin_yaw on the two log-polar spectra."""
     cross = fft.fft(polar_a, axis=0) * np.conj(fft.fft(polar_b, axis=0))
     score = fft.ifft(cross.sum(axis=1)).real
     bins = config.angle_bins
@@ -99,6 +133,19 @@ def fourier_mellin_yaw(
 def _spectrum(heights: np.ndarray) -> np.ndarray:
     """Half (rfft2) spectrum of the Hann-windowed DEM (the window tames the wrap-around of the FFT)."""
     return fft.rfft2(heights * _hann(heights.shape[0]))
+
+
+@lru_cache(maxsize=8)
+def _half_turn_phase(size: int) -> np.ndarray:
+    """exp(2 pi i (k_row + k_col) / size) over a half spectrum: see ``_half_turned``."""
+    rows, cols = np.arange(size), np.arange(size // 2 + 1)
+    return np.exp(2j * np.pi * (rows[:, None] + cols[None, :]) / size)
+
+
+def _half_turned(spectrum: np.ndarray) -> np.ndarray:
+    """``_spectrum(heights[::-1, ::-1])`` from ``_spectrum(heights)``: a real image reversed along both axes has the
+    conjugate spectrum times a phase (the Hann window is symmetric), no second FFT."""
+    return _half_turn_phase(spectrum.shape[0]) * np.conj(spectrum)
 
 
 @lru_cache(maxsize=8)
@@ -119,8 +166,8 @@ def _normalized_cross_power(spectrum_a: np.ndarray, spectrum_b: np.ndarray, limi
 def _upsampled_peak(cross: np.ndarray, coarse: np.ndarray, upsample: int) -> tuple[np.ndarray, float]:
     """Refine an integer correlation peak: the inverse DFT on a 1/upsample grid around it, then a parabola.
 
-    The products use numpy's own loops (einsum, optimize=False), not BLAS: a multi-threaded BLAS on a
-    busy 2-core machine made this 1 ms step take ~100 ms.
+    The products are torch's, not numpy's: numpy's BLAS, multi-threaded on a busy 2-core machine, made this
+    step take ~100 ms, and numpy's own loops (einsum) 1.3 ms against torch's 0.13 ms on one thread.
     """
     n = m = cross.shape[0]  # a half spectrum of a square grid
     span = int(np.ceil(1.5 * upsample)) | 1  # odd, so that the coarse peak is a sample
@@ -132,8 +179,8 @@ def _upsampled_peak(cross: np.ndarray, coarse: np.ndarray, upsample: int) -> tup
         weights[-1] = 1.0  # ... except the zero and Nyquist columns
     kernel_r = np.exp(2j * np.pi * np.outer(rows, np.fft.fftfreq(n)))
     kernel_c = weights[:, None] * np.exp(2j * np.pi * np.outer(np.fft.rfftfreq(m), cols))
-    partial = np.einsum("ij,jk->ik", kernel_r, cross, optimize=False)
-    local = np.einsum("ij,jk->ik", partial, kernel_c, optimize=False).real / (n * m)
+    product = torch.from_numpy(kernel_r) @ torch.from_numpy(np.ascontiguousarray(cross)) @ torch.from_numpy(kernel_c)
+    local = product.real.numpy() / (n * m)
     r, c = np.unravel_index(int(np.argmax(local)), local.shape)
     dr = _parabola_offset(local[r - 1, c], local[r, c], local[r + 1, c]) if 0 < r < span - 1 else 0.0
     dc = _parabola_offset(local[r, c - 1], local[r, c], local[r, c + 1]) if 0 < c < span - 1 else 0.0
@@ -205,6 +252,45 @@ def _heights(dem, name: str) -> tuple[np.ndarray, float | None]:
     return heights, getattr(dem, "resolution", None)
 
 
+class DemReference:
+    """A DEM that others are registered to, checked and its spectra computed once: detection's verification
+    registers each query's DEM to several candidates."""
+
+    def __init__(self, dem, config: ClosureConfig = ClosureConfig()):
+        self.heights, self.resolution = _heights(dem, "dem_a")
+        self.config = config
+        self.spectrum = _spectrum(self.heights)
+        self.polar = _log_polar_spectrum(self.spectrum, config)
+
+    def register(
+        self, dem_b, resolution: float | None = None, yaw_prior: float | None = None, decoder_offset=(0.0, 0.0)
+    ) -> DemRegistration:
+        """``register_dems(reference DEM, dem_b, ...)``."""
+        a, res_a, config = self.heights, self.resolution, self.config
+        b, res_b = _heights(dem_b, "dem_b")
+        if a.shape != b.shape:
+            raise ClosureError(f"DEM grids differ: dem_a is {a.shape}, dem_b is {b.shape}")
+        resolution = resolution if resolution is not None else res_a if res_a is not None else res_b
+        if resolution is None or resolution <= 0:
+            raise ClosureError("DEM resolution unknown: pass DEM objects or resolution= (metres per cell)")
+        if res_a is not None and res_b is not None and not np.isclose(res_a, res_b):
+            raise ClosureError(f"DEM resolutions differ: {res_a} m vs {res_b} m per cell")
+
+        yaw = _polar_yaw(self.polar, _log_polar_spectrum(_spectrum(b), config), config, yaw_prior)
+        rotated = _spectrum(rotate_dem(b, yaw))
+        best = None
+        for theta, candidate in ((yaw, rotated), (yaw + np.pi, _half_turned(rotated))):  # 180 deg about the centre
+            cross = _normalized_cross_power(self.spectrum, candidate, config.frequency_limit)
+            peak, height, psr = _correlation_peak(cross)
+            if best is None or height > best[0]:
+                best = (height, theta, cross, peak, psr)
+        _, yaw, cross, peak, psr = best
+        shift, height = _upsampled_peak(cross, peak, config.upsample)
+        fitness = dem_fitness(a, b, yaw, shift, config)
+        registration = DemRegistration(float(wrap_angle(yaw)), shift * resolution, height, fitness, psr)
+        return undo_decoder_offset(registration, decoder_offset, resolution) if any(decoder_offset) else registration
+
+
 def register_dems(
     dem_a,
     dem_b,
@@ -218,30 +304,7 @@ def register_dems(
     DEMs are ``findernet.dem.DEM`` objects or H x W arrays (raw or decoded; then ``resolution`` is needed).
     ``decoder_offset`` (cells) is the displacement a decoder left in both decoded DEMs, undone here.
     """
-    a, res_a = _heights(dem_a, "dem_a")
-    b, res_b = _heights(dem_b, "dem_b")
-    if a.shape != b.shape:
-        raise ClosureError(f"DEM grids differ: dem_a is {a.shape}, dem_b is {b.shape}")
-    resolution = resolution if resolution is not None else res_a if res_a is not None else res_b
-    if resolution is None or resolution <= 0:
-        raise ClosureError("DEM resolution unknown: pass DEM objects or resolution= (metres per cell)")
-    if res_a is not None and res_b is not None and not np.isclose(res_a, res_b):
-        raise ClosureError(f"DEM resolutions differ: {res_a} m vs {res_b} m per cell")
-
-    spectrum_a = _spectrum(a)
-    yaw = fourier_mellin_yaw(spectrum_a, _spectrum(b), config, yaw_prior)
-    rotated = rotate_dem(b, yaw)
-    best = None
-    for theta, candidate in ((yaw, rotated), (yaw + np.pi, rotated[::-1, ::-1])):  # flip = 180 deg about the centre
-        cross = _normalized_cross_power(spectrum_a, _spectrum(candidate), config.frequency_limit)
-        peak, height, psr = _correlation_peak(cross)
-        if best is None or height > best[0]:
-            best = (height, theta, cross, peak, psr)
-    _, yaw, cross, peak, psr = best
-    shift, height = _upsampled_peak(cross, peak, config.upsample)
-    fitness = dem_fitness(a, b, yaw, shift, config)
-    registration = DemRegistration(float(wrap_angle(yaw)), shift * resolution, height, fitness, psr)
-    return undo_decoder_offset(registration, decoder_offset, resolution) if any(decoder_offset) else registration
+    return DemReference(dem_a, config).register(dem_b, resolution, yaw_prior, decoder_offset)
 
 
 def registration_verified(registration: DemRegistration, config: ClosureConfig) -> bool:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from findernet.closure import ClosureConfig, register_dems, registration_verified
+from findernet.closure import ClosureConfig, DemReference, registration_verified
 from findernet.detect.config import DetectionConfig
 from findernet.errors import (
     ClosureError,
@@ -41,10 +41,14 @@ def verify_candidates(model, query_latent, candidate_latents, yaws, config: Clos
             [np.asarray(query_latent, dtype=np.float32)[None], np.asarray(candidate_latents, dtype=np.float32)]
         ),
     )
+    try:
+        reference = DemReference(dems[0], config)
+    except ClosureError:  # an empty query DEM verifies nothing
+        return [Verification(0.0, 0.0, 0.0, False) for _ in yaws]
     results = []
     for dem, yaw in zip(dems[1:], yaws, strict=True):
         try:
-            registration = register_dems(dems[0], dem, model.config.dem.resolution, float(yaw), config)
+            registration = reference.register(dem, model.config.dem.resolution, float(yaw))
         except ClosureError:
             results.append(Verification(0.0, 0.0, 0.0, False))
             continue

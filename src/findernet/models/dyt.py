@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -59,11 +60,17 @@ def to_polar(images: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
 
 
 def rotate(latents: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
-    """Resample latents into a frame rotated by -yaw: out(p) = in(Rz(yaw) p) (differentiable in yaw)."""
-    cos, sin = torch.cos(yaw), torch.sin(yaw)
-    zero = torch.zeros_like(cos)
-    theta = torch.stack([torch.stack([cos, sin, zero], -1), torch.stack([-sin, cos, zero], -1)], -2)
-    grid = F.affine_grid(theta.to(latents.dtype), list(latents.shape), align_corners=False)
+    """Resample latents into a frame rotated by -yaw: out(p) = in(Rz(yaw) p) (differentiable in yaw).
+
+    The sampling grid is affine_grid's (align_corners=False) for [[cos, sin, 0], [-sin, cos, 0]], written out
+    with broadcasting: affine_grid's batched 3 x 2 matrix product cost as much as the resampling itself.
+    """
+    height, width = latents.shape[-2:]
+    u = (torch.arange(width, device=latents.device, dtype=latents.dtype) * 2 + 1) / width - 1
+    v = ((torch.arange(height, device=latents.device, dtype=latents.dtype) * 2 + 1) / height - 1)[:, None]
+    cos = torch.cos(yaw).to(latents.dtype)[:, None, None]
+    sin = torch.sin(yaw).to(latents.dtype)[:, None, None]
+    grid = torch.stack([cos * u + sin * v, cos * v - sin * u], dim=-1)
     return F.grid_sample(latents, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
@@ -126,14 +133,27 @@ def hann_disc(size: int) -> torch.Tensor:
     return (0.5 * (1 + torch.cos(math.pi * radius.clamp(max=1.0)))).float()
 
 
+def _checkerboard(size: int, device, dtype) -> torch.Tensor:
+    """(-1)^(row + col): multiplying an image by it moves its DFT by half the (even) padded size, which is
+    fftshift without the copy."""
+    index = torch.arange(size, device=device)
+    return (1 - 2 * ((index[:, None] + index[None, :]) % 2)).to(dtype)
+
+
 def magnitude_spectrum(latents: torch.Tensor, window: torch.Tensor, pad: int = 2, log: bool = False):
     """|FFT2| of the windowed latents zero-padded to ``pad`` times their size (a finer frequency grid
-    for the polar resampling), DC at index (n // 2, n // 2); log=True gives log(1 + |FFT2|)."""
+    for the polar resampling), DC at index (n // 2, n // 2); log=True gives log(1 + |FFT2|).
+
+    Without autograd on the CPU the magnitude is numpy's: torch's complex abs is ~10x slower there.
+    """
     size = latents.shape[-1] * pad
-    spectrum = torch.fft.fft2(latents * window.to(latents.device, latents.dtype), s=(size, size)).abs()
-    if log:
-        spectrum = torch.log1p(spectrum)
-    return torch.fft.fftshift(spectrum, dim=(-2, -1))
+    window = window.to(latents.device, latents.dtype) * _checkerboard(latents.shape[-1], latents.device, latents.dtype)
+    spectrum = torch.fft.fft2(latents * window, s=(size, size))
+    if spectrum.requires_grad or spectrum.device.type != "cpu":
+        spectrum = spectrum.abs()
+    else:
+        spectrum = torch.from_numpy(np.abs(spectrum.numpy()))
+    return torch.log1p(spectrum) if log else spectrum
 
 
 def correlation_peak(a: torch.Tensor, b: torch.Tensor, whitening: float = 0.5) -> torch.Tensor:
@@ -190,10 +210,12 @@ class YawTransformer(nn.Module):
         # The magnitude spectrum ties psi with psi + 180 deg, and grid-aligned scenes give a second peak
         # near psi + 90 deg: refine the two best peaks, and let the translation search pick among them and flips.
         other, _ = soft_argmax(corr, self.window, second_peak(corr, corr.argmax(dim=-1), 2 * self.window + 1))
+        # A half-turn about the grid centre is the grid reversed: the flips need no resampling.
         flipped = [torch.remainder(y, 2 * math.pi) - math.pi for y in (yaw, other)]
         candidates = torch.stack([yaw, flipped[0], other, flipped[1]])  # 4 x B
         count, batch = candidates.shape
-        rotated = rotate(latent_a.repeat(count, 1, 1, 1), candidates.reshape(-1))
+        turned = rotate(latent_a.repeat(2, 1, 1, 1), torch.cat([yaw, other])).unflatten(0, (2, batch))
+        rotated = torch.stack([turned[0], turned[0].flip(-2, -1), turned[1], turned[1].flip(-2, -1)]).flatten(0, 1)
         score = correlation_peak(rotated.reshape(count, *latent_a.shape), latent_b)
         pick = score.argmax(dim=0) * batch + torch.arange(batch, device=score.device)
         return candidates.reshape(-1)[pick], rotated.index_select(0, pick), probabilities
