@@ -10,7 +10,7 @@ import torch
 from torch.nn import functional as F
 from town import dem_at, sensor_pose, yaw_of
 
-from findernet.models.autoencoder import MaxPool2x2
+from findernet.models.autoencoder import ConvTranspose2x2, MaxPool2x2
 from findernet.models.dyt import YawTransformer, cyclic_correlation, hann_disc, magnitude_spectrum, rotate
 
 SIZE, RESOLUTION = 200, 0.25  # the cpu DEM; latents are 4x max-pooled: 50 x 50 at 1 m
@@ -87,9 +87,10 @@ def test_a_half_turn_is_the_grid_reversed():
     assert torch.allclose(turned, rotate(latents, yaw).flip(-2, -1), atol=1e-4)
 
 
-def test_inference_spectrum_and_pooling_equal_the_autograd_ones():
-    """The fast paths taken without autograd (numpy's complex magnitude, strided max-pooling) give the autograd
-    paths' numbers, and the spectrum is the shifted |FFT2| of the zero-padded windowed latent."""
+def test_inference_fast_paths_equal_the_autograd_ones():
+    """The fast paths taken without autograd (numpy's complex magnitude, strided max-pooling, the transposed
+    convolution as a pixel shuffle) give the autograd paths' numbers; the spectrum is the shifted |FFT2| of the
+    zero-padded windowed latent."""
     latents, window = torch.rand(3, 4, 50, 50), hann_disc(50)
     reference = torch.fft.fftshift(torch.fft.fft2(latents * window, s=(100, 100)).abs(), dim=(-2, -1))
     with torch.no_grad():
@@ -100,6 +101,12 @@ def test_inference_spectrum_and_pooling_equal_the_autograd_ones():
         images = torch.randn(shape)
         with torch.no_grad():
             assert torch.equal(MaxPool2x2()(images), F.max_pool2d(images, 2))
+    for channels in ((4, 16), (16, 1)):  # the decoder's two layers
+        layer, images = ConvTranspose2x2(*channels), torch.randn(3, channels[0], 25, 31)
+        with torch.no_grad():
+            assert torch.allclose(
+                layer(images), F.conv_transpose2d(images, layer.weight, layer.bias, stride=2), atol=1e-5
+            )
 
 
 def test_fft_correlation_equals_concatenated_sliding_product():
