@@ -184,7 +184,7 @@ class FinderNetMethod(DetectionMethod):
     registration (``Verification.score``). ``findernet-network`` is the network alone."""
 
     name = "findernet"
-    batch_pairs = 64
+    batch_pairs = 16  # pairs per network pass: 2.5 ms a pair on one CPU thread, 3.4-5.3 ms in passes of 64
 
     def __init__(self, options: MethodOptions, verify: int | None = None):
         from findernet.closure import ClosureConfig, decoded_config

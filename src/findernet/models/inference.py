@@ -8,8 +8,11 @@ import torch
 from findernet.models.finder import FinderNet
 
 
-def encode_dems(model: FinderNet, dems, batch_size: int = 32) -> np.ndarray:
-    """Encode DEM objects (or H x W arrays) to latents: float32 numpy array B x C x h x w."""
+def encode_dems(model: FinderNet, dems, batch_size: int = 4) -> np.ndarray:
+    """Encode DEM objects (or H x W arrays) to latents: float32 numpy array B x C x h x w.
+
+    Small batches are faster on a CPU: 200 x 200 DEMs took 3.0 ms each in batches of 4, 7.5 ms in batches of 32
+    (whose 80 MB first-layer output falls out of cache), one thread."""
     out = []
     with torch.no_grad():
         for start in range(0, len(dems), batch_size):
@@ -22,10 +25,15 @@ def encode_dems(model: FinderNet, dems, batch_size: int = 32) -> np.ndarray:
     return np.concatenate(out)
 
 
+# Latents per decoder pass, for the same reason as encode_dems' batches: 61 at once took 187 ms on one CPU thread, in
+# passes of 4-8 57-73 ms.
+DECODE_BATCH = 8
+
+
 def decode_latents(model: FinderNet, latents) -> np.ndarray:
     """The DEMs the autoencoder reconstructs from a B x C x h x w batch of latents (numpy or torch):
     float32 heights B x H x W, clamped at 0 like a rasterized DEM."""
     batch = latents if torch.is_tensor(latents) else torch.from_numpy(np.asarray(latents, dtype=np.float32))
     with torch.inference_mode():
-        dems = model.decode(batch.to(model.device))
-    return dems[:, 0].clamp_min(0.0).float().cpu().numpy()
+        dems = [model.decode(part.to(model.device)) for part in batch.split(DECODE_BATCH)]
+    return torch.cat(dems)[:, 0].clamp_min(0.0).float().cpu().numpy()

@@ -95,7 +95,7 @@ def encode_sequences(model, sequences, config: DescriptorTrainConfig):
         for _ in range(config.augmented_copies):
             masks = visibility_masks(len(dems), dems.shape[-1], config.augment_occlusion, config.augment_sparsity)
             copies.append(dems * masks[:, 0])
-        out.append(np.stack([encode_dems(model, c.numpy(), 64).astype(np.float16) for c in copies]))
+        out.append(np.stack([encode_dems(model, c.numpy()).astype(np.float16) for c in copies]))
     return out
 
 

@@ -345,7 +345,7 @@ def _descriptor_card(report: dict | None, validation: str) -> dict:
     }
 
 
-def measure_decoder_offset(model, dems, batch_size: int = 32) -> tuple[float, float]:
+def measure_decoder_offset(model, dems) -> tuple[float, float]:
     """Median shift (cells, row and col) from DEMs to their reconstructions: the decoded DEM holds the
     content of ``dem`` at p displaced by this offset. Registration as on decoded DEMs (low frequencies)."""
     from findernet.closure import ClosureConfig, phase_correlate
@@ -355,7 +355,7 @@ def measure_decoder_offset(model, dems, batch_size: int = 32) -> tuple[float, fl
     heights = [np.asarray(getattr(d, "heights", d), dtype=np.float32) for d in dems]
     if not heights:
         raise ConfigError("measure_decoder_offset needs at least one DEM")
-    decoded = decode_latents(model, encode_dems(model, heights, batch_size))
+    decoded = decode_latents(model, encode_dems(model, heights))
     shifts = [phase_correlate(dec, raw, limit=limit)[0] for raw, dec in zip(heights, decoded, strict=True)]
     return tuple(float(v) for v in np.median(shifts, axis=0))
 
