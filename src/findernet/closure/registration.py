@@ -42,8 +42,8 @@ def _polar_sampler(size: int, angle_bins: int, band: tuple[float, float]) -> tup
     down, right = rows - top, cols - left
     width = size // 2 + 1
     sample, index, weight = [], [], []
-    corners = ((0, 0, (1 - down) * (1 - right)), (1, 0, down * (1 - right)), (0, 1, (1 - down) * right))
-    for dr, dc, w in (*corners, (1, 1, down * right)):
+    for dr, dc in ((0, 0), (1, 0), (0, 1), (1, 1)):  # the four cells round each sample
+        w = (down if dr else 1 - down) * (right if dc else 1 - right)
         r, c = top + dr, left + dc
         inside = (r >= 0) & (r < size) & (c >= 0) & (c < width)  # outside the grid: zero, as mode="constant"
         sample.append(np.nonzero(inside)[0])

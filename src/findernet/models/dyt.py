@@ -147,6 +147,8 @@ def magnitude_spectrum(latents: torch.Tensor, window: torch.Tensor, pad: int = 2
     Without autograd on the CPU the magnitude is numpy's: torch's complex abs is ~10x slower there.
     """
     size = latents.shape[-1] * pad
+    if size % 2:
+        raise ValueError(f"magnitude_spectrum: the padded size must be even (the checkerboard shift), got {size}")
     window = window.to(latents.device, latents.dtype) * _checkerboard(latents.shape[-1], latents.device, latents.dtype)
     spectrum = torch.fft.fft2(latents * window, s=(size, size))
     if spectrum.requires_grad or spectrum.device.type != "cpu":
