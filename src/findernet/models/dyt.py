@@ -215,9 +215,9 @@ class YawTransformer(nn.Module):
         # A half-turn about the grid centre is the grid reversed: the flips need no resampling.
         flipped = [torch.remainder(y, 2 * math.pi) - math.pi for y in (yaw, other)]
         candidates = torch.stack([yaw, flipped[0], other, flipped[1]])  # 4 x B
-        count, batch = candidates.shape
+        batch = candidates.shape[1]
         turned = rotate(latent_a.repeat(2, 1, 1, 1), torch.cat([yaw, other])).unflatten(0, (2, batch))
-        rotated = torch.stack([turned[0], turned[0].flip(-2, -1), turned[1], turned[1].flip(-2, -1)]).flatten(0, 1)
-        score = correlation_peak(rotated.reshape(count, *latent_a.shape), latent_b)
+        rotated = torch.stack([turned[0], turned[0].flip(-2, -1), turned[1], turned[1].flip(-2, -1)])  # 4 x B x ...
+        score = correlation_peak(rotated, latent_b)
         pick = score.argmax(dim=0) * batch + torch.arange(batch, device=score.device)
-        return candidates.reshape(-1)[pick], rotated.index_select(0, pick), probabilities
+        return candidates.reshape(-1)[pick], rotated.flatten(0, 1).index_select(0, pick), probabilities
