@@ -6,9 +6,8 @@
 On a shared machine the speed swings by a quarter over minutes, so two runs of ``query.py`` one after the other can
 show any ratio; here both versions serve the same queries at the same moments, each in its own process (its own
 ``sys.path``: a git worktree's ``src``, say), against copies of the same store (a ``query.py --store-dir`` store).
-Queries are the real scans of ``--scans`` perturbed by ``query.perturbed_scan`` (90 % of the points, 2 cm noise, random
-yaw);
-printed: the per-stage medians of each version and the median per-query ratio NEW / OLD of each stage.
+Queries are the real scans of ``--scans`` perturbed by ``query.perturbed_scan`` (90 % of the points, 2 cm noise, a
+random yaw). Printed: the per-stage medians of each version and the median per-query ratio NEW / OLD of each stage.
 """
 
 from __future__ import annotations
