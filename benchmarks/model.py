@@ -42,7 +42,8 @@ def baseline_ms(repeat: int) -> float:
 
 
 def stage_functions(model: FinderNet, batch: int, reduced: bool = False) -> dict:
-    """{stage: callable} on random inputs of one batch size; ``reduced`` adds the distance CNN in 16-bit floats."""
+    """{stage: callable} on random inputs of one batch size; ``reduced`` adds the distance CNN in 16-bit floats
+    (the literal graph, and the banded inference path in bfloat16)."""
     config = model.config
     size, latent = config.dem.size, config.latent_size
     dems = torch.rand(batch, 1, size, size) * 3
@@ -71,6 +72,8 @@ def stage_functions(model: FinderNet, batch: int, reduced: bool = False) -> dict
         for dtype in (torch.bfloat16, torch.float16):
             cnn, low = copy.deepcopy(model.distance_cnn).to(dtype), volume.to(dtype)
             stages[f"distance_cnn_{str(dtype).removeprefix('torch.')}"] = lambda cnn=cnn, low=low: cnn(low)
+        # what FinderNet.set_precision("bfloat16") runs
+        stages["banded_volume_cnn_bfloat16"] = lambda: model.distance_cnn.from_features(fa, fb, torch.bfloat16)
     return stages
 
 

@@ -1,6 +1,7 @@
 """Query latency and index-stage recall of the loop detector versus database size, against the exact index.
 
-    python benchmarks/query.py [--model cpu|paper] [--weights W] [--sizes 100,10000,100000] [--queries 20]
+    python benchmarks/query.py [--model cpu|paper] [--weights W] [--precision float32|bfloat16]
+                               [--sizes 100,10000,100000] [--queries 20]
                                [--recall-queries 500] [--scans SEQ] [--sequence SEQ --stride 3] [--threads 1]
                                [--seed 0] [--store-dir DIR] [--out result.json]
 
@@ -66,13 +67,13 @@ DEFAULT_SCANS = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti
 def build_model(args) -> tuple[FinderNet, str]:
     """The shipped (or given) weights; a seeded random model when none ship yet (said in the output)."""
     try:
-        return load_model(args.model, weights=args.weights), str(args.weights or "shipped")
+        return load_model(args.model, weights=args.weights, precision=args.precision), str(args.weights or "shipped")
     except CheckpointError as exc:
         if args.weights is not None:
             raise
         torch.manual_seed(0)
         print(f"note: no shipped weights ({exc}); timing a randomly initialized model (seed 0)")
-        return FinderNet(ModelConfig.named(args.model)).eval(), "random-init"
+        return FinderNet(ModelConfig.named(args.model)).eval().set_precision(args.precision), "random-init"
 
 
 def perturbed_scan(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -427,6 +428,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", choices=["cpu", "paper"], default="cpu")
     parser.add_argument("--weights", type=Path, default=None)
+    parser.add_argument(
+        "--precision",
+        choices=["float32", "bfloat16"],
+        default="float32",
+        help="the difference-volume CNN's arithmetic (FinderNet.set_precision)",
+    )
     parser.add_argument("--scans", type=Path, default=DEFAULT_SCANS, help="KITTI-layout folder of real scans")
     parser.add_argument("--sizes", type=lambda s: [int(v) for v in s.split(",")], default=[100, 10000, 100000])
     parser.add_argument("--queries", type=int, default=20)
@@ -482,8 +489,8 @@ def main(argv=None) -> int:
             print(json.dumps(serve_memory(args, model)))
             return 0
         print(
-            f"findernet {__version__}, config {args.model}, weights {weights}, torch threads "
-            f"{torch.get_num_threads()}, top-k {args.top_k}"
+            f"findernet {__version__}, config {args.model}, weights {weights}, precision {args.precision}, "
+            f"torch threads {torch.get_num_threads()}, top-k {args.top_k}"
         )
         with tempfile.TemporaryDirectory() as workdir:
             result = latency_vs_size(args, model, Path(workdir), args.store_dir or Path(workdir))
@@ -583,6 +590,7 @@ def main(argv=None) -> int:
             {
                 "config": args.model,
                 "weights": weights,
+                "precision": args.precision,
                 "findernet_version": __version__,
                 "queries": args.queries,
                 "top_k": args.top_k,

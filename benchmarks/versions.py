@@ -1,13 +1,15 @@
 """Query latency of two versions of the code, in lockstep: each query runs through one, then the other, in turn.
 
     python benchmarks/versions.py --trees OLD/src,NEW/src --store STORE.db [--model cpu|paper] [--queries 96]
-                                  [--scans SEQ]
+                                  [--scans SEQ] [--precisions float32,bfloat16]
 
 On a shared machine the speed swings by a quarter over minutes, so two runs of ``query.py`` one after the other can
 show any ratio; here both versions serve the same queries at the same moments, each in its own process (its own
 ``sys.path``: a git worktree's ``src``, say), against copies of the same store (a ``query.py --store-dir`` store).
 Queries are the real scans of ``--scans`` perturbed by ``query.perturbed_scan`` (90 % of the points, 2 cm noise, a
 random yaw). Printed: the per-stage medians of each version and the median per-query ratio NEW / OLD of each stage.
+A "version" is a source tree and a difference-volume precision (``FinderNet.set_precision``): ``--precisions
+float32,bfloat16`` without ``--trees`` compares the two precisions of this checkout's code.
 """
 
 from __future__ import annotations
@@ -24,11 +26,13 @@ from pathlib import Path
 import numpy as np
 
 DEFAULT_SCANS = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti00_head"
+SOURCE = str(Path(__file__).resolve().parents[1] / "src")
 
 
 def serve(args) -> None:
     """The worker: answer query numbers from stdin with the detector's stage timings on stdout."""
-    sys.path.insert(0, args.worker)  # before anything imports findernet
+    tree, precision = args.worker.rsplit(",", 1)
+    sys.path.insert(0, tree)  # before anything imports findernet
     from findernet.database import PlaceDatabase
     from findernet.detect import DetectionConfig, LoopDetector
     from findernet.io import Sequence
@@ -44,7 +48,10 @@ def serve(args) -> None:
         store = Path(scratch) / "store.db"
         shutil.copy(args.store, store)
         with PlaceDatabase(store, create=False) as database:
-            detector = LoopDetector(load_model(args.model), database, DetectionConfig())
+            model = load_model(args.model)
+            if precision != "float32":  # trees older than FinderNet.set_precision run float32 only
+                model.set_precision(precision)
+            detector = LoopDetector(model, database, DetectionConfig())
             detector.query(queries[0])  # warm-up
             print("ready", flush=True)
             for line in sys.stdin:
@@ -54,7 +61,16 @@ def serve(args) -> None:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trees", help="OLD,NEW: the two source folders (each holding the findernet package)")
+    parser.add_argument(
+        "--trees",
+        default=f"{SOURCE},{SOURCE}",
+        help="OLD,NEW: the two source folders (each holding the findernet package; default: this checkout's, twice)",
+    )
+    parser.add_argument(
+        "--precisions",
+        default="float32,float32",
+        help="OLD,NEW: their difference-volume precisions (float32 or bfloat16)",
+    )
     parser.add_argument("--store", type=Path, help="a place database (e.g. one kept by query.py --store-dir)")
     parser.add_argument("--model", default="cpu", choices=["cpu", "paper"])
     parser.add_argument("--queries", type=int, default=96, help="queries through each version")
@@ -64,13 +80,16 @@ def main(argv=None) -> int:
     if args.worker:
         serve(args)
         return 0
-    if not args.trees or len(args.trees.split(",")) != 2 or args.store is None or not args.store.is_file():
-        parser.error("--trees OLD,NEW and an existing --store are required")
-    trees = args.trees.split(",")
+    trees, precisions = args.trees.split(","), args.precisions.split(",")
+    if len(trees) != 2 or len(precisions) != 2 or args.store is None or not args.store.is_file():
+        parser.error("--trees OLD,NEW or --precisions OLD,NEW, and an existing --store are required")
+    versions = [f"{tree},{precision}" for tree, precision in zip(trees, precisions, strict=True)]
+    if versions[0] == versions[1]:
+        parser.error("the two versions are the same: give two --trees or two --precisions")
     command = [sys.executable, __file__, "--store", str(args.store), "--model", args.model, "--scans", str(args.scans)]
     workers = [
-        subprocess.Popen([*command, "--worker", tree], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        for tree in trees
+        subprocess.Popen([*command, "--worker", version], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        for version in versions
     ]
     for worker in workers:
         if worker.stdout.readline().strip() != "ready":

@@ -224,6 +224,10 @@ def test_detect_command_writes_loops_and_report(model, revisit_sequence, tmp_pat
         rows = list(csv.reader(handle))
     assert rows[0] == ["query", "match", "distance", "yaw_deg", "fitness", "offset_m"] and rows[-1][:2] == ["6", "1"]
     assert main(argv) == 2  # the database from the first run is not silently reused
+    low = tmp_path / "bfloat16"
+    assert main([*argv[:4], str(low), *argv[5:], "--precision", "bfloat16"]) == 0
+    assert (low / "loops.csv").read_text().splitlines()[-1].split(",")[:2] == ["6", "1"]
+    assert "precision: bfloat16" in (low / "config.yaml").read_text()
 
 
 def test_detect_levels_by_the_sequences_gravity_and_skips_a_scan_its_imu_contradicts(model, revisit_sequence, tmp_path):

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import logging
+
 import pytest
 import torch
 
+from findernet.errors import ConfigError
 from findernet.models import FinderNet, ModelConfig, difference
 
 # Both paths are float32; only the order of the sums inside the convolutions differs.
@@ -63,8 +66,38 @@ def test_distance_takes_the_banded_path_only_without_autograd(cpu, monkeypatch):
     assert training.requires_grad
     assert torch.allclose(inference, training.detach(), rtol=0, atol=TOLERANCE)
     calls = []
-    monkeypatch.setattr(cpu.distance_cnn, "from_features", lambda a, b: calls.append(len(a)) or torch.zeros(len(a)))
+    monkeypatch.setattr(
+        cpu.distance_cnn, "from_features", lambda a, b, dtype: calls.append(len(a)) or torch.zeros(len(a))
+    )
     with torch.inference_mode():
         assert cpu.distance(latent_a, latent_b).tolist() == [0.0] * 4
     cpu.distance(latent_a, latent_b)
     assert calls == [4]
+
+
+def test_bfloat16_keeps_distances_close_and_training_in_float32(monkeypatch, caplog):
+    torch.manual_seed(4)
+    model = FinderNet(ModelConfig.cpu()).eval()
+    generator = torch.Generator().manual_seed(5)
+    size = model.config.latent_size
+    latent_a, latent_b = (torch.rand(6, 4, size, size, generator=generator) for _ in range(2))
+    with torch.no_grad():
+        reference = model.distance(latent_a, latent_b)
+    monkeypatch.setattr(difference, "native_bfloat16", lambda device: False)
+    monkeypatch.setattr("findernet.models.finder.native_bfloat16", lambda device: False)
+    with caplog.at_level(logging.WARNING, logger="findernet.models.finder"):
+        assert model.set_precision("bfloat16") is model
+    assert "slower than float32" in caplog.text
+    with torch.no_grad():
+        low = model.distance(latent_a, latent_b)
+    assert not torch.equal(low, reference)  # the bfloat16 path ran
+    assert torch.allclose(low, reference, rtol=1e-3, atol=0)  # 2e-5 measured on these weights
+    training = model.distance(latent_a, latent_b)
+    assert torch.allclose(training.detach(), reference, rtol=0, atol=TOLERANCE)
+
+
+def test_an_unknown_precision_is_refused():
+    model = FinderNet(ModelConfig.cpu())
+    with pytest.raises(ConfigError, match="precision must be one of"):
+        model.set_precision("float16")
+    assert model.precision == "float32"

@@ -35,7 +35,7 @@ def turned(town):
     return _latents(town, [origin]).expand(360, -1, -1, -1), _latents(town, poses_b), truth
 
 
-@pytest.mark.parametrize("variant", ["polar", "spectral"])
+@pytest.mark.parametrize("variant", ["polar", "spectral", "search"])
 def test_recovers_every_whole_degree_within_one_bin(turned, variant):
     latent_a, latents_b, truth = turned
     dyt = YawTransformer(50, variant, n_angles=360, n_radii=24)
@@ -49,15 +49,45 @@ def test_recovers_every_whole_degree_within_one_bin(turned, variant):
     assert np.allclose(probabilities.sum(-1).numpy(), 1.0, atol=1e-4)
 
 
-def test_sign_follows_relative_pose_with_translation(town):
-    """B is 2.5 m away and turned: the spectral variant still returns the yaw of T_ab."""
+@pytest.mark.parametrize("variant", ["spectral", "search"])
+def test_sign_follows_relative_pose_with_translation(town, variant):
+    """B is 2.5 m away and turned: the translation-invariant variants still return the yaw of T_ab."""
     pose_a = sensor_pose(1.0, 2.0, 20.0)
     poses_b = [sensor_pose(3.0, 0.5, 20.0 + d) for d in (-135.0, -90.0, -30.0, 45.0, 90.0, 180.0)]
     truth = [yaw_of(pose_a, pose) for pose in poses_b]
-    dyt = YawTransformer(50, "spectral", n_angles=360, n_radii=24)
+    dyt = YawTransformer(50, variant, n_angles=360, n_radii=24)
     with torch.no_grad():
         yaw, _, _ = dyt(_latents(town, [pose_a] * len(poses_b)), _latents(town, poses_b))
     assert _errors_deg(yaw, truth).max() < 1.5
+
+
+def _blind(dem: np.ndarray) -> np.ndarray:
+    """The DEM without the sensor-frame sectors a Segway-mounted scanner like NCLT's does not see."""
+    centres = (np.arange(SIZE) + 0.5) * RESOLUTION - SIZE * RESOLUTION / 2
+    azimuth = np.degrees(np.arctan2(centres[None, :], centres[:, None]))  # row ~ x, column ~ y
+    return np.where((np.abs(azimuth) > 140) | ((azimuth > 75) & (azimuth < 100)), 0.0, dem).astype(np.float32)
+
+
+def test_search_keeps_the_yaw_where_blind_sectors_mislead_the_spectrum(town):
+    """Views 1-4 m apart at random yaws, each missing the sectors behind it: the spectra of the two partial views
+    correlate best at wrong yaws (8 of 24 > 5 deg when written), the translation search does not."""
+    rng = np.random.default_rng(0)
+    pose_a = sensor_pose(1.0, 2.0, 20.0)
+    poses_b = [sensor_pose(1 + rng.uniform(-3, 3), 2 + rng.uniform(-3, 3), 20 + d) for d in rng.uniform(-180, 180, 24)]
+    truth = [yaw_of(pose_a, pose) for pose in poses_b]
+    views = [
+        torch.from_numpy(np.stack([_blind(dem_at(town, p, SIZE, RESOLUTION)) for p in poses]))
+        for poses in ([pose_a] * len(poses_b), poses_b)
+    ]
+    latent_a, latent_b = (F.max_pool2d(view[:, None], 4) for view in views)
+    errors = {}
+    for variant in ("spectral", "search"):
+        with torch.no_grad():
+            errors[variant] = _errors_deg(
+                YawTransformer(50, variant, n_angles=360, n_radii=24)(latent_a, latent_b)[0], truth
+            )
+    assert (errors["spectral"] > 5).sum() >= 6
+    assert (errors["search"] > 5).sum() <= 1 and np.median(errors["search"]) < 1.0
 
 
 def test_rotated_latent_matches_b(town):
@@ -88,9 +118,9 @@ def test_a_half_turn_is_the_grid_reversed():
 
 
 def test_inference_fast_paths_equal_the_autograd_ones():
-    """The fast paths taken without autograd (numpy's complex magnitude, strided max-pooling, the transposed
-    convolution as a pixel shuffle) give the autograd paths' numbers; the spectrum is the shifted |FFT2| of the
-    zero-padded windowed latent."""
+    """The fast paths taken without autograd (numpy's magnitude of the half-plane FFT, strided max-pooling, the
+    transposed convolution as a pixel shuffle) give the autograd paths' numbers; the spectrum is the shifted |FFT2|
+    of the zero-padded windowed latent."""
     latents, window = torch.rand(3, 4, 50, 50), hann_disc(50)
     reference = torch.fft.fftshift(torch.fft.fft2(latents * window, s=(100, 100)).abs(), dim=(-2, -1))
     with torch.no_grad():
@@ -116,7 +146,7 @@ def test_fft_correlation_equals_concatenated_sliding_product():
     assert torch.allclose(cyclic_correlation(a, b), slid, atol=1e-4)
 
 
-@pytest.mark.parametrize("variant", ["polar", "spectral"])
+@pytest.mark.parametrize("variant", ["polar", "spectral", "search"])
 def test_gradient_flows_through_yaw_and_rotation(town, variant):
     latent_a = _latents(town, [sensor_pose(0.0, 0.0, 0.0)]).requires_grad_(True)
     latent_b = _latents(town, [sensor_pose(0.5, 0.0, 33.3)])
@@ -130,7 +160,7 @@ def test_gradient_flows_through_yaw_and_rotation(town, variant):
     assert latent_a.grad.abs().sum() > 0
 
 
-@pytest.mark.parametrize("variant", ["polar", "spectral"])
+@pytest.mark.parametrize("variant", ["polar", "spectral", "search"])
 def test_one_latent_against_many_equals_the_paired_form(turned, variant):
     latent_a, latents_b, _ = turned
     dyt = YawTransformer(50, variant, n_angles=360, n_radii=24)

@@ -14,6 +14,7 @@ from findernet.cli.options import (
     add_gravity,
     add_model,
     add_out,
+    add_precision,
     add_rerun,
     add_sequence,
     add_submap,
@@ -48,6 +49,7 @@ def register(commands, experiment, evaluate):
     add_sequence(p)
     add_out(p)
     add_model(p)
+    add_precision(p)
     add_config_options(
         p,
         DetectionConfig,
@@ -95,7 +97,7 @@ def _run_detect(args):
     from findernet.apps import detect
     from findernet.models import load_model
 
-    model = load_model(args.model, device=args.device, weights=args.weights)
+    model = load_model(args.model, device=args.device, weights=args.weights, precision=args.precision)
     result = detect.run(
         sequence=args.sequence,
         out=args.out,

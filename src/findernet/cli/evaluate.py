@@ -11,6 +11,7 @@ from findernet.cli.options import (
     SECONDS,
     add_gravity,
     add_model,
+    add_precision,
     add_submap,
     submap_config,
 )
@@ -52,6 +53,7 @@ def _add_detection_arguments(p):
         help="candidates pre-selected per query by ring key / global descriptor (default 10)",
     )
     add_model(p)
+    add_precision(p)
     p.add_argument("--device", default="cpu", help="torch device for FinderNet (default cpu)")
     p.add_argument(
         "--p2-max-pairs",
@@ -79,6 +81,7 @@ def _detection_setup(args) -> dict:
         model=args.model,
         weights=args.weights,
         device=args.device,
+        precision=args.precision,
         candidates=args.candidates,
         max_p2_pairs=args.p2_max_pairs,
         max_p2_model_pairs=args.p2_max_model_pairs,

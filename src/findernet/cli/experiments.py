@@ -14,6 +14,7 @@ from findernet.cli.options import (
     add_gravity,
     add_model,
     add_out,
+    add_precision,
     add_seed,
     add_sequence,
     add_submap,
@@ -126,6 +127,7 @@ def _add_multi_robot(experiment):
     p.add_argument("--queries", type=Path, required=True, help="robot B's sequence folder (the queries)")
     add_out(p)
     add_model(p)
+    add_precision(p)
     p.add_argument("--bits", type=BITS, default=8, help="wire quantization bits, 1-8 (default 8)")
     p.add_argument(
         "--top-k",
@@ -166,7 +168,7 @@ def _run_multi_robot(args):
     from findernet.apps.experiments import run_multi_robot
     from findernet.multirobot.keyframes import get_model
 
-    model = get_model(args.model, args.weights)
+    model = get_model(args.model, args.weights, precision=args.precision)
     detection = inter_robot_detection(args)
     result = run_multi_robot(
         args.database,

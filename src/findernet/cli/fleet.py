@@ -6,7 +6,17 @@ import sys
 from pathlib import Path
 
 from findernet.cli.experiments import inter_robot_detection
-from findernet.cli.options import BITS, COUNT, NON_NEGATIVE, SECONDS, add_model, add_submap, number, submap_config
+from findernet.cli.options import (
+    BITS,
+    COUNT,
+    NON_NEGATIVE,
+    SECONDS,
+    add_model,
+    add_precision,
+    add_submap,
+    number,
+    submap_config,
+)
 
 
 def register(commands, experiment, evaluate):
@@ -80,6 +90,7 @@ def _register_agent(commands):
         help="trust file (robot id -> public key): accept only messages signed by the robots it lists",
     )
     add_model(p)
+    add_precision(p)
     p.add_argument("--bits", type=BITS, default=8, help="latent quantization bits on the wire, 1-8 (default 8)")
     p.add_argument(
         "--max-bytes",
@@ -181,7 +192,7 @@ def _run_agent(args):
             "publish as any robot)",
             file=sys.stderr,
         )
-    agent = start_agent(_agent_options(args), get_model(args.model, args.weights))
+    agent = start_agent(_agent_options(args), get_model(args.model, args.weights, precision=args.precision))
     received = ", ".join(f"{r}: {len(agent.detector.known(r))}" for r in agent.detector.robots() if r != args.robot)
     print(
         f"agent {args.robot}: {len(agent.own_ids)} own keyframes; received {received or 'none'}; "

@@ -108,6 +108,17 @@ def add_model(parser):
     parser.add_argument("--weights", type=Path, default=None, help="safetensors weights (default: the shipped ones)")
 
 
+def add_precision(parser):
+    """``--precision``: the arithmetic of the network's re-ranking (FinderNet.set_precision)."""
+    parser.add_argument(
+        "--precision",
+        choices=["float32", "bfloat16"],
+        default="float32",
+        help="arithmetic of the difference-volume CNN at re-ranking (default float32); bfloat16 made --model paper's "
+        "queries 1.6x faster on a CPU with AVX512-BF16 (much slower on one without), distances within ~3e-3",
+    )
+
+
 def add_device(parser):
     parser.add_argument("--device", default="cpu", help="torch device of the model (default cpu)")
 

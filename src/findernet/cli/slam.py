@@ -14,6 +14,7 @@ from findernet.cli.options import (
     add_imu_options,
     add_model,
     add_out,
+    add_precision,
     add_rerun,
     add_seed,
     add_sequence,
@@ -97,6 +98,7 @@ def register(commands, experiment, evaluate):
         "truth, or none (odometry only)",
     )
     add_model(p)
+    add_precision(p)
     add_gravity(p)
     add_device(p)
     p.add_argument(
@@ -184,7 +186,11 @@ def _run_slam(args):
         imu_source=args.imu_gravity,
         imu_to_lidar=imu_rotation(args),
     )
-    model = load_model(args.model, device=args.device, weights=args.weights) if args.loops == "findernet" else None
+    model = (
+        load_model(args.model, device=args.device, weights=args.weights, precision=args.precision)
+        if args.loops == "findernet"
+        else None
+    )
     result = slam.run(
         source=source,
         out=args.out,

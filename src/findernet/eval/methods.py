@@ -28,6 +28,7 @@ class MethodOptions(Config):
     model: str = "cpu"  # findernet model configuration: cpu | paper
     weights: Path | None = None  # safetensors file; None = the weights shipped in the package
     device: str = "cpu"
+    precision: str = "float32"  # the network's re-ranking arithmetic (FinderNet.set_precision)
     candidates: int = 10  # pre-selected candidates per query (ring key / global descriptor)
     max_p2_pairs: int = 5_000_000  # P2 budget for cheap distances
     max_p2_model_pairs: int = 20_000  # P2 budget for the learned distance (one network pass per pair)
@@ -193,7 +194,7 @@ class FinderNetMethod(DetectionMethod):
         from findernet.models import load_model
 
         try:
-            self.model = load_model(options.model, options.device, weights=options.weights)
+            self.model = load_model(options.model, options.device, options.weights, options.precision)
         except CheckpointError as exc:
             raise CheckpointError(
                 f"{exc} (method 'findernet': pass --weights PATH, or leave findernet out of --methods)"

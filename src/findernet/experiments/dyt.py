@@ -22,6 +22,7 @@ from findernet.errors import ConfigError, NoGroundPlaneError, SequenceError
 from findernet.geometry import relative_pose, revisit_pairs, rpy_matrix, se3, se3_inverse, transform_points
 from findernet.io import Sequence
 from findernet.models import FinderNet, ModelConfig, load_model, weights_path
+from findernet.models.dyt import VARIANTS, YawTransformer
 
 SYNTHETIC_YAWS_DEG = (0.0, 45.0, 90.0, 135.0, 180.0, 270.0)
 
@@ -87,8 +88,6 @@ class _Front:
 
 def _align_variants(model, latent_a, latent_b) -> dict:
     """Run every DYT variant on the same latents: {variant: (yaw, rotated A, softmax response)}."""
-    from findernet.models.dyt import VARIANTS, YawTransformer
-
     out = {}
     for variant in VARIANTS:
         config = replace(model.config, dyt=variant)
@@ -173,7 +172,7 @@ def run_dyt_experiment(
                 _example(f"synthetic {yaw_deg:g} deg", latent_a, latent_b, aligned, network.config.dyt, truth)
             )
     variants = {}
-    for variant in ("polar", "spectral"):
+    for variant in VARIANTS:
         variants[variant] = {}
         for name, rows in results.items():
             errors = _errors_deg([r[1][variant] for r in rows], [r[0] for r in rows])

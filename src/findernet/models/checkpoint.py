@@ -129,8 +129,9 @@ def weights_path(name: str) -> Path:
     return WEIGHTS_DIR / f"{name}.safetensors"
 
 
-def load_model(name: str = "cpu", device: str = "cpu", weights=None) -> FinderNet:
-    """The ``name`` configuration (cpu | paper) with its shipped weights (or ``weights``), in eval mode.
+def load_model(name: str = "cpu", device: str = "cpu", weights=None, precision: str = "float32") -> FinderNet:
+    """The ``name`` configuration (cpu | paper) with its shipped weights (or ``weights``), in eval mode, its
+    difference-volume CNN in ``precision`` (``FinderNet.set_precision``).
 
     The file must hold weights of that architecture (CheckpointError otherwise); the model's config is
     the file's, so ``model.config.dem`` rasterizes DEMs exactly as during training.
@@ -142,4 +143,4 @@ def load_model(name: str = "cpu", device: str = "cpu", weights=None) -> FinderNe
     differences = _config_differences(found, expected, strict=False)
     if differences:
         raise CheckpointError(f"{path}: config mismatch: " + "; ".join(differences))
-    return _assign(FinderNet(found), tensors, path).to(device).eval()
+    return _assign(FinderNet(found), tensors, path).to(device).eval().set_precision(precision)

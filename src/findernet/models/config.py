@@ -25,7 +25,7 @@ class ModelConfig(Config):
     hidden_channels: int = 16  # autoencoder, Table 4
     latent_channels: int = 4
     height_scale: float = 4.0  # DEM metres are divided by this before the encoder
-    dyt: str = "spectral"  # "polar" (the paper's) or "spectral" (translation invariant)
+    dyt: str = "search"  # "polar" (the paper's), "spectral" or "search" (translation invariant; findernet.models.dyt)
     yaw_bins: int = 360
     polar_radii: int = 48
     dyt_window: int = 3

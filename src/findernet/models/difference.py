@@ -61,6 +61,21 @@ class DifferenceLayer(nn.Module):
         return (a.unsqueeze(-1) - b.unsqueeze(-2)).abs()
 
 
+# The arithmetic DistanceCNN.from_features may run its convolutions in, by name (FinderNet.set_precision).
+PRECISIONS = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+def native_bfloat16(device: torch.device) -> bool:
+    """Whether ``device`` multiplies bfloat16 natively (a GPU, or a CPU with AVX512-BF16 or AMX): without it
+    oneDNN emulates bfloat16 convolutions tens of times slower than float32."""
+    if device.type != "cpu":
+        return True
+    cpu = torch.cpu
+    return any(
+        getattr(cpu, probe, lambda: False)() for probe in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    )
+
+
 # First-conv output per band of DistanceCNN.from_features: on the paper shapes 4-16 second-conv rows per band
 # (2-8 MB) ran alike on a 2-core AMD EPYC (1 MB L2 per core, 32 MB L3), 32 rows 15 % slower.
 BLOCK_BYTES = 4 << 20
@@ -104,21 +119,28 @@ class DistanceCNN(nn.Module):
     def forward(self, difference: torch.Tensor) -> torch.Tensor:
         return F.softplus(self.mlp(self.convs(difference).flatten(1))).squeeze(-1)
 
-    def from_features(self, features_a: torch.Tensor, features_b: torch.Tensor) -> torch.Tensor:
+    def from_features(
+        self, features_a: torch.Tensor, features_b: torch.Tensor, dtype: torch.dtype = torch.float32
+    ) -> torch.Tensor:
         """forward(DifferenceLayer()(features_a, features_b)) without materialising the whole volume.
 
-        For inference: the same numbers (float32 throughout; only the summation order inside the convolutions
-        may differ) at a fraction of the time, because
+        For inference: the same numbers (float32; only the summation order inside the convolutions may
+        differ) at a fraction of the time, because
         - the last conv is 1 x 1 with stride 2, so only every other output of the second conv is ever read:
           the second conv runs with the product stride (4) and the last with stride 1 (4x fewer MACs there);
         - the volume is built channels-last (B x N x N x C), oneDNN's fast layout for these convs (about 2x
           faster than the contiguous NCHW volume on an AVX2 CPU);
         - the volume and the first conv's output are made in bands of rows (``BLOCK_BYTES`` of first-conv
           output per band) that stay in cache instead of 40 MB + 66 MB per pair for the paper shapes.
+
+        ``dtype=torch.bfloat16`` runs the first two convs (nearly all the work) on a bfloat16 volume with
+        bfloat16 weights, everything else in float32: 1.7x faster for the paper shapes on a CPU with AVX512-BF16 dot
+        products, distances of real pairs within 3e-3 (``PRECISIONS``); tens of times slower on a CPU without them.
         """
         conv1, conv2, conv3 = self.convs[0], self.convs[2], self.convs[4]
         (k1, s1), (k2, s2), s3 = _kernel_stride(conv1), _kernel_stride(conv2), conv3.stride[0]
         stride = s2 * s3
+        w1, b1, w2, b2 = (t.to(dtype) for t in (conv1.weight, conv1.bias, conv2.weight, conv2.bias))
         a = features_a.flatten(2).transpose(1, 2).contiguous()  # B x N x C: a[:, i] is A's features at cell i
         b = features_b.flatten(2).transpose(1, 2).contiguous()
         n = a.shape[1]
@@ -135,8 +157,8 @@ class DistanceCNN(nn.Module):
                 m1 = min(side2, m0 + rows)
                 p0, p1 = stride * m0, stride * (m1 - 1) + k2  # first-conv rows this band of second-conv rows reads
                 i0, i1 = s1 * p0, s1 * (p1 - 1) + k1  # volume rows those read
-                volume = (a_group[:, i0:i1, None] - b_group).abs_().permute(0, 3, 1, 2)  # channels-last view
-                first = F.relu(conv1(volume))
-                bands.append(F.relu(F.conv2d(first, conv2.weight, conv2.bias, stride=stride)))
+                volume = (a_group[:, i0:i1, None] - b_group).abs_().to(dtype).permute(0, 3, 1, 2)  # channels-last
+                first = F.relu(F.conv2d(volume, w1, b1, stride=s1))
+                bands.append(F.relu(F.conv2d(first, w2, b2, stride=stride)).float())
             outputs.append(F.relu(F.conv2d(torch.cat(bands, dim=2), conv3.weight, conv3.bias)))
         return F.softplus(self.mlp(torch.cat(outputs).flatten(1))).squeeze(-1)

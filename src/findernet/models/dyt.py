@@ -13,6 +13,10 @@ Two variants with the same interface:
 - ``spectral``: the same correlation on the polar-resampled 2-D magnitude spectra, which ignore
   translation; the spectrum is point-symmetric, so psi and psi + 180 deg tie and the cross-correlation
   peak (half-whitened, ``correlation_peak``) of the candidate rotations decides.
+- ``search`` (the default): A turned to every yaw of a coarse grid, each turn scored by its cross-correlation peak
+  with B (translation invariant, ``correlation_peak``), the best turns refined. Where two views overlap only in
+  part (blind sectors, sparse clouds, opposite directions) the spectrum's peak can miss psi altogether; the search
+  does not depend on it.
 """
 
 from __future__ import annotations
@@ -24,7 +28,18 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-VARIANTS = ("polar", "spectral")
+VARIANTS = ("polar", "spectral", "search")
+
+
+def _wrap(angle: torch.Tensor) -> torch.Tensor:
+    """Angles (radians) wrapped to [-pi, pi)."""
+    return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+
+
+def parabola_vertex(left: torch.Tensor, centre: torch.Tensor, right: torch.Tensor, limit: float) -> torch.Tensor:
+    """Offset, in sample steps within +-limit, of the vertex of the parabola through three equally spaced samples
+    around a maximum at ``centre``."""
+    return (0.5 * (left - right) / (left - 2 * centre + right).clamp_max(-1e-12)).clamp(-limit, limit)
 
 
 def polar_grid(n_angles: int, n_radii: int, r_min: float, r_max: float, centre=(0.0, 0.0)) -> torch.Tensor:
@@ -57,6 +72,17 @@ def to_polar(images: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     """Bilinear polar resampling: B x C x h x w -> B x C x n_angles x n_radii."""
     grid = grid.to(device=images.device, dtype=images.dtype).expand(images.shape[0], -1, -1, -1)
     return F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+def second_peak(corr: torch.Tensor, first: torch.Tensor, exclusion: int) -> torch.Tensor:
+    """Index of the highest bin at least ``exclusion`` bins (cyclically) from ``first`` and first + n/2."""
+    n = corr.shape[-1]
+    bins = torch.arange(n, device=corr.device)[None, :]
+    masked = corr.clone()
+    for centre in (first, first + n // 2):
+        gap = torch.remainder(bins - centre[:, None], n)
+        masked = masked.masked_fill(torch.minimum(gap, n - gap) < exclusion, float("-inf"))
+    return masked.argmax(dim=-1)
 
 
 def rotate(latents: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
@@ -110,20 +136,9 @@ def soft_argmax(corr: torch.Tensor, window: int, peak: torch.Tensor | None = Non
     curvature = (2 * centre - local[:, window - 1] - local[:, window + 1]).detach().clamp_min(1e-6)
     weights = torch.softmax((local - centre[:, None]) / curvature[:, None], dim=-1)
     shift = peak.to(corr.dtype) + (weights * offsets.to(corr.dtype)).sum(-1)
-    yaw = torch.remainder(shift * (2 * math.pi / n) + math.pi, 2 * math.pi) - math.pi
+    yaw = _wrap(shift * (2 * math.pi / n))
     probabilities = torch.softmax((corr - corr.max(-1, keepdim=True).values) / curvature[:, None], dim=-1)
     return yaw, probabilities
-
-
-def second_peak(corr: torch.Tensor, first: torch.Tensor, exclusion: int) -> torch.Tensor:
-    """Index of the highest bin at least ``exclusion`` bins (cyclically) from ``first`` and first + n/2."""
-    n = corr.shape[-1]
-    bins = torch.arange(n, device=corr.device)[None, :]
-    masked = corr.clone()
-    for centre in (first, first + n // 2):
-        gap = torch.remainder(bins - centre[:, None], n)
-        masked = masked.masked_fill(torch.minimum(gap, n - gap) < exclusion, float("-inf"))
-    return masked.argmax(dim=-1)
 
 
 def hann_disc(size: int) -> torch.Tensor:
@@ -144,33 +159,55 @@ def magnitude_spectrum(latents: torch.Tensor, window: torch.Tensor, pad: int = 2
     """|FFT2| of the windowed latents zero-padded to ``pad`` times their size (a finer frequency grid
     for the polar resampling), DC at index (n // 2, n // 2); log=True gives log(1 + |FFT2|).
 
-    Without autograd on the CPU the magnitude is numpy's: torch's complex abs is ~10x slower there.
+    Without autograd on the CPU the magnitude is numpy's (torch's complex abs is ~10x slower there), of the
+    half-plane FFT: a real image's spectrum has |F(-k)| = |F(k)|, which gives the other half.
     """
     size = latents.shape[-1] * pad
     if size % 2:
         raise ValueError(f"magnitude_spectrum: the padded size must be even (the checkerboard shift), got {size}")
-    window = window.to(latents.device, latents.dtype) * _checkerboard(latents.shape[-1], latents.device, latents.dtype)
-    spectrum = torch.fft.fft2(latents * window, s=(size, size))
-    if spectrum.requires_grad or spectrum.device.type != "cpu":
-        spectrum = spectrum.abs()
+    windowed = (
+        latents
+        * window.to(latents.device, latents.dtype)
+        * _checkerboard(latents.shape[-1], latents.device, latents.dtype)
+    )
+    if windowed.requires_grad or windowed.device.type != "cpu":
+        spectrum = torch.fft.fft2(windowed, s=(size, size)).abs()
     else:
-        spectrum = torch.from_numpy(np.abs(spectrum.numpy()))
+        half = np.abs(torch.fft.rfft2(windowed, s=(size, size)).numpy())  # columns 0 .. size / 2
+        mirrored = half[..., (-np.arange(size)) % size, size // 2 - 1 : 0 : -1]  # columns size / 2 + 1 ..
+        spectrum = torch.from_numpy(np.concatenate([half, mirrored], axis=-1))
     return torch.log1p(spectrum) if log else spectrum
 
 
 def correlation_peak(a: torch.Tensor, b: torch.Tensor, whitening: float = 0.5) -> torch.Tensor:
     """Peak-to-noise ratio (peak over the surface's standard deviation) of the cross-correlation of each of
-    K x B latents ``a`` against the B latents ``b`` (K x B): high when a is a translate of b.
+    K x B latents ``a`` against the B latents ``b`` (K x B; a K x 1 stack is compared with every b): high when a
+    is a translate of b.
 
     The cross-power spectrum is divided by its magnitude to the power ``whitening``: 1 is phase
     correlation, whose flat weighting lets the noise of sparse, real DEMs at high frequencies drown the
     peak; 0 is plain cross-correlation, dominated by the lowest frequencies; 0.5 keeps both in play.
     """
-    fa = torch.fft.rfft2(a)
-    fb = torch.fft.rfft2(b)
-    cross = (fa * fb.conj().unsqueeze(0)).sum(dim=2)
-    surface = torch.fft.irfft2(cross / cross.abs().clamp_min(1e-8) ** whitening, s=a.shape[-2:]).flatten(2)
-    return surface.max(dim=2).values / surface.std(dim=2).clamp_min(1e-12)
+    cross = (torch.fft.rfft2(a) * torch.fft.rfft2(b).conj().unsqueeze(0)).sum(dim=2)
+    parts = torch.view_as_real(cross)
+    power = (parts[..., 0] * parts[..., 0] + parts[..., 1] * parts[..., 1]).clamp_min(1e-16)  # no complex abs: slow
+    surface = torch.fft.irfft2(cross * power.pow(-whitening / 2), s=a.shape[-2:]).flatten(2)
+    # the standard deviation as a norm: torch.std along the last axis is ~20x slower on the CPU
+    spread = torch.linalg.vector_norm(surface - surface.mean(dim=2, keepdim=True), dim=2) / math.sqrt(
+        surface.shape[2] - 1
+    )
+    return surface.amax(dim=2) / spread.clamp_min(1e-12)
+
+
+# The search variant (``YawTransformer.search``): the cross-correlation peak of A turned every SEARCH_STEP_DEG, on
+# latents average-pooled to about SEARCH_SIDE cells a side; its SEARCH_SEEDS best turns again at full resolution; the
+# best of those refined REFINE_DEG to either side. Chosen on simulated HDL-32E drives of 1 m voxel clouds with blind
+# sectors like the real NCLT keyframes' (development seeds 330-335, in neither training nor the suite): > 5 deg off
+# on 5 of 525 revisit pairs, against 30 for the spectral variant.
+SEARCH_STEP_DEG = 6.0
+SEARCH_SIDE = 25  # the cpu latents (50) pooled 2 x 2, the paper's (125) 5 x 5
+SEARCH_SEEDS = 3
+REFINE_DEG = 3.0
 
 
 class YawTransformer(nn.Module):
@@ -199,11 +236,43 @@ class YawTransformer(nn.Module):
             polar_b = to_polar(magnitude_spectrum(latent_b, self.window_2d), self.spectral_grid)
         return cyclic_correlation(_ring_normalize(polar_a), _ring_normalize(polar_b))
 
-    def forward(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
-        """(yaw B radians, A rotated into B's orientation, softmax over yaw bins B x n_angles).
+    def search(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
+        """The search variant: (yaw B, A rotated into B's orientation, softmax of the coarse grid's peaks B x K).
 
-        A single latent_a (batch 1) is compared against every latent_b: its polar spectrum is computed once.
+        Every turn of A on a SEARCH_STEP_DEG grid (from 0 deg) is scored by its cross-correlation peak with B on the
+        pooled latents (a single latent_a is turned once for all of B); the SEARCH_SEEDS best, each refined to the
+        vertex of the parabola through its peak and its neighbours', are scored again at full resolution, and the
+        best of them is refined the same way from turns REFINE_DEG to either side.
         """
+        pool = max(1, latent_a.shape[-1] // SEARCH_SIDE)
+        a, b = F.avg_pool2d(latent_a, pool), F.avg_pool2d(latent_b, pool)
+        grid = torch.arange(0.0, 360.0, SEARCH_STEP_DEG, device=a.device, dtype=a.dtype) * (math.pi / 180)
+        pairs, batch = a.shape[0], b.shape[0]
+        turned = rotate(a.repeat(len(grid), 1, 1, 1), grid.repeat_interleave(pairs)).unflatten(0, (len(grid), pairs))
+        coarse = correlation_peak(turned, b)  # K x B
+        best = coarse.topk(SEARCH_SEEDS, dim=0).indices
+        left, centre, right = (coarse.gather(0, (best + shift) % len(grid)) for shift in (-1, 0, 1))
+        seeds = grid[best] + parabola_vertex(left, centre, right, 0.5) * (SEARCH_STEP_DEG * math.pi / 180)
+        latent_a = latent_a.expand(batch, -1, -1, -1)
+        turned = rotate(latent_a.repeat(SEARCH_SEEDS, 1, 1, 1), seeds.flatten()).unflatten(0, (SEARCH_SEEDS, batch))
+        score = correlation_peak(turned, latent_b)
+        pick = score.argmax(dim=0, keepdim=True)
+        yaw, peak, step = seeds.gather(0, pick)[0], score.gather(0, pick)[0], REFINE_DEG * math.pi / 180
+        sides = rotate(latent_a.repeat(2, 1, 1, 1), torch.cat([yaw - step, yaw + step])).unflatten(0, (2, batch))
+        left, right = correlation_peak(sides, latent_b)
+        yaw = _wrap(yaw + step * parabola_vertex(left, peak, right, 1.0))
+        response = torch.softmax(coarse.T - coarse.T.amax(dim=1, keepdim=True), dim=1)
+        return yaw, rotate(latent_a, yaw), response
+
+    def forward(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
+        """(yaw B radians, A rotated into B's orientation, softmax over yaw bins B x n_angles, or over the search's
+        grid B x K).
+
+        A single latent_a (batch 1) is compared against every latent_b: its polar spectrum (its turns, for the
+        search) is computed once.
+        """
+        if self.variant == "search":
+            return self.search(latent_a, latent_b)
         corr = self.correlation(latent_a, latent_b)
         latent_a = latent_a.expand(latent_b.shape[0], -1, -1, -1)
         yaw, probabilities = soft_argmax(corr, self.window)

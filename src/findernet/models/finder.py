@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import logging
+
 import torch
 from torch import nn
 
-from findernet.errors import ShapeMismatchError
+from findernet.errors import ConfigError, ShapeMismatchError
 from findernet.models.autoencoder import Autoencoder
 from findernet.models.config import ModelConfig
 from findernet.models.descriptor import DescriptorHead, spectrum_descriptor
-from findernet.models.difference import DifferenceLayer, DistanceCNN, FeatureNet
+from findernet.models.difference import PRECISIONS, DifferenceLayer, DistanceCNN, FeatureNet, native_bfloat16
 from findernet.models.dyt import YawTransformer, magnitude_spectrum, to_polar
+
+log = logging.getLogger(__name__)
 
 
 class FinderNet(nn.Module):
@@ -19,6 +23,7 @@ class FinderNet(nn.Module):
     def __init__(self, config: ModelConfig | None = None):
         super().__init__()
         self.config = config = config or ModelConfig.cpu()
+        self.precision = "float32"  # the difference-volume CNN's arithmetic at inference (set_precision)
         self.autoencoder = Autoencoder(config.hidden_channels, config.latent_channels)
         self.yaw_transformer = YawTransformer(
             config.latent_size, config.dyt, config.yaw_bins, config.polar_radii, config.dyt_window
@@ -48,6 +53,17 @@ class FinderNet(nn.Module):
     @property
     def device(self) -> torch.device:
         return next(self.parameters()).device
+
+    def set_precision(self, precision: str) -> FinderNet:
+        """The arithmetic of the difference-volume CNN at inference: "float32" (default) or "bfloat16" (its first
+        two convolutions, ``DistanceCNN.from_features``: faster on the paper shapes where the hardware has bfloat16
+        dot products). Training always runs in float32."""
+        if precision not in PRECISIONS:
+            raise ConfigError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+        if precision == "bfloat16" and not native_bfloat16(self.device):
+            log.warning("this CPU has no bfloat16 dot products (AVX512-BF16 / AMX): bfloat16 runs slower than float32")
+        self.precision = precision
+        return self
 
     def _check_dems(self, dems: torch.Tensor) -> torch.Tensor:
         size = self.config.dem.size
@@ -102,14 +118,15 @@ class FinderNet(nn.Module):
 
         ``features_b`` = self.features(latent_b) when already computed (a database's features are reusable).
         Without autograd the volume is never materialised (``DistanceCNN.from_features``: same float32
-        numbers, several times faster); training keeps the literal volume -> CNN graph.
+        numbers, several times faster) and its convolutions run in ``self.precision``; training keeps the
+        literal volume -> CNN graph in float32.
         """
         if features_b is None:
             features_b = self.features(latent_b)
         features_a = self.features(rotated_a)
         if torch.is_grad_enabled():
             return self.distance_cnn(self.difference(features_a, features_b))
-        return self.distance_cnn.from_features(features_a, features_b)
+        return self.distance_cnn.from_features(features_a, features_b, PRECISIONS[self.precision])
 
     def distance(self, latent_a: torch.Tensor, latent_b: torch.Tensor) -> torch.Tensor:
         """Learned distance (B), small = same place; aligns A onto B with the DYT first."""

@@ -59,7 +59,9 @@ STORE_CHUNK = 64  # received keyframes per store transaction (one fsync each)
 DETECTED_META = "inter_robot_matched"  # meta of another robot's store: how many of its keyframes were matched
 
 
-def get_model(name: str = "cpu", weights=None, device: str = "cpu", seed: int = 0) -> FinderNet:
+def get_model(
+    name: str = "cpu", weights=None, device: str = "cpu", seed: int = 0, precision: str = "float32"
+) -> FinderNet:
     """The shipped model ``name`` (or ``weights``); while no weights ship, a seeded random model, with a warning."""
     if weights is None and not weights_path(name).is_file():
         log.warning(
@@ -69,8 +71,8 @@ def get_model(name: str = "cpu", weights=None, device: str = "cpu", seed: int = 
             seed,
         )
         torch.manual_seed(seed)
-        return FinderNet(ModelConfig.named(name)).to(device).eval()
-    return load_model(name, device=device, weights=weights)
+        return FinderNet(ModelConfig.named(name)).to(device).eval().set_precision(precision)
+    return load_model(name, device=device, weights=weights, precision=precision)
 
 
 def model_fingerprint(model: FinderNet) -> int:
