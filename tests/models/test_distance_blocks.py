@@ -83,7 +83,6 @@ def test_bfloat16_keeps_distances_close_and_training_in_float32(monkeypatch, cap
     latent_a, latent_b = (torch.rand(6, 4, size, size, generator=generator) for _ in range(2))
     with torch.no_grad():
         reference = model.distance(latent_a, latent_b)
-    monkeypatch.setattr(difference, "native_bfloat16", lambda device: False)
     monkeypatch.setattr("findernet.models.finder.native_bfloat16", lambda device: False)
     with caplog.at_level(logging.WARNING, logger="findernet.models.finder"):
         assert model.set_precision("bfloat16") is model

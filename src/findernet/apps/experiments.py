@@ -75,7 +75,7 @@ def run_dyt(
     device: str = "cpu",
     progress: bool = True,
 ) -> RunResult:
-    """Yaw error of both DYT variants: ``out``/report.json and, with an example to draw, fig9_dyt.png."""
+    """Yaw error of every DYT variant: ``out``/report.json and, with an example to draw, fig9_dyt.png."""
     out = Path(out)
     result = dyt.run_dyt_experiment(
         sequence,

@@ -189,7 +189,7 @@ def _run_multi_robot(args):
 
 
 def _add_dyt(experiment):
-    p = experiment.add_parser("dyt", help="yaw error of both DYT variants on revisit pairs + known yaws (seed 7.5.1)")
+    p = experiment.add_parser("dyt", help="yaw error of every DYT variant on revisit pairs + known yaws (seed 7.5.1)")
     add_sequence(p, help="KITTI-layout sequence folder with poses")
     p.add_argument("--pairs", type=COUNT, default=100, help="scan pairs < 4 m apart (default 100)")
     p.add_argument(

@@ -1,7 +1,8 @@
 """DYT ablation (seed 7.5.1, Fig 9): yaw error of the Differentiable Yaw Transformer on real pairs.
 
-Two sets, each run through both DYT variants (``polar``: the paper's sensor-centred polar correlation;
-``spectral``: the translation-invariant magnitude-spectrum correlation) on the model's latents:
+Two sets, each run through every DYT variant (``polar``: the paper's sensor-centred polar correlation;
+``spectral``: the translation-invariant magnitude-spectrum correlation; ``search``: every yaw scored by the
+translation-invariant cross-correlation peak) on the model's latents:
 - revisit pairs: scans < 4 m apart (more than ``exclusion`` frames apart in time when the sequence has
   such revisits, else any two distinct scans), ground-truth yaw from the poses;
 - synthetic: one scan and the same scan turned by a known yaw (0, 45, 90, 135, 180, 270 deg and random).
@@ -128,7 +129,7 @@ def run_dyt_experiment(
     device: str = "cpu",
     progress: bool = True,
 ) -> DytResult:
-    """Measure both DYT variants of the ``model`` configuration (its ``weights``, else the shipped ones, else a
+    """Measure every DYT variant of the ``model`` configuration (its ``weights``, else the shipped ones, else a
     seeded random initialization) on revisit pairs and known yaws."""
     if pairs < 1 or synthetic < 0:
         raise ConfigError(f"pairs must be >= 1 and synthetic >= 0, got {pairs}, {synthetic}")

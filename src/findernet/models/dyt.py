@@ -6,7 +6,7 @@ grid's extent. For T_ab = relative_pose(pose_a, pose_b) with yaw psi, a scene po
 B appears at phi + psi in A, so the polar latents satisfy A(phi + psi) = B(phi); ``align`` returns psi and
 A resampled into B's orientation, a_rot(p) = A(Rz(psi) p).
 
-Two variants with the same interface:
+Three variants with the same interface:
 - ``polar`` (the paper's): polar-resample both latents around the sensor, correlate A concatenated with
   itself along the angle axis against B (every cyclic shift), softmax + soft-argmax. Not translation
   invariant: a polar grid centred on each sensor moves with the sensor.
@@ -36,7 +36,7 @@ def _wrap(angle: torch.Tensor) -> torch.Tensor:
     return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
 
 
-def parabola_vertex(left: torch.Tensor, centre: torch.Tensor, right: torch.Tensor, limit: float) -> torch.Tensor:
+def _parabola_vertex(left: torch.Tensor, centre: torch.Tensor, right: torch.Tensor, limit: float) -> torch.Tensor:
     """Offset, in sample steps within +-limit, of the vertex of the parabola through three equally spaced samples
     around a maximum at ``centre``."""
     return (0.5 * (left - right) / (left - 2 * centre + right).clamp_max(-1e-12)).clamp(-limit, limit)
@@ -72,17 +72,6 @@ def to_polar(images: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     """Bilinear polar resampling: B x C x h x w -> B x C x n_angles x n_radii."""
     grid = grid.to(device=images.device, dtype=images.dtype).expand(images.shape[0], -1, -1, -1)
     return F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-
-
-def second_peak(corr: torch.Tensor, first: torch.Tensor, exclusion: int) -> torch.Tensor:
-    """Index of the highest bin at least ``exclusion`` bins (cyclically) from ``first`` and first + n/2."""
-    n = corr.shape[-1]
-    bins = torch.arange(n, device=corr.device)[None, :]
-    masked = corr.clone()
-    for centre in (first, first + n // 2):
-        gap = torch.remainder(bins - centre[:, None], n)
-        masked = masked.masked_fill(torch.minimum(gap, n - gap) < exclusion, float("-inf"))
-    return masked.argmax(dim=-1)
 
 
 def rotate(latents: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
@@ -139,6 +128,17 @@ def soft_argmax(corr: torch.Tensor, window: int, peak: torch.Tensor | None = Non
     yaw = _wrap(shift * (2 * math.pi / n))
     probabilities = torch.softmax((corr - corr.max(-1, keepdim=True).values) / curvature[:, None], dim=-1)
     return yaw, probabilities
+
+
+def second_peak(corr: torch.Tensor, first: torch.Tensor, exclusion: int) -> torch.Tensor:
+    """Index of the highest bin at least ``exclusion`` bins (cyclically) from ``first`` and first + n/2."""
+    n = corr.shape[-1]
+    bins = torch.arange(n, device=corr.device)[None, :]
+    masked = corr.clone()
+    for centre in (first, first + n // 2):
+        gap = torch.remainder(bins - centre[:, None], n)
+        masked = masked.masked_fill(torch.minimum(gap, n - gap) < exclusion, float("-inf"))
+    return masked.argmax(dim=-1)
 
 
 def hann_disc(size: int) -> torch.Tensor:
@@ -252,7 +252,7 @@ class YawTransformer(nn.Module):
         coarse = correlation_peak(turned, b)  # K x B
         best = coarse.topk(SEARCH_SEEDS, dim=0).indices
         left, centre, right = (coarse.gather(0, (best + shift) % len(grid)) for shift in (-1, 0, 1))
-        seeds = grid[best] + parabola_vertex(left, centre, right, 0.5) * (SEARCH_STEP_DEG * math.pi / 180)
+        seeds = grid[best] + _parabola_vertex(left, centre, right, 0.5) * (SEARCH_STEP_DEG * math.pi / 180)
         latent_a = latent_a.expand(batch, -1, -1, -1)
         turned = rotate(latent_a.repeat(SEARCH_SEEDS, 1, 1, 1), seeds.flatten()).unflatten(0, (SEARCH_SEEDS, batch))
         score = correlation_peak(turned, latent_b)
@@ -260,9 +260,8 @@ class YawTransformer(nn.Module):
         yaw, peak, step = seeds.gather(0, pick)[0], score.gather(0, pick)[0], REFINE_DEG * math.pi / 180
         sides = rotate(latent_a.repeat(2, 1, 1, 1), torch.cat([yaw - step, yaw + step])).unflatten(0, (2, batch))
         left, right = correlation_peak(sides, latent_b)
-        yaw = _wrap(yaw + step * parabola_vertex(left, peak, right, 1.0))
-        response = torch.softmax(coarse.T - coarse.T.amax(dim=1, keepdim=True), dim=1)
-        return yaw, rotate(latent_a, yaw), response
+        yaw = _wrap(yaw + step * _parabola_vertex(left, peak, right, 1.0))
+        return yaw, rotate(latent_a, yaw), torch.softmax(coarse.T, dim=1)
 
     def forward(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
         """(yaw B radians, A rotated into B's orientation, softmax over yaw bins B x n_angles, or over the search's
