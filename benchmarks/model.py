@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 from findernet.models import FinderNet, ModelConfig
-from findernet.models.dyt import YawTransformer
+from findernet.models.dyt import VARIANTS, YawTransformer
 
 
 def timed(fn, repeat: int) -> float:
@@ -51,15 +51,12 @@ def stage_functions(model: FinderNet, batch: int, reduced: bool = False) -> dict
     fa = model.features(la)
     fb = model.features(lb)
     volume = model.difference(fa, fb)
-    dyts = {
-        v: YawTransformer(latent, v, config.yaw_bins, config.polar_radii, config.dyt_window)
-        for v in ("polar", "spectral")
-    }
-    stages = {
-        "encoder": lambda: model.encode(dems),
-        "decoder": lambda: model.decode(la),
-        "dyt_polar": lambda: dyts["polar"](la, lb),
-        "dyt_spectral": lambda: dyts["spectral"](la, lb),
+    stages = {"encoder": lambda: model.encode(dems), "decoder": lambda: model.decode(la)}
+    for variant in VARIANTS:
+        dyt = YawTransformer(latent, variant, config.yaw_bins, config.polar_radii, config.dyt_window)
+        stages[f"dyt_{variant}"] = lambda dyt=dyt: dyt(la, lb)  # B pairs
+        stages[f"dyt_{variant}_query"] = lambda dyt=dyt: dyt(la[:1], lb)  # one query against B: the detector's use
+    stages |= {
         "features": lambda: model.features(la),
         "difference_volume": lambda: model.difference(fa, fb),
         "distance_cnn": lambda: model.distance_cnn(volume),

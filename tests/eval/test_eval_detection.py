@@ -240,3 +240,27 @@ def test_eval_detection_describes_drifted_submaps_and_passes_the_imu_gravity(cir
     assert main([*argv, *drift, "--submap-centred", "--out", str(tmp_path / "centred")]) == 0
     assert [n for n, _ in Counter.seen] == [sum(sizes[j] for j in (k - 2, k, k + 2) if 0 <= j < 32) for k in range(32)]
     assert json.loads((tmp_path / "centred" / "report.json").read_text())["submap"]["centred"] is True
+
+
+def test_pair_distances_batch_each_query_alone_and_equal_the_paired_distances(tmp_path):
+    """Pairs of several queries (runs longer and shorter than a batch) go through the network one query at a time,
+    with the same distances as every pair on its own."""
+    torch = pytest.importorskip("torch")
+    from findernet.models import FinderNet, ModelConfig, save_weights
+
+    torch.manual_seed(0)
+    weights = save_weights(FinderNet(ModelConfig.cpu()), tmp_path / "random.safetensors")
+    method = build_methods("findernet-network", MethodOptions(weights=weights))[0]
+    method.batch_pairs = 4
+    latents = torch.rand(7, 4, 50, 50)
+    a = np.array([0] * 6 + [3] * 2 + [5])
+    b = np.array([1, 2, 4, 5, 6, 3, 0, 1, 2])
+    calls = []
+    distance = method.model.distance
+    method.model.distance = lambda x, y: calls.append((len(x), len(y))) or distance(x, y)
+    batched = method.pair_distances((latents, None), a, b)
+    assert calls == [(1, 4), (1, 2), (1, 2), (1, 1)]
+    with torch.no_grad():
+        single = [float(distance(latents[[i]], latents[[j]])) for i, j in zip(a, b, strict=True)]
+    assert np.allclose(batched, single, atol=1e-5)
+    assert method.pair_distances((latents, None), a[:0], b[:0]).shape == (0,)

@@ -229,19 +229,29 @@ class FinderNetMethod(DetectionMethod):
         return self.pair_distances(bank, a, b).reshape(len(rows), len(cols))
 
     def pair_distances(self, bank, a, b, progress=False):
-        """The learned distance of each pair, in batches of ``batch_pairs`` (one network pass each)."""
+        """The learned distance of each pair, in batches of at most ``batch_pairs`` pairs of one ``a`` each (one
+        network pass each, the DYT's work on that latent done once for its batch, as a query's is in detection)."""
         import torch
         from tqdm import tqdm
 
         latents, _ = bank
+        a, b = np.asarray(a), np.asarray(b)
         out = np.empty(len(a))
+        if len(a) == 0:
+            return out
         device = self.model.device
-        starts = range(0, len(a), self.batch_pairs)
+        runs = np.flatnonzero(np.r_[True, a[1:] != a[:-1], True])  # boundaries of runs of one a
+        batches = [
+            (start, min(start + self.batch_pairs, end))
+            for first, end in zip(runs[:-1], runs[1:], strict=True)
+            for start in range(first, end, self.batch_pairs)
+        ]
         with torch.no_grad():
-            for start in tqdm(starts, desc="findernet pairs", unit="batch", disable=not progress or len(starts) < 2):
-                batch_a = latents[a[start : start + self.batch_pairs]].to(device)
-                batch_b = latents[b[start : start + self.batch_pairs]].to(device)
-                out[start : start + len(batch_a)] = self.model.distance(batch_a, batch_b).reshape(-1).cpu().numpy()
+            for start, stop in tqdm(
+                batches, desc="findernet pairs", unit="batch", disable=not progress or len(batches) < 2
+            ):
+                one = latents[a[start : start + 1]].to(device)
+                out[start:stop] = self.model.distance(one, latents[b[start:stop]].to(device)).reshape(-1).cpu().numpy()
         return out
 
     def choose(self, bank, query, candidates, distances):

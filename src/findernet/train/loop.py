@@ -267,7 +267,8 @@ def _train(
                     flat = [(s, int(n)) for s, _, _, ns in chunk for n in ns]
                     ln = model.encode(_batch(train_data, flat).to(device))
                     k = config.hard_candidates
-                    d = model.distance(la.repeat_interleave(k, 0), ln).reshape(len(chunk), k)
+                    # each anchor against its k candidates: the DYT turns the anchor once for all of them
+                    d = torch.stack([model.distance(la[i : i + 1], ln[i * k : (i + 1) * k]) for i in range(len(chunk))])
                     pick = d.argmin(dim=1).cpu().numpy()
                 negatives_idx = [(s, int(ns[pick[b]])) for b, (s, _, _, ns) in enumerate(chunk)]
             else:
