@@ -119,7 +119,7 @@ def test_a_run_stopped_at_a_bad_scan_keeps_its_results_and_resumes(small, tmp_pa
     _same_results(out, whole)
 
 
-def test_an_interrupted_run_keeps_its_results_and_resumes(small, tmp_path, monkeypatch):
+def test_an_interrupted_run_keeps_its_results_and_resumes(small, tmp_path, monkeypatch, capsys):
     options, whole = small
     query, calls = LoopDetector.query, []
 
@@ -137,6 +137,8 @@ def test_an_interrupted_run_keeps_its_results_and_resumes(small, tmp_path, monke
     assert partial["n_processed"] == 6 and partial["skipped"]["count"] == 1 and partial["loops"] == 1
     assert len((out / "loops.csv").read_text().splitlines()) == 2
     monkeypatch.setattr(LoopDetector, "query", query)
+    assert main(["detect", "--out", str(out), "--resume", "--precision", "bfloat16", *options]) == 2
+    assert "precision" in capsys.readouterr().err  # another arithmetic would not continue the same run
     assert main(["detect", "--out", str(out), "--resume", *options]) == 0
     _same_results(out, whole)
 

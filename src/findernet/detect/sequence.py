@@ -110,6 +110,8 @@ def detection_settings(
     # only when used: a run without them resumes with settings written before they existed
     if use_gravity:
         settings["use_gravity"] = True
+    if detector.model.precision != "float32":
+        settings["precision"] = detector.model.precision
     if submap != SubmapConfig():
         settings["submap"] = {k: v for k, v in submap.to_dict().items() if k != "centred" or v}
     return json.loads(json.dumps(settings))
