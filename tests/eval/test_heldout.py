@@ -3,7 +3,9 @@ revisits; the tiny sets materialise in seconds and are not generated twice."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -122,3 +124,20 @@ def test_tiny_held_out_sets_materialise_once_with_revisits(tmp_path):
     with pytest.raises(ConfigError, match="not overwriting"):
         materialise(livox, tmp_path)
     assert (folder / "notes.txt").is_file() and np.any([p.suffix == ".bin" for p in (folder / "velodyne").iterdir()])
+
+
+def test_the_dyt_development_drives_are_neither_trained_on_nor_in_the_suite():
+    """benchmarks/dyt_dev.py's drives (what the search DYT's settings were chosen on) share no seed with training or
+    with any evaluation set."""
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "dyt_dev.py"
+    spec = importlib.util.spec_from_file_location("dyt_dev", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    drives = [
+        (f"dyt_dev_{world}_{seed}", dict(world=world, sensor="hdl32", trajectory=trajectory, seed=seed))
+        for world, trajectory, seed, _, _ in module.DRIVES
+    ]
+    assert len(drives) == 6
+    assert_disjoint(held_out=drives)  # against the recipe's training, validation and calibration sequences
+    evaluation = [(s.name, s.simulate_kwargs) if isinstance(s, HeldOutSet) else s for s in all_sets() + PLATFORM_SETS]
+    assert_disjoint(held_out=drives, recipe=evaluation)
