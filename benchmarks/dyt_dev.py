@@ -2,6 +2,7 @@
 every DYT variant on them (what the ``search`` variant's settings were chosen on, findernet.models.dyt).
 
     python benchmarks/dyt_dev.py [--work DIR] [--pairs 100] [--synthetic 20] [--kitti-poses DIR]
+    python benchmarks/dyt_dev.py --detection [--weights W ...] [--work DIR]
 
 Each drive is an HDL-32E sequence of 1 m voxel clouds (``findernet simulate --sensor hdl32 --voxel 1``) whose scans
 then lose the sensor-frame sectors NCLT's Segway keyframes lack (behind the robot beyond +-140 deg, and 75-100 deg to
@@ -9,6 +10,10 @@ its left); street loops (seeds 330-333) and two KITTI paths with revisits (08: o
 pose, seeds 334-335). Neither training (``findernet.train.RECIPE_SEQUENCES``) nor the suite
 (``findernet.eval.heldout``) uses these seeds. Printed per drive and in all: mean / p95 yaw error of the revisit
 pairs, pairs more than 5 deg off, flips (> 90 deg) and the mean error of same-scan turns.
+
+``--detection``: instead, P1 AP (``eval detection --past-only``, 50-frame exclusion) of FinderNet and the network alone
+with each ``--weights`` file (default: the shipped ones), and of Scan Context as its authors' code does it from the
+same run, per drive and the mean over the drives: the development sets training variants are chosen on.
 """
 
 from __future__ import annotations
@@ -70,6 +75,28 @@ def make_drive(work: Path, world: str, trajectory: str, seed: int, frames: int, 
     return out
 
 
+def detection(paths: list[Path], weights: list[Path | None]) -> None:
+    """Print P1 AP of FinderNet / the network alone per weights file, and Scan Context's, on every drive."""
+    from findernet.eval.detection import evaluate_detection
+    from findernet.eval.methods import MethodOptions
+    from findernet.eval.metrics import Exclusion
+
+    columns = {"findernet": [], "findernet-network": [], "scancontext": []}
+    for k, weight in enumerate(weights):
+        methods = "findernet,findernet-network" + (",scancontext" if k == 0 else "")
+        label = "shipped" if weight is None else weight.name
+        for path in paths:
+            report = evaluate_detection(
+                path, methods, Exclusion(past_only=True), options=MethodOptions(weights=weight), progress=False
+            ).report
+            row = {name: metrics["ap_p1"] for name, metrics in report["methods"].items()}
+            for name, ap in row.items():
+                columns[name].append(ap)
+            print(f"{label:24s} {path.name:28s} " + "  ".join(f"{n} {ap:.3f}" for n, ap in row.items()), flush=True)
+        mean = {n: np.mean(v[-len(paths) :]) for n, v in columns.items() if v}
+        print(f"{label:24s} {'mean of the drives':28s} " + "  ".join(f"{n} {ap:.3f}" for n, ap in mean.items()))
+
+
 def main(argv=None) -> int:
     limit_threads(1)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -78,9 +105,14 @@ def main(argv=None) -> int:
     parser.add_argument("--synthetic", type=int, default=20, help="same-scan turns per drive")
     parser.add_argument("--kitti-poses", type=Path, default=DEFAULT_KITTI_POSES, help="folder holding KITTI NN.txt")
     parser.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
+    parser.add_argument("--detection", action="store_true", help="P1 AP of detection instead of the DYT's errors")
+    parser.add_argument("--weights", type=Path, nargs="+", default=[None], help="--detection: weights files to compare")
     args = parser.parse_args(argv)
     if not args.kitti_poses.is_dir():
         parser.error(f"--kitti-poses {args.kitti_poses}: no such folder (the KITTI drives need 08.txt and 00.txt)")
+    if args.detection:
+        detection([make_drive(args.work, *drive, args.kitti_poses) for drive in DRIVES], args.weights)
+        return 0
     rows = {variant: [] for variant in VARIANTS}
     for drive in DRIVES:
         path = make_drive(args.work, *drive, args.kitti_poses)

@@ -201,7 +201,7 @@ def test_a_checkpoint_from_before_a_new_setting_resumes_with_its_default(sequenc
     one = TrainConfig(**{**TINY.__dict__, "epochs": 1, "hard_after": 5})
     train([sequence], None, tmp_path, "cpu", one, progress=False)
     state = json.loads((tmp_path / "state.json").read_text())
-    for newer in ("augment_occlusion", "augment_sparsity", "descriptor_weight", "descriptor_margin"):
+    for newer in ("augment_occlusion", "augment_sparsity", "descriptor_weight", "descriptor_margin", "distance_only"):
         del state["train_config"][newer]  # as an older findernet wrote it
     for newer in ("descriptor", "descriptor_sectors", "descriptor_width", "descriptor_dim"):
         del state["model_config"][newer]
@@ -327,3 +327,26 @@ def test_train_cli_reads_submap_sequences(tmp_path, capsys):
     assert "--submap-sequences needs --submap-scans of 2 or more" in capsys.readouterr().err
     assert main([*base, "--submap-scans", "20"]) == 2
     assert "--submap-scans applies to --submap-sequences" in capsys.readouterr().err
+
+
+def test_training_from_init_weights_keeps_what_it_does_not_train(sequence, tmp_path):
+    from findernet.models import read_weights, weights_path
+
+    config = TrainConfig(**{**TINY.__dict__, "epochs": 1, "distance_only": True})
+    report = train([sequence], None, tmp_path, "cpu", config, progress=False, init_weights=weights_path("cpu"))
+    assert report["model_config"]["descriptor"] == "learned"  # the init file's config, not the named default
+    before, _ = read_weights(weights_path("cpu"))
+    after, _ = read_weights(tmp_path / "checkpoint.safetensors")
+    changed = {key for key in before if not torch.equal(before[key], after[key])}
+    assert changed and all(key.startswith(("features.", "distance_cnn.")) for key in changed)
+    assert report["metrics"][0]["recon_loss"] == 0.0
+    whole = TrainConfig(**{**TINY.__dict__, "epochs": 1})  # all of the network from the same init but its head
+    train([sequence], None, tmp_path / "whole", "cpu", whole, progress=False, init_weights=weights_path("cpu"))
+    after, _ = read_weights(tmp_path / "whole" / "checkpoint.safetensors")
+    changed = {key for key in before if not torch.equal(before[key], after[key])}
+    assert any(key.startswith("autoencoder.") for key in changed)
+    assert not any(key.startswith("descriptor_head.") for key in changed)
+    with pytest.raises(ConfigError, match="init_weights"):
+        train([sequence], None, tmp_path / "none", "cpu", config, progress=False)
+    with pytest.raises(ConfigError, match="descriptor_weight"):
+        TrainConfig(distance_only=True, descriptor_weight=1.0)

@@ -40,7 +40,11 @@ def sequence(tmp_path_factory):
 
 def torchrun(sequence, out, config: TrainConfig, resume: bool = False) -> None:
     """``torchrun --standalone --nproc-per-node 2 -m findernet.cli train ...`` (a free loopback port)."""
-    flags = [f"--{k.replace('_', '-')}={v}" for k, v in asdict(config).items() if k != "augment_rotation"]
+    flags = [  # switches (bool fields) are given bare, when on
+        f"--{k.replace('_', '-')}" + ("" if isinstance(v, bool) else f"={v}")
+        for k, v in asdict(config).items()
+        if v is not False
+    ]
     command = [
         sys.executable,
         "-m",

@@ -130,7 +130,8 @@ def mean_over_ranks(values: np.ndarray, ranks: Ranks) -> np.ndarray:
 class TrainingObjective(nn.Module):
     """Triplet margin + weighted reconstruction loss of a batch, the step DistributedDataParallel wraps; with
     ``descriptor_weight`` > 0 also a triplet term on the global descriptors (squared L2 of the unit vectors,
-    margin ``descriptor_margin``, divided by it), so that the candidate stage learns to rank places too.
+    margin ``descriptor_margin``, divided by it), so that the candidate stage learns to rank places too;
+    ``distance_only``: the latents come from the frozen autoencoder and only the triplet term is learned.
 
     Every term is a mean over the batch, so averaging the ranks' gradients of their equal shares gives the
     gradient of the global batch's loss, the same as one process (the model has GroupNorm, no BatchNorm).
@@ -143,17 +144,24 @@ class TrainingObjective(nn.Module):
         recon_weight: float,
         descriptor_weight: float = 0.0,
         descriptor_margin: float = 0.02,
+        distance_only: bool = False,
     ):
         super().__init__()
         self.model, self.margin, self.recon_weight = model, margin, recon_weight
         self.descriptor_weight, self.descriptor_margin = descriptor_weight, descriptor_margin
+        self.distance_only = distance_only
 
     def forward(self, anchors: torch.Tensor, positives: torch.Tensor, negatives: torch.Tensor):
         """(loss, triplet loss, reconstruction loss) of the batch; the loss includes the descriptor term."""
         model = self.model
         dems = torch.cat([anchors, positives, negatives])
-        latents = model.encode(dems)
-        recon = F.mse_loss(model.decode(latents), dems) / model.config.height_scale**2
+        if self.distance_only:  # the autoencoder is frozen: no reconstruction to learn
+            with torch.no_grad():
+                latents = model.encode(dems)
+            recon = torch.zeros((), device=dems.device)
+        else:
+            latents = model.encode(dems)
+            recon = F.mse_loss(model.decode(latents), dems) / model.config.height_scale**2
         la, lp, ln = latents.split(len(anchors))
         d_ap, d_an = model.distance(torch.cat([la, la]), torch.cat([lp, ln])).split(len(anchors))
         triplet = F.relu(d_ap - d_an + self.margin).mean()

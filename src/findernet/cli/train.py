@@ -108,18 +108,19 @@ def add_train_arguments(parser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from DIR/state.json")
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     parser.add_argument("--init", type=Path, help="start from these weights (safetensors) instead of random")
-    parser.add_argument(
-        "--augment-rotation",
-        dest="augment_rotation",
-        action="store_true",
-        default=None,
-        help="rotate anchors by a random yaw (ablation: the method claims it is not needed)",
-    )
+    switches = {
+        "augment_rotation": "rotate anchors by a random yaw (ablation: the method claims it is not needed)",
+        "distance_only": "train only the distance head (FeatureNet + distance CNN) of the --init weights on their "
+        "frozen latents: the descriptor head, decoder offset and closure stay valid",
+    }
     defaults = TrainConfig()
     for f in fields(TrainConfig):
-        if f.name == "augment_rotation":
-            continue
         default = getattr(defaults, f.name)
+        if isinstance(default, bool):  # a switch: off unless given
+            parser.add_argument(
+                "--" + f.name.replace("_", "-"), action="store_true", default=None, help=switches[f.name]
+            )
+            continue
         parser.add_argument(
             "--" + f.name.replace("_", "-"),
             dest=f.name,

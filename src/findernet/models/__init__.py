@@ -5,7 +5,15 @@ The package front: ``config`` (ModelConfig), ``finder`` (the FinderNet module), 
 """
 
 from findernet.models.autoencoder import Autoencoder
-from findernet.models.checkpoint import WEIGHTS_DIR, load_model, load_weights, read_weights, save_weights, weights_path
+from findernet.models.checkpoint import (
+    WEIGHTS_DIR,
+    load_model,
+    load_weights,
+    read_weights,
+    save_weights,
+    weights_config,
+    weights_path,
+)
 from findernet.models.config import FORMAT, ModelConfig
 from findernet.models.difference import DifferenceLayer, DistanceCNN, FeatureNet
 from findernet.models.dyt import YawTransformer
@@ -23,6 +31,7 @@ __all__ = [
     "save_weights",
     "load_weights",
     "read_weights",
+    "weights_config",
     "weights_path",
     "Autoencoder",
     "YawTransformer",

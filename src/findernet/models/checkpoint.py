@@ -136,11 +136,21 @@ def load_model(name: str = "cpu", device: str = "cpu", weights=None, precision: 
     The file must hold weights of that architecture (CheckpointError otherwise); the model's config is
     the file's, so ``model.config.dem`` rasterizes DEMs exactly as during training.
     """
-    expected = ModelConfig.named(name)
     path = weights if weights is not None else weights_path(name)
     tensors, metadata = read_weights(path)
+    found = _architecture_checked(path, metadata, ModelConfig.named(name))
+    return _assign(FinderNet(found), tensors, path).to(device).eval().set_precision(precision)
+
+
+def weights_config(path, expected: ModelConfig) -> ModelConfig:
+    """The config ``path`` was saved with (its DYT, descriptor, DEM height settings), its architecture that of
+    ``expected`` (CheckpointError otherwise)."""
+    return _architecture_checked(path, read_weights(path)[1], expected)
+
+
+def _architecture_checked(path, metadata: dict, expected: ModelConfig) -> ModelConfig:
     found = _file_config(path, metadata)
     differences = _config_differences(found, expected, strict=False)
     if differences:
         raise CheckpointError(f"{path}: config mismatch: " + "; ".join(differences))
-    return _assign(FinderNet(found), tensors, path).to(device).eval().set_precision(precision)
+    return found

@@ -31,6 +31,9 @@ class TrainConfig(Config):
     augment_rotation: bool = False
     augment_occlusion: float = 0.0  # probability that a training DEM loses a random 30-120 deg sector
     augment_sparsity: float = 0.0  # each training DEM loses a uniform random share below this of its cells
+    # train only the distance head (FeatureNet + distance CNN) of the --init weights, on their frozen autoencoder's
+    # latents: the latents, and so the descriptor head, decoder offset and closure, stay the init weights'
+    distance_only: bool = False
     val_exclusion: int = 50
     val_max_frames: int = 200
     val_candidates: int = 0  # 0: score every allowed pair; k > 0: re-rank the descriptor's top k
@@ -43,6 +46,8 @@ class TrainConfig(Config):
                 "TrainConfig: descriptor_weight >= 0 and descriptor_margin > 0 required, got "
                 f"{self.descriptor_weight}, {self.descriptor_margin}"
             )
+        if self.distance_only and self.descriptor_weight:
+            raise ConfigError("TrainConfig: distance_only trains the distance head alone; descriptor_weight must be 0")
         if not (0 <= self.augment_occlusion <= 1 and 0 <= self.augment_sparsity < 1):
             raise ConfigError(
                 "TrainConfig: augment_occlusion must be in [0, 1] and augment_sparsity in [0, 1), got "

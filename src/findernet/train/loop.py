@@ -169,6 +169,18 @@ def _write_epoch(out_dir: Path, model, optimizer, config: TrainConfig, mconfig, 
 # ------------------------------------------------------------------------------------------ training
 
 
+def _trained_parameters(model, config: TrainConfig) -> list:
+    """The parameters the loss trains, the others frozen: FeatureNet and the distance CNN when ``distance_only``;
+    else all but a learned descriptor head (its own stage trains it, findernet.train.descriptor)."""
+    frozen = ("autoencoder.", "descriptor_head.") if config.distance_only else ("descriptor_head.",)
+    trained = []
+    for name, parameter in model.named_parameters():
+        parameter.requires_grad_(not name.startswith(frozen))
+        if parameter.requires_grad:
+            trained.append(parameter)
+    return trained
+
+
 def _batch(sequences, items) -> torch.Tensor:
     import torch
 
@@ -219,7 +231,7 @@ def _train(
     from tqdm import tqdm
 
     from findernet.distributed import TrainingObjective, barrier, main_first, mean_over_ranks, parallel
-    from findernet.models import FinderNet, ModelConfig, load_weights
+    from findernet.models import FinderNet, ModelConfig, load_weights, weights_config
     from findernet.models.dyt import rotate
     from findernet.train.augment import visibility_masks
 
@@ -235,15 +247,24 @@ def _train(
         val_data = load_sequence(val, mconfig.dem, cache, progress) if val is not None and ranks.main else None
     miner = TripletMiner(train_data, config)
 
+    if init_weights is not None:  # the init file's DYT and descriptor, its architecture checked against mconfig
+        mconfig = weights_config(init_weights, mconfig)
+    elif config.distance_only:
+        raise ConfigError("distance_only trains the distance head of trained weights: give init_weights (--init)")
     model = FinderNet(mconfig).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    optimizer = torch.optim.AdamW(_trained_parameters(model, config), lr=config.lr, weight_decay=config.weight_decay)
     rows, start_epoch, wall_before = [], 0, 0.0
     if resume and (out_dir / STATE_FILE).is_file():
         rows, start_epoch, wall_before = _resume(out_dir, model, optimizer, config, mconfig)
     elif init_weights is not None:
         load_weights(model, init_weights)
     objective = TrainingObjective(
-        model, config.margin, config.recon_weight, config.descriptor_weight, config.descriptor_margin
+        model,
+        config.margin,
+        config.recon_weight,
+        config.descriptor_weight,
+        config.descriptor_margin,
+        config.distance_only,
     )
     objective = parallel(objective, ranks, device)
 
