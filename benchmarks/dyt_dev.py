@@ -84,7 +84,7 @@ def detection(paths: list[Path], weights: list[Path | None]) -> None:
     columns = {"findernet": [], "findernet-network": [], "scancontext": []}
     for k, weight in enumerate(weights):
         methods = "findernet,findernet-network" + (",scancontext" if k == 0 else "")
-        label = "shipped" if weight is None else weight.name
+        label = "shipped" if weight is None else str(weight)
         for path in paths:
             report = evaluate_detection(
                 path, methods, Exclusion(past_only=True), options=MethodOptions(weights=weight), progress=False
