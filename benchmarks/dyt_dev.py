@@ -81,20 +81,19 @@ def detection(paths: list[Path], weights: list[Path | None]) -> None:
     from findernet.eval.methods import MethodOptions
     from findernet.eval.metrics import Exclusion
 
-    columns = {"findernet": [], "findernet-network": [], "scancontext": []}
     for k, weight in enumerate(weights):
-        methods = "findernet,findernet-network" + (",scancontext" if k == 0 else "")
+        methods = "findernet,findernet-network" + (",scancontext" if k == 0 else "")  # the baseline once
         label = "shipped" if weight is None else str(weight)
+        aps: dict[str, list[float]] = {}
         for path in paths:
             report = evaluate_detection(
                 path, methods, Exclusion(past_only=True), options=MethodOptions(weights=weight), progress=False
             ).report
             row = {name: metrics["ap_p1"] for name, metrics in report["methods"].items()}
             for name, ap in row.items():
-                columns[name].append(ap)
+                aps.setdefault(name, []).append(ap)
             print(f"{label:24s} {path.name:28s} " + "  ".join(f"{n} {ap:.3f}" for n, ap in row.items()), flush=True)
-        mean = {n: np.mean(v[-len(paths) :]) for n, v in columns.items() if v}
-        print(f"{label:24s} {'mean of the drives':28s} " + "  ".join(f"{n} {ap:.3f}" for n, ap in mean.items()))
+        print(f"{label:24s} {'mean of the drives':28s} " + "  ".join(f"{n} {np.mean(v):.3f}" for n, v in aps.items()))
 
 
 def main(argv=None) -> int:
