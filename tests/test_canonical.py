@@ -3,7 +3,7 @@ import pytest
 
 from findernet.canonical import canonicalize
 from findernet.config import CanonicalConfig
-from findernet.errors import InvalidScanError, NoGroundPlaneError
+from findernet.errors import AmbiguousGroundError, ConfigError, InvalidScanError, NoGroundPlaneError
 from findernet.geometry import matrix_rpy, rotation_angle_deg, rpy_matrix, se3, transform_points
 from scenes import synthetic_scene
 
@@ -130,6 +130,8 @@ def test_a_facade_with_more_returns_than_the_ground_is_not_levelled_as_ground(ro
     canonical = canonicalize(transform_points(se3(tilt.T), _street_with_a_facade()))
     assert abs(canonical.rotation @ tilt.T)[2, 2] == pytest.approx(1.0, abs=2e-3)
     assert canonical.sensor_height == pytest.approx(1.0, abs=0.05)
+    # the facade holds more returns, but the scene spreads from it: no rival, the scan is not refused
+    assert canonical.rival_support == 0.0
 
 
 def _drone_beside_a_facade(pitch_deg: float) -> tuple[np.ndarray, np.ndarray]:
@@ -148,11 +150,18 @@ def test_an_imu_gravity_keeps_a_drone_from_levelling_on_a_facade():
     cloud, up = _drone_beside_a_facade(-50.0)
     blind = canonicalize(cloud)
     assert blind.plane[:3] @ up < 0.1 and blind.gravity_offset_deg is None  # the facade, 90 deg off, taken for ground
+    # and not refused: 80 % of the returns lie on the facade and the scene is flatter over it than over the ground
+    assert blind.rival_support == 0.0 and blind.ground_share > 0.5
     canonical = canonicalize(cloud, gravity=9.81 * up)  # an accelerometer's reading: any length
     assert canonical.gravity_offset_deg < 0.1
     assert canonical.sensor_height == pytest.approx(6.0, abs=0.05)
-    level = canonicalize(*_drone_beside_a_facade(0.0)[:1])  # untilted, the ground wins without help
-    assert level.sensor_height == pytest.approx(6.0, abs=0.05)
+    # untilted, the ground wins without help, but the facade is a better-supported plane with the scene flatter
+    # over it: without an IMU the scan is refused as ambiguous
+    untilted = _drone_beside_a_facade(0.0)[0]
+    with pytest.raises(AmbiguousGroundError, match="a plane across the one found"):
+        canonicalize(untilted)
+    level = canonicalize(untilted, CanonicalConfig(refuse_ambiguous=False))
+    assert level.sensor_height == pytest.approx(6.0, abs=0.05) and level.rival_support > 1.0
 
 
 def test_a_scan_whose_ground_disagrees_with_its_imu_is_refused():
@@ -181,3 +190,51 @@ def test_a_sparse_cloud_needs_only_a_share_of_its_points_on_the_ground():
     assert canonicalize(cloud).sensor_height == pytest.approx(1.7, abs=0.05)  # 150 ground points, not 200
     with pytest.raises(NoGroundPlaneError, match="fewer than 200"):
         canonicalize(cloud, CanonicalConfig(min_inlier_share=0.9))
+
+
+def _ground_on_one_side(ground_points: int) -> np.ndarray:
+    """A sensor 1.7 m up that sees the ground only ahead (x > 3 m, a blind or steeply tilted sensor) among trees."""
+    rng = np.random.default_rng(3)
+    ground = np.column_stack(
+        [rng.uniform(3, 25, ground_points), rng.uniform(-6, 6, ground_points), np.full(ground_points, -1.7)]
+    )
+    trees = np.column_stack([rng.uniform(-30, 30, (3000, 2)), rng.uniform(0.5, 8.0, 3000)])
+    scene = np.concatenate([ground, trees]) + rng.normal(0, 0.02, (ground_points + 3000, 3))
+    return np.column_stack([scene, np.zeros(len(scene))]).astype(np.float32)
+
+
+def test_a_ground_seen_by_too_few_points_is_refused_as_ambiguous(kitti_scan):
+    scene = _ground_on_one_side(1000)
+    confident = canonicalize(scene)
+    assert confident.ground_share == pytest.approx(0.25, abs=0.02) and confident.rival_support < 1.0
+    with pytest.raises(
+        AmbiguousGroundError, match=r"2[45]\.\d% of the points lie on the plane found, fewer than .*30\.0%"
+    ):
+        canonicalize(scene, CanonicalConfig(min_ground_share=0.3))
+    with_imu = canonicalize(scene, CanonicalConfig(min_ground_share=0.3), gravity=[0.0, 0.0, 1.0])
+    assert with_imu.sensor_height == pytest.approx(1.7, abs=0.05)  # an IMU's gravity levels it: never refused
+    assert CanonicalConfig().min_ground_share < canonicalize(kitti_scan).ground_share  # a real scan passes
+
+
+def test_a_wall_taken_for_ground_is_refused_when_the_ground_rivals_it():
+    """Pitched 84 deg, past max_tilt_deg, the ground cannot be a hypothesis and a wall is the only plane left; the
+    ground, better supported and with the scene flatter over it, is its rival."""
+    rng = np.random.default_rng(4)
+    ground = np.column_stack([rng.uniform(-30, 30, (6000, 2)), np.full(6000, -1.7)])
+    wall = np.column_stack([np.full(2000, -5.0), rng.uniform(-20, 20, 2000), rng.uniform(-1.7, 6, 2000)])
+    scene = np.concatenate([ground, wall]) + rng.normal(0, 0.02, (8000, 3))
+    tilt = rpy_matrix(0.0, np.radians(84.0), 0.0)
+    cloud = transform_points(se3(tilt.T), np.column_stack([scene, np.zeros(len(scene))]).astype(np.float32))
+    with pytest.raises(AmbiguousGroundError, match="a plane across the one found"):
+        canonicalize(cloud)
+    on_the_wall = canonicalize(cloud, CanonicalConfig(refuse_ambiguous=False))
+    assert abs(on_the_wall.plane[:3] @ (tilt.T @ [0.0, 0.0, 1.0])) < 0.05 and on_the_wall.rival_support > 1.0
+    assert canonicalize(transform_points(se3(rpy_matrix(0.0, np.radians(60.0), 0.0).T), scene)).rival_support == 0.0
+
+
+@pytest.mark.parametrize(
+    "field,value", [("min_ground_share", 1.0), ("min_ground_share", -0.1), ("max_rival_support", 0.0)]
+)
+def test_bad_confidence_thresholds_are_config_errors(field, value):
+    with pytest.raises(ConfigError, match="min_ground_share"):
+        CanonicalConfig(**{field: value})

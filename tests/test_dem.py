@@ -3,7 +3,7 @@ import pytest
 
 from findernet.apps.dem import save_dem_png
 from findernet.canonical import canonicalize
-from findernet.config import DEMConfig
+from findernet.config import CanonicalConfig, DEMConfig
 from findernet.dem import DEM, cell_indices, check_dem, dem_from_points, rasterize
 from findernet.errors import ConfigError, InvalidScanError
 from scenes import synthetic_scene
@@ -45,7 +45,9 @@ def test_box_heights_on_flat_and_sloped_ground():
 
 
 def test_undulating_ground_rises_in_the_single_plane_dem_but_not_the_local_one():
-    canonical = canonicalize(synthetic_scene(bowl=0.004, n_ground=60000))
+    # a bowl this deep (7 m at the corners) leaves 7 % of the cloud on the plane near the sensor: ambiguous, so
+    # levelled here without the refusal
+    canonical = canonicalize(synthetic_scene(bowl=0.004, n_ground=60000), CanonicalConfig(refuse_ambiguous=False))
     plane = rasterize(canonical, DEMConfig(height_reference="plane")).heights
     local = rasterize(canonical, DEMConfig(height_reference="local")).heights
     # 22 m out the bowl's ground is ~1.9 m above the plane fitted near the sensor

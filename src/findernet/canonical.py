@@ -6,6 +6,10 @@ undulating terrain the plane describes the ground where the robot stands, not fa
 With an IMU's gravity (the up direction in the sensor frame), only planes within
 ``gravity_tolerance_deg`` of it can be the ground: a drone cannot level on a wall, and a scan whose
 ground disagrees with its IMU is refused (NoGroundPlaneError) instead of levelled wrong.
+Without one, a scan whose ground is ambiguous is refused (AmbiguousGroundError): too little of the cloud lies on
+the plane found (a tilted or blinded sensor that sees the ground on one side only), a plane across it (> 30 deg
+off: a wall) has more support than the ground itself, or the scene spreads tens of metres from it (a wall, with
+the street running away from it).
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from findernet.config import CanonicalConfig
-from findernet.errors import InvalidScanError, NoGroundPlaneError
+from findernet.errors import AmbiguousGroundError, InvalidScanError, NoGroundPlaneError
 from findernet.geometry import matrix_rpy, se3
 
 
@@ -49,6 +53,12 @@ class CanonicalScan:
     coarse: PlaneEstimate
     dropped: int  # non-finite input rows removed
     gravity_offset_deg: float | None = None  # angle between the ground's normal and the IMU's up, if one was given
+    # The levelling's confidence (CanonicalConfig.min_ground_share / max_rival_support / max_scene_spread): the share
+    # of the fitted points on the ground plane, the support of the best plane across it (> 30 deg off) over the
+    # ground's, and how far from the ground the scene spreads.
+    ground_share: float = 1.0
+    rival_support: float = 0.0
+    scene_spread: float = 0.0  # m, the 90th percentile of the cloud's distance from the ground (coarse plane)
 
     @property
     def rotation(self) -> np.ndarray:
@@ -123,8 +133,10 @@ def up_direction(gravity) -> np.ndarray:
 
 def _ransac(
     xyz: np.ndarray, config: CanonicalConfig, rng: np.random.Generator, up: np.ndarray | None = None
-) -> np.ndarray | None:
-    """The ground among random 3-point plane hypotheses below the sensor, scored on a subsample.
+) -> tuple[np.ndarray, float, float] | None:
+    """The ground among random 3-point plane hypotheses below the sensor, scored on a subsample; the support of
+    the best hypothesis across it (> 30 deg off) over its own (``rival_support``), and the 90th percentile of the
+    subsample's distance from it (m, the scene's spread).
 
     Inliers within 10 m are weighted by range, undoing the LiDAR's density fall-off, so that a car
     roof or hedge top right beside the sensor does not outscore the ground. The ground supports the
@@ -150,11 +162,12 @@ def _ransac(
     plausible = (normals @ axis >= np.cos(np.radians(tilt))) & (d >= config.min_height)
     if not plausible.any():
         return None
-    normals, d = normals[plausible], d[plausible]
     signed = sample @ normals.T + d
     votes = np.abs(signed) < config.inlier_threshold
     votes = votes.view(np.int8) - (signed < -config.below_margin).view(np.int8)
-    scores = weights @ votes
+    support = weights @ votes  # every hypothesis's, the implausible too: the rivals a confidence is measured against
+    everything = (normals, signed, support)
+    normals, d, signed, scores = normals[plausible], d[plausible], signed[:, plausible], support[plausible]
     # The scene is flat over its ground: 90 % of it lies within the height of what stands on it, while from
     # a wall it spreads over the street and beyond (a median would follow a wall holding half the returns).
     # Walls across the flattest well-supported plane are not ground (parallel layers, a roof above the
@@ -172,7 +185,27 @@ def _ransac(
     supported[top] = True
     lowest_layer = supported & (d >= d[supported].max() - 2 * config.inlier_threshold)
     best = int(np.argmax(np.where(lowest_layer, scores, -np.inf)))
-    return np.append(normals[best], d[best])
+    ground_spread = float(np.percentile(np.abs(signed[:, best]), 90))
+    rival = rival_support(*everything, normals[best], scores[best], ground_spread)
+    return np.append(normals[best], d[best]), rival, ground_spread
+
+
+def rival_support(
+    normals: np.ndarray, signed: np.ndarray, support: np.ndarray, ground: np.ndarray, ground_support, ground_spread
+) -> float:
+    """The best support among hypotheses more than 30 deg across the ground over which the scene is at least as flat
+    (90th percentile distance), over the ground's own support (inf when the ground has none and a rival has some).
+
+    A wall beside the sensor can hold more returns than the ground (sparse keyframes), but the scene spreads far
+    from it; a wall taken for ground has the ground as such a rival. Only the 32 best-supported hypotheses across
+    with some support are measured (most of 256 hypotheses are the same few planes)."""
+    across = np.nonzero((normals @ ground < np.cos(np.radians(30.0))) & (support > 0))[0]
+    across = across[np.argsort(support[across])[::-1][:32]]
+    flat = across[np.percentile(np.abs(signed[:, across]), 90, axis=0) <= ground_spread] if len(across) else across
+    rival = float(support[flat].max()) if len(flat) else 0.0
+    if ground_support > 0:
+        return rival / float(ground_support)
+    return np.inf if rival > 0 else 0.0
 
 
 def _least_squares_plane(xyz: np.ndarray) -> np.ndarray:
@@ -214,10 +247,31 @@ def _refine_near_foot(
     return plane, count
 
 
+def _refuse_ambiguous(share: float, rival: float, spread: float, config: CanonicalConfig) -> None:
+    """AmbiguousGroundError when the ground found is not the ground for sure (see the module docstring)."""
+    if share < config.min_ground_share:
+        raise AmbiguousGroundError(
+            f"ground ambiguous: {share:.1%} of the points lie on the plane found, fewer than "
+            f"min_ground_share={config.min_ground_share:.1%} (the ground is seen on one side only, or not at all)"
+        )
+    if rival > config.max_rival_support:
+        raise AmbiguousGroundError(
+            f"ground ambiguous: a plane across the one found (> 30 deg off, a wall?) has {rival:.2f}x its support "
+            f"(max_rival_support={config.max_rival_support})"
+        )
+    if spread > config.max_scene_spread:
+        raise AmbiguousGroundError(
+            f"ground ambiguous: a tenth of the scene lies more than {spread:.1f} m from the plane found, farther than "
+            f"max_scene_spread={config.max_scene_spread} m (a wall, with the street running away from it?)"
+        )
+
+
 def canonicalize(points: np.ndarray, config: CanonicalConfig = CanonicalConfig(), gravity=None) -> CanonicalScan:
     """Level a scan on its dominant ground plane near the sensor; yaw is left unchanged.
 
     ``gravity``: the up direction in the sensor frame from an IMU (e.g. the accelerometer at rest), or None.
+    Raises InvalidScanError (too few points), NoGroundPlaneError (no ground; AmbiguousGroundError: no certain
+    ground, without ``gravity`` and with ``config.refuse_ambiguous``).
     """
     points, dropped = _finite_points(points, config)
     up = None if gravity is None else up_direction(gravity)
@@ -229,8 +283,8 @@ def canonicalize(points: np.ndarray, config: CanonicalConfig = CanonicalConfig()
     candidates = subset[(ranges_sq > 1.0) & (ranges_sq < config.max_range**2)]
     if len(candidates) < config.min_points:
         raise NoGroundPlaneError(f"only {len(candidates)} points between 1 m and {config.max_range} m of the sensor")
-    coarse_plane = _ransac(candidates, config, rng, up)
-    if coarse_plane is None:
+    found = _ransac(candidates, config, rng, up)
+    if found is None:
         raise NoGroundPlaneError(
             f"no plane within {config.max_tilt_deg} deg of the sensor's z axis and at least "
             f"{config.min_height} m below it"
@@ -238,6 +292,7 @@ def canonicalize(points: np.ndarray, config: CanonicalConfig = CanonicalConfig()
             else f"no plane within {config.gravity_tolerance_deg} deg of the IMU's gravity and at least "
             f"{config.min_height} m below the sensor: the ground disagrees with the IMU"
         )
+    coarse_plane, rival, spread = found
     coarse_inliers = int((np.abs(candidates @ coarse_plane[:3] + coarse_plane[3]) < config.inlier_threshold).sum())
     required = _required_inliers(len(candidates), config)
     if coarse_inliers < required:
@@ -251,6 +306,9 @@ def canonicalize(points: np.ndarray, config: CanonicalConfig = CanonicalConfig()
     off_gravity = up is not None and fine_plane[:3] @ up < np.cos(np.radians(config.gravity_tolerance_deg))
     if fine_inliers < 3 or off_gravity or fine_plane[:3] @ coarse_plane[:3] < np.cos(np.radians(10.0)):
         fine_plane, fine_inliers = coarse_plane, coarse_inliers  # the refit had too few points or drifted
+    share = float((np.abs(candidates @ fine_plane[:3] + fine_plane[3]) < config.inlier_threshold).mean())
+    if up is None and config.refuse_ambiguous:
+        _refuse_ambiguous(share, rival, spread, config)
     coarse = PlaneEstimate(coarse_plane, levelling_rotation(coarse_plane[:3]), coarse_inliers)
     fine = PlaneEstimate(fine_plane, levelling_rotation(fine_plane[:3]), fine_inliers)
     out = np.empty((len(points), 4), dtype=np.float32)
@@ -258,4 +316,4 @@ def canonicalize(points: np.ndarray, config: CanonicalConfig = CanonicalConfig()
     out[:, 2] += fine.height
     out[:, 3] = points[:, 3] if points.shape[1] > 3 else 0.0
     offset = None if up is None else float(np.degrees(np.arccos(np.clip(fine_plane[:3] @ up, -1.0, 1.0))))
-    return CanonicalScan(out, fine, coarse, dropped, offset)
+    return CanonicalScan(out, fine, coarse, dropped, offset, share, rival, spread)

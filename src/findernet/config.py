@@ -69,9 +69,22 @@ class CanonicalConfig(Config):
     flat_ratio: float = 1.5
     flat_margin: float = 1.0  # m
     min_points: int = 100
+    # Without an IMU, refuse a scan (AmbiguousGroundError) when fewer than min_ground_share of its fitted points lie
+    # within inlier_threshold of the ground found, or a hypothesis across it (> 30 deg) over which the scene is at
+    # least as flat has more than max_rival_support x its RANSAC support. Chosen on development scans
+    # (benchmarks/levelling_dev.py, 4,487 scans): the 3 levelled on a wall and 9 of the 21 > 5 deg off are refused,
+    # 15 scans in all.
+    refuse_ambiguous: bool = True
+    min_ground_share: float = 0.04
+    max_rival_support: float = 1.0
+    max_scene_spread: float = 30.0  # m: ... or a tenth of the cloud lies farther than this from the ground found
     seed: int = 0
 
     def __post_init__(self):
+        if not (0 <= self.min_ground_share < 1 and self.max_rival_support > 0 and self.max_scene_spread > 0):
+            raise ConfigError(
+                "CanonicalConfig: 0 <= min_ground_share < 1, max_rival_support > 0 and max_scene_spread > 0 required"
+            )
         if self.ransac_hypotheses < 1 or self.ransac_sample < 3:
             raise ConfigError("CanonicalConfig: ransac_hypotheses >= 1 and ransac_sample >= 3 required")
         if not (0 < self.fine_threshold and 0 < self.inlier_threshold and 0 < self.fit_radius):

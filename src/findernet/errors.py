@@ -32,6 +32,10 @@ class NoGroundPlaneError(FinderNetError):
     """Canonicalization found no plausible ground plane below the sensor."""
 
 
+class AmbiguousGroundError(NoGroundPlaneError):
+    """Canonicalization found a plane, but not one it can be sure is the ground (little support, or a wall's rival)."""
+
+
 class CheckpointError(FinderNetError):
     """Model weights are missing, truncated, mis-shaped or from another configuration."""
 

@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 
 from findernet.apps.experiments import run_canonicalizer
+from findernet.canonical import canonicalize
+from findernet.config import CanonicalConfig
 from findernet.errors import ConfigError, NoGroundPlaneError
 from findernet.experiments.canonicalizer import run_canonicalizer_experiment, tilt_errors_deg
 from findernet.geometry import rpy_matrix
@@ -34,6 +36,9 @@ def test_experiment_on_real_kitti(kitti_head, tmp_path):
         "coarse_pitch_deg",
         "fine_roll_deg",
         "fine_pitch_deg",
+        "ambiguous",
+        "ambiguous_over_5deg",
+        "ambiguous_over_30deg",
         "sequence",
         "config",
         "findernet_version",
@@ -71,3 +76,17 @@ def test_experiment_levels_with_the_imu_gravity_rotated_with_each_scan(kitti_hea
 def test_bad_parameters(kitti_head):
     with pytest.raises(ConfigError):
         run_canonicalizer_experiment(kitti_head, pairs=0)
+
+
+def test_pairs_refused_as_ambiguous_are_counted_and_measured_apart(kitti_head):
+    """With min_ground_share at the median share of the KITTI frames, about half of them are refused: their pairs
+    leave the means, are counted as ambiguous and are still levelled to say how far off they would have been."""
+    sequence = Sequence.open(kitti_head)
+    shares = [canonicalize(sequence.scan(k)).ground_share for k in range(len(sequence))]
+    config = CanonicalConfig(min_ground_share=float(np.median(shares)))
+    report = run_canonicalizer_experiment(kitti_head, pairs=20, max_deg=30, config=config, progress=False).report
+    assert 0 < report["ambiguous"] == report["not_levelled"] < 20
+    assert report["n"] + report["not_levelled"] == 20
+    assert report["ambiguous_over_5deg"] == report["ambiguous_over_30deg"] == 0  # KITTI levels well either way
+    default = run_canonicalizer_experiment(kitti_head, pairs=20, max_deg=30, progress=False).report
+    assert default["ambiguous"] == 0 and default["n"] == 20

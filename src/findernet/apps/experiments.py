@@ -39,7 +39,8 @@ def run_canonicalizer(
         f"  fine (least squares)  {r['fine_roll_deg']:.3f} / {r['fine_pitch_deg']:.3f} deg",
         "  seed paper            coarse 3.249 / 4.158, fine 1.260 / 1.352 deg",
         f"  fine median {r['fine_median_deg']:.3f} deg; {r['fine_over_30deg']} pairs over 30 deg (a wall taken for "
-        f"ground); {r['not_levelled']} pairs not levelled (a scan refused)",
+        f"ground); {r['not_levelled']} pairs not levelled (a scan refused), {r['ambiguous']} of them as ambiguous "
+        f"(levelled anyway: {r['ambiguous_over_5deg']} over 5 deg, {r['ambiguous_over_30deg']} over 30 deg)",
         f"wrote {out}/report.json",
     ]
     return RunResult(r, lines, files)

@@ -24,7 +24,7 @@ import zstandard
 from tqdm import tqdm
 
 from findernet.canonical import canonicalize
-from findernet.config import DEMConfig
+from findernet.config import CanonicalConfig, DEMConfig
 from findernet.dem import dem_from_points, rasterize
 from findernet.eval.metrics import POSITIVE_M, Exclusion, evaluate_top1, ground_truth_distances
 from findernet.io import Sequence
@@ -73,9 +73,16 @@ def wire_latents(latents: np.ndarray, bits: int, robot: str = "bandwidth") -> tu
     return np.array(sizes), np.stack(decoded)
 
 
+# The experiment compares representations of the same scans: every scan is levelled, an ambiguous ground too.
+LEVEL_EVERY_SCAN = CanonicalConfig(refuse_ambiguous=False)
+
+
 def _front_end(model: FinderNet, sequence: Sequence, indices, desc: str):
     """(DEMs, latents) of the chosen scans, in order."""
-    dems = [dem_from_points(sequence.scan(k), model.config.dem)[1] for k in tqdm(indices, desc=desc, unit="scan")]
+    dems = [
+        dem_from_points(sequence.scan(k), model.config.dem, LEVEL_EVERY_SCAN)[1]
+        for k in tqdm(indices, desc=desc, unit="scan")
+    ]
     return dems, encode_dems(model, dems)
 
 
@@ -113,7 +120,7 @@ def run_bandwidth(
             else points.astype(np.float32).nbytes
         )
         ranges.append(_zstd(range_image(points).tobytes()))
-        canonical = canonicalize(points)
+        canonical = canonicalize(points, LEVEL_EVERY_SCAN)
         paper_dems.append(dem_bytes(rasterize(canonical, paper_grid).heights))
         dems.append(rasterize(canonical, model.config.dem))
     latents = encode_dems(model, dems)
