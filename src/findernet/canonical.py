@@ -162,19 +162,16 @@ def _ransac(
     plausible = (normals @ axis >= np.cos(np.radians(tilt))) & (d >= config.min_height)
     if not plausible.any():
         return None
-    signed = sample @ normals.T + d
-    votes = np.abs(signed) < config.inlier_threshold
-    votes = votes.view(np.int8) - (signed < -config.below_margin).view(np.int8)
-    support = weights @ votes  # every hypothesis's, the implausible too: the rivals a confidence is measured against
-    everything = (normals, signed, support)
-    normals, d, signed, scores = normals[plausible], d[plausible], signed[:, plausible], support[plausible]
+    support = _support(sample, weights, normals, d, config)  # the implausible too: the rivals of a confidence
+    everything = (sample, normals, d, support)
+    normals, d, scores = normals[plausible], d[plausible], support[plausible]
     # The scene is flat over its ground: 90 % of it lies within the height of what stands on it, while from
     # a wall it spreads over the street and beyond (a median would follow a wall holding half the returns).
     # Walls across the flattest well-supported plane are not ground (parallel layers, a roof above the
     # street, are left to the lowest-layer rule).
     # Only contenders can win: the flattest one is never dropped and outscores every other hypothesis.
     contenders = np.nonzero(scores >= min(config.flat_contender_support * scores.max(), scores.max()))[0]
-    spread = np.percentile(np.abs(signed[:, contenders]), 90, axis=0)
+    spread = _spread(sample, normals[contenders], d[contenders])
     flattest = contenders[np.argmin(spread)]
     across = normals[contenders] @ normals[flattest] < np.cos(np.radians(30.0))
     wall = across & (spread > config.flat_ratio * spread.min() + config.flat_margin)
@@ -185,13 +182,35 @@ def _ransac(
     supported[top] = True
     lowest_layer = supported & (d >= d[supported].max() - 2 * config.inlier_threshold)
     best = int(np.argmax(np.where(lowest_layer, scores, -np.inf)))
-    ground_spread = float(np.percentile(np.abs(signed[:, best]), 90))
-    rival = rival_support(*everything, normals[best], scores[best], ground_spread)
+    ground_spread = float(_spread(sample, normals[best : best + 1], d[best : best + 1])[0])
+    rival = _rival_support(*everything, normals[best], scores[best], ground_spread)
     return np.append(normals[best], d[best]), rival, ground_spread
 
 
-def rival_support(
-    normals: np.ndarray, signed: np.ndarray, support: np.ndarray, ground: np.ndarray, ground_support, ground_spread
+def _support(sample: np.ndarray, weights: np.ndarray, normals: np.ndarray, d: np.ndarray, config, chunk: int = 64):
+    """Each hypothesis's RANSAC score: the weights of its inliers less those of points more than below_margin
+    beneath it (in chunks of hypotheses: the whole distance matrix falls out of cache and costs 4x as much)."""
+    support = np.empty(len(normals))
+    for start in range(0, len(normals), chunk):
+        signed = sample @ normals[start : start + chunk].T + d[start : start + chunk]
+        votes = (np.abs(signed) < config.inlier_threshold).view(np.int8) - (signed < -config.below_margin).view(np.int8)
+        support[start : start + chunk] = weights @ votes
+    return support
+
+
+def _spread(sample: np.ndarray, normals: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """The 90th percentile of the sample's distance from each plane (m)."""
+    return np.percentile(np.abs(sample @ normals.T + d), 90, axis=0)
+
+
+def _rival_support(
+    sample: np.ndarray,
+    normals: np.ndarray,
+    d: np.ndarray,
+    support: np.ndarray,
+    ground: np.ndarray,
+    ground_support: float,
+    ground_spread: float,
 ) -> float:
     """The best support among hypotheses more than 30 deg across the ground over which the scene is at least as flat
     (90th percentile distance), over the ground's own support (inf when the ground has none and a rival has some).
@@ -201,7 +220,7 @@ def rival_support(
     with some support are measured (most of 256 hypotheses are the same few planes)."""
     across = np.nonzero((normals @ ground < np.cos(np.radians(30.0))) & (support > 0))[0]
     across = across[np.argsort(support[across])[::-1][:32]]
-    flat = across[np.percentile(np.abs(signed[:, across]), 90, axis=0) <= ground_spread] if len(across) else across
+    flat = across[_spread(sample, normals[across], d[across]) <= ground_spread] if len(across) else across
     rival = float(support[flat].max()) if len(flat) else 0.0
     if ground_support > 0:
         return rival / float(ground_support)
