@@ -12,9 +12,10 @@ import pytest
 import torch
 
 from findernet.cli import main
+from findernet.config import CanonicalConfig
 from findernet.database import PlaceDatabase, PlaceRecord
 from findernet.detect import DetectionConfig, LoopDetector, Verification, detect_sequence
-from findernet.errors import CheckpointError, ConfigError, DatabaseError, NoGroundPlaneError
+from findernet.errors import AmbiguousGroundError, CheckpointError, ConfigError, DatabaseError, NoGroundPlaneError
 from findernet.geometry import rpy_matrix, se3, transform_points
 from findernet.io import Sequence
 from findernet.io.kitti import write_kitti_bin
@@ -159,6 +160,9 @@ def test_empty_database_and_ground_less_scan_are_clear_errors(model, tmp_path):
         write_kitti_bin(path, np.c_[sky, np.zeros(len(sky))].astype(np.float32))
         with pytest.raises(NoGroundPlaneError, match="no_ground.bin"):
             detector.add_scan(path)
+        ambiguous = LoopDetector(model, database, canonical_config=CanonicalConfig(min_ground_share=0.99))
+        with pytest.raises(AmbiguousGroundError, match=r"place_0: ground ambiguous: .* fewer than .*99\.0%"):
+            ambiguous.add_scan(synthetic_scan(0), source="place_0")  # the type kept, the scan named
         assert len(database) == 0
 
 

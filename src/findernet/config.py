@@ -70,14 +70,14 @@ class CanonicalConfig(Config):
     flat_margin: float = 1.0  # m
     min_points: int = 100
     # Without an IMU, refuse a scan (AmbiguousGroundError) when fewer than min_ground_share of its fitted points lie
-    # within inlier_threshold of the ground found, or a hypothesis across it (> 30 deg) over which the scene is at
-    # least as flat has more than max_rival_support x its RANSAC support. Chosen on development scans
-    # (benchmarks/levelling_dev.py, 4,487 scans): the 3 levelled on a wall and 9 of the 21 > 5 deg off are refused,
-    # 15 scans in all.
+    # within inlier_threshold of the ground found, when a hypothesis across it (> 30 deg) over which the scene is at
+    # least as flat has more than max_rival_support x its RANSAC support, or when a tenth of the scene lies farther
+    # than max_scene_spread from it. Chosen on development scans (benchmarks/levelling_dev.py, 4,487 scans): 15
+    # refused, the 3 levelled on a wall and 9 of the 21 > 5 deg off among them.
     refuse_ambiguous: bool = True
     min_ground_share: float = 0.04
     max_rival_support: float = 1.0
-    max_scene_spread: float = 30.0  # m: ... or a tenth of the cloud lies farther than this from the ground found
+    max_scene_spread: float = 30.0  # m
     seed: int = 0
 
     def __post_init__(self):

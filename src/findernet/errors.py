@@ -33,7 +33,8 @@ class NoGroundPlaneError(FinderNetError):
 
 
 class AmbiguousGroundError(NoGroundPlaneError):
-    """Canonicalization found a plane, but not one it can be sure is the ground (little support, or a wall's rival)."""
+    """Canonicalization found a plane, but not one it can be sure is the ground (too little of the cloud on it, a
+    better plane across it, or the scene spreading far from it)."""
 
 
 class CheckpointError(FinderNetError):

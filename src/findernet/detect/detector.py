@@ -153,8 +153,8 @@ class LoopDetector:
             points = as_xyzi(points, source or "array")
         try:
             canonical = canonicalize(points, self.canonical_config, gravity)
-        except NoGroundPlaneError as exc:
-            raise NoGroundPlaneError(f"{source or 'scan'}: {exc}") from exc
+        except NoGroundPlaneError as exc:  # the same type (AmbiguousGroundError stays one), the scan named
+            raise type(exc)(f"{source or 'scan'}: {exc}") from exc
         started = timings.add("canonicalise", started)
         dem = rasterize(canonical, self.model.config.dem)
         started = timings.add("dem", started)
