@@ -421,6 +421,7 @@ def test_findernet_loops_close_a_known_motion_and_skip_scans_without_ground():
         loops.add(keyframe)
     distances = loops.distances(keyframes[1], [keyframes[0], keyframes[2]])
     assert np.isfinite(distances[0]) and distances[1] == np.inf
+    assert list(loops.not_levelled) == [2] and loops.not_levelled[2].startswith("NoGroundPlaneError: ")
     closure = loops(keyframes[0], keyframes[1], np.eye(4))
     metres, degrees = pose_error(closure.transform, truth)
     assert closure.accepted and closure.stage == "icp"

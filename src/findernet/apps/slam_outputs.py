@@ -86,6 +86,8 @@ def slam_report(result: SlamResult, sequence: str, config: dict) -> dict:
                     source: sum(result.loops[i].source == source for i in accepted) for source in SOURCES
                 },
                 "accepted_without_kernel": sum(not result.loops[i].robust for i in accepted),
+                # keyframes that could not be levelled (AmbiguousGroundError and the like): never a query or candidate
+                "keyframes_not_levelled": getattr(result.pipeline.proposer, "not_levelled", {}),
             },
             "odometry_health": result.pipeline.health.report(),
             "stopped": result.stopped,

@@ -3,12 +3,16 @@ that let the back-end be tested with known loops and planted false ones."""
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from findernet.errors import ConfigError
 from findernet.geometry import relative_pose, rpy_matrix, se3
 from findernet.slam.config import Closure, GraphKeyframe
 from findernet.slam.sources import SlamSource
+
+log = logging.getLogger(__name__)
 
 
 class GroundTruthProposer:
@@ -84,6 +88,7 @@ class FinderNetLoops:
         self.batch_size = batch_size
         self._places: dict = {}  # keyframe id -> closure.ClosureInput (with its latent)
         self._descriptors: dict[int, np.ndarray] = {}  # keyframe id -> global descriptor (D, unit norm)
+        self.not_levelled: dict[int, str] = {}  # keyframe id -> why it takes no part in loop detection
 
     def add(self, keyframe: GraphKeyframe) -> None:
         import dataclasses
@@ -104,7 +109,9 @@ class FinderNetLoops:
                 name=f"keyframe {keyframe.id}",
                 gravity=keyframe.gravity,
             )
-        except (NoGroundPlaneError, InvalidScanError):
+        except (NoGroundPlaneError, InvalidScanError) as exc:
+            self.not_levelled[keyframe.id] = f"{type(exc).__name__}: {exc}"
+            log.warning("keyframe %d takes no part in loop detection: %s", keyframe.id, exc)
             return
         latent = place.latent
         if latent is None:
