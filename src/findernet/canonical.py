@@ -271,17 +271,19 @@ def _refuse_ambiguous(share: float, rival: float, spread: float, config: Canonic
     if share < config.min_ground_share:
         raise AmbiguousGroundError(
             f"ground ambiguous: {share:.1%} of the points lie on the plane found, fewer than "
-            f"min_ground_share={config.min_ground_share:.1%} (the ground is seen on one side only, or not at all)"
+            f"min_ground_share={config.min_ground_share:.1%} (the ground is seen on one side only, or not at all; an "
+            "IMU's gravity, gravity.txt, would level it)"
         )
     if rival > config.max_rival_support:
         raise AmbiguousGroundError(
             f"ground ambiguous: a plane across the one found (> 30 deg off, a wall?) has {rival:.2f}x its support "
-            f"(max_rival_support={config.max_rival_support})"
+            f"(max_rival_support={config.max_rival_support}; an IMU's gravity, gravity.txt, would decide)"
         )
     if spread > config.max_scene_spread:
         raise AmbiguousGroundError(
             f"ground ambiguous: a tenth of the scene lies more than {spread:.1f} m from the plane found, farther than "
-            f"max_scene_spread={config.max_scene_spread} m (a wall, with the street running away from it?)"
+            f"max_scene_spread={config.max_scene_spread} m (a wall, with the street running away from it? an IMU's "
+            "gravity, gravity.txt, would decide)"
         )
 
 
