@@ -6,12 +6,12 @@ numbers the canonicalizer refuses an ambiguous ground on (``CanonicalConfig.min_
 
 Sets (simulated, generated under --work once): the six NCLT-like drives of ``dyt_dev.py`` (seeds 330-335) and the
 recipe's validation and calibration drives (320-322), each scan turned by a random roll / pitch up to +-60 deg (the
-``experiment canonicalizer`` protocol); drone flights 21-24 (2-30 m, +-60 deg of their own) as they fly; a Livox-like
-town (340) and an HDL-64E suburb (341) turned up to +-60 deg. None of them is trained on (the recipe's validation and
-calibration drives only choose and calibrate) or in the suite (``findernet.eval.heldout``). Every scan is levelled
-without an IMU and without refusal; printed per set: mean error against the true up direction, scans more than 5 and
-30 deg off (a wall), and how many the default thresholds refuse: of those off by more than 5 and 30 deg, and of
-the rest.
+``experiment canonicalizer`` protocol); drone flights 21-24 (2-30 m, +-60 deg of their own) and the two flights of
+the inter-robot development pair 10 as they fly; a Livox-like town (340) and an HDL-64E suburb (341) turned up to
++-60 deg. None of them is trained on (the recipe's validation and calibration drives only choose and calibrate) or
+in the suite (``findernet.eval.heldout``). Every scan is levelled without an IMU and without refusal; printed per
+set: mean error against the true up direction, scans more than 5 and 30 deg off (a wall), and how many the default
+thresholds refuse: of those off by more than 5 and 30 deg, and of the rest.
 """
 
 from __future__ import annotations
@@ -53,7 +53,10 @@ def development_sets(work: Path, kitti_poses) -> list[tuple[str, Path, float]]:
         if not (out / "poses.txt").is_file():
             simulate_sequence(out, **request)
         sets.append((name, out, tilt))
-    return sets
+    pair = work / "drone_pair10"  # the inter-robot development pair's two flights, scan by scan
+    if not (pair / "robot_b" / "poses.txt").is_file():
+        simulate_sequence(pair, trajectory="multi", robots=2, platforms=("drone", "drone"), frames=300, seed=10)
+    return sets + [(f"drone_pair10_{robot}", pair / robot, 0.0) for robot in ("robot_a", "robot_b")]
 
 
 def level_scans(path: Path, tilt_deg: float, scans: int, seed: int = 0) -> np.ndarray:

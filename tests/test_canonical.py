@@ -206,7 +206,8 @@ def _ground_on_one_side(ground_points: int) -> np.ndarray:
 def test_a_ground_seen_by_too_few_points_is_refused_as_ambiguous(kitti_scan):
     scene = _ground_on_one_side(1000)
     confident = canonicalize(scene)
-    assert confident.ground_share == pytest.approx(0.25, abs=0.02) and confident.rival_support < 1.0
+    assert confident.ground_share == pytest.approx(0.25, abs=0.02)
+    assert confident.rival_support <= CanonicalConfig().max_rival_support
     with pytest.raises(
         AmbiguousGroundError, match=r"2[45]\.\d% of the points lie on the plane found, fewer than .*30\.0%"
     ):

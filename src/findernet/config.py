@@ -72,11 +72,11 @@ class CanonicalConfig(Config):
     # Without an IMU, refuse a scan (AmbiguousGroundError) when fewer than min_ground_share of its fitted points lie
     # within inlier_threshold of the ground found, when a hypothesis across it (> 30 deg) over which the scene is at
     # least as flat has more than max_rival_support x its RANSAC support, or when a tenth of the scene lies farther
-    # than max_scene_spread from it. Chosen on development scans (benchmarks/levelling_dev.py, 4,487 scans): 15
-    # refused, the 3 levelled on a wall and 9 of the 21 > 5 deg off among them.
+    # than max_scene_spread from it. Chosen on development scans (benchmarks/levelling_dev.py, 5,087 scans): 20
+    # refused, all 5 levelled on a wall and 12 of the 23 > 5 deg off among them.
     refuse_ambiguous: bool = True
     min_ground_share: float = 0.04
-    max_rival_support: float = 1.0
+    max_rival_support: float = 0.4
     max_scene_spread: float = 30.0  # m
     seed: int = 0
 
