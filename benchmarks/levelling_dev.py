@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 import dyt_dev
-from findernet.canonical import canonicalize
+from findernet.canonical import ambiguity, canonicalize
 from findernet.config import CanonicalConfig
 from findernet.errors import InvalidScanError, NoGroundPlaneError
 from findernet.geometry import rpy_matrix, se3, transform_points
@@ -60,12 +60,13 @@ def development_sets(work: Path, kitti_poses) -> list[tuple[str, Path, float]]:
 
 
 def level_scans(path: Path, tilt_deg: float, scans: int, seed: int = 0) -> np.ndarray:
-    """Rows of (error deg against the true up, ground share, rival support, scene spread) of ``scans`` random scans,
-    each turned by a random roll / pitch within +-tilt_deg and yaw; scans that cannot be levelled at all are left
-    out."""
+    """Rows of (error deg against the true up, ground share, rival support, scene spread, refused by the default
+    limits: 0 / 1) of ``scans`` random scans, each turned by a random roll / pitch within +-tilt_deg and yaw; scans
+    that cannot be levelled at all are left out."""
     sequence = Sequence.open(path)
     rng = np.random.default_rng(seed)
-    config = replace(CanonicalConfig(), refuse_ambiguous=False)
+    limits = CanonicalConfig()
+    config = replace(limits, refuse_ambiguous=False)
     rows = []
     for k in rng.choice(len(sequence), size=min(scans, len(sequence)), replace=False):
         turn = rpy_matrix(*np.radians(rng.uniform(-tilt_deg, tilt_deg, 2)), rng.uniform(-np.pi, np.pi))
@@ -75,8 +76,9 @@ def level_scans(path: Path, tilt_deg: float, scans: int, seed: int = 0) -> np.nd
         except (NoGroundPlaneError, InvalidScanError):
             continue
         error = np.degrees(np.arccos(np.clip(levelled.plane[:3] @ up, -1.0, 1.0)))
-        rows.append((error, levelled.ground_share, levelled.rival_support, levelled.scene_spread))
-    return np.array(rows).reshape(-1, 4)
+        numbers = (levelled.ground_share, levelled.rival_support, levelled.scene_spread)
+        rows.append((error, *numbers, ambiguity(*numbers, limits) is not None))
+    return np.array(rows, dtype=np.float64).reshape(-1, 5)
 
 
 def main(argv=None) -> int:
@@ -94,10 +96,8 @@ def main(argv=None) -> int:
     print(f"{'set':36s}" + "".join(f"{c:>8s}" for c in columns))
     total = np.zeros(7, dtype=int)
     for name, path, tilt in development_sets(args.work, args.kitti_poses):
-        error, share, rival, spread = level_scans(path, tilt, args.scans).T
-        refused = (
-            (share < config.min_ground_share) | (rival > config.max_rival_support) | (spread > config.max_scene_spread)
-        )
+        error, _, _, _, refused = level_scans(path, tilt, args.scans).T
+        refused = refused.astype(bool)
         off, wall = error > 5.0, error > 30.0
         counts = [len(error), off.sum(), wall.sum(), refused.sum(), (refused & off).sum(), (refused & wall).sum()]
         counts.append(counts[3] - counts[4])

@@ -266,25 +266,28 @@ def _refine_near_foot(
     return plane, count
 
 
-def _refuse_ambiguous(share: float, rival: float, spread: float, config: CanonicalConfig) -> None:
-    """AmbiguousGroundError when the ground found is not the ground for sure (see the module docstring)."""
+def ambiguity(share: float, rival: float, spread: float, config: CanonicalConfig) -> str | None:
+    """Why a ground with these confidence numbers (``CanonicalScan.ground_share`` / ``rival_support`` /
+    ``scene_spread``) is not the ground for sure under ``config``'s limits, or None when it is (the module
+    docstring)."""
     if share < config.min_ground_share:
-        raise AmbiguousGroundError(
+        return (
             f"ground ambiguous: {share:.1%} of the points lie on the plane found, fewer than "
             f"min_ground_share={config.min_ground_share:.1%} (the ground is seen on one side only, or not at all; an "
             "IMU's gravity, gravity.txt, would level it)"
         )
     if rival > config.max_rival_support:
-        raise AmbiguousGroundError(
+        return (
             f"ground ambiguous: a plane across the one found (> 30 deg off, a wall?) has {rival:.2f}x its support "
             f"(max_rival_support={config.max_rival_support}; an IMU's gravity, gravity.txt, would decide)"
         )
     if spread > config.max_scene_spread:
-        raise AmbiguousGroundError(
+        return (
             f"ground ambiguous: a tenth of the scene lies more than {spread:.1f} m from the plane found, farther than "
             f"max_scene_spread={config.max_scene_spread} m (a wall, with the street running away from it? an IMU's "
             "gravity, gravity.txt, would decide)"
         )
+    return None
 
 
 def canonicalize(points: np.ndarray, config: CanonicalConfig = CanonicalConfig(), gravity=None) -> CanonicalScan:
@@ -328,8 +331,9 @@ def canonicalize(points: np.ndarray, config: CanonicalConfig = CanonicalConfig()
     if fine_inliers < 3 or off_gravity or fine_plane[:3] @ coarse_plane[:3] < np.cos(np.radians(10.0)):
         fine_plane, fine_inliers = coarse_plane, coarse_inliers  # the refit had too few points or drifted
     share = float((np.abs(candidates @ fine_plane[:3] + fine_plane[3]) < config.inlier_threshold).mean())
-    if up is None and config.refuse_ambiguous:
-        _refuse_ambiguous(share, rival, spread, config)
+    reason = ambiguity(share, rival, spread, config) if up is None and config.refuse_ambiguous else None
+    if reason is not None:
+        raise AmbiguousGroundError(reason)
     coarse = PlaneEstimate(coarse_plane, levelling_rotation(coarse_plane[:3]), coarse_inliers)
     fine = PlaneEstimate(fine_plane, levelling_rotation(fine_plane[:3]), fine_inliers)
     out = np.empty((len(points), 4), dtype=np.float32)
