@@ -190,7 +190,7 @@ def test_fourier_mellin_respects_the_yaw_prior(world):
     pose_b = sensor_pose(0, 0, 70, 1.0, 1.0)
     _, dem_a = dem_from_points(observe(world, POSE_A, 1), GRID)
     _, dem_b = dem_from_points(observe(world, pose_b, 2), GRID)
-    config = ClosureConfig()
+    config = ClosureConfig(yaw_window_deg=20.0)
     spectra = [np.fft.rfft2(d.heights * np.outer(np.hanning(200), np.hanning(200))) for d in (dem_a, dem_b)]
     free = fourier_mellin_yaw(*spectra, config)
     assert abs(np.degrees(wrap_angle(2 * (free - np.radians(70)))) / 2) < 1.0
@@ -198,6 +198,27 @@ def test_fourier_mellin_respects_the_yaw_prior(world):
     assert abs(np.degrees(wrap_angle(2 * (guided - np.radians(70)))) / 2) < 1.0
     wrong = fourier_mellin_yaw(*spectra, config, prior=np.radians(0))
     assert abs(np.degrees(wrap_angle(2 * wrong)) / 2) <= config.yaw_window_deg + 0.5
+
+
+def test_a_yaw_prior_is_the_registrations_yaw_unless_a_window_is_searched(world):
+    """yaw_window_deg 0 (the default) takes the DYT's yaw and registers the shift alone; a window lets the
+    Fourier-Mellin yaw move within it and the phase correlation pick the half-turn."""
+    from findernet.dem import dem_from_points
+
+    pose_b = sensor_pose(0, 0, 70, 1.0, 1.0)
+    _, dem_a = dem_from_points(observe(world, POSE_A, 1), GRID)
+    _, dem_b = dem_from_points(observe(world, pose_b, 2), GRID)
+    truth = relative_pose(POSE_A, pose_b)
+    prior = np.radians(70.5)
+    trusted = register_dems(dem_a, dem_b, yaw_prior=prior)
+    assert trusted.yaw == pytest.approx(prior)
+    assert np.linalg.norm(trusted.translation - truth[:2, 3]) < 0.5 and trusted.fitness > 0.5
+    searched = register_dems(dem_a, dem_b, yaw_prior=prior, config=ClosureConfig(yaw_window_deg=20.0))
+    assert abs(np.degrees(wrap_angle(searched.yaw - np.radians(70)))) < 1.0
+    flipped = register_dems(dem_a, dem_b, yaw_prior=prior + np.pi, config=ClosureConfig(yaw_window_deg=20.0))
+    assert abs(np.degrees(wrap_angle(flipped.yaw - np.radians(70)))) < 1.0  # the half-turn test undoes the flip
+    with pytest.raises(ConfigError):
+        ClosureConfig(yaw_window_deg=-1.0)
 
 
 def test_reference_registration_equals_the_reference_formulas(world):
@@ -223,6 +244,7 @@ def test_reference_registration_equals_the_reference_formulas(world):
     magnitude = np.log1p(np.abs(np.fft.fftshift(spectrum, axes=0)))
     direct = ndimage.map_coordinates(magnitude, coords, order=1)
     assert np.allclose((sampler @ np.log1p(np.abs(spectrum)).ravel()).reshape(shape), direct, atol=1e-12)
+    config = ClosureConfig(yaw_window_deg=20.0)  # the Fourier-Mellin search around the prior
     reference = DemReference(dem_a, config)
     for dem in dems:
         one, many = register_dems(dem_a, dem, yaw_prior=0.3, config=config), reference.register(dem, yaw_prior=0.3)
@@ -317,9 +339,7 @@ def test_closure_on_decoded_dems_with_dyt_prior(world):
     raw = rasterize(a.canonical, GRID).heights
     assert np.abs(a.heights - raw).max() > 0.5  # really the decoded (1 m, blocky) DEM, not the raw one
     closure = close_inputs(a, b, model, config)
-    assert closure.yaw_prior is not None
-    # the DEM search stays within the window around DYT's yaw (modulo 180 deg)
-    assert abs(np.degrees(wrap_angle(2 * (closure.yaw - closure.yaw_prior))) / 2) <= config.yaw_window_deg + 0.5
+    assert closure.yaw_prior is not None and closure.yaw == pytest.approx(float(wrap_angle(closure.yaw_prior)))
     dem_m, dem_deg = pose_error(closure.T_dem, truth)
     assert dem_m <= 1.0 and dem_deg <= 3.0, (dem_m, dem_deg)  # a 4 x 4 max-pool code carries ~1 m detail
     icp_m, icp_deg = pose_error(closure.T, truth)

@@ -20,7 +20,9 @@ class ClosureConfig(Config):
     spectrum_band: tuple[float, float] = (0.1, 0.9)  # radial band used for the yaw, fractions of Nyquist
     frequency_limit: float | None = None  # registration uses only frequencies below this fraction of Nyquist
     decoded_frequency_limit: float = 0.2  # the limit on decoded DEMs (their 4-cell up-sampling artefacts)
-    yaw_window_deg: float = 20.0  # search half-width around a yaw prior (from DYT)
+    # 0: a yaw prior (the DYT's) is the registration's yaw; > 0: Fourier-Mellin searches this half-width around
+    # it and the phase correlation picks the yaw or its half-turn (findernet.closure.registration says why 0)
+    yaw_window_deg: float = 0.0
     upsample: int = 10  # sub-cell grid of the phase-correlation peak (then a parabola)
     structure_height: float = 0.3  # m; DEM cells / points above this are structure, not ground
     height_tolerance: float = 0.5  # m; two structure cells agree when their heights differ less
@@ -46,8 +48,8 @@ class ClosureConfig(Config):
         limits = [self.decoded_frequency_limit] + ([self.frequency_limit] if self.frequency_limit is not None else [])
         if any(limit <= low for limit in limits):
             raise ConfigError(f"ClosureConfig: frequency limits {limits} must exceed spectrum_band's low edge {low}")
-        if self.upsample < 1 or self.yaw_window_deg <= 0:
-            raise ConfigError("ClosureConfig: upsample >= 1 and yaw_window_deg > 0 required")
+        if self.upsample < 1 or self.yaw_window_deg < 0:
+            raise ConfigError("ClosureConfig: upsample >= 1 and yaw_window_deg >= 0 required")
         if self.icp_method not in ("ICP", "PLANE_ICP", "GICP", "VGICP"):
             raise ConfigError(f"ClosureConfig: icp_method is one of ICP PLANE_ICP GICP VGICP, not {self.icp_method!r}")
         positive = (

@@ -36,8 +36,8 @@ def close(
     """Relative pose T_ab (maps points of scan b into sensor frame a) of two canonicalized scans.
 
     ``dem_a``/``dem_b`` are their DEMs (raw or decoded; DEM objects, or arrays plus ``resolution``).
-    ``yaw_prior`` (radians, the yaw of T_ab), e.g. from DYT, restricts the yaw search to
-    ``yaw_window_deg`` around it. With ``config.icp`` the pose is refined by GICP on the clouds
+    ``yaw_prior`` (radians, the yaw of T_ab), e.g. from DYT, is the yaw (``yaw_window_deg`` > 0: the
+    yaw is searched that far around it). With ``config.icp`` the pose is refined by GICP on the clouds
     (``clouds`` from ``prepare_cloud``, built here when not given) and verified by the structure
     inlier ratio; otherwise the DEM structure agreement and correlation peak verify it.
     ``decoded=True`` (DEMs reconstructed by the autoencoder) registers only frequencies below
