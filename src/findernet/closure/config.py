@@ -21,7 +21,8 @@ class ClosureConfig(Config):
     frequency_limit: float | None = None  # registration uses only frequencies below this fraction of Nyquist
     decoded_frequency_limit: float = 0.2  # the limit on decoded DEMs (their 4-cell up-sampling artefacts)
     # 0: a yaw prior (the DYT's) is the registration's yaw; > 0: Fourier-Mellin searches this half-width around
-    # it and the phase correlation picks the yaw or its half-turn (findernet.closure.registration says why 0)
+    # it and the phase correlation picks the yaw or its half-turn (findernet.closure.registration says why 0: the
+    # search DYT; with the polar or spectral DYT, whose yaws flip more often, 20 is what was used before)
     yaw_window_deg: float = 0.0
     upsample: int = 10  # sub-cell grid of the phase-correlation peak (then a parabola)
     structure_height: float = 0.3  # m; DEM cells / points above this are structure, not ground
