@@ -24,7 +24,7 @@ def run(
     config: ClosureConfig = ClosureConfig(),
     rerun: Path | None = None,
 ) -> RunResult:
-    """T_ab of two scans of one place (``model``: decoded DEMs and DYT's yaw prior; None: the raw DEMs on
+    """T_ab of two scans of one place (``model``: decoded DEMs and the DYT's yaw; None: the raw DEMs on
     ``grid``), written to ``out`` as report.json and registration.png."""
     points_a, points_b = read_scan(scan_a), read_scan(scan_b)
     a = prepare_scan(points_a, model, config, grid, name=str(scan_a))

@@ -132,7 +132,7 @@ def add_closure_model(p):
         choices=["none", "cpu", "paper"],
         default="none",
         help="none (default): register the raw DEMs, yaw by Fourier-Mellin; cpu | paper: the shipped "
-        "weights, DYT yaw prior and the autoencoder's decoded DEMs (seed 7.5.3)",
+        "weights, the DYT's yaw and the autoencoder's decoded DEMs (seed 7.5.3)",
     )
     p.add_argument("--weights", type=Path, default=None, help="safetensors weights instead of the shipped ones")
     p.add_argument(

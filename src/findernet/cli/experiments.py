@@ -119,7 +119,7 @@ def _add_multi_robot(experiment):
         help="inter-robot loop detection and closure: robot A's database, robot B's queries",
         description="Seed 7.5.3: every scan of both robots goes through the front-end and the wire format; "
         "each query of B is matched against all of A's keyframes (P1 AP, no exclusion), and loops are "
-        "closed on the decoded DEMs (DYT yaw prior, no raw clouds). Both folders need poses in one shared "
+        "closed on the decoded DEMs (the DYT's yaw, no raw clouds). Both folders need poses in one shared "
         "world frame (e.g. 'findernet simulate --trajectory multi' writes robot_a/ and robot_b/). Writes "
         "report.json and summary.md.",
     )
@@ -144,7 +144,9 @@ def _add_multi_robot(experiment):
     )
     p.add_argument("--stride", type=COUNT, default=1, help="use every K-th scan of both robots (default 1)")
     p.add_argument("--max-frames", type=COUNT, default=None, help="at most N scans per robot (after --stride)")
-    p.add_argument("--no-dyt-prior", action="store_true", help="closure yaw searched over the full circle")
+    p.add_argument(
+        "--no-dyt-prior", action="store_true", help="closure yaw found by the DEMs over the full circle, not the DYT's"
+    )
     p.add_argument(
         "--distractors",
         nargs="+",

@@ -139,7 +139,7 @@ def _register_agent(commands):
     p.add_argument(
         "--no-dyt-prior",
         action="store_true",
-        help="search the closure yaw over the full circle instead of around the DYT yaw",
+        help="find the closure yaw on the DEMs over the full circle instead of taking the DYT's",
     )
     p.add_argument(
         "--sync-period",

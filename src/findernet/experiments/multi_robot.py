@@ -7,7 +7,7 @@ Detection: every query of B against all of A's keyframes (no temporal exclusion:
 top-k by the global descriptor, re-ranked by the learned distance, the best ``verify`` re-ordered by
 the registration of their decoded DEMs (``INTER_ROBOT_DETECTION``, the agents' settings); P1 AP as in
 docs/evaluation.md.
-Closure: on the decoded DEMs with the DYT yaw prior and the decoder's offset undone (no raw clouds
+Closure: on the decoded DEMs with the DYT's yaw and the decoder's offset undone (no raw clouds
 cross between robots, so no ICP), for every query with a ground-truth revisit (its nearest database
 scan, < 4 m) and for the detected true loops; errors against the shared-world ground truth, as the
 seed's ATE / ARE.
