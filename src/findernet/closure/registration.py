@@ -287,13 +287,15 @@ class DemReference:
         if res_a is not None and res_b is not None and not np.isclose(res_a, res_b):
             raise ClosureError(f"DEM resolutions differ: {res_a} m vs {res_b} m per cell")
 
-        if yaw_prior is not None and config.yaw_window_deg == 0:
+        prior_is_yaw = yaw_prior is not None and config.yaw_window_deg == 0
+        if prior_is_yaw:
             yaw = float(yaw_prior)
-            candidates = ((yaw, _spectrum(rotate_dem(b, yaw))),)
         else:
             yaw = _polar_yaw(self.polar, _log_polar_spectrum(_spectrum(b), config), config, yaw_prior)
-            rotated = _spectrum(rotate_dem(b, yaw))
-            candidates = ((yaw, rotated), (yaw + np.pi, _half_turned(rotated)))  # 180 deg about the centre
+        rotated = _spectrum(rotate_dem(b, yaw))
+        candidates = [(yaw, rotated)]
+        if not prior_is_yaw:
+            candidates.append((yaw + np.pi, _half_turned(rotated)))  # 180 deg about the centre
         best = None
         for theta, candidate in candidates:
             cross = _normalized_cross_power(self.spectrum, candidate, config.frequency_limit)
