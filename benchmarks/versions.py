@@ -1,15 +1,16 @@
 """Query latency of two versions of the code, in lockstep: each query runs through one, then the other, in turn.
 
     python benchmarks/versions.py --trees OLD/src,NEW/src --store STORE.db [--model cpu|paper] [--queries 96]
-                                  [--scans SEQ] [--precisions float32,bfloat16]
+                                  [--scans SEQ] [--precisions float32,bfloat16] [--verify 3,10]
 
 On a shared machine the speed swings by a quarter over minutes, so two runs of ``query.py`` one after the other can
 show any ratio; here both versions serve the same queries at the same moments, each in its own process (its own
 ``sys.path``: a git worktree's ``src``, say), against copies of the same store (a ``query.py --store-dir`` store).
 Queries are the real scans of ``--scans`` perturbed by ``query.perturbed_scan`` (90 % of the points, 2 cm noise, a
 random yaw). Printed: the per-stage medians of each version and the median per-query ratio NEW / OLD of each stage.
-A "version" is a source tree and a difference-volume precision (``FinderNet.set_precision``): ``--precisions
-float32,bfloat16`` without ``--trees`` compares the two precisions of this checkout's code.
+A "version" is a source tree, a difference-volume precision (``FinderNet.set_precision``) and a count of verified
+candidates: ``--precisions float32,bfloat16`` without ``--trees`` compares the two precisions of this checkout's
+code, ``--verify 3,10`` two verification depths.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ SOURCE = str(Path(__file__).resolve().parents[1] / "src")
 
 def serve(args) -> None:
     """The worker: answer query numbers from stdin with the detector's stage timings on stdout."""
-    tree, precision = args.worker.rsplit(",", 1)
+    tree, precision, verify = args.worker.rsplit(",", 2)
     sys.path.insert(0, tree)  # before anything imports findernet
     from findernet.database import PlaceDatabase
     from findernet.detect import DetectionConfig, LoopDetector
@@ -51,7 +52,8 @@ def serve(args) -> None:
             model = load_model(args.model)
             if precision != "float32":  # trees older than FinderNet.set_precision run float32 only
                 model.set_precision(precision)
-            detector = LoopDetector(model, database, DetectionConfig())
+            config = DetectionConfig() if verify == "default" else DetectionConfig(verify=int(verify))
+            detector = LoopDetector(model, database, config)
             detector.query(queries[0])  # warm-up
             print("ready", flush=True)
             for line in sys.stdin:
@@ -71,6 +73,11 @@ def main(argv=None) -> int:
         default="float32,float32",
         help="OLD,NEW: their difference-volume precisions (float32 or bfloat16)",
     )
+    parser.add_argument(
+        "--verify",
+        default="default,default",
+        help="OLD,NEW: candidates each verifies (default: each tree's DetectionConfig default)",
+    )
     parser.add_argument("--store", type=Path, help="a place database (e.g. one kept by query.py --store-dir)")
     parser.add_argument("--model", default="cpu", choices=["cpu", "paper"])
     parser.add_argument("--queries", type=int, default=96, help="queries through each version")
@@ -80,12 +87,14 @@ def main(argv=None) -> int:
     if args.worker:
         serve(args)
         return 0
-    trees, precisions = args.trees.split(","), args.precisions.split(",")
-    if len(trees) != 2 or len(precisions) != 2 or args.store is None or not args.store.is_file():
-        parser.error("--trees OLD,NEW or --precisions OLD,NEW, and an existing --store are required")
-    versions = [f"{tree},{precision}" for tree, precision in zip(trees, precisions, strict=True)]
+    trees, precisions, verify = args.trees.split(","), args.precisions.split(","), args.verify.split(",")
+    if len(trees) != 2 or len(precisions) != 2 or len(verify) != 2 or args.store is None or not args.store.is_file():
+        parser.error("--trees OLD,NEW, --precisions OLD,NEW or --verify OLD,NEW, and an existing --store are required")
+    if any(v != "default" and not (v.isdigit() and int(v) > 0) for v in verify):
+        parser.error(f"--verify takes two positive counts (or 'default'), got {args.verify}")
+    versions = [",".join(version) for version in zip(trees, precisions, verify, strict=True)]
     if versions[0] == versions[1]:
-        parser.error("the two versions are the same: give two --trees or two --precisions")
+        parser.error("the two versions are the same: give two --trees, --precisions or --verify")
     command = [sys.executable, __file__, "--store", str(args.store), "--model", args.model, "--scans", str(args.scans)]
     workers = [
         subprocess.Popen([*command, "--worker", version], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)

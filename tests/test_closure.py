@@ -444,3 +444,51 @@ def test_cli_close_and_eval_closure(tmp_path, world, capsys):
         )
         == 2
     )  # no pair outside the window: a typed error
+
+
+def test_neighbourhood_max_equals_scipy_maximum_filter():
+    from scipy import ndimage
+
+    from findernet.closure.registration import _neighbourhood_max
+
+    values = np.random.default_rng(1).normal(size=(37, 41))
+    values[values < 0.3] = -np.inf  # as dem_fitness masks non-structure cells
+    np.testing.assert_array_equal(_neighbourhood_max(values), ndimage.maximum_filter(values, size=3))
+
+
+@pytest.mark.parametrize("limit", [None, 0.2])
+def test_band_limited_cross_power_equals_the_whole_spectrum(limit):
+    """The phase correlation kept on the block of frequencies below the limit gives the surface and the sub-cell
+    peak that the whole masked spectrum gives (an inverse DFT evaluated directly on the upsampled grid)."""
+    from findernet.closure import registration
+
+    rng = np.random.default_rng(2)
+    a = ndimage_smooth(rng.random((64, 64)))
+    b = np.roll(a, (3, -5), axis=(0, 1)) + 0.01 * rng.random((64, 64))
+    spectrum_a, spectrum_b = registration._spectrum(a), registration._spectrum(b)
+    whole = spectrum_a * np.conj(spectrum_b)
+    whole /= np.abs(whole) + 1e-9 * np.abs(whole).max() + 1e-30
+    if limit is not None:
+        rows, cols = np.fft.fftfreq(64) * 2, np.fft.rfftfreq(64) * 2
+        whole *= np.hypot(rows[:, None], cols[None, :]) < limit
+    cross = registration._CrossPower(spectrum_a, spectrum_b, limit)
+    np.testing.assert_allclose(cross.surface(), np.fft.irfft2(whole, s=(64, 64)), rtol=0, atol=1e-12)
+    peak, _, _ = registration._correlation_peak(cross)
+    shift, height = cross.refine(peak, 10)
+    full = np.fft.irfft2(whole, s=(64, 64))
+    assert np.argmax(full) == np.ravel_multi_index(tuple(int(v) % 64 for v in peak), full.shape)
+    grid = peak[:, None] + (np.arange(15) - 7) / 10  # the 1/10-cell grid refine samples round the peak
+    weights = np.where((np.arange(33) == 0) | (np.arange(33) == 32), 1.0, 2.0)  # Hermitian halves
+    kernel_r = np.exp(2j * np.pi * np.outer(grid[0], np.fft.fftfreq(64)))
+    kernel_c = np.exp(2j * np.pi * np.outer(np.fft.rfftfreq(64), grid[1])) * weights[:, None]
+    local = (kernel_r @ whole @ kernel_c).real / 64**2
+    r, c = np.unravel_index(np.argmax(local), local.shape)
+    assert height == pytest.approx(local[r, c], abs=1e-12)
+    assert np.all(np.abs(shift - (grid[0][r], grid[1][c])) <= 0.05 + 1e-12)  # the parabola moves it < half a step
+    assert np.allclose(shift, (-3.0, 5.0), atol=0.5)  # A(p) ~ B(p - d) for B rolled by (3, -5)
+
+
+def ndimage_smooth(values: np.ndarray) -> np.ndarray:
+    from scipy import ndimage
+
+    return ndimage.gaussian_filter(values, 2.0)

@@ -19,7 +19,7 @@ from functools import cached_property, lru_cache
 
 import numpy as np
 import torch
-from scipy import fft, ndimage, sparse
+from scipy import fft, sparse
 from torch.nn import functional as F
 
 from findernet.closure.config import ClosureConfig, DemRegistration
@@ -85,7 +85,7 @@ def rotate_dem(heights: np.ndarray, yaw: float, shift=(0.0, 0.0), fill: float = 
     inside = ((coords >= 0) & (coords <= size - 1)).all(axis=0)
     if order == 0:
         rows, cols = np.clip(np.floor(coords + 0.5).astype(np.intp), 0, size - 1)  # halves round up, as scipy's
-        return np.where(inside, heights[rows, cols], fill)
+        return np.where(inside, np.take(heights, rows * size + cols), fill)  # a flat index: faster than a fancy one
     image = torch.tensor(heights, dtype=torch.float64)[None, None]
     grid = torch.from_numpy(np.moveaxis(coords[::-1], 0, -1) * (2.0 / size) + (1.0 / size - 1.0))[None]  # (col, row)
     sampled = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
@@ -156,48 +156,65 @@ def _half_turned(spectrum: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=8)
-def _low_pass(size: int, limit: float) -> np.ndarray:
-    """Mask of the half-spectrum frequencies below limit x Nyquist."""
+def _band(size: int, limit: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The rows and columns of a half spectrum holding the frequencies below limit x Nyquist (all of them for
+    None) and the low-pass mask on that block: the phase correlation needs no other frequency, and for decoded
+    DEMs (limit 0.2) the block is 4 % of the spectrum."""
+    if limit is None:
+        return np.arange(size), np.arange(size // 2 + 1), None
     rows, cols = np.fft.fftfreq(size) * 2.0, np.fft.rfftfreq(size) * 2.0
-    return (np.hypot(rows[:, None], cols[None, :]) < limit).astype(np.float64)
+    mask = np.hypot(rows[:, None], cols[None, :]) < limit
+    keep_rows, keep_cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    return keep_rows, keep_cols, mask[np.ix_(keep_rows, keep_cols)].astype(np.float64)
 
 
-def _normalized_cross_power(spectrum_a: np.ndarray, spectrum_b: np.ndarray, limit: float | None = None):
-    """Whitened cross-power spectrum (phase correlation), optionally band-limited."""
-    cross = spectrum_a * np.conj(spectrum_b)
-    magnitude = np.abs(cross)
-    cross = cross / (magnitude + 1e-9 * magnitude.max() + 1e-30)
-    return cross if limit is None else cross * _low_pass(cross.shape[0], limit)
+class _CrossPower:
+    """The whitened cross-power spectrum (phase correlation) of two half spectra, optionally band-limited, kept
+    on the block of ``_band`` that holds its non-zero frequencies."""
+
+    def __init__(self, spectrum_a: np.ndarray, spectrum_b: np.ndarray, limit: float | None = None):
+        self.size = spectrum_a.shape[0]
+        self.rows, self.cols, mask = _band(self.size, limit)
+        block = np.ix_(self.rows, self.cols)
+        cross = spectrum_a[block] * np.conj(spectrum_b[block])
+        magnitude = np.abs(cross)
+        cross /= magnitude + 1e-9 * magnitude.max() + 1e-30
+        self.block = cross if mask is None else cross * mask
+
+    def surface(self) -> np.ndarray:
+        """The phase-correlation surface (size x size)."""
+        spectrum = np.zeros((self.size, self.size // 2 + 1), dtype=np.complex128)
+        spectrum[np.ix_(self.rows, self.cols)] = self.block
+        return fft.irfft2(spectrum, s=(self.size, self.size))
+
+    def refine(self, coarse: np.ndarray, upsample: int) -> tuple[np.ndarray, float]:
+        """Refine an integer correlation peak: the inverse DFT on a 1/upsample grid around it, then a parabola.
+
+        The products are torch's, not numpy's: numpy's BLAS, multi-threaded on a busy 2-core machine, made this
+        step take ~100 ms, and numpy's own loops (einsum) 1.3 ms against torch's 0.13 ms on one thread.
+        """
+        n = self.size
+        span = int(np.ceil(1.5 * upsample)) | 1  # odd, so that the coarse peak is a sample
+        offsets = (np.arange(span) - span // 2) / upsample
+        rows, cols = coarse[0] + offsets, coarse[1] + offsets
+        weights = np.full(n // 2 + 1, 2.0)  # Hermitian symmetry: each kept column stands for two ...
+        weights[0] = 1.0
+        if n % 2 == 0:
+            weights[-1] = 1.0  # ... except the zero and Nyquist columns
+        kernel_r = np.exp(2j * np.pi * np.outer(rows, np.fft.fftfreq(n)[self.rows]))
+        kernel_c = weights[self.cols, None] * np.exp(2j * np.pi * np.outer(np.fft.rfftfreq(n)[self.cols], cols))
+        product = torch.from_numpy(kernel_r) @ torch.from_numpy(self.block) @ torch.from_numpy(kernel_c)
+        local = product.real.numpy() / (n * n)
+        r, c = np.unravel_index(int(np.argmax(local)), local.shape)
+        dr = _parabola_offset(local[r - 1, c], local[r, c], local[r + 1, c]) if 0 < r < span - 1 else 0.0
+        dc = _parabola_offset(local[r, c - 1], local[r, c], local[r, c + 1]) if 0 < c < span - 1 else 0.0
+        return np.array([rows[r] + dr / upsample, cols[c] + dc / upsample]), float(local[r, c])
 
 
-def _upsampled_peak(cross: np.ndarray, coarse: np.ndarray, upsample: int) -> tuple[np.ndarray, float]:
-    """Refine an integer correlation peak: the inverse DFT on a 1/upsample grid around it, then a parabola.
-
-    The products are torch's, not numpy's: numpy's BLAS, multi-threaded on a busy 2-core machine, made this
-    step take ~100 ms, and numpy's own loops (einsum) 1.3 ms against torch's 0.13 ms on one thread.
-    """
-    n = m = cross.shape[0]  # a half spectrum of a square grid
-    span = int(np.ceil(1.5 * upsample)) | 1  # odd, so that the coarse peak is a sample
-    offsets = (np.arange(span) - span // 2) / upsample
-    rows, cols = coarse[0] + offsets, coarse[1] + offsets
-    weights = np.full(cross.shape[1], 2.0)  # Hermitian symmetry: each kept column stands for two ...
-    weights[0] = 1.0
-    if m % 2 == 0:
-        weights[-1] = 1.0  # ... except the zero and Nyquist columns
-    kernel_r = np.exp(2j * np.pi * np.outer(rows, np.fft.fftfreq(n)))
-    kernel_c = weights[:, None] * np.exp(2j * np.pi * np.outer(np.fft.rfftfreq(m), cols))
-    product = torch.from_numpy(kernel_r) @ torch.from_numpy(np.ascontiguousarray(cross)) @ torch.from_numpy(kernel_c)
-    local = product.real.numpy() / (n * m)
-    r, c = np.unravel_index(int(np.argmax(local)), local.shape)
-    dr = _parabola_offset(local[r - 1, c], local[r, c], local[r + 1, c]) if 0 < r < span - 1 else 0.0
-    dc = _parabola_offset(local[r, c - 1], local[r, c], local[r, c + 1]) if 0 < c < span - 1 else 0.0
-    return np.array([rows[r] + dr / upsample, cols[c] + dc / upsample]), float(local[r, c])
-
-
-def _correlation_peak(cross: np.ndarray, sidelobe: int = 5) -> tuple[np.ndarray, float, float]:
+def _correlation_peak(cross: _CrossPower, sidelobe: int = 5) -> tuple[np.ndarray, float, float]:
     """Integer peak (signed shift) of the phase-correlation surface, its height and its peak-to-sidelobe
     ratio (height above the mean of the surface outside +-sidelobe cells, in standard deviations)."""
-    surface = fft.irfft2(cross, s=(cross.shape[0], cross.shape[0]))
+    surface = cross.surface()
     flat = int(np.argmax(surface))
     r, c = np.unravel_index(flat, surface.shape)
     height = float(surface[r, c])
@@ -215,11 +232,24 @@ def phase_correlate(
 ) -> tuple[np.ndarray, float]:
     """Shift d (cells, signed, sub-cell) with A(p) ~ B(p - d), and the correlation peak height;
     ``limit`` keeps only frequencies below it (cycles per cell)."""
-    cross = _normalized_cross_power(_spectrum(a), _spectrum(b), limit)
+    cross = _CrossPower(_spectrum(a), _spectrum(b), limit)
     peak, height, _ = _correlation_peak(cross)
     if upsample <= 1:
         return peak, height
-    return _upsampled_peak(cross, peak, upsample)
+    return cross.refine(peak, upsample)
+
+
+def _neighbourhood_max(values: np.ndarray) -> np.ndarray:
+    """The maximum over each cell's 3 x 3 neighbourhood, the grid's outside ignored: the numbers of
+    ``scipy.ndimage.maximum_filter(size=3)`` (its reflected border repeats an edge cell already in the window),
+    several times faster on shifted views."""
+    rows = values.copy()
+    np.maximum(rows[1:], values[:-1], out=rows[1:])
+    np.maximum(rows[:-1], values[1:], out=rows[:-1])
+    out = rows.copy()
+    np.maximum(out[:, 1:], rows[:, :-1], out=out[:, 1:])
+    np.maximum(out[:, :-1], rows[:, 1:], out=out[:, :-1])
+    return out
 
 
 def dem_fitness(
@@ -234,8 +264,8 @@ def dem_fitness(
     covered = aligned >= 0
     struct_a = (a > config.structure_height) & covered
     struct_b = aligned > config.structure_height
-    near_b = ndimage.maximum_filter(np.where(struct_b, aligned, -np.inf), size=3)
-    near_a = ndimage.maximum_filter(np.where(struct_a, a, -np.inf), size=3)
+    near_b = _neighbourhood_max(np.where(struct_b, aligned, -np.inf))
+    near_a = _neighbourhood_max(np.where(struct_a, a, -np.inf))
     match_a = struct_a & (np.abs(near_b - a) < config.height_tolerance)
     match_b = struct_b & (np.abs(near_a - aligned) < config.height_tolerance)
     total = int(struct_a.sum() + struct_b.sum())
@@ -298,12 +328,12 @@ class DemReference:
             candidates.append((yaw + np.pi, _half_turned(rotated)))  # 180 deg about the centre
         best = None
         for theta, candidate in candidates:
-            cross = _normalized_cross_power(self.spectrum, candidate, config.frequency_limit)
+            cross = _CrossPower(self.spectrum, candidate, config.frequency_limit)
             peak, height, psr = _correlation_peak(cross)
             if best is None or height > best[0]:
                 best = (height, theta, cross, peak, psr)
         _, yaw, cross, peak, psr = best
-        shift, height = _upsampled_peak(cross, peak, config.upsample)
+        shift, height = cross.refine(peak, config.upsample)
         fitness = dem_fitness(a, b, yaw, shift, config)
         registration = DemRegistration(float(wrap_angle(yaw)), shift * resolution, height, fitness, psr)
         return undo_decoder_offset(registration, decoder_offset, resolution) if any(decoder_offset) else registration

@@ -26,8 +26,9 @@ def encode_dems(model: FinderNet, dems, batch_size: int = 4) -> np.ndarray:
 
 
 # Latents per decoder pass, for the same reason as encode_dems' batches: 61 at once took 187 ms on one CPU thread, in
-# passes of 4-8 57-73 ms.
-DECODE_BATCH = 8
+# passes of 4-8 57-73 ms; verification's 4-11 DEMs decode fastest in passes of 2 (0.8-1.2 ms per DEM, 1.3-1.8 in one
+# pass of 11 and 1.3 in passes of 8; the same numbers).
+DECODE_BATCH = 2
 
 
 def decode_latents(model: FinderNet, latents) -> np.ndarray:
