@@ -123,6 +123,32 @@ def test_verification_ranks_the_nearer_view_of_a_place_first_and_decides_loops_b
         DetectionConfig(verified_threshold=math.nan)
 
 
+def test_rerank_by_the_dyts_peak_orders_candidates_without_the_distance_head(tmp_path):
+    """rerank "dyt": the candidates ordered by the DYT's correlation peak (distance = minus the peak, the learned
+    distance never computed), the revisit first; loops decided by verification alone."""
+    config = DetectionConfig(top_k=4, verify=2, verified_threshold=0.75, rerank="dyt")
+    with PlaceDatabase(tmp_path / "places.db") as database:
+        model = load_model("cpu")
+        detector = LoopDetector(model, database, config)
+        for place in range(4):
+            detector.add_scan(synthetic_scan(place), keyframe_id=10 + place)
+        moved = se3(rpy_matrix(0, 0, 0.5), [1.0, -0.5, 0])
+        revisit = detector.query(transform_points(moved, synthetic_scan(2, seed=5)))
+        query = detector.make_keyframe(transform_points(moved, synthetic_scan(2, seed=5)), keyframe_id=99)
+        candidate = database.get(revisit[0].candidate_id)
+    with torch.inference_mode():
+        yaw, _, peak = model.align_scored(*(torch.from_numpy(k.latent)[None] for k in (query, candidate)))
+    assert revisit[0].distance == pytest.approx(-float(peak[0]), rel=1e-5)
+    assert revisit[0].yaw == pytest.approx(float(yaw[0]), abs=1e-5)
+    assert revisit[0].candidate_id == 12 and revisit[0].is_loop and revisit[0].distance < 0
+    assert [m.distance for m in revisit[2:]] == sorted(m.distance for m in revisit[2:])
+    assert not any(m.is_loop for m in revisit[2:])  # beyond verify: never a loop
+    with pytest.raises(ConfigError, match="rerank"):
+        DetectionConfig(rerank="dyt")  # nothing would decide a loop
+    with pytest.raises(ConfigError, match="rerank"):
+        DetectionConfig(rerank="nearest")
+
+
 def test_pose_prior_limits_candidates_to_the_radius(detector):
     prior = np.eye(4)
     prior[:3, 3] = [62.0, 5.0, 0.0]

@@ -41,13 +41,15 @@ def best_matches(
     offset_weight: float = DetectionConfig.offset_weight,
     seconds: list | None = None,
     unit: np.ndarray | None = None,
+    rerank: str = "distance",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Each query's top-1 among its allowed scans (``allowed[i, j]``: query i may match scan j): top-k by
     descriptor, re-ranked by the learned distance and, with ``verify``, the best ``verify`` of those re-ordered
     by their decoded DEMs' registration (``detect.pick_verified``).
     Returns (index, score), -1 / inf where a query has no allowed scan; ``seconds``, when a list, receives each
     query's search time (candidates, re-ranking, verification) that has an allowed scan. ``unit``: the latents'
-    ``descriptors``, when the caller has them already."""
+    ``descriptors``, when the caller has them already. ``rerank``: "distance", or "dyt" to re-rank by the DYT's
+    correlation peak (``DetectionConfig.rerank``)."""
     unit = descriptors(model, latents) if unit is None else unit
     registration = decoded_config(ClosureConfig(icp=False))
     similarity = np.where(allowed, unit @ unit.T, -np.inf)
@@ -60,8 +62,13 @@ def best_matches(
             candidates = candidates[np.isfinite(similarity[i, candidates])]
             if not len(candidates):
                 continue
-            yaw, rotated = model.align(torch.from_numpy(latents[i : i + 1]), torch.from_numpy(latents[candidates]))
-            distance = model.distance_aligned(rotated, torch.from_numpy(latents[candidates])).numpy().reshape(-1)
+            query, found = torch.from_numpy(latents[i : i + 1]), torch.from_numpy(latents[candidates])
+            if rerank == "dyt":
+                yaw, _, peak = model.align_scored(query, found)
+                distance = -peak.numpy().reshape(-1)
+            else:
+                yaw, rotated = model.align(query, found)
+                distance = model.distance_aligned(rotated, found).numpy().reshape(-1)
             if verify:
                 best, score = pick_verified(
                     model, latents[i], latents[candidates], yaw.numpy(), distance, verify, registration, offset_weight

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -115,6 +116,14 @@ def test_align_takes_one_query_or_as_many_as_candidates(cpu):
     assert tuple(yaw.shape) == (3,) and tuple(rotated.shape) == (3, 4, 50, 50)
     with pytest.raises(ShapeMismatchError, match="one latent_a or as many"):
         cpu.align(latents[:2], latents)
+    with torch.no_grad():
+        scored_yaw, scored, peak = cpu.align_scored(latents[:1], latents)
+    assert torch.equal(scored_yaw, yaw) and torch.equal(scored, rotated) and tuple(peak.shape) == (3,)
+    with pytest.raises(ShapeMismatchError, match="one latent_a or as many"):
+        cpu.align_scored(latents[:2], latents)
+    spectral = FinderNet(replace(cpu.config, dyt="spectral"))
+    with pytest.raises(ConfigError, match="search DYT"):
+        spectral.align_scored(latents[:1], latents)
 
 
 class _ShiftingAutoencoder(torch.nn.Module):

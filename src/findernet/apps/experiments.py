@@ -174,6 +174,7 @@ def run_multi_robot(
     dyt_prior: bool = True,
     submap: SubmapConfig = SubmapConfig(),
     distractors: tuple = (),
+    rerank: str = INTER_ROBOT_DETECTION.rerank,
 ) -> RunResult:
     """Robot B's queries against robot A's database through the wire: ``out``/report.json and summary.md."""
     report = multi_robot.run_multi_robot(
@@ -189,6 +190,7 @@ def run_multi_robot(
         verify=verify,
         submap=submap,
         distractors=distractors,
+        rerank=rerank,
     )
     return _with_markdown(report, multi_robot.markdown_summary(report), Path(out), "summary.md")
 

@@ -15,6 +15,7 @@ from findernet.cli.options import (
     add_model,
     add_out,
     add_precision,
+    add_rerank,
     add_seed,
     add_sequence,
     add_submap,
@@ -142,6 +143,7 @@ def _add_multi_robot(experiment):
         help="best re-ranked candidates verified on their decoded DEMs (default 60, as the agents' "
         "detector; 0 = the network's distance alone)",
     )
+    add_rerank(p)
     p.add_argument("--stride", type=COUNT, default=1, help="use every K-th scan of both robots (default 1)")
     p.add_argument("--max-frames", type=COUNT, default=None, help="at most N scans per robot (after --stride)")
     p.add_argument(
@@ -162,7 +164,8 @@ def inter_robot_detection(args):
     """The inter-robot detector's settings, with whichever of --top-k, --verify and the thresholds were given."""
     from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION
 
-    given = {name: getattr(args, name, None) for name in ("top_k", "verify", "threshold", "verified_threshold")}
+    names = ("top_k", "verify", "threshold", "verified_threshold", "rerank")
+    given = {name: getattr(args, name, None) for name in names}
     return replace(INTER_ROBOT_DETECTION, **{name: value for name, value in given.items() if value is not None})
 
 
@@ -181,6 +184,7 @@ def _run_multi_robot(args):
         bits=args.bits,
         top_k=detection.top_k,
         verify=detection.verify,
+        rerank=detection.rerank,
         stride=args.stride,
         max_frames=args.max_frames,
         dyt_prior=not args.no_dyt_prior,

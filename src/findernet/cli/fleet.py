@@ -13,6 +13,7 @@ from findernet.cli.options import (
     SECONDS,
     add_model,
     add_precision,
+    add_rerank,
     add_submap,
     number,
     submap_config,
@@ -132,6 +133,7 @@ def _register_agent(commands):
         default=None,
         help="best re-ranked candidates verified on their decoded DEMs (default 60, the inter-robot detector's)",
     )
+    add_rerank(p)
     p.add_argument(
         "--max-closures", type=COUNT, default=3, help="closures tried per keyframe, best distances first (default 3)"
     )

@@ -201,6 +201,20 @@ def parse_drift(text: str) -> float:
     return value
 
 
+def add_rerank(parser):
+    """--rerank: what orders the inter-robot detector's candidates before verification."""
+    from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION
+
+    parser.add_argument(
+        "--rerank",
+        choices=["distance", "dyt"],
+        default=None,
+        help="what orders the candidates for verification: 'distance', the learned distance, or 'dyt', the DYT's "
+        f"correlation peak at the yaw it finds, half the cost (default {INTER_ROBOT_DETECTION.rerank!r}, the "
+        "inter-robot detector's)",
+    )
+
+
 def add_submap(parser, drift: bool = False, centred: bool = True):
     """--submap-scans and --submap-step: keyframes merged from several of the robot's scans; with ``centred``,
     --submap-centred (commands that hold the whole sequence); with ``drift``, also --submap-drift,

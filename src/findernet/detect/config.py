@@ -33,6 +33,10 @@ class DetectionConfig(Config):
     # with verification, a loop is a match the closure's check accepts and whose Verification.score is at or
     # below this, whatever its learned distance; None: the learned distance's threshold decides as well
     verified_threshold: float | None = None
+    # what re-ranks the candidates: "distance", the learned distance; "dyt", the search DYT's correlation peak
+    # (no distance head: between drones, where the head is no loop test, verification decides; needs verify and
+    # verified_threshold)
+    rerank: str = "distance"
     index: IndexConfig = IndexConfig()  # FAISS index policy (flat, then inverted file)
 
     def __post_init__(self):
@@ -48,6 +52,10 @@ class DetectionConfig(Config):
             raise ConfigError(
                 f"DetectionConfig: verified_threshold must be finite or None, got {self.verified_threshold}"
             )
+        if self.rerank not in ("distance", "dyt"):
+            raise ConfigError(f"DetectionConfig: rerank is 'distance' or 'dyt', got {self.rerank!r}")
+        if self.rerank == "dyt" and (not self.verify or self.verified_threshold is None):
+            raise ConfigError("DetectionConfig: rerank 'dyt' needs verify > 0 and a verified_threshold (no distance)")
 
 
 @dataclass(frozen=True)

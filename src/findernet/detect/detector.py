@@ -283,8 +283,12 @@ class LoopDetector:
         with torch.inference_mode():
             for start in range(0, len(ids), step):
                 batch = torch.from_numpy(self.database.latents(ids[start : start + step])).to(self.model.device)
-                yaw, rotated = self.model.align(query_latent, batch)
-                distances.append(self.model.distance_aligned(rotated, batch).float().cpu().numpy())
+                if self.config.rerank == "dyt":  # the larger the peak the nearer
+                    yaw, _, peak = self.model.align_scored(query_latent, batch)
+                    distances.append(-peak.float().cpu().numpy())
+                else:
+                    yaw, rotated = self.model.align(query_latent, batch)
+                    distances.append(self.model.distance_aligned(rotated, batch).float().cpu().numpy())
                 yaws.append(yaw.float().cpu().numpy())
         distances, yaws = np.concatenate(distances), np.concatenate(yaws)
         order = np.argsort(distances, kind="stable")

@@ -4,9 +4,9 @@ Both robots' scans (or submaps of several scans, ``findernet.submap``) go throug
 front-end and then the wire format (quantized latent + canonicalization), so detection and closure only
 ever see what a receiving robot would decode.
 Detection: every query of B against all of A's keyframes (no temporal exclusion: different robots),
-top-k by the global descriptor, re-ranked by the learned distance, the best ``verify`` re-ordered by
-the registration of their decoded DEMs (``INTER_ROBOT_DETECTION``, the agents' settings); P1 AP as in
-docs/evaluation.md.
+top-k by the global descriptor, re-ranked by the DYT's correlation peak (``rerank`` "dyt"; or by the learned
+distance, "distance"), the best ``verify`` re-ordered by the registration of their decoded DEMs
+(``INTER_ROBOT_DETECTION``, the agents' settings); P1 AP as in docs/evaluation.md.
 Closure: on the decoded DEMs with the DYT's yaw and the decoder's offset undone (no raw clouds
 cross between robots, so no ICP), for every query with a ground-truth revisit (its nearest database
 scan, < 4 m) and for the detected true loops; errors against the shared-world ground truth, as the
@@ -107,6 +107,7 @@ def run_multi_robot(
     verify: int = INTER_ROBOT_DETECTION.verify,
     submap: SubmapConfig = SubmapConfig(),
     distractors: tuple = (),
+    rerank: str = INTER_ROBOT_DETECTION.rerank,
 ) -> dict:
     """Inter-robot P1 AP of B's queries against A's database, and closure errors; the report dict.
 
@@ -148,6 +149,7 @@ def run_multi_robot(
         offset_weight=INTER_ROBOT_DETECTION.offset_weight,
         seconds=seconds,
         unit=unit,
+        rerank=rerank,
     )
     result = evaluate_top1(best_index, best_distance, positions, allowed)
     ranked = descriptor_recall(unit, positions, allowed)
@@ -176,6 +178,7 @@ def run_multi_robot(
             "bits": bits,
             "top_k": top_k,
             "verify": verify,
+            "rerank": rerank,
             "offset_weight": INTER_ROBOT_DETECTION.offset_weight,
             "submap": submap.to_dict(),
             "stride": stride,

@@ -237,7 +237,8 @@ class YawTransformer(nn.Module):
         return cyclic_correlation(_ring_normalize(polar_a), _ring_normalize(polar_b))
 
     def search(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
-        """The search variant: (yaw B, A rotated into B's orientation, softmax of the coarse grid's peaks B x K).
+        """The search variant: (yaw B, A rotated into B's orientation, softmax of the coarse grid's peaks B x K, the
+        best full-resolution correlation peak B: how alike A turned and B are, whatever their offset).
 
         Every turn of A on a SEARCH_STEP_DEG grid (from 0 deg) is scored by its cross-correlation peak with B on the
         pooled latents (a single latent_a is turned once for all of B); the SEARCH_SEEDS best, each refined to the
@@ -261,7 +262,8 @@ class YawTransformer(nn.Module):
         sides = rotate(latent_a.repeat(2, 1, 1, 1), torch.cat([yaw - step, yaw + step])).unflatten(0, (2, batch))
         left, right = correlation_peak(sides, latent_b)
         yaw = _wrap(yaw + step * _parabola_vertex(left, peak, right, 1.0))
-        return yaw, rotate(latent_a, yaw), torch.softmax(coarse.T, dim=1)
+        best = torch.maximum(peak, torch.maximum(left, right))
+        return yaw, rotate(latent_a, yaw), torch.softmax(coarse.T, dim=1), best
 
     def forward(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
         """(yaw B radians, A rotated into B's orientation, softmax over yaw bins B x n_angles, or over the search's
@@ -271,7 +273,7 @@ class YawTransformer(nn.Module):
         search) is computed once.
         """
         if self.variant == "search":
-            return self.search(latent_a, latent_b)
+            return self.search(latent_a, latent_b)[:3]
         corr = self.correlation(latent_a, latent_b)
         latent_a = latent_a.expand(latent_b.shape[0], -1, -1, -1)
         yaw, probabilities = soft_argmax(corr, self.window)

@@ -101,6 +101,20 @@ class FinderNet(nn.Module):
         Pairs latent_a[i] with latent_b[i]; a single latent_a (1 x ...) is aligned onto every latent_b, its
         spectrum computed once (a query against its candidates).
         """
+        self._check_pair(latent_a, latent_b)
+        yaw, rotated, _ = self.yaw_transformer(latent_a, latent_b)
+        return yaw, rotated
+
+    def align_scored(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
+        """``align``, and the search DYT's correlation peak at the yaw found (B; large = alike): a similarity
+        without the distance head, for pairs the head was not trained on (between drones)."""
+        if self.config.dyt != "search":
+            raise ConfigError(f"align_scored needs the search DYT; these weights have the {self.config.dyt!r} one")
+        self._check_pair(latent_a, latent_b)
+        yaw, rotated, _, peak = self.yaw_transformer.search(latent_a, latent_b)
+        return yaw, rotated, peak
+
+    def _check_pair(self, latent_a: torch.Tensor, latent_b: torch.Tensor) -> None:
         self._check_latents(latent_a, "latent_a")
         self._check_latents(latent_b, "latent_b")
         if latent_a.shape[0] not in (1, latent_b.shape[0]):
@@ -108,8 +122,6 @@ class FinderNet(nn.Module):
                 f"align compares pairs: latent_a holds {latent_a.shape[0]} latents, "
                 f"latent_b {latent_b.shape[0]}; pass one latent_a or as many as latent_b"
             )
-        yaw, rotated, _ = self.yaw_transformer(latent_a, latent_b)
-        return yaw, rotated
 
     def distance_aligned(
         self, rotated_a: torch.Tensor, latent_b: torch.Tensor, features_b: torch.Tensor | None = None

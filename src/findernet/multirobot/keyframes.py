@@ -51,7 +51,10 @@ log = logging.getLogger(__name__)
 # The learned distance is no loop test for drones (it was trained on cars); the verification score is:
 # 0.75 keeps every detected loop correct on a held-out two-drone flight (simulate --trajectory multi
 # --robots 2 --platforms drone,drone --drone-altitude 3,12 --drone-tilt 30 --frames 300 --seed 6).
-INTER_ROBOT_DETECTION = DetectionConfig(top_k=300, verify=60, verified_threshold=0.75)
+# Nor is it needed to pick the 60 to verify: the search DYT's correlation peak (rerank "dyt", no distance head)
+# picks them as well on development pairs 10 and 11 (P1 AP 0.983 and 1.000 either way, 2026-12-21) at about
+# two thirds of the search time (README).
+INTER_ROBOT_DETECTION = DetectionConfig(top_k=300, verify=60, verified_threshold=0.75, rerank="dyt")
 
 
 DECODED_CACHE = 256  # decoded DEMs kept for closure (cpu: 160 kB each, 41 MB in all)
