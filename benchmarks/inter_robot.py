@@ -6,8 +6,9 @@
 W is a two-robot world (``findernet simulate --trajectory multi --robots 2 ... --out W``). Robot A's
 keyframes go through the wire into a place database, as an agent receives them; every k-th of robot B's
 keyframes is a query (``--queries`` of them, evenly spaced), answered under each detector setting in
-the same run: the single-robot defaults, the inter-robot settings of the previous release (top 100,
-verify 30) and the current ones (``INTER_ROBOT_DETECTION``). Printed per setting: median ms per query
+the same run: the single-robot defaults, the inter-robot settings of an earlier release (top 100,
+verify 30, the learned distance), the current ones with the learned distance re-ranking and the current ones
+(``INTER_ROBOT_DETECTION``: the DYT's correlation peak re-ranks). Printed per setting: median ms per query
 with its stage split, the ratio to the single-robot median, and how many queries with a ground-truth
 revisit (< 4 m) got a true place first.
 """
@@ -37,7 +38,10 @@ from findernet.runtime import __version__, limit_threads
 
 SETTINGS = {
     "single-robot": DetectionConfig(),
-    "inter-robot, previous (top 100, verify 30)": replace(INTER_ROBOT_DETECTION, top_k=100, verify=30),
+    "inter-robot, previous (top 100, verify 30)": replace(
+        INTER_ROBOT_DETECTION, top_k=100, verify=30, rerank="distance"
+    ),
+    "inter-robot, learned distance": replace(INTER_ROBOT_DETECTION, rerank="distance"),
     "inter-robot": INTER_ROBOT_DETECTION,
 }
 
