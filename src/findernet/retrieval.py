@@ -48,8 +48,7 @@ def best_matches(
     by their decoded DEMs' registration (``detect.pick_verified``).
     Returns (index, score), -1 / inf where a query has no allowed scan; ``seconds``, when a list, receives each
     query's search time (candidates, re-ranking, verification) that has an allowed scan. ``unit``: the latents'
-    ``descriptors``, when the caller has them already. ``rerank``: "distance", or "dyt" to re-rank by the DYT's
-    correlation peak (``DetectionConfig.rerank``)."""
+    ``descriptors``, when the caller has them already. ``rerank``: ``FinderNet.rank_pairs``'s ``by``."""
     unit = descriptors(model, latents) if unit is None else unit
     registration = decoded_config(ClosureConfig(icp=False))
     similarity = np.where(allowed, unit @ unit.T, -np.inf)
@@ -63,12 +62,8 @@ def best_matches(
             if not len(candidates):
                 continue
             query, found = torch.from_numpy(latents[i : i + 1]), torch.from_numpy(latents[candidates])
-            if rerank == "dyt":
-                yaw, _, peak = model.align_scored(query, found)
-                distance = -peak.numpy().reshape(-1)
-            else:
-                yaw, rotated = model.align(query, found)
-                distance = model.distance_aligned(rotated, found).numpy().reshape(-1)
+            yaw, distance = model.rank_pairs(query, found, rerank)
+            distance = distance.numpy().reshape(-1)
             if verify:
                 best, score = pick_verified(
                     model, latents[i], latents[candidates], yaw.numpy(), distance, verify, registration, offset_weight

@@ -121,6 +121,11 @@ def test_align_takes_one_query_or_as_many_as_candidates(cpu):
     assert torch.equal(scored_yaw, yaw) and torch.equal(scored, rotated) and tuple(peak.shape) == (3,)
     with pytest.raises(ShapeMismatchError, match="one latent_a or as many"):
         cpu.align_scored(latents[:2], latents)
+    with torch.no_grad():
+        assert torch.equal(cpu.rank_pairs(latents[:1], latents, "dyt")[1], -peak)
+        assert torch.allclose(cpu.rank_pairs(latents[:1], latents)[1], cpu.distance(latents[:1], latents))
+    with pytest.raises(ConfigError, match="rank_pairs"):
+        cpu.rank_pairs(latents[:1], latents, "nearest")
     spectral = FinderNet(replace(cpu.config, dyt="spectral"))
     with pytest.raises(ConfigError, match="search DYT"):
         spectral.align_scored(latents[:1], latents)

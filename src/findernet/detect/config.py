@@ -65,7 +65,7 @@ class Match:
 
     query_id: int | None
     candidate_id: int
-    distance: float
+    distance: float  # the learned distance, or minus the DYT's correlation peak (DetectionConfig.rerank "dyt")
     yaw: float
     is_loop: bool
     similarity: float = math.nan  # descriptor cosine similarity (FAISS stage), NaN when not computed

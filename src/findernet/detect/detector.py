@@ -273,7 +273,8 @@ class LoopDetector:
         return found[0][keep], scores[0][keep]
 
     def _rerank(self, keyframe: PlaceRecord, positions, similarity, prior_distance, query_id) -> list[Match]:
-        """DYT + Difference-CNN distance of the query against each candidate, in batches; best first."""
+        """DYT + Difference-CNN distance (or minus the DYT's peak, ``config.rerank``) of the query against each
+        candidate, in batches; best first."""
         if len(positions) == 0:
             return []
         ids = self.database.ids[positions]
@@ -283,12 +284,8 @@ class LoopDetector:
         with torch.inference_mode():
             for start in range(0, len(ids), step):
                 batch = torch.from_numpy(self.database.latents(ids[start : start + step])).to(self.model.device)
-                if self.config.rerank == "dyt":  # the larger the peak the nearer
-                    yaw, _, peak = self.model.align_scored(query_latent, batch)
-                    distances.append(-peak.float().cpu().numpy())
-                else:
-                    yaw, rotated = self.model.align(query_latent, batch)
-                    distances.append(self.model.distance_aligned(rotated, batch).float().cpu().numpy())
+                yaw, distance = self.model.rank_pairs(query_latent, batch, self.config.rerank)
+                distances.append(distance.float().cpu().numpy())
                 yaws.append(yaw.float().cpu().numpy())
         distances, yaws = np.concatenate(distances), np.concatenate(yaws)
         order = np.argsort(distances, kind="stable")

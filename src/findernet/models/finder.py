@@ -114,6 +114,17 @@ class FinderNet(nn.Module):
         yaw, rotated, _, peak = self.yaw_transformer.search(latent_a, latent_b)
         return yaw, rotated, peak
 
+    def rank_pairs(self, latent_a: torch.Tensor, latent_b: torch.Tensor, by: str = "distance"):
+        """(yaw B, re-ranking distance B, small = alike) of ``align``'s pairs: the learned distance after alignment,
+        or with ``by`` "dyt" minus the search DYT's correlation peak (``DetectionConfig.rerank``)."""
+        if by == "dyt":
+            yaw, _, peak = self.align_scored(latent_a, latent_b)
+            return yaw, -peak
+        if by != "distance":
+            raise ConfigError(f"rank_pairs: by is 'distance' or 'dyt', got {by!r}")
+        yaw, rotated = self.align(latent_a, latent_b)
+        return yaw, self.distance_aligned(rotated, latent_b)
+
     def _check_pair(self, latent_a: torch.Tensor, latent_b: torch.Tensor) -> None:
         self._check_latents(latent_a, "latent_a")
         self._check_latents(latent_b, "latent_b")
