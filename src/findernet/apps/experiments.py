@@ -9,6 +9,7 @@ import numpy as np
 
 from findernet.apps.output import RunResult, figure, write_report
 from findernet.config import SubmapConfig
+from findernet.detect import DetectionConfig
 from findernet.eval.metrics import Exclusion
 from findernet.experiments import bandwidth, canonicalizer, dyt, multi_robot
 from findernet.models import FinderNet
@@ -167,14 +168,12 @@ def run_multi_robot(
     out,
     weights: str,
     bits: int = 8,
-    top_k: int = INTER_ROBOT_DETECTION.top_k,
-    verify: int = INTER_ROBOT_DETECTION.verify,
+    detection: DetectionConfig = INTER_ROBOT_DETECTION,
     stride: int = 1,
     max_frames: int | None = None,
     dyt_prior: bool = True,
     submap: SubmapConfig = SubmapConfig(),
     distractors: tuple = (),
-    rerank: str = INTER_ROBOT_DETECTION.rerank,
 ) -> RunResult:
     """Robot B's queries against robot A's database through the wire: ``out``/report.json and summary.md."""
     report = multi_robot.run_multi_robot(
@@ -182,15 +181,13 @@ def run_multi_robot(
         queries,
         model,
         bits,
-        top_k,
+        detection,
         stride,
         max_frames,
         dyt_prior=dyt_prior,
         weights=weights,
-        verify=verify,
         submap=submap,
         distractors=distractors,
-        rerank=rerank,
     )
     return _with_markdown(report, multi_robot.markdown_summary(report), Path(out), "summary.md")
 

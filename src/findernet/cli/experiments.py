@@ -174,7 +174,6 @@ def _run_multi_robot(args):
     from findernet.multirobot.keyframes import get_model
 
     model = get_model(args.model, args.weights, precision=args.precision)
-    detection = inter_robot_detection(args)
     result = run_multi_robot(
         args.database,
         args.queries,
@@ -182,9 +181,7 @@ def _run_multi_robot(args):
         out=args.out,
         weights=str(args.weights or f"shipped {args.model}"),
         bits=args.bits,
-        top_k=detection.top_k,
-        verify=detection.verify,
-        rerank=detection.rerank,
+        detection=inter_robot_detection(args),
         stride=args.stride,
         max_frames=args.max_frames,
         dyt_prior=not args.no_dyt_prior,

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from findernet.closure import ClosureConfig, close
 from findernet.config import SubmapConfig
+from findernet.detect import DetectionConfig
 from findernet.errors import ClosureError, SequenceError
 from findernet.eval.metrics import POSITIVE_M, RECALL_AT, descriptor_recall, evaluate_top1
 from findernet.geometry import pose_error, relative_pose
@@ -98,16 +99,14 @@ def run_multi_robot(
     queries_dir,
     model: FinderNet,
     bits: int = wire.DEFAULT_BITS,
-    top_k: int = INTER_ROBOT_DETECTION.top_k,
+    detection: DetectionConfig = INTER_ROBOT_DETECTION,
     stride: int = 1,
     max_frames: int | None = None,
     closure: ClosureConfig | None = None,
     dyt_prior: bool = True,
     weights: str = "",
-    verify: int = INTER_ROBOT_DETECTION.verify,
     submap: SubmapConfig = SubmapConfig(),
     distractors: tuple = (),
-    rerank: str = INTER_ROBOT_DETECTION.rerank,
 ) -> dict:
     """Inter-robot P1 AP of B's queries against A's database, and closure errors; the report dict.
 
@@ -142,14 +141,14 @@ def run_multi_robot(
         model,
         latents,
         allowed,
-        top_k,
+        detection.top_k,
         progress=True,
         desc="inter-robot P1",
-        verify=verify,
-        offset_weight=INTER_ROBOT_DETECTION.offset_weight,
+        verify=detection.verify,
+        offset_weight=detection.offset_weight,
         seconds=seconds,
         unit=unit,
-        rerank=rerank,
+        rerank=detection.rerank,
     )
     result = evaluate_top1(best_index, best_distance, positions, allowed)
     ranked = descriptor_recall(unit, positions, allowed)
@@ -176,10 +175,10 @@ def run_multi_robot(
             "model": model.config.name,
             "weights": weights,
             "bits": bits,
-            "top_k": top_k,
-            "verify": verify,
-            "rerank": rerank,
-            "offset_weight": INTER_ROBOT_DETECTION.offset_weight,
+            "top_k": detection.top_k,
+            "verify": detection.verify,
+            "rerank": detection.rerank,
+            "offset_weight": detection.offset_weight,
             "submap": submap.to_dict(),
             "stride": stride,
             "max_frames": max_frames,
