@@ -203,11 +203,12 @@ def parse_drift(text: str) -> float:
 
 def add_rerank(parser):
     """--rerank: what orders the inter-robot detector's candidates before verification."""
+    from findernet.models.finder import RANKINGS
     from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION
 
     parser.add_argument(
         "--rerank",
-        choices=["distance", "dyt"],
+        choices=RANKINGS,
         default=None,
         help="what orders the candidates for verification: 'distance', the learned distance, or 'dyt', the DYT's "
         f"correlation peak at the yaw it finds, half the cost (default {INTER_ROBOT_DETECTION.rerank!r}, the "

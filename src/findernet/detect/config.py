@@ -11,6 +11,7 @@ from findernet.detect.index import IndexConfig
 from findernet.errors import (
     ConfigError,
 )
+from findernet.models.finder import RANKINGS
 
 FRONT_END = ("canonicalise", "dem", "encode")
 STAGES = (*FRONT_END, "candidates", "rerank", "verify", "total")
@@ -52,8 +53,8 @@ class DetectionConfig(Config):
             raise ConfigError(
                 f"DetectionConfig: verified_threshold must be finite or None, got {self.verified_threshold}"
             )
-        if self.rerank not in ("distance", "dyt"):
-            raise ConfigError(f"DetectionConfig: rerank is 'distance' or 'dyt', got {self.rerank!r}")
+        if self.rerank not in RANKINGS:
+            raise ConfigError(f"DetectionConfig: rerank is one of {RANKINGS}, got {self.rerank!r}")
         if self.rerank == "dyt" and (not self.verify or self.verified_threshold is None):
             raise ConfigError("DetectionConfig: rerank 'dyt' needs verify > 0 and a verified_threshold (no distance)")
 

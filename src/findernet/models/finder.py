@@ -17,6 +17,9 @@ from findernet.models.dyt import YawTransformer, magnitude_spectrum, to_polar
 log = logging.getLogger(__name__)
 
 
+RANKINGS = ("distance", "dyt")  # rank_pairs' orders: the learned distance, or the search DYT's correlation peak
+
+
 class FinderNet(nn.Module):
     """The whole model; every method takes torch tensors and works batched (B pairs at once)."""
 
@@ -120,8 +123,8 @@ class FinderNet(nn.Module):
         if by == "dyt":
             yaw, _, peak = self.align_scored(latent_a, latent_b)
             return yaw, -peak
-        if by != "distance":
-            raise ConfigError(f"rank_pairs: by is 'distance' or 'dyt', got {by!r}")
+        if by not in RANKINGS:
+            raise ConfigError(f"rank_pairs: by is one of {RANKINGS}, got {by!r}")
         yaw, rotated = self.align(latent_a, latent_b)
         return yaw, self.distance_aligned(rotated, latent_b)
 
