@@ -234,7 +234,8 @@ def test_reference_registration_equals_the_reference_formulas(world):
     dems = [dem_from_points(observe(world, sensor_pose(0, 0, yaw, 1.0, -2.0), 2), GRID)[1] for yaw in (20, 160)]
     heights = dems[0].heights.astype(np.float64)
     spectrum = registration._spectrum(heights)
-    assert np.allclose(registration._half_turned(spectrum), registration._spectrum(heights[::-1, ::-1]), atol=1e-9)
+    half_turned = registration._spectrum(heights[::-1, ::-1])  # float32 spectra
+    assert np.allclose(registration._half_turned(spectrum), half_turned, rtol=1e-5, atol=1e-3)
     config = ClosureConfig()
     sampler, shape = registration._polar_sampler(200, config.angle_bins, (0.1, 0.2))
     bins = shape[1]
@@ -243,7 +244,7 @@ def test_reference_registration_equals_the_reference_formulas(world):
     coords = np.stack([100 + np.cos(angles)[:, None] * radii, np.sin(angles)[:, None] * radii])
     magnitude = np.log1p(np.abs(np.fft.fftshift(spectrum, axes=0)))
     direct = ndimage.map_coordinates(magnitude, coords, order=1)
-    assert np.allclose((sampler @ np.log1p(np.abs(spectrum)).ravel()).reshape(shape), direct, atol=1e-12)
+    assert np.allclose((sampler @ np.log1p(np.abs(spectrum)).ravel()).reshape(shape), direct, atol=1e-5)
     config = ClosureConfig(yaw_window_deg=20.0)  # the Fourier-Mellin search around the prior
     reference = DemReference(dem_a, config)
     for dem in dems:
@@ -254,16 +255,31 @@ def test_reference_registration_equals_the_reference_formulas(world):
 
 @pytest.mark.parametrize("yaw, shift", [(0.7, (3.3, -7.1)), (0.0, (2.5, -1.5)), (np.pi / 2, (0.5, 0.0))])
 def test_rotate_dem_equals_scipy_map_coordinates(yaw, shift):
-    """Bilinear and nearest-cell resampling (with exact half-cell ties) as scipy's constant mode does them."""
+    """Bilinear and nearest-cell resampling as scipy's constant mode does them, to float32 rounding: a source
+    point half-way between two cells (exact ties in the last two cases) takes either cell's height."""
     from scipy import ndimage
 
-    from findernet.closure.registration import _rotation_coords
-
     heights = np.random.default_rng(0).random((200, 200))
-    coords = _rotation_coords(200, yaw, shift)
-    for order, fill in ((0, -1.0), (1, 0.0), (1, -1.0)):
-        expected = ndimage.map_coordinates(heights, coords, order=order, mode="constant", cval=fill)
-        assert np.allclose(rotate_dem(heights, yaw, shift, fill, order), expected, rtol=0, atol=1e-12)
+    centre = 99.5
+    rows, cols = np.meshgrid(np.arange(200) - centre - shift[0], np.arange(200) - centre - shift[1], indexing="ij")
+    coords = np.stack(
+        [centre + np.cos(yaw) * rows + np.sin(yaw) * cols, centre - np.sin(yaw) * rows + np.cos(yaw) * cols]
+    )
+    for fill in (0.0, -1.0):
+        expected = ndimage.map_coordinates(heights, coords, order=1, mode="constant", cval=fill)
+        assert np.allclose(rotate_dem(heights, yaw, shift, fill, order=1), expected, rtol=0, atol=1e-4)
+    nearest = rotate_dem(heights, yaw, shift, -1.0, order=0)
+    tie = (np.abs(coords - np.round(coords)) > 0.5 - 1e-4).any(axis=0)
+    edge = ((np.abs(coords) < 1e-4) | (np.abs(coords - 199) < 1e-4)).any(axis=0)  # float32 decides in or out
+    expected = ndimage.map_coordinates(heights, coords, order=0, mode="constant", cval=-1.0).astype(np.float32)
+    assert np.array_equal(nearest[~tie & ~edge], expected[~tie & ~edge])
+    low, high = np.floor(coords + 0.5 - 2e-4).astype(int), np.floor(coords + 0.5 + 2e-4).astype(int)
+    inner = tie & ~edge & (low >= 0).all(axis=0) & (high <= 199).all(axis=0)
+    either = np.zeros(inner.sum(), dtype=bool)  # a tie rounded down or up along each axis
+    for rows in (low[0], high[0]):
+        for cols in (low[1], high[1]):
+            either |= nearest[inner] == heights[rows[inner], cols[inner]].astype(np.float32)
+    assert either.all()
     with pytest.raises(ValueError, match="order"):
         rotate_dem(heights, yaw, shift, order=3)
 
@@ -472,19 +488,23 @@ def test_band_limited_cross_power_equals_the_whole_spectrum(limit):
         rows, cols = np.fft.fftfreq(64) * 2, np.fft.rfftfreq(64) * 2
         whole *= np.hypot(rows[:, None], cols[None, :]) < limit
     cross = registration._CrossPower(spectrum_a, spectrum_b, limit)
-    np.testing.assert_allclose(cross.surface(), np.fft.irfft2(whole, s=(64, 64)), rtol=0, atol=1e-12)
-    peak, _, _ = registration._correlation_peak(cross)
+    np.testing.assert_allclose(cross.surface(), np.fft.irfft2(whole, s=(64, 64)), rtol=0, atol=1e-6)  # float32
+    peak, top, psr = registration._correlation_peak(cross)
     shift, height = cross.refine(peak, 10)
     full = np.fft.irfft2(whole, s=(64, 64))
     assert np.argmax(full) == np.ravel_multi_index(tuple(int(v) % 64 for v in peak), full.shape)
+    sidelobes = np.roll(full, (5 - int(peak[0]), 5 - int(peak[1])), axis=(0, 1))  # the peak's 11 x 11 at the corner
+    sidelobes[:11, :11] = np.nan
+    sidelobes = sidelobes[np.isfinite(sidelobes)]
+    assert psr == pytest.approx((top - sidelobes.mean()) / sidelobes.std(), rel=1e-4)
     grid = peak[:, None] + (np.arange(15) - 7) / 10  # the 1/10-cell grid refine samples round the peak
     weights = np.where((np.arange(33) == 0) | (np.arange(33) == 32), 1.0, 2.0)  # Hermitian halves
     kernel_r = np.exp(2j * np.pi * np.outer(grid[0], np.fft.fftfreq(64)))
     kernel_c = np.exp(2j * np.pi * np.outer(np.fft.rfftfreq(64), grid[1])) * weights[:, None]
     local = (kernel_r @ whole @ kernel_c).real / 64**2
     r, c = np.unravel_index(np.argmax(local), local.shape)
-    assert height == pytest.approx(local[r, c], abs=1e-12)
-    assert np.all(np.abs(shift - (grid[0][r], grid[1][c])) <= 0.05 + 1e-12)  # the parabola moves it < half a step
+    assert height == pytest.approx(local[r, c], abs=1e-6)
+    assert np.all(np.abs(shift - (grid[0][r], grid[1][c])) <= 0.05 + 1e-6)  # the parabola moves it < half a step
     assert np.allclose(shift, (-3.0, 5.0), atol=0.5)  # A(p) ~ B(p - d) for B rolled by (3, -5)
 
 

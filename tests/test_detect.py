@@ -137,7 +137,7 @@ def test_rerank_by_the_dyts_peak_orders_candidates_without_the_distance_head(tmp
         query = detector.make_keyframe(transform_points(moved, synthetic_scan(2, seed=5)), keyframe_id=99)
         candidate = database.get(revisit[0].candidate_id)
     with torch.inference_mode():
-        yaw, _, peak = model.align_scored(*(torch.from_numpy(k.latent)[None] for k in (query, candidate)))
+        yaw, peak = model.align_scored(*(torch.from_numpy(k.latent)[None] for k in (query, candidate)))
     assert revisit[0].distance == pytest.approx(-float(peak[0]), rel=1e-5)
     assert revisit[0].yaw == pytest.approx(float(yaw[0]), abs=1e-5)
     assert revisit[0].candidate_id == 12 and revisit[0].is_loop and revisit[0].distance < 0

@@ -10,7 +10,7 @@ import torch
 from torch.nn import functional as F
 from town import dem_at, sensor_pose, yaw_of
 
-from findernet.models.autoencoder import ConvTranspose2x2, MaxPool2x2
+from findernet.models.autoencoder import Autoencoder, ConvTranspose2x2, MaxPool2x2
 from findernet.models.dyt import YawTransformer, cyclic_correlation, hann_disc, magnitude_spectrum, rotate
 
 SIZE, RESOLUTION = 200, 0.25  # the cpu DEM; latents are 4x max-pooled: 50 x 50 at 1 m
@@ -119,8 +119,8 @@ def test_a_half_turn_is_the_grid_reversed():
 
 def test_inference_fast_paths_equal_the_autograd_ones():
     """The fast paths taken without autograd (numpy's magnitude of the half-plane FFT, strided max-pooling, the
-    transposed convolution as a pixel shuffle) give the autograd paths' numbers; the spectrum is the shifted |FFT2|
-    of the zero-padded windowed latent."""
+    transposed convolution as a pixel shuffle, the whole decoder as sub-pixel convolutions) give the autograd paths'
+    numbers; the spectrum is the shifted |FFT2| of the zero-padded windowed latent."""
     latents, window = torch.rand(3, 4, 50, 50), hann_disc(50)
     reference = torch.fft.fftshift(torch.fft.fft2(latents * window, s=(100, 100)).abs(), dim=(-2, -1))
     with torch.no_grad():
@@ -137,6 +137,13 @@ def test_inference_fast_paths_equal_the_autograd_ones():
             assert torch.allclose(
                 layer(images), F.conv_transpose2d(images, layer.weight, layer.bias, stride=2), atol=1e-5
             )
+    for hidden, latent in ((16, 4), (8, 6)):  # the whole decoder as sub-pixel convolutions and one rearrangement
+        autoencoder, latents = Autoencoder(hidden, latent), torch.randn(2, latent, 25, 31)
+        with torch.no_grad():
+            slow = F.conv_transpose2d(autoencoder.decoder[:2](latents), autoencoder.decoder[2].weight, stride=2)
+            slow += autoencoder.decoder[2].bias
+        fast = autoencoder.decode_array(latents)
+        assert fast.shape == (2, 100, 124) and np.allclose(fast, slow[:, 0].numpy(), atol=1e-5)
 
 
 def test_fft_correlation_equals_concatenated_sliding_product():
@@ -169,3 +176,9 @@ def test_one_latent_against_many_equals_the_paired_form(turned, variant):
         yaw_pairs, rotated_pairs, _ = dyt(latent_a[:12], latents_b[::30])
     assert torch.allclose(yaw_one, yaw_pairs, atol=1e-6)
     assert torch.allclose(rotated_one, rotated_pairs, atol=1e-6)
+    if variant == "search":  # its candidates taken SEARCH_BATCH at a time: each as if searched alone
+        with torch.no_grad():
+            together = dyt.search_peaks(latent_a[:1], latents_b[::30])
+            alone = [dyt.search_peaks(latent_a[:1], b[None]) for b in latents_b[::30]]
+        for values, singles in zip(together, zip(*alone, strict=True), strict=True):
+            assert torch.allclose(values, torch.cat(singles), atol=1e-6)

@@ -117,8 +117,8 @@ def test_align_takes_one_query_or_as_many_as_candidates(cpu):
     with pytest.raises(ShapeMismatchError, match="one latent_a or as many"):
         cpu.align(latents[:2], latents)
     with torch.no_grad():
-        scored_yaw, scored, peak = cpu.align_scored(latents[:1], latents)
-    assert torch.equal(scored_yaw, yaw) and torch.equal(scored, rotated) and tuple(peak.shape) == (3,)
+        scored_yaw, peak = cpu.align_scored(latents[:1], latents)
+    assert torch.equal(scored_yaw, yaw) and tuple(peak.shape) == (3,)
     with pytest.raises(ShapeMismatchError, match="one latent_a or as many"):
         cpu.align_scored(latents[:2], latents)
     with torch.no_grad():
@@ -150,6 +150,9 @@ class _ShiftingAutoencoder(torch.nn.Module):
         from scipy.ndimage import shift as displace
 
         return torch.from_numpy(np.stack([displace(x[0].numpy(), self.offset, order=1)[None] for x in latents]))
+
+    def decode_array(self, latents):
+        return self.decode(latents)[:, 0].numpy()
 
 
 def test_measure_decoder_offset_finds_a_known_displacement():

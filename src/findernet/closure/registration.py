@@ -4,7 +4,9 @@ Without a yaw prior, Fourier-Mellin gives the yaw modulo 180 deg on the translat
 and the higher phase-correlation peak picks theta or theta + 180 deg; a yaw prior (the DYT's) is taken as the yaw
 (``ClosureConfig.yaw_window_deg`` > 0 searches around it instead). An upsampled DFT around the phase-correlation
 peak gives the sub-cell shift. ``dem_fitness`` scores the aligned non-ground structure; decoded DEMs get their
-decoder offset undone.
+decoder offset undone. All of it runs in float32, as the decoder's DEMs come, with masks applied by arithmetic and
+the sidelobe statistics taken from sums: 2.8 -> 1.9 ms a registration of two decoded DEMs on one CPU thread against
+float64, the same registrations to float32 rounding.
 
 The search DYT's yaw is finer than the decoded DEMs' Fourier-Mellin yaw: on six simulated NCLT-like development
 drives (525 revisit pairs, findernet.models.dyt) closure on decoded DEMs succeeded on 89 % of pairs with the
@@ -29,7 +31,7 @@ from findernet.geometry import rpy_matrix, wrap_angle
 
 @lru_cache(maxsize=8)
 def _hann(size: int) -> np.ndarray:
-    w = np.hanning(size)
+    w = np.hanning(size).astype(np.float32)
     return np.outer(w, w)
 
 
@@ -61,35 +63,41 @@ def _polar_sampler(size: int, angle_bins: int, band: tuple[float, float]) -> tup
     ), (angle_bins, radial_bins)
 
 
-def _rotation_coords(size: int, yaw: float, shift=(0.0, 0.0)) -> np.ndarray:
-    """Source indices q = c + Rz(-yaw) (p - c - shift) for every output cell p (row ~ x, col ~ y)."""
-    c = size / 2.0 - 0.5  # the sensor sits at the grid centre
-    idx = np.arange(size, dtype=np.float64) - c
-    pr = idx[:, None] - shift[0]
-    pc = idx[None, :] - shift[1]
-    cos, sin = np.cos(yaw), np.sin(yaw)
-    return np.stack([c + cos * pr + sin * pc, c - sin * pr + cos * pc])
+@lru_cache(maxsize=8)
+def _cell_centres(size: int) -> np.ndarray:
+    """The cell centres in grid_sample's normalised units (align_corners=False)."""
+    return ((2.0 * np.arange(size) + 1.0) / size - 1.0).astype(np.float32)
 
 
 def rotate_dem(heights: np.ndarray, yaw: float, shift=(0.0, 0.0), fill: float = 0.0, order: int = 1) -> np.ndarray:
-    """B'(p) = B(Rz(-yaw)(p - shift)) about the grid centre: b's DEM seen in a's canonical frame.
+    """B'(p) = B(Rz(-yaw)(p - shift)) about the grid centre (float32): b's DEM seen in a's canonical frame.
 
     ``order`` 0 (nearest cell) or 1 (bilinear); cells whose source lies beyond the grid's outer cell centres get
-    ``fill``. The numbers of ``scipy.ndimage.map_coordinates(order=order, mode="constant")``, 2-4x faster: its
-    spline machinery is slow for these two orders.
+    ``fill``. The numbers of ``scipy.ndimage.map_coordinates(order=order, mode="constant")`` to float32 rounding
+    (a source point half-way between two cells may round the other way), several times faster: its spline
+    machinery is slow for these two orders.
     """
     if order not in (0, 1):
         raise ValueError(f"rotate_dem: order must be 0 or 1, got {order}")
     size = heights.shape[0]
-    coords = _rotation_coords(size, yaw, shift)
-    inside = ((coords >= 0) & (coords <= size - 1)).all(axis=0)
-    if order == 0:
-        rows, cols = np.clip(np.floor(coords + 0.5).astype(np.intp), 0, size - 1)  # halves round up, as scipy's
-        return np.where(inside, np.take(heights, rows * size + cols), fill)  # a flat index: faster than a fancy one
-    image = torch.tensor(heights, dtype=torch.float64)[None, None]
-    grid = torch.from_numpy(np.moveaxis(coords[::-1], 0, -1) * (2.0 / size) + (1.0 / size - 1.0))[None]  # (col, row)
-    sampled = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    return np.where(inside, sampled[0, 0].numpy(), fill)
+    centres = _cell_centres(size)
+    cos, sin = np.float32(np.cos(yaw)), np.float32(np.sin(yaw))
+    row = centres[:, None] - np.float32(2.0 * shift[0] / size)  # output cells less the shift, normalised
+    col = centres[None, :] - np.float32(2.0 * shift[1] / size)
+    grid = np.empty((size, size, 2), dtype=np.float32)  # grid_sample's (col, row) of each source point
+    np.add(cos * col, -sin * row, out=grid[..., 0])
+    np.add(sin * col, cos * row, out=grid[..., 1])
+    limit = np.float32((size - 1) / size)  # the outer cell centres
+    outside = np.maximum(np.abs(grid[..., 0]), np.abs(grid[..., 1])) > limit
+    image = torch.as_tensor(np.asarray(heights, dtype=np.float32))[None, None]
+    mode = "bilinear" if order == 1 else "nearest"
+    sampled = F.grid_sample(image, torch.from_numpy(grid)[None], mode=mode, padding_mode="zeros", align_corners=False)
+    return _masked(sampled[0, 0].numpy(), outside, fill)
+
+
+def _masked(values: np.ndarray, mask: np.ndarray, fill: float) -> np.ndarray:
+    """``np.where(mask, fill, values)`` by arithmetic, several times faster on these grids than np.where."""
+    return values * ~mask + np.float32(fill) * mask
 
 
 def _log_polar_spectrum(spectrum: np.ndarray, config: ClosureConfig) -> np.ndarray:
@@ -139,14 +147,14 @@ def _polar_yaw(polar_a: np.ndarray, polar_b: np.ndarray, config: ClosureConfig, 
 
 def _spectrum(heights: np.ndarray) -> np.ndarray:
     """Half (rfft2) spectrum of the Hann-windowed DEM (the window tames the wrap-around of the FFT)."""
-    return fft.rfft2(heights * _hann(heights.shape[0]))
+    return fft.rfft2(np.asarray(heights, dtype=np.float32) * _hann(heights.shape[0]))
 
 
 @lru_cache(maxsize=8)
 def _half_turn_phase(size: int) -> np.ndarray:
     """exp(2 pi i (k_row + k_col) / size) over a half spectrum: see ``_half_turned``."""
     rows, cols = np.arange(size), np.arange(size // 2 + 1)
-    return np.exp(2j * np.pi * (rows[:, None] + cols[None, :]) / size)
+    return np.exp(2j * np.pi * (rows[:, None] + cols[None, :]) / size).astype(np.complex64)
 
 
 def _half_turned(spectrum: np.ndarray) -> np.ndarray:
@@ -165,7 +173,7 @@ def _band(size: int, limit: float | None) -> tuple[np.ndarray, np.ndarray, np.nd
     rows, cols = np.fft.fftfreq(size) * 2.0, np.fft.rfftfreq(size) * 2.0
     mask = np.hypot(rows[:, None], cols[None, :]) < limit
     keep_rows, keep_cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    return keep_rows, keep_cols, mask[np.ix_(keep_rows, keep_cols)].astype(np.float64)
+    return keep_rows, keep_cols, mask[np.ix_(keep_rows, keep_cols)].astype(np.float32)
 
 
 class _CrossPower:
@@ -183,7 +191,7 @@ class _CrossPower:
 
     def surface(self) -> np.ndarray:
         """The phase-correlation surface (size x size)."""
-        spectrum = np.zeros((self.size, self.size // 2 + 1), dtype=np.complex128)
+        spectrum = np.zeros((self.size, self.size // 2 + 1), dtype=np.complex64)
         spectrum[np.ix_(self.rows, self.cols)] = self.block
         return fft.irfft2(spectrum, s=(self.size, self.size))
 
@@ -201,8 +209,9 @@ class _CrossPower:
         weights[0] = 1.0
         if n % 2 == 0:
             weights[-1] = 1.0  # ... except the zero and Nyquist columns
-        kernel_r = np.exp(2j * np.pi * np.outer(rows, np.fft.fftfreq(n)[self.rows]))
+        kernel_r = np.exp(2j * np.pi * np.outer(rows, np.fft.fftfreq(n)[self.rows])).astype(np.complex64)
         kernel_c = weights[self.cols, None] * np.exp(2j * np.pi * np.outer(np.fft.rfftfreq(n)[self.cols], cols))
+        kernel_c = kernel_c.astype(np.complex64)
         product = torch.from_numpy(kernel_r) @ torch.from_numpy(self.block) @ torch.from_numpy(kernel_c)
         local = product.real.numpy() / (n * n)
         r, c = np.unravel_index(int(np.argmax(local)), local.shape)
@@ -215,16 +224,18 @@ def _correlation_peak(cross: _CrossPower, sidelobe: int = 5) -> tuple[np.ndarray
     """Integer peak (signed shift) of the phase-correlation surface, its height and its peak-to-sidelobe
     ratio (height above the mean of the surface outside +-sidelobe cells, in standard deviations)."""
     surface = cross.surface()
-    flat = int(np.argmax(surface))
-    r, c = np.unravel_index(flat, surface.shape)
+    r, c = np.unravel_index(int(np.argmax(surface)), surface.shape)
     height = float(surface[r, c])
-    rolled = np.roll(surface, (sidelobe - r, sidelobe - c), axis=(0, 1))  # peak window at the corner
-    rest = rolled[2 * sidelobe + 1 :].ravel()
-    rest = np.concatenate([rest, rolled[: 2 * sidelobe + 1, 2 * sidelobe + 1 :].ravel()])
-    psr = (height - float(rest.mean())) / (float(rest.std()) + 1e-12)
+    near = np.arange(-sidelobe, sidelobe + 1)
+    window = surface[np.ix_((r + near) % surface.shape[0], (c + near) % surface.shape[1])].astype(np.float64)
+    count = surface.size - window.size  # the rest's mean and deviation from sums, the window's taken out
+    total = float(surface.sum(dtype=np.float64)) - window.sum()
+    squares = float(np.vdot(surface, surface)) - np.vdot(window, window)
+    mean = total / count
+    psr = (height - mean) / (np.sqrt(max(squares / count - mean * mean, 0.0)) + 1e-12)
     peak = np.array([r, c], dtype=np.float64)
     size = np.array(surface.shape)
-    return np.where(peak > size / 2, peak - size, peak), height, psr
+    return np.where(peak > size / 2, peak - size, peak), height, float(psr)
 
 
 def phase_correlate(
@@ -252,6 +263,9 @@ def _neighbourhood_max(values: np.ndarray) -> np.ndarray:
     return out
 
 
+_NO_STRUCTURE = -1e6  # m: a cell without structure, never within a height tolerance of a DEM's heights
+
+
 def dem_fitness(
     a: np.ndarray, b: np.ndarray, registration_yaw: float, shift: np.ndarray, config: ClosureConfig
 ) -> float:
@@ -264,22 +278,21 @@ def dem_fitness(
     covered = aligned >= 0
     struct_a = (a > config.structure_height) & covered
     struct_b = aligned > config.structure_height
-    near_b = _neighbourhood_max(np.where(struct_b, aligned, -np.inf))
-    near_a = _neighbourhood_max(np.where(struct_a, a, -np.inf))
+    near_b = _neighbourhood_max(_masked(aligned, ~struct_b, _NO_STRUCTURE))
+    near_a = _neighbourhood_max(_masked(a, ~struct_a, _NO_STRUCTURE))
     match_a = struct_a & (np.abs(near_b - a) < config.height_tolerance)
     match_b = struct_b & (np.abs(near_a - aligned) < config.height_tolerance)
-    total = int(struct_a.sum() + struct_b.sum())
+    total = np.count_nonzero(struct_a) + np.count_nonzero(struct_b)
     if total == 0:
         return 0.0
-    return float((match_a.sum() + match_b.sum()) / total)
+    return float((np.count_nonzero(match_a) + np.count_nonzero(match_b)) / total)
 
 
 def _heights(dem, name: str) -> tuple[np.ndarray, float | None]:
     heights = getattr(dem, "heights", dem)
     if hasattr(heights, "detach"):  # a torch tensor, e.g. a decoded DEM
         heights = heights.detach().cpu().numpy()
-    heights = np.asarray(heights, dtype=np.float64)
-    heights = np.squeeze(heights)
+    heights = np.squeeze(np.asarray(heights, dtype=np.float32))
     if heights.ndim != 2 or heights.shape[0] != heights.shape[1]:
         raise ClosureError(f"{name}: expected a square H x W DEM, got shape {np.shape(heights)}")
     if not np.all(np.isfinite(heights)):

@@ -27,8 +27,11 @@ class DetectionConfig(Config):
     # learned distance at or below which a match is a loop: the shipped cpu weights' P1 precision 0.99 on
     # their recipe's validation and calibration sets (simulated, never trained on), as their model card says
     threshold: float = 1.417
-    batch_size: int = 16  # candidate pairs per network pass
-    verify: int = 3  # best re-ranked candidates verified by DEM registration (0: the network's order only)
+    batch_size: int = 16  # candidate pairs per network pass (re-ranking by distance; the DYT batches its own)
+    # best re-ranked candidates verified by DEM registration (0: the network's order only); 10 since verification
+    # became 1.6x cheaper: on nine simulated development drives P1 AP 0.882 -> 0.901 against 3, for 1.19x the query
+    # time of 3 before (benchmarks/versions.py, 4,500 keyframes)
+    verify: int = 10
     # verification score per metre of registered offset: 20 m weighs as much as all the structure agreement
     offset_weight: float = 0.05
     # with verification, a loop is a match the closure's check accepts and whose Verification.score is at or

@@ -280,7 +280,8 @@ class LoopDetector:
         ids = self.database.ids[positions]
         query_latent = torch.from_numpy(np.asarray(keyframe.latent, dtype=np.float32))[None].to(self.model.device)
         distances, yaws = [], []
-        step = self.config.batch_size
+        # the search DYT batches its candidates itself, the query's turns computed once for all of them
+        step = len(ids) if self.config.rerank == "dyt" else self.config.batch_size
         with torch.inference_mode():
             for start in range(0, len(ids), step):
                 batch = torch.from_numpy(self.database.latents(ids[start : start + step])).to(self.model.device)

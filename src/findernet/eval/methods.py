@@ -291,7 +291,10 @@ class FinderNetMethod(DetectionMethod):
 
     def summary(self):
         verify = (
-            (f", then DEM registration of the best {self.verify} (fitness - {self.offset_weight} per m of offset)")
+            (
+                f", then DEM registration of the best {min(self.verify, self.k)} "
+                f"(fitness - {self.offset_weight} per m of offset)"
+            )
             if self.verify
             else ""
         )

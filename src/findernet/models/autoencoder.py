@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -61,3 +62,19 @@ class Autoencoder(nn.Module):
 
     def decode(self, latents: torch.Tensor) -> torch.Tensor:
         return self.decoder(latents)
+
+    def decode_array(self, latents: torch.Tensor) -> np.ndarray:
+        """``decode`` without autograd as a float32 array B x 4h x 4w, the same numbers ~2x faster on one CPU
+        thread: each 4 x 4 block of the output depends on one latent cell only, so the two transposed convolutions
+        are a 1 x 1 convolution to the first's four sub-pixels and a grouped one from each of them to its four
+        sub-pixels, and one rearrangement of the sixteen (in numpy: torch's permutes and pixel shuffle are slower)."""
+        first, second = self.decoder[0], self.decoder[2]
+        c, hidden = first.in_channels, first.out_channels
+        with torch.no_grad():  # output channels (dy, dx, hidden) of the first, (dy, dx, ey, ex) of the second
+            w1 = first.weight.permute(2, 3, 1, 0).reshape(4 * hidden, c, 1, 1)
+            w2 = second.weight.reshape(hidden, 4).t().repeat(4, 1)[:, :, None, None]
+            hidden_map = F.conv2d(latents, w1, first.bias.repeat(4)).relu_()
+            cells = F.conv2d(hidden_map, w2, second.bias.repeat(16), groups=4).cpu().numpy()
+        b, _, h, w = cells.shape
+        blocks = cells.reshape(b, 2, 2, 2, 2, h, w).transpose(0, 5, 1, 3, 6, 2, 4)  # row 4i + 2dy + ey, col alike
+        return np.ascontiguousarray(blocks).reshape(b, 4 * h, 4 * w)

@@ -188,10 +188,15 @@ def correlation_peak(a: torch.Tensor, b: torch.Tensor, whitening: float = 0.5) -
     correlation, whose flat weighting lets the noise of sparse, real DEMs at high frequencies drown the
     peak; 0 is plain cross-correlation, dominated by the lowest frequencies; 0.5 keeps both in play.
     """
-    cross = (torch.fft.rfft2(a) * torch.fft.rfft2(b).conj().unsqueeze(0)).sum(dim=2)
+    return spectra_peak(torch.fft.rfft2(a), torch.fft.rfft2(b), a.shape[-2:], whitening)
+
+
+def spectra_peak(spectrum_a: torch.Tensor, spectrum_b: torch.Tensor, size, whitening: float = 0.5) -> torch.Tensor:
+    """``correlation_peak`` from the latents' rfft2 spectra (``size``: the latents' h x w), for spectra used twice."""
+    cross = (spectrum_a * spectrum_b.conj().unsqueeze(0)).sum(dim=2)
     parts = torch.view_as_real(cross)
     power = (parts[..., 0] * parts[..., 0] + parts[..., 1] * parts[..., 1]).clamp_min(1e-16)  # no complex abs: slow
-    surface = torch.fft.irfft2(cross * power.pow(-whitening / 2), s=a.shape[-2:]).flatten(2)
+    surface = torch.fft.irfft2(cross * power.pow(-whitening / 2), s=size).flatten(2)
     # the standard deviation as a norm: torch.std along the last axis is ~20x slower on the CPU
     spread = torch.linalg.vector_norm(surface - surface.mean(dim=2, keepdim=True), dim=2) / math.sqrt(
         surface.shape[2] - 1
@@ -208,6 +213,10 @@ SEARCH_STEP_DEG = 6.0
 SEARCH_SIDE = 25  # the cpu latents (50) pooled 2 x 2, the paper's (125) 5 x 5
 SEARCH_SEEDS = 3
 REFINE_DEG = 3.0
+# Candidates searched at once against one query (its turns computed once for all): 300 drone candidates took 520 ms in
+# chunks of 8 or 16, 620 in chunks of 32 and 690 in calls of 16 that each turned the query again (one CPU thread, the
+# same numbers); larger temporaries cost more than they save.
+SEARCH_BATCH = 8
 
 
 class YawTransformer(nn.Module):
@@ -238,32 +247,55 @@ class YawTransformer(nn.Module):
 
     def search(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
         """The search variant: (yaw B, A rotated into B's orientation, softmax of the coarse grid's peaks B x K, the
-        best full-resolution correlation peak B: how alike A turned and B are, whatever their offset).
+        best full-resolution correlation peak B: how alike A turned and B are, whatever their offset)."""
+        yaw, coarse, best = self.search_peaks(latent_a, latent_b)
+        return yaw, rotate(latent_a.expand(latent_b.shape[0], -1, -1, -1), yaw), coarse, best
+
+    def search_peaks(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
+        """``search`` without A's final rotation: (yaw B, softmax of the coarse grid's peaks B x K, best peak B).
 
         Every turn of A on a SEARCH_STEP_DEG grid (from 0 deg) is scored by its cross-correlation peak with B on the
-        pooled latents (a single latent_a is turned once for all of B); the SEARCH_SEEDS best, each refined to the
-        vertex of the parabola through its peak and its neighbours', are scored again at full resolution, and the
-        best of them is refined the same way from turns REFINE_DEG to either side.
+        pooled latents (a single latent_a is turned once for all of B, taken SEARCH_BATCH at a time); the
+        SEARCH_SEEDS best, each refined to the vertex of the parabola through its peak and its neighbours', are
+        scored again at full resolution, and the best of them is refined the same way from turns REFINE_DEG to
+        either side.
         """
         pool = max(1, latent_a.shape[-1] // SEARCH_SIDE)
-        a, b = F.avg_pool2d(latent_a, pool), F.avg_pool2d(latent_b, pool)
-        grid = torch.arange(0.0, 360.0, SEARCH_STEP_DEG, device=a.device, dtype=a.dtype) * (math.pi / 180)
-        pairs, batch = a.shape[0], b.shape[0]
-        turned = rotate(a.repeat(len(grid), 1, 1, 1), grid.repeat_interleave(pairs)).unflatten(0, (len(grid), pairs))
-        coarse = correlation_peak(turned, b)  # K x B
+        grid = torch.arange(0.0, 360.0, SEARCH_STEP_DEG, device=latent_a.device, dtype=latent_a.dtype) * (math.pi / 180)
+
+        def turns(a: torch.Tensor) -> torch.Tensor:  # spectra of the pooled A's turns, K x pairs x C x h x w'
+            a = F.avg_pool2d(a, pool)
+            turned = rotate(a.repeat(len(grid), 1, 1, 1), grid.repeat_interleave(a.shape[0]))
+            return torch.fft.rfft2(turned.unflatten(0, (len(grid), a.shape[0])))
+
+        if latent_a.shape[0] == 1:
+            spectra = turns(latent_a)
+            parts = [(latent_a, spectra, b) for b in latent_b.split(SEARCH_BATCH)]
+        else:
+            pairs = zip(latent_a.split(SEARCH_BATCH), latent_b.split(SEARCH_BATCH), strict=True)
+            parts = [(a, turns(a), b) for a, b in pairs]
+        found = [self._search_part(a, spectra, b, grid, pool) for a, spectra, b in parts]
+        return tuple(torch.cat(values) for values in zip(*found, strict=True))
+
+    @staticmethod
+    def _search_part(latent_a, turned_spectra, latent_b, grid, pool):
+        """``search_peaks`` for one part of B, A's coarse turns given."""
+        b = F.avg_pool2d(latent_b, pool)
+        coarse = spectra_peak(turned_spectra, torch.fft.rfft2(b), b.shape[-2:])  # K x B
         best = coarse.topk(SEARCH_SEEDS, dim=0).indices
         left, centre, right = (coarse.gather(0, (best + shift) % len(grid)) for shift in (-1, 0, 1))
         seeds = grid[best] + _parabola_vertex(left, centre, right, 0.5) * (SEARCH_STEP_DEG * math.pi / 180)
+        batch, size = latent_b.shape[0], latent_b.shape[-2:]
+        spectrum_b = torch.fft.rfft2(latent_b)  # for the seeds and the sides
         latent_a = latent_a.expand(batch, -1, -1, -1)
         turned = rotate(latent_a.repeat(SEARCH_SEEDS, 1, 1, 1), seeds.flatten()).unflatten(0, (SEARCH_SEEDS, batch))
-        score = correlation_peak(turned, latent_b)
+        score = spectra_peak(torch.fft.rfft2(turned), spectrum_b, size)
         pick = score.argmax(dim=0, keepdim=True)
         yaw, peak, step = seeds.gather(0, pick)[0], score.gather(0, pick)[0], REFINE_DEG * math.pi / 180
         sides = rotate(latent_a.repeat(2, 1, 1, 1), torch.cat([yaw - step, yaw + step])).unflatten(0, (2, batch))
-        left, right = correlation_peak(sides, latent_b)
+        left, right = spectra_peak(torch.fft.rfft2(sides), spectrum_b, size)
         yaw = _wrap(yaw + step * _parabola_vertex(left, peak, right, 1.0))
-        best = torch.maximum(peak, torch.maximum(left, right))
-        return yaw, rotate(latent_a, yaw), torch.softmax(coarse.T, dim=1), best
+        return yaw, torch.softmax(coarse.T, dim=1), torch.maximum(peak, torch.maximum(left, right))
 
     def forward(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
         """(yaw B radians, A rotated into B's orientation, softmax over yaw bins B x n_angles, or over the search's

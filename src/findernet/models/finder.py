@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -98,6 +99,11 @@ class FinderNet(nn.Module):
         self._check_latents(latents)
         return self.autoencoder.decode(latents) * self.config.height_scale
 
+    def decode_array(self, latents: torch.Tensor) -> np.ndarray:
+        """``decode`` without autograd, as a float32 numpy array B x H x W (``Autoencoder.decode_array``)."""
+        self._check_latents(latents)
+        return self.autoencoder.decode_array(latents) * np.float32(self.config.height_scale)
+
     def align(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
         """(yaw of T_ab = relative_pose(pose_a, pose_b) in radians (B), A resampled into B's orientation).
 
@@ -109,19 +115,20 @@ class FinderNet(nn.Module):
         return yaw, rotated
 
     def align_scored(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
-        """``align``, and the search DYT's correlation peak at the yaw found (B; large = alike): a similarity
-        without the distance head, for pairs the head was not trained on (between drones)."""
+        """(``align``'s yaw B, the search DYT's correlation peak at that yaw B; large = alike): a similarity without
+        the distance head, for pairs the head was not trained on (between drones). A single latent_a may face any
+        number of latent_b at once: the search takes them in small batches, A's turns computed once."""
         if self.config.dyt != "search":
             raise ConfigError(f"align_scored needs the search DYT; these weights have the {self.config.dyt!r} one")
         self._check_pair(latent_a, latent_b)
-        yaw, rotated, _, peak = self.yaw_transformer.search(latent_a, latent_b)
-        return yaw, rotated, peak
+        yaw, _, peak = self.yaw_transformer.search_peaks(latent_a, latent_b)
+        return yaw, peak
 
     def rank_pairs(self, latent_a: torch.Tensor, latent_b: torch.Tensor, by: str = "distance"):
         """(yaw B, re-ranking distance B, small = alike) of ``align``'s pairs: the learned distance after alignment,
         or with ``by`` "dyt" minus the search DYT's correlation peak (``DetectionConfig.rerank``)."""
         if by == "dyt":
-            yaw, _, peak = self.align_scored(latent_a, latent_b)
+            yaw, peak = self.align_scored(latent_a, latent_b)
             return yaw, -peak
         if by not in RANKINGS:
             raise ConfigError(f"rank_pairs: by is one of {RANKINGS}, got {by!r}")

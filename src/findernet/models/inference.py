@@ -26,8 +26,8 @@ def encode_dems(model: FinderNet, dems, batch_size: int = 4) -> np.ndarray:
 
 
 # Latents per decoder pass, for the same reason as encode_dems' batches: 61 at once took 187 ms on one CPU thread, in
-# passes of 4-8 57-73 ms; verification's 4-11 DEMs decode fastest in passes of 2 (0.8-1.2 ms per DEM, 1.3-1.8 in one
-# pass of 11 and 1.3 in passes of 8; the same numbers).
+# passes of 4-8 57-73 ms; verification's 4-11 DEMs decode fastest in passes of 2 (0.55 ms per DEM, 0.59 one at a time,
+# 0.58 in passes of 4, 0.68 in one pass of 11, with FinderNet.decode_array; the same numbers).
 DECODE_BATCH = 2
 
 
@@ -35,6 +35,5 @@ def decode_latents(model: FinderNet, latents) -> np.ndarray:
     """The DEMs the autoencoder reconstructs from a B x C x h x w batch of latents (numpy or torch):
     float32 heights B x H x W, clamped at 0 like a rasterized DEM."""
     batch = latents if torch.is_tensor(latents) else torch.from_numpy(np.asarray(latents, dtype=np.float32))
-    with torch.inference_mode():
-        dems = [model.decode(part.to(model.device)) for part in batch.split(DECODE_BATCH)]
-    return torch.cat(dems)[:, 0].clamp_min(0.0).float().cpu().numpy()
+    dems = [model.decode_array(part.to(model.device)) for part in batch.split(DECODE_BATCH)]
+    return np.maximum(np.concatenate(dems), np.float32(0.0))
