@@ -489,7 +489,7 @@ def test_band_limited_cross_power_equals_the_whole_spectrum(limit):
         whole *= np.hypot(rows[:, None], cols[None, :]) < limit
     cross = registration._CrossPower(spectrum_a, spectrum_b, limit)
     np.testing.assert_allclose(cross.surface(), np.fft.irfft2(whole, s=(64, 64)), rtol=0, atol=1e-6)  # float32
-    peak, top, psr = registration._correlation_peak(cross)
+    peak, top, psr = cross.peak()
     shift, height = cross.refine(peak, 10)
     full = np.fft.irfft2(whole, s=(64, 64))
     assert np.argmax(full) == np.ravel_multi_index(tuple(int(v) % 64 for v in peak), full.shape)

@@ -164,12 +164,12 @@ def _half_turned(spectrum: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=8)
-def _band(size: int, limit: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """The rows and columns of a half spectrum holding the frequencies below limit x Nyquist (all of them for
-    None) and the low-pass mask on that block: the phase correlation needs no other frequency, and for decoded
+def _band(size: int, limit: float | None) -> tuple[np.ndarray | slice, np.ndarray | slice, np.ndarray | None]:
+    """The rows and columns of a half spectrum holding the frequencies below limit x Nyquist (slices of all of them
+    for None) and the low-pass mask on that block: the phase correlation needs no other frequency, and for decoded
     DEMs (limit 0.2) the block is 4 % of the spectrum."""
     if limit is None:
-        return np.arange(size), np.arange(size // 2 + 1), None
+        return slice(None), slice(None), None
     rows, cols = np.fft.fftfreq(size) * 2.0, np.fft.rfftfreq(size) * 2.0
     mask = np.hypot(rows[:, None], cols[None, :]) < limit
     keep_rows, keep_cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
@@ -183,8 +183,8 @@ class _CrossPower:
     def __init__(self, spectrum_a: np.ndarray, spectrum_b: np.ndarray, limit: float | None = None):
         self.size = spectrum_a.shape[0]
         self.rows, self.cols, mask = _band(self.size, limit)
-        block = np.ix_(self.rows, self.cols)
-        cross = spectrum_a[block] * np.conj(spectrum_b[block])
+        self.index = (self.rows, self.cols) if mask is None else np.ix_(self.rows, self.cols)  # the block
+        cross = spectrum_a[self.index] * np.conj(spectrum_b[self.index])
         magnitude = np.abs(cross)
         cross /= magnitude + 1e-9 * magnitude.max() + 1e-30
         self.block = cross if mask is None else cross * mask
@@ -192,8 +192,25 @@ class _CrossPower:
     def surface(self) -> np.ndarray:
         """The phase-correlation surface (size x size)."""
         spectrum = np.zeros((self.size, self.size // 2 + 1), dtype=np.complex64)
-        spectrum[np.ix_(self.rows, self.cols)] = self.block
+        spectrum[self.index] = self.block
         return fft.irfft2(spectrum, s=(self.size, self.size))
+
+    def peak(self, sidelobe: int = 5) -> tuple[np.ndarray, float, float]:
+        """Integer peak (signed shift) of the surface, its height and its peak-to-sidelobe ratio (height above the
+        mean of the surface outside +-sidelobe cells, in standard deviations)."""
+        surface = self.surface()
+        r, c = np.unravel_index(int(np.argmax(surface)), surface.shape)
+        height = float(surface[r, c])
+        near = np.arange(-sidelobe, sidelobe + 1)
+        window = surface[np.ix_((r + near) % surface.shape[0], (c + near) % surface.shape[1])].astype(np.float64)
+        count = surface.size - window.size  # the rest's mean and deviation from sums, the window's taken out
+        total = float(surface.sum(dtype=np.float64)) - window.sum()
+        squares = float(np.vdot(surface, surface)) - np.vdot(window, window)
+        mean = total / count
+        psr = (height - mean) / (np.sqrt(max(squares / count - mean * mean, 0.0)) + 1e-12)
+        peak = np.array([r, c], dtype=np.float64)
+        size = np.array(surface.shape)
+        return np.where(peak > size / 2, peak - size, peak), height, float(psr)
 
     def refine(self, coarse: np.ndarray, upsample: int) -> tuple[np.ndarray, float]:
         """Refine an integer correlation peak: the inverse DFT on a 1/upsample grid around it, then a parabola.
@@ -220,31 +237,13 @@ class _CrossPower:
         return np.array([rows[r] + dr / upsample, cols[c] + dc / upsample]), float(local[r, c])
 
 
-def _correlation_peak(cross: _CrossPower, sidelobe: int = 5) -> tuple[np.ndarray, float, float]:
-    """Integer peak (signed shift) of the phase-correlation surface, its height and its peak-to-sidelobe
-    ratio (height above the mean of the surface outside +-sidelobe cells, in standard deviations)."""
-    surface = cross.surface()
-    r, c = np.unravel_index(int(np.argmax(surface)), surface.shape)
-    height = float(surface[r, c])
-    near = np.arange(-sidelobe, sidelobe + 1)
-    window = surface[np.ix_((r + near) % surface.shape[0], (c + near) % surface.shape[1])].astype(np.float64)
-    count = surface.size - window.size  # the rest's mean and deviation from sums, the window's taken out
-    total = float(surface.sum(dtype=np.float64)) - window.sum()
-    squares = float(np.vdot(surface, surface)) - np.vdot(window, window)
-    mean = total / count
-    psr = (height - mean) / (np.sqrt(max(squares / count - mean * mean, 0.0)) + 1e-12)
-    peak = np.array([r, c], dtype=np.float64)
-    size = np.array(surface.shape)
-    return np.where(peak > size / 2, peak - size, peak), height, float(psr)
-
-
 def phase_correlate(
     a: np.ndarray, b: np.ndarray, upsample: int = 20, limit: float | None = None
 ) -> tuple[np.ndarray, float]:
     """Shift d (cells, signed, sub-cell) with A(p) ~ B(p - d), and the correlation peak height;
     ``limit`` keeps only frequencies below it (cycles per cell)."""
     cross = _CrossPower(_spectrum(a), _spectrum(b), limit)
-    peak, height, _ = _correlation_peak(cross)
+    peak, height, _ = cross.peak()
     if upsample <= 1:
         return peak, height
     return cross.refine(peak, upsample)
@@ -342,7 +341,7 @@ class DemReference:
         best = None
         for theta, candidate in candidates:
             cross = _CrossPower(self.spectrum, candidate, config.frequency_limit)
-            peak, height, psr = _correlation_peak(cross)
+            peak, height, psr = cross.peak()
             if best is None or height > best[0]:
                 best = (height, theta, cross, peak, psr)
         _, yaw, cross, peak, psr = best
