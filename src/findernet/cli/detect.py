@@ -27,9 +27,9 @@ from findernet.detect import DetectionConfig
 DETECTION_OPTIONS = {
     "threshold": "learned distance at or below which the best match is a loop (default "
     f"{DetectionConfig().threshold:g}: the shipped cpu weights' P1 precision 0.99 on simulated calibration sets)",
-    "top_k": "FAISS candidates re-ranked per query (default 10)",
-    "verify": "best re-ranked candidates verified by registering their decoded DEMs; a loop must pass (default 3; "
-    "0 = the network's distance alone)",
+    "top_k": f"FAISS candidates re-ranked per query (default {DetectionConfig().top_k})",
+    "verify": "best re-ranked candidates verified by registering their decoded DEMs; a loop must pass (default "
+    f"{DetectionConfig().verify}, about 2.3 ms each; 0 = the network's distance alone)",
     "radius": "pose-prior search radius in m (default 15)",
 }
 

@@ -213,9 +213,10 @@ SEARCH_STEP_DEG = 6.0
 SEARCH_SIDE = 25  # the cpu latents (50) pooled 2 x 2, the paper's (125) 5 x 5
 SEARCH_SEEDS = 3
 REFINE_DEG = 3.0
-# Candidates searched at once against one query (its turns computed once for all): 300 drone candidates took 520 ms in
-# chunks of 8 or 16, 620 in chunks of 32 and 690 in calls of 16 that each turned the query again (one CPU thread, the
-# same numbers); larger temporaries cost more than they save.
+# Candidates searched at once against one query (its turns computed once for all): 300 latents of a 4,500-keyframe
+# store took 520-560 ms in chunks of 8, 520-620 in chunks of 16, 620-690 in chunks of 32 and 650-690 in calls of 16
+# that each turned the query again (one CPU thread, a busy machine, the same numbers): large temporaries cost more
+# than they save.
 SEARCH_BATCH = 8
 
 
