@@ -196,7 +196,9 @@ def spectra_peak(spectrum_a: torch.Tensor, spectrum_b: torch.Tensor, size, white
     cross = (spectrum_a * spectrum_b.conj().unsqueeze(0)).sum(dim=2)
     parts = torch.view_as_real(cross)
     power = (parts[..., 0] * parts[..., 0] + parts[..., 1] * parts[..., 1]).clamp_min(1e-16)  # no complex abs: slow
-    surface = torch.fft.irfft2(cross * power.pow(-whitening / 2), s=size).flatten(2)
+    # |cross|^-whitening; for 0.5 as a square root and its reciprocal root, 7x cheaper on a CPU than pow (1 ulp apart)
+    weight = power.sqrt().rsqrt() if whitening == 0.5 else power.pow(-whitening / 2)
+    surface = torch.fft.irfft2(cross * weight, s=size).flatten(2)
     # the standard deviation as a norm: torch.std along the last axis is ~20x slower on the CPU
     spread = torch.linalg.vector_norm(surface - surface.mean(dim=2, keepdim=True), dim=2) / math.sqrt(
         surface.shape[2] - 1
