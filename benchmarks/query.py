@@ -15,8 +15,9 @@ What it measures, all in one run so that the ratios are meaningful on a noisy ma
   yaw rotation, noise, gain; descriptors recomputed from the perturbed latents) to reach each size, built
   with ``PlaceDatabase.add_many`` -- the output says how many of each; ``--store-dir`` keeps them for later runs
   (10^6 keyframes took 43 minutes to generate on a busy 2-core machine);
-- index-stage recall: the chosen index's top-k among the exact flat search's top-k, for the queries (real scans)
-  and ``--recall-queries`` more perturbed latents, overall and for each kind;
+- index-stage recall: the chosen index's nearest (as deep as the detector searches, ``DetectionConfig.depth``)
+  among the exact search's, for the queries (real scans) and ``--recall-queries`` more perturbed latents, overall
+  and for each kind;
 - memory: resident and peak memory of a fresh process serving each store, FAISS index bytes, the store's bytes
   per keyframe (latent, descriptor, the rest) in records and on disk;
 - open time: a first open (store checked, index built from its descriptors and saved beside it) in that fresh
@@ -318,7 +319,7 @@ def latency_vs_size(args, model, workdir: Path, store_dir: Path) -> dict:
             exact_seconds.append(time.perf_counter() - middle)
             recall.append(len(set(found) & set(truth)) / len(truth))
             tie_recall.append(np.count_nonzero(scores >= exact_scores[-1] - TIE) / len(truth))
-        sweep = nprobe_sweep(detector.index, exact, probes, size, args.probe_sweep, args.top_k)
+        sweep = nprobe_sweep(detector.index, exact, probes, size, args.probe_sweep, config.depth)
         index_type, held = type(detector.index).__name__, index_bytes(detector.index)  # what the queries used
         adds = []  # they grow the store: ids after its last, so that a reused store takes them too
         for keyframe, _ in filler_keyframes(model, real, 10, int(database.ids.max()) + 1, rng):
@@ -533,7 +534,8 @@ def main(argv=None) -> int:
         )
     print(
         "query/exact ms: median end to end (front-end once per query); index/exact: median index-stage ms; "
-        f"recall: top-{args.top_k} of the chosen index among the exact search's, over "
+        f"recall: top-{DetectionConfig(top_k=args.top_k).depth} of the chosen index among the exact search's (the "
+        "depth the detector searches before screening), over "
         f"{sizes[max(sizes)]['recall_queries']} queries (latents: the perturbed latents, scans: the {args.queries} "
         "real-scan queries); build s: first open in a fresh process (store checked, index built from its "
         "descriptors and saved); reopen s: the next open, loading the saved index; RSS / peak: that fresh process "

@@ -115,9 +115,9 @@ def main(argv=None) -> int:
         worker.wait()
     print(f"{args.queries} queries, model {args.model}, store {args.store} ({os.path.getsize(args.store)} bytes)")
     print(f"{'stage':>14} {'old ms':>9} {'new ms':>9} {'new/old':>8}   (medians; ratio: median of per-query ratios)")
-    for stage in stages[0]:
-        old, new = np.array(stages[0][stage]), np.array(stages[1][stage])
-        ratio = np.median(new / np.maximum(old, 1e-9))
+    for stage in dict.fromkeys([*stages[0], *stages[1]]):  # a stage one version lacks: blank there
+        old, new = (np.array(seconds.get(stage, [np.nan] * args.queries)) for seconds in stages)
+        ratio = np.median(new / np.maximum(old, 1e-9)) if np.isfinite(old).all() and np.isfinite(new).all() else np.nan
         print(f"{stage:>14} {np.median(old):9.1f} {np.median(new):9.1f} {ratio:8.3f}")
     return 0
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -147,6 +148,25 @@ def test_rerank_by_the_dyts_peak_orders_candidates_without_the_distance_head(tmp
         DetectionConfig(rerank="dyt")  # nothing would decide a loop
     with pytest.raises(ConfigError, match="rerank"):
         DetectionConfig(rerank="nearest")
+
+
+def test_the_screen_keeps_the_descriptor_candidates_the_coarse_dyt_finds_most_alike(detector, model):
+    """Without a prior the FAISS search goes ``screen`` deep and the top_k most alike by FinderNet.screen go on;
+    screen 0 (or <= top_k) keeps the descriptor's top_k; a pose prior's candidates are never screened."""
+    query = detector.make_keyframe(transform_points(se3(rpy_matrix(0, 0, 0.4)), synthetic_scan(1, seed=3)), -1)
+    database = detector.database
+    with torch.inference_mode():
+        keep, _ = model.screen(
+            torch.from_numpy(query.latent)[None], torch.from_numpy(database.latents(database.ids)), 2
+        )
+    screened = {int(database.ids[k]) for k in keep}
+    assert {m.candidate_id for m in detector.query(query)} == screened and detector.timings.seconds["screen"] > 0
+    detector.config = replace(detector.config, screen=0)
+    nearest = database.ids[np.argsort(-(database.descriptors @ query.descriptor))[:2]]
+    assert {m.candidate_id for m in detector.query(query)} == {int(k) for k in nearest}
+    assert detector.timings.seconds["screen"] == 0
+    with pytest.raises(ConfigError, match="screen"):
+        DetectionConfig(screen=-1)
 
 
 def test_pose_prior_limits_candidates_to_the_radius(detector):

@@ -38,7 +38,7 @@ def keyframes(model, descriptors: np.ndarray, first_id: int = 0) -> list[PlaceRe
 def detector_over(model, path, descriptors, index: IndexConfig) -> LoopDetector:
     database = PlaceDatabase(path)
     database.add_many(keyframes(model, descriptors))
-    return LoopDetector(model, database, DetectionConfig(top_k=10, verify=0, index=index))
+    return LoopDetector(model, database, DetectionConfig(top_k=10, screen=0, verify=0, index=index))
 
 
 def test_index_config_is_checked_and_nested_in_the_detection_config():

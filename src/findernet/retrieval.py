@@ -1,11 +1,11 @@
 """In-memory retrieval: every query's best match among the scans an ``allowed`` mask permits it.
 
 An exhaustive search, no index: the global descriptors of all latents are compared pairwise (cosine
-similarity), each query keeps its ``top_k`` allowed candidates, and those are re-ranked by the network's
-learned distance after the DYT alignment; with ``verify``, the best ``verify`` of them are re-ordered by the
-registration of their decoded DEMs, as ``LoopDetector`` does. The mask sets the protocol (a temporal exclusion
-window on one sequence, or one robot's queries against another's database), so every experiment that scores
-a protocol on latents held in memory shares this one search.
+similarity), each query keeps its ``top_k`` allowed candidates (optionally screened from more), and those are
+re-ranked by the network's learned distance after the DYT alignment; with ``verify``, the best ``verify`` of them
+are re-ordered by the registration of their decoded DEMs, as ``LoopDetector`` does. The mask sets the protocol (a
+temporal exclusion window on one sequence, or one robot's queries against another's database), so every experiment
+that scores a protocol on latents held in memory shares this one search.
 """
 
 from __future__ import annotations
@@ -42,10 +42,12 @@ def best_matches(
     seconds: list | None = None,
     unit: np.ndarray | None = None,
     rerank: str = "distance",
+    screen: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Each query's top-1 among its allowed scans (``allowed[i, j]``: query i may match scan j): top-k by
-    descriptor, re-ranked by the learned distance and, with ``verify``, the best ``verify`` of those re-ordered
-    by their decoded DEMs' registration (``detect.pick_verified``).
+    descriptor (with ``screen`` > top_k, the ``screen`` nearest screened to top_k by ``FinderNet.screen``, as
+    ``LoopDetector`` does), re-ranked by the learned distance and, with ``verify``, the best ``verify`` of those
+    re-ordered by their decoded DEMs' registration (``detect.pick_verified``).
     Returns (index, score), -1 / inf where a query has no allowed scan; ``seconds``, when a list, receives each
     query's search time (candidates, re-ranking, verification) that has an allowed scan. ``unit``: the latents'
     ``descriptors``, when the caller has them already. ``rerank``: ``FinderNet.rank_pairs``'s ``by``."""
@@ -57,12 +59,15 @@ def best_matches(
     with torch.inference_mode():
         for i in tqdm(range(n), desc=desc, unit="query", disable=not progress):
             started = time.perf_counter()
-            candidates = np.argsort(-similarity[i], kind="stable")[:top_k]
+            candidates = np.argsort(-similarity[i], kind="stable")[: max(top_k, screen)]
             candidates = candidates[np.isfinite(similarity[i, candidates])]
             if not len(candidates):
                 continue
-            query, found = torch.from_numpy(latents[i : i + 1]), torch.from_numpy(latents[candidates])
-            yaw, distance = model.rank_pairs(query, found, rerank)
+            query, coarse = torch.from_numpy(latents[i : i + 1]), None
+            if len(candidates) > top_k:
+                keep, coarse = model.screen(query, torch.from_numpy(latents[candidates]), top_k)
+                candidates = candidates[keep.numpy()]
+            yaw, distance = model.rank_pairs(query, torch.from_numpy(latents[candidates]), rerank, coarse)
             distance = distance.numpy().reshape(-1)
             if verify:
                 best, score = pick_verified(

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 from torch.nn import functional as F
-from town import dem_at, sensor_pose, yaw_of
+from town import box_town, dem_at, sensor_pose, yaw_of
 
 from findernet.models.autoencoder import Autoencoder, ConvTranspose2x2, MaxPool2x2
 from findernet.models.dyt import YawTransformer, cyclic_correlation, hann_disc, magnitude_spectrum, rotate
@@ -182,3 +182,26 @@ def test_one_latent_against_many_equals_the_paired_form(turned, variant):
             alone = [dyt.search_peaks(latent_a[:1], b[None]) for b in latents_b[::30]]
         for values, singles in zip(together, zip(*alone, strict=True), strict=True):
             assert torch.allclose(values, torch.cat(singles), atol=1e-6)
+
+
+def test_the_screen_puts_the_same_place_above_other_places(town):
+    """The coarse stage alone (``YawTransformer.coarse_peaks``, its best turn) scores views of the query's place up
+    to 4 m away at any yaw, each missing the sectors behind it, above views of two other towns (7 of 8 above them
+    all, when written); candidates taken SEARCH_BATCH at a time score as each alone, and the search given these
+    peaks returns what it returns computing them itself."""
+    rng = np.random.default_rng(1)
+    pose_a = sensor_pose(1.0, 2.0, 20.0)
+    same = [sensor_pose(1 + rng.uniform(-3, 3), 2 + rng.uniform(-3, 3), d) for d in rng.uniform(-180, 180, 8)]
+    other = [sensor_pose(*rng.uniform(-20, 20, 2), rng.uniform(-180, 180)) for _ in range(8)]
+    views = [_blind(dem_at(town, pose, SIZE, RESOLUTION)) for pose in [pose_a, *same]]
+    views += [_blind(dem_at(box_town(seed), pose, SIZE, RESOLUTION)) for seed in (1, 2) for pose in other]
+    latents = F.max_pool2d(torch.from_numpy(np.stack(views))[:, None], 4)
+    dyt = YawTransformer(50, "search", n_angles=360, n_radii=24)
+    with torch.no_grad():
+        coarse = dyt.coarse_peaks(latents[:1], latents[1:])
+        alone = torch.cat([dyt.coarse_peaks(latents[:1], b[None]) for b in latents[1:]], dim=1)
+        given, searched = dyt.search_peaks(latents[:1], latents[1:], coarse), dyt.search_peaks(latents[:1], latents[1:])
+    alike = coarse.amax(dim=0)
+    assert (alike[: len(same)] > alike[len(same) :].max()).sum() >= 7
+    assert torch.allclose(coarse, alone, atol=1e-6)
+    assert all(torch.equal(a, b) for a, b in zip(given, searched, strict=True))  # the screen's peaks, not recomputed

@@ -142,7 +142,7 @@ def _row(suite_set: SuiteSet, reports: dict) -> dict:
         row["candidate_recall/findernet"] = detection["methods"]["findernet"]["candidate_recall"]
         row["candidate_recall/scancontext"] = detection["methods"]["scancontext"]["candidate_recall"]
         ranked = detection["methods"]["findernet"].get("descriptor_recall") or {}  # absent in older reports
-        for k in (1, 50):
+        for k in (1, 10, 50):
             row[f"descriptor_recall@{k}/findernet"] = ranked.get(f"recall_at_{k}")
     canonical = reports.get("canonicalizer")
     if canonical:
@@ -172,8 +172,9 @@ COLUMNS = (  # (report key, markdown header)
     ("p1_ap/scancontext-levelled", "levelled SC"),
     ("p1_ap/m2dp", "M2DP"),
     ("descriptor_recall@1/findernet", "FinderNet recall@1"),
-    ("candidate_recall/findernet", "FinderNet recall@10"),
+    ("descriptor_recall@10/findernet", "FinderNet recall@10"),
     ("descriptor_recall@50/findernet", "FinderNet recall@50"),
+    ("candidate_recall/findernet", "FinderNet screened 10"),
     ("candidate_recall/scancontext", "SC recall@10"),
     ("canonicalizer_fine_roll_deg", "tilt roll °"),
     ("canonicalizer_fine_pitch_deg", "tilt pitch °"),

@@ -28,6 +28,8 @@ DETECTION_OPTIONS = {
     "threshold": "learned distance at or below which the best match is a loop (default "
     f"{DetectionConfig().threshold:g}: the shipped cpu weights' P1 precision 0.99 on simulated calibration sets)",
     "top_k": f"FAISS candidates re-ranked per query (default {DetectionConfig().top_k})",
+    "screen": "FAISS candidates screened by the DYT's coarse stage, of which the best --top-k are re-ranked "
+    f"(default {DetectionConfig().screen}, about 0.5 ms each; 0 = the descriptor's top-k as they are)",
     "verify": "best re-ranked candidates verified by registering their decoded DEMs; a loop must pass (default "
     f"{DetectionConfig().verify}, about 2.3 ms each; 0 = the network's distance alone)",
     "radius": "pose-prior search radius in m (default 15)",
@@ -39,8 +41,9 @@ def register(commands, experiment, evaluate):
         "detect",
         help="find loops in a sequence: query each scan against the older ones, then store it",
         description="Process a KITTI-layout sequence in order. Each scan is canonicalized, rasterized and "
-        "encoded, queried against the stored keyframes outside the exclusion window (FAISS top-k on the "
-        "global descriptor, or the pose-prior radius with --use-poses; then DYT + Difference-CNN re-ranking, "
+        "encoded, queried against the stored keyframes outside the exclusion window (FAISS on the global "
+        "descriptor screened by the DYT's coarse stage to the top --top-k, or the pose-prior radius with "
+        "--use-poses; then DYT + Difference-CNN re-ranking, "
         "then DEM-registration verification of the best --verify), and added to the place database together with "
         "what it found. loops.csv (query, match, distance, yaw_deg, fitness) and best_matches.csv grow as scans "
         "are processed; report.json says whether the run completed and which scans were skipped. An interrupted "
@@ -54,7 +57,7 @@ def register(commands, experiment, evaluate):
         p,
         DetectionConfig,
         DETECTION_OPTIONS,
-        types={"threshold": number(), "top_k": COUNT, "verify": NON_NEGATIVE, "radius": METRES},
+        types={"threshold": number(), "top_k": COUNT, "screen": NON_NEGATIVE, "verify": NON_NEGATIVE, "radius": METRES},
     )
     p.add_argument(
         "--exclusion",

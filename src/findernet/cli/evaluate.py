@@ -52,6 +52,13 @@ def _add_detection_arguments(p):
         default=10,
         help="candidates pre-selected per query by ring key / global descriptor (default 10)",
     )
+    p.add_argument(
+        "--screen",
+        type=NON_NEGATIVE,
+        default=None,
+        help="FinderNet: descriptor candidates screened by the DYT's coarse stage down to --candidates "
+        "(default: the detector's, 30; 0 = none)",
+    )
     add_model(p)
     add_precision(p)
     p.add_argument("--device", default="cpu", help="torch device for FinderNet (default cpu)")
@@ -83,6 +90,7 @@ def _detection_setup(args) -> dict:
         device=args.device,
         precision=args.precision,
         candidates=args.candidates,
+        screen=args.screen,
         max_p2_pairs=args.p2_max_pairs,
         max_p2_model_pairs=args.p2_max_model_pairs,
     )

@@ -16,6 +16,7 @@ from findernet.cli.options import (
     add_out,
     add_precision,
     add_rerank,
+    add_screen,
     add_seed,
     add_sequence,
     add_submap,
@@ -115,6 +116,8 @@ def _run_bandwidth(args):
 
 
 def _add_multi_robot(experiment):
+    from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION
+
     p = experiment.add_parser(
         "multi-robot",
         help="inter-robot loop detection and closure: robot A's database, robot B's queries",
@@ -134,7 +137,8 @@ def _add_multi_robot(experiment):
         "--top-k",
         type=COUNT,
         default=None,
-        help="descriptor candidates re-ranked per query (default 300, as the agents' detector)",
+        help="candidates re-ranked per query, the best of --screen's screening (default "
+        f"{INTER_ROBOT_DETECTION.top_k}, the inter-robot detector's)",
     )
     p.add_argument(
         "--verify",
@@ -144,6 +148,7 @@ def _add_multi_robot(experiment):
         "detector; 0 = the network's distance alone)",
     )
     add_rerank(p)
+    add_screen(p)
     p.add_argument("--stride", type=COUNT, default=1, help="use every K-th scan of both robots (default 1)")
     p.add_argument("--max-frames", type=COUNT, default=None, help="at most N scans per robot (after --stride)")
     p.add_argument(
@@ -161,10 +166,11 @@ def _add_multi_robot(experiment):
 
 
 def inter_robot_detection(args):
-    """The inter-robot detector's settings, with whichever of --top-k, --verify and the thresholds were given."""
+    """The inter-robot detector's settings, with whichever of --top-k, --screen, --verify, --rerank and the
+    thresholds were given."""
     from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION
 
-    names = ("top_k", "verify", "threshold", "verified_threshold", "rerank")
+    names = ("top_k", "screen", "verify", "threshold", "verified_threshold", "rerank")
     given = {name: getattr(args, name, None) for name in names}
     return replace(INTER_ROBOT_DETECTION, **{name: value for name, value in given.items() if value is not None})
 

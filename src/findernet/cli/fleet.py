@@ -14,6 +14,7 @@ from findernet.cli.options import (
     add_model,
     add_precision,
     add_rerank,
+    add_screen,
     add_submap,
     number,
     submap_config,
@@ -26,6 +27,8 @@ def register(commands, experiment, evaluate):
 
 
 def _register_agent(commands):
+    from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION
+
     p = commands.add_parser(
         "agent",
         help="multi-robot agent over Zenoh: share keyframes, find and close inter-robot loops",
@@ -125,7 +128,8 @@ def _register_agent(commands):
         "--top-k",
         type=COUNT,
         default=None,
-        help="descriptor candidates re-ranked per keyframe (default 300, the inter-robot detector's)",
+        help="candidates re-ranked per query, the best of --screen's screening (default "
+        f"{INTER_ROBOT_DETECTION.top_k}, the inter-robot detector's)",
     )
     p.add_argument(
         "--verify",
@@ -134,6 +138,7 @@ def _register_agent(commands):
         help="best re-ranked candidates verified on their decoded DEMs (default 60, the inter-robot detector's)",
     )
     add_rerank(p)
+    add_screen(p)
     p.add_argument(
         "--max-closures", type=COUNT, default=3, help="closures tried per keyframe, best distances first (default 3)"
     )

@@ -216,6 +216,19 @@ def add_rerank(parser):
     )
 
 
+def add_screen(parser):
+    """--screen: how deep the inter-robot detector's descriptor search goes before the DYT's coarse stage screens it."""
+    from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION
+
+    parser.add_argument(
+        "--screen",
+        type=NON_NEGATIVE,
+        default=None,
+        help="descriptor candidates screened by the DYT's coarse stage (about 0.4 ms each) down to --top-k "
+        f"(default {INTER_ROBOT_DETECTION.screen}, the inter-robot detector's; at most --top-k: no screening)",
+    )
+
+
 def add_submap(parser, drift: bool = False, centred: bool = True):
     """--submap-scans and --submap-step: keyframes merged from several of the robot's scans; with ``centred``,
     --submap-centred (commands that hold the whole sequence); with ``drift``, also --submap-drift,

@@ -14,7 +14,7 @@ from findernet.errors import (
 from findernet.models.finder import RANKINGS
 
 FRONT_END = ("canonicalise", "dem", "encode")
-STAGES = (*FRONT_END, "candidates", "rerank", "verify", "total")
+STAGES = (*FRONT_END, "candidates", "screen", "rerank", "verify", "total")
 
 
 @dataclass(frozen=True)
@@ -23,6 +23,10 @@ class DetectionConfig(Config):
 
     radius: float = 15.0  # m, pose-prior search radius (seed 7.3)
     top_k: int = 10  # FAISS candidates re-ranked when there is no pose prior
+    # without a prior, the FAISS search goes this deep and the search DYT's coarse stage (FinderNet.screen: yaw and
+    # offset invariant, ~0.5 ms a candidate) keeps the best top_k of those (0, or <= top_k: no screening); on nine
+    # simulated development drives 30 lifts the top 10's recall from 0.926 to 0.977
+    screen: int = 30
     max_radius_candidates: int = 32  # the closest this many keyframes inside the radius are re-ranked
     # learned distance at or below which a match is a loop: the shipped cpu weights' P1 precision 0.99 on
     # their recipe's validation and calibration sets (simulated, never trained on), as their model card says
@@ -48,6 +52,8 @@ class DetectionConfig(Config):
             raise ConfigError(
                 "DetectionConfig: radius > 0, top_k >= 1, max_radius_candidates >= 1 and batch_size >= 1 required"
             )
+        if self.screen < 0:
+            raise ConfigError(f"DetectionConfig: screen must be >= 0 (0: no screening), got {self.screen}")
         if self.verify < 0 or self.offset_weight < 0:
             raise ConfigError(
                 f"DetectionConfig: verify and offset_weight must be >= 0, got {self.verify} and {self.offset_weight}"
@@ -60,6 +66,11 @@ class DetectionConfig(Config):
             raise ConfigError(f"DetectionConfig: rerank is one of {RANKINGS}, got {self.rerank!r}")
         if self.rerank == "dyt" and (not self.verify or self.verified_threshold is None):
             raise ConfigError("DetectionConfig: rerank 'dyt' needs verify > 0 and a verified_threshold (no distance)")
+
+    @property
+    def depth(self) -> int:
+        """How many nearest descriptors the FAISS search returns without a prior: top_k, or screen when deeper."""
+        return max(self.top_k, self.screen)
 
 
 @dataclass(frozen=True)

@@ -1,17 +1,17 @@
 """Two-stage loop detection against a PlaceDatabase: cheap candidates first, learned re-ranking second.
 
 Stage (a) picks candidates: the keyframes whose pose prior lies within ``radius`` of the query's prior
-(the seed's 15 m factor-graph search, 7.3), or, without a prior, the ``top_k`` nearest global
+(the seed's 15 m factor-graph search, 7.3), or, without a prior, the ``screen`` nearest global
 descriptors in a FAISS inner-product index (descriptors are L2-normalized and yaw-invariant, so this
-is cosine similarity; exact up to ``IndexConfig.flat_max`` keyframes, an inverted file above). Stage (b) re-ranks the
-candidates, in batches, by DYT alignment followed by the Difference-CNN distance; a match at or below
-``threshold`` is a loop.  Stage (c) verifies the ``verify``
-best of them geometrically: their DEMs, decoded from the stored latents, are registered to the query's
+is cosine similarity; exact up to ``IndexConfig.flat_max`` keyframes, an inverted file above), of which the
+``top_k`` most alike by the search DYT's coarse stage go on. Stage (b) re-ranks the candidates, in batches, by DYT
+alignment followed by the Difference-CNN distance; a match at or below ``threshold`` is a loop.  Stage (c) verifies
+the ``verify`` best of them geometrically: their DEMs, decoded from the stored latents, are registered to the query's
 (the closure's DEM stage, DYT's yaw as prior); the structure agreement (fitness), less a penalty per
 metre of registered offset (of two candidates that register alike, the nearer place is the better loop),
 orders them, and a loop must also pass the closure's own check.  The per-query cost is therefore one
-encoder pass, one FAISS search, ``top_k`` network passes and ``verify`` DEM registrations, whatever the
-database size.
+encoder pass, one FAISS search, ``screen`` coarse DYT passes, ``top_k`` network passes and ``verify`` DEM
+registrations, whatever the database size.
 """
 
 from __future__ import annotations
@@ -233,7 +233,7 @@ class LoopDetector:
         eligible = len(self.database) - int(exclude_recent)
         if eligible <= 0:
             return []
-        similarity = prior_distance = None
+        similarity = prior_distance = coarse = None
         if exhaustive:
             positions = np.arange(eligible)
         elif prior is not None:
@@ -241,8 +241,11 @@ class LoopDetector:
         else:
             positions, similarity = self.nearest_descriptors(keyframe.descriptor, eligible)
         started = timings.add("candidates", started)
+        if similarity is not None and len(positions) > self.config.top_k:
+            positions, similarity, coarse = self._screened(keyframe, positions, similarity)
+            started = timings.add("screen", started)
         query_id = None if keyframe.id < 0 else keyframe.id
-        matches = self._rerank(keyframe, positions, similarity, prior_distance, query_id)
+        matches = self._rerank(keyframe, positions, similarity, prior_distance, query_id, coarse)
         started = timings.add("rerank", started)
         if self.config.verify and matches:
             matches = self._verify(keyframe, matches)
@@ -265,27 +268,39 @@ class LoopDetector:
         return inside, gaps[inside]
 
     def nearest_descriptors(self, descriptor: np.ndarray, eligible: int) -> tuple[np.ndarray, np.ndarray]:
-        """Stage (a) without a prior: the top-k keyframe positions (insertion order) by cosine similarity among
-        the first ``eligible``, and their similarities."""
-        k = min(self.config.top_k, eligible)
+        """Stage (a) without a prior: the ``config.depth`` keyframe positions (insertion order) nearest by cosine
+        similarity among the first ``eligible``, and their similarities."""
+        k = min(self.config.depth, eligible)
         scores, found = self.config.index.search(self.index, unit_rows(descriptor), k, eligible)
         keep = found[0] >= 0
         return found[0][keep], scores[0][keep]
 
-    def _rerank(self, keyframe: PlaceRecord, positions, similarity, prior_distance, query_id) -> list[Match]:
+    def _screened(self, keyframe: PlaceRecord, positions, similarity):
+        """The ``top_k`` of the descriptor's candidates the search DYT's coarse stage finds most alike the query:
+        their positions, similarities and coarse peaks (for the search not to compute them again)."""
+        with torch.inference_mode():
+            candidates = torch.from_numpy(self.database.latents(self.database.ids[positions])).to(self.model.device)
+            keep, coarse = self.model.screen(_latent_tensor(keyframe, self.model.device), candidates, self.config.top_k)
+        keep = keep.cpu().numpy()
+        return positions[keep], similarity[keep], coarse
+
+    def _rerank(
+        self, keyframe: PlaceRecord, positions, similarity, prior_distance, query_id, coarse=None
+    ) -> list[Match]:
         """DYT + Difference-CNN distance (or minus the DYT's peak, ``config.rerank``) of the query against each
-        candidate, in batches; best first."""
+        candidate, in batches; best first. ``coarse``: the screen's peaks of these candidates, if screened."""
         if len(positions) == 0:
             return []
         ids = self.database.ids[positions]
-        query_latent = torch.from_numpy(np.asarray(keyframe.latent, dtype=np.float32))[None].to(self.model.device)
+        query_latent = _latent_tensor(keyframe, self.model.device)
         distances, yaws = [], []
         # the search DYT batches its candidates itself, the query's turns computed once for all of them
         step = len(ids) if self.config.rerank == "dyt" else self.config.batch_size
         with torch.inference_mode():
             for start in range(0, len(ids), step):
                 batch = torch.from_numpy(self.database.latents(ids[start : start + step])).to(self.model.device)
-                yaw, distance = self.model.rank_pairs(query_latent, batch, self.config.rerank)
+                peaks = None if coarse is None else coarse[:, start : start + step]
+                yaw, distance = self.model.rank_pairs(query_latent, batch, self.config.rerank, peaks)
                 distances.append(distance.float().cpu().numpy())
                 yaws.append(yaw.float().cpu().numpy())
         distances, yaws = np.concatenate(distances), np.concatenate(yaws)
@@ -336,3 +351,8 @@ class LoopDetector:
             )
         verified.sort(key=lambda m: m.score)
         return verified + [replace(m, is_loop=False) for m in rest]
+
+
+def _latent_tensor(keyframe: PlaceRecord, device) -> torch.Tensor:
+    """A keyframe's latent as a 1 x C x n x n float32 tensor on ``device``."""
+    return torch.from_numpy(np.asarray(keyframe.latent, dtype=np.float32))[None].to(device)

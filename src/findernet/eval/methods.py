@@ -30,12 +30,15 @@ class MethodOptions(Config):
     device: str = "cpu"
     precision: str = "float32"  # the network's re-ranking arithmetic (FinderNet.set_precision)
     candidates: int = 10  # pre-selected candidates per query (ring key / global descriptor)
+    screen: int | None = None  # FinderNet's descriptor candidates screened by the coarse DYT (DetectionConfig's)
     max_p2_pairs: int = 5_000_000  # P2 budget for cheap distances
     max_p2_model_pairs: int = 20_000  # P2 budget for the learned distance (one network pass per pair)
 
     def __post_init__(self):
         if self.candidates < 1:
             raise ConfigError(f"--candidates must be >= 1, got {self.candidates}")
+        if self.screen is not None and self.screen < 0:
+            raise ConfigError(f"--screen must be >= 0, got {self.screen}")
         if self.max_p2_pairs < 0 or self.max_p2_model_pairs < 0:
             raise ConfigError("P2 pair budgets must be >= 0")
 
@@ -201,6 +204,7 @@ class FinderNetMethod(DetectionMethod):
             ) from exc
         self.weights = str(options.weights) if options.weights else f"shipped ({options.model})"
         self.k = options.candidates
+        self.screen = DetectionConfig().screen if options.screen is None else options.screen
         self.max_p2_pairs = options.max_p2_model_pairs
         self.verify = DetectionConfig().verify if verify is None else verify
         self.offset_weight = DetectionConfig().offset_weight
@@ -283,11 +287,21 @@ class FinderNetMethod(DetectionMethod):
         return bank[1]
 
     def candidates(self, bank, query, allowed):
-        allowed_idx = np.nonzero(allowed)[0]
-        if len(allowed_idx) <= self.k:
-            return allowed_idx
-        gaps = np.linalg.norm(bank[1][allowed_idx] - bank[1][query], axis=1)
-        return allowed_idx[np.argpartition(gaps, self.k - 1)[: self.k]]
+        """The ``screen`` nearest by the global descriptor, of which the ``k`` most alike by the coarse DYT
+        (``LoopDetector``'s candidate stage), or the ``k`` nearest without screening."""
+        import torch
+
+        found = np.nonzero(allowed)[0]
+        depth = max(self.k, self.screen)
+        if len(found) > depth:
+            gaps = np.linalg.norm(bank[1][found] - bank[1][query], axis=1)
+            found = found[np.sort(np.argpartition(gaps, depth - 1)[:depth])]
+        if len(found) <= self.k:
+            return found
+        latents, device = bank[0], self.model.device
+        with torch.no_grad():
+            keep, _ = self.model.screen(latents[[query]].to(device), latents[found].to(device), self.k)
+        return found[keep.cpu().numpy()]
 
     def summary(self):
         verify = (
@@ -298,8 +312,11 @@ class FinderNetMethod(DetectionMethod):
             if self.verify
             else ""
         )
+        preselection = f"global descriptor, {self.k} nearest (L2)"
+        if self.screen > self.k:
+            preselection = f"global descriptor, {self.screen} nearest (L2), the {self.k} most alike by the coarse DYT"
         return {
-            "preselection": f"global descriptor, {self.k} nearest (L2)",
+            "preselection": preselection,
             "rerank": f"model.distance (DYT){verify}",
             "model_config": self.model.config.name,
             "weights": self.weights,

@@ -149,6 +149,7 @@ def run_multi_robot(
         seconds=seconds,
         unit=unit,
         rerank=detection.rerank,
+        screen=detection.screen,
     )
     result = evaluate_top1(best_index, best_distance, positions, allowed)
     ranked = descriptor_recall(unit, positions, allowed)
@@ -176,6 +177,7 @@ def run_multi_robot(
             "weights": weights,
             "bits": bits,
             "top_k": detection.top_k,
+            "screen": detection.screen,
             "verify": detection.verify,
             "rerank": detection.rerank,
             "offset_weight": detection.offset_weight,

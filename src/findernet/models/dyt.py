@@ -222,6 +222,25 @@ REFINE_DEG = 3.0
 SEARCH_BATCH = 8
 
 
+def _coarse_grid(latent: torch.Tensor) -> tuple[int, torch.Tensor]:
+    """The search's average-pooling factor for these latents and its coarse turns (radians)."""
+    grid = torch.arange(0.0, 360.0, SEARCH_STEP_DEG, device=latent.device, dtype=latent.dtype)
+    return max(1, latent.shape[-1] // SEARCH_SIDE), grid * (math.pi / 180)
+
+
+def _turned_spectra(a: torch.Tensor, grid: torch.Tensor, pool: int) -> torch.Tensor:
+    """rfft2 spectra of the pooled latents ``a`` turned by every angle of ``grid``: K x len(a) x C x h x w'."""
+    a = F.avg_pool2d(a, pool)
+    turned = rotate(a.repeat(len(grid), 1, 1, 1), grid.repeat_interleave(a.shape[0]))
+    return torch.fft.rfft2(turned.unflatten(0, (len(grid), a.shape[0])))
+
+
+def _coarse_peaks(turned_spectra: torch.Tensor, latent_b: torch.Tensor, pool: int) -> torch.Tensor:
+    """The correlation peak of each coarse turn against each pooled latent_b: K x B."""
+    b = F.avg_pool2d(latent_b, pool)
+    return spectra_peak(turned_spectra, torch.fft.rfft2(b), b.shape[-2:])
+
+
 class YawTransformer(nn.Module):
     """DYT over latents of a fixed square size; see the module docstring for the conventions."""
 
@@ -248,43 +267,50 @@ class YawTransformer(nn.Module):
             polar_b = to_polar(magnitude_spectrum(latent_b, self.window_2d), self.spectral_grid)
         return cyclic_correlation(_ring_normalize(polar_a), _ring_normalize(polar_b))
 
-    def search(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
+    def search(self, latent_a: torch.Tensor, latent_b: torch.Tensor, coarse: torch.Tensor | None = None):
         """The search variant: (yaw B, A rotated into B's orientation, softmax of the coarse grid's peaks B x K, the
         best full-resolution correlation peak B: how alike A turned and B are, whatever their offset)."""
-        yaw, coarse, best = self.search_peaks(latent_a, latent_b)
-        return yaw, rotate(latent_a.expand(latent_b.shape[0], -1, -1, -1), yaw), coarse, best
+        yaw, probabilities, best = self.search_peaks(latent_a, latent_b, coarse)
+        return yaw, rotate(latent_a.expand(latent_b.shape[0], -1, -1, -1), yaw), probabilities, best
 
-    def search_peaks(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
+    def search_peaks(self, latent_a: torch.Tensor, latent_b: torch.Tensor, coarse: torch.Tensor | None = None):
         """``search`` without A's final rotation: (yaw B, softmax of the coarse grid's peaks B x K, best peak B).
 
         Every turn of A on a SEARCH_STEP_DEG grid (from 0 deg) is scored by its cross-correlation peak with B on the
         pooled latents (a single latent_a is turned once for all of B, taken SEARCH_BATCH at a time); the
         SEARCH_SEEDS best, each refined to the vertex of the parabola through its peak and its neighbours', are
         scored again at full resolution, and the best of them is refined the same way from turns REFINE_DEG to
-        either side.
+        either side. ``coarse``: a single latent_a's coarse peaks against these latent_b (``coarse_peaks``), when
+        already computed.
         """
-        pool = max(1, latent_a.shape[-1] // SEARCH_SIDE)
-        grid = torch.arange(0.0, 360.0, SEARCH_STEP_DEG, device=latent_a.device, dtype=latent_a.dtype) * (math.pi / 180)
-
-        def turns(a: torch.Tensor) -> torch.Tensor:  # spectra of the pooled A's turns, K x pairs x C x h x w'
-            a = F.avg_pool2d(a, pool)
-            turned = rotate(a.repeat(len(grid), 1, 1, 1), grid.repeat_interleave(a.shape[0]))
-            return torch.fft.rfft2(turned.unflatten(0, (len(grid), a.shape[0])))
-
-        if latent_a.shape[0] == 1:
-            spectra = turns(latent_a)
-            parts = [(latent_a, spectra, b) for b in latent_b.split(SEARCH_BATCH)]
+        pool, grid = _coarse_grid(latent_a)
+        if coarse is not None:
+            if latent_a.shape[0] != 1 or tuple(coarse.shape) != (len(grid), latent_b.shape[0]):
+                raise ValueError(f"search_peaks: coarse must be one latent_a's {len(grid)} x B coarse_peaks")
+            parts = zip(coarse.split(SEARCH_BATCH, dim=1), latent_b.split(SEARCH_BATCH), strict=True)
+            parts = [(latent_a, peaks, b) for peaks, b in parts]
+        elif latent_a.shape[0] == 1:
+            spectra = _turned_spectra(latent_a, grid, pool)
+            parts = [(latent_a, _coarse_peaks(spectra, b, pool), b) for b in latent_b.split(SEARCH_BATCH)]
         else:
             pairs = zip(latent_a.split(SEARCH_BATCH), latent_b.split(SEARCH_BATCH), strict=True)
-            parts = [(a, turns(a), b) for a, b in pairs]
-        found = [self._search_part(a, spectra, b, grid, pool) for a, spectra, b in parts]
+            parts = [(a, _coarse_peaks(_turned_spectra(a, grid, pool), b, pool), b) for a, b in pairs]
+        found = [self._search_part(a, peaks, b, grid) for a, peaks, b in parts]
         return tuple(torch.cat(values) for values in zip(*found, strict=True))
 
     @staticmethod
-    def _search_part(latent_a, turned_spectra, latent_b, grid, pool):
-        """``search_peaks`` for one part of B, A's coarse turns given."""
-        b = F.avg_pool2d(latent_b, pool)
-        coarse = spectra_peak(turned_spectra, torch.fft.rfft2(b), b.shape[-2:])  # K x B
+    def coarse_peaks(latent_a: torch.Tensor, latent_b: torch.Tensor) -> torch.Tensor:
+        """The coarse peaks of one latent_a (1 x ...) turned against each latent_b, K x B: ``search_peaks``' first
+        stage alone. Their maximum over the turns says how alike the two are whatever their yaw and offset (large =
+        alike), at half the search's cost, to screen a deep list of candidates down to the few worth searching; the
+        peaks of those few can be given to the search, which then does not compute them again."""
+        pool, grid = _coarse_grid(latent_a)
+        spectra = _turned_spectra(latent_a, grid, pool)
+        return torch.cat([_coarse_peaks(spectra, b, pool) for b in latent_b.split(SEARCH_BATCH)], dim=1)
+
+    @staticmethod
+    def _search_part(latent_a, coarse, latent_b, grid):
+        """``search_peaks`` for one part of B, given A's coarse peaks against it (K x B)."""
         best = coarse.topk(SEARCH_SEEDS, dim=0).indices
         left, centre, right = (coarse.gather(0, (best + shift) % len(grid)) for shift in (-1, 0, 1))
         seeds = grid[best] + _parabola_vertex(left, centre, right, 0.5) * (SEARCH_STEP_DEG * math.pi / 180)
@@ -300,15 +326,16 @@ class YawTransformer(nn.Module):
         yaw = _wrap(yaw + step * _parabola_vertex(left, peak, right, 1.0))
         return yaw, torch.softmax(coarse.T, dim=1), torch.maximum(peak, torch.maximum(left, right))
 
-    def forward(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
+    def forward(self, latent_a: torch.Tensor, latent_b: torch.Tensor, coarse: torch.Tensor | None = None):
         """(yaw B radians, A rotated into B's orientation, softmax over yaw bins B x n_angles, or over the search's
         grid B x K).
 
         A single latent_a (batch 1) is compared against every latent_b: its polar spectrum (its turns, for the
-        search) is computed once.
+        search) is computed once. ``coarse``: the search's coarse peaks when already computed (``coarse_peaks``);
+        the other variants do not use them.
         """
         if self.variant == "search":
-            return self.search(latent_a, latent_b)[:3]
+            return self.search(latent_a, latent_b, coarse)[:3]
         corr = self.correlation(latent_a, latent_b)
         latent_a = latent_a.expand(latent_b.shape[0], -1, -1, -1)
         yaw, probabilities = soft_argmax(corr, self.window)

@@ -104,35 +104,51 @@ class FinderNet(nn.Module):
         self._check_latents(latents)
         return self.autoencoder.decode_array(latents) * np.float32(self.config.height_scale)
 
-    def align(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
+    def align(self, latent_a: torch.Tensor, latent_b: torch.Tensor, coarse: torch.Tensor | None = None):
         """(yaw of T_ab = relative_pose(pose_a, pose_b) in radians (B), A resampled into B's orientation).
 
         Pairs latent_a[i] with latent_b[i]; a single latent_a (1 x ...) is aligned onto every latent_b, its
-        spectrum computed once (a query against its candidates).
+        spectrum computed once (a query against its candidates). ``coarse``: ``screen``'s peaks of these pairs, if
+        computed (the search DYT then does not compute them again).
         """
         self._check_pair(latent_a, latent_b)
-        yaw, rotated, _ = self.yaw_transformer(latent_a, latent_b)
+        yaw, rotated, _ = self.yaw_transformer(latent_a, latent_b, coarse)
         return yaw, rotated
 
-    def align_scored(self, latent_a: torch.Tensor, latent_b: torch.Tensor):
+    def align_scored(self, latent_a: torch.Tensor, latent_b: torch.Tensor, coarse: torch.Tensor | None = None):
         """(``align``'s yaw B, the search DYT's correlation peak at that yaw B; large = alike): a similarity without
         the distance head, for pairs the head was not trained on (between drones). A single latent_a may face any
         number of latent_b at once: the search takes them in small batches, A's turns computed once."""
         if self.config.dyt != "search":
             raise ConfigError(f"align_scored needs the search DYT; these weights have the {self.config.dyt!r} one")
         self._check_pair(latent_a, latent_b)
-        yaw, _, peak = self.yaw_transformer.search_peaks(latent_a, latent_b)
+        yaw, _, peak = self.yaw_transformer.search_peaks(latent_a, latent_b, coarse)
         return yaw, peak
 
-    def rank_pairs(self, latent_a: torch.Tensor, latent_b: torch.Tensor, by: str = "distance"):
+    def screen(self, latent_a: torch.Tensor, latent_b: torch.Tensor, keep: int):
+        """The ``keep`` latent_b most alike one latent_a (1 x ...) by the search DYT's coarse stage alone
+        (``YawTransformer.coarse_peaks``: the best of its turns' peaks, whatever the yaw and offset), the cheap second
+        look that screens a deep descriptor list: (their indices, most alike first; their coarse peaks K x keep,
+        which ``align``, ``align_scored`` and ``rank_pairs`` take as ``coarse`` not to compute them again)."""
+        self._check_pair(latent_a, latent_b)
+        if latent_a.shape[0] != 1:
+            raise ShapeMismatchError(f"screen compares one latent_a with many latent_b, got {latent_a.shape[0]}")
+        coarse = self.yaw_transformer.coarse_peaks(latent_a, latent_b)
+        order = torch.argsort(coarse.amax(dim=0), descending=True, stable=True)[:keep]
+        return order, coarse[:, order]
+
+    def rank_pairs(
+        self, latent_a: torch.Tensor, latent_b: torch.Tensor, by: str = "distance", coarse: torch.Tensor | None = None
+    ):
         """(yaw B, re-ranking distance B, small = alike) of ``align``'s pairs: the learned distance after alignment,
-        or with ``by`` "dyt" minus the search DYT's correlation peak (``DetectionConfig.rerank``)."""
+        or with ``by`` "dyt" minus the search DYT's correlation peak (``DetectionConfig.rerank``); ``coarse`` as for
+        ``align``."""
         if by == "dyt":
-            yaw, peak = self.align_scored(latent_a, latent_b)
+            yaw, peak = self.align_scored(latent_a, latent_b, coarse)
             return yaw, -peak
         if by not in RANKINGS:
             raise ConfigError(f"rank_pairs: by is one of {RANKINGS}, got {by!r}")
-        yaw, rotated = self.align(latent_a, latent_b)
+        yaw, rotated = self.align(latent_a, latent_b, coarse)
         return yaw, self.distance_aligned(rotated, latent_b)
 
     def _check_pair(self, latent_a: torch.Tensor, latent_b: torch.Tensor) -> None:
