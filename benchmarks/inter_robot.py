@@ -7,8 +7,9 @@ W is a two-robot world (``findernet simulate --trajectory multi --robots 2 ... -
 keyframes go through the wire into a place database, as an agent receives them; every k-th of robot B's
 keyframes is a query (``--queries`` of them, evenly spaced), answered under each detector setting in
 the same run: the single-robot defaults, the inter-robot settings of an earlier release (top 100,
-verify 30, the learned distance), the current ones with the learned distance re-ranking and the current ones
-(``INTER_ROBOT_DETECTION``: the DYT's correlation peak re-ranks). Printed per setting: median ms per query
+verify 30, the learned distance), the current ones without the screen (all 300 candidates searched), with the
+learned distance re-ranking, and as they are (``INTER_ROBOT_DETECTION``: 300 screened to 60 by the DYT's coarse
+stage, its correlation peak re-ranks). Printed per setting: median ms per query
 with its stage split, the ratio to the single-robot median, and how many queries with a ground-truth
 revisit (< 4 m) got a true place first.
 """
@@ -38,9 +39,10 @@ from findernet.runtime import __version__, limit_threads
 
 SETTINGS = {
     "single-robot": DetectionConfig(),
-    "inter-robot, previous (top 100, verify 30)": replace(
-        INTER_ROBOT_DETECTION, top_k=100, verify=30, rerank="distance"
+    "inter-robot, earlier (top 100, verify 30)": replace(
+        INTER_ROBOT_DETECTION, top_k=100, screen=0, verify=30, rerank="distance"
     ),
+    "inter-robot, unscreened (all 300 searched)": replace(INTER_ROBOT_DETECTION, top_k=300, screen=0),
     "inter-robot, learned distance": replace(INTER_ROBOT_DETECTION, rerank="distance"),
     "inter-robot": INTER_ROBOT_DETECTION,
 }
@@ -97,8 +99,8 @@ def main(argv=None) -> int:
         f"submap {submap.scans} x {submap.step}{' centred' * submap.centred}, {args.threads} thread(s)"
     )
     print(
-        f"{'setting':<44}{'top_k':>6}{'verified':>9}{'median ms':>10}{'rerank ms':>10}{'verify ms':>10}"
-        f"{'x single':>9}{'true first':>11}"
+        f"{'setting':<44}{'top_k':>6}{'verified':>9}{'median ms':>10}{'screen ms':>10}{'rerank ms':>10}"
+        f"{'verify ms':>10}{'x single':>9}{'true first':>11}"
     )
     with tempfile.TemporaryDirectory() as folder:
         database = PlaceDatabase(Path(folder) / "a.sqlite")
@@ -109,12 +111,13 @@ def main(argv=None) -> int:
         base = None
         for name, config in SETTINGS.items():
             detector = LoopDetector(model, database, config)
-            total, rerank, verify, true_first = [], [], [], 0
+            total, screen, rerank, verify, true_first = [], [], [], [], 0
             for k, query in enumerate(queries):
                 keyframe = replace(to_database(model, query), id=-1)
                 started = time.perf_counter()
                 matches = detector.query(keyframe)
                 total.append(time.perf_counter() - started)
+                screen.append(detector.timings.seconds["screen"])
                 rerank.append(detector.timings.seconds["rerank"])
                 verify.append(detector.timings.seconds["verify"])
                 if revisit[k] and matches and gaps[k, index_of[matches[0].candidate_id]] < POSITIVE_M:
@@ -123,8 +126,10 @@ def main(argv=None) -> int:
             base = base or median
             row = {
                 "top_k": config.top_k,
+                "screen": config.screen,
                 "verify": config.verify,
                 "median_ms": median,
+                "screen_ms": float(np.median(screen)) * 1e3,
                 "rerank_ms": float(np.median(rerank)) * 1e3,
                 "verify_ms": float(np.median(verify)) * 1e3,
                 "ratio_to_single_robot": median / base,
@@ -132,7 +137,8 @@ def main(argv=None) -> int:
             }
             results["settings"][name] = row
             print(
-                f"{name:<44}{config.top_k:>6}{config.verify:>9}{median:>10.0f}{row['rerank_ms']:>10.0f}"
+                f"{name:<44}{config.top_k:>6}{config.verify:>9}{median:>10.0f}{row['screen_ms']:>10.0f}"
+                f"{row['rerank_ms']:>10.0f}"
                 f"{row['verify_ms']:>10.0f}{median / base:>8.1f}x{true_first:>7}/{int(revisit.sum())}"
             )
         database.close()
