@@ -209,7 +209,7 @@ def _write_report(
             "model": model_name,
             "detection": detection.to_dict(),
             "exclusion_frames": exclusion,
-            "candidates": "pose-prior radius" if use_poses else "faiss top-k global descriptor",
+            "candidates": "pose-prior radius" if use_poses else _descriptor_candidates(detection),
             "levelling": levelling_summary(use_gravity and sequence.gravity is not None),
             "submap": submap.to_dict(),
         },
@@ -240,3 +240,13 @@ def _write_report(
         report["p1"] = {key: value if math.isfinite(value) else None for key, value in p1.items()}
     write_report(out, report)
     return report
+
+
+def _descriptor_candidates(detection: DetectionConfig) -> str:
+    """How the candidates are found without pose priors, in words, for the report."""
+    if detection.screen > detection.top_k:
+        return (
+            f"faiss {detection.screen} nearest global descriptors, the {detection.top_k} most alike by the DYT's "
+            "coarse stage"
+        )
+    return "faiss top-k global descriptor"
