@@ -128,7 +128,7 @@ def _register_agent(commands):
         "--top-k",
         type=COUNT,
         default=None,
-        help="candidates re-ranked per query, the best of --screen's screening (default "
+        help="candidates re-ranked per keyframe, the best of --screen's screening (default "
         f"{INTER_ROBOT_DETECTION.top_k}, the inter-robot detector's)",
     )
     p.add_argument(

@@ -224,7 +224,7 @@ def add_screen(parser):
         "--screen",
         type=NON_NEGATIVE,
         default=None,
-        help="descriptor candidates screened by the DYT's coarse stage (about 0.4 ms each) down to --top-k "
+        help="descriptor candidates screened by the DYT's coarse stage (about 0.5 ms each) down to --top-k "
         f"(default {INTER_ROBOT_DETECTION.screen}, the inter-robot detector's; at most --top-k: no screening)",
     )
 
