@@ -7,11 +7,11 @@ W is a two-robot world (``findernet simulate --trajectory multi --robots 2 ... -
 keyframes go through the wire into a place database, as an agent receives them; every k-th of robot B's
 keyframes is a query (``--queries`` of them, evenly spaced), answered under each detector setting in
 the same run: the single-robot defaults, the inter-robot settings of an earlier release (top 100,
-verify 30, the learned distance), the current ones without the screen (all 300 candidates searched), with the
-learned distance re-ranking, and as they are (``INTER_ROBOT_DETECTION``: 300 screened to 60 by the DYT's coarse
-stage, its correlation peak re-ranks). Printed per setting: median ms per query
-with its stage split, the ratio to the single-robot median, and how many queries with a ground-truth
-revisit (< 4 m) got a true place first.
+verify 30, the learned distance), those of the release before the screen (all 300 candidates searched, 60
+verified), the current ones with the learned distance re-ranking, and as they are (``INTER_ROBOT_DETECTION``:
+300 screened to 60 by the DYT's coarse stage, its correlation peak re-ranks, the best 30 verified). Printed per
+setting: median ms per query with its stage split, the ratio to the single-robot median, and how many queries
+with a ground-truth revisit (< 4 m) got a true place first.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ SETTINGS = {
     "inter-robot, earlier (top 100, verify 30)": replace(
         INTER_ROBOT_DETECTION, top_k=100, screen=0, verify=30, rerank="distance"
     ),
-    "inter-robot, unscreened (all 300 searched)": replace(INTER_ROBOT_DETECTION, top_k=300, screen=0),
+    "inter-robot, unscreened (300, verify 60)": replace(INTER_ROBOT_DETECTION, top_k=300, screen=0, verify=60),
     "inter-robot, learned distance": replace(INTER_ROBOT_DETECTION, rerank="distance"),
     "inter-robot": INTER_ROBOT_DETECTION,
 }

@@ -144,7 +144,8 @@ def _add_multi_robot(experiment):
         "--verify",
         type=NON_NEGATIVE,
         default=None,
-        help="best re-ranked candidates verified on their decoded DEMs (default 60, as the agents' "
+        help="best re-ranked candidates verified on their decoded DEMs (default "
+        f"{INTER_ROBOT_DETECTION.verify}, as the agents' "
         "detector; 0 = the network's distance alone)",
     )
     add_rerank(p)

@@ -135,7 +135,8 @@ def _register_agent(commands):
         "--verify",
         type=NON_NEGATIVE,
         default=None,
-        help="best re-ranked candidates verified on their decoded DEMs (default 60, the inter-robot detector's)",
+        help="best re-ranked candidates verified on their decoded DEMs (default "
+        f"{INTER_ROBOT_DETECTION.verify}, the inter-robot detector's)",
     )
     add_rerank(p)
     add_screen(p)

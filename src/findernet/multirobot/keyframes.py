@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 # for single-robot settings: on a development flight (two drones, seed 10, 20-scan submaps) its recall@10 / @50
 # is 0.69 / 0.88 (hand-made 0.36 / 0.75), and P1 AP with 10 / 20 / 50 candidates re-ranked (3 / 5 / 10 verified)
 # 0.69 / 0.76 / 0.83, below the 0.96-1.00 of this setting. So up to 300 candidates are looked at (a 300-keyframe
-# database whole) and 60 verified, while the network still ranks the true place among its best 60.
+# database whole) and 30 verified, while the network still ranks the true place among its best 30.
 # Against a larger map (that flight's 300 keyframes + 2,998 of ten other flights) the head's ranking is what keeps
 # this setting working: P1 AP 0.906, against 0.447 with the hand-made descriptor on the same latents.
 # Centred submaps help the descriptor on some worlds (that flight: recall@10 1.000) but not on all: at 10 / 3 P1 AP
@@ -53,9 +53,10 @@ log = logging.getLogger(__name__)
 # Nor is it needed to pick the 60 to verify: the search DYT's correlation peak (rerank "dyt", no distance head)
 # picks them as well on development pairs 10 and 11 (P1 AP 0.983 and 1.000 either way, 2026-12-21) at about
 # two thirds of the search time (README). Nor need all 300 be searched: the search's coarse stage alone screens
-# them down to the 60 searched and verified (screen 300, top_k 60), P1 AP on pairs 10 and 11 0.983 / 1.000 unchanged
-# (30 kept: 0.999 / 0.972), 466 -> 317 ms per received keyframe in lockstep on pair 10 (2026-12-22, README).
-INTER_ROBOT_DETECTION = DetectionConfig(top_k=60, screen=300, verify=60, verified_threshold=0.75, rerank="dyt")
+# them down to the 60 searched (screen 300, top_k 60), P1 AP on pairs 10 and 11 0.983 / 1.000 unchanged (30 kept:
+# 0.999 / 0.972), 466 -> 317 ms per received keyframe in lockstep on pair 10; and of those 60 the 30 with the best
+# search peak are verified: 0.9997 / 1.000, 322 -> 277 ms (2026-12-22, README).
+INTER_ROBOT_DETECTION = DetectionConfig(top_k=60, screen=300, verify=30, verified_threshold=0.75, rerank="dyt")
 
 
 DECODED_CACHE = 256  # decoded DEMs kept for closure (cpu: 160 kB each, 41 MB in all)
