@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 # for single-robot settings: on a development flight (two drones, seed 10, 20-scan submaps) its recall@10 / @50
 # is 0.69 / 0.88 (hand-made 0.36 / 0.75), and P1 AP with 10 / 20 / 50 candidates re-ranked (3 / 5 / 10 verified)
 # 0.69 / 0.76 / 0.83, below the 0.96-1.00 of this setting. So up to 300 candidates are looked at (a 300-keyframe
-# database whole) and 30 verified, while the network still ranks the true place among its best 30.
+# database whole) and 30 verified (below).
 # Against a larger map (that flight's 300 keyframes + 2,998 of ten other flights) the head's ranking is what keeps
 # this setting working: P1 AP 0.906, against 0.447 with the hand-made descriptor on the same latents.
 # Centred submaps help the descriptor on some worlds (that flight: recall@10 1.000) but not on all: at 10 / 3 P1 AP
