@@ -284,14 +284,13 @@ class YawTransformer(nn.Module):
         already computed.
         """
         pool, grid = _coarse_grid(latent_a)
+        if coarse is None and latent_a.shape[0] == 1:
+            coarse = self.coarse_peaks(latent_a, latent_b)
         if coarse is not None:
             if latent_a.shape[0] != 1 or tuple(coarse.shape) != (len(grid), latent_b.shape[0]):
                 raise ValueError(f"search_peaks: coarse must be one latent_a's {len(grid)} x B coarse_peaks")
             parts = zip(coarse.split(SEARCH_BATCH, dim=1), latent_b.split(SEARCH_BATCH), strict=True)
             parts = [(latent_a, peaks, b) for peaks, b in parts]
-        elif latent_a.shape[0] == 1:
-            spectra = _turned_spectra(latent_a, grid, pool)
-            parts = [(latent_a, _coarse_peaks(spectra, b, pool), b) for b in latent_b.split(SEARCH_BATCH)]
         else:
             pairs = zip(latent_a.split(SEARCH_BATCH), latent_b.split(SEARCH_BATCH), strict=True)
             parts = [(a, _coarse_peaks(_turned_spectra(a, grid, pool), b, pool), b) for a, b in pairs]
