@@ -167,6 +167,28 @@ def test_the_screen_keeps_the_descriptor_candidates_the_coarse_dyt_finds_most_al
     assert detector.timings.seconds["screen"] == 0
     with pytest.raises(ConfigError, match="screen"):
         DetectionConfig(screen=-1)
+    with pytest.raises(ConfigError, match="screen_grid"):
+        DetectionConfig(screen_grid="finest")
+
+
+def test_a_fast_screen_keeps_its_own_choice_and_the_search_scores_it_unchanged(detector, model):
+    """On the "fast" grid the detector keeps what FinderNet.screen keeps on it, and the search (computing its own
+    coarse stage) scores those candidates as it scores them unscreened."""
+    query = detector.make_keyframe(transform_points(se3(rpy_matrix(0, 0, 0.4)), synthetic_scan(1, seed=3)), -1)
+    database = detector.database
+    with torch.inference_mode():
+        keep, coarse = model.screen(
+            torch.from_numpy(query.latent)[None], torch.from_numpy(database.latents(database.ids)), 2, "fast"
+        )
+    assert coarse is None
+    detector.config = replace(detector.config, screen_grid="fast")
+    screened = detector.query(query)
+    assert {m.candidate_id for m in screened} == {int(database.ids[k]) for k in keep}
+    detector.config = replace(detector.config, screen=0, top_k=len(database))
+    alone = {m.candidate_id: m for m in detector.query(query)}
+    for match in screened:
+        assert match.distance == pytest.approx(alone[match.candidate_id].distance, rel=1e-5)
+        assert match.yaw == pytest.approx(alone[match.candidate_id].yaw, abs=1e-5)
 
 
 def test_pose_prior_limits_candidates_to_the_radius(detector):

@@ -43,11 +43,12 @@ def best_matches(
     unit: np.ndarray | None = None,
     rerank: str = "distance",
     screen: int = 0,
+    screen_grid: str = "search",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Each query's top-1 among its allowed scans (``allowed[i, j]``: query i may match scan j): top-k by
-    descriptor (with ``screen`` > top_k, the ``screen`` nearest screened to top_k by ``FinderNet.screen``, as
-    ``LoopDetector`` does), re-ranked by the learned distance and, with ``verify``, the best ``verify`` of those
-    re-ordered by their decoded DEMs' registration (``detect.pick_verified``).
+    descriptor (with ``screen`` > top_k, the ``screen`` nearest screened to top_k by ``FinderNet.screen`` on
+    ``screen_grid``, as ``LoopDetector`` does), re-ranked by the learned distance and, with ``verify``, the best
+    ``verify`` of those re-ordered by their decoded DEMs' registration (``detect.pick_verified``).
     Returns (index, score), -1 / inf where a query has no allowed scan; ``seconds``, when a list, receives each
     query's search time (candidates, re-ranking, verification) that has an allowed scan. ``unit``: the latents'
     ``descriptors``, when the caller has them already. ``rerank``: ``FinderNet.rank_pairs``'s ``by``."""
@@ -65,7 +66,7 @@ def best_matches(
                 continue
             query, coarse = torch.from_numpy(latents[i : i + 1]), None
             if len(candidates) > top_k:
-                keep, coarse = model.screen(query, torch.from_numpy(latents[candidates]), top_k)
+                keep, coarse = model.screen(query, torch.from_numpy(latents[candidates]), top_k, screen_grid)
                 candidates = candidates[keep.numpy()]
             yaw, distance = model.rank_pairs(query, torch.from_numpy(latents[candidates]), rerank, coarse)
             distance = distance.numpy().reshape(-1)

@@ -11,7 +11,14 @@ from torch.nn import functional as F
 from town import box_town, dem_at, sensor_pose, yaw_of
 
 from findernet.models.autoencoder import Autoencoder, ConvTranspose2x2, MaxPool2x2
-from findernet.models.dyt import YawTransformer, cyclic_correlation, hann_disc, magnitude_spectrum, rotate
+from findernet.models.dyt import (
+    SCREEN_GRIDS,
+    YawTransformer,
+    cyclic_correlation,
+    hann_disc,
+    magnitude_spectrum,
+    rotate,
+)
 
 SIZE, RESOLUTION = 200, 0.25  # the cpu DEM; latents are 4x max-pooled: 50 x 50 at 1 m
 
@@ -184,11 +191,14 @@ def test_one_latent_against_many_equals_the_paired_form(turned, variant):
             assert torch.allclose(values, torch.cat(singles), atol=1e-6)
 
 
-def test_the_screen_puts_the_same_place_above_other_places(town):
+@pytest.mark.parametrize("grid", list(SCREEN_GRIDS))
+def test_the_screen_puts_the_same_place_above_other_places(town, grid):
     """The coarse stage alone (``YawTransformer.coarse_peaks``, its best turn) scores views of the query's place up
-    to 4 m away at any yaw, each missing the sectors behind it, above views of two other towns (7 of 8 above them
-    all, when written); candidates taken SEARCH_BATCH at a time score as each alone, and the search given these
-    peaks returns what it returns computing them itself."""
+    to 4 m away at any yaw, each missing the sectors behind it, above views of two other towns: on the "search" grid
+    7 of 8 above them all (when written); the "fast" grid's 3 m cells blur these small boxes and it separates less,
+    the same place higher on average (by 0.57, when written), hence kept for deep screens (60 of 300). Candidates taken
+    SEARCH_BATCH at a time score as each alone, and the search given the "search" grid's peaks returns what it
+    returns computing them itself."""
     rng = np.random.default_rng(1)
     pose_a = sensor_pose(1.0, 2.0, 20.0)
     same = [sensor_pose(1 + rng.uniform(-3, 3), 2 + rng.uniform(-3, 3), d) for d in rng.uniform(-180, 180, 8)]
@@ -198,10 +208,19 @@ def test_the_screen_puts_the_same_place_above_other_places(town):
     latents = F.max_pool2d(torch.from_numpy(np.stack(views))[:, None], 4)
     dyt = YawTransformer(50, "search", n_angles=360, n_radii=24)
     with torch.no_grad():
-        coarse = dyt.coarse_peaks(latents[:1], latents[1:])
-        alone = torch.cat([dyt.coarse_peaks(latents[:1], b[None]) for b in latents[1:]], dim=1)
-        given, searched = dyt.search_peaks(latents[:1], latents[1:], coarse), dyt.search_peaks(latents[:1], latents[1:])
+        coarse = dyt.coarse_peaks(latents[:1], latents[1:], grid)
+        alone = torch.cat([dyt.coarse_peaks(latents[:1], b[None], grid) for b in latents[1:]], dim=1)
     alike = coarse.amax(dim=0)
-    assert (alike[: len(same)] > alike[len(same) :].max()).sum() >= 7
+    assert coarse.shape == (round(360 / SCREEN_GRIDS[grid][0]), len(views) - 1)
+    if grid == "search":
+        assert (alike[: len(same)] > alike[len(same) :].max()).sum() >= 7
+    else:
+        assert alike[: len(same)].mean() > alike[len(same) :].mean() + 0.3
     assert torch.allclose(coarse, alone, atol=1e-6)
-    assert all(torch.equal(a, b) for a, b in zip(given, searched, strict=True))  # the screen's peaks, not recomputed
+    if grid == "search":
+        with torch.no_grad():
+            given = dyt.search_peaks(latents[:1], latents[1:], coarse)
+            searched = dyt.search_peaks(latents[:1], latents[1:])
+        assert all(torch.equal(a, b) for a, b in zip(given, searched, strict=True))  # not recomputed
+    with pytest.raises(ValueError, match="screen grid"):
+        dyt.coarse_peaks(latents[:1], latents[1:], "finest")

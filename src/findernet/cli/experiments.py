@@ -167,11 +167,11 @@ def _add_multi_robot(experiment):
 
 
 def inter_robot_detection(args):
-    """The inter-robot detector's settings, with whichever of --top-k, --screen, --verify, --rerank and the
-    thresholds were given."""
+    """The inter-robot detector's settings, with whichever of --top-k, --screen, --screen-grid, --verify, --rerank
+    and the thresholds were given."""
     from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION
 
-    names = ("top_k", "screen", "verify", "threshold", "verified_threshold", "rerank")
+    names = ("top_k", "screen", "screen_grid", "verify", "threshold", "verified_threshold", "rerank")
     given = {name: getattr(args, name, None) for name in names}
     return replace(INTER_ROBOT_DETECTION, **{name: value for name, value in given.items() if value is not None})
 

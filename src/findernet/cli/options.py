@@ -217,15 +217,25 @@ def add_rerank(parser):
 
 
 def add_screen(parser):
-    """--screen: how deep the inter-robot detector's descriptor search goes before the DYT's coarse stage screens it."""
+    """--screen and --screen-grid: how deep the inter-robot detector's descriptor search goes before the DYT's coarse
+    stage screens it, and on which grid."""
+    from findernet.models.dyt import SCREEN_GRIDS
     from findernet.multirobot.keyframes import INTER_ROBOT_DETECTION
 
     parser.add_argument(
         "--screen",
         type=NON_NEGATIVE,
         default=None,
-        help="descriptor candidates screened by the DYT's coarse stage (about 0.5 ms each) down to --top-k "
+        help="descriptor candidates screened by the DYT's coarse stage down to --top-k "
         f"(default {INTER_ROBOT_DETECTION.screen}, the inter-robot detector's; at most --top-k: no screening)",
+    )
+    parser.add_argument(
+        "--screen-grid",
+        choices=tuple(SCREEN_GRIDS),
+        default=None,
+        help="the screen's grid: 'search', the search's own coarse stage (about 0.5 ms a candidate, its peaks "
+        "reused by the search), or 'fast' (9 deg turns on 3 x 3-pooled latents, about 0.13 ms a candidate) "
+        f"(default {INTER_ROBOT_DETECTION.screen_grid!r}, the inter-robot detector's)",
     )
 
 

@@ -11,6 +11,7 @@ from findernet.detect.index import IndexConfig
 from findernet.errors import (
     ConfigError,
 )
+from findernet.models.dyt import SCREEN_GRIDS
 from findernet.models.finder import RANKINGS
 
 FRONT_END = ("canonicalise", "dem", "encode")
@@ -27,6 +28,9 @@ class DetectionConfig(Config):
     # offset invariant, ~0.5 ms a candidate) keeps the best top_k of those (0, or <= top_k: no screening); on nine
     # simulated development drives 30 lifts the top 10's recall from 0.926 to 0.977
     screen: int = 30
+    # the screen's grid (models.dyt.SCREEN_GRIDS): "search", the search's own coarse stage, its peaks reused by the
+    # search of those kept; "fast", 3.5x cheaper, the search then computes its own (between robots: 300 screened)
+    screen_grid: str = "search"
     max_radius_candidates: int = 32  # the closest this many keyframes inside the radius are re-ranked
     # learned distance at or below which a match is a loop: the shipped cpu weights' P1 precision 0.99 on
     # their recipe's validation and calibration sets (simulated, never trained on), as their model card says
@@ -54,6 +58,8 @@ class DetectionConfig(Config):
             )
         if self.screen < 0:
             raise ConfigError(f"DetectionConfig: screen must be >= 0 (0: no screening), got {self.screen}")
+        if self.screen_grid not in SCREEN_GRIDS:
+            raise ConfigError(f"DetectionConfig: screen_grid is one of {tuple(SCREEN_GRIDS)}, got {self.screen_grid!r}")
         if self.verify < 0 or self.offset_weight < 0:
             raise ConfigError(
                 f"DetectionConfig: verify and offset_weight must be >= 0, got {self.verify} and {self.offset_weight}"

@@ -233,7 +233,7 @@ class LoopDetector:
         eligible = len(self.database) - int(exclude_recent)
         if eligible <= 0:
             return []
-        similarity = prior_distance = coarse = None
+        similarity = prior_distance = coarse = latents = None
         if exhaustive:
             positions = np.arange(eligible)
         elif prior is not None:
@@ -242,13 +242,16 @@ class LoopDetector:
             positions, similarity = self.nearest_descriptors(keyframe.descriptor, eligible)
         started = timings.add("candidates", started)
         if similarity is not None and len(positions) > self.config.top_k:
-            positions, similarity, coarse = self._screened(keyframe, positions, similarity)
+            positions, similarity, coarse, latents = self._screened(keyframe, positions, similarity)
             started = timings.add("screen", started)
+        if latents is None and len(positions):
+            latents = self.database.latents(self.database.ids[positions])
         query_id = None if keyframe.id < 0 else keyframe.id
-        matches = self._rerank(keyframe, positions, similarity, prior_distance, query_id, coarse)
+        matches = self._rerank(keyframe, positions, latents, similarity, prior_distance, query_id, coarse)
         started = timings.add("rerank", started)
         if self.config.verify and matches:
-            matches = self._verify(keyframe, matches)
+            by_id = dict(zip(self.database.ids[positions].tolist(), latents, strict=True))
+            matches = self._verify(keyframe, matches, by_id)
             timings.add("verify", started)
         timings.seconds["total"] = time.perf_counter() - total_started
         return matches
@@ -277,18 +280,25 @@ class LoopDetector:
 
     def _screened(self, keyframe: PlaceRecord, positions, similarity):
         """The ``top_k`` of the descriptor's candidates the search DYT's coarse stage finds most alike the query:
-        their positions, similarities and coarse peaks (for the search not to compute them again)."""
+        their positions, similarities, coarse peaks (on the "search" grid, for the search not to compute them again;
+        else None) and latents."""
+        latents = self.database.latents(self.database.ids[positions])
         with torch.inference_mode():
-            candidates = torch.from_numpy(self.database.latents(self.database.ids[positions])).to(self.model.device)
-            keep, coarse = self.model.screen(_latent_tensor(keyframe, self.model.device), candidates, self.config.top_k)
+            keep, coarse = self.model.screen(
+                _latent_tensor(keyframe, self.model.device),
+                torch.from_numpy(latents).to(self.model.device),
+                self.config.top_k,
+                self.config.screen_grid,
+            )
         keep = keep.cpu().numpy()
-        return positions[keep], similarity[keep], coarse
+        return positions[keep], similarity[keep], coarse, latents[keep]
 
     def _rerank(
-        self, keyframe: PlaceRecord, positions, similarity, prior_distance, query_id, coarse=None
+        self, keyframe: PlaceRecord, positions, latents, similarity, prior_distance, query_id, coarse=None
     ) -> list[Match]:
         """DYT + Difference-CNN distance (or minus the DYT's peak, ``config.rerank``) of the query against each
-        candidate, in batches; best first. ``coarse``: the screen's peaks of these candidates, if screened."""
+        candidate (``latents``: theirs), in batches; best first. ``coarse``: the screen's peaks of these candidates,
+        if it has them."""
         if len(positions) == 0:
             return []
         ids = self.database.ids[positions]
@@ -298,7 +308,7 @@ class LoopDetector:
         step = len(ids) if self.config.rerank == "dyt" else self.config.batch_size
         with torch.inference_mode():
             for start in range(0, len(ids), step):
-                batch = torch.from_numpy(self.database.latents(ids[start : start + step])).to(self.model.device)
+                batch = torch.from_numpy(latents[start : start + step]).to(self.model.device)
                 peaks = None if coarse is None else coarse[:, start : start + step]
                 yaw, distance = self.model.rank_pairs(query_latent, batch, self.config.rerank, peaks)
                 distances.append(distance.float().cpu().numpy())
@@ -322,15 +332,15 @@ class LoopDetector:
             for k in order
         ]
 
-    def _verify(self, keyframe: PlaceRecord, matches: list[Match]) -> list[Match]:
-        """Stage (c): register the decoded DEMs of the query and of its ``verify`` best candidates, with
-        DYT's yaw as prior; those re-ordered by Verification.score first, then the unverified rest (never a
-        loop)."""
+    def _verify(self, keyframe: PlaceRecord, matches: list[Match], latents: dict) -> list[Match]:
+        """Stage (c): register the decoded DEMs of the query and of its ``verify`` best candidates (``latents``: by
+        keyframe id), with DYT's yaw as prior; those re-ordered by Verification.score first, then the unverified rest
+        (never a loop)."""
         head, rest = matches[: self.config.verify], matches[self.config.verify :]
         registrations = verify_candidates(
             self.model,
             keyframe.latent,
-            self.database.latents(np.array([m.candidate_id for m in head])),
+            np.stack([latents[m.candidate_id] for m in head]),
             [m.yaw for m in head],
             self.registration_config,
         )

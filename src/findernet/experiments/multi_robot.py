@@ -150,6 +150,7 @@ def run_multi_robot(
         unit=unit,
         rerank=detection.rerank,
         screen=detection.screen,
+        screen_grid=detection.screen_grid,
     )
     result = evaluate_top1(best_index, best_distance, positions, allowed)
     ranked = descriptor_recall(unit, positions, allowed)
@@ -178,6 +179,7 @@ def run_multi_robot(
             "bits": bits,
             "top_k": detection.top_k,
             "screen": detection.screen,
+            "screen_grid": detection.screen_grid,
             "verify": detection.verify,
             "rerank": detection.rerank,
             "offset_weight": detection.offset_weight,

@@ -220,12 +220,19 @@ REFINE_DEG = 3.0
 # that each turned the query again (one CPU thread, a busy machine, the same numbers): large temporaries cost more
 # than they save.
 SEARCH_BATCH = 8
+# The turns (degrees apart) and pooled latent side of the grids ``coarse_peaks`` can screen candidates on: "search",
+# the search's own coarse stage, whose peaks the search then reuses; "fast", 9 deg turns on latents pooled to about
+# 16 cells a side (the cpu latents 3 x 3), 3.5x cheaper. Of 300 candidates between two development drone pairs
+# (submaps, seeds 10 and 11) both kept the true place among 60 for every revisit query; on nine single-robot
+# development drives "fast" kept it among 10 of 30 less often (e.g. 0.985 -> 0.938 on one).
+SCREEN_GRIDS = {"search": (SEARCH_STEP_DEG, SEARCH_SIDE), "fast": (9.0, 16)}
 
 
-def _coarse_grid(latent: torch.Tensor) -> tuple[int, torch.Tensor]:
-    """The search's average-pooling factor for these latents and its coarse turns (radians)."""
-    grid = torch.arange(0.0, 360.0, SEARCH_STEP_DEG, device=latent.device, dtype=latent.dtype)
-    return max(1, latent.shape[-1] // SEARCH_SIDE), grid * (math.pi / 180)
+def _coarse_grid(latent: torch.Tensor, grid: str = "search") -> tuple[int, torch.Tensor]:
+    """A screen grid's (``SCREEN_GRIDS``) average-pooling factor for these latents and its turns (radians)."""
+    step, side = SCREEN_GRIDS[grid]
+    turns = torch.arange(0.0, 360.0, step, device=latent.device, dtype=latent.dtype)
+    return max(1, latent.shape[-1] // side), turns * (math.pi / 180)
 
 
 def _turned_spectra(a: torch.Tensor, grid: torch.Tensor, pool: int) -> torch.Tensor:
@@ -298,13 +305,16 @@ class YawTransformer(nn.Module):
         return tuple(torch.cat(values) for values in zip(*found, strict=True))
 
     @staticmethod
-    def coarse_peaks(latent_a: torch.Tensor, latent_b: torch.Tensor) -> torch.Tensor:
-        """The coarse peaks of one latent_a (1 x ...) turned against each latent_b, K x B: ``search_peaks``' first
-        stage alone. Their maximum over the turns says how alike the two are whatever their yaw and offset (large =
-        alike), at half the search's cost, to screen a deep list of candidates down to the few worth searching; the
-        peaks of those few can be given to the search, which then does not compute them again."""
-        pool, grid = _coarse_grid(latent_a)
-        spectra = _turned_spectra(latent_a, grid, pool)
+    def coarse_peaks(latent_a: torch.Tensor, latent_b: torch.Tensor, grid: str = "search") -> torch.Tensor:
+        """The coarse peaks of one latent_a (1 x ...) turned against each latent_b, K x B: on the "search" grid,
+        ``search_peaks``' first stage alone. Their maximum over the turns says how alike the two are whatever their
+        yaw and offset (large = alike), at half the search's cost ("fast": a seventh), to screen a deep list of
+        candidates down to the few worth searching; the "search" peaks of those few can be given to the search,
+        which then does not compute them again."""
+        if grid not in SCREEN_GRIDS:
+            raise ValueError(f"unknown screen grid {grid!r}; known: {tuple(SCREEN_GRIDS)}")
+        pool, turns = _coarse_grid(latent_a, grid)
+        spectra = _turned_spectra(latent_a, turns, pool)
         return torch.cat([_coarse_peaks(spectra, b, pool) for b in latent_b.split(SEARCH_BATCH)], dim=1)
 
     @staticmethod

@@ -13,7 +13,7 @@ from findernet.models.autoencoder import Autoencoder
 from findernet.models.config import ModelConfig
 from findernet.models.descriptor import DescriptorHead, spectrum_descriptor
 from findernet.models.difference import PRECISIONS, DifferenceLayer, DistanceCNN, FeatureNet, native_bfloat16
-from findernet.models.dyt import YawTransformer, magnitude_spectrum, to_polar
+from findernet.models.dyt import SCREEN_GRIDS, YawTransformer, magnitude_spectrum, to_polar
 
 log = logging.getLogger(__name__)
 
@@ -125,17 +125,20 @@ class FinderNet(nn.Module):
         yaw, _, peak = self.yaw_transformer.search_peaks(latent_a, latent_b, coarse)
         return yaw, peak
 
-    def screen(self, latent_a: torch.Tensor, latent_b: torch.Tensor, keep: int):
-        """The ``keep`` latent_b most alike one latent_a (1 x ...) by the search DYT's coarse stage alone
-        (``YawTransformer.coarse_peaks``: the best of its turns' peaks, whatever the yaw and offset), the cheap second
-        look that screens a deep descriptor list: (their indices, most alike first; their coarse peaks K x keep,
-        which ``align``, ``align_scored`` and ``rank_pairs`` take as ``coarse`` not to compute them again)."""
+    def screen(self, latent_a: torch.Tensor, latent_b: torch.Tensor, keep: int, grid: str = "search"):
+        """The ``keep`` latent_b most alike one latent_a (1 x ...) by the search DYT's coarse stage alone, on one of
+        ``SCREEN_GRIDS`` (``YawTransformer.coarse_peaks``: the best of its turns' peaks, whatever the yaw and offset),
+        the cheap second look that screens a deep descriptor list: (their indices, most alike first; on the "search"
+        grid their coarse peaks K x keep, which ``align``, ``align_scored`` and ``rank_pairs`` take as ``coarse`` not to
+        compute them again, else None)."""
         self._check_pair(latent_a, latent_b)
         if latent_a.shape[0] != 1:
             raise ShapeMismatchError(f"screen compares one latent_a with many latent_b, got {latent_a.shape[0]}")
-        coarse = self.yaw_transformer.coarse_peaks(latent_a, latent_b)
+        if grid not in SCREEN_GRIDS:
+            raise ConfigError(f"screen: grid is one of {tuple(SCREEN_GRIDS)}, got {grid!r}")
+        coarse = self.yaw_transformer.coarse_peaks(latent_a, latent_b, grid)
         order = torch.argsort(coarse.amax(dim=0), descending=True, stable=True)[:keep]
-        return order, coarse[:, order]
+        return order, coarse[:, order] if grid == "search" else None
 
     def rank_pairs(
         self, latent_a: torch.Tensor, latent_b: torch.Tensor, by: str = "distance", coarse: torch.Tensor | None = None

@@ -55,8 +55,12 @@ log = logging.getLogger(__name__)
 # two thirds of the search time (README). Nor need all 300 be searched: the search's coarse stage alone screens
 # them down to the 60 searched (screen 300, top_k 60), P1 AP on pairs 10 and 11 0.983 / 1.000 unchanged (30 kept:
 # 0.999 / 0.972), 466 -> 317 ms per received keyframe in lockstep on pair 10; and of those 60 the 30 with the best
-# search peak are verified: 0.9997 / 1.000, 322 -> 277 ms (2026-12-22, README).
-INTER_ROBOT_DETECTION = DetectionConfig(top_k=60, screen=300, verify=30, verified_threshold=0.75, rerank="dyt")
+# search peak are verified: 0.9997 / 1.000, 322 -> 277 ms (2026-12-22, README). The screen runs on the "fast" grid
+# (models.dyt.SCREEN_GRIDS; the search then computes its own coarse stage for the 60): 0.9991 / 1.000, 288 -> 189 ms
+# in lockstep; verifying 20 instead of 30 lost pair 11 (0.986).
+INTER_ROBOT_DETECTION = DetectionConfig(
+    top_k=60, screen=300, screen_grid="fast", verify=30, verified_threshold=0.75, rerank="dyt"
+)
 
 
 DECODED_CACHE = 256  # decoded DEMs kept for closure (cpu: 160 kB each, 41 MB in all)
