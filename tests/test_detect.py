@@ -374,3 +374,22 @@ def perturbed_copy(points: np.ndarray, yaw_deg: float) -> np.ndarray:
     copy = points[rng.permutation(len(points))[: int(0.9 * len(points))]].copy()
     copy[:, :3] += rng.normal(scale=0.02, size=(len(copy), 3))
     return transform_points(se3(rpy_matrix(0, 0, math.radians(yaw_deg))), copy)
+
+
+def test_a_repeated_query_reads_and_decodes_its_candidates_once(detector, monkeypatch):
+    """The detector keeps its candidates' latents and its verified candidates' decoded DEMs: asked again, it reads
+    no latent from the store, decodes only the query's DEM, and returns the same matches."""
+    from findernet.detect import detector as module
+
+    detector.config = replace(detector.config, verify=2, screen=4)
+    reads, decoded = [], []
+    latents, decode = detector.database.latents, module.decode_latents
+    monkeypatch.setattr(detector.database, "latents", lambda ids: reads.append(len(ids)) or latents(ids))
+    monkeypatch.setattr(
+        module, "decode_latents", lambda model, batch: decoded.append(len(batch)) or decode(model, batch)
+    )
+    query = transform_points(se3(rpy_matrix(0, 0, 0.4)), synthetic_scan(1, seed=3))
+    first = detector.query(query)
+    assert reads == [4] and decoded == [1, 2]  # the screen's four; the query's DEM, then the two verified
+    reads.clear(), decoded.clear()
+    assert repr(detector.query(query)) == repr(first) and reads == [] and decoded == [1]  # repr: NaN == NaN

@@ -18,7 +18,10 @@ ROOT = "findernet"
 # the layer of the longest prefix naming it (``findernet.multirobot.wire`` is detection, the rest of
 # ``findernet.multirobot`` systems); the root entry ``findernet`` names the root package (__init__.py) only.
 LAYERS = (
-    ("foundation", ("findernet.errors", "findernet.geometry", "findernet.runtime", "findernet.quantization")),
+    (
+        "foundation",
+        ("findernet.errors", "findernet.geometry", "findernet.runtime", "findernet.quantization", "findernet.lru"),
+    ),
     ("data", ("findernet.config", "findernet.io")),
     ("frontend", ("findernet.canonical", "findernet.submap", "findernet.dem")),
     ("simulation", ("findernet.sim",)),

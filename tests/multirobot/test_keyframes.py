@@ -12,8 +12,8 @@ from findernet.multirobot import keyframes, wire
 def test_decoded_dem_cache_is_bounded(tmp_path, monkeypatch):
     torch.manual_seed(0)
     model = FinderNet(ModelConfig.cpu()).eval()
+    monkeypatch.setattr(keyframes, "DECODED_CACHE_BYTES", 2 * 200 * 200 * 4)  # two cpu DEMs
     detector = keyframes.InterRobotDetector(model, "A", tmp_path)
-    monkeypatch.setattr(keyframes, "DECODED_CACHE", 2)
     rng = np.random.default_rng(0)
     frames = [
         wire.KeyframeMessage(

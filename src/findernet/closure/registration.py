@@ -89,7 +89,7 @@ def rotate_dem(heights: np.ndarray, yaw: float, shift=(0.0, 0.0), fill: float = 
     np.add(sin * col, cos * row, out=grid[..., 1])
     limit = np.float32((size - 1) / size)  # the outer cell centres
     outside = np.maximum(np.abs(grid[..., 0]), np.abs(grid[..., 1])) > limit
-    image = torch.as_tensor(np.asarray(heights, dtype=np.float32))[None, None]
+    image = torch.from_numpy(np.array(heights, dtype=np.float32))[None, None]  # a copy: heights may be read-only
     mode = "bilinear" if order == 1 else "nearest"
     sampled = F.grid_sample(image, torch.from_numpy(grid)[None], mode=mode, padding_mode="zeros", align_corners=False)
     return _masked(sampled[0, 0].numpy(), outside, fill)

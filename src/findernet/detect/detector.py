@@ -34,15 +34,23 @@ from findernet.database import PlaceDatabase, PlaceRecord
 from findernet.dem import rasterize
 from findernet.detect.config import DetectionConfig, Match, QueryTimings
 from findernet.detect.index import INDEX_FILE, unit_rows, write_index
-from findernet.detect.verification import verify_candidates
+from findernet.detect.verification import register_candidates
 from findernet.errors import (
     ConfigError,
     DatabaseError,
     NoGroundPlaneError,
 )
 from findernet.io import as_xyzi, read_scan
+from findernet.lru import LruCache
+from findernet.models import decode_latents
 
 log = logging.getLogger(__name__)
+
+# What a detector keeps of recently used keyframes (an agent has one detector per robot): their latents (cpu: 40 kB
+# each, 800 in 32 MiB; between robots every query screens a few hundred of the same ones) and the decoded DEMs of
+# those verified (cpu: 160 kB each, 200).
+LATENT_CACHE_BYTES = 32 << 20
+DECODED_CACHE_BYTES = 32 << 20
 
 
 class LoopDetector:
@@ -77,6 +85,8 @@ class LoopDetector:
                 f"model makes {expected}; use the configuration the database was built with"
             )
         self.save_every = save_every
+        self._latents = LruCache(LATENT_CACHE_BYTES)  # candidates' latents by id
+        self._dems = LruCache(DECODED_CACHE_BYTES)  # verified candidates' decoded DEMs by id
         self.index = self._saved_index()
         self.index_loaded = 0 if self.index is None else self.index.ntotal  # keyframes the saved index held
         self._saved_rows = self.index_loaded
@@ -245,7 +255,7 @@ class LoopDetector:
             positions, similarity, coarse, latents = self._screened(keyframe, positions, similarity)
             started = timings.add("screen", started)
         if latents is None and len(positions):
-            latents = self.database.latents(self.database.ids[positions])
+            latents = self._candidate_latents(self.database.ids[positions])
         query_id = None if keyframe.id < 0 else keyframe.id
         matches = self._rerank(keyframe, positions, latents, similarity, prior_distance, query_id, coarse)
         started = timings.add("rerank", started)
@@ -282,7 +292,7 @@ class LoopDetector:
         """The ``top_k`` of the descriptor's candidates the search DYT's coarse stage finds most alike the query:
         their positions, similarities, coarse peaks (on the "search" grid, for the search not to compute them again;
         else None) and latents."""
-        latents = self.database.latents(self.database.ids[positions])
+        latents = self._candidate_latents(self.database.ids[positions])
         with torch.inference_mode():
             keep, coarse = self.model.screen(
                 _latent_tensor(keyframe, self.model.device),
@@ -332,17 +342,23 @@ class LoopDetector:
             for k in order
         ]
 
+    def _candidate_latents(self, ids: np.ndarray) -> np.ndarray:
+        """The latents of these keyframes (B x C x h x w), those read recently from memory: between robots every
+        query screens a few hundred of the same keyframes."""
+        return np.stack(self._latents.get_many(ids.tolist(), lambda missing: self.database.latents(np.array(missing))))
+
     def _verify(self, keyframe: PlaceRecord, matches: list[Match], latents: dict) -> list[Match]:
         """Stage (c): register the decoded DEMs of the query and of its ``verify`` best candidates (``latents``: by
-        keyframe id), with DYT's yaw as prior; those re-ordered by Verification.score first, then the unverified rest
-        (never a loop)."""
+        keyframe id; the DEMs of candidates verified recently are kept), with DYT's yaw as prior; those re-ordered by
+        Verification.score first, then the unverified rest (never a loop)."""
         head, rest = matches[: self.config.verify], matches[self.config.verify :]
-        registrations = verify_candidates(
-            self.model,
-            keyframe.latent,
-            np.stack([latents[m.candidate_id] for m in head]),
-            [m.yaw for m in head],
-            self.registration_config,
+        query_dem = decode_latents(self.model, np.asarray(keyframe.latent, dtype=np.float32)[None])[0]
+        dems = self._dems.get_many(
+            [m.candidate_id for m in head],
+            lambda missing: decode_latents(self.model, np.stack([latents[i] for i in missing])),
+        )
+        registrations = register_candidates(
+            query_dem, dems, [m.yaw for m in head], self.model.config.dem.resolution, self.registration_config
         )
         weight, threshold = self.config.offset_weight, self.config.verified_threshold
         verified = []

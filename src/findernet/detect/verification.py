@@ -41,14 +41,22 @@ def verify_candidates(model, query_latent, candidate_latents, yaws, config: Clos
             [np.asarray(query_latent, dtype=np.float32)[None], np.asarray(candidate_latents, dtype=np.float32)]
         ),
     )
+    return register_candidates(dems[0], dems[1:], yaws, model.config.dem.resolution, config)
+
+
+def register_candidates(
+    query_dem, candidate_dems, yaws, resolution: float, config: ClosureConfig
+) -> list[Verification]:
+    """``verify_candidates`` on DEMs already decoded (H x W, and one per yaw): each candidate's registration to the
+    query's with its DYT yaw as prior."""
     try:
-        reference = DemReference(dems[0], config)
+        reference = DemReference(query_dem, config)
     except ClosureError:  # an empty query DEM verifies nothing
         return [Verification(0.0, 0.0, 0.0, False) for _ in yaws]
     results = []
-    for dem, yaw in zip(dems[1:], yaws, strict=True):
+    for dem, yaw in zip(candidate_dems, yaws, strict=True):
         try:
-            registration = reference.register(dem, model.config.dem.resolution, float(yaw))
+            registration = reference.register(dem, resolution, float(yaw))
         except ClosureError:
             results.append(Verification(0.0, 0.0, 0.0, False))
             continue

@@ -220,17 +220,18 @@ REFINE_DEG = 3.0
 # that each turned the query again (one CPU thread, a busy machine, the same numbers): large temporaries cost more
 # than they save.
 SEARCH_BATCH = 8
-# The turns (degrees apart) and pooled latent side of the grids ``coarse_peaks`` can screen candidates on: "search",
-# the search's own coarse stage, whose peaks the search then reuses; "fast", 9 deg turns on latents pooled to about
-# 16 cells a side (the cpu latents 3 x 3), 3.5x cheaper. Of 300 candidates between two development drone pairs
-# (submaps, seeds 10 and 11) both kept the true place among 60 for every revisit query; on nine single-robot
-# development drives "fast" kept it among 10 of 30 less often (e.g. 0.985 -> 0.938 on one).
-SCREEN_GRIDS = {"search": (SEARCH_STEP_DEG, SEARCH_SIDE), "fast": (9.0, 16)}
+# The turns (degrees apart), pooled latent side and candidates per pass of the grids ``coarse_peaks`` can screen
+# candidates on: "search", the search's own coarse stage, whose peaks the search then reuses; "fast", 9 deg turns on
+# latents pooled to about 16 cells a side (the cpu latents 3 x 3), 3.5x cheaper (300 in 27 ms, 16 a pass, against 30
+# ms 8 a pass). Of 300 candidates between two development drone pairs (submaps, seeds 10 and 11) both kept the true
+# place among 60 for every revisit query; on nine single-robot development drives "fast" kept it among 10 of 30 less
+# often (e.g. 0.985 -> 0.938 on one).
+SCREEN_GRIDS = {"search": (SEARCH_STEP_DEG, SEARCH_SIDE, SEARCH_BATCH), "fast": (9.0, 16, 16)}
 
 
 def _coarse_grid(latent: torch.Tensor, grid: str = "search") -> tuple[int, torch.Tensor]:
     """A screen grid's (``SCREEN_GRIDS``) average-pooling factor for these latents and its turns (radians)."""
-    step, side = SCREEN_GRIDS[grid]
+    step, side, _ = SCREEN_GRIDS[grid]
     turns = torch.arange(0.0, 360.0, step, device=latent.device, dtype=latent.dtype)
     return max(1, latent.shape[-1] // side), turns * (math.pi / 180)
 
@@ -315,7 +316,7 @@ class YawTransformer(nn.Module):
             raise ValueError(f"unknown screen grid {grid!r}; known: {tuple(SCREEN_GRIDS)}")
         pool, turns = _coarse_grid(latent_a, grid)
         spectra = _turned_spectra(latent_a, turns, pool)
-        return torch.cat([_coarse_peaks(spectra, b, pool) for b in latent_b.split(SEARCH_BATCH)], dim=1)
+        return torch.cat([_coarse_peaks(spectra, b, pool) for b in latent_b.split(SCREEN_GRIDS[grid][2])], dim=1)
 
     @staticmethod
     def _search_part(latent_a, coarse, latent_b, grid):

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import time
 import zlib
-from collections import OrderedDict, deque
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +27,7 @@ from findernet.database import PlaceDatabase, PlaceRecord
 from findernet.dem import dem_from_points
 from findernet.detect import DetectionConfig, LoopDetector, Match
 from findernet.errors import AgentError, ClosureError, FinderNetError, InvalidScanError, NoGroundPlaneError
+from findernet.lru import LruCache
 from findernet.models import FinderNet, ModelConfig, decode_latents, encode_dems, load_model, weights_path
 from findernet.multirobot import wire
 from findernet.odometry import merge_poses
@@ -63,7 +64,7 @@ INTER_ROBOT_DETECTION = DetectionConfig(
 )
 
 
-DECODED_CACHE = 256  # decoded DEMs kept for closure (cpu: 160 kB each, 41 MB in all)
+DECODED_CACHE_BYTES = 40 << 20  # decoded DEMs kept for closure (cpu: 160 kB each, 262 of them)
 STORE_CHUNK = 64  # received keyframes per store transaction (one fsync each)
 DETECTED_META = "inter_robot_matched"  # meta of another robot's store: how many of its keyframes were matched
 
@@ -226,7 +227,7 @@ class InterRobotDetector:
         self._held: dict[str, set[int]] = {}
         self._backlog: deque[tuple[str, int, int]] = deque()  # (robot, id, own keyframes held when stored)
         self._matched: dict[str, int] = {}  # robot -> its keyframes matched so far, in insertion order
-        self._dems: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()  # the DECODED_CACHE last used
+        self._dems = LruCache(DECODED_CACHE_BYTES)  # by (robot, keyframe id)
         self._descriptors = ThreadPoolExecutor(1, thread_name_prefix="descriptors")
         for path in sorted(self.state_dir.glob("*.sqlite")):
             self._detector(path.stem)
@@ -345,14 +346,9 @@ class InterRobotDetector:
 
     def decoded_dem(self, keyframe: wire.KeyframeMessage) -> np.ndarray:
         """The DEM reconstructed from the latent (heights >= 0, like a rasterized DEM)."""
-        key = (keyframe.robot, keyframe.keyframe_id)
-        if key in self._dems:
-            self._dems.move_to_end(key)
-        else:
-            self._dems[key] = decode_latents(self.model, keyframe.latent[None])[0]
-            if len(self._dems) > DECODED_CACHE:
-                self._dems.popitem(last=False)
-        return self._dems[key]
+        return self._dems.get_many(
+            [(keyframe.robot, keyframe.keyframe_id)], lambda _: decode_latents(self.model, keyframe.latent[None])
+        )[0]
 
     def close(self, query: wire.KeyframeMessage, match: wire.KeyframeMessage, yaw: float | None) -> LoopClosure:
         """T mapping the match's points into the query's frame, from the decoded DEMs (seed 7.5.3)."""
