@@ -198,10 +198,11 @@ def test_loop_closer_over_kiss_icp_fed_frame_by_frame(tmp_path):
         points = sequence.scan(k)
         loops += closer.add(points, odometry.step(points, stamp), stamp)
     truth = sequence.poses
-    assert len(loops) >= 5 and min(loop.frame for loop in loops) >= 100  # the revisit of the first frames
+    assert len(loops) >= 5 and min(loop.frame for loop in loops) >= 95  # the revisit of the first frames
     for loop in loops:
-        metres, degrees = pose_error(loop.transform, relative_pose(truth[loop.matched_frame], truth[loop.frame]))
-        assert metres < 2.0 and degrees < 5.0
+        relative = relative_pose(truth[loop.matched_frame], truth[loop.frame])
+        metres, degrees = pose_error(loop.transform, relative)
+        assert metres < 2.0 and degrees < 5.0 and np.linalg.norm(relative[:3, 3]) < 8.0  # views of one place
     assert {(loop.frame, loop.matched_frame) for loop in closer.loops()} <= {
         (lp.frame, lp.matched_frame) for lp in loops
     }

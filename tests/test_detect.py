@@ -105,7 +105,7 @@ def test_verification_score_puts_accepted_and_nearer_places_first():
 
 
 def test_verification_ranks_the_nearer_view_of_a_place_first_and_decides_loops_by_its_score(tmp_path):
-    config = DetectionConfig(top_k=4, threshold=0.0, verify=3, verified_threshold=1.0)  # no loop by distance
+    config = DetectionConfig(top_k=4, threshold=-1e9, verify=3, verified_threshold=1.0)  # no loop by distance
     with PlaceDatabase(tmp_path / "places.db") as database:
         detector = LoopDetector(load_model("cpu"), database, config)
         detector.add_scan(synthetic_scan(2), keyframe_id=0)

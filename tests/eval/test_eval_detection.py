@@ -246,7 +246,9 @@ def test_pair_distances_batch_each_query_alone_and_equal_the_paired_distances(tm
     """Pairs of several queries (runs longer and shorter than a batch) go through the network one query at a time,
     with the same distances as every pair on its own."""
     torch = pytest.importorskip("torch")
+    from findernet.detect import DetectionConfig
     from findernet.models import FinderNet, ModelConfig, save_weights
+    from findernet.models.finder import PEAK_WEIGHT
 
     torch.manual_seed(0)
     weights = save_weights(FinderNet(ModelConfig.cpu()), tmp_path / "random.safetensors")
@@ -256,11 +258,14 @@ def test_pair_distances_batch_each_query_alone_and_equal_the_paired_distances(tm
     a = np.array([0] * 6 + [3] * 2 + [5])
     b = np.array([1, 2, 4, 5, 6, 3, 0, 1, 2])
     calls = []
-    distance = method.model.distance
-    method.model.distance = lambda x, y: calls.append((len(x), len(y))) or distance(x, y)
+    rank = method.model.rank_pairs
+    method.model.rank_pairs = lambda x, y, by: calls.append((len(x), len(y), by)) or rank(x, y, by)
     batched = method.pair_distances((latents, None), a, b)
-    assert calls == [(1, 4), (1, 2), (1, 2), (1, 1)]
+    assert calls == [(1, n, DetectionConfig().rerank) for n in (4, 2, 2, 1)]  # the detector's re-ranking
     with torch.no_grad():
-        single = [float(distance(latents[[i]], latents[[j]])) for i, j in zip(a, b, strict=True)]
+        single = [float(rank(latents[[i]], latents[[j]], "combined")[1]) for i, j in zip(a, b, strict=True)]
+        _, rotated, _, peak = method.model.yaw_transformer.search(latents[[0]], latents[[1]])
+        learned = method.model.distance_aligned(rotated, latents[[1]])
     assert np.allclose(batched, single, atol=1e-5)
+    assert single[0] == pytest.approx(float(learned - PEAK_WEIGHT * peak), abs=1e-5)  # learned less half the peak
     assert method.pair_distances((latents, None), a[:0], b[:0]).shape == (0,)

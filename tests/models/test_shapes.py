@@ -11,6 +11,7 @@ import torch
 
 from findernet.errors import ConfigError, ShapeMismatchError
 from findernet.models import FinderNet, ModelConfig
+from findernet.models.finder import PEAK_WEIGHT
 
 
 @pytest.fixture(scope="module")
@@ -124,11 +125,16 @@ def test_align_takes_one_query_or_as_many_as_candidates(cpu):
     with torch.no_grad():
         assert torch.equal(cpu.rank_pairs(latents[:1], latents, "dyt")[1], -peak)
         assert torch.allclose(cpu.rank_pairs(latents[:1], latents)[1], cpu.distance(latents[:1], latents))
+        combined = cpu.rank_pairs(latents[:1], latents, "combined")
+        assert torch.equal(combined[0], yaw)
+        assert torch.allclose(combined[1], cpu.distance(latents[:1], latents) - PEAK_WEIGHT * peak, atol=1e-5)
     with pytest.raises(ConfigError, match="rank_pairs"):
         cpu.rank_pairs(latents[:1], latents, "nearest")
     spectral = FinderNet(replace(cpu.config, dyt="spectral"))
     with pytest.raises(ConfigError, match="search DYT"):
         spectral.align_scored(latents[:1], latents)
+    with pytest.raises(ConfigError, match="search DYT"):
+        spectral.rank_pairs(latents[:1], latents, "combined")
 
 
 class _ShiftingAutoencoder(torch.nn.Module):

@@ -25,8 +25,9 @@ from findernet.cli.options import (
 from findernet.detect import DetectionConfig
 
 DETECTION_OPTIONS = {
-    "threshold": "learned distance at or below which the best match is a loop (default "
-    f"{DetectionConfig().threshold:g}: the shipped cpu weights' P1 precision 0.99 on simulated calibration sets)",
+    "threshold": "re-ranking distance (the learned distance less half the DYT's correlation peak) at or below which "
+    f"the best match is a loop (default {DetectionConfig().threshold:g}: the shipped cpu weights' P1 precision 0.99 "
+    "on simulated calibration sets)",
     "top_k": f"FAISS candidates re-ranked per query (default {DetectionConfig().top_k})",
     "screen": "FAISS candidates screened by the DYT's coarse stage, of which the best --top-k are re-ranked "
     f"(default {DetectionConfig().screen}, about 0.5 ms each; 0 = the descriptor's top-k as they are)",

@@ -114,8 +114,8 @@ def _register_agent(commands):
         "--threshold",
         type=number(),
         default=None,
-        help="learned distance at or below which a candidate is a loop when nothing is verified "
-        "(--verify 0; default: the detector's calibrated one)",
+        help="re-ranking distance at or below which a candidate is a loop when nothing is verified "
+        "(--verify 0; default: the detector's calibrated one, for --rerank combined)",
     )
     p.add_argument(
         "--verified-threshold",

@@ -210,9 +210,9 @@ def add_rerank(parser):
         "--rerank",
         choices=RANKINGS,
         default=None,
-        help="what orders the candidates for verification: 'distance', the learned distance, or 'dyt', the DYT's "
-        f"correlation peak at the yaw it finds, half the cost (default {INTER_ROBOT_DETECTION.rerank!r}, the "
-        "inter-robot detector's)",
+        help="what orders the candidates for verification: 'distance', the learned distance, 'combined', it less "
+        "half the DYT's correlation peak (the single robot's), or 'dyt', the DYT's correlation peak at the yaw it "
+        f"finds, half the cost (default {INTER_ROBOT_DETECTION.rerank!r}, the inter-robot detector's)",
     )
 
 

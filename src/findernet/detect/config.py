@@ -32,9 +32,10 @@ class DetectionConfig(Config):
     # search of those kept; "fast", 3.5x cheaper, the search then computes its own (between robots: 300 screened)
     screen_grid: str = "search"
     max_radius_candidates: int = 32  # the closest this many keyframes inside the radius are re-ranked
-    # learned distance at or below which a match is a loop: the shipped cpu weights' P1 precision 0.99 on
-    # their recipe's validation and calibration sets (simulated, never trained on), as their model card says
-    threshold: float = 1.417
+    # re-ranking distance (``rerank``, "combined") at or below which a match is a loop: the shipped cpu weights'
+    # network-alone P1 precision 0.99 on their recipe's validation and calibration sets (simulated, never trained
+    # on), as their model card says; for rerank "distance" pass that distance's own threshold
+    threshold: float = -4.875
     batch_size: int = 16  # candidate pairs per network pass (re-ranking by distance; the DYT batches its own)
     # best re-ranked candidates verified by DEM registration (0: the network's order only); 10 since verification
     # became 1.6x cheaper: on nine simulated development drives P1 AP 0.882 -> 0.901 against 3, for 1.19x the query
@@ -45,10 +46,12 @@ class DetectionConfig(Config):
     # with verification, a loop is a match the closure's check accepts and whose Verification.score is at or
     # below this, whatever its learned distance; None: the learned distance's threshold decides as well
     verified_threshold: float | None = None
-    # what re-ranks the candidates: "distance", the learned distance; "dyt", the search DYT's correlation peak
-    # (no distance head: between drones, where the head is no loop test, verification decides; needs verify and
+    # what re-ranks the candidates: "combined", the learned distance less half the search DYT's correlation peak
+    # (models.finder.PEAK_WEIGHT; on nine simulated development drives the network alone's P1 AP 0.809 -> 0.881
+    # against the learned distance alone, no extra cost); "distance", the learned distance; "dyt", the search DYT's
+    # peak (no distance head: between drones, where the head is no loop test, verification decides; needs verify and
     # verified_threshold)
-    rerank: str = "distance"
+    rerank: str = "combined"
     index: IndexConfig = IndexConfig()  # FAISS index policy (flat, then inverted file)
 
     def __post_init__(self):
@@ -86,7 +89,7 @@ class Match:
 
     query_id: int | None
     candidate_id: int
-    distance: float  # the learned distance, or minus the DYT's correlation peak (DetectionConfig.rerank "dyt")
+    distance: float  # the re-ranking distance (DetectionConfig.rerank): learned, less the DYT's peak, or minus it
     yaw: float
     is_loop: bool
     similarity: float = math.nan  # descriptor cosine similarity (FAISS stage), NaN when not computed

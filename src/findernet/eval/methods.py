@@ -238,6 +238,8 @@ class FinderNetMethod(DetectionMethod):
         import torch
         from tqdm import tqdm
 
+        from findernet.detect import DetectionConfig
+
         latents, _ = bank
         a, b = np.asarray(a), np.asarray(b)
         out = np.empty(len(a))
@@ -255,7 +257,8 @@ class FinderNetMethod(DetectionMethod):
                 batches, desc="findernet pairs", unit="batch", disable=not progress or len(batches) < 2
             ):
                 one = latents[a[start : start + 1]].to(device)
-                out[start:stop] = self.model.distance(one, latents[b[start:stop]].to(device)).reshape(-1).cpu().numpy()
+                _, distance = self.model.rank_pairs(one, latents[b[start:stop]].to(device), DetectionConfig().rerank)
+                out[start:stop] = distance.reshape(-1).cpu().numpy()
         return out
 
     def choose(self, bank, query, candidates, distances):

@@ -18,7 +18,8 @@ from findernet.models.dyt import SCREEN_GRIDS, YawTransformer, magnitude_spectru
 log = logging.getLogger(__name__)
 
 
-RANKINGS = ("distance", "dyt")  # rank_pairs' orders: the learned distance, or the search DYT's correlation peak
+RANKINGS = ("distance", "dyt", "combined")  # rank_pairs' orders: the learned distance, the search DYT's peak, or both
+PEAK_WEIGHT = 0.5  # "combined": the learned distance less this much of the search DYT's correlation peak
 
 
 class FinderNet(nn.Module):
@@ -143,12 +144,19 @@ class FinderNet(nn.Module):
     def rank_pairs(
         self, latent_a: torch.Tensor, latent_b: torch.Tensor, by: str = "distance", coarse: torch.Tensor | None = None
     ):
-        """(yaw B, re-ranking distance B, small = alike) of ``align``'s pairs: the learned distance after alignment,
-        or with ``by`` "dyt" minus the search DYT's correlation peak (``DetectionConfig.rerank``); ``coarse`` as for
+        """(yaw B, re-ranking distance B, small = alike) of ``align``'s pairs (``DetectionConfig.rerank``): the learned
+        distance after alignment; with ``by`` "dyt" minus the search DYT's correlation peak; with "combined" the
+        learned distance less ``PEAK_WEIGHT`` times that peak (the search computes both at once); ``coarse`` as for
         ``align``."""
         if by == "dyt":
             yaw, peak = self.align_scored(latent_a, latent_b, coarse)
             return yaw, -peak
+        if by == "combined":
+            if self.config.dyt != "search":
+                raise ConfigError(f"rank_pairs 'combined' needs the search DYT; these weights have {self.config.dyt!r}")
+            self._check_pair(latent_a, latent_b)
+            yaw, rotated, _, peak = self.yaw_transformer.search(latent_a, latent_b, coarse)
+            return yaw, self.distance_aligned(rotated, latent_b) - PEAK_WEIGHT * peak
         if by not in RANKINGS:
             raise ConfigError(f"rank_pairs: by is one of {RANKINGS}, got {by!r}")
         yaw, rotated = self.align(latent_a, latent_b, coarse)

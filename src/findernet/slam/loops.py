@@ -55,7 +55,8 @@ class FinderNetLoops:
     """FinderNet as the pipeline's LoopProposer and LoopCloser (seed 7.3).
 
     Each keyframe is canonicalized, rasterized and encoded once (``closure.prepare_scan``); the place
-    distance of a query to its candidates is DYT alignment + Difference-CNN distance, batched; the
+    distance of a query to its candidates is the detector's re-ranking distance (``DetectionConfig.rerank``: the
+    Difference-CNN distance after DYT alignment less half the DYT's correlation peak), batched; the
     closure (``closure.close_inputs``) registers the two DEMs around DYT's yaw (``dyt_yaw``; else a
     Fourier-Mellin search over all yaws), refines with GICP and verifies. ``closure_dem="decoded"``
     registers the autoencoder's reconstructions as the seed does (7.5.3), ``"raw"`` the rasterized
@@ -81,6 +82,7 @@ class FinderNetLoops:
             raise ConfigError(f"FinderNetLoops: closure_dem must be 'raw' or 'decoded', got {closure_dem!r}")
         self.model = model.eval()
         self.threshold = DetectionConfig().threshold if threshold is None else float(threshold)
+        self.rerank = DetectionConfig().rerank  # the distance that threshold was calibrated for
         self.closure_config = closure_config or ClosureConfig()
         self.canonical_config = canonical_config or CanonicalConfig()
         self.closure_dem = closure_dem
@@ -136,8 +138,8 @@ class FinderNetLoops:
             for start in range(0, len(known), self.batch_size):
                 chunk = known[start : start + self.batch_size]
                 batch = torch.cat([self._places[candidates[i].id].latent for i in chunk])
-                _, rotated = self.model.align(query_latent, batch)
-                distances[chunk] = self.model.distance_aligned(rotated, batch).float().cpu().numpy()
+                _, distance = self.model.rank_pairs(query_latent, batch, self.rerank)
+                distances[chunk] = distance.float().cpu().numpy()
         return distances
 
     def similarities(self, query: GraphKeyframe, candidates: list[GraphKeyframe]) -> np.ndarray:

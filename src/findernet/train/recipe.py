@@ -370,12 +370,14 @@ def calibrate_decoder(model, sequence_root: Path, cache_dir: Path | None = None,
 
 
 def calibrate_threshold(weights: Path, sequences, model: str = "cpu", precision: float = 0.99) -> dict:
-    """The learned distance at or below which the detector calls a match a loop: the largest top-1 distance of
-    the network alone at which P1 precision (past-only, 50-frame exclusion) over the queries of all
+    """The re-ranking distance (``DetectionConfig.rerank``) at or below which the detector calls a match a loop: the
+    largest top-1 distance of the network alone at which P1 precision (past-only, 50-frame exclusion) over the queries
+    of all
     ``sequences`` (simulated, never trained on) pooled is still >= ``precision``, and each sequence's recall
     there (threshold None, with the reason, when the pooled queries never reach that precision)."""
     from scipy.linalg import block_diag
 
+    from findernet.detect import DetectionConfig
     from findernet.eval.detection import describe_frames, prepare_run, top1_matches
     from findernet.eval.methods import MethodOptions
     from findernet.eval.metrics import Exclusion, evaluate_top1
@@ -402,13 +404,13 @@ def calibrate_threshold(weights: Path, sequences, model: str = "cpu", precision:
     try:
         threshold = threshold_at_precision(pooled, precision, "the calibration sequences")
     except ConfigError as exc:  # the weights are kept: the card says why they have no calibrated threshold
-        return {"threshold": None, "precision": precision, "error": str(exc)}
+        return {"threshold": None, "precision": precision, "rerank": DetectionConfig().rerank, "error": str(exc)}
     threshold = math.floor(threshold * 1000) / 1000  # rounded down: the precision still holds there
     recall = {}
     for name, best, distance, positions, allowed in runs:
         curve = evaluate_top1(best, distance, positions, allowed).p1
         recall[name] = float(curve.recall[curve.thresholds <= threshold].max(initial=0.0))
-    return {"threshold": threshold, "precision": precision, "recall": recall}
+    return {"threshold": threshold, "precision": precision, "rerank": DetectionConfig().rerank, "recall": recall}
 
 
 def threshold_at_precision(curve, precision: float, source: str = "the curve") -> float:
