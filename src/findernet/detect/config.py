@@ -44,7 +44,7 @@ class DetectionConfig(Config):
     # verification score per metre of registered offset: 20 m weighs as much as all the structure agreement
     offset_weight: float = 0.05
     # with verification, a loop is a match the closure's check accepts and whose Verification.score is at or
-    # below this, whatever its learned distance; None: the learned distance's threshold decides as well
+    # below this, whatever its re-ranking distance; None: that distance's threshold decides as well
     verified_threshold: float | None = None
     # what re-ranks the candidates: "combined", the learned distance less half the search DYT's correlation peak
     # (models.finder.PEAK_WEIGHT; on nine simulated development drives the network alone's P1 AP 0.809 -> 0.881

@@ -306,8 +306,9 @@ class LoopDetector:
     def _rerank(
         self, keyframe: PlaceRecord, positions, latents, similarity, prior_distance, query_id, coarse=None
     ) -> list[Match]:
-        """DYT + Difference-CNN distance (or minus the DYT's peak, ``config.rerank``) of the query against each
-        candidate (``latents``: theirs), in batches; best first. ``coarse``: the screen's peaks of these candidates,
+        """The re-ranking distance (``config.rerank``: DYT + Difference-CNN distance less half the DYT's peak, that
+        distance alone, or minus the peak) of the query against each candidate (``latents``: theirs), in batches; best
+        first. ``coarse``: the screen's peaks of these candidates,
         if it has them."""
         if len(positions) == 0:
             return []

@@ -182,8 +182,9 @@ class M2DPMethod(DetectionMethod):
 
 
 class FinderNetMethod(DetectionMethod):
-    """FinderNet: canonicalize -> DEM -> latent; candidates by the global descriptor (top-k, L2), then
-    the learned distance (DYT alignment + Difference Layer CNN) on each candidate pair, then, as
+    """FinderNet: canonicalize -> DEM -> latent; candidates by the global descriptor (top-k, L2), then the detector's
+    re-ranking distance (``DetectionConfig.rerank``: DYT alignment + Difference Layer CNN less half the DYT's
+    correlation peak) on each candidate pair, then, as
     ``LoopDetector`` does, the ``verify`` nearest by that distance re-ordered by their decoded DEMs'
     registration (``Verification.score``). ``findernet-network`` is the network alone."""
 
@@ -208,6 +209,7 @@ class FinderNetMethod(DetectionMethod):
         self.max_p2_pairs = options.max_p2_model_pairs
         self.verify = DetectionConfig().verify if verify is None else verify
         self.offset_weight = DetectionConfig().offset_weight
+        self.rerank = DetectionConfig().rerank  # the re-ranking distance, as the detector's
         self.registration = decoded_config(ClosureConfig(icp=False))
 
     def describe(self, points, gravity=None):
@@ -238,8 +240,6 @@ class FinderNetMethod(DetectionMethod):
         import torch
         from tqdm import tqdm
 
-        from findernet.detect import DetectionConfig
-
         latents, _ = bank
         a, b = np.asarray(a), np.asarray(b)
         out = np.empty(len(a))
@@ -257,7 +257,7 @@ class FinderNetMethod(DetectionMethod):
                 batches, desc="findernet pairs", unit="batch", disable=not progress or len(batches) < 2
             ):
                 one = latents[a[start : start + 1]].to(device)
-                _, distance = self.model.rank_pairs(one, latents[b[start:stop]].to(device), DetectionConfig().rerank)
+                _, distance = self.model.rank_pairs(one, latents[b[start:stop]].to(device), self.rerank)
                 out[start:stop] = distance.reshape(-1).cpu().numpy()
         return out
 
@@ -320,7 +320,7 @@ class FinderNetMethod(DetectionMethod):
             preselection = f"global descriptor, {self.screen} nearest (L2), the {self.k} most alike by the coarse DYT"
         return {
             "preselection": preselection,
-            "rerank": f"model.distance (DYT){verify}",
+            "rerank": f"model.rank_pairs {self.rerank!r} (DYT){verify}",
             "model_config": self.model.config.name,
             "weights": self.weights,
         }
