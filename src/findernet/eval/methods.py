@@ -206,6 +206,7 @@ class FinderNetMethod(DetectionMethod):
         self.weights = str(options.weights) if options.weights else f"shipped ({options.model})"
         self.k = options.candidates
         self.screen = DetectionConfig().screen if options.screen is None else options.screen
+        self.screen_grid = DetectionConfig().screen_grid  # the detector's screen, on its grid
         self.max_p2_pairs = options.max_p2_model_pairs
         self.verify = DetectionConfig().verify if verify is None else verify
         self.offset_weight = DetectionConfig().offset_weight
@@ -303,7 +304,9 @@ class FinderNetMethod(DetectionMethod):
             return found
         latents, device = bank[0], self.model.device
         with torch.no_grad():
-            keep, _ = self.model.screen(latents[[query]].to(device), latents[found].to(device), self.k)
+            keep, _ = self.model.screen(
+                latents[[query]].to(device), latents[found].to(device), self.k, self.screen_grid
+            )
         return found[keep.cpu().numpy()]
 
     def summary(self):
